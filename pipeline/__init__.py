@@ -1,0 +1,1 @@
+"""siamdepth pipeline: cached stages from stereo recordings to disparity."""

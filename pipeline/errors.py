@@ -1,0 +1,16 @@
+"""The one exception type for errors a user can cause (bad files, bad settings).
+
+The CLI prints it as a single line and exits non-zero; ``--debug`` shows the traceback.
+Programming errors (bugs) are left as ordinary exceptions.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+
+class SiamdepthError(Exception):
+    """A problem with the user's input, named in one line: ``<file>: <problem>``."""
+
+    def __init__(self, message: str, path: str | Path | None = None):
+        self.path = None if path is None else Path(path)
+        super().__init__(f"{path}: {message}" if path is not None else message)
