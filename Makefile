@@ -1,6 +1,7 @@
 # siamdepth: every target works on a fresh clone by itself (each depends on the setup stamp).
 # Paths of stage outputs are decided by the stages themselves; this file only calls the CLI.
 
+SHELL := /bin/bash
 PYTHON ?= python3
 TORCH ?= torch==2.13.0
 VENV := .venv
@@ -20,6 +21,7 @@ LAYOUT ?=
 CHECKPOINT ?=
 
 .PHONY: setup synth dataset train infer eval demo test lint bench clean
+SPLIT ?=
 
 setup: $(STAMP)
 
@@ -35,11 +37,36 @@ $(STAMP): pyproject.toml
 synth: $(STAMP)
 	$(SD) synth --default --out $(SYNTH_DIR)
 
-dataset: synth
-	$(SD) dataset --manifest $(MANIFEST) --pairs $(PAIRS)
+# the synthetic default is generated first only when it is the manifest in use
+NEEDS_SYNTH := $(if $(filter data_manifests/synthetic.toml,$(MANIFEST)),synth)
+DATASET_CMD = $(SD) dataset --manifest $(MANIFEST) --pairs $(PAIRS)
 
-train: dataset
-	$(SD) train --config $(CONFIG) $(if $(ARCH),--arch $(ARCH))
+dataset: $(STAMP) $(NEEDS_SYNTH)
+	$(DATASET_CMD)
+
+# trains on the dataset that `siamdepth dataset` builds (or reuses) and prints as its last line
+train: $(STAMP) $(NEEDS_SYNTH)
+	set -o pipefail; d="$$($(DATASET_CMD) | tail -n 1)" && $(SD) train --dataset "$$d" --config $(CONFIG) $(if $(ARCH),--arch $(ARCH))
+
+# one recording (VIDEO=file or manifest id) or every recording of MANIFEST (optionally SPLIT=test)
+# VIDEO that is not a file is a recording id of MANIFEST
+INFER_MANIFEST = $(if $(or $(filter command line environment,$(origin MANIFEST)),$(if $(wildcard $(VIDEO)),,x)),--manifest $(MANIFEST))
+infer: $(STAMP)
+	$(SD) infer $(if $(VIDEO),$(VIDEO) $(INFER_MANIFEST),--manifest $(MANIFEST)) \
+	  $(if $(RIGHT),--right $(RIGHT)) $(if $(LAYOUT),--layout $(LAYOUT)) $(if $(CALIB),--calib $(CALIB)) \
+	  $(if $(RECTIFIED),--rectified) $(if $(CHECKPOINT),--checkpoint $(CHECKPOINT)) $(if $(SPLIT),--split $(SPLIT))
+
+eval: $(STAMP)
+	$(SD) eval --manifest $(MANIFEST) --split test $(foreach c,$(CHECKPOINT),--checkpoint $(c))
+
+# the whole chain on the embedded synthetic default: synth, dataset, train Basic + Siamese, infer, eval
+demo: $(STAMP)
+	$(SD) demo
+
+bench: $(STAMP)
+	$(SD) bench ingest
+	$(SD) bench train
+	$(SD) bench infer
 
 test: $(STAMP)
 	$(BIN)/python -m pytest

@@ -123,9 +123,13 @@ def read_calibration(path: str | Path) -> StereoCalibration:
     path = Path(path)
     if not path.exists():
         raise SiamdepthError("calibration file not found", path)
+    if path.is_dir():
+        raise SiamdepthError("is a folder, expected an OpenCV YAML/XML calibration file", path)
+    if path.stat().st_size == 0:
+        raise SiamdepthError("calibration file is empty", path)
     try:
         fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
-    except cv2.error:
+    except (cv2.error, SystemError):  # OpenCV raises SystemError for malformed YAML
         raise SiamdepthError("not an OpenCV FileStorage YAML/XML calibration", path) from None
     if not fs.isOpened():
         raise SiamdepthError("not an OpenCV FileStorage YAML/XML calibration", path)
@@ -134,7 +138,16 @@ def read_calibration(path: str | Path) -> StereoCalibration:
         for n in names:
             node = fs.getNode(n)
             if not node.empty():
-                m = node.mat()
+                m = None
+                if node.isSeq():  # a plain list of numbers (e.g. D1: [k1, k2, p1, p2, k3])
+                    items = [node.at(i) for i in range(node.size())]
+                    if items and all(it.isReal() or it.isInt() for it in items):
+                        m = np.array([it.real() for it in items], np.float64)
+                elif node.isMap():
+                    try:
+                        m = node.mat()
+                    except cv2.error:
+                        m = None
                 if m is None:
                     raise SiamdepthError(f"key '{n}' is not a matrix", path)
                 m = np.asarray(m, np.float64)
@@ -145,14 +158,237 @@ def read_calibration(path: str | Path) -> StereoCalibration:
 
     K1, D1, K2, D2 = mat("M1", "K1"), mat("D1"), mat("M2", "K2"), mat("D2")
     R, T = mat("R"), mat("T")
-    size = None
-    wn, hn = fs.getNode("image_width"), fs.getNode("image_height")
-    if not wn.empty() and not hn.empty():
-        size = (int(wn.real()), int(hn.real()))
+    size = _fs_image_size(fs, path)
     fs.release()
+    if R.size == 3:  # a Rodrigues rotation vector
+        R = cv2.Rodrigues(R.reshape(3, 1))[0]
+    K1, K2, R = (m.reshape(3, 3) if m.size == 9 else m for m in (K1, K2, R))  # plain 9-element lists
     for n, m, shp in (("M1", K1, (3, 3)), ("M2", K2, (3, 3)), ("R", R, (3, 3))):
         if m.shape != shp:
             raise SiamdepthError(f"key '{n}' has shape {m.shape}, expected {shp}", path)
     if T.size != 3:
         raise SiamdepthError(f"key 'T' has {T.size} values, expected 3", path)
     return StereoCalibration(K1, D1.ravel(), K2, D2.ravel(), R, T.ravel(), size)
+
+
+# ---------------------------------------------------------------------------------------------
+# more readers, checks and size handling (stereo-io)
+
+_SIZE_KEYS = ("image_size", "imageSize", "ImageSize", "size", "Size", "image_resolution")
+
+
+def _fs_image_size(fs, path: Path) -> tuple[int, int] | None:
+    """Image size ``(w, h)`` from ``image_width``/``image_height`` or a 2-element size node, else None."""
+    wn, hn = fs.getNode("image_width"), fs.getNode("image_height")
+    if not wn.empty() and not hn.empty():
+        w, h = wn.real(), hn.real()
+    else:
+        for key in _SIZE_KEYS:
+            node = fs.getNode(key)
+            if node.empty():
+                continue
+            if node.isSeq():
+                vals = [node.at(i).real() for i in range(node.size())]
+            else:
+                m = node.mat()
+                vals = [] if m is None else np.asarray(m, np.float64).ravel().tolist()
+            if len(vals) != 2:
+                raise SiamdepthError(f"key '{key}' must hold [width, height]", path)
+            w, h = vals
+            break
+        else:
+            return None
+    if not (np.isfinite(w) and np.isfinite(h)) or w <= 0 or h <= 0 or w != int(w) or h != int(h):
+        raise SiamdepthError(f"image size {w}x{h} is not a positive whole number of pixels", path)
+    return int(w), int(h)
+
+
+HAMLYN_LEFT = "Left_Camera_Calibration_Intrinsic.txt"
+HAMLYN_RIGHT = "Right_Camera_Calibration_Intrinsic.txt"
+HAMLYN_EXTRINSIC = "camera_extrinsic.txt"
+
+
+def _numeric_rows(path: Path) -> list[list[float]]:
+    """Rows of numbers of a whitespace/comma separated text file (blank lines skipped)."""
+    if not path.is_file():
+        raise SiamdepthError("calibration file not found", path)
+    try:
+        text = path.read_text()
+    except UnicodeDecodeError:
+        raise SiamdepthError("not a text calibration file", path) from None
+    rows = []
+    for n, line in enumerate(text.splitlines(), 1):
+        line = line.replace(",", " ").replace(";", " ").strip()
+        if not line:
+            continue
+        try:
+            rows.append([float(x) for x in line.split()])
+        except ValueError:
+            raise SiamdepthError(f"line {n} is not a row of numbers: '{line[:60]}'", path) from None
+    if not rows:
+        raise SiamdepthError("calibration file is empty", path)
+    return rows
+
+
+def _finite(m: np.ndarray, what: str, path: Path) -> np.ndarray:
+    if not np.all(np.isfinite(m)):
+        raise SiamdepthError(f"{what} holds NaN or inf", path)
+    return m
+
+
+def _read_hamlyn_intrinsic(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """Hamlyn intrinsic file: 3 rows of the 3x3 ``K``, then one row of distortion coefficients
+    (OpenCV order ``k1 k2 p1 p2 [k3]``)."""
+    rows = _numeric_rows(path)
+    if len(rows) < 4 or any(len(r) != 3 for r in rows[:3]):
+        raise SiamdepthError("expected 3 rows of 3 numbers (K) then a row of distortion coefficients", path)
+    K = _finite(np.array(rows[:3], np.float64), "K", path)
+    D = _finite(np.array(rows[3], np.float64), "the distortion row", path)
+    return K, D
+
+
+def _read_hamlyn_extrinsic(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """Hamlyn extrinsic file (left -> right, ``X_r = R X_l + T``, T in mm). Two shapes are accepted:
+    3 rows of ``R`` then one row ``T`` (4x3, how the Hamlyn files are laid out and read by the published
+    loaders), or 3 rows ``[R | T]`` (3x4)."""
+    rows = _numeric_rows(path)
+    if len(rows) >= 4 and all(len(r) == 3 for r in rows[:4]):
+        R, T = np.array(rows[:3], np.float64), np.array(rows[3], np.float64)
+    elif len(rows) >= 3 and all(len(r) == 4 for r in rows[:3]):
+        m = np.array(rows[:3], np.float64)
+        R, T = m[:, :3], m[:, 3]
+    else:
+        raise SiamdepthError("expected 3 rows of R then a row T (4x3), or 3 rows [R | T] (3x4)", path)
+    return _finite(R, "R", path), _finite(T, "T", path)
+
+
+def _find_ci(folder: Path, name: str) -> Path:
+    exact = folder / name
+    if exact.exists():
+        return exact
+    for p in folder.iterdir() if folder.is_dir() else ():
+        if p.name.lower() == name.lower():
+            return p
+    raise SiamdepthError(f"Hamlyn calibration folder lacks '{name}'", folder)
+
+
+def read_hamlyn_calibration(path: str | Path) -> StereoCalibration:
+    """Read the raw Hamlyn text files ``Left_Camera_Calibration_Intrinsic.txt``,
+    ``Right_Camera_Calibration_Intrinsic.txt`` and ``camera_extrinsic.txt``.
+
+    ``path`` is their folder or any one of them (the others are looked up beside it). The files carry no
+    image size (``image_size=None``)."""
+    path = Path(path)
+    if not path.exists():
+        raise SiamdepthError("calibration not found", path)
+    folder = path if path.is_dir() else path.parent
+    K1, D1 = _read_hamlyn_intrinsic(_find_ci(folder, HAMLYN_LEFT))
+    K2, D2 = _read_hamlyn_intrinsic(_find_ci(folder, HAMLYN_RIGHT))
+    R, T = _read_hamlyn_extrinsic(_find_ci(folder, HAMLYN_EXTRINSIC))
+    return StereoCalibration(K1, D1, K2, D2, R, T, None)
+
+
+def check_calibration(calib: StereoCalibration, path: str | Path | None = None) -> StereoCalibration:
+    """Validate values and orientation; raise ``SiamdepthError`` naming ``path``.
+
+    Checks: finite values; ``K`` upper-triangular-ish with positive focal lengths and ``K[2] = [0 0 1]``;
+    4, 5, 8, 12 or 14 distortion coefficients; ``R`` a rotation; a non-zero, mainly horizontal baseline
+    with ``T[0] < 0`` (the right camera at +x of the left one). ``T[0] > 0`` means the views are swapped.
+    """
+    for name, m in (("K1/M1", calib.K1), ("D1", calib.D1), ("K2/M2", calib.K2), ("D2", calib.D2),
+                    ("R", calib.R), ("T", calib.T)):
+        if not np.all(np.isfinite(m)):
+            raise SiamdepthError(f"{name} holds NaN or inf", path)
+    for name, K in (("K1/M1", calib.K1), ("K2/M2", calib.K2)):
+        if K.shape != (3, 3):
+            raise SiamdepthError(f"{name} has shape {K.shape}, expected (3, 3)", path)
+        if not np.allclose(K[2], [0, 0, 1], atol=1e-6) or K[1, 0] != 0 or K[0, 0] <= 0 or K[1, 1] <= 0:
+            raise SiamdepthError(f"{name} is not a camera matrix [[fx 0 cx] [0 fy cy] [0 0 1]] with fx, fy > 0: "
+                                 f"{np.round(K, 3).tolist()}", path)
+    for name, D in (("D1", calib.D1), ("D2", calib.D2)):
+        if D.size not in (4, 5, 8, 12, 14):
+            raise SiamdepthError(f"{name} has {D.size} distortion coefficients (OpenCV takes 4, 5, 8, 12 or 14)",
+                                 path)
+    R = np.asarray(calib.R)
+    if R.shape != (3, 3) or not np.allclose(R @ R.T, np.eye(3), atol=1e-3) or np.linalg.det(R) < 0:
+        raise SiamdepthError("R is not a rotation matrix (R R^T != I or det < 0)", path)
+    T = np.asarray(calib.T).ravel()
+    if T.size != 3:
+        raise SiamdepthError(f"T has {T.size} values, expected 3", path)
+    if np.linalg.norm(T) == 0:
+        raise SiamdepthError("T is zero: no baseline between the cameras", path)
+    if abs(T[0]) <= abs(T[1]):
+        raise SiamdepthError(f"baseline T = {np.round(T, 3).tolist()} is mainly vertical; expected a horizontal "
+                             "(left-right) stereo pair", path)
+    if T[0] > 0:
+        raise SiamdepthError(f"T[0] = {T[0]:.4g} > 0: the right camera sits LEFT of the left camera, so the views "
+                             "look swapped (swap left/right, or check the layout and calibration); a left->right "
+                             "calibration has T[0] < 0", path)
+    return calib
+
+
+def load_calibration(path: str | Path) -> StereoCalibration:
+    """Read and check a calibration, dispatching on the path: a folder or a ``.txt`` file -> the Hamlyn text
+    files; anything else -> OpenCV FileStorage YAML/XML (``M1 D1 M2 D2 R T`` or ``K1 D1 K2 D2 R T``)."""
+    path = Path(path)
+    if not path.exists():
+        raise SiamdepthError("calibration not found", path)
+    if path.is_dir() or path.suffix.lower() == ".txt":
+        c = read_hamlyn_calibration(path)
+    else:
+        c = read_calibration(path)
+    return check_calibration(c, path)
+
+
+def scale_calibration(calib: StereoCalibration, size: tuple[int, int]) -> StereoCalibration:
+    """Intrinsics for images resized from ``calib.image_size`` to ``size = (w, h)`` (pixel-centre convention:
+    ``x' = (x + 0.5) * sx - 0.5``). Distortion and extrinsics do not change."""
+    if calib.image_size is None:
+        raise ValueError("calibration has no image size to scale from")
+    sx, sy = size[0] / calib.image_size[0], size[1] / calib.image_size[1]
+    return StereoCalibration(scale_intrinsics(calib.K1, sx, sy), calib.D1, scale_intrinsics(calib.K2, sx, sy),
+                             calib.D2, calib.R, calib.T, tuple(size))
+
+
+def scale_intrinsics(K: np.ndarray, sx: float, sy: float) -> np.ndarray:
+    """``K`` (3x3, or the left 3 columns of a 3x4 ``P``) for an image scaled by ``(sx, sy)``."""
+    K = np.array(K, np.float64)
+    K[0, :3] *= sx
+    K[1, :3] *= sy
+    K[0, 2] += 0.5 * sx - 0.5
+    K[1, 2] += 0.5 * sy - 0.5
+    return K
+
+
+ASPECT_TOL = 2e-3
+
+
+def fit_to_size(calib: StereoCalibration, view_size: tuple[int, int],
+                path: str | Path | None = None) -> StereoCalibration:
+    """Make ``calib`` apply to views of ``view_size = (w, h)``.
+
+    Decision: no size in the calibration -> accepted as is (assumed to be the view size); the same size ->
+    unchanged; another size with the same aspect ratio (within 0.2 %) -> intrinsics rescaled, with a
+    ``SiamdepthWarning`` naming both sizes (e.g. a calibration made at 1920x1080 used on a 960x540 copy);
+    a different aspect ratio -> ``SiamdepthError`` naming both sizes (with a hint when the calibration's
+    size is that of the whole stacked frame).
+    """
+    from .errors import warn
+
+    vw, vh = view_size
+    if calib.image_size is None:
+        return StereoCalibration(calib.K1, calib.D1, calib.K2, calib.D2, calib.R, calib.T, (vw, vh))
+    cw, ch = calib.image_size
+    if (cw, ch) == (vw, vh):
+        return calib
+    sx, sy = vw / cw, vh / ch
+    if abs(sx - sy) <= ASPECT_TOL * max(sx, sy):
+        warn(f"calibration is for {cw}x{ch} images but the video's views are {vw}x{vh}: same aspect ratio, "
+             f"intrinsics rescaled by {sx:.4g}", path)
+        return scale_calibration(calib, (vw, vh))
+    hint = ""
+    if (cw, ch) in ((2 * vw, vh), (vw, 2 * vh)):
+        hint = " (the calibration's size is that of both views together: check the layout)"
+    elif (cw, ch) in ((vw // 2, vh), (vw, vh // 2)):
+        hint = " (the video's view is twice the calibration's: is the layout right?)"
+    raise SiamdepthError(f"calibration is for {cw}x{ch} images but the video's views are {vw}x{vh}{hint}", path)

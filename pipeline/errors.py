@@ -14,3 +14,14 @@ class SiamdepthError(Exception):
     def __init__(self, message: str, path: str | Path | None = None):
         self.path = None if path is None else Path(path)
         super().__init__(f"{path}: {message}" if path is not None else message)
+
+
+class SiamdepthWarning(UserWarning):
+    """Something the user should know that does not stop the run (e.g. a calibration rescaled to the video)."""
+
+
+def warn(message: str, path: str | Path | None = None) -> None:
+    """Emit a ``SiamdepthWarning`` reading ``<path>: <message>`` (Python's warnings machinery)."""
+    import warnings
+
+    warnings.warn(SiamdepthWarning(f"{path}: {message}" if path is not None else message), stacklevel=2)

@@ -36,7 +36,8 @@ def probe(path: str | Path) -> VideoInfo:
     try:
         with av.open(str(path)) as c:
             if not c.streams.video:
-                raise SiamdepthError("has no video stream", path)
+                raise SiamdepthError("has no video stream (not a video, or truncated before its index was written)",
+                                     path)
             s = c.streams.video[0]
             fps = float(s.average_rate or s.guessed_rate or 25)
             return VideoInfo(path, s.codec_context.width, s.codec_context.height, fps, int(s.frames or 0))
@@ -76,8 +77,11 @@ class VideoWriter:
     """
 
     def __init__(self, path: str | Path, fps: float, lossless: bool = False, crf: int = 18,
-                 preset: str = "veryfast"):
+                 preset: str = "veryfast", threads: int = 0):
         self.path = Path(path)
+        # threads=0: FFmpeg picks (output then depends on the CPU count); a fixed count such as 1
+        # makes libx264's output byte-identical across machines.
+        self.threads = threads
         self.fps = Fraction(fps).limit_denominator(1001)
         self.lossless, self.crf, self.preset = lossless, crf, preset
         self._c = av.open(str(self.path), mode="w")
@@ -94,6 +98,8 @@ class VideoWriter:
             s.options = {"crf": str(self.crf), "preset": self.preset}
         s.width, s.height = w, h
         s.thread_type = "AUTO"
+        if self.threads:
+            s.thread_count = self.threads
         self._s = s
 
     def write(self, frame: np.ndarray) -> None:

@@ -1,0 +1,397 @@
+"""Reading stereo recordings: decode, split by layout, stream ``(left, right)`` views.
+
+``open_source(video, layout, right=None, frame_range=None, threads=0) -> StereoSource`` opens one recording;
+``open_recording(rec)`` does the same from a manifest ``Recording``. Iterating a ``StereoSource`` yields raw
+(unrectified) views ``(left, right)``, each ``(H, W, 3) uint8`` RGB at ``.view_size = (W, H)``. Decoding is
+streamed with PyAV (``thread_type="AUTO"``; ``threads=1`` inside DataLoader workers): memory holds a few
+frames whatever the length of the recording. A source can be iterated more than once (each pass decodes
+again from the start of ``frame_range``).
+
+Layouts (``manifest.LAYOUTS``):
+
+* ``side-by-side``  left half | right half. The total width must be even: an odd width cannot be split into
+  two equal views and is rejected (``SiamdepthError`` naming the file).
+* ``top-bottom``    left on top (SCARED's stacked video). The total height must be even (same rule).
+* ``interleaved``   even rows (0, 2, ...) left, odd rows right. The total height must be even (same rule).
+* ``separate``      two video files; they must hold the same number of frames (else an error naming both).
+* ``frames``        two folders of images (png/jpg/bmp/tif/ppm), sorted by file name, read with
+  ``cv2.imread`` and converted to RGB; both folders must hold the same number of images, all of one size.
+  Frame rate: 25 fps (image folders carry none).
+
+Per-view sizes may be odd (a 202x75 side-by-side frame gives two 101x75 views; a 101x150 top-bottom frame
+gives two 101x75 views); only the split dimension of the TOTAL frame must be even.
+
+Bad input raises one ``SiamdepthError`` naming the file: missing, empty, a folder where a file is expected,
+not a video (no decodable video stream), an unknown layout, an odd split dimension, separate files or frame
+folders of different lengths or sizes, a ``frame_range`` past the end.
+
+Truncated videos are REJECTED (decision): a file that stops decoding before the frame count its container
+declares (``nb_frames``, or duration x fps for containers without a count, e.g. Matroska), or whose decoder
+fails mid-stream, raises ``SiamdepthError("truncated or damaged: decoded N of about M frames ...")`` when the
+iteration reaches the damage. The message tells the user to set ``frame_range = [0, N - 1]`` (the last
+decoded frame may be partly damaged) to use the readable part explicitly: a damaged copy is never silently cached as if it were the whole recording. (A shortfall of
+one frame is tolerated: some containers count one frame more than they decode.) Because the check can only
+finish at the end of the stream, consumers must treat an error raised during iteration as fatal (the cache's
+``stage_output`` then leaves no entry).
+"""
+from __future__ import annotations
+
+from collections.abc import Iterator
+from pathlib import Path
+
+import av
+import cv2
+import numpy as np
+
+from . import cache
+from .errors import SiamdepthError, SiamdepthWarning
+from .manifest import LAYOUTS
+
+IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".ppm", ".pgm")
+FRAMES_FPS = 25.0
+TRUNCATION_TOLERANCE = 1  # frames a container may over-count before a stream counts as truncated
+
+
+# ----------------------------------------------------------------------------------------------
+# pure splitting
+
+
+def split_views(frame: np.ndarray, layout: str) -> tuple[np.ndarray, np.ndarray]:
+    """Split one decoded frame ``(H, W, C)`` into ``(left, right)`` views (views of the same memory).
+
+    ``side-by-side``: ``(H, W/2)`` each; ``top-bottom`` and ``interleaved``: ``(H/2, W)`` each.
+    Raises ``ValueError`` when the split dimension is odd (callers turn it into a ``SiamdepthError``).
+    """
+    h, w = frame.shape[:2]
+    if layout == "side-by-side":
+        if w % 2:
+            raise ValueError(f"side-by-side frame has odd total width {w}: cannot split into two equal views")
+        return frame[:, : w // 2], frame[:, w // 2:]
+    if layout == "top-bottom":
+        if h % 2:
+            raise ValueError(f"top-bottom frame has odd total height {h}: cannot split into two equal views")
+        return frame[: h // 2], frame[h // 2:]
+    if layout == "interleaved":
+        if h % 2:
+            raise ValueError(f"interleaved frame has odd total height {h}: cannot split into two equal views")
+        return frame[0::2], frame[1::2]
+    raise ValueError(f"layout '{layout}' is not a single-frame layout")
+
+
+def view_size_of(frame_size: tuple[int, int], layout: str) -> tuple[int, int]:
+    """Per-view ``(w, h)`` of a ``frame_size = (W, H)`` frame in ``layout`` (no parity check)."""
+    w, h = frame_size
+    if layout == "side-by-side":
+        return w // 2, h
+    if layout in ("top-bottom", "interleaved"):
+        return w, h // 2
+    return w, h
+
+
+# ----------------------------------------------------------------------------------------------
+# video files
+
+
+class _VideoFile:
+    """One video file: validated at construction, decoded on demand (streamed)."""
+
+    def __init__(self, path: Path, threads: int):
+        self.path = Path(path)
+        self.threads = threads
+        if not self.path.exists():
+            raise SiamdepthError("file not found", self.path)
+        if self.path.is_dir():
+            raise SiamdepthError("is a folder, expected a video file", self.path)
+        if self.path.stat().st_size == 0:
+            raise SiamdepthError("file is empty", self.path)
+        try:
+            with av.open(str(self.path)) as c:
+                if not c.streams.video:
+                    raise SiamdepthError("no video stream found (not a video file, or truncated before its "
+                                         "index was written)", self.path)
+                s = c.streams.video[0]
+                self.width, self.height = s.codec_context.width, s.codec_context.height
+                rate = s.average_rate or s.guessed_rate
+                self.fps = float(rate) if rate else 25.0
+                self.exact = bool(s.frames)
+                if s.frames:
+                    self.frames = int(s.frames)
+                elif s.duration is not None and s.time_base is not None:
+                    self.frames = int(round(float(s.duration * s.time_base) * self.fps))
+                elif c.duration:
+                    self.frames = int(round(c.duration / av.time_base * self.fps))
+                else:
+                    self.frames = 0  # unknown
+        except av.error.FFmpegError as e:
+            raise SiamdepthError(f"not a readable video ({e.strerror or type(e).__name__})", self.path) from None
+        if not self.width or not self.height:
+            raise SiamdepthError("video stream has no frame size (not a video, or damaged)", self.path)
+
+    def decode(self, start: int = 0, stop: int | None = None) -> Iterator[np.ndarray]:
+        """Frames ``[start, stop)`` as RGB arrays; the end-of-stream checks are described in the module doc."""
+        i = 0
+        try:
+            with av.open(str(self.path)) as c:
+                s = c.streams.video[0]
+                s.thread_type = "AUTO"
+                s.thread_count = self.threads
+                for frame in c.decode(s):
+                    if stop is not None and i >= stop:
+                        return
+                    if i >= start:
+                        yield frame.to_ndarray(format="rgb24")
+                    i += 1
+        except av.error.FFmpegError as e:
+            raise SiamdepthError(self._truncated_msg(i, f"decoder error: {e.strerror or type(e).__name__}"),
+                                 self.path) from None
+        # clean end of stream after i frames
+        if stop is not None and i < stop:
+            if self.frames and i < self.frames - TRUNCATION_TOLERANCE:
+                raise SiamdepthError(self._truncated_msg(i), self.path)
+            raise SiamdepthError(f"frame_range stops at {stop} but the video has only {i} frames", self.path)
+        if self.frames and i < self.frames - TRUNCATION_TOLERANCE:
+            raise SiamdepthError(self._truncated_msg(i), self.path)
+
+    def _truncated_msg(self, n: int, why: str = "") -> str:
+        total = f"{'' if self.exact else 'about '}{self.frames}" if self.frames else "an unknown number of"
+        extra = f"; {why}" if why else ""
+        return (f"truncated or damaged: decoded {n} of {total} frames{extra}. "
+                f"To use the readable part set frame_range = [0, {max(n - 1, 1)}]")
+
+
+def _check_split(vf: _VideoFile, layout: str) -> None:
+    try:
+        split_views(np.empty((vf.height, vf.width, 0), np.uint8), layout)
+    except ValueError as e:
+        raise SiamdepthError(str(e), vf.path) from None
+
+
+# ----------------------------------------------------------------------------------------------
+# image folders
+
+
+def _list_images(folder: Path) -> list[Path]:
+    if not folder.exists():
+        raise SiamdepthError("folder not found", folder)
+    if not folder.is_dir():
+        raise SiamdepthError("layout 'frames' expects a folder of images", folder)
+    files = sorted(p for p in folder.iterdir()
+                   if p.is_file() and not p.name.startswith(".") and p.suffix.lower() in IMAGE_EXTS)
+    if not files:
+        raise SiamdepthError(f"no images ({', '.join(IMAGE_EXTS)}) in folder", folder)
+    return files
+
+
+def _read_image(path: Path) -> np.ndarray:
+    im = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if im is None:
+        raise SiamdepthError("cannot read image (empty, damaged or not an image)", path)
+    return cv2.cvtColor(im, cv2.COLOR_BGR2RGB)
+
+
+# ----------------------------------------------------------------------------------------------
+# the source
+
+
+class StereoSource:
+    """An opened stereo recording. Iterate for raw ``(left, right)`` RGB uint8 views.
+
+    Attributes: ``view_size (w, h)``, ``fps``, ``num_frames`` (frames the iteration will yield: exact for
+    image folders and containers with a frame count, else estimated from the duration), ``identity``
+    (dict for cache keys: file identities + layout + frame range), ``layout``, ``paths``.
+    """
+
+    def __init__(self, video: str | Path, layout: str, right: str | Path | None = None,
+                 frame_range: tuple[int, int] | None = None, threads: int = 0):
+        video = Path(video)
+        if layout not in LAYOUTS:
+            raise SiamdepthError(f"unknown layout '{layout}' (one of {', '.join(LAYOUTS)})", video)
+        needs_right = layout in ("separate", "frames")
+        if needs_right and right is None:
+            raise SiamdepthError(f"layout '{layout}' needs a right view (--right / key 'right')", video)
+        if not needs_right and right is not None:
+            raise SiamdepthError(f"a right file is only for layouts 'separate' and 'frames', not '{layout}'",
+                                 right)
+        if frame_range is not None:
+            start, stop = int(frame_range[0]), int(frame_range[1])
+            if not 0 <= start < stop:
+                raise SiamdepthError(f"frame_range {list(frame_range)} must be [start, stop) with "
+                                     "0 <= start < stop", video)
+            frame_range = (start, stop)
+        self.layout, self.frame_range, self.threads = layout, frame_range, threads
+        self.paths = (video,) if right is None else (video, Path(right))
+        self._videos: list[_VideoFile] = []
+        self._images: tuple[list[Path], list[Path]] | None = None
+        self._gen = None
+
+        if layout == "frames":
+            lf, rf = _list_images(video), _list_images(Path(right))
+            if len(lf) != len(rf):
+                raise SiamdepthError(f"left folder has {len(lf)} images but right folder {right} has {len(rf)}",
+                                     video)
+            l0, r0 = _read_image(lf[0]), _read_image(rf[0])
+            if l0.shape != r0.shape:
+                raise SiamdepthError(f"left images are {l0.shape[1]}x{l0.shape[0]} but right images "
+                                     f"({rf[0]}) are {r0.shape[1]}x{r0.shape[0]}", lf[0])
+            self._images = (lf, rf)
+            self.view_size = (l0.shape[1], l0.shape[0])
+            self.fps = FRAMES_FPS
+            total, exact = len(lf), True
+        else:
+            self._videos = [_VideoFile(p, threads) for p in self.paths]
+            v0 = self._videos[0]
+            if layout == "separate":
+                v1 = self._videos[1]
+                if (v0.width, v0.height) != (v1.width, v1.height):
+                    raise SiamdepthError(f"left video is {v0.width}x{v0.height} but right video {v1.path} is "
+                                         f"{v1.width}x{v1.height}", v0.path)
+                if v0.frames and v1.frames and abs(v0.frames - v1.frames) > TRUNCATION_TOLERANCE:
+                    raise SiamdepthError(f"left video has {v0.frames} frames but right video {v1.path} has "
+                                         f"{v1.frames}: separate views must have the same length", v0.path)
+                self.view_size = (v0.width, v0.height)
+            else:
+                _check_split(v0, layout)
+                self.view_size = view_size_of((v0.width, v0.height), layout)
+            self.fps = v0.fps
+            total = min(v.frames for v in self._videos)
+            exact = all(v.exact for v in self._videos)
+        self.total_frames = total  # frames in the whole recording (estimate unless exact)
+        if frame_range is not None:
+            start, stop = frame_range
+            if total and exact and start >= total:
+                raise SiamdepthError(f"frame_range starts at {start} but the recording has only {total} frames",
+                                     video)
+            self.num_frames = (min(stop, total) - start) if total else (stop - start)
+        else:
+            self.num_frames = total
+        self._identity: dict | None = None
+
+    # -- identity ------------------------------------------------------------------------------
+    @property
+    def identity(self) -> dict:
+        """``{"layout", "frame_range", "video": {size, sha256}, "right": ... | None}`` (hashed once)."""
+        if self._identity is None:
+            self._identity = {
+                "layout": self.layout,
+                "frame_range": None if self.frame_range is None else list(self.frame_range),
+                "video": cache.file_identity(self.paths[0]),
+                "right": cache.file_identity(self.paths[1]) if len(self.paths) > 1 else None,
+            }
+        return self._identity
+
+    # -- iteration -----------------------------------------------------------------------------
+    def __iter__(self) -> Iterator[tuple[np.ndarray, np.ndarray]]:
+        self.close()
+        self._gen = self._frames()
+        return self._gen
+
+    def _range(self) -> tuple[int, int | None]:
+        return self.frame_range if self.frame_range is not None else (0, None)
+
+    def _frames(self) -> Iterator[tuple[np.ndarray, np.ndarray]]:
+        start, stop = self._range()
+        if self._images is not None:
+            lf, rf = self._images
+            if stop is not None and stop > len(lf):
+                raise SiamdepthError(f"frame_range stops at {stop} but the folder has only {len(lf)} images",
+                                     self.paths[0])
+            h, w = self.view_size[1], self.view_size[0]
+            for lp, rp in zip(lf[start:stop], rf[start:stop], strict=True):
+                pair = _read_image(lp), _read_image(rp)
+                for p, im in zip((lp, rp), pair, strict=True):
+                    if im.shape[:2] != (h, w):
+                        raise SiamdepthError(f"image is {im.shape[1]}x{im.shape[0]}, the others are {w}x{h}", p)
+                yield pair
+            return
+        if self.layout == "separate":
+            vl, vr = self._videos
+            gl, gr = vl.decode(start, stop), vr.decode(start, stop)
+            try:
+                n = 0
+                for lf_ in gl:
+                    try:
+                        rf_ = next(gr)
+                    except StopIteration:
+                        raise SiamdepthError(f"left video has more frames than right video {vr.path} "
+                                             f"(right ends after {start + n}): separate views must have the "
+                                             "same length", vl.path) from None
+                    n += 1
+                    yield lf_, rf_
+                for _ in gr:
+                    raise SiamdepthError(f"right video {vr.path} has more frames than the left one (left ends "
+                                         f"after {start + n}): separate views must have the same length",
+                                         vl.path)
+            finally:
+                gl.close()
+                gr.close()
+            return
+        v = self._videos[0]
+        g = v.decode(start, stop)
+        try:
+            for frame in g:
+                yield split_views(frame, self.layout)
+        finally:
+            g.close()
+
+    def close(self) -> None:
+        """Stop a running iteration and release its decoder."""
+        if self._gen is not None:
+            self._gen.close()
+            self._gen = None
+
+    def __enter__(self) -> StereoSource:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def __repr__(self) -> str:
+        return (f"StereoSource({', '.join(str(p) for p in self.paths)}, layout={self.layout!r}, "
+                f"view_size={self.view_size}, num_frames={self.num_frames}, fps={self.fps:g})")
+
+
+def open_source(video: str | Path, layout: str, right: str | Path | None = None,
+                frame_range: tuple[int, int] | None = None, threads: int = 0) -> StereoSource:
+    """Open a stereo recording (see the module doc for layouts and errors)."""
+    return StereoSource(video, layout, right=right, frame_range=frame_range, threads=threads)
+
+
+def open_recording(rec, threads: int = 0) -> StereoSource:
+    """Open a manifest ``Recording`` (``pipeline.manifest.Recording``)."""
+    return open_source(rec.video, rec.layout, right=rec.right, frame_range=rec.frame_range, threads=threads)
+
+
+# ----------------------------------------------------------------------------------------------
+# calibration -> rectification
+
+
+def load_rectification(rec_or_calib_path, view_size: tuple[int, int], rectified: bool = False):
+    """Read, check and compute the rectification of a recording.
+
+    ``rec_or_calib_path``: a manifest ``Recording`` (its ``calibration`` / ``rectified`` are used) or a
+    calibration path (YAML/XML FileStorage, or a Hamlyn text-file folder/file; see ``calib.load_calibration``).
+    ``view_size``: the video's per-view ``(w, h)``. Returns ``None`` when the input is already rectified,
+    else ``calib.Rectification`` at ``view_size`` (``alpha=0``: only valid pixels, as the synthetic ground
+    truth assumes). Raises ``SiamdepthError`` for bad files, bad orientation (views swapped, vertical
+    baseline) and a calibration made for another image size (a same-aspect-ratio size is rescaled with
+    a ``SiamdepthWarning``; see ``calib.fit_to_size``).
+    """
+    from . import calib as calib_mod
+
+    if hasattr(rec_or_calib_path, "layout") and hasattr(rec_or_calib_path, "rectified"):
+        rec = rec_or_calib_path
+        rectified = rec.rectified
+        path = rec.calibration
+    else:
+        path = rec_or_calib_path
+    if rectified:
+        return None
+    if path is None:
+        raise SiamdepthError("no calibration given and the recording is not marked rectified")
+    c = calib_mod.load_calibration(path)
+    c = calib_mod.fit_to_size(c, tuple(view_size), path)
+    return calib_mod.compute_rectification(c, tuple(view_size), alpha=0.0)
+
+
+__all__ = ["StereoSource", "open_source", "open_recording", "load_rectification", "split_views",
+           "view_size_of", "SiamdepthWarning", "IMAGE_EXTS"]
