@@ -70,10 +70,118 @@ def cli(ctx: click.Context, cache_dir: Path | None, debug: bool) -> None:
 # --- synth ------------------------------------------------------------------------------------
 
 # --- rectify ----------------------------------------------------------------------------------
+_RECTIFY_LAYOUTS = ("side-by-side", "top-bottom", "separate", "interleaved", "frames")
+
+
+@cli.command()
+@click.argument("video", type=click.Path(path_type=Path))
+@click.option("--right", type=click.Path(path_type=Path), default=None,
+              help="Right-view video (layout 'separate') or image folder (layout 'frames').")
+@click.option("--layout", required=True, type=click.Choice(_RECTIFY_LAYOUTS),
+              help="How the two views are stored: side-by-side (left | right), top-bottom (left on top), "
+                   "separate (two videos), interleaved (even rows left, odd rows right), frames (two image "
+                   "folders).")
+@click.option("--calib", "calib_path", type=click.Path(path_type=Path), default=None,
+              help="Calibration: OpenCV YAML/XML (M1 D1 M2 D2 R T or K1 D1 K2 D2 R T) or a folder with the "
+                   "Hamlyn text files.")
+@click.option("--rectified", is_flag=True, help="The video is already rectified (no calibration).")
+@click.option("--size", type=SIZE, default=None, help="Resize the rectified views to WxH (default: full size).")
+@click.option("--frames", "frame_range", type=(int, int), default=None, metavar="START STOP",
+              help="Only frames [START, STOP).")
+@click.option("--out", "out_dir", required=True, type=click.Path(file_okay=False, path_type=Path),
+              help="Output folder: left.mkv, right.mkv (lossless), rectification.json, preview.png.")
+def rectify(video: Path, right: Path | None, layout: str, calib_path: Path | None, rectified: bool,
+            size: tuple[int, int] | None, frame_range: tuple[int, int] | None, out_dir: Path) -> None:
+    """Rectify one stereo recording into lossless videos and a preview, to check a calibration.
+
+    \b
+    Example:
+      siamdepth rectify stereo.mp4 --layout top-bottom --calib calib.yaml --out rect/
+    Open rect/preview.png: a point must lie on the same horizontal line in both views.
+    """
+    if rectified == (calib_path is not None):
+        raise click.UsageError("give exactly one of --calib FILE and --rectified")
+    from .rectify import run_rectify
+
+    out = run_rectify(video, right, layout, calib_path, rectified, size, out_dir, frame_range=frame_range)
+    import json
+
+    rec = json.loads((out / "rectification.json").read_text())
+    geo = (f"focal {rec['focal_px']:.2f} px, baseline {rec['baseline_mm']:.3f} mm"
+           if rec.get("focal_px") is not None else "input already rectified")
+    click.echo(f"rectified {rec['frames']} frames at {rec['image_size'][0]}x{rec['image_size'][1]} ({geo})")
+    click.echo(str(out))
+
 
 # --- dataset ----------------------------------------------------------------------------------
+@cli.command()
+@click.option("--manifest", "manifest_path", type=click.Path(dir_okay=False, path_type=Path), default=None,
+              help="Recording manifest (TOML). Default: data_manifests/synthetic.toml (made by `make synth`).")
+@click.option("--pairs", type=click.IntRange(min=1), default=20000, show_default=True,
+              help="Training pairs to sample (the paper: 20,000 from 11 videos).")
+@click.option("--size", type=SIZE, default="192x96", show_default=True, help="Training size WxH.")
+@click.option("--seed", type=int, default=0, show_default=True, help="Sampling seed.")
+@click.option("--val-pairs", type=click.IntRange(min=0), default=None,
+              help="Validation pairs held out of the training shards [default: max(64, 5% of pairs)].")
+def dataset(manifest_path: Path | None, pairs: int, size: tuple[int, int], seed: int,
+            val_pairs: int | None) -> None:
+    """Ingest (decode, rectify, resize) every recording, then sample random pairs into shards.
+
+    Prints the dataset folder as the last line. Identical reruns reuse the cache.
+    """
+    from . import sample
+    from .manifest import DEFAULT_MANIFEST
+
+    hint = None
+    if manifest_path is None:
+        manifest_path = DEFAULT_MANIFEST
+        hint = "run `make synth` first to generate the synthetic recordings"
+    folder = sample.build_dataset(manifest_path, pairs=pairs, size=size, seed=seed, val_pairs=val_pairs,
+                                  log=click.echo, missing_hint=hint)
+    click.echo(str(folder))
+
 
 # --- train ------------------------------------------------------------------------------------
+@cli.command()
+@click.option("--dataset", "dataset_dir", type=click.Path(path_type=Path), default=None,
+              help="Dataset folder (default: the most recent `siamdepth dataset` output).")
+@click.option("--config", "config_name", default="cpu-default", show_default=True,
+              help="Training config: a preset name in pipeline/configs/ (paper-siamese, paper-basic, "
+                   "cpu-default, cpu-default-basic) or a JSON file.")
+@click.option("--arch", type=click.Choice(["siamese", "basic"]), default=None, help="Override the architecture.")
+@click.option("--preset", type=click.Choice(["paper", "plus"]), default=None, help="Override the loss preset.")
+@click.option("--width", type=float, default=None, help="Override the channel width multiplier.")
+@click.option("--epochs", type=int, default=None, help="Override the number of epochs.")
+@click.option("--batch-size", type=int, default=None, help="Override the GLOBAL batch size (split over ranks).")
+@click.option("--lr", type=float, default=None, help="Override the initial learning rate.")
+@click.option("--steps-per-epoch", type=int, default=None, help="Override the cap on steps per epoch.")
+@click.option("--seed", type=int, default=None, help="Override the seed.")
+@click.option("--num-workers", type=int, default=None, help="DataLoader workers (does not change the result).")
+@click.option("--resume", is_flag=True, help="Continue an interrupted run of this configuration from its last.pt.")
+def train(dataset_dir, config_name, arch, preset, width, epochs, batch_size, lr, steps_per_epoch, seed,
+          num_workers, resume):
+    """Train the Basic or Siamese autoencoder; prints the run folder (a cache entry) as the last line.
+
+    Works as is under `torchrun --nproc_per_node=N -m pipeline.cli train ...` (DDP; --batch-size stays
+    the global batch). Running the same command again reuses the finished run ("already trained").
+    """
+    import os
+
+    from . import train as train_stage
+    from .config import load_config
+
+    cfg = load_config(config_name, arch=arch, preset=preset, width=width, epochs=epochs, batch_size=batch_size,
+                      lr=lr, steps_per_epoch=steps_per_epoch, seed=seed, num_workers=num_workers)
+    if dataset_dir is None:
+        dataset_dir = train_stage.latest_dataset()
+        if dataset_dir is None:
+            raise SiamdepthError("no dataset found; run `siamdepth dataset` or pass --dataset",
+                                 train_stage.cache.cache_root() / "dataset")
+    stop = os.environ.get("SIAMDEPTH_STOP_AFTER_EPOCH")  # testing aid: stop like a kill after epoch N
+    folder = train_stage.main(cfg, dataset_dir, resume=resume, stop_after_epoch=int(stop) if stop else None)
+    if int(os.environ.get("RANK", "0")) == 0:
+        click.echo(str(folder))
+
 
 # --- infer ------------------------------------------------------------------------------------
 
@@ -85,13 +193,47 @@ def bench() -> None:
     """Speed and memory benchmarks (figures measured in one run, printed as ratios)."""
 
 
+@bench.command("ingest")
+@click.option("--frames", type=click.IntRange(min=8), default=200, show_default=True,
+              help="Frames in the short clip (the long clip has 4x as many).")
+@click.option("--size", type=SIZE, default="192x96", show_default=True, help="Ingest output size WxH.")
+@click.option("--clip-size", type=SIZE, default="1280x512", show_default=True,
+              help="Side-by-side frame size of the generated clip.")
+@click.option("--json", "json_path", type=click.Path(dir_okay=False, path_type=Path), default=None,
+              help="Also write the figures to this JSON file.")
+def bench_ingest_cmd(frames: int, size: tuple[int, int], clip_size: tuple[int, int],
+                     json_path: Path | None) -> None:
+    """Bare PyAV decode vs ingest frames/s, and peak memory for a clip and a 4x longer one."""
+    from . import bench_ingest
+
+    bench_ingest.main(frames=frames, size=size, clip_size=clip_size, json_path=json_path)
+
+
 # --- end of commands --------------------------------------------------------------------------
+
+
+def _install_warning_format() -> None:
+    """Print ``SiamdepthWarning`` as ``warning: <file>: <problem>`` (other warnings unchanged)."""
+    import warnings
+
+    from .errors import SiamdepthWarning
+
+    default = warnings.showwarning
+
+    def show(message, category, filename, lineno, file=None, line=None):
+        if issubclass(category, SiamdepthWarning):
+            click.echo(f"warning: {message}", err=True)
+        else:
+            default(message, category, filename, lineno, file, line)
+
+    warnings.showwarning = show
 
 
 def main(argv: list[str] | None = None) -> None:
     """Console entry point: runs the group, turning ``SiamdepthError`` into one line + exit 1."""
     args = sys.argv[1:] if argv is None else argv
     debug = "--debug" in args
+    _install_warning_format()
     try:
         cli.main(args=args, prog_name="siamdepth", standalone_mode=False)
     except SiamdepthError as e:
