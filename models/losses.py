@@ -1,0 +1,215 @@
+"""Self-supervised stereo losses: the paper's Eq. 1-3 (``LossConfig.paper()``) and a monodepth-style ``plus``.
+
+Sign convention as in ``models.warp``: I_l*(x) = I_r(x - D_l(x)), I_r*(x) = I_l(x + D_r(x)), disparities positive,
+in pixels. All means are over every element (batch, channels, pixels).
+
+paper (exactly Ye et al.)
+    l_l = mean |I_l - I_l*|                                             (Eq. 1)
+    l_r = mean |I_r - I_r*|
+    l_c = mean |D_l(x, y) - D_r(x - D_l(x, y), y)|, D_r sampled bilinearly (Eq. 3; the paper's ``i + D_l`` is the
+          same term written with the opposite index convention)
+    basic:   total = l_l                                                (Eq. 1)
+    siamese: total = alpha_l l_l + alpha_r l_r + alpha_c l_c, 0.5 / 0.5 / 1.0   (Eq. 2)
+
+plus (what successors found to help; each switch is a config field, 0 / 1 turns it off)
+    - appearance = ssim_alpha * (1 - SSIM) / 2 + (1 - ssim_alpha) * L1, ssim_alpha = 0.85, SSIM on 3x3 average
+      windows with reflection padding (monodepth / monodepth2). This training SSIM is NOT the evaluation SSIM
+      (``models.ssim``, Gaussian 11x11).
+    - edge-aware smoothness on mean-normalised disparity, mean(|d_x d*| e^-|d_x I| + |d_y d*| e^-|d_y I|) with
+      d* = d / mean(d) per image, added as ``smooth_weight * smooth`` (siamese: mean over both views).
+      Weight 0.1 (monodepth's value): normalising by the mean makes the term independent of the disparity scale
+      (so it cannot be lowered by shrinking all disparities, the collapse an unnormalised term rewards) and of
+      the image width in pixels; relative disparity slopes of a few % per pixel then make it a few % of the
+      photometric loss, a mild prior for the smooth tissue surfaces of surgical scenes. It is a config knob.
+    - ``lr_symmetric``: also the mirrored consistency term mean |D_r(x) - D_l(x + D_r(x))| (monodepth); l_c is
+      then the mean of both directions.
+    - ``scales`` > 1: every term is also computed on 2x, 4x, ... average-pooled images and disparities (the
+      disparity divided by the same factor, so it stays in pixels of the smaller image) and averaged over the
+      scales; l_c is measured in full-resolution pixels at every scale, and the smoothness of scale s is
+      weighted 1 / 2^s (monodepth) since normalised slopes grow with downsampling.
+
+Everything is computed in float32 with autocast disabled (variances and pixel disparities in bf16 are too coarse).
+"""
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+
+from models.stereo import ARCHS, StereoOutput
+from models.warp import reconstruct_left, reconstruct_right, warp_horizontal
+
+SSIM_C1 = 0.01**2
+SSIM_C2 = 0.03**2
+
+
+@dataclass
+class LossConfig:
+    """Loss weights and switches; see the module docstring. Defaults = the paper (``LossConfig.paper()``)."""
+
+    alpha_l: float = 0.5
+    alpha_r: float = 0.5
+    alpha_c: float = 1.0
+    ssim_alpha: float = 0.0
+    smooth_weight: float = 0.0
+    scales: int = 1
+    lr_symmetric: bool = False
+
+    def __post_init__(self):
+        for name in ("alpha_l", "alpha_r", "alpha_c", "smooth_weight"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        if not 0 <= self.ssim_alpha <= 1:
+            raise ValueError(f"ssim_alpha must be in [0, 1], got {self.ssim_alpha}")
+        if isinstance(self.scales, bool) or int(self.scales) != self.scales or self.scales < 1:
+            raise ValueError(f"scales must be an integer >= 1, got {self.scales}")
+        self.scales = int(self.scales)
+
+    @classmethod
+    def paper(cls, **overrides) -> LossConfig:
+        """Exactly Eq. 1-3: L1 appearance, alpha 0.5 / 0.5 / 1.0, no smoothness, one scale."""
+        return cls(**overrides)
+
+    @classmethod
+    def plus(cls, **overrides) -> LossConfig:
+        """Paper + SSIM/L1 appearance (0.85), edge-aware smoothness 0.1, symmetric l_c, 4 scales."""
+        return dataclasses.replace(
+            cls(ssim_alpha=0.85, smooth_weight=0.1, scales=4, lr_symmetric=True), **overrides
+        )
+
+
+@dataclass
+class LossTerms:
+    """Scalar tensors. Unused terms are 0 (e.g. l_r, l_c for basic). total carries the gradient."""
+
+    total: torch.Tensor
+    l_l: torch.Tensor
+    l_r: torch.Tensor
+    l_c: torch.Tensor
+    smooth: torch.Tensor
+
+    def to_dict(self) -> dict[str, float]:
+        """Detached Python floats (one device sync)."""
+        names = [f.name for f in dataclasses.fields(self)]
+        values = torch.stack([getattr(self, n).detach().float() for n in names]).tolist()
+        return dict(zip(names, values, strict=True))
+
+
+# ---------------------------------------------------------------------------------------------- term functions
+def ssim_dissimilarity(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+    """Training SSIM term (1 - SSIM) / 2 in [0, 1], 3x3 average windows, reflection padding.
+    x, y: (B, C, H, W) in [0, 1] -> (B, C, H, W)."""
+    x = F.pad(x, (1, 1, 1, 1), mode="reflect")
+    y = F.pad(y, (1, 1, 1, 1), mode="reflect")
+    mu_x, mu_y = F.avg_pool2d(x, 3, 1), F.avg_pool2d(y, 3, 1)
+    var_x = F.avg_pool2d(x * x, 3, 1) - mu_x**2
+    var_y = F.avg_pool2d(y * y, 3, 1) - mu_y**2
+    cov = F.avg_pool2d(x * y, 3, 1) - mu_x * mu_y
+    num = (2 * mu_x * mu_y + SSIM_C1) * (2 * cov + SSIM_C2)
+    den = (mu_x**2 + mu_y**2 + SSIM_C1) * (var_x + var_y + SSIM_C2)
+    return ((1 - num / den) / 2).clamp(0, 1)
+
+
+def appearance_loss(target: torch.Tensor, recon: torch.Tensor, ssim_alpha: float = 0.0) -> torch.Tensor:
+    """mean |target - recon| (Eq. 1) when ssim_alpha = 0, else ssim_alpha * mean SSIM term + (1 - ssim_alpha) * L1.
+    target, recon: (B, C, H, W) -> scalar."""
+    l1 = (target - recon).abs().mean()
+    if ssim_alpha == 0:
+        return l1
+    return ssim_alpha * ssim_dissimilarity(target, recon).mean() + (1 - ssim_alpha) * l1
+
+
+def lr_consistency(disp_left: torch.Tensor, disp_right: torch.Tensor) -> torch.Tensor:
+    """Eq. 3 in our sign convention: mean |D_l(x, y) - D_r(x - D_l(x, y), y)|. (B, 1, H, W) x2 -> scalar, px."""
+    return (disp_left - warp_horizontal(disp_right, disp_left, -1)).abs().mean()
+
+
+def lr_consistency_right(disp_left: torch.Tensor, disp_right: torch.Tensor) -> torch.Tensor:
+    """The mirrored term: mean |D_r(x, y) - D_l(x + D_r(x, y), y)|. (B, 1, H, W) x2 -> scalar, px."""
+    return (disp_right - warp_horizontal(disp_left, disp_right, +1)).abs().mean()
+
+
+def edge_aware_smoothness(disp: torch.Tensor, image: torch.Tensor) -> torch.Tensor:
+    """mean |d_x d*| exp(-mean_c |d_x I|) + mean |d_y d*| exp(-mean_c |d_y I|), d* = disp / mean(disp) per image.
+    disp: (B, 1, H, W) px; image: (B, C, H, W) -> scalar."""
+    d = disp / (disp.mean(dim=(2, 3), keepdim=True) + 1e-7)
+    dx_d = (d[..., :, 1:] - d[..., :, :-1]).abs()
+    dy_d = (d[..., 1:, :] - d[..., :-1, :]).abs()
+    dx_i = (image[..., :, 1:] - image[..., :, :-1]).abs().mean(1, keepdim=True)
+    dy_i = (image[..., 1:, :] - image[..., :-1, :]).abs().mean(1, keepdim=True)
+    return (dx_d * torch.exp(-dx_i)).mean() + (dy_d * torch.exp(-dy_i)).mean()
+
+
+# ---------------------------------------------------------------------------------------------- total loss
+def _check(left, right, out: StereoOutput, cfg: LossConfig, arch: str) -> None:
+    if arch not in ARCHS:
+        raise ValueError(f"arch must be one of {ARCHS}, got {arch!r}")
+    if left.ndim != 4 or left.shape != right.shape:
+        raise ValueError(
+            f"left and right must be (B, C, H, W) of one shape, got {tuple(left.shape)} and {tuple(right.shape)}"
+        )
+    b, _, h, w = left.shape
+    maps = [("disp_left", out.disp_left)]
+    if arch == "siamese":
+        if out.disp_right is None:
+            raise ValueError("siamese loss needs out.disp_right, got None")
+        maps.append(("disp_right", out.disp_right))
+    for name, d in maps:
+        if tuple(d.shape) != (b, 1, h, w):
+            raise ValueError(f"{name} must be (B, 1, H, W) = {(b, 1, h, w)}, got {tuple(d.shape)}")
+    f = 2 ** (cfg.scales - 1)
+    if h % f or w % f or h // f < 2 or w // f < 2:
+        raise ValueError(f"scales={cfg.scales} needs H and W divisible by {f} (>= 2 px at the coarsest), "
+                         f"got shape {tuple(left.shape)}")
+
+
+def stereo_loss(
+    left: torch.Tensor, right: torch.Tensor, out: StereoOutput, cfg: LossConfig, arch: str
+) -> LossTerms:
+    """Loss for one batch. left, right: (B, 3, H, W) in [0, 1]; out: the network's ``StereoOutput`` (px);
+    arch: "basic" (Eq. 1: l_l, + smoothness) or "siamese" (Eq. 2). Returns ``LossTerms`` of scalar tensors."""
+    _check(left, right, out, cfg, arch)
+    siamese = arch == "siamese"
+    with torch.autocast(device_type=left.device.type, enabled=False):
+        left, right = left.float(), right.float()
+        d_l = out.disp_left.float()
+        d_r = out.disp_right.float() if siamese else None
+        zero = left.new_zeros(())
+        l_l, l_r, l_c, smooth = zero, zero, zero, zero
+        for s in range(cfg.scales):
+            f = 2**s
+            if f > 1:  # images and disparities of a 1/f-size pair; disparity in pixels of that size
+                il, ir = F.avg_pool2d(left, f), F.avg_pool2d(right, f)
+                dl = F.avg_pool2d(d_l, f) / f
+                dr = F.avg_pool2d(d_r, f) / f if siamese else None
+            else:
+                il, ir, dl, dr = left, right, d_l, d_r
+            l_l = l_l + appearance_loss(il, reconstruct_left(ir, dl), cfg.ssim_alpha)
+            if cfg.smooth_weight > 0:
+                sm = edge_aware_smoothness(dl, il)
+                if siamese:
+                    sm = 0.5 * (sm + edge_aware_smoothness(dr, ir))
+                smooth = smooth + sm / f
+            if siamese:
+                l_r = l_r + appearance_loss(ir, reconstruct_right(il, dr), cfg.ssim_alpha)
+                lc = lr_consistency(dl, dr)
+                if cfg.lr_symmetric:
+                    lc = 0.5 * (lc + lr_consistency_right(dl, dr))
+                l_c = l_c + lc * f  # in full-resolution pixels
+        n = cfg.scales
+        l_l, l_r, l_c, smooth = l_l / n, l_r / n, l_c / n, smooth / n
+        if siamese:
+            total = cfg.alpha_l * l_l + cfg.alpha_r * l_r + cfg.alpha_c * l_c
+        else:
+            total = l_l
+        if cfg.smooth_weight > 0:
+            total = total + cfg.smooth_weight * smooth
+    return LossTerms(total=total, l_l=l_l, l_r=l_r, l_c=l_c, smooth=smooth)
+
+
+__all__ = [
+    "LossConfig", "LossTerms", "stereo_loss", "appearance_loss", "ssim_dissimilarity", "lr_consistency",
+    "lr_consistency_right", "edge_aware_smoothness",
+]

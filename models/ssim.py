@@ -1,0 +1,67 @@
+"""Evaluation SSIM (Wang et al. 2004), batched in torch, matching scikit-image.
+
+``ssim(x, y)`` equals ``skimage.metrics.structural_similarity(x, y, gaussian_weights=True, sigma=1.5,
+use_sample_covariance=False, data_range=1, channel_axis=0)`` per image: Gaussian window sigma 1.5 truncated at
+3.5 sigma (11x11, normalised to sum 1), K1 = 0.01, K2 = 0.03, population (biased) covariances, one SSIM map per
+channel, ``(win - 1) // 2 = 5`` pixels cropped from every border before averaging (so padding never matters:
+the map is computed with "valid" filtering only), then the mean over channels and pixels.
+
+This is the metric of the paper's Table 2. The training-loss SSIM (3x3 box windows) lives in ``models.losses``.
+Computation is in float32 at least (float64 stays float64) with autocast disabled.
+"""
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+
+SIGMA = 1.5
+TRUNCATE = 3.5
+K1, K2 = 0.01, 0.03
+
+
+def gaussian_window(sigma: float = SIGMA, truncate: float = TRUNCATE, dtype=torch.float64, device=None):
+    """1-D normalised Gaussian of radius ``int(truncate * sigma + 0.5)`` (scipy's rule): (2r + 1,)."""
+    r = int(truncate * sigma + 0.5)
+    x = torch.arange(-r, r + 1, dtype=torch.float64)
+    g = torch.exp(-0.5 * (x / sigma) ** 2)
+    return (g / g.sum()).to(dtype=dtype, device=device)
+
+
+def ssim_map(
+    x: torch.Tensor, y: torch.Tensor, data_range: float = 1.0, sigma: float = SIGMA, truncate: float = TRUNCATE
+) -> torch.Tensor:
+    """Per-channel SSIM map, border-cropped. x, y: (B, C, H, W) in [0, data_range] -> (B, C, H - 2r, W - 2r),
+    r = (win - 1) // 2 (5 for sigma 1.5)."""
+    if x.ndim != 4 or x.shape != y.shape:
+        raise ValueError(f"x and y must be (B, C, H, W) of one shape, got {tuple(x.shape)} and {tuple(y.shape)}")
+    win = 2 * int(truncate * sigma + 0.5) + 1
+    if min(x.shape[-2:]) < win:
+        raise ValueError(f"images must be at least {win}x{win} pixels for SSIM, got shape {tuple(x.shape)}")
+    if not (x.is_floating_point() and y.is_floating_point()):
+        raise ValueError(f"x and y must be floating point, got {x.dtype} and {y.dtype}")
+    dtype = torch.float64 if torch.float64 in (x.dtype, y.dtype) else torch.float32
+    with torch.autocast(device_type=x.device.type, enabled=False):
+        x, y = x.to(dtype), y.to(dtype)
+        b, c, h, w = x.shape
+        g = gaussian_window(sigma, truncate, dtype, x.device)
+        stack = torch.cat([x, y, x * x, y * y, x * y], dim=1)  # (B, 5C, H, W)
+        n = stack.shape[1]
+        # separable "valid" Gaussian filtering: rows then columns, one group per channel
+        f = F.conv2d(stack, g.view(1, 1, 1, win).expand(n, 1, 1, win), groups=n)
+        f = F.conv2d(f, g.view(1, 1, win, 1).expand(n, 1, win, 1), groups=n)  # (B, 5C, H - 2r, W - 2r)
+        mu_x, mu_y, e_xx, e_yy, e_xy = f.split(c, dim=1)
+        var_x = e_xx - mu_x * mu_x
+        var_y = e_yy - mu_y * mu_y
+        cov = e_xy - mu_x * mu_y
+        c1, c2 = (K1 * data_range) ** 2, (K2 * data_range) ** 2
+        num = (2 * mu_x * mu_y + c1) * (2 * cov + c2)
+        den = (mu_x * mu_x + mu_y * mu_y + c1) * (var_x + var_y + c2)
+        return num / den
+
+
+def ssim(x: torch.Tensor, y: torch.Tensor, data_range: float = 1.0) -> torch.Tensor:
+    """Mean SSIM per image: (B, C, H, W) x2 -> (B,). See the module docstring for the exact definition."""
+    return ssim_map(x, y, data_range).mean(dim=(1, 2, 3))
+
+
+__all__ = ["ssim", "ssim_map", "gaussian_window", "SIGMA", "TRUNCATE", "K1", "K2"]
