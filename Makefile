@@ -30,8 +30,8 @@ $(STAMP): pyproject.toml
 	$(BIN)/pip install -q --upgrade pip
 	$(BIN)/pip install -q "$(TORCH)"
 	$(BIN)/pip install -q -e '.[dev]'
-	@# ELAS baseline (optional): libelas needs numpy's headers, so no build isolation.
-	-$(BIN)/pip install -q --no-build-isolation pyelas >/dev/null 2>&1 || echo "note: pyelas did not build; ELAS rows will say 'not available'"
+	@# ELAS baseline (optional): libelas needs numpy's headers (CPATH, as setuptools ignores CFLAGS for C++), so no build isolation.
+	-$(BIN)/pip install -q "setuptools>=70" && CPATH="$$($(BIN)/python -c 'import numpy; print(numpy.get_include())')" $(BIN)/pip install -q --no-build-isolation pyelas >/dev/null 2>&1 || echo "note: pyelas did not build; ELAS rows will say 'not available'"
 	touch $(STAMP)
 
 synth: $(STAMP)

@@ -80,7 +80,8 @@ def file_identity(path: str | Path) -> dict:
             for block in iter(lambda: fh.read(1 << 20), b""):
                 h.update(block)
         ident = {"size": st.st_size, "sha256": h.hexdigest()}
-    _identity_memo[memo_key] = ident
+    if not p.is_dir():  # a folder's mtime does not change when a file inside is rewritten: never memoise it
+        _identity_memo[memo_key] = ident
     return ident
 
 

@@ -1,0 +1,279 @@
+"""``siamdepth bench ingest``: bare PyAV decode vs the ingest stage, and ingest's peak memory.
+
+Two generated side-by-side clips (``camera_frames``: a texture under a slow camera motion, H.264,
+1280x512 by default, about as many bits per pixel as real endoscope video): ``--frames`` frames and 4x as
+many. Measured in one run:
+
+* ``decode_fps``: PyAV alone (threaded decoding, ``to_ndarray("rgb24")``), frames/s;
+* ``ingest_fps``: ``ingest.ingest_recording`` (decode + split + rectify + resize + write ``frames.npy``,
+  with a calibration so the remap runs), frames/s, into a fresh cache folder;
+* ``ratio = ingest_fps / decode_fps`` (target >= 0.7); both speeds on the longer clip, where the
+  per-recording setup (probing, content hash, rectification maps: some tens of ms) is amortised. Also
+  the CPU time per frame of each (all threads; ``cpu_ratio`` = decode / ingest) and the load average:
+  on a machine whose cores are busy with other work the wall-clock ratio tends to the CPU ratio, on a
+  free one the decode thread and the rectify/resize/write thread overlap and it is higher;
+* ``peak_rss_mb_short`` / ``peak_rss_mb_long``: the peak resident memory of an ingest subprocess on the
+  clip and on one 4x longer, reported by the child: ``VmHWM`` from ``/proc/self/status`` after resetting
+  it once the libraries are imported (``/proc/self/clear_refs``), so that the import-time peak does not
+  hide the ingest's own; ``ru_maxrss`` where that is unavailable. Target: within 10 %, i.e. memory does
+  not grow with the video's length. ``imports_rss_mb`` is the resident size before the ingest.
+
+Each speed is the best of ``ROUNDS`` alternated passes (the machine may be shared). The clip helpers
+(``texture_frame``, ``write_clip``, ``demo_calibration``) are also used by the tests to make tiny
+recordings.
+"""
+from __future__ import annotations
+
+import json
+import os
+import resource
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import av
+import numpy as np
+
+from . import cache
+from .calib import StereoCalibration, write_calibration_yaml
+from .video import VideoWriter
+
+ROUNDS = 3  # decode / ingest passes, alternated; the best of each is reported
+
+# ----------------------------------------------------------------------------------------------
+# clips
+
+
+def texture_frame(i: int, frame_size: tuple[int, int], layout: str = "side-by-side", shift: int = 4,
+                  seed: int = 0) -> np.ndarray:
+    """Frame ``i`` of a moving random texture, ``(H, W, 3)`` uint8 for ``frame_size = (W, H)``.
+
+    Side-by-side: the right half is the left half's texture moved ``shift`` pixels to the left (a
+    constant disparity ``shift``), both drifting one pixel per frame. A pure function of its arguments.
+    """
+    w, h = frame_size
+    vw = w // 2 if layout == "side-by-side" else w
+    # 4x4-pixel blocks (survive H.264 and resizing) whose colour hashes the block's texture coordinates
+    bx = ((np.arange(vw + shift) + i) // 4).astype(np.uint32)
+    by = (np.arange(h) // 4).astype(np.uint32)
+    c = np.arange(3, dtype=np.uint32)
+    v = (bx[None, :, None] * np.uint32(73856093)) ^ (by[:, None, None] * np.uint32(19349663)) \
+        ^ (c * np.uint32(83492791) + np.uint32((seed * 2654435761) % 2**32))
+    v ^= v >> np.uint32(13)
+    v *= np.uint32(0x5BD1E995)
+    v ^= v >> np.uint32(15)
+    tex = (v & np.uint32(255)).astype(np.uint8)
+    left = tex[:, :vw]
+    if layout != "side-by-side":
+        return np.ascontiguousarray(left)
+    right = tex[:, shift: shift + vw]  # left pixel x is seen at x - shift in the right view
+    out = np.concatenate([left, right], axis=1)
+    if out.shape[1] < w:  # odd total width (bad-input tests)
+        out = np.concatenate([out, out[:, -1:]], axis=1)
+    return np.ascontiguousarray(out)
+
+
+def camera_frames(frames: int, frame_size: tuple[int, int], shift: int = 6, seed: int = 0):
+    """Side-by-side frames of a smooth random texture under a slow camera motion (sub-pixel translation,
+    rotation and zoom per frame), the right view ``shift`` pixels of disparity away. Unlike the block
+    texture's exact one-pixel translation, which H.264 predicts perfectly, this costs about as many bits
+    per pixel as real endoscope video (~0.15 at the encoder's CRF 18), so decoding it costs what decoding
+    a real recording does."""
+    import cv2
+
+    w, h = frame_size
+    vw = w // 2
+    rng = np.random.default_rng(seed)
+    base = rng.integers(0, 256, (h // 4 + 64, (vw + shift) // 4 + 64, 3), dtype=np.uint8)
+    base = cv2.GaussianBlur(cv2.resize(base, None, fx=4, fy=4, interpolation=cv2.INTER_CUBIC), (0, 0), 1.0)
+    for i in range(frames):
+        M = cv2.getRotationMatrix2D((vw / 2 + 32, h / 2), 0.05 * i, 1 + 5e-4 * i)
+        M[:, 2] += (0.37 * i, 0.21 * i)
+        t = cv2.warpAffine(base, M, (vw + shift, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+        yield np.ascontiguousarray(np.concatenate([t[:, :vw], t[:, shift: shift + vw]], axis=1))
+
+
+def write_clip(path: str | Path, frames: int, frame_size: tuple[int, int], layout: str = "side-by-side",
+               lossless: bool = False, fps: float = 25.0, seed: int = 0, motion: str = "blocks") -> Path:
+    """Write ``frames`` frames to ``path`` (H.264, or FFV1 when ``lossless``): ``motion="blocks"`` the
+    ``texture_frame`` sequence (tests: a pure function of the frame index), ``"camera"`` the
+    ``camera_frames`` sequence (side-by-side only; the benchmark)."""
+    path = Path(path)
+    if motion == "camera":
+        if layout != "side-by-side":
+            raise ValueError("camera motion clips are side-by-side")
+        it = camera_frames(frames, frame_size, seed=seed)
+    elif motion == "blocks":
+        it = (texture_frame(i, frame_size, layout, seed=seed) for i in range(frames))
+    else:
+        raise ValueError(f"motion must be 'blocks' or 'camera', got {motion!r}")
+    with VideoWriter(path, fps, lossless=lossless) as vw:
+        for f in it:
+            vw.write(f)
+    return path
+
+
+def demo_calibration(view_size: tuple[int, int], baseline_mm: float = 5.0, angle_deg: float = 1.0,
+                     k1: float = -0.05) -> StereoCalibration:
+    """A plausible endoscope-like calibration for ``view_size``: f = 0.9 W, a small rotation about y and
+    x, mild radial distortion, the right camera ``baseline_mm`` to the right (``T[0] < 0``)."""
+    import cv2
+
+    w, h = view_size
+    f = 0.9 * w
+    K1 = np.array([[f, 0, (w - 1) / 2], [0, f, (h - 1) / 2], [0, 0, 1]], np.float64)
+    K2 = K1.copy()
+    K2[0, 2] += 0.01 * w
+    a = np.deg2rad(angle_deg)
+    R, _ = cv2.Rodrigues(np.array([0.3 * a, a, 0.2 * a]))
+    D = np.array([k1, 0.0, 0.0, 0.0, 0.0])
+    T = np.array([-baseline_mm, 0.02 * baseline_mm, 0.0])
+    return StereoCalibration(K1, D, K2, D.copy(), R, T, (w, h))
+
+
+# ----------------------------------------------------------------------------------------------
+# measurements
+
+
+def decode_fps(video: Path) -> tuple[float, int, float]:
+    """Bare PyAV: threaded decode + rgb24 conversion of every frame.
+    Returns (frames/s, frames, CPU ms per frame over all threads)."""
+    t0, c0 = time.perf_counter(), time.process_time()
+    n = 0
+    with av.open(str(video)) as c:
+        s = c.streams.video[0]
+        s.thread_type = "AUTO"
+        for frame in c.decode(s):
+            frame.to_ndarray(format="rgb24")
+            n += 1
+    return n / (time.perf_counter() - t0), n, (time.process_time() - c0) * 1e3 / n
+
+
+def _recording(video: Path, calib: Path):
+    from .manifest import Recording
+
+    return Recording(id="bench", layout="side-by-side", video=video, calibration=calib)
+
+
+def ingest_fps(video: Path, calib: Path, size: tuple[int, int], cache_dir: Path) -> tuple[float, int, float]:
+    """``ingest_recording`` into a fresh cache folder.
+    Returns (frames/s, frames, CPU ms per frame over all threads)."""
+    from . import ingest
+
+    cache.set_cache_root(cache_dir)
+    try:
+        t0, c0 = time.perf_counter(), time.process_time()
+        folder = ingest.ingest_recording(_recording(video, calib), size, progress=False)
+        dt, dc = time.perf_counter() - t0, time.process_time() - c0
+        n = ingest.read_ingest(folder)["frames"]
+    finally:
+        cache.set_cache_root(None)
+    return n / dt, n, dc * 1e3 / n
+
+
+def peak_rss_mb(video: Path, calib: Path, size: tuple[int, int], cache_dir: Path) -> dict:
+    """``{"peak_rss_mb", "imports_rss_mb"}`` of a fresh subprocess that ingests ``video`` (see the
+    module doc)."""
+    out = subprocess.run([sys.executable, "-m", "pipeline.bench_ingest", "--child", str(video), str(calib),
+                          f"{size[0]}x{size[1]}", str(cache_dir)],
+                         capture_output=True, text=True, check=False)
+    if out.returncode != 0:
+        raise RuntimeError(f"ingest subprocess failed:\n{out.stderr[-2000:]}")
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def run_bench(frames: int = 200, size: tuple[int, int] = (192, 96), clip_size: tuple[int, int] = (1280, 512),
+              workdir: Path | None = None) -> dict:
+    with tempfile.TemporaryDirectory(prefix="siamdepth-bench-", dir=workdir) as tmp:
+        tmp = Path(tmp)
+        short = write_clip(tmp / "short.mp4", frames, clip_size, motion="camera")
+        long = write_clip(tmp / "long.mp4", 4 * frames, clip_size, motion="camera")
+        bpp = long.stat().st_size * 8 / (4 * frames * clip_size[0] * clip_size[1])
+        calib = tmp / "calib.yaml"
+        write_calibration_yaml(calib, demo_calibration((clip_size[0] // 2, clip_size[1])))
+        dec, ing = [], []
+        for rep in range(ROUNDS):  # alternate, so that both see the same machine load
+            dec.append(decode_fps(long))
+            ing.append(ingest_fps(long, calib, size, tmp / f"cache-{rep}"))
+            shutil.rmtree(tmp / f"cache-{rep}")
+        rss_short = peak_rss_mb(short, calib, size, tmp / "cache-rss-short")
+        rss_long = peak_rss_mb(long, calib, size, tmp / "cache-rss-long")
+    # speeds on the long clip (per-recording setup amortised), the best pass of each
+    d, i = max(x[0] for x in dec), max(x[0] for x in ing)
+    dc, ic = min(x[2] for x in dec), min(x[2] for x in ing)
+    return {"decode_fps": d, "ingest_fps": i, "ratio": i / d,
+            "decode_cpu_ms_per_frame": dc, "ingest_cpu_ms_per_frame": ic, "cpu_ratio": dc / ic,
+            "load_average": os.getloadavg()[0], "cpus": os.cpu_count(), "clip_bits_per_pixel": bpp, "peak_rss_mb_short": rss_short["peak_rss_mb"],
+            "peak_rss_mb_long": rss_long["peak_rss_mb"], "imports_rss_mb": rss_short["imports_rss_mb"],
+            "frames_short": frames, "frames_long": 4 * frames, "clip_size": list(clip_size), "size": list(size)}
+
+
+def format_table(r: dict) -> str:
+    w, h = r["clip_size"]
+    rows = [
+        (f"bare PyAV decode ({w}x{h} H.264, {r['frames_long']} frames, {r['clip_bits_per_pixel']:.2f} bit/px)",
+         f"{r['decode_fps']:.1f} frames/s"),
+        (f"ingest -> {r['size'][0]}x{r['size'][1]} (decode+split+rectify+resize+write)",
+         f"{r['ingest_fps']:.1f} frames/s"),
+        ("ratio ingest / decode (target >= 0.7)", f"{r['ratio']:.2f}"),
+        ("CPU ms per frame, decode / ingest (all threads)",
+         f"{r['decode_cpu_ms_per_frame']:.2f} / {r['ingest_cpu_ms_per_frame']:.2f}"),
+        (f"machine: {r['cpus']} CPUs, load average", f"{r['load_average']:.1f}"),
+        (f"peak RSS, {r['frames_short']} frames", f"{r['peak_rss_mb_short']:.1f} MiB"),
+        (f"peak RSS, {r['frames_long']} frames", f"{r['peak_rss_mb_long']:.1f} MiB"),
+        ("long / short (target within 10%)", f"{r['peak_rss_mb_long'] / r['peak_rss_mb_short']:.3f}"),
+        ("resident before ingest (interpreter + libraries)", f"{r['imports_rss_mb']:.1f} MiB"),
+    ]
+    width = max(len(a) for a, _ in rows)
+    return "\n".join(f"{a:<{width}}  {b:>16}" for a, b in rows)
+
+
+def main(frames: int = 200, size: tuple[int, int] = (192, 96), clip_size: tuple[int, int] = (1280, 512),
+         json_path: Path | None = None) -> dict:
+    import click
+
+    r = run_bench(frames, size, clip_size)
+    click.echo(format_table(r))
+    if json_path is not None:
+        Path(json_path).write_text(json.dumps(r, indent=2) + "\n")
+    return r
+
+
+def _child(argv: list[str]) -> None:
+    """``python -m pipeline.bench_ingest --child VIDEO CALIB WxH CACHE``: ingest, print peak RSS."""
+    from . import ingest
+
+    video, calib, size, cache_dir = argv
+    w, h = (int(x) for x in size.split("x"))
+    cache.set_cache_root(cache_dir)
+    before = _vm("VmRSS")  # the interpreter and libraries
+    try:  # reset the peak (VmHWM) so that it covers the ingest only (Linux >= 4.0)
+        Path("/proc/self/clear_refs").write_text("5")
+        peak_key = "VmHWM"
+    except OSError:
+        peak_key = None
+    ingest.ingest_recording(_recording(Path(video), Path(calib)), (w, h), progress=False)
+    peak = _vm(peak_key) if peak_key else resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    print(json.dumps({"peak_rss_mb": peak, "imports_rss_mb": before}))
+
+
+def _vm(key: str) -> float:
+    """A ``/proc/self/status`` memory field in MiB (0 where unavailable)."""
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith(key + ":"):
+                return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    return 0.0
+
+
+if __name__ == "__main__":
+    if len(sys.argv) == 6 and sys.argv[1] == "--child":
+        _child(sys.argv[2:])
+    else:
+        sys.exit("usage: python -m pipeline.bench_ingest --child VIDEO CALIB WxH CACHE "
+                 "(use `siamdepth bench ingest`)")

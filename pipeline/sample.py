@@ -1,0 +1,232 @@
+"""Sample stage: random rectified pairs from the training recordings into memory-mappable shards.
+
+``build_dataset(manifest_path, pairs, size, seed, val_pairs=None) -> Path`` ingests every recording of a
+manifest (``pipeline.ingest``), then writes ``cache_root()/dataset/<key>/``::
+
+    train-0000.npy ...   uint8 (N, 2, H, W, 3) pairs, ``SHARD_SIZE`` per shard, in random order
+    val.npy              uint8 (M, 2, H, W, 3) pairs for model selection (frames held out of train)
+    index.csv            split, shard, row, recording, frame: where every stored pair came from
+    manifest.json        size [w, h], pairs, shards, val_shard, val_pairs, train_recordings,
+                         test_recordings [{id, ingest_dir, ingest_key, frames, has_gt}], params ...
+
+Sampling (as the paper's 20,000 pairs from 11 videos), a pure function of the frame counts and the seed
+(``plan_samples``):
+
+* Only ``split = "train"`` recordings are sampled. Test recordings are ingested whole (their
+  ``frame_range`` respected) and only listed in the manifest, for evaluation.
+* Validation: ``val_pairs`` frames (default ``max(64, 5% of pairs)``, at most a fifth of the frames)
+  split over the training recordings in proportion to their length, as ONE contiguous block per
+  recording at a seeded position. A block (rather than scattered frames) keeps the near-duplicate
+  neighbours of a validation frame out of the training shards as far as possible.
+* Training: ``pairs`` frames drawn uniformly from the remaining frames, so each recording contributes in
+  proportion to its length; without replacement while there are enough frames, else every frame the
+  same number of times plus a random subset (never a frame twice more than another).
+
+``latest.json`` beside the dataset folders names the one the last call returned (built or reused):
+``shards.latest_dataset()`` is what ``siamdepth train`` uses by default.
+
+Key: hash of the ingest keys (with each recording's id and split), pairs, size, seed, resolved val_pairs,
+shard size and ``VERSION``.
+"""
+from __future__ import annotations
+
+import csv
+import io
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from . import cache, ingest
+from .errors import SiamdepthError
+from .manifest import Recording, load_manifest
+
+STAGE = "dataset"
+VERSION = 1
+SHARD_SIZE = 2048
+CHUNK = 64  # pairs gathered per write (bounded memory)
+DEFAULT_PAIRS = 20000  # the paper's training set size
+DEFAULT_SEED = 0
+VAL_FRACTION = 0.05
+MIN_VAL = 64
+MAX_VAL_FRACTION = 0.2
+
+
+# ----------------------------------------------------------------------------------------------
+# pure sampling
+
+
+def default_val_pairs(pairs: int, total_frames: int) -> int:
+    """``max(64, ceil(5% of pairs))``, capped at a fifth of the training frames."""
+    return min(max(MIN_VAL, math.ceil(VAL_FRACTION * pairs)), int(total_frames * MAX_VAL_FRACTION))
+
+
+def _proportional(total: int, lengths: np.ndarray) -> np.ndarray:
+    """Split ``total`` into integers proportional to ``lengths`` (largest remainder, ties by order)."""
+    exact = total * lengths / lengths.sum()
+    out = np.floor(exact).astype(np.int64)
+    rest = total - int(out.sum())
+    order = np.argsort(-(exact - out), kind="stable")
+    out[order[:rest]] += 1
+    return out
+
+
+def plan_samples(lengths: list[int], pairs: int, val_pairs: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """Choose training and validation frames.
+
+    ``lengths``: frames per training recording. Returns ``(train, val)`` int64 arrays of shape
+    ``(pairs, 2)`` and ``(val_pairs, 2)`` holding ``(recording index, frame index)``: train in random
+    order, val sorted. Val frames never appear in train.
+    """
+    lens = np.asarray(lengths, np.int64)
+    total = int(lens.sum())
+    if pairs < 1:
+        raise ValueError(f"pairs must be >= 1, got {pairs}")
+    if not 0 <= val_pairs < total:
+        raise ValueError(f"val_pairs must be in [0, {total}) for {total} frames, got {val_pairs}")
+    rng = np.random.default_rng(seed)
+    held = np.zeros(total, bool)
+    offsets = np.concatenate([[0], np.cumsum(lens)[:-1]])
+    val_per_rec = _proportional(val_pairs, lens) if val_pairs else np.zeros_like(lens)
+    for i, (n, v) in enumerate(zip(lens, val_per_rec, strict=True)):
+        if v:
+            s = int(rng.integers(0, n - v + 1))
+            held[offsets[i] + s: offsets[i] + s + v] = True
+    pool = np.flatnonzero(~held)
+    reps, extra = divmod(pairs, len(pool))
+    chosen = np.concatenate([np.tile(pool, reps), rng.choice(pool, extra, replace=False)])
+    chosen = chosen[rng.permutation(len(chosen))]
+    rec_of = np.repeat(np.arange(len(lens)), lens)
+
+    def pairs_of(flat: np.ndarray) -> np.ndarray:
+        r = rec_of[flat]
+        return np.stack([r, flat - offsets[r]], axis=1).astype(np.int64)
+
+    return pairs_of(chosen), pairs_of(np.flatnonzero(held))
+
+
+# ----------------------------------------------------------------------------------------------
+# the stage
+
+
+def dataset_dir(key: str) -> Path:
+    return cache.cache_root() / STAGE / key
+
+
+def latest_file() -> Path:
+    """``cache_root()/dataset/latest.json``: the key of the dataset the last ``build_dataset`` returned."""
+    return cache.cache_root() / STAGE / "latest.json"
+
+
+def _mark_latest(folder: Path) -> None:
+    cache.write_json_atomic(latest_file(), {"key": folder.name})
+
+
+def shard_name(i: int) -> str:
+    return f"train-{i:04d}.npy"
+
+
+def _check_files(recs: list[Recording], hint: str | None) -> None:
+    for r in recs:
+        for p in (r.video, r.right, r.calibration, r.ground_truth):
+            if p is not None and not Path(p).exists():
+                raise SiamdepthError("file not found" + (f" ({hint})" if hint else ""), p)
+
+
+def _write_split(dst: Path, plan: np.ndarray, frames: list[np.ndarray], size: tuple[int, int],
+                 bar: tqdm, delay: float) -> None:
+    w, h = size
+    with ingest.NpyStreamWriter(dst, (2, h, w, 3)) as writer:
+        for i in range(0, len(plan), CHUNK):
+            block = plan[i: i + CHUNK]
+            writer.append(np.stack([frames[r][f] for r, f in block]) if len(block) else
+                          np.zeros((0, 2, h, w, 3), np.uint8))
+            bar.update(len(block))
+            if delay:
+                time.sleep(delay * len(block))
+
+
+def build_dataset(manifest_path: str | Path, pairs: int = DEFAULT_PAIRS, size=ingest.DEFAULT_SIZE,
+                  seed: int = DEFAULT_SEED, val_pairs: int | None = None, *, progress: bool = True,
+                  log: ingest.Log | None = None, missing_hint: str | None = None) -> Path:
+    """Ingest every recording of ``manifest_path`` and sample the training shards (see module doc).
+
+    ``missing_hint`` is appended to the error when a listed file is missing (the CLI says to run
+    ``make synth`` for the default manifest). Returns the done dataset folder.
+    """
+    manifest_path = Path(manifest_path)
+    size = ingest.check_size(size)
+    if pairs < 1:
+        raise SiamdepthError(f"--pairs must be >= 1, got {pairs}")
+    if val_pairs is not None and val_pairs < 0:
+        raise SiamdepthError(f"--val-pairs must be >= 0, got {val_pairs}")
+    recs = load_manifest(manifest_path)
+    train_recs = [r for r in recs if r.split == "train"]
+    if not train_recs:
+        raise SiamdepthError("no recording has split = \"train\": nothing to sample", manifest_path)
+    _check_files(recs, missing_hint)
+
+    ingested = {}
+    for r in recs:
+        folder = ingest.ingest_recording(r, size, progress=progress, log=log)
+        ingested[r.id] = (folder, ingest.read_ingest(folder))
+    lengths = [ingested[r.id][1]["frames"] for r in train_recs]
+    total = sum(lengths)
+    n_val = default_val_pairs(pairs, total) if val_pairs is None else val_pairs
+    if n_val >= total:
+        raise SiamdepthError(f"--val-pairs {n_val} leaves no training frames: the training recordings hold "
+                             f"{total} frames", manifest_path)
+
+    params = {"pairs": pairs, "size": list(size), "seed": seed, "val_pairs": n_val, "shard_size": SHARD_SIZE}
+    inputs = {"recordings": [{"id": r.id, "split": r.split, "ingest": ingested[r.id][0].name} for r in recs]}
+    key = cache.stage_key(STAGE, VERSION, params, inputs)
+    folder = dataset_dir(key)
+
+    def rec_entry(r: Recording) -> dict:
+        d, m = ingested[r.id]
+        return {"id": r.id, "ingest_dir": str(d.resolve()), "ingest_key": d.name, "frames": m["frames"],
+                "frame_start": m["frame_start"], "has_gt": m["has_gt"]}
+
+    n_shards = math.ceil(pairs / SHARD_SIZE)
+    manifest = {"stage": STAGE, "key": key, "version": VERSION, "params": params, "inputs": inputs,
+                "manifest_path": str(manifest_path.resolve()), "size": list(size), "pairs": pairs,
+                "shards": [shard_name(i) for i in range(n_shards)], "shard_size": SHARD_SIZE,
+                "val_shard": "val.npy", "val_pairs": n_val, "index": "index.csv",
+                "train_recordings": [rec_entry(r) for r in train_recs],
+                "test_recordings": [rec_entry(r) for r in recs if r.split == "test"]}
+    if cache.is_done(folder):
+        if log:
+            log(f"dataset: reused {folder}")
+        _mark_latest(folder)
+        return folder
+    delay = ingest.test_delay()
+    with cache.stage_output(folder, manifest) as run:
+        if run.cached:
+            if log:
+                log(f"dataset: reused {folder}")
+            _mark_latest(folder)
+            return run.final
+        train, val = plan_samples(lengths, pairs, n_val, seed)
+        frames = [ingest.open_frames(ingested[r.id][0]) for r in train_recs]
+        index = io.StringIO()
+        out = csv.writer(index, lineterminator="\n")
+        out.writerow(["split", "shard", "row", "recording", "frame"])
+        with tqdm(total=pairs + n_val, desc="dataset", unit="pair", disable=not progress, leave=False) as bar:
+            for s in range(n_shards):
+                block = train[s * SHARD_SIZE: (s + 1) * SHARD_SIZE]
+                _write_split(run.tmp / shard_name(s), block, frames, size, bar, delay)
+                for row, (r, f) in enumerate(block):
+                    out.writerow(["train", shard_name(s), row, train_recs[r].id,
+                                  int(f) + ingested[train_recs[r].id][1]["frame_start"]])
+            _write_split(run.tmp / "val.npy", val, frames, size, bar, delay)
+            for row, (r, f) in enumerate(val):
+                out.writerow(["val", "val.npy", row, train_recs[r].id,
+                              int(f) + ingested[train_recs[r].id][1]["frame_start"]])
+        (run.tmp / "index.csv").write_text(index.getvalue())
+        del frames
+    _mark_latest(folder)
+    if log:
+        log(f"dataset: wrote {pairs} train + {n_val} val pairs to {folder}")
+    return folder
