@@ -68,6 +68,44 @@ def cli(ctx: click.Context, cache_dir: Path | None, debug: bool) -> None:
 
 
 # --- synth ------------------------------------------------------------------------------------
+@cli.command()
+@click.option("--out", type=click.Path(path_type=Path), required=True,
+              help="Folder to write the recordings and their manifest (synthetic.toml) into.")
+@click.option("--default", "use_default", is_flag=True,
+              help="The default set: 8 training + 1 test recording, 300 frames at 25 fps, 384x192 per view, "
+                   "seed 0 (what `make synth` writes into data/synthetic).")
+@click.option("--recordings", type=click.IntRange(1, 100), default=None,
+              help="Number of recordings (default 9; the last one is the test recording).")
+@click.option("--frames", type=click.IntRange(1, 100000), default=None, help="Frames per recording (default 300).")
+@click.option("--size", type=SIZE, default=None, help="Size of one view, WxH, even (default 384x192).")
+@click.option("--seed", type=int, default=None, help="Random seed (default 0); same seed, same files.")
+@click.option("--jobs", type=click.IntRange(1, 64), default=None,
+              help="Recordings rendered in parallel processes (default: one per CPU core, at most 8).")
+def synth(out: Path, use_default: bool, recordings: int | None, frames: int | None,
+          size: tuple[int, int] | None, seed: int | None, jobs: int | None) -> None:
+    """Write synthetic stereo surgical recordings with ground-truth disparity.
+
+    Each recording gets raw (distorted, unrectified) H.264 video, calib.yaml (OpenCV M1 D1 M2 D2 R T),
+    gt_disparity.npz (rectified disparity x256 as uint16, 0 = invalid, with occlusion masks) and
+    scene.json. OUT/synthetic.toml lists them. A complete set with the same settings is left as it is.
+    """
+    from . import synth as synth_stage
+
+    given = {k: v for k, v in (("--recordings", recordings), ("--frames", frames), ("--size", size),
+                               ("--seed", seed)) if v is not None}
+    if use_default and given:
+        raise click.UsageError(f"--default fixes all settings; drop {', '.join(given)}")
+    d = synth_stage.DEFAULT
+    try:
+        cfg = synth_stage.SynthConfig(recordings=recordings or d.recordings, frames=frames or d.frames,
+                                      size=size or d.size, seed=d.seed if seed is None else seed)
+    except ValueError as e:
+        raise click.BadParameter(str(e), param_hint="'--size'") from None
+    path, made = synth_stage.generate(cfg, out, jobs=jobs or synth_stage.default_jobs())
+    if not made:
+        click.echo(f"synthetic set already complete in {out} ({cfg.recordings} recordings); nothing to do")
+    click.echo(str(path))
+
 
 # --- rectify ----------------------------------------------------------------------------------
 _RECTIFY_LAYOUTS = ("side-by-side", "top-bottom", "separate", "interleaved", "frames")
@@ -136,6 +174,8 @@ def dataset(manifest_path: Path | None, pairs: int, size: tuple[int, int], seed:
     if manifest_path is None:
         manifest_path = DEFAULT_MANIFEST
         hint = "run `make synth` first to generate the synthetic recordings"
+        if not manifest_path.is_file():
+            raise SiamdepthError(f"default manifest not found ({hint}, or pass --manifest)", manifest_path)
     folder = sample.build_dataset(manifest_path, pairs=pairs, size=size, seed=seed, val_pairs=val_pairs,
                                   log=click.echo, missing_hint=hint)
     click.echo(str(folder))
@@ -184,8 +224,112 @@ def train(dataset_dir, config_name, arch, preset, width, epochs, batch_size, lr,
 
 
 # --- infer ------------------------------------------------------------------------------------
+def _passive_omp() -> None:
+    """Idle OpenMP workers sleep instead of spinning (set before torch is imported; a user's value wins): the
+    model loop shares the cores with the decode and encode threads, which spinning workers starve (measured
+    on 2 shared cores: infer end to end 6x faster)."""
+    import os
+
+    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+
+@cli.command()
+@click.argument("video", required=False)
+@click.option("--right", type=click.Path(path_type=Path), default=None,
+              help="Right-view video (layout 'separate') or image folder (layout 'frames').")
+@click.option("--layout", type=click.Choice(_RECTIFY_LAYOUTS), default=None,
+              help="How the two views are stored [default: side-by-side; separate/frames with --right].")
+@click.option("--calib", "calib_path", type=click.Path(path_type=Path), default=None,
+              help="Calibration (OpenCV YAML/XML or a Hamlyn folder) of VIDEO.")
+@click.option("--rectified", is_flag=True, help="VIDEO is already rectified (no calibration).")
+@click.option("--checkpoint", type=click.Path(path_type=Path), default=None,
+              help="Trained checkpoint (.pt) [default: best.pt of the most recent training run].")
+@click.option("--out", "out_dir", type=click.Path(file_okay=False, path_type=Path), default=None,
+              help="Output folder [default: outputs/<recording>]; with --manifest: the parent of one folder "
+                   "per recording [default: outputs/].")
+@click.option("--batch-size", type=click.IntRange(min=1), default=8, show_default=True,
+              help="Stereo frames per network batch.")
+@click.option("--save-raw", is_flag=True,
+              help="Also write the raw disparity (float16, network pixels) and depth (mm) per frame.")
+@click.option("--size", type=SIZE, default=None,
+              help="Network input size WxH (multiples of 32) [default: the checkpoint's training size].")
+@click.option("--manifest", "manifest_path", type=click.Path(dir_okay=False, path_type=Path), default=None,
+              help="Recording manifest (TOML): without VIDEO, infer every recording; with VIDEO = an id, that one.")
+@click.option("--split", type=click.Choice(["train", "test"]), default=None,
+              help="With --manifest: only the recordings of this split.")
+@click.option("--shard", default=None, metavar="K/N",
+              help="With --manifest: only shard K of N (K from 0; recordings sorted by id, every N-th). "
+                   "Default: RANK/WORLD_SIZE from the environment (torchrun, schedulers), else all.")
+@click.option("--precision", type=click.Choice(["auto", "bf16", "fp32"]), default="auto", show_default=True,
+              help="Network precision: auto = bf16 autocast where the CPU/GPU has bf16, else fp32.")
+@click.option("--device", default=None, help="torch device [default: cuda if available, else cpu].")
+def infer(video, right, layout, calib_path, rectified, checkpoint, out_dir, batch_size, save_raw, size,
+          manifest_path, split, shard, precision, device):
+    """Disparity video, per-frame SSIM CSV and summary of a stereo recording (or of a whole manifest).
+
+    \b
+    Examples:
+      siamdepth infer stereo.mp4 --calib calib.yaml                 # outputs/stereo/
+      siamdepth infer synth03 --manifest data_manifests/synthetic.toml
+      siamdepth infer --manifest data_manifests/synthetic.toml --split test
+      siamdepth infer --manifest m.toml --shard 0/2     # and --shard 1/2 on a second machine
+    Writes disparity.mp4 (rectified left | colour-mapped disparity, bright = near), ssim.csv (one row
+    per frame), summary.json (mean/std SSIM = the paper's Table 2 figures), ssim.png, preview.png.
+    Identical reruns reuse the cached result. A manifest run ends with a done/reused/failed table and
+    exits non-zero if any recording failed.
+    """
+    _passive_omp()
+    from . import infer as infer_stage
+
+    infer_stage.main(video, right=right, layout=layout, calib=calib_path, rectified=rectified,
+                     checkpoint=checkpoint, out=out_dir, batch_size=batch_size, save_raw=save_raw, size=size,
+                     manifest_path=manifest_path, split=split, shard=shard, precision=precision, device=device,
+                     log=click.echo)
+
 
 # --- eval -------------------------------------------------------------------------------------
+@cli.command("eval")
+@click.option("--manifest", "manifest_path", type=click.Path(dir_okay=False, path_type=Path), default=None,
+              help="Recording manifest (TOML). Default: data_manifests/synthetic.toml (made by `make synth`).")
+@click.option("--split", type=click.Choice(["test", "train"]), default="test", show_default=True,
+              help="Which recordings of the manifest to evaluate on.")
+@click.option("--checkpoint", "checkpoints", multiple=True, type=click.Path(dir_okay=False, path_type=Path),
+              help="A trained network (best.pt / last.pt); repeat for several (Basic, Siamese, variants).")
+@click.option("--methods", default="ELAS,SGBM,BM,nets", show_default=True,
+              help="Comma-separated methods: ELAS, SGBM, BM, nets (= every --checkpoint).")
+@click.option("--max-frames", type=click.IntRange(min=1), default=None,
+              help="Evaluate at most N frames in total (after --stride) [default: all].")
+@click.option("--stride", type=click.IntRange(min=1), default=1, show_default=True,
+              help="Use frames 0, S, 2S, ... of each recording.")
+@click.option("--size", type=SIZE, default=None,
+              help="Evaluation size WxH [default: the checkpoints' training size, else 192x96].")
+@click.option("--device", default=None, help="torch device for the networks and SSIM [default: cuda if available].")
+@click.option("--batch-size", type=click.IntRange(min=1), default=8, show_default=True,
+              help="Pairs per network batch (speed is measured with it).")
+@click.option("--out", "out_dir", type=click.Path(file_okay=False, path_type=Path), default=Path("outputs/eval"),
+              show_default=True, help="Output folder (replaced atomically; never one holding other files).")
+def eval_cmd(manifest_path: Path | None, split: str, checkpoints: tuple[Path, ...], methods: str,
+             max_frames: int | None, stride: int, size: tuple[int, int] | None, device: str | None,
+             batch_size: int, out_dir: Path) -> None:
+    """The paper's Table 2 on held-out recordings: networks vs ELAS / SGBM / BM.
+
+    \b
+    Writes table2.md, table2.csv (SSIM of reconstructions; EPE, bad-1/3, depth abs-rel/RMSE and density
+    where ground truth exists; frames/s), frames_<method>.csv, ssim_box.png and qualitative.png.
+    Prints the table, then the output folder as the last line.
+    Example:
+      siamdepth eval --checkpoint basic/best.pt --checkpoint siamese/best.pt
+    """
+    from . import evaluate
+    from .manifest import DEFAULT_MANIFEST
+
+    report = evaluate.run_eval(manifest_path or DEFAULT_MANIFEST, split=split, checkpoints=list(checkpoints),
+                               methods=evaluate.parse_methods(methods), max_frames=max_frames, stride=stride,
+                               size=size, out_dir=out_dir, device=device, batch_size=batch_size,
+                               log=lambda s: click.echo(s, err=True))
+    click.echo(report.markdown)
+    click.echo(str(report.out_dir))
+
 
 # --- bench ------------------------------------------------------------------------------------
 @cli.group()
@@ -207,6 +351,44 @@ def bench_ingest_cmd(frames: int, size: tuple[int, int], clip_size: tuple[int, i
     from . import bench_ingest
 
     bench_ingest.main(frames=frames, size=size, clip_size=clip_size, json_path=json_path)
+
+
+@bench.command("train")
+@click.option("--config", "config_name", default="cpu-default", show_default=True,
+              help="Training config whose model, batch and size are measured (plus the same at width 1.0).")
+@click.option("--dataset", "dataset_dir", type=click.Path(file_okay=False, path_type=Path), default=None,
+              help="Dataset folder for the loop (default: newest of the right size, else a temporary one).")
+@click.option("--steps", type=click.IntRange(min=1), default=10, show_default=True,
+              help="Steps per trial for the config's model.")
+@click.option("--wide-steps", type=click.IntRange(min=1), default=3, show_default=True,
+              help="Steps per trial at width 1.0.")
+@click.option("--trials", type=click.IntRange(min=1), default=2, show_default=True,
+              help="Alternating trials of each measurement (the best is kept).")
+@click.option("--json", "json_path", type=click.Path(dir_okay=False, path_type=Path), default=None,
+              help="Also write the figures to this JSON file.")
+def bench_train_cmd(config_name, dataset_dir, steps, wide_steps, trials, json_path) -> None:
+    """Model-only step vs the real training loop, pairs/s and their ratio (target >= 0.9)."""
+    from . import bench_train
+
+    bench_train.main(config=config_name, dataset_dir=dataset_dir, steps=steps, wide_steps=wide_steps,
+                     trials=trials, json_path=json_path)
+
+
+@bench.command("infer")
+@click.option("--frames", type=click.IntRange(min=16), default=200, show_default=True,
+              help="Frames in the short clip (the long clip has 4x as many).")
+@click.option("--batch-size", type=click.IntRange(min=1), default=8, show_default=True,
+              help="Stereo frames per network batch.")
+@click.option("--clip-size", type=SIZE, default="1280x512", show_default=True,
+              help="Side-by-side frame size of the generated clip.")
+@click.option("--json", "json_path", type=click.Path(dir_okay=False, path_type=Path), default=None,
+              help="Also write the figures to this JSON file (one object per model).")
+def bench_infer_cmd(frames: int, batch_size: int, clip_size: tuple[int, int], json_path: Path | None) -> None:
+    """Per-stage and end-to-end ms/frame of infer, network-only fps, peak memory (cpu-default and width 1.0)."""
+    _passive_omp()
+    from . import bench_infer
+
+    bench_infer.main(frames=frames, batch_size=batch_size, clip_size=clip_size, json_path=json_path)
 
 
 # --- end of commands --------------------------------------------------------------------------
