@@ -1,0 +1,267 @@
+"""Synthetic recordings: ground-truth consistency, geometry, determinism, atomic writes, manifest, CLI."""
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from pipeline import calib, manifest, synth, video
+
+REPO = Path(__file__).resolve().parents[1]
+TINY = synth.SynthConfig(recordings=2, frames=3, size=(64, 32), seed=5)
+
+
+def _scene(cfg: synth.SynthConfig, index: int) -> synth.Scene:
+    spec = synth.recording_specs(cfg)[index]
+    return synth.build_scene(synth.draw_scene_params(cfg, spec))
+
+
+def _warp(src: np.ndarray, disp: np.ndarray, sign: float) -> np.ndarray:
+    """Sample ``src`` at ``(x + sign * disp, y)`` (OpenCV, linear)."""
+    h, w = disp.shape
+    xs, ys = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
+    return cv2.remap(src.astype(np.float32), xs + sign * disp, ys, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+
+
+def _files(folder: Path) -> dict[str, str]:
+    return {p.relative_to(folder).as_posix(): hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(folder.rglob("*")) if p.is_file() and p.name != ".synth.lock"}
+
+
+@pytest.fixture(scope="module")
+def tiny_set(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("synth") / "set"
+    synth.generate(TINY, out, progress=False, jobs=1)
+    return out
+
+
+# --- ground truth ---------------------------------------------------------------------------------
+@pytest.mark.parametrize("index", [0, 1])  # 1 = the test recording, with the instrument
+def test_gt_disparity_warps_right_view_onto_left(index):
+    """Without specular (the only view-dependent shading) and noise, warping the ideal right view by the
+    left GT disparity reproduces the ideal left view except at occlusions, and vice versa."""
+    cfg = synth.SynthConfig(recordings=2, frames=4, size=(128, 64), seed=3)
+    scene = _scene(cfg, index)
+    for frame in (0, 3):
+        r = synth.render_ideal_pair(scene, frame, specular=False)
+        left, right = r["left"] / 255.0, r["right"] / 255.0
+        for img, other, disp, occ, sign in ((left, right, r["disp_left"], r["occ_left"], -1.0),
+                                            (right, left, r["disp_right"], r["occ_right"], 1.0)):
+            err = np.abs(_warp(other, disp, sign) - img).mean(-1)
+            assert err[~occ].mean() < 2 / 255, err[~occ].mean() * 255
+            # a wrong disparity (shifted by one pixel) does not reproduce the view
+            err_wrong = np.abs(_warp(other, disp + 1.0, sign) - img).mean(-1)
+            assert err_wrong[~occ].mean() > 3 * err[~occ].mean()
+            if index == 1:  # the instrument occludes tissue: there the warp shows something else
+                inside = occ.copy()
+                inside[:, :8] = inside[:, -8:] = False  # leave out the out-of-frame bands at the borders
+                assert inside.sum() > 20
+                assert err[inside].mean() > 5 * err[~occ].mean()
+        assert np.all(r["disp_left"] > 0) and np.all(np.isfinite(r["disp_left"]))
+        # disparity is f * B / Z
+        np.testing.assert_allclose(r["disp_left"], scene.f * scene.baseline / r["depth_left"], rtol=1e-5)
+
+
+def test_specular_is_view_dependent():
+    scene = _scene(synth.SynthConfig(recordings=2, frames=2, size=(128, 64), seed=3), 1)
+    spec = synth.render_ideal_pair(scene, 0, specular=True)
+    flat = synth.render_ideal_pair(scene, 0, specular=False)
+    assert (spec["left"].astype(int) - flat["left"]).max() > 40  # highlights exist
+    assert np.array_equal(spec["disp_left"], flat["disp_left"])
+
+
+def test_gt_file_matches_renderer(tiny_set):
+    scene = _scene(TINY, 1)
+    with np.load(tiny_set / "synth01" / "gt_disparity.npz") as z:
+        assert set(z.files) == {"left", "right", "occ_left", "occ_right", "scale"}
+        assert int(z["scale"]) == synth.GT_SCALE == 256
+        w, h = TINY.size
+        for k in ("left", "right"):
+            assert z[k].dtype == np.uint16 and z[k].shape == (TINY.frames, h, w)
+            assert z[k].min() > 0  # every pixel is valid
+        assert z["occ_left"].dtype == bool and z["occ_left"].shape == (TINY.frames, h, w)
+        r = synth.render_ideal_pair(scene, 2)
+        np.testing.assert_array_equal(z["left"][2], np.round(r["disp_left"] * 256).astype(np.uint16))
+        np.testing.assert_array_equal(z["occ_right"][2], r["occ_right"])
+
+
+# --- geometry ---------------------------------------------------------------------------------------
+def test_calibration_is_a_realistic_endoscope():
+    for seed in range(40):
+        c = synth._draw_camera(np.random.default_rng(seed), (384, 192))
+        K1, K2, T, R = np.array(c["K1"]), np.array(c["K2"]), np.array(c["T"]), np.array(c["R"])
+        assert 4.0 <= np.linalg.norm(T) <= 6.0 and T[0] < 0
+        assert 300 <= K1[0, 0] <= 400 and 300 <= K2[0, 0] <= 400 and not np.allclose(K1, K2)
+        angle = np.rad2deg(np.linalg.norm(cv2.Rodrigues(R)[0]))
+        assert 0.5 <= angle <= 1.5
+        assert -0.3 <= c["D1"][0] <= -0.1 and -0.3 <= c["D2"][0] <= -0.1
+        calib.check_calibration(calib.StereoCalibration(K1, np.array(c["D1"]), K2, np.array(c["D2"]), R, T))
+
+
+def test_written_calibration_and_depth_range(tiny_set):
+    for spec in synth.recording_specs(TINY):
+        folder = tiny_set / spec.id
+        cal = calib.load_calibration(folder / "calib.yaml")
+        assert cal.image_size == TINY.size and cal.T[0] < 0 and 4 <= cal.baseline_mm <= 6
+        rect = calib.compute_rectification(cal, TINY.size, alpha=0.0)
+        info = json.loads((folder / "scene.json").read_text())
+        assert info["rectified"]["focal_px"] == pytest.approx(rect.focal_px)
+        assert info["rectified"]["baseline_mm"] == pytest.approx(rect.baseline_mm)
+        lo, hi = info["depth_range_mm"]
+        assert synth.DEPTH_RANGE_MM[0] <= lo < hi <= synth.DEPTH_RANGE_MM[1]
+        with np.load(folder / "gt_disparity.npz") as z:
+            depth = rect.focal_px * rect.baseline_mm / (z["left"] / 256.0)
+        assert 40 <= depth.min() and depth.max() <= 200
+
+
+def test_raw_video_is_not_rectified(tmp_path):
+    """Rectifying the written (distorted, rotated) video with its calibration gives the ideal rectified
+    render back; the raw frames themselves do not match it."""
+    cfg = synth.SynthConfig(recordings=2, frames=3, size=(160, 80), seed=11)
+    spec = synth.recording_specs(cfg)[0]
+    assert spec.layout == "side-by-side"
+    synth.write_recording(cfg, spec, tmp_path, noise=False, vignette=False)
+    cal = calib.read_calibration(tmp_path / "calib.yaml")
+    rect = calib.compute_rectification(cal, cfg.size, alpha=0.0)
+    frames = list(video.iter_frames(tmp_path / "stereo.mp4"))
+    assert len(frames) == cfg.frames and frames[0].shape == (80, 320, 3)
+    scene = _scene(cfg, 0)
+    w = cfg.size[0]
+    inner = (slice(6, -6), slice(6, -6))
+
+    def band_ncc(a, b):  # correlation of band-passed grey images: sensitive to pixel shifts
+        a, b = (cv2.GaussianBlur(g, (0, 0), 1.0) - cv2.GaussianBlur(g, (0, 0), 3.0)
+                for g in (cv2.cvtColor(x, cv2.COLOR_RGB2GRAY).astype(np.float32) for x in (a, b)))
+        a, b = a[inner] - a[inner].mean(), b[inner] - b[inner].mean()
+        return float((a * b).sum() / np.sqrt((a * a).sum() * (b * b).sum()))
+
+    for i in (0, 2):
+        raw_l, raw_r = frames[i][:, :w], frames[i][:, w:]
+        rl, rr = calib.rectify_pair(raw_l, raw_r, rect)
+        ideal = synth.render_ideal_pair(scene, i)
+        for got, raw, want in ((rl, raw_l, ideal["left"]), (rr, raw_r, ideal["right"])):
+            err = np.abs(got.astype(float) - want)[inner].mean()
+            err_raw = np.abs(raw.astype(float) - want)[inner].mean()
+            psnr = cv2.PSNR(np.ascontiguousarray(got[inner]), np.ascontiguousarray(want[inner]))
+            assert err < 4.0 and psnr > 30, (err, psnr)  # H.264 + two resamplings
+            assert err_raw > 1.5 * err, (err_raw, err)
+            assert band_ncc(got, want) > 0.93 and band_ncc(raw, want) < band_ncc(got, want) - 0.15
+
+
+# --- determinism, atomic writes --------------------------------------------------------------------
+def test_same_seed_same_files_different_seed_differs(tiny_set, tmp_path):
+    again = tmp_path / "again"
+    synth.generate(TINY, again, progress=False, jobs=2)  # parallel processes: same bytes
+    assert _files(again) == _files(tiny_set)
+    other = synth.SynthConfig(recordings=2, frames=3, size=(64, 32), seed=6)
+    synth.generate(other, tmp_path / "other", progress=False, jobs=1)
+    a, b = _files(tiny_set), _files(tmp_path / "other")
+    for name in ("synth00/stereo.mp4", "synth00/gt_disparity.npz", "synth00/calib.yaml"):
+        assert a[name] != b[name]
+
+
+def test_complete_set_is_kept_and_killed_run_resumes(tmp_path, monkeypatch):
+    out = tmp_path / "set"
+    real = synth.write_recording
+
+    def dies_on_second(cfg, spec, folder, **kw):
+        if spec.index == 1:
+            (folder / "stereo.mp4").write_bytes(b"half")
+            raise KeyboardInterrupt  # as if killed mid-recording
+        return real(cfg, spec, folder, **kw)
+
+    monkeypatch.setattr(synth, "write_recording", dies_on_second)
+    with pytest.raises(KeyboardInterrupt):
+        synth.generate(TINY, out, progress=False)
+    assert (out / "synth00" / "scene.json").is_file()
+    assert not (out / "synth01").exists() and not list(out.glob(".synth01.tmp-*"))
+    assert not (out / synth.DONE_NAME).exists() and not (out / synth.MANIFEST_NAME).exists()
+    assert not synth.is_complete(TINY, out)
+    first = (out / "synth00" / "stereo.mp4").stat().st_mtime_ns
+
+    monkeypatch.setattr(synth, "write_recording", real)
+    _, made = synth.generate(TINY, out, progress=False)
+    assert made and synth.is_complete(TINY, out)
+    assert (out / "synth00" / "stereo.mp4").stat().st_mtime_ns == first  # finished recording kept
+    calls = []
+    monkeypatch.setattr(synth, "write_recording", lambda *a, **k: calls.append(a))
+    _, made = synth.generate(TINY, out, progress=False)
+    assert not made and not calls
+    # other settings: not complete any more
+    assert not synth.is_complete(synth.SynthConfig(recordings=2, frames=4, size=(64, 32), seed=5), out)
+
+
+# --- manifests ---------------------------------------------------------------------------------------
+def test_committed_manifest_is_the_generators_default():
+    committed = REPO / "data_manifests" / "synthetic.toml"
+    assert committed.read_text() == synth.default_manifest_text()
+    recs = manifest.load_manifest(committed)
+    assert [r.id for r in recs] == [f"synth{i:02d}" for i in range(9)]
+    assert [r.split for r in recs].count("train") == 8 and recs[-1].split == "test"
+    assert {r.layout for r in recs} == {"side-by-side", "top-bottom", "separate"}
+    assert recs[0].video == (REPO / "data/synthetic/synth00/stereo.mp4").resolve()
+    specs = synth.recording_specs(synth.DEFAULT)
+    assert specs[-1].instrument and specs[-1].layout == "side-by-side"
+
+
+def test_set_manifest_loads_and_points_at_files(tiny_set):
+    recs = manifest.load_manifest(tiny_set / "synthetic.toml")
+    assert [r.split for r in recs] == ["train", "test"]
+    for r in recs:
+        for path in (r.video, r.right, r.calibration, r.ground_truth):
+            assert path is None or path.is_file()
+        w, h = TINY.size
+        info = video.probe(r.video)
+        assert (info.width, info.height) == {"side-by-side": (2 * w, h), "top-bottom": (w, 2 * h),
+                                             "separate": (w, h)}[r.layout]
+        assert info.fps == pytest.approx(25)
+
+
+# --- CLI ---------------------------------------------------------------------------------------------
+def test_cli_synth(run_cli, tmp_path):
+    res = run_cli("synth", "--help")
+    assert res.exit_code == 0 and "--default" in res.output and "--size" in res.output
+    out = tmp_path / "set"
+    args = ("synth", "--out", str(out), "--recordings", "3", "--frames", "2", "--size", "64x32", "--jobs", "1")
+    res = run_cli(*args)
+    assert res.exit_code == 0, res.output
+    assert str(out / "synthetic.toml") in res.output.splitlines()  # stdout's last line (stderr follows)
+    recs = manifest.load_manifest(out / "synthetic.toml")
+    assert [r.layout for r in recs] == ["side-by-side", "top-bottom", "side-by-side"]
+    assert recs[1].calibration.is_file()
+    res = run_cli(*args)
+    assert res.exit_code == 0 and "already complete" in res.output
+
+
+@pytest.mark.parametrize("args, code, text", [
+    (("--default", "--seed", "2"), 2, "--default fixes all settings"),
+    (("--size", "65x32"), 2, "even"),
+    (("--size", "abc"), 2, "WIDTHxHEIGHT"),
+    (("--frames", "0"), 2, "--frames"),
+])
+def test_cli_synth_bad_options(run_cli, tmp_path, args, code, text):
+    res = run_cli("synth", "--out", str(tmp_path / "x"), *args)
+    assert res.exit_code == code and text in res.output
+    assert not (tmp_path / "x").exists()
+
+
+def test_cli_synth_out_is_a_file(run_cli, tmp_path):
+    f = tmp_path / "file"
+    f.write_text("")
+    res = run_cli("synth", "--out", str(f), "--recordings", "1", "--frames", "1", "--size", "64x32")
+    assert res.exit_code == 1
+    assert res.output.strip() == f"error: {f}: exists and is not a folder"
+
+
+def test_remap_of_point_lists_matches_opencv_grid():
+    img = np.random.default_rng(0).random((50, 70)).astype(np.float32)
+    rng = np.random.default_rng(1)
+    mx, my = rng.uniform(-2, 72, 40000).astype(np.float32), rng.uniform(-2, 52, 40000).astype(np.float32)
+    flat = synth._remap(img, mx, my)  # a flat list of points (laid out in rows internally)
+    ref = cv2.remap(img, mx.reshape(200, 200), my.reshape(200, 200), cv2.INTER_LINEAR,
+                    borderMode=cv2.BORDER_REPLICATE).ravel()
+    np.testing.assert_array_equal(flat, ref)
