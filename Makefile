@@ -8,8 +8,9 @@ VENV := .venv
 BIN := $(VENV)/bin
 SD := $(BIN)/siamdepth
 STAMP := $(VENV)/.stamp-setup
-MANIFEST ?= data_manifests/synthetic.toml
-SYNTH_DIR := data/synthetic
+# empty = the CLI's default, data_manifests/synthetic.toml (the synthetic set)
+MANIFEST ?=
+MANIFEST_OPT = $(if $(MANIFEST),--manifest $(MANIFEST))
 # ingest/sample settings for `make dataset`
 PAIRS ?= 4000
 # training preset for `make train` (a file in pipeline/configs/)
@@ -35,11 +36,11 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 synth: $(STAMP)
-	$(SD) synth --default --out $(SYNTH_DIR)
+	$(SD) synth --default
 
 # the synthetic default is generated first only when it is the manifest in use
-NEEDS_SYNTH := $(if $(filter data_manifests/synthetic.toml,$(MANIFEST)),synth)
-DATASET_CMD = $(SD) dataset --manifest $(MANIFEST) --pairs $(PAIRS)
+NEEDS_SYNTH := $(if $(MANIFEST),,synth)
+DATASET_CMD = $(SD) dataset $(MANIFEST_OPT) --pairs $(PAIRS)
 
 dataset: $(STAMP) $(NEEDS_SYNTH)
 	$(DATASET_CMD)
@@ -50,18 +51,18 @@ train: $(STAMP) $(NEEDS_SYNTH)
 
 # one recording (VIDEO=file or manifest id) or every recording of MANIFEST (optionally SPLIT=test)
 # VIDEO that is not a file is a recording id of MANIFEST
-INFER_MANIFEST = $(if $(or $(filter command line environment,$(origin MANIFEST)),$(if $(wildcard $(VIDEO)),,x)),--manifest $(MANIFEST))
+INFER_MANIFEST = $(if $(MANIFEST),--manifest $(MANIFEST),$(if $(wildcard $(VIDEO)),,--manifest data_manifests/synthetic.toml))
 infer: $(STAMP)
-	$(SD) infer $(if $(VIDEO),$(VIDEO) $(INFER_MANIFEST),--manifest $(MANIFEST)) \
+	$(SD) infer $(if $(VIDEO),$(VIDEO) $(INFER_MANIFEST),--manifest $(or $(MANIFEST),data_manifests/synthetic.toml)) \
 	  $(if $(RIGHT),--right $(RIGHT)) $(if $(LAYOUT),--layout $(LAYOUT)) $(if $(CALIB),--calib $(CALIB)) \
 	  $(if $(RECTIFIED),--rectified) $(if $(CHECKPOINT),--checkpoint $(CHECKPOINT)) $(if $(SPLIT),--split $(SPLIT))
 
 eval: $(STAMP)
-	$(SD) eval --manifest $(MANIFEST) --split test $(foreach c,$(CHECKPOINT),--checkpoint $(c))
+	$(SD) eval $(MANIFEST_OPT) --split test $(foreach c,$(CHECKPOINT),--checkpoint $(c))
 
 # the whole chain on the embedded synthetic default: synth, dataset, train Basic + Siamese, infer, eval
 demo: $(STAMP)
-	$(SD) demo
+	$(SD) demo --pairs $(PAIRS)
 
 bench: $(STAMP)
 	$(SD) bench ingest
@@ -69,7 +70,7 @@ bench: $(STAMP)
 	$(SD) bench infer
 
 test: $(STAMP)
-	$(BIN)/python -m pytest
+	$(BIN)/python -m pytest -q
 
 lint: $(STAMP)
 	$(BIN)/ruff check pipeline models tests

@@ -69,8 +69,9 @@ def cli(ctx: click.Context, cache_dir: Path | None, debug: bool) -> None:
 
 # --- synth ------------------------------------------------------------------------------------
 @cli.command()
-@click.option("--out", type=click.Path(path_type=Path), required=True,
-              help="Folder to write the recordings and their manifest (synthetic.toml) into.")
+@click.option("--out", type=click.Path(path_type=Path), default=None,
+              help="Folder to write the recordings and their manifest (synthetic.toml) into "
+                   "[default with --default: data/synthetic, where data_manifests/synthetic.toml points].")
 @click.option("--default", "use_default", is_flag=True,
               help="The default set: 8 training + 1 test recording, 300 frames at 25 fps, 384x192 per view, "
                    "seed 0 (what `make synth` writes into data/synthetic).")
@@ -81,7 +82,7 @@ def cli(ctx: click.Context, cache_dir: Path | None, debug: bool) -> None:
 @click.option("--seed", type=int, default=None, help="Random seed (default 0); same seed, same files.")
 @click.option("--jobs", type=click.IntRange(1, 64), default=None,
               help="Recordings rendered in parallel processes (default: one per CPU core, at most 8).")
-def synth(out: Path, use_default: bool, recordings: int | None, frames: int | None,
+def synth(out: Path | None, use_default: bool, recordings: int | None, frames: int | None,
           size: tuple[int, int] | None, seed: int | None, jobs: int | None) -> None:
     """Write synthetic stereo surgical recordings with ground-truth disparity.
 
@@ -96,6 +97,10 @@ def synth(out: Path, use_default: bool, recordings: int | None, frames: int | No
     if use_default and given:
         raise click.UsageError(f"--default fixes all settings; drop {', '.join(given)}")
     d = synth_stage.DEFAULT
+    if out is None:
+        if not use_default:
+            raise click.UsageError("--out is required unless --default")
+        out = synth_stage.DEFAULT_OUT
     try:
         cfg = synth_stage.SynthConfig(recordings=recordings or d.recordings, frames=frames or d.frames,
                                       size=size or d.size, seed=d.seed if seed is None else seed)
@@ -329,6 +334,29 @@ def eval_cmd(manifest_path: Path | None, split: str, checkpoints: tuple[Path, ..
                                log=lambda s: click.echo(s, err=True))
     click.echo(report.markdown)
     click.echo(str(report.out_dir))
+
+
+# --- demo -------------------------------------------------------------------------------------
+@cli.command()
+@click.option("--pairs", type=click.IntRange(min=1), default=None,
+              help="Training pairs to sample [default: 4000; the synthetic set has ~2,400 training frames].")
+def demo(pairs: int | None) -> None:
+    """The whole chain on the embedded synthetic default (what `make demo` runs).
+
+    synth -> dataset -> train Siamese and Basic (cpu-default) -> infer on the held-out recording -> eval.
+    Every stage is cached: a second run only prints the results.
+    """
+    _passive_omp()
+    from . import demo as demo_stage
+
+    res = demo_stage.run(pairs=pairs or demo_stage.DEFAULT_PAIRS, log=lambda s: click.echo(s, err=True))
+    click.echo(res.table)
+    click.echo(f"dataset:         {res.dataset}")
+    for name, folder in res.runs.items():
+        click.echo(f"training run:    {folder}  ({name}: metrics.csv, loss.png, best.pt)")
+    click.echo(f"inference:       {res.infer_out}  (disparity.mp4, ssim.csv, summary.json, ssim.png, preview.png)")
+    click.echo(f"evaluation:      {res.eval_out}  (table2.md, table2.csv, ssim_box.png, qualitative.png)")
+    click.echo(f"demo finished in {res.seconds / 60:.1f} min")
 
 
 # --- bench ------------------------------------------------------------------------------------

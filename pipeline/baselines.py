@@ -1,0 +1,308 @@
+"""Classical stereo matchers for the Table 2 comparison: ELAS (libelas via ``pyelas``), OpenCV SGBM and BM.
+
+Each matcher is a callable ``matcher(left, right) -> (disp_left, disp_right)``: ``left, right`` rectified RGB
+uint8 ``(H, W, 3)`` at the evaluation resolution, disparities float32 ``(H, W)`` in pixels of that resolution,
+positive, in the siamdepth convention (a left pixel x is seen in the right view at ``x - D_l``, a right pixel x
+in the left view at ``x + D_r``; see ``models.warp``). ``matcher.compute(left, right) -> StereoResult`` also
+gives the masks of the pixels each matcher actually estimated (``valid_*``), before filling.
+
+Pipeline shared by all three (``Matcher.compute``):
+
+1. Left disparity: match ``(I_l, I_r)``. Right disparity: match the MIRRORED pair ``(flip(I_r), flip(I_l))``
+   (a mirrored right view looks like a left view with the same positive disparities) and mirror the result
+   back. ELAS returns both maps itself.
+2. Validity: the matcher's own invalid marks (OpenCV: below ``minDisparity`` in its x16 fixed point; ELAS:
+   negative) AND a left-right consistency check, ``|D_l(x) - D_r(x - D_l(x))| <= 1`` px (and symmetrically).
+3. Fill (so that every pixel can be reconstructed by the warp): each invalid pixel takes the nearer-in-depth
+   BACKGROUND value of the two nearest valid pixels on its row, i.e. ``min(left neighbour, right neighbour)``
+   (occlusions belong to the farther surface; Hirschmueller 2008), or the only one there is. Rows without
+   any valid pixel are then filled the same way along their column; a map with no valid pixel at all is 0.
+
+Settings (``SGBMParams``): ``numDisparities`` = the networks' bound ``max_disp * W`` (0.3 W) rounded up to a
+multiple of 16 (64 at 192 px), ``minDisparity`` 0, ``blockSize`` 5, ``P1 = 8 * 3 * bs^2``,
+``P2 = 32 * 3 * bs^2``, ``uniquenessRatio`` 10, ``speckleWindowSize`` ~ (W*H)/256 (72 at 192x96),
+``speckleRange`` 2, ``preFilterCap`` 63, ``disp12MaxDiff`` off (our own LR check does it, on both maps),
+``MODE_SGBM_3WAY``. OpenCV leaves the ``numDisparities`` leftmost columns unmatched; the images are padded on the
+left by that many replicated columns so that those pixels are matched wherever their match is in view.
+BM runs on grayscale with ``blockSize`` 7, ``textureThreshold`` 10, ``uniquenessRatio`` 15, the same range,
+padding and speckle filter. ELAS uses libelas' robotics preset with ``disp_max`` = the same range, both maps
+post-processed (``postprocess_only_left = False``), images padded to a width multiple of 16 (its SSE filters),
+``grid_size`` reduced below 20 on images under 41 px a side (libelas overruns its support grid otherwise).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+MAX_DISP_FRACTION = 0.3  # the networks' default bound (models.stereo.StereoNetConfig.max_disp)
+LR_TOLERANCE = 1.0  # px
+CLASSICAL = ("ELAS", "SGBM", "BM")
+
+
+class BaselineUnavailable(RuntimeError):
+    """A baseline whose package is missing (e.g. ``pyelas`` did not build)."""
+
+
+@dataclass
+class StereoResult:
+    """disp_left, disp_right: (H, W) float32 px, filled; valid_left, valid_right: (H, W) bool, before filling."""
+
+    disp_left: np.ndarray
+    disp_right: np.ndarray
+    valid_left: np.ndarray
+    valid_right: np.ndarray
+
+
+def default_num_disparities(width: int, max_disp: float = MAX_DISP_FRACTION) -> int:
+    """``max_disp * width`` rounded up to a multiple of 16 (OpenCV's requirement), at least 16."""
+    return max(16, 16 * math.ceil(max_disp * width / 16))
+
+
+def _check_pair(left: np.ndarray, right: np.ndarray) -> None:
+    for name, im in (("left", left), ("right", right)):
+        if im.ndim != 3 or im.shape[2] != 3 or im.dtype != np.uint8:
+            raise ValueError(f"{name} must be (H, W, 3) uint8, got {im.shape} {im.dtype}")
+    if left.shape != right.shape:
+        raise ValueError(f"left and right differ in shape: {left.shape} vs {right.shape}")
+
+
+# ----------------------------------------------------------------------------------------------
+# left-right check and fill (pure functions)
+
+
+def lr_consistency(disp_left: np.ndarray, disp_right: np.ndarray, valid_left: np.ndarray,
+                   valid_right: np.ndarray, tol: float = LR_TOLERANCE) -> tuple[np.ndarray, np.ndarray]:
+    """Keep the pixels whose disparity agrees with the other view's: a left pixel x with ``D_l`` lands on the
+    right pixel ``round(x - D_l)``, which must be valid, in view, and have ``|D_r - D_l| <= tol``; likewise a
+    right pixel x lands on the left pixel ``round(x + D_r)``. Returns the new (valid_left, valid_right)."""
+    h, w = disp_left.shape
+    xs = np.arange(w)[None, :]
+    rows = np.arange(h)[:, None]
+
+    def check(d_src, v_src, d_dst, v_dst, sign):
+        x = np.rint(xs + sign * np.nan_to_num(d_src, nan=0.0)).astype(np.int64)
+        inside = (x >= 0) & (x < w)
+        xc = np.clip(x, 0, w - 1)
+        ok = v_src & inside & v_dst[rows, xc] & (np.abs(d_dst[rows, xc] - d_src) <= tol)
+        return ok
+
+    return (check(disp_left, valid_left, disp_right, valid_right, -1),
+            check(disp_right, valid_right, disp_left, valid_left, +1))
+
+
+def _fill_rows(disp: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """Along each row: invalid -> min(nearest valid on the left, nearest valid on the right); inf if none."""
+    h, w = disp.shape
+    cols = np.broadcast_to(np.arange(w), (h, w))
+    left_idx = np.maximum.accumulate(np.where(valid, cols, -1), axis=1)
+    right_idx = np.minimum.accumulate(np.where(valid, cols, w)[:, ::-1], axis=1)[:, ::-1]
+    left_val = np.where(left_idx >= 0, np.take_along_axis(disp, np.clip(left_idx, 0, w - 1), 1), np.inf)
+    right_val = np.where(right_idx < w, np.take_along_axis(disp, np.clip(right_idx, 0, w - 1), 1), np.inf)
+    return np.where(valid, disp, np.minimum(left_val, right_val))
+
+
+def fill_invalid(disp: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """Fill every invalid pixel (see the module docstring): background side along the row, then along the
+    column for rows without a valid pixel, then 0. ``disp, valid: (H, W)`` -> float32 (H, W), all finite."""
+    d = np.asarray(disp, np.float64)
+    v = np.asarray(valid, bool) & np.isfinite(d)
+    out = _fill_rows(np.where(v, d, 0.0), v)
+    done = np.isfinite(out)
+    if not done.all():
+        out = _fill_rows(np.where(done, out, 0.0).T, done.T).T
+        out[~np.isfinite(out)] = 0.0
+    return out.astype(np.float32)
+
+
+# ----------------------------------------------------------------------------------------------
+# matchers
+
+
+class Matcher:
+    """Base class: subclasses implement ``_match_left(left, right) -> (disp, valid)`` for the left view."""
+
+    name = "?"
+
+    def __init__(self, num_disparities: int):
+        if num_disparities < 16 or num_disparities % 16:
+            raise ValueError(f"num_disparities must be a positive multiple of 16, got {num_disparities}")
+        self.num_disparities = int(num_disparities)
+
+    def _match_left(self, left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        raise NotImplementedError
+
+    def _match_both(self, left, right):
+        d_l, v_l = self._match_left(left, right)
+        d_rm, v_rm = self._match_left(np.ascontiguousarray(right[:, ::-1]), np.ascontiguousarray(left[:, ::-1]))
+        return d_l, v_l, np.ascontiguousarray(d_rm[:, ::-1]), np.ascontiguousarray(v_rm[:, ::-1])
+
+    def compute(self, left: np.ndarray, right: np.ndarray) -> StereoResult:
+        """Both disparity maps, LR-checked and filled, with the pre-fill validity masks."""
+        _check_pair(left, right)
+        d_l, v_l, d_r, v_r = self._match_both(left, right)
+        v_l, v_r = lr_consistency(d_l, d_r, v_l, v_r)
+        return StereoResult(fill_invalid(d_l, v_l), fill_invalid(d_r, v_r), v_l, v_r)
+
+    def __call__(self, left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        r = self.compute(left, right)
+        return r.disp_left, r.disp_right
+
+    def settings(self) -> dict:
+        return {"num_disparities": self.num_disparities}
+
+
+def _opencv_disparity(matcher, left: np.ndarray, right: np.ndarray, pad: int) -> tuple[np.ndarray, np.ndarray]:
+    """Run an OpenCV matcher on left-padded images; x16 fixed point -> float px; invalid = below minDisparity."""
+    if pad:
+        left = cv2.copyMakeBorder(left, 0, 0, pad, 0, cv2.BORDER_REPLICATE)
+        right = cv2.copyMakeBorder(right, 0, 0, pad, 0, cv2.BORDER_REPLICATE)
+    raw = matcher.compute(left, right)[:, pad:]  # int16, disparity * 16; (minDisparity - 1) * 16 = invalid
+    valid = raw >= matcher.getMinDisparity() * 16
+    return raw.astype(np.float32) / 16.0, valid
+
+
+@dataclass(frozen=True)
+class SGBMParams:
+    block_size: int = 5
+    uniqueness_ratio: int = 10
+    speckle_window: int | None = None  # None: ~ W*H / 256
+    speckle_range: int = 2
+    pre_filter_cap: int = 63
+    mode: int = cv2.STEREO_SGBM_MODE_SGBM_3WAY
+
+
+class SGBM(Matcher):
+    """OpenCV ``StereoSGBM`` on RGB (see the module docstring for the settings)."""
+
+    name = "SGBM"
+
+    def __init__(self, num_disparities: int, image_size: tuple[int, int], params: SGBMParams = SGBMParams()):
+        super().__init__(num_disparities)
+        w, h = image_size
+        self.params = params
+        bs = params.block_size
+        self.speckle_window = params.speckle_window if params.speckle_window is not None else max(w * h // 256, 4)
+        self.sgbm = cv2.StereoSGBM_create(
+            minDisparity=0, numDisparities=self.num_disparities, blockSize=bs,
+            P1=8 * 3 * bs * bs, P2=32 * 3 * bs * bs, disp12MaxDiff=-1, preFilterCap=params.pre_filter_cap,
+            uniquenessRatio=params.uniqueness_ratio, speckleWindowSize=self.speckle_window,
+            speckleRange=params.speckle_range, mode=params.mode)
+
+    def _match_left(self, left, right):
+        return _opencv_disparity(self.sgbm, left, right, self.num_disparities)
+
+    def settings(self) -> dict:
+        bs = self.params.block_size
+        return {"num_disparities": self.num_disparities, "block_size": bs, "P1": 8 * 3 * bs * bs,
+                "P2": 32 * 3 * bs * bs, "uniqueness_ratio": self.params.uniqueness_ratio,
+                "speckle_window": self.speckle_window, "speckle_range": self.params.speckle_range,
+                "pre_filter_cap": self.params.pre_filter_cap, "mode": "SGBM_3WAY"
+                if self.params.mode == cv2.STEREO_SGBM_MODE_SGBM_3WAY else int(self.params.mode),
+                "left_pad": self.num_disparities, "lr_tolerance_px": LR_TOLERANCE, "fill": "row background"}
+
+
+class BM(Matcher):
+    """OpenCV ``StereoBM`` on grayscale."""
+
+    name = "BM"
+
+    def __init__(self, num_disparities: int, image_size: tuple[int, int], block_size: int = 7,
+                 texture_threshold: int = 10, uniqueness_ratio: int = 15):
+        super().__init__(num_disparities)
+        w, h = image_size
+        self.block_size, self.texture_threshold, self.uniqueness_ratio = block_size, texture_threshold, \
+            uniqueness_ratio
+        self.speckle_window = max(w * h // 256, 4)
+        bm = cv2.StereoBM_create(numDisparities=self.num_disparities, blockSize=block_size)
+        bm.setTextureThreshold(texture_threshold)
+        bm.setUniquenessRatio(uniqueness_ratio)
+        bm.setSpeckleWindowSize(self.speckle_window)
+        bm.setSpeckleRange(2)
+        bm.setDisp12MaxDiff(-1)
+        self.bm = bm
+
+    def _match_left(self, left, right):
+        gl, gr = (cv2.cvtColor(im, cv2.COLOR_RGB2GRAY) for im in (left, right))
+        return _opencv_disparity(self.bm, gl, gr, self.num_disparities)
+
+    def settings(self) -> dict:
+        return {"num_disparities": self.num_disparities, "block_size": self.block_size,
+                "texture_threshold": self.texture_threshold, "uniqueness_ratio": self.uniqueness_ratio,
+                "speckle_window": self.speckle_window, "speckle_range": 2, "left_pad": self.num_disparities,
+                "lr_tolerance_px": LR_TOLERANCE, "fill": "row background"}
+
+
+def _import_elas():
+    """The ``elas`` module of ``pyelas`` (raises ImportError when it is not installed)."""
+    import elas
+
+    return elas
+
+
+def elas_status() -> str | None:
+    """None when ELAS can run, else why not (one line)."""
+    try:
+        _import_elas()
+    except ImportError as e:
+        return f"pyelas is not installed ({e.__class__.__name__}: {e}); see the README for its install line"
+    return None
+
+
+class ELAS(Matcher):
+    """libelas (Geiger et al. 2010) through ``pyelas``: robotics preset, both maps post-processed."""
+
+    name = "ELAS"
+
+    def __init__(self, num_disparities: int, image_size: tuple[int, int]):
+        super().__init__(num_disparities)
+        try:
+            elas = _import_elas()
+        except ImportError as e:
+            raise BaselineUnavailable(elas_status() or str(e)) from None
+        self.elas = elas.Elas()
+        self.elas.set_preset(elas.PRESET_ROBOTICS)
+        self.elas.disp_min = 0
+        self.elas.disp_max = self.num_disparities
+        self.elas.postprocess_only_left = False
+        # libelas' 3x3 diffusion of its support grid needs >= 3 grid cells per side (ceil(side / grid_size)),
+        # else it reads past its buffer and crashes: shrink the grid on small images (20 at 192x96).
+        w, h = image_size
+        self.grid_size = max(1, min(int(self.elas.grid_size), (min(w, h) - 1) // 2))
+        self.elas.grid_size = self.grid_size
+        self.image_size = (w, h)
+
+    def _match_both(self, left, right):
+        h, w = left.shape[:2]
+        if (w, h) != self.image_size:
+            raise ValueError(f"ELAS was set up for {self.image_size[0]}x{self.image_size[1]} images, got {w}x{h}")
+        pad = (-w) % 16
+        gl, gr = (cv2.cvtColor(im, cv2.COLOR_RGB2GRAY) for im in (left, right))
+        if pad:
+            gl, gr = (cv2.copyMakeBorder(g, 0, 0, 0, pad, cv2.BORDER_REPLICATE) for g in (gl, gr))
+        d_l, d_r = self.elas.process(np.ascontiguousarray(gl), np.ascontiguousarray(gr))
+        d_l, d_r = np.asarray(d_l, np.float32)[:, :w], np.asarray(d_r, np.float32)[:, :w]
+        return d_l, d_l >= 0, d_r, d_r >= 0  # libelas marks invalid pixels with -10
+
+    def settings(self) -> dict:
+        return {"num_disparities": self.num_disparities, "preset": "robotics", "postprocess_only_left": False,
+                "grid_size": self.grid_size,
+                "lr_tolerance_px": LR_TOLERANCE, "fill": "row background"}
+
+
+def make_matcher(name: str, image_size: tuple[int, int], num_disparities: int | None = None) -> Matcher:
+    """``"ELAS" | "SGBM" | "BM"`` at ``image_size = (W, H)``; ``BaselineUnavailable`` if ELAS is missing."""
+    nd = num_disparities or default_num_disparities(image_size[0])
+    if name == "SGBM":
+        return SGBM(nd, image_size)
+    if name == "BM":
+        return BM(nd, image_size)
+    if name == "ELAS":
+        return ELAS(nd, image_size)
+    raise ValueError(f"unknown matcher '{name}' (one of {', '.join(CLASSICAL)})")
+
+
+__all__ = ["CLASSICAL", "BaselineUnavailable", "StereoResult", "default_num_disparities", "lr_consistency",
+           "fill_invalid", "Matcher", "SGBM", "SGBMParams", "BM", "ELAS", "elas_status", "make_matcher"]

@@ -1,0 +1,186 @@
+"""Evaluation metrics: reconstruction SSIM (the paper's Table 2) and ground-truth disparity / depth errors.
+
+Pure functions on numpy arrays (GT metrics) and torch tensors (reconstruction SSIM); no file I/O.
+
+Conventions (see ``models.warp``): disparities are positive, in pixels of the image they belong to;
+``I_l*(x, y) = I_r(x - D_l(x, y), y)`` and ``I_r*(x, y) = I_l(x + D_r(x, y), y)``. Ground truth is float
+disparity with NaN = invalid. Depth is ``Z = focal_px * baseline_mm / d`` (mm) with the focal length in pixels
+of the same image size as the disparity.
+
+* ``epe``: end-point error, mean ``|d - gt|`` (px) over valid-GT pixels.
+* ``bad_pct``: % of valid-GT pixels with ``|d - gt| > threshold`` px (bad-1, bad-3).
+* ``depth_errors``: abs-rel ``mean(|Z - Z_gt| / Z_gt)`` and RMSE ``sqrt(mean((Z - Z_gt)^2))`` (mm) over
+  valid-GT pixels with positive GT disparity; predicted disparities are clamped to ``MIN_DISP`` first (a zero
+  disparity would be an infinite depth).
+* ``density``: fraction of valid-GT pixels where the method had an estimate of its own (before filling).
+* ``reconstruction_ssim``: per-image SSIM (``models.ssim``, Wang et al.) of I_l vs I_l* and I_r vs I_r*.
+* ``pooled_ssim``: the paper's pooling, mean and std over ALL per-image SSIMs, both views together.
+
+``GTAccumulator`` sums the per-pixel terms over many frames so that the totals are pixel-pooled (every
+valid-GT pixel of the test set weighs the same), and also returns each frame's own values.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+MIN_DISP = 1.0 / 16  # px; predicted disparities are clamped to this before depth = f * b / d (SGBM's step)
+
+
+def _valid_gt(gt: np.ndarray, valid: np.ndarray | None = None) -> np.ndarray:
+    m = np.isfinite(gt)
+    if valid is not None:
+        m &= np.asarray(valid, bool)
+    return m
+
+
+def _check(pred: np.ndarray, gt: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    pred, gt = np.asarray(pred, np.float64), np.asarray(gt, np.float64)
+    if pred.shape != gt.shape:
+        raise ValueError(f"prediction and ground truth differ in shape: {pred.shape} vs {gt.shape}")
+    return pred, gt
+
+
+def epe(pred: np.ndarray, gt: np.ndarray, valid: np.ndarray | None = None) -> float:
+    """Mean absolute disparity error (px) over pixels where ``gt`` is finite (and ``valid``); NaN if none."""
+    pred, gt = _check(pred, gt)
+    m = _valid_gt(gt, valid)
+    return float(np.abs(pred[m] - gt[m]).mean()) if m.any() else float("nan")
+
+
+def bad_pct(pred: np.ndarray, gt: np.ndarray, threshold: float, valid: np.ndarray | None = None) -> float:
+    """% of valid-GT pixels whose error exceeds ``threshold`` px (strictly greater); NaN if none."""
+    pred, gt = _check(pred, gt)
+    m = _valid_gt(gt, valid)
+    return float(100.0 * (np.abs(pred[m] - gt[m]) > threshold).mean()) if m.any() else float("nan")
+
+
+def disparity_to_depth(disp: np.ndarray, focal_px: float, baseline_mm: float,
+                       min_disp: float = MIN_DISP) -> np.ndarray:
+    """``Z = focal_px * baseline_mm / max(d, min_disp)`` in mm (NaN stays NaN)."""
+    d = np.asarray(disp, np.float64)
+    return focal_px * baseline_mm / np.maximum(d, min_disp)
+
+
+def depth_errors(pred: np.ndarray, gt: np.ndarray, focal_px: float, baseline_mm: float,
+                 valid: np.ndarray | None = None) -> tuple[float, float]:
+    """(abs-rel, RMSE in mm) of the depths of ``pred`` vs those of ``gt`` over valid-GT pixels (gt > 0)."""
+    pred, gt = _check(pred, gt)
+    m = _valid_gt(gt, valid) & (np.nan_to_num(gt, nan=0.0) > 0)
+    if not m.any():
+        return float("nan"), float("nan")
+    z = disparity_to_depth(pred[m], focal_px, baseline_mm)
+    zg = focal_px * baseline_mm / gt[m]
+    return float((np.abs(z - zg) / zg).mean()), float(np.sqrt(((z - zg) ** 2).mean()))
+
+
+def density(pred_valid: np.ndarray, gt: np.ndarray | None = None) -> float:
+    """Fraction of pixels (of the valid-GT pixels when ``gt`` is given) where ``pred_valid`` is True."""
+    v = np.asarray(pred_valid, bool)
+    if gt is None:
+        return float(v.mean()) if v.size else float("nan")
+    m = _valid_gt(np.asarray(gt))
+    return float(v[m].mean()) if m.any() else float("nan")
+
+
+@dataclass
+class FrameGT:
+    """GT metrics of one frame (NaN where not computable)."""
+
+    epe_px: float
+    bad1_pct: float
+    bad3_pct: float
+    absrel: float
+    rmse_mm: float
+    density_pct: float
+    n_valid: int
+
+
+class GTAccumulator:
+    """Pixel-pooled GT metrics over many frames: ``add(...)`` per frame (returns that frame's ``FrameGT``),
+    ``totals()`` for the whole set."""
+
+    def __init__(self):
+        self.n = 0  # valid-GT pixels
+        self.n_depth = 0
+        self.abs_err = 0.0
+        self.bad1 = 0
+        self.bad3 = 0
+        self.absrel = 0.0
+        self.sq_depth = 0.0
+        self.dense = 0
+
+    def add(self, pred: np.ndarray, gt: np.ndarray, pred_valid: np.ndarray | None = None,
+            focal_px: float | None = None, baseline_mm: float | None = None) -> FrameGT:
+        pred, gt = _check(pred, gt)
+        m = _valid_gt(gt)
+        n = int(m.sum())
+        err = np.abs(pred[m] - gt[m])
+        dens = np.asarray(pred_valid, bool)[m] if pred_valid is not None else np.ones(n, bool)
+        self.n += n
+        self.abs_err += float(err.sum())
+        self.bad1 += int((err > 1).sum())
+        self.bad3 += int((err > 3).sum())
+        self.dense += int(dens.sum())
+        absrel = rmse = float("nan")
+        if focal_px is not None and baseline_mm is not None:
+            md = m & (np.nan_to_num(gt, nan=0.0) > 0)
+            nd = int(md.sum())
+            if nd:
+                z = disparity_to_depth(pred[md], focal_px, baseline_mm)
+                zg = focal_px * baseline_mm / gt[md]
+                rel, sq = np.abs(z - zg) / zg, (z - zg) ** 2
+                self.n_depth += nd
+                self.absrel += float(rel.sum())
+                self.sq_depth += float(sq.sum())
+                absrel, rmse = float(rel.mean()), float(np.sqrt(sq.mean()))
+        if n == 0:
+            return FrameGT(*(float("nan"),) * 6, 0)
+        return FrameGT(float(err.mean()), 100.0 * float((err > 1).mean()), 100.0 * float((err > 3).mean()),
+                       absrel, rmse, 100.0 * float(dens.mean()), n)
+
+    def totals(self) -> FrameGT:
+        nan = float("nan")
+        if self.n == 0:
+            return FrameGT(nan, nan, nan, nan, nan, nan, 0)
+        absrel = self.absrel / self.n_depth if self.n_depth else nan
+        rmse = float(np.sqrt(self.sq_depth / self.n_depth)) if self.n_depth else nan
+        return FrameGT(self.abs_err / self.n, 100.0 * self.bad1 / self.n, 100.0 * self.bad3 / self.n,
+                       absrel, rmse, 100.0 * self.dense / self.n, self.n)
+
+
+def reconstruction_ssim(left: torch.Tensor, right: torch.Tensor, disp_left: torch.Tensor,
+                        disp_right: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-image SSIM of the reconstructions, the paper's measure.
+
+    Args:
+        left, right: (B, 3, H, W) float images in [0, 1].
+        disp_left, disp_right: (B, 1, H, W) float disparities in pixels (any method's, filled).
+    Returns:
+        ``(ssim(I_l, I_l*), ssim(I_r, I_r*))``, each (B,), with ``I_l* = reconstruct_left(I_r, D_l)`` and
+        ``I_r* = reconstruct_right(I_l, D_r)`` (``models.warp``, the same warp for every method).
+    """
+    from models.ssim import ssim
+    from models.warp import reconstruct_left, reconstruct_right
+
+    if left.shape != right.shape or left.ndim != 4:
+        raise ValueError(f"left/right must be (B, 3, H, W) of one shape, got {tuple(left.shape)}, "
+                         f"{tuple(right.shape)}")
+    left_rec = reconstruct_left(right, disp_left.to(right.dtype)).clamp(0, 1)
+    right_rec = reconstruct_right(left, disp_right.to(left.dtype)).clamp(0, 1)
+    return ssim(left, left_rec), ssim(right, right_rec)
+
+
+def pooled_ssim(ssim_left: np.ndarray, ssim_right: np.ndarray) -> tuple[float, float]:
+    """The paper's pooling: mean and (population) std over every per-image SSIM, left and right views
+    together (``2N`` values for ``N`` frames)."""
+    v = np.concatenate([np.asarray(ssim_left, np.float64).ravel(), np.asarray(ssim_right, np.float64).ravel()])
+    if v.size == 0:
+        return float("nan"), float("nan")
+    return float(v.mean()), float(v.std())
+
+
+__all__ = ["MIN_DISP", "epe", "bad_pct", "disparity_to_depth", "depth_errors", "density", "FrameGT",
+           "GTAccumulator", "reconstruction_ssim", "pooled_ssim"]

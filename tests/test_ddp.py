@@ -1,0 +1,96 @@
+"""Two CPU ranks (gloo) through the real training entry (``train.fit``, with torchrun's environment
+variables) end with identical weights, equal to one process with the same global batch.
+
+Batch norm is synchronised across ranks (``train.CPUSyncBatchNorm``): with per-rank statistics the runs
+would differ by far more than rounding. The comparison runs in float64: in float32 a rounding-level
+difference (summation order of the all-reduce) can move a max-pool argmax among tied ReLU zeros, and
+max-unpooling then puts an O(1) decoder value at another pixel, so two float32 runs that differ only by
+rounding drift apart visibly within a few Adam steps (perturbing the input by 1e-7 does the same to a
+single process). In float64 that does not happen and the runs agree to ~1e-9.
+"""
+from __future__ import annotations
+
+import socket
+
+import pytest
+import torch
+import torch.multiprocessing as mp
+from test_train import make_pair_dataset, tiny_config
+
+from models.stereo import StereoNet
+from pipeline import cache, train
+from pipeline.checkpoint import load_checkpoint
+
+STEPS = 3
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _worker(rank: int, world: int, port: int, cfg, ds, cache_dir, out_dir) -> None:
+    import os
+
+    os.environ.update({"RANK": str(rank), "LOCAL_RANK": str(rank), "WORLD_SIZE": str(world),
+                       "MASTER_ADDR": "127.0.0.1", "MASTER_PORT": str(port)})
+    torch.set_num_threads(1)
+    cache.set_cache_root(cache_dir)
+    res = train.fit(cfg, ds, progress=False, dtype=torch.float64)
+    torch.save({k: v.detach().cpu() for k, v in res.model.state_dict().items()}, out_dir / f"rank{rank}.pt")
+    if rank == 0:
+        (out_dir / "run_dir.txt").write_text(str(res.run_dir))
+
+
+def test_two_ranks_equal_one_process(tmp_path):
+    ds = make_pair_dataset(tmp_path / "data", n_train=32, n_val=4, n_test=4)
+    cfg = tiny_config(epochs=1, steps_per_epoch=STEPS, batch_size=8)  # 4 pairs per rank, augmentation on
+    ddp_cache = tmp_path / "ddp-cache"
+    mp.spawn(_worker, args=(2, _free_port(), cfg, ds, ddp_cache, tmp_path), nprocs=2, join=True)
+    r0, r1 = torch.load(tmp_path / "rank0.pt"), torch.load(tmp_path / "rank1.pt")
+    for k in r0:
+        assert torch.equal(r0[k], r1[k]), k  # both ranks hold the same weights and BN statistics
+
+    # rank 0 alone published the run folder, and its last.pt holds those weights
+    run_dir = type(tmp_path)((tmp_path / "run_dir.txt").read_text())
+    assert cache.is_done(run_dir) and run_dir.parent == ddp_cache / "train"
+    published = load_checkpoint(run_dir / "last.pt")["model"]
+    for k in r0:
+        assert torch.equal(published[k], r0[k]), k
+
+    # one process, same global batch of 8, same entry
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        cache.set_cache_root(tmp_path / "single-cache")
+        single = train.fit(cfg, ds, progress=False, dtype=torch.float64)
+    finally:
+        torch.set_num_threads(n)
+    ref = single.model.state_dict()
+    torch.manual_seed(cfg.seed)
+    init = StereoNet(cfg.model.stereo_config()).double().state_dict()
+    for k in r0:
+        if r0[k].is_floating_point():
+            assert (ref[k] - init[k]).abs().max() > 1e-6, k  # the weight did move
+            torch.testing.assert_close(r0[k], ref[k], rtol=1e-6, atol=1e-9, msg=k)
+        else:
+            assert torch.equal(r0[k], ref[k]), k  # num_batches_tracked
+    assert int(r0["autoencoder.conv1_1.bn.num_batches_tracked"]) == STEPS
+    # the logged (all-reduced) epoch losses and the evaluation agree too (models.losses works in float32)
+    ddp_rows, one_rows = (load_checkpoint(d / "last.pt")["metrics"] for d in (run_dir, single.run_dir))
+    for a, b in zip(ddp_rows, one_rows, strict=True):
+        for col in ("loss", "l_l", "l_r", "l_c", "val_ssim", "test_ssim"):
+            assert (a[col] is None and b[col] is None) or a[col] == pytest.approx(b[col], rel=1e-6), col
+
+
+@pytest.mark.parametrize("world, batch", [(3, 8)])
+def test_batch_must_divide_over_ranks(world, batch, tmp_path):
+    from pipeline.errors import SiamdepthError
+
+    ds = make_pair_dataset(tmp_path / "data", n_train=16, n_val=2, n_test=2)
+    from pipeline import shards
+
+    with pytest.raises(SiamdepthError, match="not divisible by the 3 ranks"):
+        train.make_loader(shards.PairDataset(ds), tiny_config(batch_size=batch), train.DistInfo(0, world, 0),
+                          torch.device("cpu"))

@@ -1,0 +1,231 @@
+"""Eval stage: naming/size rules, and `siamdepth eval` end to end on a tiny recording with ground truth."""
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+import torch
+from test_baselines import two_plane_scene
+
+from pipeline import baselines, evaluate
+from pipeline.calib import StereoCalibration, write_calibration_yaml
+from pipeline.checkpoint import save_checkpoint
+from pipeline.errors import SiamdepthError
+from pipeline.video import VideoWriter
+
+W, H, N = 64, 32, 6
+FOCAL, BASELINE = 60.0, 5.0
+
+
+def make_recording(root, n=N, gt=True):
+    """One side-by-side lossless test recording (two-plane scenes moving by 1 px a frame), an identity
+    calibration (rectification leaves it unchanged) and GT in the synthetic format (uint16 x256, 0 invalid)."""
+    root.mkdir(parents=True, exist_ok=True)
+    gts = {"left": [], "right": [], "occ_left": [], "occ_right": []}
+    with VideoWriter(root / "stereo.mkv", 25, lossless=True) as vw:
+        for i in range(n):
+            left, right, gl, gr, ol, orr = two_plane_scene(W, H, d_bg=3, d_fg=7, fg=(24 + i, 44 + i), seed=i)
+            vw.write(np.concatenate([left, right], axis=1))
+            for k, v in zip(gts, (gl, gr, ol, orr), strict=True):
+                gts[k].append(v)
+    K = np.array([[FOCAL, 0, (W - 1) / 2], [0, FOCAL, (H - 1) / 2], [0, 0, 1]])
+    write_calibration_yaml(root / "calib.yaml", StereoCalibration(K, np.zeros(5), K.copy(), np.zeros(5), np.eye(3),
+                                                                  np.array([-BASELINE, 0, 0]), (W, H)))
+    lines = ['[[recording]]', 'id = "tiny"', 'layout = "side-by-side"', 'video = "stereo.mkv"',
+             'calibration = "calib.yaml"', 'split = "test"']
+    if gt:
+        enc = {k: np.stack(v) for k, v in gts.items()}
+        for k in ("left", "right"):
+            enc[k] = np.where(np.isfinite(enc[k]), np.round(np.nan_to_num(enc[k]) * 256), 0).astype(np.uint16)
+        np.savez(root / "gt.npz", scale=np.float32(256), **enc)
+        lines.append('ground_truth = "gt.npz"')
+    (root / "tiny.toml").write_text("\n".join(lines) + "\n")
+    return root / "tiny.toml"
+
+
+def make_checkpoint(path, arch="siamese", preset="paper", width=0.125, size=(W, H), seed=0):
+    from models.stereo import StereoNet, StereoNetConfig
+
+    torch.manual_seed(seed)
+    cfg = StereoNetConfig(arch=arch, width=width)
+    config = {"name": "tiny", "model": dataclasses.asdict(cfg), "loss": {"preset": preset}, "size": list(size)}
+    return save_checkpoint(path, model=StereoNet(cfg), epoch=1, config=config)
+
+
+def read_csv(path):
+    with open(path, newline="") as fh:
+        return list(csv.DictReader(fh))
+
+
+# ----------------------------------------------------------------------------------------------
+# pure rules
+
+
+def test_network_names_and_uniqueness():
+    assert evaluate.network_name({"model": {"arch": "basic", "width": 1.0}, "loss": {"preset": "paper"}}) == "Basic"
+    assert evaluate.network_name({"model": {"arch": "siamese"}, "loss": {"preset": "plus"}}) == "Siamese-plus"
+    assert evaluate.network_name({"model": {"arch": "siamese", "width": 0.25, "max_disp": 0.2}}) == \
+        "Siamese-w0.25-md0.2"
+    assert evaluate.unique_names(["Basic", "Siamese", "Siamese", "Siamese-2", "Siamese"]) == \
+        ["Basic", "Siamese", "Siamese-3", "Siamese-2", "Siamese-4"]
+
+
+def test_select_frames_and_methods():
+    assert evaluate.select_frames([5, 4], stride=2) == [[0, 2, 4], [0, 2]]
+    assert evaluate.select_frames([5, 4], stride=1, max_frames=6) == [[0, 1, 2, 3, 4], [0]]
+    assert evaluate.parse_methods("sgbm, nets,SGBM") == ["SGBM", "nets"]
+    with pytest.raises(SiamdepthError, match="unknown method 'SPS'"):
+        evaluate.parse_methods("SGBM,SPS")
+
+
+def test_size_comes_from_checkpoints_and_must_agree(tmp_path):
+    dev = torch.device("cpu")
+    a = evaluate.load_networks([make_checkpoint(tmp_path / "a.pt", size=(64, 32))], dev)
+    b = evaluate.load_networks([make_checkpoint(tmp_path / "b.pt", arch="basic", size=(96, 64))], dev)
+    assert evaluate.resolve_size(a, None) == (64, 32)
+    assert evaluate.resolve_size([], None) == (192, 96)
+    assert evaluate.resolve_size([], (96, 64)) == (96, 64)
+    with pytest.raises(SiamdepthError, match="different sizes"):
+        evaluate.resolve_size(a + b, None)
+    with pytest.raises(SiamdepthError, match="differs from the checkpoints"):
+        evaluate.resolve_size(a, (96, 64))
+
+
+# ----------------------------------------------------------------------------------------------
+# end to end
+
+
+def run_main(capsys, *args):
+    """The real entry point, stdout and stderr apart (progress bars go to stderr)."""
+    from pipeline.cli import main
+
+    code = 0
+    try:
+        main(list(args))
+    except SystemExit as e:
+        code = e.code if isinstance(e.code, int) else 1
+    out = capsys.readouterr()
+    return code, out.out, out.err
+
+
+def test_eval_end_to_end_table_files_and_figures(tmp_path, capsys):
+    manifest = make_recording(tmp_path / "rec")
+    ck_b = make_checkpoint(tmp_path / "basic.pt", arch="basic")
+    ck_s = make_checkpoint(tmp_path / "siamese.pt", arch="siamese", seed=1)
+    ck_p = make_checkpoint(tmp_path / "plus.pt", arch="siamese", preset="plus", seed=2)
+    out = tmp_path / "eval"
+    code, stdout, stderr = run_main(capsys, "eval", "--manifest", str(manifest), "--checkpoint", str(ck_b),
+                                    "--checkpoint", str(ck_s), "--checkpoint", str(ck_p), "--out", str(out))
+    assert code == 0, stdout + stderr
+    assert stdout.strip().splitlines()[-1] == str(out)  # the folder is the last line
+    printed = [ln.split("|")[1].strip(" *") for ln in stdout.splitlines() if ln.startswith("| ")]
+    assert {"SGBM", "BM", "Basic-w0.125", "SPS", "Siamese"} <= set(printed)  # the table is printed
+    assert "eval SGBM" in stderr  # tqdm progress
+
+    rows = read_csv(out / "table2.csv")
+    assert set(evaluate.COLUMNS) <= set(rows[0])
+    by = {(x["method"], x["source"]): x for x in rows}
+    elas_ok = baselines.elas_status() is None
+    # tiny networks (width 0.125) carry the width suffix
+    basic, siamese, plus = "Basic-w0.125", "Siamese-w0.125", "Siamese-plus-w0.125"
+    measured = ["SGBM", "BM", basic, siamese, plus] + (["ELAS"] if elas_ok else [])
+    for m in measured:
+        row = by[(m, "measured")]
+        assert 0 < float(row["mean_ssim"]) <= 1 and float(row["std_ssim"]) >= 0
+        for k in ("epe_px", "bad1_pct", "bad3_pct", "absrel", "rmse_mm", "density_pct", "fps"):
+            assert np.isfinite(float(row[k])), (m, k)
+        assert int(row["frames"]) == N
+        per_frame = read_csv(out / f"frames_{m}.csv")
+        assert [int(f["frame"]) for f in per_frame] == list(range(N))
+        s = np.array([[float(f["ssim_left"]), float(f["ssim_right"])] for f in per_frame])
+        assert float(row["mean_ssim"]) == pytest.approx(s.mean(), abs=1e-5)  # both views pooled
+        assert float(row["std_ssim"]) == pytest.approx(s.std(), abs=1e-5)
+    if not elas_ok:
+        assert by[("ELAS", "not available")]["note"].startswith("pyelas is not installed")
+    # the classical matchers find this easy scene; untrained networks do not
+    assert float(by[("SGBM", "measured")]["epe_px"]) < 0.5
+    assert float(by[("SGBM", "measured")]["mean_ssim"]) > float(by[(siamese, "measured")]["mean_ssim"])
+    assert float(by[(basic, "measured")]["density_pct"]) == 100.0
+    assert 50 < float(by[("SGBM", "measured")]["density_pct"]) < 100  # occlusions / out of view: not estimated
+    # the paper's rows, as the paper's
+    for name, mean, std in evaluate.PAPER_TABLE2:
+        p = by[(name, "paper")]
+        assert (float(p["mean_ssim"]), float(p["std_ssim"])) == (mean, std)
+        assert p["epe_px"] == "" and "not this data" in p["note"]
+    assert by[("SPS", "not run")]["mean_ssim"] == ""
+    md = (out / "table2.md").read_text()
+    assert "paper (their in-vivo data)" in md and "EPE (px @ 64x32)" in md and "| SPS |" in md
+    for png in ("ssim_box.png", "qualitative.png"):
+        assert (out / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    meta = json.loads((out / "eval.json").read_text())
+    assert meta["size"] == [64, 32] and meta["gt_frames"] == N
+    assert meta["methods"]["SGBM"]["settings"]["num_disparities"] == 32
+    assert meta["methods"][plus]["settings"]["loss_preset"] == "plus"
+    assert not list(tmp_path.glob(".eval.*"))  # no temporary folders left
+
+
+def test_eval_without_gt_and_elas_absent(tmp_path, run_cli, monkeypatch):
+    def missing():
+        raise ImportError("No module named 'elas'")
+
+    monkeypatch.setattr(baselines, "_import_elas", missing)
+    manifest = make_recording(tmp_path / "rec", n=4, gt=False)
+    out = tmp_path / "eval"
+    r = run_cli("eval", "--manifest", str(manifest), "--methods", "ELAS,SGBM", "--size", "64x32",
+                "--max-frames", "3", "--out", str(out))
+    assert r.exit_code == 0, r.output
+    rows = {(x["method"], x["source"]): x for x in read_csv(out / "table2.csv")}
+    assert "pyelas is not installed" in rows[("ELAS", "not available")]["note"]
+    assert rows[("ELAS", "not available")]["mean_ssim"] == ""
+    sgbm = rows[("SGBM", "measured")]
+    assert int(sgbm["frames"]) == 3 and sgbm["epe_px"] == ""  # no GT: no GT metrics
+    assert 50 < float(sgbm["density_pct"]) < 100  # of all pixels, before the fill
+    assert "ELAS: not available" in (out / "table2.md").read_text()
+    assert not (out / "frames_ELAS.csv").exists()
+
+
+def test_eval_replaces_own_output_refuses_foreign_folder(tmp_path, run_cli):
+    manifest = make_recording(tmp_path / "rec", n=2, gt=False)
+    out = tmp_path / "eval"
+    args = ("eval", "--manifest", str(manifest), "--methods", "BM", "--size", "64x32", "--out", str(out))
+    assert run_cli(*args).exit_code == 0
+    first = (out / "eval.json").read_text()
+    r = run_cli(*args)  # its own folder: replaced
+    assert r.exit_code == 0, r.output
+    assert (out / "eval.json").read_text() != first
+    (out / "notes.txt").write_text("mine")
+    r = run_cli(*args)
+    assert r.exit_code == 1
+    assert f"error: {out}: refusing to replace" in r.output and "notes.txt" in r.output
+    assert (out / "notes.txt").read_text() == "mine" and (out / "table2.md").exists()
+
+
+def test_eval_failure_leaves_no_output(tmp_path, run_cli, monkeypatch):
+    manifest = make_recording(tmp_path / "rec", n=2, gt=False)
+    out = tmp_path / "eval"
+
+    def boom(*a, **k):
+        raise RuntimeError("plot failed")
+
+    monkeypatch.setattr(evaluate, "plot_qualitative", boom)
+    with pytest.raises(RuntimeError, match="plot failed"):
+        evaluate.run_eval(manifest, methods=["BM"], size=(64, 32), out_dir=out, progress=False)
+    assert not out.exists() and not list(tmp_path.glob(".eval*"))
+
+
+def test_eval_user_errors(tmp_path, run_cli):
+    manifest = make_recording(tmp_path / "rec", n=2, gt=False)
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(b"not a checkpoint")
+    r = run_cli("eval", "--manifest", str(manifest), "--checkpoint", str(bad), "--out", str(tmp_path / "o"))
+    assert r.exit_code == 1 and f"error: {bad}:" in r.output
+    r = run_cli("eval", "--manifest", str(manifest), "--methods", "nets", "--out", str(tmp_path / "o"))
+    assert r.exit_code == 1 and "no --checkpoint" in r.output
+    r = run_cli("eval", "--manifest", str(manifest), "--split", "train", "--out", str(tmp_path / "o"))
+    assert r.exit_code == 1 and "no recordings with split = 'train'" in r.output
+    r = run_cli("eval", "--manifest", str(tmp_path / "missing.toml"), "--out", str(tmp_path / "o"))
+    assert r.exit_code == 1 and "manifest not found" in r.output
+    assert not (tmp_path / "o").exists()

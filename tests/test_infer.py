@@ -1,0 +1,507 @@
+"""Tests of the infer stage (pipeline/infer.py), its CLI and the plotting helpers (pipeline/plots.py).
+
+Inputs are tiny (views 128x64, network 64x32, 14 frames, a width-0.125 StereoNet), generated here:
+lossless FFV1 side-by-side clips of a texture shifted by a known disparity, an OpenCV YAML calibration.
+"""
+from __future__ import annotations
+
+import csv
+import json
+from dataclasses import asdict
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import torch
+from torch import nn
+
+from models.stereo import StereoNet, StereoNetConfig, StereoOutput
+from pipeline import calib as C
+from pipeline import infer
+from pipeline.checkpoint import save_checkpoint
+from pipeline.plots import auto_disparity_range, colorize_disparity, colormap_lut
+from pipeline.video import VideoWriter, iter_frames, probe
+
+VIEW_W, VIEW_H, NET = 128, 64, (64, 32)
+TRUE_D = 8  # input pixels (4 network pixels)
+FRAMES = 14  # not a multiple of the batch size (8)
+FOCAL, BASELINE = 100.0, 5.0
+
+
+# ----------------------------------------------------------------------------------------------
+# inputs
+
+
+def texture(h: int, w: int, seed: int) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    noise = rng.integers(0, 256, (h, w, 3), dtype=np.uint8)
+    return cv2.GaussianBlur(noise, (0, 0), 1.5)
+
+
+def write_clip(path: Path, frames: int = FRAMES, d: int = TRUE_D, seed: int = 0, w: int = VIEW_W,
+               h: int = VIEW_H) -> Path:
+    """Side-by-side lossless clip: left(x) = B(x), right(x) = B(x + d), so left(x) = right(x - d)."""
+    base = texture(h, w + d + frames, seed)
+    with VideoWriter(path, 25, lossless=True) as vw:
+        for t in range(frames):
+            b = base[:, t:t + w + d]
+            vw.write(np.concatenate([b[:, :w], b[:, d:d + w]], axis=1))
+    return path
+
+
+def write_calib(path: Path, size=(VIEW_W, VIEW_H)) -> Path:
+    w, h = size
+    K = np.array([[FOCAL, 0, (w - 1) / 2], [0, FOCAL, (h - 1) / 2], [0, 0, 1]])
+    C.write_calibration_yaml(path, C.StereoCalibration(K, np.zeros(5), K, np.zeros(5), np.eye(3),
+                                                       np.array([-BASELINE, 0.0, 0.0]), (w, h)))
+    return path
+
+
+def tiny_net(seed: int = 0, calibrated: bool = False, varied: bool = False) -> StereoNet:
+    """Width-0.125 StereoNet. ``calibrated``: BatchNorm statistics of textured images (activations keep their
+    scale); ``varied``: also a conv0 that spreads disparities over the model's range (untrained conv0 gives an
+    almost constant map)."""
+    torch.manual_seed(seed)
+    net = StereoNet(StereoNetConfig(width=0.125))
+    if calibrated or varied:
+        for m in net.modules():
+            if isinstance(m, nn.BatchNorm2d):
+                m.momentum = None  # cumulative average of one batch = its statistics
+        x = torch.from_numpy(np.stack([texture(NET[1], NET[0], s) for s in range(4)])).permute(0, 3, 1, 2) / 255
+        with torch.no_grad():
+            net.train()(x, x.flip(-1))
+            if varied:
+                net.autoencoder.conv0.weight.normal_(0, 0.3)
+                net.autoencoder.conv0.bias.zero_()
+    return net.eval()
+
+
+def write_ckpt(path: Path, net: StereoNet) -> Path:
+    return save_checkpoint(path, model=net, epoch=1,
+                           config={"name": "tiny", "model": asdict(net.cfg), "size": list(NET)})
+
+
+@pytest.fixture(autouse=True, scope="module")
+def one_torch_thread():
+    """Tiny tensors: one intra-op thread avoids waking (or spinning) OpenMP workers next to the pipeline's
+    decode/encode threads on a small shared machine."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    root = tmp_path_factory.mktemp("infer-data")
+    return {
+        "clip": write_clip(root / "clip.mkv"),
+        "clip2": write_clip(root / "clip2.mkv", frames=9, seed=1),
+        "calib": write_calib(root / "calib.yaml"),
+        "ckpt": write_ckpt(root / "tiny.pt", tiny_net(varied=True)),
+        "root": root,
+    }
+
+
+def read_csv(path: Path) -> list[dict]:
+    with open(path, newline="") as fh:
+        return list(csv.DictReader(fh))
+
+
+def count_frames(path: Path) -> int:
+    return sum(1 for _ in iter_frames(path))
+
+
+def infer_args(data, out: Path, *extra: str) -> list[str]:
+    return ["infer", str(data["clip"]), "--calib", str(data["calib"]), "--checkpoint", str(data["ckpt"]),
+            "--out", str(out), "--precision", "fp32", *extra]
+
+
+def one_error_line(output: str) -> str:
+    lines = [ln for ln in output.splitlines() if ln.strip()]
+    assert len(lines) == 1 and lines[0].startswith("error: "), output
+    return lines[0]
+
+
+# ----------------------------------------------------------------------------------------------
+# plots
+
+
+def test_colorize_fixed_scale_high_is_bright():
+    lut = colormap_lut()
+    lum = lut.astype(float) @ [0.299, 0.587, 0.114]
+    assert np.all(np.diff(lum) > -1.0) and lum[-1] > lum[0] + 200  # magma: monotonic, bright = high = near
+    d = np.array([[-5.0, 0.0, 5.0, 10.0, 20.0, np.nan]])
+    rgb = colorize_disparity(d, 0.0, 10.0)
+    assert rgb.shape == (1, 6, 3) and rgb.dtype == np.uint8
+    np.testing.assert_array_equal(rgb[0, 0], lut[0])  # clipped below
+    np.testing.assert_array_equal(rgb[0, 2], lut[128])  # 5 of 0..10 -> index round(127.5)
+    np.testing.assert_array_equal(rgb[0, 3], lut[255])
+    np.testing.assert_array_equal(rgb[0, 4], lut[255])  # clipped above
+    np.testing.assert_array_equal(rgb[0, 5], [0, 0, 0])  # NaN: black
+    # the same value gets the same colour in any frame: no per-frame normalisation
+    a, b = colorize_disparity(np.full((2, 2), 3.0), 0, 10), colorize_disparity(np.array([[3.0, 9.0]]), 0, 10)
+    np.testing.assert_array_equal(a[0, 0], b[0, 0])
+    with pytest.raises(ValueError, match="vmax > vmin"):
+        colorize_disparity(d, 1.0, 1.0)
+    assert auto_disparity_range(np.full((4, 4), 3.0)) == (0.0, 6.0)
+    lo, hi = auto_disparity_range(np.linspace(10, 20, 101), limit=(0, 19))
+    assert lo == pytest.approx(10.1 - 0.98) and hi == 19
+
+
+# ----------------------------------------------------------------------------------------------
+# the per-batch function
+
+
+class ShiftStub(nn.Module):
+    """A 'network' that returns the true constant disparity (network pixels) for both views."""
+
+    def __init__(self, d: float):
+        super().__init__()
+        self.d = d
+
+    def predict(self, left, right):
+        d = torch.full_like(left[:, :1], self.d)
+        return StereoOutput(d, d.clone())
+
+
+def shifted_batch(d_net: int, n: int = 2):
+    base = texture(NET[1], NET[0] + d_net, 3)
+    left, right = base[:, :NET[0]], base[:, d_net:d_net + NET[0]]
+    t = torch.from_numpy(np.stack([left, right]))[None].repeat(n, 1, 1, 1, 1)
+    return infer.frames_to_tensors(t)
+
+
+def test_infer_batch_known_disparity_stub():
+    left, right = shifted_batch(4)
+    res = infer.infer_batch(ShiftStub(4.0), left, right, disp_scale=2.0, focal_baseline=FOCAL * BASELINE)
+    s = res.stats
+    assert torch.all(s["ssim_left"] > 0.9) and torch.all(s["ssim_right"] > 0.9)
+    torch.testing.assert_close(s["disp_mean_px"], torch.full((2,), 8.0))  # 4 network px x 2 = input px
+    torch.testing.assert_close(s["disp_p95_px"], torch.full((2,), 8.0))
+    torch.testing.assert_close(s["lr_consistency_px"], torch.zeros(2))
+    torch.testing.assert_close(s["depth_median_mm"], torch.full((2,), FOCAL * BASELINE / 8.0))
+    # away from the border columns the reconstruction is the left image exactly
+    torch.testing.assert_close(res.recon_left[..., 4:], left.float()[..., 4:])
+    # a wrong disparity reconstructs worse
+    wrong = infer.infer_batch(ShiftStub(0.0), left, right).stats
+    assert torch.all(wrong["ssim_left"] < s["ssim_left"] - 0.2)
+
+
+def test_bf16_matches_fp32_within_tolerance():
+    """bf16 autocast (the CPU default where the CPU has bf16) vs fp32, on a freshly initialised tiny net with
+    BatchNorm statistics of textured images (what an epoch-0 checkpoint gives). Tolerances: disparity within
+    0.5 % of the model's range (max_disp * W) on average and 2 % at worst, per-frame SSIM within 0.005.
+    (A random network is a worst case: its max-unpooling indices flip at near-ties; trained nets are smoother.)"""
+    net = tiny_net(seed=1, calibrated=True).to_channels_last()
+    left, right = shifted_batch(4, n=3)
+    ref = infer.infer_batch(net, left, right, precision="fp32")
+    low = infer.infer_batch(net, left, right, precision="bf16")
+    rng = 0.3 * NET[0]
+    for a, b in ((low.disp_left, ref.disp_left), (low.disp_right, ref.disp_right)):
+        diff = (a - b).abs()
+        assert 0 < diff.mean() < 0.005 * rng and diff.max() < 0.02 * rng, (diff.mean(), diff.max())
+    for k in ("ssim_left", "ssim_right", "disp_mean_px", "lr_consistency_px"):
+        tol = 0.005 if k.startswith("ssim") else 0.005 * rng
+        assert (low.stats[k] - ref.stats[k]).abs().max() < tol, k
+
+
+# ----------------------------------------------------------------------------------------------
+# one recording, end to end
+
+
+def independent_reference(data, frame: int) -> dict:
+    """SSIM of frame ``frame`` recomputed without pipeline.infer: decode, split, OpenCV rectify, resize,
+    the network in fp32, models.warp, models.ssim and skimage."""
+    from skimage.metrics import structural_similarity
+
+    from models.ssim import ssim
+    from models.warp import reconstruct_left, reconstruct_right
+    from pipeline.checkpoint import load_model
+
+    raw = list(iter_frames(data["clip"]))[frame]
+    left, right = raw[:, :VIEW_W], raw[:, VIEW_W:]
+    rect = C.compute_rectification(C.read_calibration(data["calib"]), (VIEW_W, VIEW_H), alpha=0.0)
+    left, right = C.rectify_pair(left, right, rect)
+    left, right = (cv2.resize(x, NET, interpolation=cv2.INTER_AREA) for x in (left, right))
+    model, _, _ = load_model(data["ckpt"])
+    tl, tr = (torch.from_numpy(x).permute(2, 0, 1)[None].float() / 255 for x in (left, right))
+    with torch.no_grad():
+        out = model.predict(tl, tr)
+    rec_l = reconstruct_left(tr, out.disp_left)
+    rec_r = reconstruct_right(tl, out.disp_right)
+    sk = structural_similarity(tl[0].numpy().astype(np.float64), rec_l[0].numpy().astype(np.float64),
+                               gaussian_weights=True, sigma=1.5, use_sample_covariance=False, data_range=1,
+                               channel_axis=0)
+    return {"ssim_left": float(ssim(tl, rec_l)), "ssim_right": float(ssim(tr, rec_r)), "skimage_left": sk,
+            "disp_mean_px": float(out.disp_left.mean()) * VIEW_W / NET[0]}
+
+
+def test_infer_outputs(data, tmp_path, run_cli):
+    out = tmp_path / "out"
+    r = run_cli(*infer_args(data, out, "--save-raw"))
+    assert r.exit_code == 0, r.output
+    assert str(out) in r.output and "SSIM mean" in r.output
+    assert {p.name for p in out.iterdir()} == {*infer.OUTPUT_FILES, infer.MARKER, infer.RAW_DIR}
+    # the video: as many frames as the input, same fps, left view | colour-mapped disparity
+    src, vid = probe(data["clip"]), probe(out / "disparity.mp4")
+    assert count_frames(out / "disparity.mp4") == FRAMES == count_frames(data["clip"])
+    assert (vid.width, vid.height) == (2 * NET[0], NET[1]) and vid.fps == pytest.approx(src.fps)
+    # the CSV: every column, one row per frame
+    rows = read_csv(out / "ssim.csv")
+    assert list(rows[0]) == [*infer.CSV_COLUMNS, infer.DEPTH_COLUMN]
+    assert [int(r["frame"]) for r in rows] == list(range(FRAMES))
+    assert float(rows[5]["time_s"]) == pytest.approx(5 / 25)
+    for row in rows:
+        assert float(row["ssim_mean"]) == pytest.approx((float(row["ssim_left"]) + float(row["ssim_right"])) / 2,
+                                                        abs=2e-6)
+        assert float(row["disp_p5_px"]) <= float(row["disp_mean_px"]) <= float(row["disp_p95_px"])
+    # SSIM column == an independent recomputation of that frame
+    ref = independent_reference(data, 11)
+    assert float(rows[11]["ssim_left"]) == pytest.approx(ref["ssim_left"], abs=1e-4)
+    assert float(rows[11]["ssim_right"]) == pytest.approx(ref["ssim_right"], abs=1e-4)
+    assert float(rows[11]["ssim_left"]) == pytest.approx(ref["skimage_left"], abs=1e-3)
+    assert float(rows[11]["disp_mean_px"]) == pytest.approx(ref["disp_mean_px"], rel=1e-4)
+    # the summary: Table 2 figures, checkpoint identity, colour scale
+    s = json.loads((out / "summary.json").read_text())
+    both = [float(r["ssim_left"]) for r in rows] + [float(r["ssim_right"]) for r in rows]
+    assert s["frames"] == FRAMES and s["table2"]["n"] == 2 * FRAMES
+    assert s["table2"]["mean_ssim"] == pytest.approx(np.mean(both), abs=1e-5)
+    assert s["table2"]["std_ssim"] == pytest.approx(np.std(both), abs=1e-5)
+    assert s["ssim_left"]["mean"] == pytest.approx(np.mean(both[:FRAMES]), abs=1e-5)
+    import hashlib
+
+    assert s["checkpoint"]["sha256"] == hashlib.sha256(data["ckpt"].read_bytes()).hexdigest()
+    assert s["model"]["width"] == 0.125 and s["colour_scale"]["vmax_px"] > s["colour_scale"]["vmin_px"]
+    # raw disparity: network pixels, documented scale, depth in mm
+    chunks = list(infer.load_raw(out))
+    frames = np.concatenate([c["frames"] for c in chunks])
+    assert frames.tolist() == list(range(FRAMES))
+    d = np.concatenate([c["disp_left"] for c in chunks]).astype(np.float64)
+    assert d.shape == (FRAMES, NET[1], NET[0])
+    scale = json.loads((out / infer.RAW_DIR / "index.json").read_text())["disp_scale_to_input_px"]
+    assert scale == VIEW_W / NET[0]
+    assert d[11].mean() * scale == pytest.approx(float(rows[11]["disp_mean_px"]), rel=2e-3)  # float16
+    depth = np.concatenate([c["depth_mm"] for c in chunks])
+    fb = s["focal_px"] * s["baseline_mm"]
+    np.testing.assert_allclose(depth[3], fb / (d[3] * scale), rtol=2e-3)
+
+
+def test_known_disparity_end_to_end(data, tmp_path):
+    """Replace the network by a stub returning the true disparity: SSIM is high and the CSV gives the true
+    disparity in INPUT pixels (stub: 4 network px, input 2x the network width -> 8 px) and its depth."""
+    lm = infer.LoadedModel(ShiftStub(TRUE_D * NET[0] / VIEW_W),
+                           {"model": {"arch": "stub", "max_disp": 0.3}, "size": list(NET)}, None, "stub")
+    inp = infer.InferInput(video=data["clip"], layout="side-by-side", name="clip", calibration=data["calib"])
+    r = infer.infer_recording(inp, lm, out=tmp_path / "stub", progress=False)
+    rows = read_csv(r.out / "ssim.csv")
+    assert len(rows) == FRAMES
+    rect = C.compute_rectification(C.read_calibration(data["calib"]), (VIEW_W, VIEW_H), alpha=0.0)
+    for row in rows:
+        assert float(row["ssim_left"]) > 0.9 and float(row["ssim_right"]) > 0.9
+        assert float(row["disp_mean_px"]) == pytest.approx(TRUE_D, abs=1e-5)
+        assert float(row["lr_consistency_px"]) == pytest.approx(0, abs=1e-6)
+        assert float(row["depth_median_mm"]) == pytest.approx(rect.focal_px * BASELINE / TRUE_D, rel=1e-5)
+
+
+def test_cache_reuse(data, tmp_path, run_cli, monkeypatch):
+    out = tmp_path / "out"
+    assert run_cli(*infer_args(data, out)).exit_code == 0
+    before = {p.name: p.stat().st_mtime_ns for p in out.iterdir()}
+
+    def no_work(*a, **k):
+        raise infer.SiamdepthError("recomputed")
+
+    monkeypatch.setattr(infer, "stream", no_work)
+    r = run_cli(*infer_args(data, out))
+    assert r.exit_code == 0 and "reused" in r.output, r.output
+    assert {p.name: p.stat().st_mtime_ns for p in out.iterdir()} == before
+    # another output folder: copied from the cached result, not recomputed
+    r = run_cli(*infer_args(data, tmp_path / "elsewhere"))
+    assert r.exit_code == 0 and "reused" in r.output and "copied" in r.output, r.output
+    assert (tmp_path / "elsewhere" / "ssim.csv").read_bytes() == (out / "ssim.csv").read_bytes()
+    # a changed parameter is new work
+    r = run_cli(*infer_args(data, out, "--size", "32x32"))
+    assert r.exit_code != 0 and "recomputed" in r.output
+
+
+def test_atomic_output_on_failure(data, tmp_path, run_cli, monkeypatch, isolated_cache):
+    out = tmp_path / "out"
+    assert run_cli(*infer_args(data, out)).exit_code == 0
+    old = {p.name: p.read_bytes() for p in out.iterdir()}
+    calls = []
+    real = infer.OutputWriter.write
+
+    def fail_midway(self, item):
+        calls.append(item.first)
+        if len(calls) == 2:
+            raise OSError("disk full (test)")
+        real(self, item)
+
+    monkeypatch.setattr(infer.OutputWriter, "write", fail_midway)
+    with pytest.raises(OSError, match="disk full"):  # new parameters: new work, fails mid-way
+        run_cli(*infer_args(data, out, "--size", "64x64"))
+    assert len(calls) == 2
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == old  # the previous output is intact
+    assert [p.name for p in tmp_path.iterdir() if p.name.startswith(".out.tmp")] == []
+    fresh = tmp_path / "fresh"
+    calls.clear()
+    with pytest.raises(OSError, match="disk full"):
+        run_cli(*infer_args(data, fresh, "--size", "32x32"))
+    assert not fresh.exists()  # nothing that looks finished
+    assert sorted(p.name for p in tmp_path.iterdir() if "fresh" in p.name) == [".fresh.lock"]
+    assert len([p for p in (isolated_cache / "infer").iterdir() if not p.name.startswith(".")]) == 1  # 1st run
+
+
+def test_default_checkpoint_is_the_latest_training_run(data, tmp_path, run_cli, isolated_cache):
+    args = ["infer", str(data["clip"]), "--calib", str(data["calib"]), "--out", str(tmp_path / "o")]
+    r = run_cli(*args)
+    assert r.exit_code == 1 and "no trained model found" in one_error_line(r.output)
+    run = isolated_cache / "train" / "somekey"
+    run.mkdir(parents=True)
+    (run / "best.pt").write_bytes(data["ckpt"].read_bytes())
+    (run / "manifest.json").write_text("{}")
+    r = run_cli(*args)
+    assert r.exit_code == 0, r.output
+    assert f"checkpoint: {run / 'best.pt'} (the most recent training run)" in r.output
+    assert json.loads((tmp_path / "o" / "summary.json").read_text())["checkpoint"]["path"] == str(
+        (run / "best.pt").resolve())
+
+
+def test_refuses_foreign_output_folder(data, tmp_path, run_cli):
+    out = tmp_path / "mine"
+    out.mkdir()
+    (out / "notes.txt").write_text("my notes")
+    r = run_cli(*infer_args(data, out))
+    assert r.exit_code == 1 and str(out) in one_error_line(r.output) and "not a siamdepth infer output" in r.output
+    assert [p.name for p in out.iterdir()] == ["notes.txt"] and (out / "notes.txt").read_text() == "my notes"
+    # a previous output of ours with a file of the user's added is refused too
+    ours = tmp_path / "ours"
+    assert run_cli(*infer_args(data, ours)).exit_code == 0
+    (ours / "disparity.mp4").rename(ours / "keep-me.mp4")
+    r = run_cli(*infer_args(data, ours, "--size", "32x32"))
+    assert r.exit_code == 1 and "keep-me.mp4" in one_error_line(r.output)
+    assert (ours / "keep-me.mp4").is_file()
+
+
+# ----------------------------------------------------------------------------------------------
+# bad input
+
+
+def test_bad_inputs_one_line_each(data, tmp_path, run_cli):
+    base = ["--checkpoint", str(data["ckpt"]), "--out", str(tmp_path / "o")]
+    text = tmp_path / "notes.mp4"
+    text.write_text("not a video")
+    odd = tmp_path / "odd.mkv"
+    with VideoWriter(odd, 25, lossless=True) as vw:
+        for _ in range(3):
+            vw.write(np.zeros((64, 129, 3), np.uint8))
+    other_size = write_calib(tmp_path / "other.yaml", (100, 64))
+    corrupt = tmp_path / "corrupt.pt"
+    corrupt.write_bytes(b"\x00garbage" * 100)
+    other_arch = save_checkpoint(tmp_path / "other.pt", model=nn.Conv2d(3, 1, 3), epoch=1,
+                                 config={"model": asdict(StereoNetConfig(width=0.125)), "size": list(NET)})
+    cases = [
+        (["infer", str(tmp_path / "missing.mp4"), "--rectified", *base], "missing.mp4"),
+        (["infer", str(text), "--rectified", *base], "notes.mp4"),
+        (["infer", str(odd), "--rectified", *base], "odd total width"),
+        (["infer", str(data["clip"]), "--calib", str(other_size), *base], "100x64"),
+        (["infer", str(data["clip"]), "--rectified", "--checkpoint", str(corrupt)], "corrupt.pt"),
+        (["infer", str(data["clip"]), "--rectified", "--checkpoint", str(other_arch)], "do not fit"),
+        (["infer", str(data["clip"]), *base], "--calib"),
+    ]
+    for args, needle in cases:
+        r = run_cli(*args)
+        assert r.exit_code == 1, (args, r.output)
+        assert needle in one_error_line(r.output), (needle, r.output)
+    assert not (tmp_path / "o").exists() and not Path("outputs/clip").exists()
+    assert text.read_text() == "not a video"
+
+
+# ----------------------------------------------------------------------------------------------
+# bulk
+
+
+def test_shards_cover_manifest_exactly_once():
+    class R:
+        def __init__(self, i):
+            self.id = i
+
+    recs = [R(f"rec{i:02d}") for i in (5, 3, 0, 6, 1, 4, 2)]
+    for n in (1, 2, 3, 7, 9):
+        parts = [[r.id for r in infer.shard_recordings(recs, k, n)] for k in range(n)]
+        flat = [x for p in parts for x in p]
+        assert sorted(flat) == sorted(r.id for r in recs) and len(flat) == len(set(flat))
+    assert [r.id for r in infer.shard_recordings(recs, 1, 3)] == ["rec01", "rec04"]
+    assert infer.parse_shard("1/2") == (1, 2)
+    assert infer.parse_shard(None, {"RANK": "3", "WORLD_SIZE": "4"}) == (3, 4)
+    assert infer.parse_shard(None, {}) == (0, 1)
+    for bad in ("2/2", "1", "a/b", "0/0"):
+        with pytest.raises(infer.SiamdepthError, match="K/N|0 <= K < N"):
+            infer.parse_shard(bad)
+
+
+def table(output: str) -> dict[str, str]:
+    """The bulk run's final table: recording -> status."""
+    lines = output.splitlines()
+    start = max(i for i, ln in enumerate(lines) if ln.startswith("recording  status"))
+    rows = {}
+    for ln in lines[start + 1:]:
+        if ln.startswith("done ") or not ln.strip():
+            break
+        rows[ln.split()[0]] = ln.split()[1]
+    return rows
+
+
+def test_bulk_manifest_with_a_corrupt_recording(data, tmp_path, run_cli):
+    root = data["root"]
+    bad = tmp_path / "bad.mp4"
+    bad.write_bytes(b"\x00\x00\x00\x18ftypmp42" + bytes(range(256)) * 8)
+    m = tmp_path / "m.toml"
+    m.write_text(f"""
+[[recording]]
+id = "good1"
+layout = "side-by-side"
+video = "{root / 'clip.mkv'}"
+calibration = "{root / 'calib.yaml'}"
+split = "test"
+
+[[recording]]
+id = "broken"
+layout = "side-by-side"
+video = "{bad}"
+rectified = true
+split = "test"
+
+[[recording]]
+id = "good2"
+layout = "side-by-side"
+video = "{root / 'clip2.mkv'}"
+rectified = true
+split = "test"
+""")
+    args = ["infer", "--manifest", str(m), "--checkpoint", str(data["ckpt"]), "--out", str(tmp_path / "outs"),
+            "--precision", "fp32"]
+    # two shards together: every recording exactly once (sorted ids: broken, good1, good2 -> 0, 1, 0)
+    r0 = run_cli(*args, "--shard", "0/2")
+    r1 = run_cli(*args, "--shard", "1/2")
+    assert r0.exit_code == 1 and table(r0.output) == {"broken": "failed", "good2": "done"}, r0.output
+    assert "bad.mp4: not a readable video" in r0.output
+    assert r1.exit_code == 0 and table(r1.output) == {"good1": "done"}, r1.output
+    assert sorted(p.name for p in (tmp_path / "outs").iterdir() if not p.name.startswith(".")) == ["good1", "good2"]
+    # the whole manifest again: the finished ones are reused, the corrupt one fails again; table + exit 1
+    r = run_cli(*args)
+    assert r.exit_code == 1, r.output
+    assert table(r.output) == {"good1": "reused", "good2": "reused", "broken": "failed"}, r.output
+    assert "done 0, reused 2, failed 1" in r.output
+    assert r.output.rstrip().splitlines()[-1].startswith("error: ") and "1 of 3 recordings failed" in r.output
+    assert count_frames(tmp_path / "outs" / "good2" / "disparity.mp4") == 9
+    # one recording by its id: layout and calibration from the manifest
+    r = run_cli("infer", "good1", "--manifest", str(m), "--checkpoint", str(data["ckpt"]), "--out",
+                str(tmp_path / "outs" / "good1"), "--precision", "fp32")
+    assert r.exit_code == 0 and "good1: reused" in r.output, r.output
+    r = run_cli("infer", "good1", "--manifest", str(m), "--layout", "top-bottom", "--checkpoint", str(data["ckpt"]))
+    assert r.exit_code == 1 and "drop --layout" in one_error_line(r.output)
+    r = run_cli("infer", "nosuch", "--manifest", str(m), "--checkpoint", str(data["ckpt"]))
+    assert r.exit_code == 1 and "no recording 'nosuch'" in one_error_line(r.output)

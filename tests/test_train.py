@@ -1,0 +1,318 @@
+"""Training stage: config presets, augmentation, a tiny run, caching, resume, NaN stop, CLI.
+
+The tiny dataset is built here in the dataset stage's documented format (manifest.json + train/val
+shards of uint8 (N, 2, H, W, 3), a test recording's ingest folder with frames.npy), from random smooth
+textures where the right view is the left shifted by a known integer disparity:
+I_l(x) = T(x), I_r(x) = T(x + d), so that I_l(x) = I_r(x - d) (positive disparity d).
+"""
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import math
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from pipeline import augment, cache, train
+from pipeline.checkpoint import load_checkpoint
+from pipeline.config import AugmentConfig, LossSection, TrainConfig, load_config, preset_names
+from pipeline.errors import SiamdepthError
+
+W, H = 64, 32
+
+
+# ------------------------------------------------------------------------------------------------
+# the tiny dataset
+
+
+def shifted_pair(rng: np.random.Generator, d: int, w: int = W, h: int = H) -> np.ndarray:
+    """(2, h, w, 3) uint8: a smooth random colour texture T, left = T[:, :w], right = T[:, d:d + w]."""
+    noise = rng.random((h, w + d + 16, 3)).astype(np.float32)
+    tex = cv2.GaussianBlur(noise, (0, 0), 1.5)
+    tex = (tex - tex.min()) / (tex.max() - tex.min() + 1e-6)
+    tex = (tex * 255).round().astype(np.uint8)
+    return np.stack([tex[:, :w], tex[:, d:d + w]])
+
+
+def make_pair_dataset(root, n_train: int = 48, n_val: int = 8, n_test: int = 8, seed: int = 0,
+                      shard_size: int = 32):
+    """A done dataset folder (plus the test recording's ingest folder) under ``root``."""
+    rng = np.random.default_rng(seed)
+    root.mkdir(parents=True, exist_ok=True)
+    ingest_dir = root / "ingest-test"
+    ingest_dir.mkdir()
+    test = np.stack([shifted_pair(rng, 3) for _ in range(n_test)])
+    np.save(ingest_dir / "frames.npy", test)
+    (ingest_dir / "rectification.json").write_text(json.dumps({"focal_px": 100.0, "baseline_mm": 5.0,
+                                                               "cx": W / 2, "cy": H / 2}))
+    (ingest_dir / "manifest.json").write_text(json.dumps({"stage": "ingest", "frames": n_test,
+                                                          "has_gt": False}))
+    ds = root / "dataset"
+    ds.mkdir()
+    pairs = np.stack([shifted_pair(rng, int(d)) for d in rng.integers(1, 6, n_train)])
+    shards = []
+    for i in range(math.ceil(n_train / shard_size)):
+        name = f"train-{i:04d}.npy"
+        np.save(ds / name, pairs[i * shard_size:(i + 1) * shard_size])
+        shards.append(name)
+    np.save(ds / "val.npy", np.stack([shifted_pair(rng, int(d)) for d in rng.integers(1, 6, n_val)]))
+    entry = {"id": "test00", "ingest_dir": str(ingest_dir), "ingest_key": "ingest-test", "frames": n_test,
+             "frame_start": 0, "has_gt": False}
+    (ds / "manifest.json").write_text(json.dumps({
+        "stage": "dataset", "key": f"tinyds{seed}", "size": [W, H], "pairs": n_train, "shards": shards,
+        "val_shard": "val.npy", "val_pairs": n_val, "train_recordings": [], "test_recordings": [entry]}))
+    return ds
+
+
+def tiny_config(**kw) -> TrainConfig:
+    from pipeline.config import EvalConfig, ModelConfig, OptimConfig
+
+    base = dict(name="tiny", model=ModelConfig("siamese", 0.125, 0.3), optim=OptimConfig(lr=1e-3, lr_step=1),
+                eval=EvalConfig(val_max_pairs=8, test_max_frames=8, test_stride=1, batch_size=8),
+                epochs=3, batch_size=8, size=(W, H), steps_per_epoch=4, seed=0)
+    base.update(kw)
+    return TrainConfig(**base).validate()
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    """One intra-op thread: on a small shared machine, 2 OpenMP threads on tiny tensors can stall for
+    seconds per step when another process holds a core."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+@pytest.fixture
+def tiny_ds(tmp_path):
+    return make_pair_dataset(tmp_path / "data")
+
+
+def read_metrics(folder):
+    with open(folder / "metrics.csv") as fh:
+        return list(csv.DictReader(fh))
+
+
+# ------------------------------------------------------------------------------------------------
+# config
+
+
+def test_presets_match_the_paper():
+    assert {"paper-siamese", "paper-basic", "cpu-default", "cpu-default-basic"} <= set(preset_names())
+    s = load_config("paper-siamese")
+    assert (s.model.arch, s.model.width, s.batch_size, s.epochs, s.size) == ("siamese", 1.0, 16, 40, (192, 96))
+    assert (s.optim.lr, s.optim.lr_step, s.optim.lr_gamma) == (1e-4, 5, 0.5)
+    assert s.loss.preset == "paper" and (s.loss.alpha_l, s.loss.alpha_r, s.loss.alpha_c) == (0.5, 0.5, 1.0)
+    assert s.loss.ssim_alpha == 0 and s.loss.smooth_weight == 0 and s.steps_per_epoch is None
+    b = load_config("paper-basic")
+    assert (b.model.arch, b.batch_size, b.epochs, b.optim.lr) == ("basic", 25, 40, 1e-4)
+    cpu, cpub = load_config("cpu-default"), load_config("cpu-default-basic")
+    assert cpu.model.width < 1.0 and cpub.model.arch == "basic"
+    assert dataclasses.replace(cpub, name="x", model=cpu.model) == dataclasses.replace(cpu, name="x")
+
+
+def test_overrides_and_loss_presets(tmp_path):
+    c = load_config("cpu-default", arch="basic", width=0.5, epochs=2, batch_size=4, lr=3e-4, preset="plus",
+                    **{"augment.flip": False})
+    assert (c.model.arch, c.model.width, c.epochs, c.batch_size, c.optim.lr) == ("basic", 0.5, 2, 4, 3e-4)
+    assert c.augment.flip is False and c.loss.preset == "plus"
+    from models.losses import LossConfig
+
+    assert c.loss.loss_config() == LossConfig.plus()
+    # every LossConfig field is stored in the config (nothing silently left at a default)
+    assert {f.name for f in dataclasses.fields(LossConfig)} <= {f.name for f in dataclasses.fields(LossSection)}
+    # a run's config.json loads back to the same config
+    p = tmp_path / "c.json"
+    p.write_text(json.dumps(c.to_dict()))
+    assert load_config(p) == c
+
+
+@pytest.mark.parametrize("content, match", [
+    ('{"epochs": 0}', "epochs must be >= 1"),
+    ('{"model": {"arch": "resnet"}}', "unknown arch"),
+    ('{"bogus": 1}', "unknown config field"),
+    ('{"loss": {"preset": "fancy"}}', "unknown loss preset"),
+    ('{"size": [100, 96]}', "divisible by 32"),
+    ("{not json", "not valid JSON"),
+])
+def test_bad_config_files(tmp_path, content, match):
+    p = tmp_path / "bad.json"
+    p.write_text(content)
+    with pytest.raises(SiamdepthError, match=match) as e:
+        load_config(p)
+    assert str(p) in str(e.value)
+    with pytest.raises(SiamdepthError, match="no such training config"):
+        load_config("no-such-preset")
+
+
+# ------------------------------------------------------------------------------------------------
+# augmentation
+
+
+def test_flip_swaps_views_and_keeps_disparity_consistent():
+    rng = np.random.default_rng(1)
+    d = 4
+    pair = torch.from_numpy(shifted_pair(rng, d)).permute(0, 3, 1, 2).float() / 255  # (2, 3, H, W)
+    left, right = pair[0:1], pair[1:2]
+    assert torch.equal(left[..., d:], right[..., :-d])  # I_l(x) = I_r(x - d)
+    new_l, new_r = augment.flip_swap(left, right)
+    assert torch.equal(new_l, right.flip(-1)) and torch.equal(new_r, left.flip(-1))
+    assert torch.equal(new_l[..., d:], new_r[..., :-d])  # the flipped pair keeps positive disparity d
+    assert not torch.equal(new_l, left.flip(-1))  # the views really were swapped
+    # in a batch, only the pairs drawn for flipping change; colour off
+    cfg = AugmentConfig(flip=True, colour=False, p_flip=0.5)
+    idx = torch.arange(16)
+    p = augment.sample_params(idx, epoch=0, seed=0, cfg=cfg)
+    assert 0 < int(p.flip.sum()) < 16
+    L, R = left.repeat(16, 1, 1, 1), right.repeat(16, 1, 1, 1)
+    al, ar = augment.apply(L, R, p)
+    for i in range(16):
+        exp = (new_l[0], new_r[0]) if p.flip[i] else (left[0], right[0])
+        assert torch.equal(al[i], exp[0]) and torch.equal(ar[i], exp[1])
+
+
+def test_colour_augmentation_same_for_both_views_and_deterministic():
+    cfg = AugmentConfig(flip=False, colour=True, p_colour=1.0)
+    x = torch.rand(4, 3, H, W)
+    a1 = augment.augment_batch(x, x.clone(), torch.tensor([0, 1, 2, 3]), 2, 7, cfg)
+    assert torch.equal(a1[0], a1[1])  # same parameters for the left and right view of a pair
+    assert a1[0].min() >= 0 and a1[0].max() <= 1 and not torch.allclose(a1[0], x)
+    p = augment.sample_params([1], 2, 7, cfg)
+    ref = (x[1:2] ** p.gamma[0] * p.brightness[0] * p.colour_factors[0].view(1, 3, 1, 1)).clamp(0, 1)
+    torch.testing.assert_close(a1[0][1:2], ref)
+    # a pair's augmentation depends on (seed, epoch, index) only, not on its batch
+    b = augment.augment_batch(x[1:2], x[1:2], torch.tensor([1]), 2, 7, cfg)
+    torch.testing.assert_close(b[0], a1[0][1:2])
+    c = augment.augment_batch(x[1:2], x[1:2], torch.tensor([1]), 3, 7, cfg)
+    assert not torch.allclose(c[0], b[0])
+
+
+# ------------------------------------------------------------------------------------------------
+# the stage
+
+
+def test_tiny_run_outputs_cache_and_rerun(tiny_ds, monkeypatch, capsys):
+    cfg = tiny_config()
+    folder = train.main(cfg, tiny_ds, progress=False)
+    assert folder.parent == cache.cache_root() / "train" and cache.is_done(folder)
+    for name in ("config.json", "metrics.csv", "loss.png", "best.pt", "last.pt", "manifest.json"):
+        assert (folder / name).is_file(), name
+    assert not any(p.name.startswith(".work-") for p in folder.parent.iterdir())
+    assert load_config(folder / "config.json") == cfg
+    rows = read_metrics(folder)
+    assert [int(r["epoch"]) for r in rows] == [0, 1, 2, 3]
+    assert rows[0]["loss"] == "" and float(rows[0]["val_ssim"]) > 0  # epoch 0 = untrained network
+    losses = [float(r["loss"]) for r in rows[1:]]
+    assert losses[-1] < 0.9 * losses[0], losses  # training loss drops
+    for r in rows[1:]:
+        assert 0 < float(r["val_ssim"]) <= 1 and 0 < float(r["test_ssim"]) <= 1
+        assert float(r["pairs_per_s"]) > 0 and float(r["seconds"]) > 0
+        assert float(r["l_l"]) > 0 and float(r["l_r"]) > 0 and float(r["l_c"]) >= 0
+    assert [float(r["lr"]) for r in rows[1:]] == pytest.approx([1e-3, 5e-4, 2.5e-4])  # StepLR(1, 0.5)
+    best = load_checkpoint(folder / "best.pt")
+    vals = [float(r["val_ssim"]) for r in rows[1:]]
+    assert best["epoch"] == 1 + int(np.argmax(vals))
+    last = load_checkpoint(folder / "last.pt")
+    assert last["epoch"] == 3 and len(last["metrics"]) == 4
+    m = cache.read_manifest(folder)
+    assert m["untrained_val_ssim"] == pytest.approx(float(rows[0]["val_ssim"]))
+    assert train.latest_run() == folder
+
+    # same command again: "already trained", no work
+    capsys.readouterr()
+    mtime = (folder / "last.pt").stat().st_mtime_ns
+
+    def boom(*a, **k):
+        raise AssertionError("trained again")
+
+    monkeypatch.setattr(train, "train_one_epoch", boom)
+    assert train.main(cfg, tiny_ds, progress=False) == folder
+    assert f"already trained: {folder}" in capsys.readouterr().out
+    assert (folder / "last.pt").stat().st_mtime_ns == mtime
+    # a changed parameter is a different run
+    assert train.run_folder(dataclasses.replace(cfg, seed=1), tiny_ds) != folder
+    assert train.run_folder(dataclasses.replace(cfg, num_workers=2), tiny_ds) == folder
+
+
+def test_resume_gives_the_same_result(tiny_ds, tmp_path):
+    cfg = tiny_config(epochs=3, steps_per_epoch=3)
+    # interrupted after epoch 1: nothing published, last.pt resumable
+    r1 = train.fit(cfg, tiny_ds, stop_after_epoch=1, progress=False)
+    final = train.run_folder(cfg, tiny_ds)
+    assert not r1.finished and r1.run_dir == train.work_folder(final)
+    assert not final.exists() and not cache.is_done(r1.run_dir)
+    assert load_checkpoint(r1.run_dir / "last.pt")["epoch"] == 1
+    with pytest.raises(SiamdepthError, match="--resume"):
+        train.main(cfg, tiny_ds, progress=False)
+    resumed = train.main(cfg, tiny_ds, resume=True, progress=False)
+    assert resumed == final and cache.is_done(final)
+    # the same run uninterrupted, in another cache
+    cache.set_cache_root(tmp_path / "other-cache")
+    straight = train.main(cfg, tiny_ds, progress=False)
+    a, b = load_checkpoint(resumed / "last.pt"), load_checkpoint(straight / "last.pt")
+    for k in a["model"]:
+        torch.testing.assert_close(a["model"][k], b["model"][k], rtol=1e-5, atol=1e-6, msg=k)
+    assert a["scheduler"] == b["scheduler"]
+    ra, rb = read_metrics(resumed), read_metrics(straight)
+    for x, y in zip(ra, rb, strict=True):
+        for col in ("loss", "l_l", "l_c", "val_ssim", "test_ssim"):
+            assert (x[col] == y[col] == "") or float(x[col]) == pytest.approx(float(y[col]), rel=1e-5)
+
+
+def test_nan_loss_stops_naming_epoch_and_step(tiny_ds):
+    cfg = tiny_config(epochs=3)
+
+    def poison(epoch, step, left, right):
+        if (epoch, step) == (1, 2):
+            left = left.clone()
+            left[0, :, 5, 5] = float("nan")
+        return left, right
+
+    with pytest.raises(SiamdepthError) as e:
+        train.fit(cfg, tiny_ds, progress=False, on_batch=poison)
+    msg = str(e.value)
+    assert "non-finite loss" in msg and "epoch 2, step 3" in msg and "\n" not in msg
+    work = train.work_folder(train.run_folder(cfg, tiny_ds))
+    assert str(work) in msg
+    good = load_checkpoint(work / "last.pt")  # the last good checkpoint survives
+    assert good["epoch"] == 1
+    assert all(torch.isfinite(v).all() for v in good["model"].values() if v.is_floating_point())
+    assert not cache.is_done(train.run_folder(cfg, tiny_ds))
+
+
+def test_dataset_size_mismatch(tiny_ds):
+    with pytest.raises(SiamdepthError, match="64x32 but the config says 96x64"):
+        train.main(tiny_config(size=(96, 64)), tiny_ds, progress=False)
+
+
+def test_cli_train(tiny_ds, tmp_path, run_cli, monkeypatch):
+    cfg_file = tmp_path / "tiny.json"
+    cfg_file.write_text(json.dumps(tiny_config(epochs=2, steps_per_epoch=2).to_dict()))
+    monkeypatch.setenv("SIAMDEPTH_STOP_AFTER_EPOCH", "1")
+    r = run_cli("train", "--dataset", str(tiny_ds), "--config", str(cfg_file), "--lr", "5e-4")
+    assert r.exit_code == 0, r.output
+    assert "continue with --resume" in r.output
+    monkeypatch.delenv("SIAMDEPTH_STOP_AFTER_EPOCH")
+    r = run_cli("train", "--dataset", str(tiny_ds), "--config", str(cfg_file), "--lr", "5e-4", "--resume")
+    assert r.exit_code == 0, r.output
+    folders = [ln for ln in r.output.splitlines() if ln.startswith(str(cache.cache_root() / "train"))]
+    folder = type(tiny_ds)(folders[-1])
+    assert cache.is_done(folder) and json.loads((folder / "config.json").read_text())["optim"]["lr"] == 5e-4
+    r = run_cli("train", "--dataset", str(tiny_ds), "--config", str(cfg_file), "--lr", "5e-4")
+    assert r.exit_code == 0 and "already trained" in r.output
+    # without --dataset: the newest dataset folder in the cache
+    monkeypatch.setattr(train, "latest_dataset", lambda: tiny_ds)
+    r = run_cli("train", "--config", str(cfg_file), "--lr", "5e-4")
+    assert r.exit_code == 0 and str(folder) in r.output.splitlines()
+    # user errors: one line
+    r = run_cli("train", "--dataset", str(tmp_path / "nope"), "--config", str(cfg_file))
+    assert r.exit_code == 1 and r.output.count("\n") == 1 and "nope" in r.output
+    r = run_cli("train", "--dataset", str(tiny_ds), "--config", "no-such-config")
+    assert r.exit_code == 1 and "no such training config" in r.output
+    r = run_cli("train", "--dataset", str(tiny_ds), "--config", str(cfg_file), "--batch-size", "1")
+    assert r.exit_code == 1 and "batch_size" in r.output
