@@ -28,7 +28,6 @@ is loaded and warmed up, so that it covers the streaming), short vs 4x long clip
 from __future__ import annotations
 
 import json
-import resource
 import subprocess
 import sys
 import tempfile
@@ -41,28 +40,11 @@ import torch
 
 from . import cache
 from . import infer as inf
+from .procmem import peak_mb, reset_peak, vm_mb
 
 ROUNDS = 3
 STAGES = ("decode", "rectify_resize", "network", "warp_ssim", "encode_csv")
 CLIP_SIZE = (1280, 512)
-
-
-def _vm(key: str) -> float:
-    try:
-        for line in Path("/proc/self/status").read_text().splitlines():
-            if line.startswith(key + ":"):
-                return int(line.split()[1]) / 1024
-    except OSError:
-        pass
-    return 0.0
-
-
-def _reset_peak() -> bool:
-    try:  # resets VmHWM to the current RSS (Linux >= 4.0)
-        Path("/proc/self/clear_refs").write_text("5")
-        return True
-    except OSError:
-        return False
 
 
 def model_configs() -> list[tuple[str, dict, tuple[int, int]]]:
@@ -202,14 +184,14 @@ def _child(argv: list[str]) -> None:
             if device.type == "cuda":
                 torch.cuda.synchronize()
             net_s.append((time.perf_counter() - t0) / (4 * int(batch)))
-    imports = _vm("VmRSS")
-    hwm = _reset_peak()
+    imports = vm_mb("VmRSS")
+    hwm = reset_peak()
     out = Path(tempfile.mkdtemp(prefix="out-", dir=workdir)) / "rec"
     t0 = time.perf_counter()
     r = inf.infer_recording(inf.InferInput(Path(clip), "side-by-side", "bench", calibration=Path(calib)), lm,
                             out=out, batch_size=int(batch), device=device, precision=precision, progress=False)
     wall = time.perf_counter() - t0
-    peak = _vm("VmHWM") if hwm else resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    peak = peak_mb(hwm)
     print(json.dumps({"frames": r.summary["frames"], "stream_s": r.summary["seconds"], "wall_s": wall,
                       "network_ms": min(net_s) * 1000.0,
                       "peak_rss_mb": peak, "before_rss_mb": imports, "device": str(device), "precision": precision}))

@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import json
 import os
-import resource
 import shutil
 import subprocess
 import sys
@@ -39,6 +38,7 @@ import numpy as np
 
 from . import cache
 from .calib import StereoCalibration, write_calibration_yaml
+from .procmem import peak_mb, reset_peak, vm_mb
 from .video import VideoWriter
 
 ROUNDS = 3  # decode / ingest passes, alternated; the best of each is reported
@@ -249,26 +249,11 @@ def _child(argv: list[str]) -> None:
     video, calib, size, cache_dir = argv
     w, h = (int(x) for x in size.split("x"))
     cache.set_cache_root(cache_dir)
-    before = _vm("VmRSS")  # the interpreter and libraries
-    try:  # reset the peak (VmHWM) so that it covers the ingest only (Linux >= 4.0)
-        Path("/proc/self/clear_refs").write_text("5")
-        peak_key = "VmHWM"
-    except OSError:
-        peak_key = None
+    before = vm_mb("VmRSS")  # the interpreter and libraries
+    hwm = reset_peak()  # so that the peak (VmHWM) covers the ingest only
     ingest.ingest_recording(_recording(Path(video), Path(calib)), (w, h), progress=False)
-    peak = _vm(peak_key) if peak_key else resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    peak = peak_mb(hwm)
     print(json.dumps({"peak_rss_mb": peak, "imports_rss_mb": before}))
-
-
-def _vm(key: str) -> float:
-    """A ``/proc/self/status`` memory field in MiB (0 where unavailable)."""
-    try:
-        for line in Path("/proc/self/status").read_text().splitlines():
-            if line.startswith(key + ":"):
-                return int(line.split()[1]) / 1024
-    except OSError:
-        pass
-    return 0.0
 
 
 if __name__ == "__main__":

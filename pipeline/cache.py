@@ -17,10 +17,12 @@ import os
 import shutil
 import time
 import uuid
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
+
+from .errors import SiamdepthError
 
 ENV_CACHE = "SIAMDEPTH_CACHE"
 DEFAULT_CACHE = Path("cache")
@@ -164,3 +166,41 @@ def stage_output(final: Path, manifest: dict) -> Iterator[StageRun]:
             shutil.rmtree(tmp, ignore_errors=True)
             raise
         run.tmp = final
+
+
+# ----------------------------------------------------------------------------------------------
+# user-named output folders (``--out``): refuse someone else's, replace our own atomically
+
+
+def check_replaceable(out: Path, owned: Callable[[Path], bool], what: str, marker: str | None = None) -> None:
+    """Refuse (``SiamdepthError``) to replace ``out`` when it exists and is not a folder (or is a link), or
+    holds an entry that ``owned`` rejects, or (``marker``: a file name) is not empty but lacks ``marker``.
+    ``what`` names the writer in the message, e.g. ``"a siamdepth eval output"``. Absent: nothing to check."""
+    if not out.exists() and not out.is_symlink():
+        return
+    if not out.is_dir() or out.is_symlink():
+        raise SiamdepthError("output path exists and is not a folder; choose another --out", out)
+    entries = sorted(out.iterdir())
+    foreign = [p.name for p in entries if not owned(p)]
+    if marker is not None and entries and not (out / marker).is_file():
+        foreign.append(f"no {marker}")
+    if foreign:
+        raise SiamdepthError(f"refusing to replace a folder holding files that are not {what} "
+                             f"({', '.join(foreign[:3])}{', ...' if len(foreign) > 3 else ''}); "
+                             "choose another --out or empty it", out)
+
+
+def publish_folder(tmp: Path, out: Path) -> None:
+    """Rename the finished folder ``tmp`` to ``out`` (a sibling), replacing a previous ``out``: the old one is
+    renamed aside first (and put back if the swap fails), then deleted."""
+    if not out.exists():
+        os.rename(tmp, out)
+        return
+    old = out.parent / f".{out.name}.old-{uuid.uuid4().hex[:8]}"
+    os.rename(out, old)
+    try:
+        os.rename(tmp, out)
+    except BaseException:
+        os.rename(old, out)
+        raise
+    shutil.rmtree(old, ignore_errors=True)

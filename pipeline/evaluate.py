@@ -25,7 +25,6 @@ from __future__ import annotations
 import csv
 import json
 import math
-import os
 import re
 import shutil
 import time
@@ -38,7 +37,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from . import baselines, metrics
+from . import baselines, cache, metrics
 from .errors import SiamdepthError
 
 VERSION = 1
@@ -546,28 +545,12 @@ def qualitative_frames(total: int, n: int = QUALITATIVE_FRAMES) -> tuple[int, ..
 # atomic output folder
 
 
+def _owned(p: Path) -> bool:
+    return p.name in OUT_NAMES or bool(_FRAMES_RE.match(p.name))
+
+
 def _check_replaceable(out: Path) -> None:
-    if not out.exists():
-        return
-    if not out.is_dir():
-        raise SiamdepthError("exists and is not a folder; choose another --out", out)
-    foreign = sorted(p.name for p in out.iterdir() if p.name not in OUT_NAMES and not _FRAMES_RE.match(p.name))
-    if foreign:
-        raise SiamdepthError(f"refusing to replace a folder holding files that `siamdepth eval` did not write "
-                             f"({', '.join(foreign[:3])}{', ...' if len(foreign) > 3 else ''}); "
-                             "choose another --out", out)
-
-
-def _publish(tmp: Path, out: Path) -> None:
-    """Rename ``tmp`` into place at ``out``, replacing a previous eval folder."""
-    _check_replaceable(out)
-    old = None
-    if out.exists():
-        old = out.parent / f".{out.name}.old-{uuid.uuid4().hex[:8]}"
-        os.rename(out, old)
-    os.rename(tmp, out)
-    if old is not None:
-        shutil.rmtree(old, ignore_errors=True)
+    cache.check_replaceable(out, _owned, "a siamdepth eval output")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -645,7 +628,8 @@ def run_eval(manifest_path: str | Path, split: str = "test", checkpoints: list[s
                    "unavailable": dict(unavailable),
                    "ingest": {r.id: str(r.folder) for r in test_set}, "qualitative_frames": list(qual)}
         (tmp / "eval.json").write_text(json.dumps(summary, indent=2, sort_keys=True, default=str))
-        _publish(tmp, out)
+        _check_replaceable(out)
+        cache.publish_folder(tmp, out)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise

@@ -59,10 +59,8 @@ import array
 import csv
 import json
 import os
-import queue
 import shutil
 import sys
-import threading
 import time
 import uuid
 from collections.abc import Callable, Iterator
@@ -74,6 +72,7 @@ import torch
 
 from . import cache
 from .errors import SiamdepthError
+from .threads import Worker, prefetch
 
 STAGE = "infer"
 VERSION = 1
@@ -290,115 +289,6 @@ def frames_to_tensors(frames: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]
     return x[0], x[1]
 
 
-# ----------------------------------------------------------------------------------------------
-# threads with bounded queues
-
-
-_END = object()
-
-
-class _Worker:
-    """A thread consuming items from a bounded queue; its first exception is re-raised by ``put``/``close``."""
-
-    def __init__(self, fn: Callable[[object], None], depth: int, name: str):
-        self.fn, self.q = fn, queue.Queue(maxsize=depth)
-        self.error: BaseException | None = None
-        self.abort = threading.Event()
-        self.thread = threading.Thread(target=self._run, name=name, daemon=True)
-        self.thread.start()
-
-    def _run(self) -> None:
-        while True:
-            item = self.q.get()
-            if item is _END or self.abort.is_set():
-                return
-            try:
-                self.fn(item)
-            except BaseException as e:  # handed to the producer
-                self.error = e
-                self.abort.set()
-                self._drain()
-                return
-
-    def _drain(self) -> None:
-        try:
-            while True:
-                self.q.get_nowait()
-        except queue.Empty:
-            pass
-
-    def _raise(self) -> None:
-        if self.error is not None:
-            raise self.error
-
-    def put(self, item) -> None:
-        while True:
-            self._raise()
-            try:
-                self.q.put(item, timeout=0.1)
-                return
-            except queue.Full:
-                continue
-
-    def close(self, abort: bool = False) -> None:
-        if abort:
-            self.abort.set()
-            self._drain()
-        while self.thread.is_alive():
-            try:
-                self.q.put(_END, timeout=0.1)
-                break
-            except queue.Full:
-                if self.abort.is_set():
-                    self._drain()
-        self.thread.join()
-        if not abort:
-            self._raise()
-
-
-def prefetch(items: Iterator, depth: int = QUEUE_DEPTH, name: str = "siamdepth-infer-decode") -> Iterator:
-    """Run the iterator ``items`` in a thread through a bounded queue; errors are re-raised in the consumer;
-    closing the generator stops the producer."""
-    q: queue.Queue = queue.Queue(maxsize=depth)
-    stop = threading.Event()
-
-    def put(x) -> bool:
-        while not stop.is_set():
-            try:
-                q.put(x, timeout=0.1)
-                return True
-            except queue.Full:
-                continue
-        return False
-
-    def produce() -> None:
-        try:
-            for x in items:
-                if not put((None, x)):
-                    return
-            put((None, _END))
-        except BaseException as e:
-            put((e, None))
-        finally:
-            close = getattr(items, "close", None)
-            if close is not None:
-                close()
-
-    t = threading.Thread(target=produce, name=name, daemon=True)
-    t.start()
-    try:
-        while True:
-            err, x = q.get()
-            if err is not None:
-                raise err
-            if x is _END:
-                return
-            yield x
-    finally:
-        stop.set()
-        t.join()
-
-
 def rectify_resize(left: np.ndarray, right: np.ndarray, rect, size: tuple[int, int], out: np.ndarray) -> None:
     """Rectify one raw pair (``rect=None``: already rectified; OpenCV fixed-point ``remap``) and resize it
     to ``size = (w, h)`` (``INTER_AREA``) into ``out``: ``(2, h, w, 3) uint8``."""
@@ -567,10 +457,10 @@ def stream(source, rect, lm: LoadedModel, folder: Path, *, size: tuple[int, int]
     writer = OutputWriter(folder, fps=source.fps, frame_offset=(source.frame_range or (0, 0))[0], columns=columns,
                           colour_limit=(0.0, max_disp * net_w) if max_disp else None, preview_at=preview_at,
                           save_raw=save_raw, disp_scale=disp_scale, focal_baseline=focal_baseline)
-    worker = _Worker(writer.write, QUEUE_DEPTH, "siamdepth-infer-encode")
+    worker = Worker(writer.write, QUEUE_DEPTH, "siamdepth-infer-encode")
     bar = tqdm(total=total or None, desc=desc, unit="frame", file=sys.stderr, disable=not progress,
                dynamic_ncols=True, leave=False)
-    batches = prefetch(decode_batches(source, rect, size, batch_size))
+    batches = prefetch(decode_batches(source, rect, size, batch_size), QUEUE_DEPTH, "siamdepth-infer-decode")
     model = lm.model
     pin = device.type == "cuda"
     t0 = time.perf_counter()
@@ -617,36 +507,25 @@ def _marker(folder: Path) -> dict | None:
     return m if isinstance(m, dict) and m.get("stage") == STAGE else None
 
 
-def _foreign_entries(folder: Path) -> list[str]:
-    """Entries of ``folder`` that an infer output does not hold."""
-    allowed = set(OUTPUT_FILES) | {MARKER, RAW_DIR}
-    bad = []
-    for p in sorted(folder.iterdir()):
-        if p.name not in allowed or (p.name == RAW_DIR) != p.is_dir():
-            bad.append(p.name)
-        elif p.name == RAW_DIR:
-            bad += [f"{RAW_DIR}/{q.name}" for q in sorted(p.iterdir())
-                    if not (q.is_file() and (q.name == "index.json" or
-                                             (q.name.startswith("chunk_") and q.suffix == ".npz")))]
-    return bad
+def _owned(p: Path) -> bool:
+    """Whether ``p``, an entry of an output folder, is one that an infer output holds."""
+    if p.name == MARKER:
+        return p.is_file() and _marker(p.parent) is not None
+    if p.name == RAW_DIR:
+        return p.is_dir() and all(q.is_file() and (q.name == "index.json" or
+                                                   (q.name.startswith("chunk_") and q.suffix == ".npz"))
+                                  for q in p.iterdir())
+    return p.name in OUTPUT_FILES and not p.is_dir()
 
 
 def out_state(out: Path) -> tuple[str, dict | None]:
     """``("absent"|"empty"|"ours", marker)``; SiamdepthError when ``out`` holds anything of someone else's."""
-    if not out.exists() and not out.is_symlink():
+    cache.check_replaceable(out, _owned, "a siamdepth infer output", marker=MARKER)
+    if not out.exists():
         return "absent", None
-    if not out.is_dir() or out.is_symlink():
-        raise SiamdepthError("output path exists and is not a folder; choose another --out", out)
-    entries = list(out.iterdir())
-    if not entries:
+    if not any(out.iterdir()):
         return "empty", None
-    marker = _marker(out)
-    foreign = _foreign_entries(out)
-    if marker is None or foreign:
-        what = f" (e.g. '{foreign[0]}')" if foreign else ""
-        raise SiamdepthError(f"output folder holds files that are not a siamdepth infer output{what}; "
-                             "refusing to overwrite: choose another --out or empty it", out)
-    return "ours", marker
+    return "ours", _marker(out)
 
 
 def _complete(out: Path, marker: dict | None) -> bool:
@@ -657,21 +536,6 @@ def _clean_leftovers(out: Path) -> None:
     for pattern in (f".{out.name}.tmp-*", f".{out.name}.old-*"):
         for stale in out.parent.glob(pattern):
             shutil.rmtree(stale, ignore_errors=True)
-
-
-def publish(tmp: Path, out: Path) -> None:
-    """Rename the finished ``tmp`` folder to ``out`` (replacing an empty folder or a previous output of ours)."""
-    if out.exists():
-        old = out.parent / f".{out.name}.old-{uuid.uuid4().hex[:8]}"
-        os.rename(out, old)
-        try:
-            os.rename(tmp, out)
-        except BaseException:
-            os.rename(old, out)
-            raise
-        shutil.rmtree(old, ignore_errors=True)
-    else:
-        os.rename(tmp, out)
 
 
 def record_dir(key: str) -> Path:
@@ -791,7 +655,7 @@ def infer_recording(inp: InferInput, lm: LoadedModel, *, out: Path | None = None
                 if src is not None:
                     shutil.copytree(src, tmp)
                     summary = json.loads((tmp / SUMMARY).read_text())
-                    publish(tmp, out)
+                    cache.publish_folder(tmp, out)
                     _add_record(key, out, summary)
                     return InferResult(inp.name, out, "reused", summary, reused_from=src)
                 tmp.mkdir()
@@ -805,7 +669,7 @@ def infer_recording(inp: InferInput, lm: LoadedModel, *, out: Path | None = None
                 files = list(OUTPUT_FILES)
                 cache.write_json_atomic(tmp / MARKER, {"stage": STAGE, "version": VERSION, "key": key,
                                                        "files": files})
-                publish(tmp, out)
+                cache.publish_folder(tmp, out)
             except BaseException:
                 shutil.rmtree(tmp, ignore_errors=True)
                 raise

@@ -33,12 +33,10 @@ from __future__ import annotations
 import io
 import json
 import os
-import queue
-import threading
 import time
 import zipfile
 import zlib
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import Callable
 from pathlib import Path
 
 import cv2
@@ -48,6 +46,7 @@ from tqdm import tqdm
 from . import cache, stereo_io
 from .calib import Rectification
 from .errors import SiamdepthError
+from .threads import prefetch
 
 STAGE = "ingest"
 VERSION = 1
@@ -315,49 +314,6 @@ def resize_mask(mask: np.ndarray, size: tuple[int, int]) -> np.ndarray:
 # streaming helpers
 
 
-def prefetch(items: Iterable, depth: int = PREFETCH) -> Iterator:
-    """Iterate ``items`` in a background thread through a bounded queue (decode overlaps the consumer).
-
-    Exceptions raised by the producer are re-raised in the consumer; closing the generator stops the
-    producer.
-    """
-    q: queue.Queue = queue.Queue(maxsize=depth)
-    stop = threading.Event()
-    done = object()
-
-    def put(x) -> bool:
-        while not stop.is_set():
-            try:
-                q.put(x, timeout=0.1)
-                return True
-            except queue.Full:
-                continue
-        return False
-
-    def produce() -> None:
-        try:
-            for x in items:
-                if not put((None, x)):
-                    return
-            put((None, done))
-        except BaseException as e:  # handed to the consumer
-            put((e, None))
-
-    t = threading.Thread(target=produce, name="siamdepth-decode", daemon=True)
-    t.start()
-    try:
-        while True:
-            err, x = q.get()
-            if err is not None:
-                raise err
-            if x is done:
-                return
-            yield x
-    finally:
-        stop.set()
-        t.join()
-
-
 def test_delay() -> float:
     """Seconds to sleep per unit of work (fault-test hook, ``$SIAMDEPTH_TEST_DELAY``); 0 when unset."""
     v = os.environ.get(ENV_TEST_DELAY, "")
@@ -510,7 +466,7 @@ def ingest_recording(rec, size=DEFAULT_SIZE, *, threads: int = 0, progress: bool
             bar = tqdm(total=src.num_frames or None, desc=f"ingest {rec.id}", unit="frame",
                        disable=not progress, leave=False)
             with bar, NpyStreamWriter(run.tmp / "frames.npy", (2, h, w, 3)) as writer:
-                for left, right in prefetch(src):
+                for left, right in prefetch(src, PREFETCH, "siamdepth-decode"):
                     writer.append(proc(left, right, out=buf))
                     bar.update(1)
                     if delay:

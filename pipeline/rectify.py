@@ -17,7 +17,6 @@ nothing but a previous rectify output; a folder with other files is refused (nev
 from __future__ import annotations
 
 import json
-import os
 import shutil
 import uuid
 from pathlib import Path
@@ -25,6 +24,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from . import cache
 from .calib import Rectification, scale_intrinsics
 from .errors import SiamdepthError
 
@@ -133,14 +133,7 @@ def draw_preview(left: np.ndarray, right: np.ndarray, step: int = LINE_STEP) -> 
 
 
 def _check_out_dir(out: Path) -> None:
-    if not out.exists():
-        return
-    if not out.is_dir():
-        raise SiamdepthError("output exists and is not a folder", out)
-    foreign = sorted(p.name for p in out.iterdir() if p.name not in OUTPUT_FILES)
-    if foreign:
-        raise SiamdepthError(f"output folder holds files that are not a rectify output (e.g. '{foreign[0]}'); "
-                             "refusing to overwrite it: choose another --out or empty it", out)
+    cache.check_replaceable(out, lambda p: p.name in OUTPUT_FILES, "a siamdepth rectify output")
 
 
 def run_rectify(video: str | Path, right: str | Path | None, layout: str, calib_path: str | Path | None,
@@ -199,13 +192,7 @@ def run_rectify(video: str | Path, right: str | Path | None, layout: str, calib_
             raise SiamdepthError("cannot write preview.png", tmp)
         # swap into place: the old output (only our own files, checked above) goes last
         _check_out_dir(out)
-        old = None
-        if out.exists():
-            old = out.parent / f".{out.name}.old-{uuid.uuid4().hex[:8]}"
-            os.rename(out, old)
-        os.rename(tmp, out)
-        if old is not None:
-            shutil.rmtree(old, ignore_errors=True)
+        cache.publish_folder(tmp, out)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise

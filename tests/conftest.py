@@ -18,8 +18,9 @@ def isolated_cache(tmp_path, monkeypatch):
 
 
 class Result:
-    def __init__(self, exit_code: int, output: str):
-        self.exit_code, self.output = exit_code, output
+    def __init__(self, exit_code: int, stdout: str, stderr: str = ""):
+        self.exit_code, self.stdout, self.stderr = exit_code, stdout, stderr
+        self.output = stdout + stderr
 
 
 @pytest.fixture
@@ -33,7 +34,7 @@ def run_cli(capsys):
         except SystemExit as e:
             code = e.code if isinstance(e.code, int) else 1
         out = capsys.readouterr()
-        return Result(code, out.out + out.err)
+        return Result(code, out.out, out.err)
 
     return _run
 

@@ -98,27 +98,15 @@ def test_size_comes_from_checkpoints_and_must_agree(tmp_path):
 # end to end
 
 
-def run_main(capsys, *args):
-    """The real entry point, stdout and stderr apart (progress bars go to stderr)."""
-    from pipeline.cli import main
-
-    code = 0
-    try:
-        main(list(args))
-    except SystemExit as e:
-        code = e.code if isinstance(e.code, int) else 1
-    out = capsys.readouterr()
-    return code, out.out, out.err
-
-
-def test_eval_end_to_end_table_files_and_figures(tmp_path, capsys):
+def test_eval_end_to_end_table_files_and_figures(tmp_path, run_cli):
     manifest = make_recording(tmp_path / "rec")
     ck_b = make_checkpoint(tmp_path / "basic.pt", arch="basic")
     ck_s = make_checkpoint(tmp_path / "siamese.pt", arch="siamese", seed=1)
     ck_p = make_checkpoint(tmp_path / "plus.pt", arch="siamese", preset="plus", seed=2)
     out = tmp_path / "eval"
-    code, stdout, stderr = run_main(capsys, "eval", "--manifest", str(manifest), "--checkpoint", str(ck_b),
-                                    "--checkpoint", str(ck_s), "--checkpoint", str(ck_p), "--out", str(out))
+    r = run_cli("eval", "--manifest", str(manifest), "--checkpoint", str(ck_b),  # stdout and stderr apart
+                "--checkpoint", str(ck_s), "--checkpoint", str(ck_p), "--out", str(out))
+    code, stdout, stderr = r.exit_code, r.stdout, r.stderr
     assert code == 0, stdout + stderr
     assert stdout.strip().splitlines()[-1] == str(out)  # the folder is the last line
     printed = [ln.split("|")[1].strip(" *") for ln in stdout.splitlines() if ln.startswith("| ")]

@@ -11,7 +11,7 @@ import cv2
 import numpy as np
 import pytest
 
-from pipeline import cache, calib, ingest
+from pipeline import cache, calib, ingest, threads
 from pipeline.bench_ingest import demo_calibration, texture_frame, write_clip
 from pipeline.errors import SiamdepthError
 from pipeline.manifest import Recording
@@ -268,11 +268,11 @@ def test_prefetch_forwards_errors_and_stops():
         yield 2
         raise SiamdepthError("boom", "f.mkv")
 
-    it = ingest.prefetch(gen(), depth=1)
+    it = threads.prefetch(gen(), depth=1)
     assert [next(it), next(it)] == [1, 2]
     with pytest.raises(SiamdepthError, match="boom"):
         next(it)
-    endless = ingest.prefetch(iter(range(10**9)), depth=2)
+    endless = threads.prefetch(iter(range(10**9)), depth=2)
     assert next(endless) == 0
     endless.close()  # joins the producer thread without draining it
 
