@@ -604,7 +604,7 @@ def _fit_locked(cfg, dataset_dir, final, work, info, resume, stop_after_epoch, p
     best_val = -math.inf
     ck_config = _checkpoint_config(cfg)
     extra = {"version": VERSION, "key": final.name, "dataset_key": dataset_key(dataset_dir),
-             "dataset_dir": str(dataset_dir)}
+             "dataset_dir": str(dataset_dir.resolve())}
     if ckpt is not None:
         optimizer.load_state_dict(ckpt["optimizer"])
         scheduler.load_state_dict(ckpt["scheduler"])
