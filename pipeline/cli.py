@@ -212,6 +212,10 @@ def train(dataset_dir, config_name, arch, preset, width, epochs, batch_size, lr,
     """
     import os
 
+    # Idle OpenMP threads sleep instead of spinning. Measured on the 2-core machine with one other busy
+    # process: 1.4 pairs/s with spinning threads vs 15.6 with passive ones (18 with 1 thread). Only takes
+    # effect before torch is first imported, i.e. from the console entry; the user's setting wins.
+    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     from . import train as train_stage
     from .config import load_config
 
@@ -396,6 +400,9 @@ def bench_ingest_cmd(frames: int, size: tuple[int, int], clip_size: tuple[int, i
               help="Also write the figures to this JSON file.")
 def bench_train_cmd(config_name, dataset_dir, steps, wide_steps, trials, json_path) -> None:
     """Model-only step vs the real training loop, pairs/s and their ratio (target >= 0.9)."""
+    import os
+
+    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # as `siamdepth train` (see there)
     from . import bench_train
 
     bench_train.main(config=config_name, dataset_dir=dataset_dir, steps=steps, wide_steps=wide_steps,

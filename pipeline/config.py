@@ -15,6 +15,23 @@ nested field as ``"section.field"`` (e.g. ``"augment.flip"``). ``None`` override
 
 Loss weights are stored resolved (the preset's values plus any explicit fields of the file's ``loss``
 section), so ``config.json`` of a run says exactly what was optimised.
+
+Presets
+-------
+``paper-siamese`` / ``paper-basic``: the paper's schedule for a GPU (Adam 1e-4 halved every 5 epochs,
+40 epochs, batch 16 / 25, width 1.0, 192x96, paper loss).
+
+``cpu-default`` (``make train``; ``cpu-default-basic`` is the same with ``arch: basic``): siamese, width
+0.125, paper loss, batch 8, Adam 3e-3 halved every 5 epochs, 8 epochs of 100 steps (6,400 pairs, 1.6
+passes over the default 4,000-pair dataset). Chosen on the val shard of the default synthetic dataset
+(the test recording was logged but not used to choose):
+- lr: with the paper's 1e-4 (and 3e-4, 1e-3) the disparity stayed at its initial ~2.7 px for the first
+  few hundred steps (val SSIM flat at the untrained value); 3e-3 leaves that plateau within ~200 steps.
+  A short CPU schedule has no room for the slow start, hence the higher lr.
+- width: 0.25 made the same val progress per step as 0.125 at ~2.5x the time per pair.
+- loss: the ``plus`` preset gets to the same val plateau (~0.77 on 128 val pairs) a little sooner per
+  step but costs ~40% more per step, so the paper loss is kept.
+- length: val SSIM plateaus after ~400 steps; 800 leave margin for a slower start.
 """
 from __future__ import annotations
 

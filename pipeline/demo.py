@@ -42,7 +42,7 @@ def run(pairs: int = DEFAULT_PAIRS, seed: int = 0, log: Callable[[str], None] = 
     runs: dict[str, Path] = {}
     for i, name in enumerate(TRAIN_CONFIGS):
         log(f"== 3/5 train ({i + 1}/{len(TRAIN_CONFIGS)}): {name}")
-        runs[name] = train.main(config.load_config(name), dataset)
+        runs[name] = train.main(config.load_config(name), dataset, resume=True)  # a killed demo continues
         log(str(runs[name]))
     checkpoints = [runs[n] / "best.pt" for n in TRAIN_CONFIGS]
 

@@ -582,16 +582,22 @@ def _fit_locked(cfg, dataset_dir, final, work, info, resume, stop_after_epoch, p
     net = StereoNet(cfg.model.stereo_config()).to(dtype)
     ckpt = None
     last_pt = work / "last.pt"
-    if main_rank:
-        if last_pt.exists() and not resume:
-            raise SiamdepthError("an unfinished run of this configuration is here; continue it with --resume "
-                                 "(or delete the folder to start over)", work)
-        if resume and last_pt.exists():
-            ckpt = load_checkpoint(last_pt, "cpu")
-        elif work.exists():
-            shutil.rmtree(work)
-        work.mkdir(parents=True, exist_ok=True)
-    ckpt = broadcast_object(ckpt, info)
+    error = None
+    if main_rank:  # rank 0 decides; every rank raises the same error (no rank left waiting)
+        try:
+            if last_pt.exists() and not resume:
+                raise SiamdepthError("an unfinished run of this configuration is here; continue it with "
+                                     "--resume (or delete the folder to start over)", work)
+            if resume and last_pt.exists():
+                ckpt = load_checkpoint(last_pt, "cpu")
+            elif work.exists():
+                shutil.rmtree(work)
+            work.mkdir(parents=True, exist_ok=True)
+        except SiamdepthError as e:
+            error = str(e)
+    ckpt, error = broadcast_object((ckpt, error), info)
+    if error is not None:
+        raise SiamdepthError(error)
     if ckpt is not None:
         net.load_state_dict(ckpt["model"])
     model = wrap_model(net, cfg, device, info)

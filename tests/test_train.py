@@ -316,3 +316,19 @@ def test_cli_train(tiny_ds, tmp_path, run_cli, monkeypatch):
     assert r.exit_code == 1 and "no such training config" in r.output
     r = run_cli("train", "--dataset", str(tiny_ds), "--config", str(cfg_file), "--batch-size", "1")
     assert r.exit_code == 1 and "batch_size" in r.output
+
+
+def test_bench_train_command_smoke(tmp_path, run_cli):
+    """The benchmark runs end to end and writes its JSON (figures are not asserted: not a timed test)."""
+    cfg_file = tmp_path / "tiny.json"
+    cfg_file.write_text(json.dumps(tiny_config(batch_size=4).to_dict()))
+    out = tmp_path / "bench.json"
+    r = run_cli("bench", "train", "--config", str(cfg_file), "--steps", "1", "--wide-steps", "1", "--trials", "1",
+                "--json", str(out))
+    assert r.exit_code == 0, r.output
+    rows = json.loads(out.read_text())
+    assert [row["width"] for row in rows] == [0.125, 1.0]
+    for row in rows:
+        assert {"model", "model_only_pairs_per_s", "loop_pairs_per_s", "ratio"} <= set(row)
+        assert row["ratio"] == pytest.approx(row["loop_pairs_per_s"] / row["model_only_pairs_per_s"])
+    assert "ratio" in r.output
