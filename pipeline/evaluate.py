@@ -565,6 +565,19 @@ class EvalReport:
     results: list[MethodResult]
 
 
+def _reuse(out: Path, key: str) -> EvalReport | None:
+    """The finished eval folder at ``out`` if it was made with this ``key`` (its ``eval.json`` is written
+    into the folder before the folder is renamed into place, so a present file means a complete folder)."""
+    try:
+        if json.loads((out / "eval.json").read_text()).get("key") != key:
+            return None
+        with open(out / "table2.csv", newline="") as fh:
+            rows = list(csv.DictReader(fh))
+        return EvalReport(out, rows, (out / "table2.md").read_text(), [])
+    except (OSError, ValueError):
+        return None
+
+
 def run_eval(manifest_path: str | Path, split: str = "test", checkpoints: list[str | Path] = (),
              methods: list[str] | None = None, max_frames: int | None = None, stride: int = 1,
              size: tuple[int, int] | None = None, out_dir: str | Path = DEFAULT_OUT,
@@ -600,6 +613,16 @@ def run_eval(manifest_path: str | Path, split: str = "test", checkpoints: list[s
         except baselines.BaselineUnavailable as e:
             log(f"note: {m}: not available ({e})")
             unavailable.append((m, str(e)))
+    key = cache.stage_key("eval", VERSION, {
+        "split": split, "methods": methods, "unavailable": [m for m, _ in unavailable], "stride": stride,
+        "max_frames": max_frames, "size": list(eval_size), "batch_size": batch_size, "device": dev.type,
+        "qualitative": n_qualitative}, {
+        "recordings": [r.folder.name for r in test_set],  # ingest keys: content of videos, calibration, params
+        "checkpoints": [cache.file_identity(c)["sha256"] for c in checkpoints]})
+    reused = _reuse(out, key)
+    if reused is not None:
+        log(f"eval: reused {out} (same recordings, checkpoints and settings)")
+        return reused
     results = [evaluate_method(m, test_set, dev, batch_size, qual, progress) for m in runnable]
 
     gt_frames = sum(len(r.indices) for r in test_set if r.gt_left is not None)
@@ -621,7 +644,7 @@ def run_eval(manifest_path: str | Path, split: str = "test", checkpoints: list[s
             write_frames_csv(r, tmp / f"frames_{safe_name(r.name)}.csv")
         plot_ssim_box(results, tmp / "ssim_box.png")
         plot_qualitative(test_set, results, qual, tmp / "qualitative.png")
-        summary = {**meta, "version": VERSION, "created": time.strftime("%Y-%m-%dT%H:%M:%S"),
+        summary = {**meta, "version": VERSION, "key": key, "created": time.strftime("%Y-%m-%dT%H:%M:%S"),
                    "methods": {r.name: {"settings": r.settings, "seconds": r.seconds, "fps": r.fps,
                                         "frames": len(r.frames), "gt_frames": r.gt_frames}
                                for r in results},

@@ -181,8 +181,11 @@ def test_eval_replaces_own_output_refuses_foreign_folder(tmp_path, run_cli):
     args = ("eval", "--manifest", str(manifest), "--methods", "BM", "--size", "64x32", "--out", str(out))
     assert run_cli(*args).exit_code == 0
     first = (out / "eval.json").read_text()
-    r = run_cli(*args)  # its own folder: replaced
-    assert r.exit_code == 0, r.output
+    r = run_cli(*args)  # same recordings, checkpoints and settings: reused, nothing recomputed
+    assert r.exit_code == 0 and "eval: reused" in r.output, r.output
+    assert (out / "eval.json").read_text() == first
+    r = run_cli(*args[:-2], "--stride", "2", "--out", str(out))  # a changed setting: recomputed, replaced
+    assert r.exit_code == 0 and "eval: reused" not in r.output, r.output
     assert (out / "eval.json").read_text() != first
     (out / "notes.txt").write_text("mine")
     r = run_cli(*args)
