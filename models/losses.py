@@ -7,9 +7,19 @@ paper (exactly Ye et al.)
     l_l = mean |I_l - I_l*|                                             (Eq. 1)
     l_r = mean |I_r - I_r*|
     l_c = mean |D_l(x, y) - D_r(x - D_l(x, y), y)|, D_r sampled bilinearly (Eq. 3; the paper's ``i + D_l`` is the
-          same term written with the opposite index convention)
+          same term written with the opposite index convention). ``LossTerms.l_c`` is reported in pixels.
     basic:   total = l_l                                                (Eq. 1)
-    siamese: total = alpha_l l_l + alpha_r l_r + alpha_c l_c, 0.5 / 0.5 / 1.0   (Eq. 2)
+    siamese: total = alpha_l l_l + alpha_r l_r + alpha_c l_c / W, 0.5 / 0.5 / 1.0   (Eq. 2)
+
+Units of l_c inside the total (``lc_units``)
+    The paper does not say in which unit Eq. 3's disparities are; the photometric terms are in intensity units
+    ([0, 1]). Default ``"width"``: l_c enters the total as a fraction of the image width (``l_c / W``), the
+    convention of monodepth (Godard et al. 2017), whose weights the paper's alpha_c = 1 matches. ``"pixels"``:
+    l_c in pixels, W times heavier (192x at 192x96). Measured on the synthetic set (width 0.125, Adam 1e-3):
+    in pixels the consistency gradient (~1 per pixel) outweighs the photometric one (~|dI/dx| ~ 0.01-0.05 per
+    pixel) and the network settles within ~100 steps on a spatially constant map (any constant is perfectly
+    consistent), spatial std 0.000 px; with ``"width"`` the same run keeps a spatially varying map (std ~1 px)
+    and finds the instrument. ``"pixels"`` is kept to reproduce that.
 
 plus (what successors found to help; each switch is a config field, 0 / 1 turns it off)
     - appearance = ssim_alpha * (1 - SSIM) / 2 + (1 - ssim_alpha) * L1, ssim_alpha = 0.85, SSIM on 3x3 average
@@ -43,6 +53,8 @@ from models.warp import reconstruct_left, reconstruct_right, warp_horizontal
 
 SSIM_C1 = 0.01**2
 SSIM_C2 = 0.03**2
+#: units of the consistency term inside the total loss (see the module docstring).
+LC_UNITS = ("width", "pixels")
 
 
 @dataclass
@@ -56,8 +68,11 @@ class LossConfig:
     smooth_weight: float = 0.0
     scales: int = 1
     lr_symmetric: bool = False
+    lc_units: str = "width"
 
     def __post_init__(self):
+        if self.lc_units not in LC_UNITS:
+            raise ValueError(f"lc_units must be one of {LC_UNITS}, got {self.lc_units!r}")
         for name in ("alpha_l", "alpha_r", "alpha_c", "smooth_weight"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
@@ -201,7 +216,8 @@ def stereo_loss(
         n = cfg.scales
         l_l, l_r, l_c, smooth = l_l / n, l_r / n, l_c / n, smooth / n
         if siamese:
-            total = cfg.alpha_l * l_l + cfg.alpha_r * l_r + cfg.alpha_c * l_c
+            unit = 1.0 / left.shape[-1] if cfg.lc_units == "width" else 1.0
+            total = cfg.alpha_l * l_l + cfg.alpha_r * l_r + cfg.alpha_c * unit * l_c
         else:
             total = l_l
         if cfg.smooth_weight > 0:

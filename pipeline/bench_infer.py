@@ -9,7 +9,8 @@ remap runs) of ``--frames`` frames and of 4x as many.
 Per stereo frame, in milliseconds, each stage ALONE (best of ``ROUNDS`` passes; the machine may be shared):
 
 * ``decode``: ``stereo_io.open_source`` iteration (PyAV decode + rgb24 + split into views);
-* ``rectify_resize``: ``infer.rectify_resize`` (two OpenCV remaps + INTER_AREA resizes) on decoded frames;
+* ``rectify_resize``: ``ingest.PairProcessor`` (what ``infer`` runs: remaps onto a 2x-output grid + INTER_AREA
+  2x2 means) on decoded frames;
 * ``network``: uint8 batch -> float tensors + ``infer.forward_disparity`` (both views, the device's precision:
   bf16 autocast + channels_last on CPUs with bf16), batches of ``--batch-size``, after a warm-up batch;
 * ``warp_ssim``: ``infer.score_batch`` (both reconstructions, both SSIMs, statistics) + the copy to the CPU;
@@ -40,6 +41,7 @@ import torch
 
 from . import cache
 from . import infer as inf
+from .ingest import PairProcessor
 from .procmem import peak_mb, reset_peak, vm_mb
 
 ROUNDS = 3
@@ -98,10 +100,12 @@ def stage_costs(clip: Path, calib: Path, lm: inf.LoadedModel, size: tuple[int, i
     src.close()
     buf = np.empty((len(raw), 2, size[1], size[0], 3), np.uint8)
 
+    proc = PairProcessor(rect, src.view_size, size)
+
     def rectify() -> float:
         t0 = time.perf_counter()
         for i, (left, right) in enumerate(raw):
-            inf.rectify_resize(left, right, rect, size, buf[i])
+            proc(left, right, buf[i])
         return (time.perf_counter() - t0) / len(raw)
 
     reps = -(-net_frames // len(raw))

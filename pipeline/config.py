@@ -75,6 +75,7 @@ class LossSection:
     smooth_weight: float = 0.0
     scales: int = 1
     lr_symmetric: bool = False
+    lc_units: str = "width"
 
     @classmethod
     def resolve(cls, preset: str, **explicit: Any) -> LossSection:

@@ -289,30 +289,19 @@ def frames_to_tensors(frames: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]
     return x[0], x[1]
 
 
-def rectify_resize(left: np.ndarray, right: np.ndarray, rect, size: tuple[int, int], out: np.ndarray) -> None:
-    """Rectify one raw pair (``rect=None``: already rectified; OpenCV fixed-point ``remap``) and resize it
-    to ``size = (w, h)`` (``INTER_AREA``) into ``out``: ``(2, h, w, 3) uint8``."""
-    import cv2
-
-    w, h = size
-    if rect is not None:
-        m1x, m1y, m2x, m2y = rect.maps
-        left = cv2.remap(left, m1x, m1y, cv2.INTER_LINEAR)
-        right = cv2.remap(right, m2x, m2y, cv2.INTER_LINEAR)
-    for i, im in enumerate((left, right)):
-        if im.shape[:2] == (h, w):
-            out[i] = im
-        else:
-            cv2.resize(im, (w, h), dst=out[i], interpolation=cv2.INTER_AREA)
-
-
 def decode_batches(source, rect, size: tuple[int, int], batch_size: int) -> Iterator[np.ndarray]:
-    """Raw pairs from ``source`` -> rectified, resized ``(n, 2, h, w, 3) uint8`` batches (n <= batch_size)."""
+    """Raw pairs from ``source`` -> rectified, resized ``(n, 2, h, w, 3) uint8`` batches (n <= batch_size).
+
+    Rectify + resize is the ingest stage's ``PairProcessor`` (the same pixels as the training data: remap onto
+    a 2x-output grid, then 2x2 means; ``rect=None``: resize only)."""
+    from .ingest import PairProcessor
+
+    proc = PairProcessor(rect, source.view_size, size)
     w, h = size
     buf = np.empty((batch_size, 2, h, w, 3), np.uint8)
     n = 0
     for left, right in source:
-        rectify_resize(left, right, rect, size, buf[n])
+        proc(left, right, buf[n])
         n += 1
         if n == batch_size:
             yield buf

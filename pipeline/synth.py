@@ -55,7 +55,7 @@ from .calib import StereoCalibration
 from .errors import SiamdepthError
 from .video import VideoWriter
 
-VERSION = 1
+VERSION = 2
 GT_SCALE = 256
 FPS = 25.0
 DEFAULT_OUT = Path("data/synthetic")
@@ -214,8 +214,8 @@ def _sines(rng, n: int, amp: float, fmin: float, fmax: float) -> dict:
 
 
 def _draw_once(rng: np.random.Generator, cfg: SynthConfig, spec: RecordingSpec) -> SceneParams:
-    z0 = rng.uniform(55, 135)
-    tilt, tdir = np.deg2rad(rng.uniform(4, 20)), rng.uniform(0, 2 * np.pi)
+    z0 = rng.uniform(50, 110)
+    tilt, tdir = np.deg2rad(rng.uniform(15, 40)), rng.uniform(0, 2 * np.pi)
     path = {
         "z0": z0,
         "tilt": [tilt * np.cos(tdir), tilt * np.sin(tdir)],

@@ -6,7 +6,8 @@
 
     config.json    the TrainConfig (load it back with ``config.load_config(path)``)
     metrics.csv    one row per epoch: epoch, loss, l_l, l_r, l_c, smooth, lr, val_ssim, test_ssim,
-                   seconds, pairs_per_s, eval_seconds. Row ``epoch = 0`` is the UNTRAINED network (SSIMs only).
+                   val_disp_std_px, test_disp_std_px (mean spatial std of D_l: ~0 = a constant map),
+                   seconds, pairs_per_s, eval_seconds. Row ``epoch = 0`` is the UNTRAINED network (evaluation only).
     loss.png       loss terms and SSIMs per epoch
     last.pt        checkpoint after the last epoch; best.pt: the epoch with the best val_ssim
     manifest.json  written last (key, dataset, untrained / best / final SSIMs, timings)
@@ -60,12 +61,15 @@ from . import augment as aug
 from . import cache
 from .checkpoint import load_checkpoint, save_checkpoint, set_rng_state
 from .config import TrainConfig
-from .errors import SiamdepthError
+from .errors import SiamdepthError, warn
 
 STAGE = "train"
-VERSION = 1
+VERSION = 2
 LOSS_TERMS = ("loss", "l_l", "l_r", "l_c", "smooth")
-METRIC_FIELDS = ("epoch", *LOSS_TERMS, "lr", "val_ssim", "test_ssim", "seconds", "pairs_per_s", "eval_seconds")
+METRIC_FIELDS = ("epoch", *LOSS_TERMS, "lr", "val_ssim", "test_ssim", "val_disp_std_px", "test_disp_std_px",
+                 "seconds", "pairs_per_s", "eval_seconds")
+#: below this mean spatial std of D_l (pixels) the disparity maps count as constant (a collapsed network).
+COLLAPSE_STD_PX = 0.05
 
 
 # ------------------------------------------------------------------------------------------------
@@ -415,11 +419,20 @@ def train_one_epoch(model: nn.Module, loader, optimizer, loss_cfg, device: torch
                       steps=n_steps)
 
 
+@dataclass
+class EvalResult:
+    """ssim: mean SSIM of I_l vs I_l* and I_r vs I_r* over all pairs; disp_std_px: mean over the pairs of the
+    spatial standard deviation of D_l in pixels (~0 means the network predicts one constant disparity)."""
+
+    ssim: float
+    disp_std_px: float
+
+
 @torch.no_grad()
 def evaluate(model: nn.Module, left: torch.Tensor, right: torch.Tensor, device: torch.device,
-             batch_size: int = 32, amp: bool = False) -> float:
-    """Mean SSIM of I_l vs I_l* and I_r vs I_r* (pooled over both views and all pairs), with both
-    disparity maps from ``model.predict`` in eval mode. left, right: uint8 (N, 3, H, W)."""
+             batch_size: int = 32, amp: bool = False) -> EvalResult:
+    """SSIM of the reconstructions (pooled over both views and all pairs) and the spatial spread of D_l, with
+    both disparity maps from ``model.predict`` in eval mode. left, right: uint8 (N, 3, H, W)."""
     from models.ssim import ssim
     from models.warp import reconstruct_left, reconstruct_right
 
@@ -427,7 +440,7 @@ def evaluate(model: nn.Module, left: torch.Tensor, right: torch.Tensor, device: 
     dtype = next(net.parameters()).dtype
     was_training = net.training
     net.eval()
-    total, count = 0.0, 0
+    total, count, std_sum = 0.0, 0, 0.0
     try:
         for i in range(0, len(left), batch_size):
             lf, rf = to_float(left[i:i + batch_size], device, dtype), to_float(right[i:i + batch_size], device, dtype)
@@ -437,9 +450,34 @@ def evaluate(model: nn.Module, left: torch.Tensor, right: torch.Tensor, device: 
             s = torch.cat([ssim(lf, reconstruct_left(rf, dl)), ssim(rf, reconstruct_right(lf, dr))])
             total += float(s.double().sum())
             count += s.numel()
+            std_sum += float(dl.double().flatten(1).std(dim=1).sum())
     finally:
         net.train(was_training)
-    return total / max(count, 1)
+    return EvalResult(total / max(count, 1), std_sum / max(len(left), 1))
+
+
+def evaluate_sets(model: nn.Module, val, test, device: torch.device, batch_size: int, amp: bool) -> dict:
+    """metrics.csv's evaluation columns for the val pairs and the test slice (None where a set is absent)."""
+    row = {}
+    for name, pair in (("val", val), ("test", test)):
+        r = None if pair is None else evaluate(model, *pair, device, batch_size, amp)
+        row[f"{name}_ssim"] = None if r is None else r.ssim
+        row[f"{name}_disp_std_px"] = None if r is None else r.disp_std_px
+    return row
+
+
+def collapse_message(rows: list[dict]) -> str | None:
+    """A warning when the last epoch's disparity maps are spatially constant (std below ``COLLAPSE_STD_PX`` on
+    the val pairs, or the test slice without val), else None."""
+    last = rows[-1]
+    for name in ("val", "test"):
+        std = last.get(f"{name}_disp_std_px")
+        if std is not None:
+            if std < COLLAPSE_STD_PX:
+                return (f"the trained network predicts a spatially constant disparity (mean spatial std "
+                        f"{std:.3f} px on the {name} pairs): its SSIM gain is a global shift, not depth structure")
+            return None
+    return None
 
 
 # ------------------------------------------------------------------------------------------------
@@ -624,8 +662,7 @@ def _fit_locked(cfg, dataset_dir, final, work, info, resume, stop_after_epoch, p
         cache.write_json_atomic(work / "config.json", cfg.to_dict())
         t0 = time.perf_counter()
         rows.append({"epoch": 0, "lr": None, **dict.fromkeys(LOSS_TERMS),
-                     "val_ssim": None if val is None else evaluate(model, *val, device, cfg.eval.batch_size, amp),
-                     "test_ssim": None if test is None else evaluate(model, *test, device, cfg.eval.batch_size, amp),
+                     **evaluate_sets(model, val, test, device, cfg.eval.batch_size, amp),
                      "seconds": 0.0, "pairs_per_s": None, "eval_seconds": time.perf_counter() - t0})
     del ckpt
 
@@ -644,10 +681,10 @@ def _fit_locked(cfg, dataset_dir, final, work, info, resume, stop_after_epoch, p
         scheduler.step()
         if main_rank:
             t0 = time.perf_counter()
-            val_ssim = None if val is None else evaluate(model, *val, device, cfg.eval.batch_size, amp)
-            test_ssim = None if test is None else evaluate(model, *test, device, cfg.eval.batch_size, amp)
             row = {k: v for k, v in dataclasses.asdict(stats).items() if k != "steps"}
-            row.update(val_ssim=val_ssim, test_ssim=test_ssim, eval_seconds=time.perf_counter() - t0)
+            row.update(evaluate_sets(model, val, test, device, cfg.eval.batch_size, amp))
+            row["eval_seconds"] = time.perf_counter() - t0
+            val_ssim, test_ssim = row["val_ssim"], row["test_ssim"]
             rows.append(row)
             improved = val_ssim is not None and val_ssim > best_val
             if improved:
@@ -672,6 +709,9 @@ def _fit_locked(cfg, dataset_dir, final, work, info, resume, stop_after_epoch, p
     barrier(info)
     if main_rank:
         _publish(final, work, rows, cfg, extra)
+        msg = collapse_message(rows)
+        if msg:
+            warn(msg, final)
     barrier(info)
     return FitResult(final, unwrap(model), True, False)
 
@@ -690,6 +730,9 @@ def _publish(final: Path, work: Path, rows: list[dict], cfg: TrainConfig, extra:
         "untrained_test_ssim": rows[0].get("test_ssim") if rows[0]["epoch"] == 0 else None,
         "best_epoch": best["epoch"], "best_val_ssim": best.get("val_ssim"), "best_test_ssim": best.get("test_ssim"),
         "final_val_ssim": trained[-1].get("val_ssim"), "final_test_ssim": trained[-1].get("test_ssim"),
+        "final_val_disp_std_px": trained[-1].get("val_disp_std_px"),
+        "final_test_disp_std_px": trained[-1].get("test_disp_std_px"),
+        "collapsed": collapse_message(rows) is not None,
         "train_seconds": sum(r["seconds"] for r in trained),
         "created": time.strftime("%Y-%m-%dT%H:%M:%S"),
     }

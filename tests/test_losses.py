@@ -92,10 +92,17 @@ def test_eq2_weights_compose_the_terms():
     torch.testing.assert_close(t.l_l, l_l)
     torch.testing.assert_close(t.l_r, l_r)
     torch.testing.assert_close(t.l_c, lr_consistency(out.disp_left, out.disp_right))
-    torch.testing.assert_close(t.total, 0.5 * l_l + 0.5 * l_r + 1.0 * t.l_c)
+    w = left.shape[-1]
+    # l_c is reported in pixels and enters the total as a fraction of the width (lc_units="width")
+    torch.testing.assert_close(t.total, 0.5 * l_l + 0.5 * l_r + 1.0 * t.l_c / w)
     assert t.l_c.item() > 0 and t.smooth.item() == 0
     custom = stereo_loss(left, right, out, LossConfig(alpha_l=2.0, alpha_r=0.0, alpha_c=0.25), "siamese")
-    torch.testing.assert_close(custom.total, 2.0 * l_l + 0.25 * t.l_c)
+    torch.testing.assert_close(custom.total, 2.0 * l_l + 0.25 * t.l_c / w)
+    px = stereo_loss(left, right, out, LossConfig(lc_units="pixels"), "siamese")
+    torch.testing.assert_close(px.l_c, t.l_c)
+    torch.testing.assert_close(px.total, 0.5 * l_l + 0.5 * l_r + 1.0 * t.l_c)
+    with pytest.raises(ValueError, match="lc_units"):
+        LossConfig(lc_units="mm")
     # basic: Eq. 1 only, D_r ignored even if given
     basic = stereo_loss(left, right, out, LossConfig.paper(), "basic")
     torch.testing.assert_close(basic.total, l_l)

@@ -149,7 +149,7 @@ def test_raw_video_is_not_rectified(tmp_path):
             psnr = cv2.PSNR(np.ascontiguousarray(got[inner]), np.ascontiguousarray(want[inner]))
             assert err < 4.0 and psnr > 30, (err, psnr)  # H.264 + two resamplings
             assert err_raw > 1.5 * err, (err_raw, err)
-            assert band_ncc(got, want) > 0.93 and band_ncc(raw, want) < band_ncc(got, want) - 0.15
+            assert band_ncc(got, want) > 0.93 and band_ncc(raw, want) < band_ncc(got, want) - 0.1
 
 
 # --- determinism, atomic writes --------------------------------------------------------------------

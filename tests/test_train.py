@@ -196,8 +196,11 @@ def test_colour_augmentation_same_for_both_views_and_deterministic():
 # the stage
 
 
+@pytest.mark.filterwarnings("ignore:.*spatially constant")  # the tiny pairs ARE uniform shifts
 def test_tiny_run_outputs_cache_and_rerun(tiny_ds, monkeypatch, capsys):
-    cfg = tiny_config()
+    from pipeline.config import OptimConfig
+
+    cfg = tiny_config(optim=OptimConfig(lr=3e-3, lr_step=1))
     folder = train.main(cfg, tiny_ds, progress=False)
     assert folder.parent == cache.cache_root() / "train" and cache.is_done(folder)
     for name in ("config.json", "metrics.csv", "loss.png", "best.pt", "last.pt", "manifest.json"):
@@ -213,7 +216,8 @@ def test_tiny_run_outputs_cache_and_rerun(tiny_ds, monkeypatch, capsys):
         assert 0 < float(r["val_ssim"]) <= 1 and 0 < float(r["test_ssim"]) <= 1
         assert float(r["pairs_per_s"]) > 0 and float(r["seconds"]) > 0
         assert float(r["l_l"]) > 0 and float(r["l_r"]) > 0 and float(r["l_c"]) >= 0
-    assert [float(r["lr"]) for r in rows[1:]] == pytest.approx([1e-3, 5e-4, 2.5e-4])  # StepLR(1, 0.5)
+        assert float(r["val_disp_std_px"]) >= 0 and float(r["test_disp_std_px"]) >= 0
+    assert [float(r["lr"]) for r in rows[1:]] == pytest.approx([3e-3, 1.5e-3, 7.5e-4])  # StepLR(1, 0.5)
     best = load_checkpoint(folder / "best.pt")
     vals = [float(r["val_ssim"]) for r in rows[1:]]
     assert best["epoch"] == 1 + int(np.argmax(vals))
@@ -237,6 +241,40 @@ def test_tiny_run_outputs_cache_and_rerun(tiny_ds, monkeypatch, capsys):
     # a changed parameter is a different run
     assert train.run_folder(dataclasses.replace(cfg, seed=1), tiny_ds) != folder
     assert train.run_folder(dataclasses.replace(cfg, num_workers=2), tiny_ds) == folder
+
+
+class _ConstantOrRamp(torch.nn.Module):
+    """predict(): D_l = c everywhere (ramp=False) or c + x (ramp=True); D_r the same."""
+
+    def __init__(self, c: float, ramp: bool):
+        super().__init__()
+        self.p = torch.nn.Parameter(torch.tensor(float(c)))
+        self.ramp = ramp
+
+    def predict(self, left, right):
+        from models.stereo import StereoOutput
+
+        d = self.p.expand(left.shape[0], 1, *left.shape[-2:])
+        if self.ramp:
+            d = d + torch.arange(left.shape[-1], dtype=left.dtype).view(1, 1, 1, -1)
+        return StereoOutput(d, d)
+
+
+def test_evaluate_reports_spatial_spread_and_flags_a_constant_map():
+    rng = np.random.default_rng(0)
+    left = torch.from_numpy(rng.integers(0, 256, (3, 3, 16, 32), dtype=np.uint8))
+    right = torch.from_numpy(rng.integers(0, 256, (3, 3, 16, 32), dtype=np.uint8))
+    flat = train.evaluate(_ConstantOrRamp(2.0, False), left, right, torch.device("cpu"), batch_size=2)
+    ramp = train.evaluate(_ConstantOrRamp(2.0, True), left, right, torch.device("cpu"), batch_size=2)
+    assert flat.disp_std_px == 0.0 and 0 < flat.ssim < 1
+    expect = torch.arange(32, dtype=torch.float64).repeat(16).std().item()  # std of x over a 16x32 map
+    assert ramp.disp_std_px == pytest.approx(expect, rel=1e-6)
+    rows = [{"epoch": 0, "val_disp_std_px": 3.0}, {"epoch": 1, "val_disp_std_px": 0.01, "test_disp_std_px": 2.0}]
+    assert "spatially constant" in train.collapse_message(rows) and "val pairs" in train.collapse_message(rows)
+    rows[-1]["val_disp_std_px"] = 0.5
+    assert train.collapse_message(rows) is None  # val decides when present
+    rows[-1].update(val_disp_std_px=None, test_disp_std_px=0.0)
+    assert "test pairs" in train.collapse_message(rows)
 
 
 def test_resume_gives_the_same_result(tiny_ds, tmp_path):
