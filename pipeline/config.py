@@ -27,10 +27,13 @@ passes over the default 4,000-pair dataset). Chosen on the val shard of the defa
 (the test recording was logged but not used to choose):
 - lr: with the paper's 1e-4 (and 3e-4, 1e-3) the disparity stayed at its initial ~2.7 px for the first
   few hundred steps (val SSIM flat at the untrained value); 3e-3 leaves that plateau within ~200 steps.
-  A short CPU schedule has no room for the slow start, hence the higher lr.
+  A short CPU schedule has no room for the slow start, hence the higher lr. (Measured in session 1 with l_c
+  in pixels inside the loss, which drove the net to a constant map; with l_c / W (``lc_units="width"``,
+  the default since) 1e-3 also leaves the initial value within 100 steps, and 3e-3 reaches its val
+  plateau after the first epoch.)
 - width: 0.25 made the same val progress per step as 0.125 at ~2.5x the time per pair.
-- loss: the ``plus`` preset gets to the same val plateau (~0.77 on 128 val pairs) a little sooner per
-  step but costs ~40% more per step, so the paper loss is kept.
+- loss: the ``plus`` preset gets to the same val plateau (~0.80 after 3 epochs on the version-2 synthetic
+  set, the same as ``paper``) and costs ~40% more per step, so the paper loss is kept.
 - length: val SSIM plateaus after ~400 steps; 800 leave margin for a slower start.
 """
 from __future__ import annotations

@@ -505,3 +505,27 @@ split = "test"
     assert r.exit_code == 1 and "drop --layout" in one_error_line(r.output)
     r = run_cli("infer", "nosuch", "--manifest", str(m), "--checkpoint", str(data["ckpt"]))
     assert r.exit_code == 1 and "no recording 'nosuch'" in one_error_line(r.output)
+
+
+def test_infer_sees_the_pixels_training_saw(data, tmp_path, isolated_cache):
+    """decode -> rectify -> resize in infer gives exactly the frames the ingest stage wrote for training
+    (same code path, PairProcessor), for a calibration with a real rotation (non-trivial remap)."""
+    from pipeline import ingest, stereo_io
+    from pipeline.manifest import Recording
+
+    rot = cv2.Rodrigues(np.array([0.0, 0.02, 0.01]))[0]
+    K = np.array([[FOCAL, 0, (VIEW_W - 1) / 2], [0, FOCAL, (VIEW_H - 1) / 2], [0, 0, 1]])
+    cal_path = tmp_path / "rot.yaml"
+    C.write_calibration_yaml(cal_path, C.StereoCalibration(K, np.array([-0.1, 0.02, 0, 0, 0]), K, np.zeros(5), rot,
+                                                           np.array([-BASELINE, 0.0, 0.0]), (VIEW_W, VIEW_H)))
+    rec = Recording(id="clip", layout="side-by-side", video=data["clip"], calibration=cal_path)
+    folder = ingest.ingest_recording(rec, size=NET, progress=False)
+    trained_on = np.load(folder / "frames.npy")
+    src = stereo_io.open_source(data["clip"], "side-by-side")
+    rect = stereo_io.load_rectification(cal_path, src.view_size)
+    with src:
+        seen = np.concatenate(list(infer.decode_batches(src, rect, NET, batch_size=8)))
+    assert seen.shape == trained_on.shape == (FRAMES, 2, NET[1], NET[0], 3)
+    np.testing.assert_array_equal(seen, trained_on)
+    plain = cv2.resize(next(iter_frames(data["clip"]))[:, :VIEW_W], NET, interpolation=cv2.INTER_AREA)
+    assert np.abs(plain.astype(float) - seen[0, 0]).mean() > 2  # the remap did something
