@@ -1,8 +1,8 @@
 """``siamdepth demo`` / ``make demo``: the whole chain on the embedded synthetic default.
 
-synth (data/synthetic) -> dataset (ingest + shards) -> train Siamese and Basic (``cpu-default``,
-``cpu-default-basic``) -> infer on the held-out recording -> eval (Table 2). Every stage is cached, so a
-second run only prints the results. Nothing here knows a path of its own: each stage returns its output
+synth (data/synthetic) -> dataset (ingest + shards) -> train Basic and Siamese (``cpu-default-basic``,
+``cpu-default``; the Siamese last, so a bare ``siamdepth infer`` afterwards uses it) -> infer on the
+held-out recording -> eval (Table 2). Every stage is cached, so a second run only prints the results. Nothing here knows a path of its own: each stage returns its output
 folder and this module hands it to the next one.
 """
 from __future__ import annotations
@@ -16,7 +16,10 @@ from . import config, evaluate, infer, sample, synth, train
 from .manifest import DEFAULT_MANIFEST, load_manifest
 
 DEFAULT_PAIRS = 4000  # the synthetic set has ~2,400 training frames; more pairs only repeat them
-TRAIN_CONFIGS = ("cpu-default", "cpu-default-basic")
+#: trained in this order: the Siamese last, so that it is the newest run, which a bare `siamdepth infer` uses.
+TRAIN_CONFIGS = ("cpu-default-basic", "cpu-default")
+#: rows of Table 2 / the model of the infer step (first).
+EVAL_CONFIGS = ("cpu-default", "cpu-default-basic")
 
 
 @dataclass
@@ -44,7 +47,7 @@ def run(pairs: int = DEFAULT_PAIRS, seed: int = 0, log: Callable[[str], None] = 
         log(f"== 3/5 train ({i + 1}/{len(TRAIN_CONFIGS)}): {name}")
         runs[name] = train.main(config.load_config(name), dataset, resume=True)  # a killed demo continues
         log(str(runs[name]))
-    checkpoints = [runs[n] / "best.pt" for n in TRAIN_CONFIGS]
+    checkpoints = [runs[n] / "best.pt" for n in EVAL_CONFIGS]
 
     test = [r for r in load_manifest(DEFAULT_MANIFEST) if r.split == "test"]
     log(f"== 4/5 infer: {', '.join(r.id for r in test)} with {checkpoints[0]}")
