@@ -21,6 +21,9 @@ from models.stereo import StereoNet
 from pipeline import cache, train
 from pipeline.checkpoint import load_checkpoint
 
+# the tiny dataset's pairs are uniform shifts: a constant map is the right answer, and train warns about it
+pytestmark = pytest.mark.filterwarnings("ignore:.*spatially constant:pipeline.errors.SiamdepthWarning")
+
 STEPS = 3
 
 

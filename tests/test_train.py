@@ -20,10 +20,13 @@ import torch
 from pipeline import augment, cache, train
 from pipeline.checkpoint import load_checkpoint
 from pipeline.config import AugmentConfig, LossSection, TrainConfig, load_config, preset_names
-from pipeline.errors import SiamdepthError
+from pipeline.errors import SiamdepthError, SiamdepthWarning
 
 W, H = 64, 32
 
+
+# the tiny dataset's pairs are uniform shifts: a constant map is the right answer, and train warns about it
+pytestmark = pytest.mark.filterwarnings("ignore:.*spatially constant:pipeline.errors.SiamdepthWarning")
 
 # ------------------------------------------------------------------------------------------------
 # the tiny dataset
@@ -196,12 +199,13 @@ def test_colour_augmentation_same_for_both_views_and_deterministic():
 # the stage
 
 
-@pytest.mark.filterwarnings("ignore:.*spatially constant")  # the tiny pairs ARE uniform shifts
 def test_tiny_run_outputs_cache_and_rerun(tiny_ds, monkeypatch, capsys):
     from pipeline.config import OptimConfig
 
     cfg = tiny_config(optim=OptimConfig(lr=3e-3, lr_step=1))
-    folder = train.main(cfg, tiny_ds, progress=False)
+    # the tiny pairs ARE uniform shifts, so the trained map is constant and the run says so
+    with pytest.warns(SiamdepthWarning, match="spatially constant"):
+        folder = train.main(cfg, tiny_ds, progress=False)
     assert folder.parent == cache.cache_root() / "train" and cache.is_done(folder)
     for name in ("config.json", "metrics.csv", "loss.png", "best.pt", "last.pt", "manifest.json"):
         assert (folder / name).is_file(), name
@@ -224,6 +228,7 @@ def test_tiny_run_outputs_cache_and_rerun(tiny_ds, monkeypatch, capsys):
     last = load_checkpoint(folder / "last.pt")
     assert last["epoch"] == 3 and len(last["metrics"]) == 4
     m = cache.read_manifest(folder)
+    assert m["collapsed"] is True and m["final_val_disp_std_px"] < train.COLLAPSE_STD_PX
     assert m["untrained_val_ssim"] == pytest.approx(float(rows[0]["val_ssim"]))
     assert train.latest_run() == folder
 
