@@ -5,7 +5,8 @@
 same frames, and writes into ``out_dir`` (default ``outputs/eval/``), atomically (a temporary folder beside
 it, renamed into place; a folder holding files that eval did not write is never replaced):
 
-    table2.md, table2.csv   one row per method: mean_ssim, std_ssim (the paper's measure), epe_px, bad1_pct,
+    table2.md, table2.csv   one row per method: mean_ssim, std_ssim (the paper's measure), epe_px,
+                            epe_scaled_px (per-frame median scaling, ``metrics.epe_scaled``), bad1_pct,
                             bad3_pct, absrel, rmse_mm, density_pct (where GT exists), fps, frames, source,
                             note; plus the paper's own Table 2 figures as rows with source "paper"
     frames_<method>.csv     per frame: ssim_left, ssim_right and the GT metrics
@@ -40,7 +41,7 @@ from tqdm import tqdm
 from . import baselines, cache, metrics
 from .errors import SiamdepthError
 
-VERSION = 1
+VERSION = 2
 DEFAULT_OUT = Path("outputs/eval")
 DEFAULT_SIZE = (192, 96)
 DEFAULT_METHODS = ("ELAS", "SGBM", "BM", "nets")
@@ -53,10 +54,10 @@ PAPER_TABLE2 = (("ELAS", 0.473, 0.079), ("SPS", 0.547, 0.092), ("Basic", 0.555, 
 PAPER_NOTE = "Ye et al. Table 2, their in-vivo nephrectomy test video (3000 pairs), not this data"
 SPS_NOTE = "SPS (Yamaguchi et al. 2014) has no maintained Python package; not run here (the paper's figure is below)"
 
-COLUMNS = ("method", "mean_ssim", "std_ssim", "epe_px", "bad1_pct", "bad3_pct", "absrel", "rmse_mm",
-           "density_pct", "fps", "frames", "source", "note")
-FRAME_COLUMNS = ("recording", "frame", "ssim_left", "ssim_right", "epe_px", "bad1_pct", "bad3_pct", "absrel",
-                 "rmse_mm", "density_pct")
+COLUMNS = ("method", "mean_ssim", "std_ssim", "epe_px", "epe_scaled_px", "bad1_pct", "bad3_pct", "absrel",
+           "rmse_mm", "density_pct", "fps", "frames", "source", "note")
+FRAME_COLUMNS = ("recording", "frame", "ssim_left", "ssim_right", "epe_px", "epe_scaled_px", "bad1_pct", "bad3_pct",
+                 "absrel", "rmse_mm", "density_pct")
 OUT_NAMES = ("table2.md", "table2.csv", "ssim_box.png", "qualitative.png", "eval.json")
 _FRAMES_RE = re.compile(r"^frames_[A-Za-z0-9._-]+\.csv$")
 
@@ -316,7 +317,8 @@ def evaluate_method(method, test_set: list[TestRecording], device: torch.device,
                         f = acc.add(d_l[j], rec.gt_left[fi], None if v_l is None else v_l[j],
                                     rec.focal_px, rec.baseline_mm)
                         res.gt_frames += 1
-                        row.update({"epe_px": f.epe_px, "bad1_pct": f.bad1_pct, "bad3_pct": f.bad3_pct,
+                        row.update({"epe_px": f.epe_px, "epe_scaled_px": f.epe_scaled_px,
+                                    "bad1_pct": f.bad1_pct, "bad3_pct": f.bad3_pct,
                                     "absrel": f.absrel, "rmse_mm": f.rmse_mm, "density_pct": f.density_pct})
                     else:
                         dens = 100.0 * (float(v_l[j].mean()) if v_l is not None else 1.0)
@@ -351,7 +353,8 @@ def summary_rows(results: list[MethodResult], unavailable: list[tuple[str, str]]
         mean, std = metrics.pooled_ssim(r.ssim_left, r.ssim_right)
         gt = r.gt
         rows.append({"method": r.name, "mean_ssim": mean, "std_ssim": std,
-                     "epe_px": gt.epe_px if gt else _nan(), "bad1_pct": gt.bad1_pct if gt else _nan(),
+                     "epe_px": gt.epe_px if gt else _nan(),
+                     "epe_scaled_px": gt.epe_scaled_px if gt else _nan(), "bad1_pct": gt.bad1_pct if gt else _nan(),
                      "bad3_pct": gt.bad3_pct if gt else _nan(), "absrel": gt.absrel if gt else _nan(),
                      "rmse_mm": gt.rmse_mm if gt else _nan(),
                      "density_pct": gt.density_pct if gt else r.density_all_pct,
@@ -376,7 +379,7 @@ def _fmt(v, digits: int) -> str:
     return str(v)
 
 
-_DIGITS = {"mean_ssim": 3, "std_ssim": 3, "epe_px": 2, "bad1_pct": 1, "bad3_pct": 1, "absrel": 3,
+_DIGITS = {"mean_ssim": 3, "std_ssim": 3, "epe_px": 2, "epe_scaled_px": 2, "bad1_pct": 1, "bad3_pct": 1, "absrel": 3,
            "rmse_mm": 2, "density_pct": 1, "fps": 1}
 
 
@@ -393,9 +396,9 @@ def write_table_csv(rows: list[dict], path: Path) -> None:
 def format_markdown(rows: list[dict], meta: dict) -> str:
     """Table 2 as markdown: measured rows first, then the paper's, with a header saying what was run."""
     w, h = meta["size"]
-    head = ["Method", "Mean SSIM", "Std SSIM", f"EPE (px @ {w}x{h})", "bad-1 %", "bad-3 %", "abs-rel",
+    head = ["Method", "Mean SSIM", "Std SSIM", f"EPE (px @ {w}x{h})", "EPE median-scaled", "bad-1 %", "bad-3 %", "abs-rel",
             "RMSE (mm)", "density %", "frames/s", "source"]
-    keys = ["method", "mean_ssim", "std_ssim", "epe_px", "bad1_pct", "bad3_pct", "absrel", "rmse_mm",
+    keys = ["method", "mean_ssim", "std_ssim", "epe_px", "epe_scaled_px", "bad1_pct", "bad3_pct", "absrel", "rmse_mm",
             "density_pct", "fps", "source"]
     lines = [f"# Table 2: SSIM of reconstructions from estimated disparity ({meta['split']} split)", "",
              f"Data: {meta['frames']} frames of {', '.join(meta['recordings'])} from `{meta['manifest']}`, "
@@ -415,6 +418,9 @@ def format_markdown(rows: list[dict], meta: dict) -> str:
     notes = ["", "Notes:",
              "- Mean/Std SSIM: per-image SSIM (Gaussian window sigma 1.5) of I_l vs I_l* and I_r vs I_r*, "
              "both views pooled (as the paper); every method's disparity goes through the same warp.",
+             "- EPE median-scaled: EPE after scaling each frame's D_l by median(GT) / median(D_l): the error of "
+             "the map's shape without its global scale (an unseen scene's scale is a guess for a network that sees "
+             "one image; a matcher measures it).",
              "- density: % of valid-GT pixels (all pixels without GT) that the method estimated itself, before "
              "its invalid pixels were filled (classical matchers: LR check, then the background-side row fill).",
              "- frames/s: both disparity maps per frame, measured in this run on this machine"

@@ -8,6 +8,10 @@ disparity with NaN = invalid. Depth is ``Z = focal_px * baseline_mm / d`` (mm) w
 of the same image size as the disparity.
 
 * ``epe``: end-point error, mean ``|d - gt|`` (px) over valid-GT pixels.
+* ``epe_scaled``: EPE after scaling each frame's prediction by ``median(gt) / median(pred)`` over its
+  valid-GT pixels (the median scaling of monocular depth evaluation): what remains is the error of the map's
+  SHAPE, without its global scale. A network that sees one image at test time has to guess an unseen scene's
+  absolute scale; a stereo matcher measures it, so for matchers the two EPEs are close.
 * ``bad_pct``: % of valid-GT pixels with ``|d - gt| > threshold`` px (bad-1, bad-3).
 * ``depth_errors``: abs-rel ``mean(|Z - Z_gt| / Z_gt)`` and RMSE ``sqrt(mean((Z - Z_gt)^2))`` (mm) over
   valid-GT pixels with positive GT disparity; predicted disparities are clamped to ``MIN_DISP`` first (a zero
@@ -50,6 +54,25 @@ def epe(pred: np.ndarray, gt: np.ndarray, valid: np.ndarray | None = None) -> fl
     return float(np.abs(pred[m] - gt[m]).mean()) if m.any() else float("nan")
 
 
+def median_scale(pred: np.ndarray, gt: np.ndarray) -> float:
+    """``median(gt) / median(pred)`` over pixels where both are finite (1.0 when the prediction's median is
+    not positive). pred, gt: arrays of one shape."""
+    ok = np.isfinite(pred) & np.isfinite(gt)
+    if not ok.any():
+        return 1.0
+    mp = float(np.median(pred[ok]))
+    return float(np.median(gt[ok])) / mp if mp > 0 else 1.0
+
+
+def epe_scaled(pred: np.ndarray, gt: np.ndarray, valid: np.ndarray | None = None) -> float:
+    """EPE of ``pred * median_scale(pred, gt)`` over valid-GT pixels (px)."""
+    pred, gt = _check(pred, gt)
+    m = _valid_gt(gt, valid)
+    if not m.any():
+        return float("nan")
+    return float(np.abs(pred[m] * median_scale(pred[m], gt[m]) - gt[m]).mean())
+
+
 def bad_pct(pred: np.ndarray, gt: np.ndarray, threshold: float, valid: np.ndarray | None = None) -> float:
     """% of valid-GT pixels whose error exceeds ``threshold`` px (strictly greater); NaN if none."""
     pred, gt = _check(pred, gt)
@@ -90,6 +113,7 @@ class FrameGT:
     """GT metrics of one frame (NaN where not computable)."""
 
     epe_px: float
+    epe_scaled_px: float
     bad1_pct: float
     bad3_pct: float
     absrel: float
@@ -106,6 +130,7 @@ class GTAccumulator:
         self.n = 0  # valid-GT pixels
         self.n_depth = 0
         self.abs_err = 0.0
+        self.abs_err_scaled = 0.0
         self.bad1 = 0
         self.bad3 = 0
         self.absrel = 0.0
@@ -118,9 +143,11 @@ class GTAccumulator:
         m = _valid_gt(gt)
         n = int(m.sum())
         err = np.abs(pred[m] - gt[m])
+        err_s = np.abs(pred[m] * median_scale(pred[m], gt[m]) - gt[m]) if n else err
         dens = np.asarray(pred_valid, bool)[m] if pred_valid is not None else np.ones(n, bool)
         self.n += n
         self.abs_err += float(err.sum())
+        self.abs_err_scaled += float(err_s.sum())
         self.bad1 += int((err > 1).sum())
         self.bad3 += int((err > 3).sum())
         self.dense += int(dens.sum())
@@ -137,17 +164,17 @@ class GTAccumulator:
                 self.sq_depth += float(sq.sum())
                 absrel, rmse = float(rel.mean()), float(np.sqrt(sq.mean()))
         if n == 0:
-            return FrameGT(*(float("nan"),) * 6, 0)
-        return FrameGT(float(err.mean()), 100.0 * float((err > 1).mean()), 100.0 * float((err > 3).mean()),
+            return FrameGT(*(float("nan"),) * 7, 0)
+        return FrameGT(float(err.mean()), float(err_s.mean()), 100.0 * float((err > 1).mean()), 100.0 * float((err > 3).mean()),
                        absrel, rmse, 100.0 * float(dens.mean()), n)
 
     def totals(self) -> FrameGT:
         nan = float("nan")
         if self.n == 0:
-            return FrameGT(nan, nan, nan, nan, nan, nan, 0)
+            return FrameGT(nan, nan, nan, nan, nan, nan, nan, 0)
         absrel = self.absrel / self.n_depth if self.n_depth else nan
         rmse = float(np.sqrt(self.sq_depth / self.n_depth)) if self.n_depth else nan
-        return FrameGT(self.abs_err / self.n, 100.0 * self.bad1 / self.n, 100.0 * self.bad3 / self.n,
+        return FrameGT(self.abs_err / self.n, self.abs_err_scaled / self.n, 100.0 * self.bad1 / self.n, 100.0 * self.bad3 / self.n,
                        absrel, rmse, 100.0 * self.dense / self.n, self.n)
 
 
@@ -182,5 +209,5 @@ def pooled_ssim(ssim_left: np.ndarray, ssim_right: np.ndarray) -> tuple[float, f
     return float(v.mean()), float(v.std())
 
 
-__all__ = ["MIN_DISP", "epe", "bad_pct", "disparity_to_depth", "depth_errors", "density", "FrameGT",
-           "GTAccumulator", "reconstruction_ssim", "pooled_ssim"]
+__all__ = ["MIN_DISP", "epe", "epe_scaled", "median_scale", "bad_pct", "disparity_to_depth", "depth_errors",
+           "density", "FrameGT", "GTAccumulator", "reconstruction_ssim", "pooled_ssim"]

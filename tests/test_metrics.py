@@ -82,6 +82,23 @@ def test_accumulator_pools_pixels_and_reports_frames():
     assert math.isnan(metrics.GTAccumulator().totals().epe_px)
 
 
+def test_median_scaled_epe_removes_the_global_scale_only():
+    gt = np.array([[4.0, 6.0, np.nan], [8.0, 10.0, 12.0]])
+    assert metrics.median_scale(1.5 * gt, gt) == pytest.approx(1 / 1.5)
+    assert metrics.epe_scaled(1.5 * gt, gt) == pytest.approx(0.0, abs=1e-12)  # right shape, wrong scale
+    assert metrics.epe(1.5 * gt, gt) == pytest.approx(0.5 * np.nanmean(gt))
+    flat = np.full_like(gt, 3.0)  # a constant map at any scale: errors around the GT median (8)
+    assert metrics.epe_scaled(flat, gt) == pytest.approx(np.mean([4, 2, 0, 2, 4]))
+    assert metrics.median_scale(np.zeros_like(gt), gt) == 1.0  # no positive median: left unscaled
+    assert math.isnan(metrics.epe_scaled(gt, np.full_like(gt, np.nan)))
+    acc = metrics.GTAccumulator()
+    f1 = acc.add(2 * gt, gt)
+    f2 = acc.add(np.full((1, 2), 1.0), np.array([[1.0, 3.0]]))  # median 2 -> scale 2: |2 - 1|, |2 - 3|
+    assert f1.epe_scaled_px == pytest.approx(0.0, abs=1e-12) and f1.epe_px == pytest.approx(8.0)
+    assert f2.epe_scaled_px == pytest.approx(1.0)
+    assert acc.totals().epe_scaled_px == pytest.approx(2 / 7)  # pixel-pooled: 5 + 2 pixels
+
+
 def _shifted_pair(w=64, h=32, d=3, seed=0):
     """I_r = I_l shifted left by d (a left pixel x is seen in the right view at x - d), with flat bands at both
     ends so that the border columns (sampled outside the other view) are reproduced too."""
