@@ -502,13 +502,20 @@ def plot_curves(path: Path, rows: list[dict], title: str = "") -> None:
 
     fig, (a1, a2) = plt.subplots(1, 2, figsize=(10, 4))
     trained = [r for r in rows if r["epoch"] > 0]
-    for term in LOSS_TERMS:
+    a1c = None
+    for i, term in enumerate(LOSS_TERMS):
         ys = [r[term] for r in trained]
         if ys and (term == "loss" or any(abs(y) > 0 for y in ys)):
-            a1.plot([r["epoch"] for r in trained], ys, marker="o", label=term)
+            ax = a1
+            if term == "l_c":  # pixels, not the photometric terms' intensity units: its own axis
+                ax = a1c = a1.twinx()
+                ax.set_ylabel("l_c (px)")
+            ax.plot([r["epoch"] for r in trained], ys, marker="o", label=term, color=f"C{i}")
     a1.set_xlabel("epoch")
     a1.set_ylabel("training loss (epoch mean)")
-    a1.legend()
+    handles = [h for ax in (a1, a1c) if ax is not None for h in ax.get_legend_handles_labels()[0]]
+    if handles:
+        a1.legend(handles=handles)
     a1.grid(alpha=0.3)
     for key in ("val_ssim", "test_ssim"):
         pts = [(r["epoch"], r[key]) for r in rows if r.get(key) is not None]
