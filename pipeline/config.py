@@ -22,18 +22,18 @@ Presets
 40 epochs, batch 16 / 25, width 1.0, 192x96, paper loss).
 
 ``cpu-default`` (``make train``; ``cpu-default-basic`` is the same with ``arch: basic``): siamese, width
-0.125, paper loss, batch 8, Adam 3e-3 halved every 5 epochs, 8 epochs of 100 steps (6,400 pairs, 1.6
+0.125, paper loss, batch 8, Adam 1e-3 halved every 5 epochs, 8 epochs of 100 steps (6,400 pairs, 1.6
 passes over the default 4,000-pair dataset). Chosen on the val shard of the default synthetic dataset
 (the test recording was logged but not used to choose):
-- lr: with the paper's 1e-4 (and 3e-4, 1e-3) the disparity stayed at its initial ~2.7 px for the first
-  few hundred steps (val SSIM flat at the untrained value); 3e-3 leaves that plateau within ~200 steps.
-  A short CPU schedule has no room for the slow start, hence the higher lr. (Measured in session 1 with l_c
-  in pixels inside the loss, which drove the net to a constant map; with l_c / W (``lc_units="width"``,
-  the default since) 1e-3 also leaves the initial value within 100 steps, and 3e-3 reaches its val
-  plateau after the first epoch.)
+- lr: session 1 chose 3e-3 because at <= 1e-3 the disparity stayed at its initial ~2.7 px for hundreds of
+  steps -- measured with l_c in pixels inside the loss, which also drove the net to a constant map. With
+  l_c / W (``lc_units="width"``, the default since session 2), on the version-2 default set: Siamese best
+  val SSIM 0.894 at 3e-3 vs 0.934 at 1e-3; Basic 0.912 vs 0.941 (8 epochs each; lower training loss too).
+  Also tried there (Siamese, lr 3e-3): alpha_c = 0.1 -> best val 0.885, alpha_c = 0 -> 0.887 (and a
+  lower held-out SSIM, 0.80-0.82), so the paper's alpha_c = 1 is kept.
 - width: 0.25 made the same val progress per step as 0.125 at ~2.5x the time per pair.
-- loss: the ``plus`` preset gets to the same val plateau (~0.80 after 3 epochs on the version-2 synthetic
-  set, the same as ``paper``) and costs ~40% more per step, so the paper loss is kept.
+- loss: the ``plus`` preset (lr 3e-3, version-2 set) reached val 0.848 after 6 epochs against ``paper``'s
+  0.882, at ~40% more time per step, so the paper loss is kept.
 - length: val SSIM plateaus after ~400 steps; 800 leave margin for a slower start.
 """
 from __future__ import annotations
