@@ -44,18 +44,22 @@ def ssim_map(
         x, y = x.to(dtype), y.to(dtype)
         b, c, h, w = x.shape
         g = gaussian_window(sigma, truncate, dtype, x.device)
-        stack = torch.cat([x, y, x * x, y * y, x * y], dim=1)  # (B, 5C, H, W)
+        # (B, 5C, H, W) built in channels_last memory (the cat writes NHWC; the permutes are views): the
+        # depthwise convs below run several times faster on CPU in that layout (measured: SSIM 2x faster)
+        xh, yh = x.permute(0, 2, 3, 1), y.permute(0, 2, 3, 1)
+        stack = torch.cat([xh, yh, xh * xh, yh * yh, xh * yh], dim=-1).permute(0, 3, 1, 2)
         n = stack.shape[1]
-        # separable "valid" Gaussian filtering: rows then columns, one group per channel
-        f = F.conv2d(stack, g.view(1, 1, 1, win).expand(n, 1, 1, win), groups=n)
-        f = F.conv2d(f, g.view(1, 1, win, 1).expand(n, 1, win, 1), groups=n)  # (B, 5C, H - 2r, W - 2r)
+        # separable "valid" Gaussian filtering: rows then columns, one group per channel (contiguous weights:
+        # an expanded, stride-0 weight tensor takes a slower path)
+        f = F.conv2d(stack, g.view(1, 1, 1, win).repeat(n, 1, 1, 1), groups=n)
+        f = F.conv2d(f, g.view(1, 1, win, 1).repeat(n, 1, 1, 1), groups=n)  # (B, 5C, H - 2r, W - 2r)
         mu_x, mu_y, e_xx, e_yy, e_xy = f.split(c, dim=1)
-        var_x = e_xx - mu_x * mu_x
-        var_y = e_yy - mu_y * mu_y
-        cov = e_xy - mu_x * mu_y
+        mu_xy = mu_x * mu_y
+        mu_sq = mu_x * mu_x + mu_y * mu_y
         c1, c2 = (K1 * data_range) ** 2, (K2 * data_range) ** 2
-        num = (2 * mu_x * mu_y + c1) * (2 * cov + c2)
-        den = (mu_x * mu_x + mu_y * mu_y + c1) * (var_x + var_y + c2)
+        # cov = e_xy - mu_xy, var_x + var_y = e_xx + e_yy - mu_sq
+        num = (2 * mu_xy + c1) * (2 * (e_xy - mu_xy) + c2)
+        den = (mu_sq + c1) * (e_xx + e_yy - mu_sq + c2)
         return num / den
 
 
