@@ -230,12 +230,11 @@ def score_batch(left: torch.Tensor, right: torch.Tensor, d_l: torch.Tensor, d_r:
     from models.ssim import ssim
     from models.warp import reconstruct_left, reconstruct_right, warp_horizontal
 
-    cl = torch.channels_last  # the SSIM's grouped Gaussian convolutions are ~30% faster on NHWC memory
     left, right = left.float(), right.float()
     rec_l = reconstruct_left(right.contiguous(), d_l)
     rec_r = reconstruct_right(left.contiguous(), d_r)
-    s_l = ssim(left.contiguous(memory_format=cl), rec_l.contiguous(memory_format=cl))
-    s_r = ssim(right.contiguous(memory_format=cl), rec_r.contiguous(memory_format=cl))
+    s_l = ssim(left, rec_l)  # (models.ssim lays its stack out in NHWC memory itself)
+    s_r = ssim(right, rec_r)
     lr = (d_l - warp_horizontal(d_r, d_l, -1)).abs().mean(dim=(1, 2, 3))  # Eq. 3, our sign convention
     flat = d_l.flatten(1)
     n = flat.shape[1]
