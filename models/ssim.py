@@ -42,7 +42,7 @@ def ssim_map(
     dtype = torch.float64 if torch.float64 in (x.dtype, y.dtype) else torch.float32
     with torch.autocast(device_type=x.device.type, enabled=False):
         x, y = x.to(dtype), y.to(dtype)
-        b, c, h, w = x.shape
+        c = x.shape[1]
         g = gaussian_window(sigma, truncate, dtype, x.device)
         # (B, 5C, H, W) built in channels_last memory (the cat writes NHWC; the permutes are views): the
         # depthwise convs below run several times faster on CPU in that layout (measured: SSIM 2x faster)
