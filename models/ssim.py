@@ -54,13 +54,14 @@ def ssim_map(
         f = F.conv2d(stack, g.view(1, 1, 1, win).repeat(n, 1, 1, 1), groups=n)
         f = F.conv2d(f, g.view(1, 1, win, 1).repeat(n, 1, 1, 1), groups=n)  # (B, 5C, H - 2r, W - 2r)
         mu_x, mu_y, e_xx, e_yy, e_xy = f.split(c, dim=1)
-        mu_xy = mu_x * mu_y
-        mu_sq = mu_x * mu_x + mu_y * mu_y
         c1, c2 = (K1 * data_range) ** 2, (K2 * data_range) ** 2
-        # cov = e_xy - mu_xy, var_x + var_y = e_xx + e_yy - mu_sq
-        num = (2 * mu_xy + c1) * (2 * (e_xy - mu_xy) + c2)
-        den = (mu_sq + c1) * (e_xx + e_yy - mu_sq + c2)
-        return num / den
+        # cov = e_xy - mu_xy, var_x + var_y = e_xx + e_yy - mu_sq; in-place where a temporary is ours
+        # (the same operations in the same order: values unchanged, ~10 % fewer passes over memory)
+        mu_xy = mu_x * mu_y
+        mu_sq = mu_x.square().add_(mu_y.square())
+        num = (mu_xy * 2 + c1).mul_((e_xy - mu_xy).mul_(2).add_(c2))
+        den = (mu_sq + c1).mul_((e_xx + e_yy).sub_(mu_sq).add_(c2))
+        return num.div_(den)
 
 
 def ssim(x: torch.Tensor, y: torch.Tensor, data_range: float = 1.0) -> torch.Tensor:

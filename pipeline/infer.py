@@ -5,7 +5,11 @@ Pipeline (streamed, memory bounded whatever the recording's length)::
     decode -> split -> rectify -> resize   (decode thread, bounded queue of batches)
       -> network forward, both views       (main thread: ``StereoNet.predict``, ``torch.inference_mode``)
       -> I_l* = I_r(x - D_l), I_r* = I_l(x + D_r)   (``models.warp``), per-frame SSIM (``models.ssim``), stats
-      -> colour map + H.264 + CSV rows      (encode thread, bounded queue)
+         -> colour map + H.264 + CSV rows   (both in the encode thread, bounded queue)
+
+On a CPU the decoder and the H.264 encoder run single-threaded: the cores are the network's, and FFmpeg's
+frame threads only add synchronisation there (the encoder is single-threaded everywhere: its frames are
+small, and its output is then byte-identical across machines).
 
 ``infer_batch`` is the pure per-batch function (tensors in, tensors out; ``forward_disparity`` +
 ``score_batch``); ``infer_recording`` is the wrapper that reads and writes; ``infer_manifest`` runs it over a
@@ -75,7 +79,7 @@ from .errors import SiamdepthError
 from .threads import Worker, prefetch
 
 STAGE = "infer"
-VERSION = 1
+VERSION = 2  # 2: encoder single-threaded (other mp4 bytes)
 MARKER = ".siamdepth-infer.json"
 VIDEO = "disparity.mp4"
 CSV_NAME = "ssim.csv"
@@ -350,7 +354,7 @@ class OutputWriter:
         # per-frame values for the summary's mean/std and ssim.png: 8 bytes per value (~80 bytes per frame)
         self.values: dict[str, array.array] = {c: array.array("d") for c in columns}
         self.frames = 0
-        self.video = VideoWriter(folder / VIDEO, fps)
+        self.video = VideoWriter(folder / VIDEO, fps, threads=1)
         self._csv_fh = open(folder / CSV_NAME, "w", newline="")
         self._csv = csv.writer(self._csv_fh)
         self._csv.writerow(columns)
@@ -445,7 +449,18 @@ def stream(source, rect, lm: LoadedModel, folder: Path, *, size: tuple[int, int]
     writer = OutputWriter(folder, fps=source.fps, frame_offset=(source.frame_range or (0, 0))[0], columns=columns,
                           colour_limit=(0.0, max_disp * net_w) if max_disp else None, preview_at=preview_at,
                           save_raw=save_raw, disp_scale=disp_scale, focal_baseline=focal_baseline)
-    worker = Worker(writer.write, QUEUE_DEPTH, "siamdepth-infer-encode")
+
+    def score_and_write(job: tuple) -> None:
+        # encode thread: warp + SSIM + statistics, then colour map + H.264 + CSV. The main thread only runs the
+        # network, so it never waits for scoring (measured on 2 CPU cores: end-to-end / network-only fps
+        # ~0.85 -> ~0.89 with the scoring moved here)
+        left, right, d_l, d_r, frames, first, with_recon = job
+        with torch.inference_mode():
+            res = score_batch(left, right, d_l, d_r, disp_scale=disp_scale, focal_baseline=focal_baseline)
+            item = to_item(res, frames, first, with_recon)
+        writer.write(item)
+
+    worker = Worker(score_and_write, QUEUE_DEPTH, "siamdepth-infer-encode")
     bar = tqdm(total=total or None, desc=desc, unit="frame", file=sys.stderr, disable=not progress,
                dynamic_ncols=True, leave=False)
     batches = prefetch(decode_batches(source, rect, size, batch_size), QUEUE_DEPTH, "siamdepth-infer-decode")
@@ -462,9 +477,8 @@ def stream(source, rect, lm: LoadedModel, folder: Path, *, size: tuple[int, int]
                 if pin:
                     t = t.pin_memory()
                 left, right = frames_to_tensors(t.to(device, non_blocking=True))
-                res = infer_batch(model, left, right, precision=precision, disp_scale=disp_scale,
-                                  focal_baseline=focal_baseline)
-                worker.put(to_item(res, frames, done, any(done <= k < done + n for k in preview_at)))
+                d_l, d_r = forward_disparity(model, left, right, precision)
+                worker.put((left, right, d_l, d_r, frames, done, any(done <= k < done + n for k in preview_at)))
                 done += n
                 bar.update(n)
         worker.close()
@@ -621,7 +635,8 @@ def infer_recording(inp: InferInput, lm: LoadedModel, *, out: Path | None = None
     if inp.calibration is None and not inp.rectified:
         raise SiamdepthError("no calibration given and the input is not marked rectified (--calib or --rectified)",
                              inp.video)
-    source = stereo_io.open_source(inp.video, inp.layout, right=inp.right, frame_range=inp.frame_range)
+    source = stereo_io.open_source(inp.video, inp.layout, right=inp.right, frame_range=inp.frame_range,
+                                   threads=1 if device.type == "cpu" else 0)
     try:
         rect = stereo_io.load_rectification(inp.calibration, source.view_size, rectified=inp.rectified)
         fb = None if rect is None else rect.focal_px * rect.baseline_mm

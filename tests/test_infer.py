@@ -529,3 +529,23 @@ def test_infer_sees_the_pixels_training_saw(data, tmp_path, isolated_cache):
     np.testing.assert_array_equal(seen, trained_on)
     plain = cv2.resize(next(iter_frames(data["clip"]))[:, :VIEW_W], NET, interpolation=cv2.INTER_AREA)
     assert np.abs(plain.astype(float) - seen[0, 0]).mean() > 2  # the remap did something
+
+
+def test_bench_infer_figures_are_consistent(tmp_path):
+    """``bench infer`` (cpu-default only, a tiny clip) reports every figure the issue names, from one run, and
+    its ratios are the quotients of its own numbers (the speeds themselves are not asserted: not a timed test)."""
+    from pipeline import bench_infer
+
+    (r,) = bench_infer.run_bench(frames=16, batch_size=4, clip_size=(128, 64), log=lambda m: None, wide=False)
+    assert r["frames_short"] == 16 and r["frames_long"] == 64
+    assert set(r["stage_ms"]) == set(bench_infer.STAGES)
+    for k in ("network_fps", "end_to_end_fps", "stage_sum_ms", "end_to_end_ms", "peak_rss_mb_short",
+              "peak_rss_mb_long", "network_fps_best_short"):
+        assert np.isfinite(r[k]) and r[k] > 0, k
+    assert r["stage_sum_ms"] == pytest.approx(sum(r["stage_ms"].values()))
+    assert r["ratio_vs_network"] == pytest.approx(r["end_to_end_fps"] / r["network_fps"])
+    assert r["ratio_vs_stage_sum"] == pytest.approx(r["stage_sum_ms"] / r["end_to_end_ms"])
+    assert r["end_to_end_ms"] == pytest.approx(min(r["end_to_end_ms_short"], r["end_to_end_ms_long"]))
+    # the stricter reference is the best of shorter stretches: never slower than the window reference
+    assert r["network_fps_best_short"] >= r["network_fps"] * 0.999
+    assert "end-to-end fps / network fps" in bench_infer.format_table([r])
