@@ -47,11 +47,19 @@ def _sync(device: torch.device) -> None:
         torch.cuda.synchronize(device)
 
 
+def _amp(cfg: TrainConfig, device: torch.device) -> bool:
+    """bf16 autocast as ``train`` resolves the config's precision on this device."""
+    from .precision import pick_precision
+
+    return pick_precision(device, cfg.precision) == "bf16"
+
+
 def _setup(cfg: TrainConfig, device: torch.device):
     from models.stereo import StereoNet
 
     torch.manual_seed(cfg.seed)
-    model = train.wrap_model(StereoNet(cfg.model.stereo_config()), cfg, device, train.DistInfo())
+    model = train.wrap_model(StereoNet(cfg.model.stereo_config()), cfg, device, train.DistInfo(),
+                             channels_last=_amp(cfg, device))
     opt = torch.optim.Adam(model.parameters(), lr=cfg.optim.lr)
     return model, opt
 
@@ -62,8 +70,8 @@ def model_only(cfg: TrainConfig, device: torch.device, steps: int, model, opt) -
 
     w, h = cfg.size
     b = cfg.batch_size
-    amp = device.type == "cuda"
-    fmt = torch.channels_last if device.type == "cuda" else torch.contiguous_format
+    amp = _amp(cfg, device)
+    fmt = torch.channels_last if device.type == "cuda" or amp else torch.contiguous_format
     left = torch.rand(b, 3, h, w, device=device).contiguous(memory_format=fmt)
     right = torch.rand(b, 3, h, w, device=device).contiguous(memory_format=fmt)
     loss_cfg = cfg.loss.loss_config()
@@ -88,7 +96,7 @@ def loop(cfg: TrainConfig, device: torch.device, steps: int, model, opt, loader,
     sampler.set_epoch(epoch)
     stats = train.train_one_epoch(model, loader, opt, cfg.loss.loss_config(), device, epoch=epoch,
                                   arch=cfg.model.arch, augment_cfg=cfg.augment, seed=cfg.seed,
-                                  amp=device.type == "cuda", max_steps=steps, progress=False)
+                                  amp=_amp(cfg, device), max_steps=steps, progress=False)
     return stats.pairs_per_s
 
 
@@ -108,6 +116,7 @@ def bench_one(label: str, cfg: TrainConfig, dataset_dir: Path, device: torch.dev
     best_mo, best_lp = max(mo), max(lp)
     return {"model": label, "arch": cfg.model.arch, "width": cfg.model.width, "batch_size": cfg.batch_size,
             "size": list(cfg.size), "num_workers": cfg.num_workers, "device": str(device),
+            "precision": "bf16" if _amp(cfg, device) else "fp32",
             "threads": torch.get_num_threads(), "steps": steps, "trials": trials,
             "model_only_pairs_per_s": best_mo, "loop_pairs_per_s": best_lp, "ratio": best_lp / best_mo,
             "model_only_trials": mo, "loop_trials": lp}

@@ -201,10 +201,12 @@ def dataset(manifest_path: Path | None, pairs: int, size: tuple[int, int], seed:
 @click.option("--lr", type=float, default=None, help="Override the initial learning rate.")
 @click.option("--steps-per-epoch", type=int, default=None, help="Override the cap on steps per epoch.")
 @click.option("--seed", type=int, default=None, help="Override the seed.")
+@click.option("--precision", type=click.Choice(["auto", "bf16", "fp32"]), default=None,
+              help="Override the network's precision (auto: bf16 where the device has it).")
 @click.option("--num-workers", type=int, default=None, help="DataLoader workers (does not change the result).")
 @click.option("--resume", is_flag=True, help="Continue an interrupted run of this configuration from its last.pt.")
 def train(dataset_dir, config_name, arch, preset, width, epochs, batch_size, lr, steps_per_epoch, seed,
-          num_workers, resume):
+          precision, num_workers, resume):
     """Train the Basic or Siamese autoencoder; prints the run folder (a cache entry) as the last line.
 
     Works as is under `torchrun --nproc_per_node=N -m pipeline.cli train ...` (DDP; --batch-size stays
@@ -220,7 +222,8 @@ def train(dataset_dir, config_name, arch, preset, width, epochs, batch_size, lr,
     from .config import load_config
 
     cfg = load_config(config_name, arch=arch, preset=preset, width=width, epochs=epochs, batch_size=batch_size,
-                      lr=lr, steps_per_epoch=steps_per_epoch, seed=seed, num_workers=num_workers)
+                      lr=lr, steps_per_epoch=steps_per_epoch, seed=seed, precision=precision,
+                      num_workers=num_workers)
     if dataset_dir is None:
         dataset_dir = train_stage.latest_dataset()
         if dataset_dir is None:

@@ -31,7 +31,11 @@ passes over the default 4,000-pair dataset). Chosen on the val shard of the defa
   val SSIM 0.894 at 3e-3 vs 0.934 at 1e-3; Basic 0.912 vs 0.941 (8 epochs each; lower training loss too).
   Also tried there (Siamese, lr 3e-3): alpha_c = 0.1 -> best val 0.885, alpha_c = 0 -> 0.887 (and a
   lower held-out SSIM, 0.80-0.82), so the paper's alpha_c = 1 is kept.
-- width: 0.25 made the same val progress per step as 0.125 at ~2.5x the time per pair.
+- width: 0.25 made the same val progress per step as 0.125 at ~2.5x the time per pair (session 1, fp32).
+  Session 3, bf16 autocast (``precision`` "auto" on this AMX CPU): 0.125 bf16 3.6 min, best val 0.942
+  (held-out 0.898 at that epoch) against session 2's fp32 run 4.2 min, 0.917 (0.886); 0.25 bf16 4.5 min,
+  best val 0.938 but held-out 0.858 (falling after epoch 5: it fits the training scenes, not new ones).
+  So 0.125 is kept, and bf16 is what "auto" picks on such CPUs.
 - loss: the ``plus`` preset (lr 3e-3, version-2 set) reached val 0.848 after 6 epochs against ``paper``'s
   0.882, at ~40% more time per step, so the paper loss is kept.
 - length: val SSIM plateaus after ~400 steps; 800 leave margin for a slower start.
@@ -45,6 +49,7 @@ from pathlib import Path
 from typing import Any
 
 from .errors import SiamdepthError
+from .precision import PRECISIONS
 
 CONFIG_DIR = Path(__file__).parent / "configs"
 ARCHS = ("siamese", "basic")
@@ -174,6 +179,9 @@ class TrainConfig:
     # Under DDP, BatchNorm statistics are computed over the global batch (SyncBatchNorm), so that N ranks
     # compute what one process with the same global batch computes.
     sync_bn: bool = True
+    # "auto": bf16 autocast for the network where the device has bf16 (CUDA; CPUs with AVX512-BF16/AMX), else
+    # float32 ("bf16" / "fp32" force it; see pipeline/precision.py). Losses are always float32.
+    precision: str = "auto"
 
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)
@@ -196,6 +204,7 @@ class TrainConfig:
             (self.epochs >= 1, f"epochs must be >= 1, got {self.epochs}"),
             (self.batch_size >= 2, f"batch_size must be >= 2 (batch norm), got {self.batch_size}"),
             (self.optim.lr > 0, f"lr must be positive, got {self.optim.lr}"),
+            (self.precision in PRECISIONS, f"precision must be one of {', '.join(PRECISIONS)}, got {self.precision!r}"),
             (self.optim.lr_step >= 1, f"lr_step must be >= 1, got {self.optim.lr_step}"),
             (self.steps_per_epoch is None or self.steps_per_epoch >= 1,
              f"steps_per_epoch must be >= 1, got {self.steps_per_epoch}"),

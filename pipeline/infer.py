@@ -76,6 +76,7 @@ import torch
 
 from . import cache
 from .errors import SiamdepthError
+from .precision import PRECISIONS, cpu_has_bf16, pick_precision  # noqa: F401 (re-exported)
 from .threads import Worker, prefetch
 
 STAGE = "infer"
@@ -96,7 +97,6 @@ QUEUE_DEPTH = 3  # batches in flight between decode -> model and model -> encode
 RAW_CHUNK = 128  # frames per raw npz chunk
 PREVIEW_FRAMES = 4
 COLOUR_MARGIN = 0.5  # the first frame's 1..99th percentile span, widened by this fraction on each side
-PRECISIONS = ("auto", "bf16", "fp32")
 
 DEFAULT_OUT_ROOT = Path("outputs")
 
@@ -112,26 +112,6 @@ def pick_device(device: str | torch.device | None = None) -> torch.device:
     if torch.cuda.is_available():
         return torch.device("cuda", int(os.environ.get("LOCAL_RANK", 0)) % torch.cuda.device_count())
     return torch.device("cpu")
-
-
-def cpu_has_bf16() -> bool:
-    """True when oneDNN has native bf16 kernels on this CPU (AVX512-BF16 / AMX); else bf16 is emulated."""
-    try:
-        return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
-    except (AttributeError, RuntimeError):  # pragma: no cover - builds without oneDNN
-        return False
-
-
-def pick_precision(device: torch.device, precision: str = "auto") -> str:
-    """``auto``: bf16 autocast where the hardware has bf16 (CUDA with bf16, CPUs with AVX512-BF16/AMX:
-    2.7-3.9x faster than fp32 for this network on CPU), else fp32."""
-    if precision not in PRECISIONS:
-        raise SiamdepthError(f"unknown precision '{precision}' (one of {', '.join(PRECISIONS)})")
-    if precision != "auto":
-        return precision
-    if device.type == "cuda":
-        return "bf16" if torch.cuda.is_bf16_supported() else "fp32"
-    return "bf16" if device.type == "cpu" and cpu_has_bf16() else "fp32"
 
 
 @dataclass

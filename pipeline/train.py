@@ -31,8 +31,11 @@ the global batch; ``nn.SyncBatchNorm`` on CUDA, ``CPUSyncBatchNorm`` below on CP
 what one process with the same global batch computes (up to floating-point summation order). Rank 0
 alone evaluates and writes; the others wait at barriers.
 
-Device: CUDA if available, else CPU. On CUDA: bf16 autocast for the network (losses in float32),
-channels_last, pinned memory, non-blocking copies of uint8 batches (converted to float on the device).
+Device: CUDA if available, else CPU. ``cfg.precision`` "auto" (the default): bf16 autocast for the network
+where the device has bf16 (CUDA; CPUs with AVX512-BF16/AMX, ``pipeline.precision``), with channels_last; the
+losses stay float32. On CUDA also pinned memory and non-blocking copies of uint8 batches (converted to float
+on the device). The run's manifest records the precision and device that ran; the cache key holds the
+resolved precision.
 """
 from __future__ import annotations
 
@@ -62,6 +65,7 @@ from . import cache
 from .checkpoint import load_checkpoint, save_checkpoint, set_rng_state
 from .config import TrainConfig
 from .errors import SiamdepthError, warn
+from .precision import pick_precision
 
 STAGE = "train"
 VERSION = 2
@@ -92,8 +96,16 @@ def dataset_key(dataset_dir: str | Path) -> str:
     return str(m.get("key") or cache.file_identity(mf)["sha256"][:20])
 
 
+def resolved_precision(cfg: TrainConfig) -> str:
+    """``cfg.precision`` as it runs here ("auto" -> "bf16" or "fp32" for the device ``main`` picks)."""
+    return pick_precision(torch.device("cuda" if torch.cuda.is_available() else "cpu"), cfg.precision)
+
+
 def run_key(cfg: TrainConfig, dataset_dir: str | Path) -> str:
-    return cache.stage_key(STAGE, VERSION, cfg.key_params(), {"dataset": dataset_key(dataset_dir)})
+    """The run's cache key: every result-changing field, "auto" precision resolved for this machine (the
+    same computation has one key; the same config on a machine without bf16 another)."""
+    params = {**cfg.key_params(), "precision": resolved_precision(cfg)}
+    return cache.stage_key(STAGE, VERSION, params, {"dataset": dataset_key(dataset_dir)})
 
 
 def run_folder(cfg: TrainConfig, dataset_dir: str | Path) -> Path:
@@ -245,12 +257,14 @@ def convert_sync_bn(module: nn.Module, device: torch.device) -> nn.Module:
     return module
 
 
-def wrap_model(model: nn.Module, cfg: TrainConfig, device: torch.device, info: DistInfo) -> nn.Module:
-    """Move to ``device`` (channels_last on CUDA) and wrap in DDP when distributed."""
+def wrap_model(model: nn.Module, cfg: TrainConfig, device: torch.device, info: DistInfo,
+               channels_last: bool = False) -> nn.Module:
+    """Move to ``device`` (channels_last on CUDA, and where asked: with bf16 on CPU) and wrap in DDP when
+    distributed."""
     if info.enabled and cfg.sync_bn:
         model = convert_sync_bn(model, device)
     model = model.to(device)
-    if device.type == "cuda":
+    if device.type == "cuda" or channels_last:
         model = model.to(memory_format=torch.channels_last)
     if info.enabled:
         import inspect
@@ -304,10 +318,12 @@ def make_loader(dataset, cfg: TrainConfig, info: DistInfo, device: torch.device)
     return loader, sampler
 
 
-def to_float(x: torch.Tensor, device: torch.device, dtype: torch.dtype = torch.float32) -> torch.Tensor:
-    """uint8 (B, 3, H, W) -> float [0, 1] on ``device`` (copied as uint8; channels_last on CUDA)."""
+def to_float(x: torch.Tensor, device: torch.device, dtype: torch.dtype = torch.float32,
+             channels_last: bool = False) -> torch.Tensor:
+    """uint8 (B, 3, H, W) -> float [0, 1] on ``device`` (copied as uint8; channels_last on CUDA and where
+    asked)."""
     x = x.to(device, non_blocking=True).to(dtype).div_(255.0)
-    if device.type == "cuda":
+    if device.type == "cuda" or channels_last:
         x = x.contiguous(memory_format=torch.channels_last)
     return x
 
@@ -385,7 +401,7 @@ def train_one_epoch(model: nn.Module, loader, optimizer, loss_cfg, device: torch
     for step, (idx, left_u8, right_u8) in enumerate(loader):
         if step >= n_steps:
             break
-        left, right = to_float(left_u8, device, dtype), to_float(right_u8, device, dtype)
+        left, right = to_float(left_u8, device, dtype, amp), to_float(right_u8, device, dtype, amp)
         left, right = aug.augment_batch(left, right, idx, epoch, seed, augment_cfg)
         if on_batch is not None:  # test hook (e.g. inject a bad image)
             left, right = on_batch(epoch, step, left, right)
@@ -443,7 +459,8 @@ def evaluate(model: nn.Module, left: torch.Tensor, right: torch.Tensor, device: 
     total, count, std_sum = 0.0, 0, 0.0
     try:
         for i in range(0, len(left), batch_size):
-            lf, rf = to_float(left[i:i + batch_size], device, dtype), to_float(right[i:i + batch_size], device, dtype)
+            lf = to_float(left[i:i + batch_size], device, dtype, amp)
+            rf = to_float(right[i:i + batch_size], device, dtype, amp)
             with torch.autocast(device.type, dtype=torch.bfloat16, enabled=amp):
                 out = net.predict(lf, rf)
             dl, dr = out.disp_left.to(dtype), out.disp_right.to(dtype)
@@ -608,7 +625,10 @@ def _fit_locked(cfg, dataset_dir, final, work, info, resume, stop_after_epoch, p
     from . import shards
 
     device = pick_device(info)
-    amp = device.type == "cuda" and dtype == torch.float32
+    # bf16 autocast for the network where the device has bf16 (cfg.precision "auto"), with channels_last;
+    # the losses stay float32. Float64 runs (tests comparing trajectories) never autocast.
+    precision = pick_precision(device, cfg.precision) if dtype == torch.float32 else "fp32"
+    amp = precision == "bf16"
     if device.type == "cuda":
         torch.backends.cudnn.benchmark = True
     main_rank = info.is_main
@@ -645,7 +665,7 @@ def _fit_locked(cfg, dataset_dir, final, work, info, resume, stop_after_epoch, p
         raise SiamdepthError(error)
     if ckpt is not None:
         net.load_state_dict(ckpt["model"])
-    model = wrap_model(net, cfg, device, info)
+    model = wrap_model(net, cfg, device, info, channels_last=amp)
     optimizer = torch.optim.Adam(model.parameters(), lr=cfg.optim.lr, weight_decay=cfg.optim.weight_decay)
     scheduler = torch.optim.lr_scheduler.StepLR(optimizer, step_size=cfg.optim.lr_step, gamma=cfg.optim.lr_gamma)
     loss_cfg = cfg.loss.loss_config()
@@ -655,7 +675,7 @@ def _fit_locked(cfg, dataset_dir, final, work, info, resume, stop_after_epoch, p
     best_val = -math.inf
     ck_config = _checkpoint_config(cfg)
     extra = {"version": VERSION, "key": final.name, "dataset_key": dataset_key(dataset_dir),
-             "dataset_dir": str(dataset_dir.resolve())}
+             "dataset_dir": str(dataset_dir.resolve()), "precision": precision, "device": device.type}
     if ckpt is not None:
         optimizer.load_state_dict(ckpt["optimizer"])
         scheduler.load_state_dict(ckpt["scheduler"])

@@ -141,6 +141,7 @@ def test_overrides_and_loss_presets(tmp_path):
     ('{"bogus": 1}', "unknown config field"),
     ('{"loss": {"preset": "fancy"}}', "unknown loss preset"),
     ('{"size": [100, 96]}', "divisible by 32"),
+    ('{"precision": "fp16"}', "precision must be one of"),
     ("{not json", "not valid JSON"),
 ])
 def test_bad_config_files(tmp_path, content, match):
@@ -305,6 +306,25 @@ def test_resume_gives_the_same_result(tiny_ds, tmp_path):
     for x, y in zip(ra, rb, strict=True):
         for col in ("loss", "l_l", "l_c", "val_ssim", "test_ssim"):
             assert (x[col] == y[col] == "") or float(x[col]) == pytest.approx(float(y[col]), rel=1e-5)
+
+
+def test_precision_is_resolved_recorded_and_part_of_the_key(tiny_ds):
+    """``precision``: fp32 and bf16 runs are different cache entries, each manifest says what ran, "auto"
+    resolves as ``pick_precision`` does for the device, and a bf16 run optimises the same loss to within a
+    few % of fp32 (autocast covers the network only; the losses stay float32)."""
+    from pipeline.precision import pick_precision
+
+    runs = {}
+    for p in ("fp32", "bf16"):
+        cfg = tiny_config(epochs=1, precision=p)
+        with pytest.warns(SiamdepthWarning, match="spatially constant"):  # uniform shifts (see above)
+            runs[p] = train.main(cfg, tiny_ds, progress=False)
+        assert cache.read_manifest(runs[p])["precision"] == p
+    assert runs["fp32"] != runs["bf16"]
+    loss = {p: float(read_metrics(f)[1]["loss"]) for p, f in runs.items()}
+    assert loss["bf16"] == pytest.approx(loss["fp32"], rel=0.05), loss
+    auto = train.run_folder(tiny_config(epochs=1), tiny_ds)
+    assert auto == runs[pick_precision(torch.device("cpu"))]  # the same settings, the same key
 
 
 def test_nan_loss_stops_naming_epoch_and_step(tiny_ds):

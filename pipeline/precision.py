@@ -1,0 +1,36 @@
+"""Which floating-point precision a device runs the network in (shared by ``train`` and ``infer``).
+
+``"auto"`` is bf16 autocast where the hardware has bf16 -- CUDA devices that support it, and CPUs whose oneDNN
+has native bf16 kernels (AVX512-BF16 / AMX) -- else float32. Elsewhere bf16 would be emulated and slower.
+Losses, warps and SSIM always stay float32 (autocast is off around them).
+"""
+from __future__ import annotations
+
+import torch
+
+from .errors import SiamdepthError
+
+PRECISIONS = ("auto", "bf16", "fp32")
+
+
+def cpu_has_bf16() -> bool:
+    """True when oneDNN has native bf16 kernels on this CPU (AVX512-BF16 / AMX); else bf16 is emulated."""
+    try:
+        return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+    except (AttributeError, RuntimeError):  # pragma: no cover - builds without oneDNN
+        return False
+
+
+def pick_precision(device: torch.device, precision: str = "auto") -> str:
+    """``"bf16"`` or ``"fp32"`` for ``precision`` in ``PRECISIONS`` on ``device`` (see the module doc).
+    Measured on this project's 2-core CPU (AMX): inference 2.7-3.9x faster than fp32 at width 1.0."""
+    if precision not in PRECISIONS:
+        raise SiamdepthError(f"unknown precision '{precision}' (one of {', '.join(PRECISIONS)})")
+    if precision != "auto":
+        return precision
+    if device.type == "cuda":
+        return "bf16" if torch.cuda.is_bf16_supported() else "fp32"
+    return "bf16" if device.type == "cpu" and cpu_has_bf16() else "fp32"
+
+
+__all__ = ["PRECISIONS", "cpu_has_bf16", "pick_precision"]
