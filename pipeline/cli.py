@@ -73,17 +73,20 @@ def cli(ctx: click.Context, cache_dir: Path | None, debug: bool) -> None:
               help="Folder to write the recordings and their manifest (synthetic.toml) into "
                    "[default with --default: data/synthetic, where data_manifests/synthetic.toml points].")
 @click.option("--default", "use_default", is_flag=True,
-              help="The default set: 8 training + 1 test recording, 300 frames at 25 fps, 384x192 per view, "
-                   "seed 0 (what `make synth` writes into data/synthetic).")
+              help="The default set: 8 training + 1 test + 1 validation recording, 300 frames at 25 fps, 384x192 "
+                   "per view, seed 0 (what `make synth` writes into data/synthetic).")
 @click.option("--recordings", type=click.IntRange(1, 100), default=None,
-              help="Number of recordings (default 9; the last one is the test recording).")
+              help="Number of recordings (default 10; the test recording comes after the training ones, the "
+                   "validation recordings last).")
+@click.option("--val-recordings", "val", type=click.IntRange(0, 98), default=None,
+              help="How many of them are validation recordings (default 1).")
 @click.option("--frames", type=click.IntRange(1, 100000), default=None, help="Frames per recording (default 300).")
 @click.option("--size", type=SIZE, default=None, help="Size of one view, WxH, even (default 384x192).")
 @click.option("--seed", type=int, default=None, help="Random seed (default 0); same seed, same files.")
 @click.option("--jobs", type=click.IntRange(1, 64), default=None,
               help="Recordings rendered in parallel processes (default: one per CPU core, at most 8).")
 def synth(out: Path | None, use_default: bool, recordings: int | None, frames: int | None,
-          size: tuple[int, int] | None, seed: int | None, jobs: int | None) -> None:
+          size: tuple[int, int] | None, seed: int | None, val: int | None, jobs: int | None) -> None:
     """Write synthetic stereo surgical recordings with ground-truth disparity.
 
     Each recording gets raw (distorted, unrectified) H.264 video, calib.yaml (OpenCV M1 D1 M2 D2 R T),
@@ -93,7 +96,7 @@ def synth(out: Path | None, use_default: bool, recordings: int | None, frames: i
     from . import synth as synth_stage
 
     given = {k: v for k, v in (("--recordings", recordings), ("--frames", frames), ("--size", size),
-                               ("--seed", seed)) if v is not None}
+                               ("--seed", seed), ("--val-recordings", val)) if v is not None}
     if use_default and given:
         raise click.UsageError(f"--default fixes all settings; drop {', '.join(given)}")
     d = synth_stage.DEFAULT
@@ -102,10 +105,13 @@ def synth(out: Path | None, use_default: bool, recordings: int | None, frames: i
             raise click.UsageError("--out is required unless --default")
         out = synth_stage.DEFAULT_OUT
     try:
-        cfg = synth_stage.SynthConfig(recordings=recordings or d.recordings, frames=frames or d.frames,
-                                      size=size or d.size, seed=d.seed if seed is None else seed)
+        n = recordings or d.recordings
+        cfg = synth_stage.SynthConfig(recordings=n, frames=frames or d.frames, size=size or d.size,
+                                      seed=d.seed if seed is None else seed,
+                                      val=(d.val if n >= d.val + 2 else 0) if val is None else val)
     except ValueError as e:
-        raise click.BadParameter(str(e), param_hint="'--size'") from None
+        hint = "'--val-recordings'" if "validation" in str(e) else "'--size'"
+        raise click.BadParameter(str(e), param_hint=hint) from None
     path, made = synth_stage.generate(cfg, out, jobs=jobs or synth_stage.default_jobs())
     if not made:
         click.echo(f"synthetic set already complete in {out} ({cfg.recordings} recordings); nothing to do")
@@ -267,7 +273,7 @@ def _passive_omp() -> None:
               help="Network input size WxH (multiples of 32) [default: the checkpoint's training size].")
 @click.option("--manifest", "manifest_path", type=click.Path(dir_okay=False, path_type=Path), default=None,
               help="Recording manifest (TOML): without VIDEO, infer every recording; with VIDEO = an id, that one.")
-@click.option("--split", type=click.Choice(["train", "test"]), default=None,
+@click.option("--split", type=click.Choice(["train", "val", "test"]), default=None,
               help="With --manifest: only the recordings of this split.")
 @click.option("--shard", default=None, metavar="K/N",
               help="With --manifest: only shard K of N (K from 0; recordings sorted by id, every N-th). "
@@ -303,7 +309,7 @@ def infer(video, right, layout, calib_path, rectified, checkpoint, out_dir, batc
 @cli.command("eval")
 @click.option("--manifest", "manifest_path", type=click.Path(dir_okay=False, path_type=Path), default=None,
               help="Recording manifest (TOML). Default: data_manifests/synthetic.toml (made by `make synth`).")
-@click.option("--split", type=click.Choice(["test", "train"]), default="test", show_default=True,
+@click.option("--split", type=click.Choice(["test", "val", "train"]), default="test", show_default=True,
               help="Which recordings of the manifest to evaluate on.")
 @click.option("--checkpoint", "checkpoints", multiple=True, type=click.Path(dir_okay=False, path_type=Path),
               help="A trained network (best.pt / last.pt); repeat for several (Basic, Siamese, variants).")

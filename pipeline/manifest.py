@@ -9,9 +9,13 @@ Format (paths are relative to the manifest file)::
     right = "..."                  # required for separate and frames, forbidden otherwise
     calibration = "calib.yaml"     # OpenCV YAML/XML or a Hamlyn calibration folder ...
     rectified = false              # ... or rectified = true (then no calibration)
-    split = "train"                # train | test
+    split = "train"                # train | val | test
     frame_range = [0, 300]         # optional [start, stop) in frames
     ground_truth = "gt.npz"        # optional: rectified GT disparity (see pipeline/synth.py)
+
+Splits: ``train`` recordings are sampled into the training shards; ``val`` recordings give the validation
+pairs (model selection on unseen scenes; without any, frames of the training recordings are held out);
+``test`` recordings are kept whole for evaluation and Table 2.
 
 Layouts: ``side-by-side`` left half | right half; ``top-bottom`` left on top (SCARED);
 ``separate`` two video files; ``interleaved`` even rows left, odd rows right;
@@ -32,7 +36,7 @@ else:  # pragma: no cover
     import tomli as tomllib
 
 LAYOUTS = ("side-by-side", "top-bottom", "separate", "interleaved", "frames")
-SPLITS = ("train", "test")
+SPLITS = ("train", "val", "test")
 _KEYS = {"id", "layout", "video", "right", "calibration", "rectified", "split", "frame_range", "ground_truth"}
 _ID_RE = re.compile(r"^[A-Za-z0-9_.-]+$")
 

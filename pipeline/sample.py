@@ -4,20 +4,26 @@
 manifest (``pipeline.ingest``), then writes ``cache_root()/dataset/<key>/``::
 
     train-0000.npy ...   uint8 (N, 2, H, W, 3) pairs, ``SHARD_SIZE`` per shard, in random order
-    val.npy              uint8 (M, 2, H, W, 3) pairs for model selection (frames held out of train)
+    val.npy              uint8 (M, 2, H, W, 3) pairs for model selection (validation recordings, or
+                         frames held out of the training recordings when the manifest has none)
     index.csv            split, shard, row, recording, frame: where every stored pair came from
-    manifest.json        size [w, h], pairs, shards, val_shard, val_pairs, train_recordings,
-                         test_recordings [{id, ingest_dir, ingest_key, frames, has_gt}], params ...
+    manifest.json        size [w, h], pairs, shards, val_shard, val_pairs, val_source ("recordings" |
+                         "frames"), train_recordings, val_recordings, test_recordings
+                         [{id, ingest_dir, ingest_key, frames, has_gt}], params ...
 
 Sampling (as the paper's 20,000 pairs from 11 videos), a pure function of the frame counts and the seed
 (``plan_samples``):
 
 * Only ``split = "train"`` recordings are sampled. Test recordings are ingested whole (their
   ``frame_range`` respected) and only listed in the manifest, for evaluation.
-* Validation: ``val_pairs`` frames (default ``max(64, 5% of pairs)``, at most a fifth of the frames)
-  split over the training recordings in proportion to their length, as ONE contiguous block per
+* Validation, when the manifest has ``split = "val"`` recordings (``val_source = "recordings"``): ``val_pairs``
+  frames (default ``max(64, 5% of pairs)``, at most all of their frames) evenly spaced over those whole
+  recordings, which are never trained on: model selection then measures generalisation to unseen scenes.
+  Without them (``val_source = "frames"``): ``val_pairs`` frames (same default, at most a fifth of the
+  frames) split over the training recordings in proportion to their length, as ONE contiguous block per
   recording at a seeded position. A block (rather than scattered frames) keeps the near-duplicate
-  neighbours of a validation frame out of the training shards as far as possible.
+  neighbours of a validation frame out of the training shards as far as possible; such a validation set
+  still shows the training scenes, so it measures fit more than generalisation.
 * Training: ``pairs`` frames drawn uniformly from the remaining frames, so each recording contributes in
   proportion to its length; without replacement while there are enough frames, else every frame the
   same number of times plus a random subset (never a frame twice more than another).
@@ -107,6 +113,19 @@ def plan_samples(lengths: list[int], pairs: int, val_pairs: int, seed: int) -> t
     return pairs_of(chosen), pairs_of(np.flatnonzero(held))
 
 
+def plan_val_recordings(lengths: list[int], val_pairs: int) -> np.ndarray:
+    """``val_pairs`` frames evenly spaced over whole validation recordings of ``lengths`` frames:
+    ``(val_pairs, 2)`` int64 ``(recording index, frame index)``, sorted, no frame twice."""
+    lens = np.asarray(lengths, np.int64)
+    total = int(lens.sum())
+    if not 0 <= val_pairs <= total:
+        raise ValueError(f"val_pairs must be in [0, {total}] for {total} validation frames, got {val_pairs}")
+    flat = np.floor((np.arange(val_pairs) + 0.5) * total / max(val_pairs, 1)).astype(np.int64)
+    offsets = np.concatenate([[0], np.cumsum(lens)[:-1]])
+    rec = np.repeat(np.arange(len(lens)), lens)[flat]
+    return np.stack([rec, flat - offsets[rec]], axis=1).astype(np.int64)
+
+
 # ----------------------------------------------------------------------------------------------
 # the stage
 
@@ -172,12 +191,21 @@ def build_dataset(manifest_path: str | Path, pairs: int = DEFAULT_PAIRS, size=in
     for r in recs:
         folder = ingest.ingest_recording(r, size, progress=progress, log=log)
         ingested[r.id] = (folder, ingest.read_ingest(folder))
+    val_recs = [r for r in recs if r.split == "val"]
     lengths = [ingested[r.id][1]["frames"] for r in train_recs]
+    val_lengths = [ingested[r.id][1]["frames"] for r in val_recs]
     total = sum(lengths)
-    n_val = default_val_pairs(pairs, total) if val_pairs is None else val_pairs
-    if n_val >= total:
-        raise SiamdepthError(f"--val-pairs {n_val} leaves no training frames: the training recordings hold "
-                             f"{total} frames", manifest_path)
+    if val_recs:
+        n_val = min(max(MIN_VAL, math.ceil(VAL_FRACTION * pairs)), sum(val_lengths)) if val_pairs is None \
+            else val_pairs
+        if n_val > sum(val_lengths):
+            raise SiamdepthError(f"--val-pairs {n_val} exceeds the {sum(val_lengths)} frames of the validation "
+                                 "recordings", manifest_path)
+    else:
+        n_val = default_val_pairs(pairs, total) if val_pairs is None else val_pairs
+        if n_val >= total:
+            raise SiamdepthError(f"--val-pairs {n_val} leaves no training frames: the training recordings hold "
+                                 f"{total} frames", manifest_path)
 
     params = {"pairs": pairs, "size": list(size), "seed": seed, "val_pairs": n_val, "shard_size": SHARD_SIZE}
     inputs = {"recordings": [{"id": r.id, "split": r.split, "ingest": ingested[r.id][0].name} for r in recs]}
@@ -194,7 +222,9 @@ def build_dataset(manifest_path: str | Path, pairs: int = DEFAULT_PAIRS, size=in
                 "manifest_path": str(manifest_path.resolve()), "size": list(size), "pairs": pairs,
                 "shards": [shard_name(i) for i in range(n_shards)], "shard_size": SHARD_SIZE,
                 "val_shard": "val.npy", "val_pairs": n_val, "index": "index.csv",
+                "val_source": "recordings" if val_recs else "frames",
                 "train_recordings": [rec_entry(r) for r in train_recs],
+                "val_recordings": [rec_entry(r) for r in val_recs],
                 "test_recordings": [rec_entry(r) for r in recs if r.split == "test"]}
     if cache.is_done(folder):
         if log:
@@ -208,8 +238,14 @@ def build_dataset(manifest_path: str | Path, pairs: int = DEFAULT_PAIRS, size=in
                 log(f"dataset: reused {folder}")
             _mark_latest(folder)
             return run.final
-        train, val = plan_samples(lengths, pairs, n_val, seed)
+        if val_recs:
+            train, _ = plan_samples(lengths, pairs, 0, seed)
+            val, val_from = plan_val_recordings(val_lengths, n_val), val_recs
+        else:
+            train, val = plan_samples(lengths, pairs, n_val, seed)
+            val_from = train_recs
         frames = [ingest.open_frames(ingested[r.id][0]) for r in train_recs]
+        val_frames = [ingest.open_frames(ingested[r.id][0]) for r in val_from]
         index = io.StringIO()
         out = csv.writer(index, lineterminator="\n")
         out.writerow(["split", "shard", "row", "recording", "frame"])
@@ -220,13 +256,14 @@ def build_dataset(manifest_path: str | Path, pairs: int = DEFAULT_PAIRS, size=in
                 for row, (r, f) in enumerate(block):
                     out.writerow(["train", shard_name(s), row, train_recs[r].id,
                                   int(f) + ingested[train_recs[r].id][1]["frame_start"]])
-            _write_split(run.tmp / "val.npy", val, frames, size, bar, delay)
+            _write_split(run.tmp / "val.npy", val, val_frames, size, bar, delay)
             for row, (r, f) in enumerate(val):
-                out.writerow(["val", "val.npy", row, train_recs[r].id,
-                              int(f) + ingested[train_recs[r].id][1]["frame_start"]])
+                out.writerow(["val", "val.npy", row, val_from[r].id,
+                              int(f) + ingested[val_from[r].id][1]["frame_start"]])
         (run.tmp / "index.csv").write_text(index.getvalue())
-        del frames
+        del frames, val_frames
     _mark_latest(folder)
     if log:
-        log(f"dataset: wrote {pairs} train + {n_val} val pairs to {folder}")
+        src = f"{len(val_recs)} validation recording(s)" if val_recs else "held-out training frames"
+        log(f"dataset: wrote {pairs} train + {n_val} val pairs (from {src}) to {folder}")
     return folder

@@ -75,24 +75,30 @@ _OCC_TOL_PX = 0.3  # the other view sees something nearer by more than this -> o
 # --------------------------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class SynthConfig:
-    """A synthetic set: ``recordings`` (the last one is the held-out test recording when there are 2 or
-    more), ``frames`` per recording at ``fps``, ``size = (width, height)`` of one view, ``seed``."""
+    """A synthetic set: ``recordings`` in all, of which the last ``val`` are validation recordings (model
+    selection on unseen scenes) and the one before them is the held-out test recording (when there are 2
+    or more); ``frames`` per recording at ``fps``, ``size = (width, height)`` of one view, ``seed``."""
 
     recordings: int = 9
     frames: int = 300
     size: tuple[int, int] = (384, 192)
     seed: int = 0
     fps: float = FPS
+    val: int = 0
 
     def __post_init__(self):
         w, h = self.size
         if self.recordings < 1 or self.frames < 1:
             raise ValueError(f"recordings and frames must be >= 1, got {self.recordings}, {self.frames}")
+        if self.val < 0 or (self.val and self.recordings < self.val + 2):
+            raise ValueError(f"{self.val} validation recordings need at least {self.val + 2} recordings "
+                             f"(one train, one test), got {self.recordings}")
         if w < 32 or h < 16 or w % 2 or h % 2:
             raise ValueError(f"size must be even and at least 32x16, got {w}x{h}")
 
 
-DEFAULT = SynthConfig()
+# synth00-07 train, synth08 test, synth09 validation (added in version 2's session 3: synth00-08 unchanged)
+DEFAULT = SynthConfig(recordings=10, val=1)
 
 
 @dataclass(frozen=True)
@@ -119,20 +125,29 @@ class RecordingSpec:
 
 
 def recording_specs(cfg: SynthConfig) -> list[RecordingSpec]:
-    """Ids ``synth00``...; layouts cycle side-by-side / top-bottom / separate; the last recording (when
-    there are 2 or more) is the side-by-side test recording; it and every 4th one have an instrument."""
+    """Ids ``synth00``...; layouts cycle side-by-side / top-bottom / separate; the last ``cfg.val``
+    recordings are validation recordings and the one before them (when there are 2 or more) is the
+    side-by-side test recording; test, validation and every 4th recording have an instrument."""
     specs = []
+    test_at = cfg.recordings - 1 - cfg.val if cfg.recordings >= 2 else None
     for i in range(cfg.recordings):
-        test = cfg.recordings >= 2 and i == cfg.recordings - 1
+        test = i == test_at
+        split = "test" if test else "val" if test_at is not None and i > test_at else "train"
         layout = "side-by-side" if test else _LAYOUT_CYCLE[i % 3]
-        specs.append(RecordingSpec(f"synth{i:02d}", i, layout, "test" if test else "train", test or i % 4 == 3))
+        specs.append(RecordingSpec(f"synth{i:02d}", i, layout, split, split != "train" or i % 4 == 3))
     return specs
+
+
+def _split_counts(cfg: SynthConfig) -> str:
+    n = {k: sum(sp.split == k for sp in recording_specs(cfg)) for k in ("train", "test", "val")}
+    return f" ({', '.join(f'{v} {k}' for k, v in n.items() if v)})"
 
 
 def _manifest_header(cfg: SynthConfig) -> str:
     w, h = cfg.size
     return (f"Synthetic stereo surgical recordings written by `siamdepth synth` (pipeline/synth.py, version "
-            f"{VERSION}):\n{cfg.recordings} recordings x {cfg.frames} frames at {cfg.fps:g} fps, {w}x{h} per view, "
+            f"{VERSION}):\n{cfg.recordings} recordings{_split_counts(cfg)} x {cfg.frames} frames at {cfg.fps:g} fps, "
+            f"{w}x{h} per view, "
             f"seed {cfg.seed}. Videos are raw (distorted,\nunrectified); ground truth is rectified disparity x "
             f"{GT_SCALE} (uint16, 0 = invalid) with occlusion masks.")
 

@@ -196,3 +196,34 @@ def test_no_gt_and_bad_settings(tmp_path):
     assert str(mt) in str(e.value)
     with pytest.raises(SiamdepthError, match="dataset"):
         shards.PairDataset(tmp_path)
+
+
+def test_validation_recordings_give_the_val_pairs_and_are_never_trained_on(tmp_path):
+    m, _ = make_manifest(tmp_path, splits={"tr0": "train", "tr1": "val", "te0": "test"})
+    folder = sample.build_dataset(m, pairs=40, size=SIZE, seed=0, progress=False)
+    man = cache.read_manifest(folder)
+    assert man["val_source"] == "recordings" and [r["id"] for r in man["val_recordings"]] == ["tr1"]
+    assert [r["id"] for r in man["train_recordings"]] == ["tr0"] and man["val_pairs"] == 10  # all of tr1
+    rows = list(csv.DictReader(open(folder / "index.csv")))
+    assert {r["recording"] for r in rows if r["split"] == "train"} == {"tr0"}
+    assert len({r["frame"] for r in rows if r["split"] == "train"}) == 30  # nothing of tr0 held out
+    val = np.load(folder / "val.npy")
+    vrows = [r for r in rows if r["split"] == "val"]
+    assert [(r["recording"], int(r["frame"])) for r in vrows] == [("tr1", f) for f in range(10)]
+    for r in vrows:
+        np.testing.assert_array_equal(val[int(r["row"])], source_pair("tr1", int(r["frame"])))
+    # fewer: evenly spaced over the recording; more than it has: one clear error
+    few = sample.build_dataset(m, pairs=40, size=SIZE, seed=0, val_pairs=4, progress=False)
+    frames = [int(r["frame"]) for r in csv.DictReader(open(few / "index.csv")) if r["split"] == "val"]
+    assert frames == [1, 3, 6, 8]
+    with pytest.raises(SiamdepthError, match="exceeds the 10 frames of the validation recordings"):
+        sample.build_dataset(m, pairs=40, size=SIZE, seed=0, val_pairs=11, progress=False)
+
+
+def test_plan_val_recordings_spreads_over_all_of_them():
+    plan = sample.plan_val_recordings([6, 2], 4)
+    assert plan.tolist() == [[0, 1], [0, 3], [0, 5], [1, 1]]  # flat frames 1, 3, 5, 7 of 8
+    assert sample.plan_val_recordings([3], 3).tolist() == [[0, 0], [0, 1], [0, 2]]
+    assert sample.plan_val_recordings([3], 0).shape == (0, 2)
+    with pytest.raises(ValueError):
+        sample.plan_val_recordings([3], 4)

@@ -200,12 +200,25 @@ def test_committed_manifest_is_the_generators_default():
     committed = REPO / "data_manifests" / "synthetic.toml"
     assert committed.read_text() == synth.default_manifest_text()
     recs = manifest.load_manifest(committed)
-    assert [r.id for r in recs] == [f"synth{i:02d}" for i in range(9)]
-    assert [r.split for r in recs].count("train") == 8 and recs[-1].split == "test"
+    assert [r.id for r in recs] == [f"synth{i:02d}" for i in range(10)]
+    # synth00-07 train, synth08 the held-out test recording, synth09 the validation recording
+    assert [r.split for r in recs] == ["train"] * 8 + ["test", "val"]
     assert {r.layout for r in recs} == {"side-by-side", "top-bottom", "separate"}
     assert recs[0].video == (REPO / "data/synthetic/synth00/stereo.mp4").resolve()
     specs = synth.recording_specs(synth.DEFAULT)
-    assert specs[-1].instrument and specs[-1].layout == "side-by-side"
+    assert specs[8].instrument and specs[8].layout == "side-by-side" and specs[9].instrument
+
+
+def test_validation_recordings_come_last_and_leave_the_others_alone():
+    """Adding validation recordings keeps every other recording's spec (so their files and cache keys), and
+    a set too small for them is refused."""
+    plain = synth.recording_specs(synth.SynthConfig(recordings=4))
+    with_val = synth.recording_specs(synth.SynthConfig(recordings=6, val=2))
+    assert [s.split for s in plain] == ["train"] * 3 + ["test"]
+    assert [s.split for s in with_val] == ["train"] * 3 + ["test", "val", "val"]
+    assert with_val[:4] == plain
+    with pytest.raises(ValueError, match="at least 4 recordings"):
+        synth.SynthConfig(recordings=3, val=2)
 
 
 def test_set_manifest_loads_and_points_at_files(tiny_set):
@@ -231,10 +244,19 @@ def test_cli_synth(run_cli, tmp_path):
     assert res.exit_code == 0, res.output
     assert str(out / "synthetic.toml") in res.output.splitlines()  # stdout's last line (stderr follows)
     recs = manifest.load_manifest(out / "synthetic.toml")
-    assert [r.layout for r in recs] == ["side-by-side", "top-bottom", "side-by-side"]
+    # custom sets keep one validation recording (after the test one) where there is room for it
+    assert [(r.layout, r.split) for r in recs] == [("side-by-side", "train"), ("side-by-side", "test"),
+                                                   ("separate", "val")]
     assert recs[1].calibration.is_file()
     res = run_cli(*args)
     assert res.exit_code == 0 and "already complete" in res.output
+    res = run_cli("synth", "--out", str(tmp_path / "plain"), "--recordings", "3", "--frames", "2", "--size", "64x32",
+                  "--jobs", "1", "--val-recordings", "0")
+    assert res.exit_code == 0, res.output
+    recs = manifest.load_manifest(tmp_path / "plain" / "synthetic.toml")
+    assert [r.split for r in recs] == ["train", "train", "test"]
+    res = run_cli("synth", "--out", str(tmp_path / "bad"), "--recordings", "3", "--val-recordings", "2")
+    assert res.exit_code != 0 and "at least 4 recordings" in res.output and not (tmp_path / "bad").exists()
 
 
 @pytest.mark.parametrize("args, code, text", [
