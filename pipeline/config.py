@@ -24,7 +24,8 @@ Presets
 ``cpu-default`` (``make train``; ``cpu-default-basic`` is the same with ``arch: basic``): siamese, width
 0.125, paper loss, batch 8, Adam 1e-3 halved every 5 epochs, 8 epochs of 100 steps (6,400 pairs, 1.6
 passes over the default 4,000-pair dataset). Chosen on the val shard of the default synthetic dataset
-(the test recording was logged but not used to choose):
+(the test recording was logged but not used to choose), in sessions 1-3 while that shard was frames held out
+of the training recordings (since session 3 it is the validation recording synth09):
 - lr: session 1 chose 3e-3 because at <= 1e-3 the disparity stayed at its initial ~2.7 px for hundreds of
   steps -- measured with l_c in pixels inside the loss, which also drove the net to a constant map. With
   l_c / W (``lc_units="width"``, the default since session 2), on the version-2 default set: Siamese best
