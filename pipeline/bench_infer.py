@@ -173,7 +173,8 @@ def run_child(clip: Path, calib: Path, ckpt: Path, workdir: Path, batch_size: in
 
 
 def _child(argv: list[str]) -> None:
-    """``python -m pipeline.bench_infer --child CLIP CALIB CKPT WORKDIR BATCH``: infer, print timings + peak RSS."""
+    """``python -m pipeline.bench_infer --child CLIP CALIB CKPT WORKDIR BATCH NET_FRAMES``: the network alone over
+    NET_FRAMES frames, then infer; print timings + peak RSS."""
     clip, calib, ckpt, workdir, batch, net_frames = argv
     workdir = Path(workdir)
     cache.set_cache_root(Path(tempfile.mkdtemp(prefix="cache-", dir=workdir)))

@@ -79,7 +79,8 @@ def cli(ctx: click.Context, cache_dir: Path | None, debug: bool) -> None:
               help="Number of recordings (default 10; the test recording comes after the training ones, the "
                    "validation recordings last).")
 @click.option("--val-recordings", "val", type=click.IntRange(0, 98), default=None,
-              help="How many of them are validation recordings (default 1).")
+              help="How many of them are validation recordings (default 1 where there are at least 3 "
+                   "recordings, else 0; --recordings 3 then gives 1 train, 1 test, 1 validation).")
 @click.option("--frames", type=click.IntRange(1, 100000), default=None, help="Frames per recording (default 300).")
 @click.option("--size", type=SIZE, default=None, help="Size of one view, WxH, even (default 384x192).")
 @click.option("--seed", type=int, default=None, help="Random seed (default 0); same seed, same files.")

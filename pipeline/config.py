@@ -147,8 +147,9 @@ class AugmentConfig:
 class EvalConfig:
     """Per-epoch evaluation: mean SSIM of reconstructions (I_l vs I_l*, I_r vs I_r*).
 
-    ``val``: the dataset's val shard (pairs of the training recordings held out of the train shards;
-    used for model selection, ``best.pt``), at most ``val_max_pairs``. ``test``: a fixed slice of the
+    ``val``: the dataset's val shard (pairs of the validation recordings, or of the training recordings held
+    out of the train shards when the manifest has none; used for model selection, ``best.pt``), at most
+    ``val_max_pairs`` of them, evenly spaced over the shard. ``test``: a fixed slice of the
     held-out test recording(s): frames 0, stride, 2*stride, ... up to ``test_max_frames`` (reported
     only, never used to choose anything).
     """

@@ -14,10 +14,11 @@ PRECISIONS = ("auto", "bf16", "fp32")
 
 
 def cpu_has_bf16() -> bool:
-    """True when oneDNN has native bf16 kernels on this CPU (AVX512-BF16 / AMX); else bf16 is emulated."""
+    """True when this CPU has native bf16 arithmetic (AVX512-BF16 or AMX); else oneDNN would emulate bf16.
+    (``torch.ops.mkldnn._is_mkldnn_bf16_supported()`` is not this test: it is true on any AVX512 CPU.)"""
     try:
-        return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
-    except (AttributeError, RuntimeError):  # pragma: no cover - builds without oneDNN
+        return bool(torch.cpu._is_avx512_bf16_supported() or torch.cpu._is_amx_tile_supported())
+    except (AttributeError, RuntimeError):  # pragma: no cover - older torch builds
         return False
 
 

@@ -101,15 +101,18 @@ def resolved_precision(cfg: TrainConfig) -> str:
     return pick_precision(torch.device("cuda" if torch.cuda.is_available() else "cpu"), cfg.precision)
 
 
-def run_key(cfg: TrainConfig, dataset_dir: str | Path) -> str:
+def run_key(cfg: TrainConfig, dataset_dir: str | Path, dtype: torch.dtype = torch.float32) -> str:
     """The run's cache key: every result-changing field, "auto" precision resolved for this machine (the
-    same computation has one key; the same config on a machine without bf16 another)."""
-    params = {**cfg.key_params(), "precision": resolved_precision(cfg)}
+    same computation has one key; the same config on a machine without bf16 another). ``dtype`` (a test
+    aid, see ``fit``) other than float32 never autocasts and is part of the key."""
+    params = {**cfg.key_params(), "precision": resolved_precision(cfg) if dtype == torch.float32 else "fp32"}
+    if dtype != torch.float32:
+        params["dtype"] = str(dtype)
     return cache.stage_key(STAGE, VERSION, params, {"dataset": dataset_key(dataset_dir)})
 
 
-def run_folder(cfg: TrainConfig, dataset_dir: str | Path) -> Path:
-    return train_root() / run_key(cfg, dataset_dir)
+def run_folder(cfg: TrainConfig, dataset_dir: str | Path, dtype: torch.dtype = torch.float32) -> Path:
+    return train_root() / run_key(cfg, dataset_dir, dtype)
 
 
 def work_folder(final: Path) -> Path:
@@ -222,6 +225,8 @@ class CPUSyncBatchNorm(nn.BatchNorm2d):
         if not (self.training and dist.is_available() and dist.is_initialized() and dist.get_world_size() > 1):
             return super().forward(x)
         all_reduce = _AllReduceSum.apply
+        if x.dtype in (torch.bfloat16, torch.float16):  # under autocast: statistics in float32, as BatchNorm2d
+            x = x.float()
         c = x.shape[1]
         n_local = x.numel() // c
         s = all_reduce(torch.cat([x.sum(dim=(0, 2, 3)), x.new_tensor([float(n_local)])]))
@@ -231,7 +236,7 @@ class CPUSyncBatchNorm(nn.BatchNorm2d):
         var = all_reduce((xc * xc).sum(dim=(0, 2, 3))) / n
         y = xc * torch.rsqrt(var + self.eps).view(1, c, 1, 1)
         if self.affine:
-            y = y * self.weight.view(1, c, 1, 1) + self.bias.view(1, c, 1, 1)
+            y = y * self.weight.view(1, c, 1, 1).to(y.dtype) + self.bias.view(1, c, 1, 1).to(y.dtype)
         if self.track_running_stats:
             with torch.no_grad():
                 self.num_batches_tracked.add_(1)
@@ -336,8 +341,9 @@ def load_eval_sets(dataset_dir: Path, cfg: TrainConfig):
     try:
         ds = shards.PairDataset(dataset_dir, split="val")
         n = len(ds) if cfg.eval.val_max_pairs is None else min(len(ds), cfg.eval.val_max_pairs)
-        if n:
-            items = [ds[i] for i in range(n)]
+        if n:  # evenly spaced over the (sorted) val pairs: every validation recording, not a prefix
+            rows = np.unique(np.linspace(0, len(ds) - 1, n).round().astype(np.int64))
+            items = [ds[int(i)] for i in rows]
             val = (torch.stack([a for a, _ in items]), torch.stack([b for _, b in items]))
     except (FileNotFoundError, KeyError):
         val = None
@@ -596,7 +602,7 @@ def fit(cfg: TrainConfig, dataset_dir: str | Path, resume: bool = False, *, stop
     dataset_dir = Path(dataset_dir)
     info, owns_group = setup_distributed()
     try:
-        final = run_folder(cfg, dataset_dir)
+        final = run_folder(cfg, dataset_dir, dtype)
         work = work_folder(final)
         lock = cache.file_lock(final.parent / f".{final.name}.lock") if info.is_main else _null()
         with lock:

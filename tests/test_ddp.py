@@ -97,3 +97,37 @@ def test_batch_must_divide_over_ranks(world, batch, tmp_path):
     with pytest.raises(SiamdepthError, match="not divisible by the 3 ranks"):
         train.make_loader(shards.PairDataset(ds), tiny_config(batch_size=batch), train.DistInfo(0, world, 0),
                           torch.device("cpu"))
+
+
+def _bn_worker(rank: int, world: int, port: int, x, out_dir) -> None:
+    import os
+
+    import torch.distributed as dist
+
+    os.environ.update({"MASTER_ADDR": "127.0.0.1", "MASTER_PORT": str(port)})
+    dist.init_process_group("gloo", rank=rank, world_size=world)
+    try:
+        bn = train.CPUSyncBatchNorm(x.shape[1]).train()
+        half = x.chunk(world)[rank].to(torch.bfloat16)  # what a conv hands on under CPU bf16 autocast
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            y = bn(half)
+        torch.save({"y": y.detach().float(), "y_dtype": str(y.dtype), "mean": bn.running_mean.clone(),
+                    "var": bn.running_var.clone()}, out_dir / f"bn{rank}.pt")
+    finally:
+        dist.destroy_process_group()
+
+
+def test_cpu_sync_batchnorm_keeps_float32_statistics_under_bf16(tmp_path):
+    """Under bf16 autocast the synchronised BN's statistics are float32, as ``nn.BatchNorm2d``'s are: its
+    output and running statistics over 2 ranks match one BatchNorm2d over the whole (bf16-rounded) batch."""
+    g = torch.Generator().manual_seed(0)
+    x = (torch.randn(8, 4, 6, 5, generator=g) * 3 + 10).to(torch.bfloat16).float()  # mean >> std: bf16 sums drift
+    mp.spawn(_bn_worker, args=(2, _free_port(), x, tmp_path), nprocs=2, join=True)
+    r = [torch.load(tmp_path / f"bn{k}.pt") for k in range(2)]
+    ref = torch.nn.BatchNorm2d(4).train()
+    y_ref = ref(x)
+    assert r[0]["y_dtype"] == "torch.float32"
+    torch.testing.assert_close(torch.cat([r[0]["y"], r[1]["y"]]), y_ref.detach(), rtol=1e-4, atol=1e-4)
+    for k in range(2):
+        torch.testing.assert_close(r[k]["mean"], ref.running_mean, rtol=1e-5, atol=1e-6)
+        torch.testing.assert_close(r[k]["var"], ref.running_var, rtol=1e-5, atol=1e-6)

@@ -395,3 +395,17 @@ def test_bench_train_command_smoke(tmp_path, run_cli):
         assert {"model", "model_only_pairs_per_s", "loop_pairs_per_s", "ratio"} <= set(row)
         assert row["ratio"] == pytest.approx(row["loop_pairs_per_s"] / row["model_only_pairs_per_s"])
     assert "ratio" in r.output
+
+
+def test_val_subset_is_spread_over_the_whole_shard(tiny_ds):
+    """``val_max_pairs`` below the shard's size takes evenly spaced pairs (the shard is sorted by recording, so
+    a prefix would drop whole validation recordings)."""
+    from pipeline import shards
+    from pipeline.config import EvalConfig
+
+    ds = shards.PairDataset(tiny_ds, "val")
+    assert len(ds) == 8
+    cfg = tiny_config(eval=EvalConfig(val_max_pairs=4, test_max_frames=8, test_stride=1, batch_size=8))
+    (left, right), _ = train.load_eval_sets(tiny_ds, cfg)
+    for j, i in enumerate([0, 2, 5, 7]):  # round(linspace(0, 7, 4))
+        assert torch.equal(left[j], ds[i][0]) and torch.equal(right[j], ds[i][1])
