@@ -22,8 +22,9 @@ encoded frame), the best of the short and long clip. ``network_fps``: the networ
 right before it streams over as many frames as the short clip (a window as long as the end-to-end run's), the
 best of the two children: best against best over windows of like length, so that a shared machine's quiet
 moments favour neither side (on a noisy 2-core VM the best few-batch stretch is several % faster than any
-~10 s window, and the e2e run cannot pick its stretches). ``network_fps_best_short`` / ``ratio_vs_network_best_short``
-keep the stricter reference (the best 4-batch stretch of the children and the isolated timing). OpenMP workers sleep when idle (``OMP_WAIT_POLICY=PASSIVE``, set by the CLI as for
+~10 s window, and the e2e run cannot pick its stretches). ``network_fps_best_short`` and
+``ratio_vs_network_best_short`` keep the stricter reference (the best 4-batch stretch of the children and
+the isolated timing). OpenMP workers sleep when idle (``OMP_WAIT_POLICY=PASSIVE``, set by the CLI as for
 ``infer``), since the pipeline's decode/encode threads share the cores with them. Targets: ``end_to_end_ms <= 1.1 x stage_sum_ms``
 (``ratio_vs_stage_sum = stage_sum_ms / end_to_end_ms >= 0.91``), and for width 1.0 ``end_to_end_fps >=
 0.85 x network_fps`` (``ratio_vs_network``). Peak memory: ``VmHWM`` of each subprocess (reset after the model

@@ -49,9 +49,7 @@ def _sync(device: torch.device) -> None:
 
 def _amp(cfg: TrainConfig, device: torch.device) -> bool:
     """bf16 autocast as ``train`` resolves the config's precision on this device."""
-    from .precision import pick_precision
-
-    return pick_precision(device, cfg.precision) == "bf16"
+    return train.resolved_precision(cfg, device) == "bf16"
 
 
 def _setup(cfg: TrainConfig, device: torch.device):

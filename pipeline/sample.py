@@ -64,9 +64,10 @@ MAX_VAL_FRACTION = 0.2
 # pure sampling
 
 
-def default_val_pairs(pairs: int, total_frames: int) -> int:
-    """``max(64, ceil(5% of pairs))``, capped at a fifth of the training frames."""
-    return min(max(MIN_VAL, math.ceil(VAL_FRACTION * pairs)), int(total_frames * MAX_VAL_FRACTION))
+def default_val_pairs(pairs: int, limit: int) -> int:
+    """``max(64, ceil(5% of pairs))``, capped at ``limit`` (a fifth of the training frames, or all the frames
+    of the validation recordings)."""
+    return min(max(MIN_VAL, math.ceil(VAL_FRACTION * pairs)), limit)
 
 
 def _proportional(total: int, lengths: np.ndarray) -> np.ndarray:
@@ -196,13 +197,12 @@ def build_dataset(manifest_path: str | Path, pairs: int = DEFAULT_PAIRS, size=in
     val_lengths = [ingested[r.id][1]["frames"] for r in val_recs]
     total = sum(lengths)
     if val_recs:
-        n_val = min(max(MIN_VAL, math.ceil(VAL_FRACTION * pairs)), sum(val_lengths)) if val_pairs is None \
-            else val_pairs
+        n_val = default_val_pairs(pairs, sum(val_lengths)) if val_pairs is None else val_pairs
         if n_val > sum(val_lengths):
             raise SiamdepthError(f"--val-pairs {n_val} exceeds the {sum(val_lengths)} frames of the validation "
                                  "recordings", manifest_path)
     else:
-        n_val = default_val_pairs(pairs, total) if val_pairs is None else val_pairs
+        n_val = default_val_pairs(pairs, int(total * MAX_VAL_FRACTION)) if val_pairs is None else val_pairs
         if n_val >= total:
             raise SiamdepthError(f"--val-pairs {n_val} leaves no training frames: the training recordings hold "
                                  f"{total} frames", manifest_path)
@@ -245,7 +245,7 @@ def build_dataset(manifest_path: str | Path, pairs: int = DEFAULT_PAIRS, size=in
             train, val = plan_samples(lengths, pairs, n_val, seed)
             val_from = train_recs
         frames = [ingest.open_frames(ingested[r.id][0]) for r in train_recs]
-        val_frames = [ingest.open_frames(ingested[r.id][0]) for r in val_from]
+        val_frames = [ingest.open_frames(ingested[r.id][0]) for r in val_recs] if val_recs else frames
         index = io.StringIO()
         out = csv.writer(index, lineterminator="\n")
         out.writerow(["split", "shard", "row", "recording", "frame"])

@@ -96,9 +96,11 @@ def dataset_key(dataset_dir: str | Path) -> str:
     return str(m.get("key") or cache.file_identity(mf)["sha256"][:20])
 
 
-def resolved_precision(cfg: TrainConfig) -> str:
-    """``cfg.precision`` as it runs here ("auto" -> "bf16" or "fp32" for the device ``main`` picks)."""
-    return pick_precision(torch.device("cuda" if torch.cuda.is_available() else "cpu"), cfg.precision)
+def resolved_precision(cfg: TrainConfig, device: torch.device | None = None) -> str:
+    """``cfg.precision`` as it runs on ``device`` (default: the device ``main`` picks): "bf16" or "fp32"."""
+    if device is None:
+        device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return pick_precision(device, cfg.precision)
 
 
 def run_key(cfg: TrainConfig, dataset_dir: str | Path, dtype: torch.dtype = torch.float32) -> str:
@@ -633,7 +635,7 @@ def _fit_locked(cfg, dataset_dir, final, work, info, resume, stop_after_epoch, p
     device = pick_device(info)
     # bf16 autocast for the network where the device has bf16 (cfg.precision "auto"), with channels_last;
     # the losses stay float32. Float64 runs (tests comparing trajectories) never autocast.
-    precision = pick_precision(device, cfg.precision) if dtype == torch.float32 else "fp32"
+    precision = resolved_precision(cfg, device) if dtype == torch.float32 else "fp32"
     amp = precision == "bf16"
     if device.type == "cuda":
         torch.backends.cudnn.benchmark = True
