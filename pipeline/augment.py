@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from .config import AugmentConfig
+from pipeline.config import AugmentConfig
 
 
 @dataclass

@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from .errors import SiamdepthError
+from pipeline.errors import SiamdepthError
 
 FORMAT = "siamdepth-checkpoint-1"
 

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import click
 
-from .errors import SiamdepthError
+from pipeline.errors import SiamdepthError
 
 
 def parse_size(value: str | None) -> tuple[int, int] | None:
@@ -59,7 +59,7 @@ def cli(ctx: click.Context, cache_dir: Path | None, debug: bool) -> None:
       eval     the paper's Table 2 against ELAS / SGBM / BM on held-out recordings
       bench    speed and memory figures of a stage
     """
-    from . import cache
+    from pipeline.io import cache
 
     ctx.ensure_object(dict)
     ctx.obj["debug"] = debug
@@ -94,7 +94,7 @@ def synth(out: Path | None, use_default: bool, recordings: int | None, frames: i
     gt_disparity.npz (rectified disparity x256 as uint16, 0 = invalid, with occlusion masks) and
     scene.json. OUT/synthetic.toml lists them. A complete set with the same settings is left as it is.
     """
-    from . import synth as synth_stage
+    from pipeline import synth as synth_stage
 
     given = {k: v for k, v in (("--recordings", recordings), ("--frames", frames), ("--size", size),
                                ("--seed", seed), ("--val-recordings", val)) if v is not None}
@@ -151,7 +151,7 @@ def rectify(video: Path, right: Path | None, layout: str, calib_path: Path | Non
     """
     if rectified == (calib_path is not None):
         raise click.UsageError("give exactly one of --calib FILE and --rectified")
-    from .rectify import run_rectify
+    from pipeline.stages.rectify import run_rectify
 
     out = run_rectify(video, right, layout, calib_path, rectified, size, out_dir, frame_range=frame_range)
     import json
@@ -179,8 +179,8 @@ def dataset(manifest_path: Path | None, pairs: int, size: tuple[int, int], seed:
 
     Prints the dataset folder as the last line. Identical reruns reuse the cache.
     """
-    from . import sample
-    from .manifest import DEFAULT_MANIFEST
+    from pipeline.io.manifest import DEFAULT_MANIFEST
+    from pipeline.stages import sample
 
     hint = None
     if manifest_path is None:
@@ -225,8 +225,8 @@ def train(dataset_dir, config_name, arch, preset, width, epochs, batch_size, lr,
     # process: 1.4 pairs/s with spinning threads vs 15.6 with passive ones (18 with 1 thread). Only takes
     # effect before torch is first imported, i.e. from the console entry; the user's setting wins.
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
-    from . import train as train_stage
-    from .config import load_config
+    from pipeline.config import load_config
+    from pipeline.stages import train as train_stage
 
     cfg = load_config(config_name, arch=arch, preset=preset, width=width, epochs=epochs, batch_size=batch_size,
                       lr=lr, steps_per_epoch=steps_per_epoch, seed=seed, precision=precision,
@@ -298,7 +298,7 @@ def infer(video, right, layout, calib_path, rectified, checkpoint, out_dir, batc
     exits non-zero if any recording failed.
     """
     _passive_omp()
-    from . import infer as infer_stage
+    from pipeline.stages import infer as infer_stage
 
     infer_stage.main(video, right=right, layout=layout, calib=calib_path, rectified=rectified,
                      checkpoint=checkpoint, out=out_dir, batch_size=batch_size, save_raw=save_raw, size=size,
@@ -339,8 +339,8 @@ def eval_cmd(manifest_path: Path | None, split: str, checkpoints: tuple[Path, ..
     Example:
       siamdepth eval --checkpoint basic/best.pt --checkpoint siamese/best.pt
     """
-    from . import evaluate
-    from .manifest import DEFAULT_MANIFEST
+    from pipeline.io.manifest import DEFAULT_MANIFEST
+    from pipeline.stages import evaluate
 
     report = evaluate.run_eval(manifest_path or DEFAULT_MANIFEST, split=split, checkpoints=list(checkpoints),
                                methods=evaluate.parse_methods(methods), max_frames=max_frames, stride=stride,
@@ -361,7 +361,7 @@ def demo(pairs: int | None) -> None:
     Every stage is cached: a second run only prints the results.
     """
     _passive_omp()
-    from . import demo as demo_stage
+    from pipeline import demo as demo_stage
 
     res = demo_stage.run(pairs=pairs or demo_stage.DEFAULT_PAIRS, log=lambda s: click.echo(s, err=True))
     click.echo(res.table)
@@ -390,7 +390,8 @@ def bench() -> None:
 def bench_ingest_cmd(frames: int, size: tuple[int, int], clip_size: tuple[int, int],
                      json_path: Path | None) -> None:
     """Bare PyAV decode vs ingest frames/s, and peak memory for a clip and a 4x longer one."""
-    from . import bench_ingest
+
+    from pipeline.bench import ingest as bench_ingest
 
     bench_ingest.main(frames=frames, size=size, clip_size=clip_size, json_path=json_path)
 
@@ -413,7 +414,8 @@ def bench_train_cmd(config_name, dataset_dir, steps, wide_steps, trials, json_pa
     import os
 
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # as `siamdepth train` (see there)
-    from . import bench_train
+
+    from pipeline.bench import train as bench_train
 
     bench_train.main(config=config_name, dataset_dir=dataset_dir, steps=steps, wide_steps=wide_steps,
                      trials=trials, json_path=json_path)
@@ -431,7 +433,8 @@ def bench_train_cmd(config_name, dataset_dir, steps, wide_steps, trials, json_pa
 def bench_infer_cmd(frames: int, batch_size: int, clip_size: tuple[int, int], json_path: Path | None) -> None:
     """Per-stage and end-to-end ms/frame of infer, network-only fps, peak memory (cpu-default and width 1.0)."""
     _passive_omp()
-    from . import bench_infer
+
+    from pipeline.bench import infer as bench_infer
 
     bench_infer.main(frames=frames, batch_size=batch_size, clip_size=clip_size, json_path=json_path)
 
@@ -443,7 +446,7 @@ def _install_warning_format() -> None:
     """Print ``SiamdepthWarning`` as ``warning: <file>: <problem>`` (other warnings unchanged)."""
     import warnings
 
-    from .errors import SiamdepthWarning
+    from pipeline.errors import SiamdepthWarning
 
     default = warnings.showwarning
 

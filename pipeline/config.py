@@ -49,8 +49,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from .errors import SiamdepthError
-from .precision import PRECISIONS
+from pipeline.errors import SiamdepthError
+from pipeline.precision import PRECISIONS
 
 CONFIG_DIR = Path(__file__).parent / "configs"
 ARCHS = ("siamese", "basic")

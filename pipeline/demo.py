@@ -12,8 +12,9 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
-from . import config, evaluate, infer, sample, synth, train
-from .manifest import DEFAULT_MANIFEST, load_manifest
+from pipeline import config, synth
+from pipeline.io.manifest import DEFAULT_MANIFEST, load_manifest
+from pipeline.stages import evaluate, infer, sample, train
 
 DEFAULT_PAIRS = 4000  # the synthetic set has ~2,400 training frames; more pairs only repeat them
 #: trained in this order: the Siamese last, so that it is the newest run, which a bare `siamdepth infer` uses.

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import torch
 
-from .errors import SiamdepthError
+from pipeline.errors import SiamdepthError
 
 PRECISIONS = ("auto", "bf16", "fp32")
 

@@ -50,10 +50,10 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from . import cache, calib, manifest
-from .calib import StereoCalibration
-from .errors import SiamdepthError
-from .video import VideoWriter
+from pipeline.errors import SiamdepthError
+from pipeline.io import cache, calib, manifest
+from pipeline.io.calib import StereoCalibration
+from pipeline.io.video import VideoWriter
 
 VERSION = 2
 GT_SCALE = 256

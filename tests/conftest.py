@@ -4,8 +4,8 @@ from __future__ import annotations
 import pytest
 from click.testing import CliRunner
 
-from pipeline import cache
 from pipeline.cli import cli, main
+from pipeline.io import cache
 
 
 @pytest.fixture(autouse=True)

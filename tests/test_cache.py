@@ -7,7 +7,7 @@ import time
 
 import pytest
 
-from pipeline import cache
+from pipeline.io import cache
 
 
 def test_cache_root_precedence(tmp_path, monkeypatch):

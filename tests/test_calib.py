@@ -5,9 +5,9 @@ import cv2
 import numpy as np
 import pytest
 
-from pipeline import calib
 from pipeline.errors import SiamdepthError, SiamdepthWarning
-from pipeline.stereo_io import load_rectification
+from pipeline.io import calib
+from pipeline.io.stereo_io import load_rectification
 
 K1 = np.array([[410.5, 0.0, 158.2], [0.0, 411.0, 121.7], [0.0, 0.0, 1.0]])
 K2 = np.array([[409.0, 0.0, 161.9], [0.0, 409.8, 119.3], [0.0, 0.0, 1.0]])

@@ -14,10 +14,10 @@ import cv2
 import numpy as np
 import pytest
 
-from pipeline import calib
-from pipeline.bench_ingest import demo_calibration, write_clip
+from pipeline.bench.ingest import demo_calibration, write_clip
 from pipeline.cli import cli
-from pipeline.manifest import dump_manifest
+from pipeline.io import calib
+from pipeline.io.manifest import dump_manifest
 
 REPO = Path(__file__).resolve().parents[1]
 VIEW = (64, 32)

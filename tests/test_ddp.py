@@ -18,8 +18,9 @@ import torch.multiprocessing as mp
 from test_train import make_pair_dataset, tiny_config
 
 from models.stereo import StereoNet
-from pipeline import cache, train
 from pipeline.checkpoint import load_checkpoint
+from pipeline.io import cache
+from pipeline.stages import train
 
 # the tiny dataset's pairs are uniform shifts: a constant map is the right answer, and train warns about it
 pytestmark = pytest.mark.filterwarnings("ignore:.*spatially constant:pipeline.errors.SiamdepthWarning")
@@ -92,7 +93,7 @@ def test_batch_must_divide_over_ranks(world, batch, tmp_path):
     from pipeline.errors import SiamdepthError
 
     ds = make_pair_dataset(tmp_path / "data", n_train=16, n_val=2, n_test=2)
-    from pipeline import shards
+    from pipeline.io import shards
 
     with pytest.raises(SiamdepthError, match="not divisible by the 3 ranks"):
         train.make_loader(shards.PairDataset(ds), tiny_config(batch_size=batch), train.DistInfo(0, world, 0),

@@ -10,11 +10,12 @@ import pytest
 import torch
 from test_baselines import two_plane_scene
 
-from pipeline import baselines, evaluate
-from pipeline.calib import StereoCalibration, write_calibration_yaml
+from pipeline import baselines
 from pipeline.checkpoint import save_checkpoint
 from pipeline.errors import SiamdepthError
-from pipeline.video import VideoWriter
+from pipeline.io.calib import StereoCalibration, write_calibration_yaml
+from pipeline.io.video import VideoWriter
+from pipeline.stages import evaluate
 
 W, H, N = 64, 32, 6
 FOCAL, BASELINE = 60.0, 5.0

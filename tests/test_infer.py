@@ -17,11 +17,11 @@ import torch
 from torch import nn
 
 from models.stereo import StereoNet, StereoNetConfig, StereoOutput
-from pipeline import calib as C
-from pipeline import infer
 from pipeline.checkpoint import save_checkpoint
+from pipeline.io import calib as C
+from pipeline.io.video import VideoWriter, iter_frames, probe
 from pipeline.plots import auto_disparity_range, colorize_disparity, colormap_lut
-from pipeline.video import VideoWriter, iter_frames, probe
+from pipeline.stages import infer
 
 VIEW_W, VIEW_H, NET = 128, 64, (64, 32)
 TRUE_D = 8  # input pixels (4 network pixels)
@@ -212,7 +212,7 @@ def test_bf16_matches_fp32_within_tolerance():
 
 
 def independent_reference(data, frame: int) -> dict:
-    """SSIM of frame ``frame`` recomputed without pipeline.infer: decode, split, OpenCV rectify, resize,
+    """SSIM of frame ``frame`` recomputed without pipeline.stages.infer: decode, split, OpenCV rectify, resize,
     the network in fp32, models.warp, models.ssim and skimage."""
     from skimage.metrics import structural_similarity
 
@@ -510,8 +510,9 @@ split = "test"
 def test_infer_sees_the_pixels_training_saw(data, tmp_path, isolated_cache):
     """decode -> rectify -> resize in infer gives exactly the frames the ingest stage wrote for training
     (same code path, PairProcessor), for a calibration with a real rotation (non-trivial remap)."""
-    from pipeline import ingest, stereo_io
-    from pipeline.manifest import Recording
+    from pipeline.io import stereo_io
+    from pipeline.io.manifest import Recording
+    from pipeline.stages import ingest
 
     rot = cv2.Rodrigues(np.array([0.0, 0.02, 0.01]))[0]
     K = np.array([[FOCAL, 0, (VIEW_W - 1) / 2], [0, FOCAL, (VIEW_H - 1) / 2], [0, 0, 1]])
@@ -534,7 +535,8 @@ def test_infer_sees_the_pixels_training_saw(data, tmp_path, isolated_cache):
 def test_bench_infer_figures_are_consistent(tmp_path):
     """``bench infer`` (cpu-default only, a tiny clip) reports every figure the issue names, from one run, and
     its ratios are the quotients of its own numbers (the speeds themselves are not asserted: not a timed test)."""
-    from pipeline import bench_infer
+
+    from pipeline.bench import infer as bench_infer
 
     (r,) = bench_infer.run_bench(frames=16, batch_size=4, clip_size=(128, 64), log=lambda m: None, wide=False)
     assert r["frames_short"] == 16 and r["frames_long"] == 64

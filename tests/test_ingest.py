@@ -11,11 +11,12 @@ import cv2
 import numpy as np
 import pytest
 
-from pipeline import cache, calib, ingest, threads
-from pipeline.bench_ingest import demo_calibration, texture_frame, write_clip
+from pipeline.bench.ingest import demo_calibration, texture_frame, write_clip
 from pipeline.errors import SiamdepthError
-from pipeline.manifest import Recording
-from pipeline.video import VideoWriter
+from pipeline.io import cache, calib, threads
+from pipeline.io.manifest import Recording
+from pipeline.io.video import VideoWriter
+from pipeline.stages import ingest
 
 VIEW = (64, 32)
 
@@ -294,7 +295,7 @@ def test_synthetic_ground_truth_aligns_with_ingested_frames(tmp_path):
     frame): after rectify + resize, warping the right view by the resized GT reproduces the left view,
     better than with the GT shifted by half a pixel either way, and far better than with no disparity."""
     synth = pytest.importorskip("pipeline.synth")
-    from pipeline.manifest import load_manifest
+    from pipeline.io.manifest import load_manifest
 
     m, _ = synth.generate(synth.SynthConfig(recordings=2, frames=3, size=(128, 64), seed=0), tmp_path / "s",
                           progress=False)

@@ -4,7 +4,7 @@ from __future__ import annotations
 import pytest
 
 from pipeline.errors import SiamdepthError
-from pipeline.manifest import dump_manifest, load_manifest
+from pipeline.io.manifest import dump_manifest, load_manifest
 
 
 def write(tmp_path, text):

@@ -7,16 +7,16 @@ import cv2
 import numpy as np
 import pytest
 
-from pipeline import calib
-from pipeline.rectify import (
+from pipeline.io import calib
+from pipeline.io.stereo_io import load_rectification
+from pipeline.io.video import VideoWriter, iter_frames
+from pipeline.stages.rectify import (
     draw_preview,
     rectification_q,
     rectification_record,
     resize_pair,
     scale_rectification,
 )
-from pipeline.stereo_io import load_rectification
-from pipeline.video import VideoWriter, iter_frames
 
 W, H, DISP = 256, 192, 8.0
 

@@ -10,10 +10,11 @@ import pytest
 import torch
 from torch.utils.data import DataLoader
 
-from pipeline import cache, sample, shards
-from pipeline.bench_ingest import texture_frame, write_clip
+from pipeline.bench.ingest import texture_frame, write_clip
 from pipeline.errors import SiamdepthError
-from pipeline.manifest import dump_manifest
+from pipeline.io import cache, shards
+from pipeline.io.manifest import dump_manifest
+from pipeline.stages import sample
 
 VIEW = (64, 32)
 SIZE = (32, 16)

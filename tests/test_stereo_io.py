@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from pipeline.errors import SiamdepthError
-from pipeline.stereo_io import open_recording, open_source, split_views
-from pipeline.video import VideoWriter
+from pipeline.io.stereo_io import open_recording, open_source, split_views
+from pipeline.io.video import VideoWriter
 
 W, H = 33, 21  # odd per-view sizes on purpose
 
@@ -107,7 +107,7 @@ def test_frame_range_and_reiteration(tmp_path):
 
 
 def test_open_recording_uses_manifest_entry(tmp_path):
-    from pipeline.manifest import load_manifest
+    from pipeline.io.manifest import load_manifest
 
     pairs = views(3, seed=4)
     write_video(tmp_path / "v.mkv", [compose(lv, rv, "interleaved") for lv, rv in pairs])
@@ -263,7 +263,7 @@ def test_frames_folders_bad_counts_sizes_and_images(tmp_path):
 def test_example_manifests_parse(tmp_path):
     from pathlib import Path
 
-    from pipeline.manifest import load_manifest
+    from pipeline.io.manifest import load_manifest
 
     ex = Path(__file__).resolve().parent.parent / "data_manifests" / "examples"
     ham = load_manifest(ex / "hamlyn_rectified.toml")

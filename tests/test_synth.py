@@ -9,7 +9,8 @@ import cv2
 import numpy as np
 import pytest
 
-from pipeline import calib, manifest, synth, video
+from pipeline import synth
+from pipeline.io import calib, manifest, video
 
 REPO = Path(__file__).resolve().parents[1]
 TINY = synth.SynthConfig(recordings=2, frames=3, size=(64, 32), seed=5)

@@ -17,10 +17,12 @@ import numpy as np
 import pytest
 import torch
 
-from pipeline import augment, cache, train
+from pipeline import augment
 from pipeline.checkpoint import load_checkpoint
 from pipeline.config import AugmentConfig, LossSection, TrainConfig, load_config, preset_names
 from pipeline.errors import SiamdepthError, SiamdepthWarning
+from pipeline.io import cache
+from pipeline.stages import train
 
 W, H = 64, 32
 
@@ -400,8 +402,8 @@ def test_bench_train_command_smoke(tmp_path, run_cli):
 def test_val_subset_is_spread_over_the_whole_shard(tiny_ds):
     """``val_max_pairs`` below the shard's size takes evenly spaced pairs (the shard is sorted by recording, so
     a prefix would drop whole validation recordings)."""
-    from pipeline import shards
     from pipeline.config import EvalConfig
+    from pipeline.io import shards
 
     ds = shards.PairDataset(tiny_ds, "val")
     assert len(ds) == 8

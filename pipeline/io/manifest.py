@@ -28,7 +28,7 @@ import sys
 from dataclasses import dataclass
 from pathlib import Path
 
-from .errors import SiamdepthError
+from pipeline.errors import SiamdepthError
 
 if sys.version_info >= (3, 11):
     import tomllib

@@ -1,7 +1,7 @@
 """Sample stage: random rectified pairs from the training recordings into memory-mappable shards.
 
 ``build_dataset(manifest_path, pairs, size, seed, val_pairs=None) -> Path`` ingests every recording of a
-manifest (``pipeline.ingest``), then writes ``cache_root()/dataset/<key>/``::
+manifest (``pipeline.stages.ingest``), then writes ``cache_root()/dataset/<key>/``::
 
     train-0000.npy ...   uint8 (N, 2, H, W, 3) pairs, ``SHARD_SIZE`` per shard, in random order
     val.npy              uint8 (M, 2, H, W, 3) pairs for model selection (validation recordings, or
@@ -45,9 +45,10 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from . import cache, ingest
-from .errors import SiamdepthError
-from .manifest import Recording, load_manifest
+from pipeline.errors import SiamdepthError
+from pipeline.io import cache
+from pipeline.io.manifest import Recording, load_manifest
+from pipeline.stages import ingest
 
 STAGE = "dataset"
 VERSION = 1

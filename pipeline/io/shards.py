@@ -1,4 +1,4 @@
-"""Reading a dataset folder (``pipeline.sample``): training pairs and the held-out test recordings.
+"""Reading a dataset folder (``pipeline.stages.sample``): training pairs and the held-out test recordings.
 
 * ``PairDataset(dataset_dir, split="train" | "val")``: a map-style ``torch.utils.data.Dataset`` with
   random access over the memory-mapped shards. Items are ``(left, right)`` uint8 tensors ``(3, H, W)``.
@@ -26,8 +26,8 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from . import cache
-from .errors import SiamdepthError
+from pipeline.errors import SiamdepthError
+from pipeline.io import cache
 
 SPLITS = ("train", "val")
 
@@ -46,7 +46,7 @@ def read_dataset(dataset_dir: str | Path) -> dict:
 def latest_dataset() -> Path | None:
     """The dataset folder the last ``siamdepth dataset`` returned (built or reused; ``latest.json``), else
     the most recently finished one under ``cache_root()/dataset``; ``None`` if there is none."""
-    from .sample import latest_file
+    from pipeline.stages.sample import latest_file
 
     root = cache.cache_root() / "dataset"
     if not root.is_dir():

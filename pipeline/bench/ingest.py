@@ -36,10 +36,10 @@ from pathlib import Path
 import av
 import numpy as np
 
-from . import cache
-from .calib import StereoCalibration, write_calibration_yaml
-from .procmem import peak_mb, reset_peak, vm_mb
-from .video import VideoWriter
+from pipeline.bench.procmem import peak_mb, reset_peak, vm_mb
+from pipeline.io import cache
+from pipeline.io.calib import StereoCalibration, write_calibration_yaml
+from pipeline.io.video import VideoWriter
 
 ROUNDS = 3  # decode / ingest passes, alternated; the best of each is reported
 
@@ -153,7 +153,7 @@ def decode_fps(video: Path) -> tuple[float, int, float]:
 
 
 def _recording(video: Path, calib: Path):
-    from .manifest import Recording
+    from pipeline.io.manifest import Recording
 
     return Recording(id="bench", layout="side-by-side", video=video, calibration=calib)
 
@@ -161,7 +161,7 @@ def _recording(video: Path, calib: Path):
 def ingest_fps(video: Path, calib: Path, size: tuple[int, int], cache_dir: Path) -> tuple[float, int, float]:
     """``ingest_recording`` into a fresh cache folder.
     Returns (frames/s, frames, CPU ms per frame over all threads)."""
-    from . import ingest
+    from pipeline.stages import ingest
 
     cache.set_cache_root(cache_dir)
     try:
@@ -177,7 +177,7 @@ def ingest_fps(video: Path, calib: Path, size: tuple[int, int], cache_dir: Path)
 def peak_rss_mb(video: Path, calib: Path, size: tuple[int, int], cache_dir: Path) -> dict:
     """``{"peak_rss_mb", "imports_rss_mb"}`` of a fresh subprocess that ingests ``video`` (see the
     module doc)."""
-    out = subprocess.run([sys.executable, "-m", "pipeline.bench_ingest", "--child", str(video), str(calib),
+    out = subprocess.run([sys.executable, "-m", "pipeline.bench.ingest", "--child", str(video), str(calib),
                           f"{size[0]}x{size[1]}", str(cache_dir)],
                          capture_output=True, text=True, check=False)
     if out.returncode != 0:
@@ -243,8 +243,8 @@ def main(frames: int = 200, size: tuple[int, int] = (192, 96), clip_size: tuple[
 
 
 def _child(argv: list[str]) -> None:
-    """``python -m pipeline.bench_ingest --child VIDEO CALIB WxH CACHE``: ingest, print peak RSS."""
-    from . import ingest
+    """``python -m pipeline.bench.ingest --child VIDEO CALIB WxH CACHE``: ingest, print peak RSS."""
+    from pipeline.stages import ingest
 
     video, calib, size, cache_dir = argv
     w, h = (int(x) for x in size.split("x"))
@@ -260,5 +260,5 @@ if __name__ == "__main__":
     if len(sys.argv) == 6 and sys.argv[1] == "--child":
         _child(sys.argv[2:])
     else:
-        sys.exit("usage: python -m pipeline.bench_ingest --child VIDEO CALIB WxH CACHE "
+        sys.exit("usage: python -m pipeline.bench.ingest --child VIDEO CALIB WxH CACHE "
                  "(use `siamdepth bench ingest`)")

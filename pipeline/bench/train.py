@@ -24,8 +24,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from . import train
-from .config import ModelConfig, TrainConfig, load_config
+from pipeline.config import ModelConfig, TrainConfig, load_config
+from pipeline.stages import train
 
 
 def make_temp_dataset(folder: Path, pairs: int, size: tuple[int, int], seed: int = 0) -> Path:
@@ -100,7 +100,7 @@ def loop(cfg: TrainConfig, device: torch.device, steps: int, model, opt, loader,
 
 def bench_one(label: str, cfg: TrainConfig, dataset_dir: Path, device: torch.device, steps: int,
               trials: int) -> dict:
-    from . import shards
+    from pipeline.io import shards
 
     model, opt = _setup(cfg, device)
     loader, sampler = train.make_loader(shards.PairDataset(dataset_dir, "train"), cfg, train.DistInfo(), device)

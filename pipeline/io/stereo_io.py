@@ -43,9 +43,9 @@ import av
 import cv2
 import numpy as np
 
-from . import cache
-from .errors import SiamdepthError, SiamdepthWarning
-from .manifest import LAYOUTS
+from pipeline.errors import SiamdepthError, SiamdepthWarning
+from pipeline.io import cache
+from pipeline.io.manifest import LAYOUTS
 
 IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".ppm", ".pgm")
 FRAMES_FPS = 25.0
@@ -357,7 +357,7 @@ def open_source(video: str | Path, layout: str, right: str | Path | None = None,
 
 
 def open_recording(rec, threads: int = 0) -> StereoSource:
-    """Open a manifest ``Recording`` (``pipeline.manifest.Recording``)."""
+    """Open a manifest ``Recording`` (``pipeline.io.manifest.Recording``)."""
     return open_source(rec.video, rec.layout, right=rec.right, frame_range=rec.frame_range, threads=threads)
 
 
@@ -376,7 +376,7 @@ def load_rectification(rec_or_calib_path, view_size: tuple[int, int], rectified:
     baseline) and a calibration made for another image size (a same-aspect-ratio size is rescaled with
     a ``SiamdepthWarning``; see ``calib.fit_to_size``).
     """
-    from . import calib as calib_mod
+    from pipeline.io import calib as calib_mod
 
     if hasattr(rec_or_calib_path, "layout") and hasattr(rec_or_calib_path, "rectified"):
         rec = rec_or_calib_path

@@ -43,10 +43,10 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from . import cache, stereo_io
-from .calib import Rectification
-from .errors import SiamdepthError
-from .threads import prefetch
+from pipeline.errors import SiamdepthError
+from pipeline.io import cache, stereo_io
+from pipeline.io.calib import Rectification
+from pipeline.io.threads import prefetch
 
 STAGE = "ingest"
 VERSION = 1

@@ -12,7 +12,7 @@ from pathlib import Path
 import av
 import numpy as np
 
-from .errors import SiamdepthError
+from pipeline.errors import SiamdepthError
 
 
 @dataclass(frozen=True)

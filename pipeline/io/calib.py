@@ -12,7 +12,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .errors import SiamdepthError
+from pipeline.errors import SiamdepthError
 
 
 @dataclass(frozen=True)
@@ -373,7 +373,7 @@ def fit_to_size(calib: StereoCalibration, view_size: tuple[int, int],
     a different aspect ratio -> ``SiamdepthError`` naming both sizes (with a hint when the calibration's
     size is that of the whole stacked frame).
     """
-    from .errors import warn
+    from pipeline.errors import warn
 
     vw, vh = view_size
     if calib.image_size is None:

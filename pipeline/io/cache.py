@@ -22,7 +22,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from .errors import SiamdepthError
+from pipeline.errors import SiamdepthError
 
 ENV_CACHE = "SIAMDEPTH_CACHE"
 DEFAULT_CACHE = Path("cache")

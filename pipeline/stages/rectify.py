@@ -24,9 +24,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from . import cache
-from .calib import Rectification, scale_intrinsics
-from .errors import SiamdepthError
+from pipeline.errors import SiamdepthError
+from pipeline.io import cache
+from pipeline.io.calib import Rectification, scale_intrinsics
 
 OUTPUT_FILES = ("left.mkv", "right.mkv", "rectification.json", "preview.png")
 LINE_STEP = 20
@@ -142,8 +142,8 @@ def run_rectify(video: str | Path, right: str | Path | None, layout: str, calib_
     """Rectify every frame of a recording into ``out_dir`` (see the module doc). Returns ``out_dir``."""
     from tqdm import tqdm
 
-    from .stereo_io import load_rectification, open_source
-    from .video import VideoWriter
+    from pipeline.io.stereo_io import load_rectification, open_source
+    from pipeline.io.video import VideoWriter
 
     out = Path(out_dir)
     if rectified and calib_path is not None:
@@ -169,7 +169,7 @@ def run_rectify(video: str | Path, right: str | Path | None, layout: str, calib_
                        leave=False)
             for left, right_ in bar:
                 if rect is not None:
-                    from .calib import rectify_pair
+                    from pipeline.io.calib import rectify_pair
 
                     left, right_ = rectify_pair(left, right_, rect)
                 left, right_ = resize_pair(left, right_, out_size)

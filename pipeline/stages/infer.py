@@ -74,10 +74,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from . import cache
-from .errors import SiamdepthError
-from .precision import PRECISIONS, cpu_has_bf16, pick_precision  # noqa: F401 (re-exported)
-from .threads import Worker, prefetch
+from pipeline.errors import SiamdepthError
+from pipeline.io import cache
+from pipeline.io.threads import Worker, prefetch
+from pipeline.precision import PRECISIONS, cpu_has_bf16, pick_precision  # noqa: F401 (re-exported)
 
 STAGE = "infer"
 VERSION = 2  # 2: encoder single-threaded (other mp4 bytes)
@@ -144,7 +144,7 @@ def resolve_checkpoint(path: str | Path | None) -> tuple[Path, bool]:
     """``(checkpoint, defaulted)``: ``path``, or the most recent trained run's ``best.pt``."""
     if path is not None:
         return Path(path), False
-    from .train import latest_run
+    from pipeline.stages.train import latest_run
 
     run = latest_run()
     if run is None:
@@ -159,7 +159,7 @@ def resolve_checkpoint(path: str | Path | None) -> tuple[Path, bool]:
 def load_model(path: str | Path, device: torch.device) -> LoadedModel:
     """Load a training checkpoint (``checkpoint.load_model``: SiamdepthError for corrupt files / another
     architecture), in eval mode, channels_last, on ``device``."""
-    from .checkpoint import load_model as _load
+    from pipeline.checkpoint import load_model as _load
 
     path = Path(path)
     model, config, _ = _load(path, device)
@@ -277,7 +277,7 @@ def decode_batches(source, rect, size: tuple[int, int], batch_size: int) -> Iter
 
     Rectify + resize is the ingest stage's ``PairProcessor`` (the same pixels as the training data: remap onto
     a 2x-output grid, then 2x2 means; ``rect=None``: resize only)."""
-    from .ingest import PairProcessor
+    from pipeline.stages.ingest import PairProcessor
 
     proc = PairProcessor(rect, source.view_size, size)
     w, h = size
@@ -322,7 +322,7 @@ class OutputWriter:
     def __init__(self, folder: Path, *, fps: float, frame_offset: int, columns: tuple[str, ...],
                  colour_limit: tuple[float, float] | None, preview_at: list[int], save_raw: bool,
                  disp_scale: float, focal_baseline: float | None):
-        from .video import VideoWriter
+        from pipeline.io.video import VideoWriter
 
         self.folder = folder
         self.fps, self.offset, self.columns = fps, frame_offset, columns
@@ -344,7 +344,7 @@ class OutputWriter:
             (folder / RAW_DIR).mkdir()
 
     def write(self, item: _Item) -> None:
-        from .plots import auto_disparity_range, colorize_disparity, side_by_side
+        from pipeline.plots import auto_disparity_range, colorize_disparity, side_by_side
 
         if self.colour is None:  # frozen from the first frame for the whole video
             self.colour = auto_disparity_range(item.disp_left[0], margin=COLOUR_MARGIN, limit=self.colour_limit)
@@ -604,7 +604,7 @@ def infer_recording(inp: InferInput, lm: LoadedModel, *, out: Path | None = None
                     precision: str = "auto", progress: bool = True, log: Callable[[str], None] | None = None
                     ) -> InferResult:
     """Infer one recording into ``out`` (default ``outputs/<name>``), reusing a cached identical result."""
-    from . import stereo_io
+    from pipeline.io import stereo_io
 
     device = pick_device(device)
     precision = pick_precision(device, precision)
@@ -718,7 +718,7 @@ def _write_summary(folder: Path, inp: InferInput, lm: LoadedModel, res: StreamRe
 
 
 def _write_plots(folder: Path, name: str, res: StreamResult, summary: dict) -> None:
-    from .plots import plot_ssim_over_time, save_preview_grid
+    from pipeline.plots import plot_ssim_over_time, save_preview_grid
 
     v = res.values
     plot_ssim_over_time(folder / SSIM_PNG, v["time_s"],
@@ -793,7 +793,7 @@ def infer_manifest(manifest_path: str | Path, lm: LoadedModel, *, split: str | N
                    shard: tuple[int, int] = (0, 1), out_root: Path | None = None,
                    log: Callable[[str], None] = print, **kw) -> list[BulkRow]:
     """Infer every recording of a manifest (this shard's share); failures are reported and skipped."""
-    from .manifest import load_manifest, select
+    from pipeline.io.manifest import load_manifest, select
 
     recs = select(load_manifest(manifest_path), split)
     if not recs:
@@ -859,7 +859,7 @@ def resolve_input(video: str | None, *, right: Path | None, layout: str | None, 
                   rectified: bool, manifest_path: Path | None) -> InferInput:
     """VIDEO as a file (layout/calibration from the options) or a recording id of ``manifest_path`` (or of
     the default manifest when VIDEO is no file)."""
-    from .manifest import DEFAULT_MANIFEST, load_manifest
+    from pipeline.io.manifest import DEFAULT_MANIFEST, load_manifest
 
     path = Path(video)
     if manifest_path is not None or (not path.exists() and DEFAULT_MANIFEST.is_file() and "/" not in video):
@@ -885,7 +885,7 @@ def resolve_input(video: str | None, *, right: Path | None, layout: str | None, 
 def check_input(inp: InferInput) -> None:
     """Open the recording and its calibration once (SiamdepthError for missing / non-video files, a wrong
     layout for the frame size, a calibration of another image size, ...)."""
-    from . import stereo_io
+    from pipeline.io import stereo_io
 
     if inp.calibration is None and not inp.rectified:
         raise SiamdepthError("no calibration given and the input is not marked rectified", inp.video)

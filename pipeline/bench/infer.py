@@ -43,10 +43,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from . import cache
-from . import infer as inf
-from .ingest import PairProcessor
-from .procmem import peak_mb, reset_peak, vm_mb
+from pipeline.bench.procmem import peak_mb, reset_peak, vm_mb
+from pipeline.io import cache
+from pipeline.stages import infer as inf
+from pipeline.stages.ingest import PairProcessor
 
 ROUNDS = 3
 STAGES = ("decode", "rectify_resize", "network", "warp_ssim", "encode_csv")
@@ -55,7 +55,7 @@ CLIP_SIZE = (1280, 512)
 
 def model_configs() -> list[tuple[str, dict, tuple[int, int]]]:
     """``[(name, model config dict, network size)]``: cpu-default and the same at width 1.0."""
-    from .config import load_config
+    from pipeline.config import load_config
 
     cfg = load_config("cpu-default")
     m = asdict(cfg.model)
@@ -65,8 +65,7 @@ def model_configs() -> list[tuple[str, dict, tuple[int, int]]]:
 
 def make_checkpoint(path: Path, model_cfg: dict, size: tuple[int, int]) -> Path:
     from models.stereo import StereoNet, StereoNetConfig
-
-    from .checkpoint import save_checkpoint
+    from pipeline.checkpoint import save_checkpoint
 
     torch.manual_seed(0)
     net = StereoNet(StereoNetConfig(**model_cfg))
@@ -84,7 +83,7 @@ def _best(fn, rounds: int = ROUNDS) -> float:
 def stage_costs(clip: Path, calib: Path, lm: inf.LoadedModel, size: tuple[int, int], batch_size: int,
                 device: torch.device, precision: str, workdir: Path, net_frames: int = 64) -> dict[str, float]:
     """Milliseconds per stereo frame of each stage alone (see the module doc)."""
-    from . import stereo_io
+    from pipeline.io import stereo_io
 
     src = stereo_io.open_source(clip, "side-by-side")
     rect = stereo_io.load_rectification(calib, src.view_size)
@@ -165,7 +164,7 @@ def stage_costs(clip: Path, calib: Path, lm: inf.LoadedModel, size: tuple[int, i
 
 
 def run_child(clip: Path, calib: Path, ckpt: Path, workdir: Path, batch_size: int, net_frames: int) -> dict:
-    out = subprocess.run([sys.executable, "-m", "pipeline.bench_infer", "--child", str(clip), str(calib), str(ckpt),
+    out = subprocess.run([sys.executable, "-m", "pipeline.bench.infer", "--child", str(clip), str(calib), str(ckpt),
                           str(workdir), str(batch_size), str(net_frames)], capture_output=True, text=True,
                          check=False)
     if out.returncode != 0:
@@ -174,7 +173,7 @@ def run_child(clip: Path, calib: Path, ckpt: Path, workdir: Path, batch_size: in
 
 
 def _child(argv: list[str]) -> None:
-    """``python -m pipeline.bench_infer --child CLIP CALIB CKPT WORKDIR BATCH NET_FRAMES``: the network alone over
+    """``python -m pipeline.bench.infer --child CLIP CALIB CKPT WORKDIR BATCH NET_FRAMES``: the network alone over
     NET_FRAMES frames, then infer; print timings + peak RSS."""
     clip, calib, ckpt, workdir, batch, net_frames = argv
     workdir = Path(workdir)
@@ -221,8 +220,8 @@ def _child(argv: list[str]) -> None:
 def run_bench(frames: int = 200, batch_size: int = inf.DEFAULT_BATCH, clip_size: tuple[int, int] = CLIP_SIZE,
               log=print, wide: bool = True) -> list[dict]:
     """The figures of both models (``wide=False``: cpu-default only, for a quick check)."""
-    from .bench_ingest import demo_calibration, write_clip
-    from .calib import write_calibration_yaml
+    from pipeline.bench.ingest import demo_calibration, write_clip
+    from pipeline.io.calib import write_calibration_yaml
 
     device = inf.pick_device()
     precision = inf.pick_precision(device)

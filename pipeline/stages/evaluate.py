@@ -38,8 +38,9 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from . import baselines, cache, metrics
-from .errors import SiamdepthError
+from pipeline import baselines, metrics
+from pipeline.errors import SiamdepthError
+from pipeline.io import cache
 
 VERSION = 2
 DEFAULT_OUT = Path("outputs/eval")
@@ -99,8 +100,8 @@ def load_test_set(manifest_path: Path, split: str, size: tuple[int, int], stride
                   max_frames: int | None = None, progress: bool = True, log: Log | None = None
                   ) -> list[TestRecording]:
     """Ingest (cached) the manifest's recordings of ``split`` at ``size`` and open their frames and GT."""
-    from . import ingest
-    from .manifest import load_manifest, select
+    from pipeline.io.manifest import load_manifest, select
+    from pipeline.stages import ingest
 
     recs = select(load_manifest(manifest_path), split)
     if not recs:
@@ -201,7 +202,7 @@ class MatcherMethod:
 
 
 def load_networks(checkpoints: list[Path], device: torch.device) -> list[NetMethod]:
-    from .checkpoint import load_model
+    from pipeline.checkpoint import load_model
 
     loaded = []
     for p in checkpoints:
@@ -492,7 +493,7 @@ def plot_qualitative(test_set: list[TestRecording], results: list[MethodResult],
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from .plots import DEFAULT_CMAP, auto_disparity_range
+    from pipeline.plots import DEFAULT_CMAP, auto_disparity_range
 
     flat = [(rec, i) for rec in test_set for i in rec.indices]
     frames = tuple(f for f in frames if f < len(flat))

@@ -60,12 +60,12 @@ from torch.utils.data import DataLoader, Dataset
 from torch.utils.data.distributed import DistributedSampler
 from tqdm import tqdm
 
-from . import augment as aug
-from . import cache
-from .checkpoint import load_checkpoint, save_checkpoint, set_rng_state
-from .config import TrainConfig
-from .errors import SiamdepthError, warn
-from .precision import pick_precision
+from pipeline import augment as aug
+from pipeline.checkpoint import load_checkpoint, save_checkpoint, set_rng_state
+from pipeline.config import TrainConfig
+from pipeline.errors import SiamdepthError, warn
+from pipeline.io import cache
+from pipeline.precision import pick_precision
 
 STAGE = "train"
 VERSION = 2
@@ -133,7 +133,7 @@ def latest_run() -> Path | None:
 def latest_dataset() -> Path | None:
     """The newest finished dataset folder (the dataset stage's own helper when it has one)."""
     try:
-        from . import shards
+        from pipeline.io import shards
 
         fn = getattr(shards, "latest_dataset", None)
         if fn is not None:
@@ -337,7 +337,7 @@ def to_float(x: torch.Tensor, device: torch.device, dtype: torch.dtype = torch.f
 
 def load_eval_sets(dataset_dir: Path, cfg: TrainConfig):
     """(val_left, val_right), (test_left, test_right): uint8 (N, 3, H, W) CPU tensors, or None if absent."""
-    from . import shards
+    from pipeline.io import shards
 
     val = None
     try:
@@ -630,7 +630,7 @@ class _null:
 
 def _fit_locked(cfg, dataset_dir, final, work, info, resume, stop_after_epoch, progress, on_batch, StereoNet,
                 dtype):
-    from . import shards
+    from pipeline.io import shards
 
     device = pick_device(info)
     # bf16 autocast for the network where the device has bf16 (cfg.precision "auto"), with channels_last;

@@ -1,0 +1,1 @@
+"""Benchmarks: speed and memory ratios measured in one run."""

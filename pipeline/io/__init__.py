@@ -1,0 +1,1 @@
+"""Reading and writing: videos, stereo sources, calibrations, manifests, the stage cache, shards."""
