@@ -9,12 +9,12 @@ Writes are atomic (temporary file + ``os.replace``).
 """
 from __future__ import annotations
 
-import dataclasses
 import os
 import pickle
 import random
 import uuid
 import zipfile
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -100,13 +100,48 @@ def load_checkpoint(path: str | Path, device: str | torch.device = "cpu") -> dic
     return ckpt
 
 
-def load_model(path: str | Path, device: str | torch.device = "cpu", expect_arch: str | None = None):
-    """Rebuild the network from the checkpoint's own config -> ``(StereoNet, config_dict, ckpt)``.
+@dataclass
+class LoadedModel:
+    """A network rebuilt from its checkpoint, ready for inference, and where it came from.
 
-    The model is returned in eval mode on ``device``. A checkpoint of another architecture than
-    ``expect_arch``, or whose weights do not fit the network its config describes, is a SiamdepthError.
+    ``model`` is in eval mode, channels_last, on the requested device, with ``predict(left, right)`` giving
+    both disparity maps; ``config`` is the checkpoint's training config dict (``config["model"]``,
+    ``config["size"]``); ``epoch`` the number of completed epochs it holds."""
+
+    model: torch.nn.Module
+    config: dict
+    path: Path | None
+    sha256: str
+    epoch: int | None = None
+
+    @property
+    def model_config(self) -> dict:
+        return dict(self.config.get("model", {}))
+
+    @property
+    def arch(self) -> str | None:
+        return self.model_config.get("arch")
+
+    @property
+    def size(self) -> tuple[int, int] | None:
+        s = self.config.get("size")
+        return (int(s[0]), int(s[1])) if s else None
+
+    @property
+    def max_disp(self) -> float | None:
+        v = self.model_config.get("max_disp")
+        return None if v is None else float(v)
+
+
+def load_model(path: str | Path, device: str | torch.device = "cpu", expect_arch: str | None = None
+               ) -> LoadedModel:
+    """Rebuild the network from the checkpoint's own config (nanoGPT-style) -> ``LoadedModel``.
+
+    A file that is not a siamdepth checkpoint, a checkpoint of another architecture than ``expect_arch``, or
+    weights that do not fit the network its config describes raise ``SiamdepthError`` naming the file.
     """
     from models.stereo import StereoNet, StereoNetConfig
+    from pipeline.io.cache import file_identity
 
     path = Path(path)
     ckpt = load_checkpoint(path, device="cpu")
@@ -130,9 +165,5 @@ def load_model(path: str | Path, device: str | torch.device = "cpu", expect_arch
             f"weights do not fit a {mcfg.arch} network of width {mcfg.width} "
             f"(another architecture?): {detail[:160]}", path) from None
     model.to(device).eval()
-    return model, config, ckpt
-
-
-def model_config_dict(cfg) -> dict:
-    """``dataclasses.asdict`` of a StereoNetConfig (what ``config["model"]`` holds)."""
-    return dataclasses.asdict(cfg)
+    model.to_channels_last()
+    return LoadedModel(model, config, path, file_identity(path)["sha256"], ckpt.get("epoch"))

@@ -1,4 +1,4 @@
-"""Which floating-point precision a device runs the network in (shared by ``train`` and ``infer``).
+"""Which device and which floating-point precision the network runs on (one rule for train, infer and eval).
 
 ``"auto"`` is bf16 autocast where the hardware has bf16 -- CUDA devices that support it, and CPUs whose oneDNN
 has native bf16 kernels (AVX512-BF16 / AMX) -- else float32. Elsewhere bf16 would be emulated and slower.
@@ -6,11 +6,22 @@ Losses, warps and SSIM always stay float32 (autocast is off around them).
 """
 from __future__ import annotations
 
+import os
+
 import torch
 
 from pipeline.errors import SiamdepthError
 
 PRECISIONS = ("auto", "bf16", "fp32")
+
+
+def pick_device(device: str | torch.device | None = None) -> torch.device:
+    """``device`` if given, else CUDA (``cuda:$LOCAL_RANK`` under torchrun) when available, else CPU."""
+    if device is not None:
+        return torch.device(device)
+    if torch.cuda.is_available():
+        return torch.device("cuda", int(os.environ.get("LOCAL_RANK", 0)) % torch.cuda.device_count())
+    return torch.device("cpu")
 
 
 def cpu_has_bf16() -> bool:
@@ -34,4 +45,4 @@ def pick_precision(device: torch.device, precision: str = "auto") -> str:
     return "bf16" if device.type == "cpu" and cpu_has_bf16() else "fp32"
 
 
-__all__ = ["PRECISIONS", "cpu_has_bf16", "pick_precision"]
+__all__ = ["PRECISIONS", "cpu_has_bf16", "pick_device", "pick_precision"]

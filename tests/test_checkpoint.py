@@ -44,10 +44,12 @@ def test_round_trip_weights_only_and_rebuild_from_config(tmp_path):
     raw = torch.load(p, weights_only=True)  # loads as plain data: no pickled code
     assert set(raw) >= {"model", "optimizer", "scheduler", "epoch", "config", "rng", "metrics"}
     assert raw["config"]["model"] == {"arch": "siamese", "width": 0.125, "max_disp": 0.3}
-    rebuilt, config, ckpt = load_model(p, "cpu")
+    lm = load_model(p, "cpu")
+    rebuilt, ckpt = lm.model, load_checkpoint(p)
+    assert lm.epoch == 1 and lm.arch == "siamese" and len(lm.sha256) == 64
     assert isinstance(rebuilt, StereoNet) and not rebuilt.training
     assert rebuilt.cfg == StereoNetConfig(arch="siamese", width=0.125)
-    model.eval()
+    model.eval().to_channels_last()  # as load_model lays the rebuilt one out
     x, y = torch.rand(2, 3, 32, 64), torch.rand(2, 3, 32, 64)
     a, b = model.predict(x, y), rebuilt.predict(x, y)
     assert torch.equal(a.disp_left, b.disp_left) and torch.equal(a.disp_right, b.disp_right)

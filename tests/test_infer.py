@@ -225,7 +225,7 @@ def independent_reference(data, frame: int) -> dict:
     rect = C.compute_rectification(C.read_calibration(data["calib"]), (VIEW_W, VIEW_H), alpha=0.0)
     left, right = C.rectify_pair(left, right, rect)
     left, right = (cv2.resize(x, NET, interpolation=cv2.INTER_AREA) for x in (left, right))
-    model, _, _ = load_model(data["ckpt"])
+    model = load_model(data["ckpt"]).model
     tl, tr = (torch.from_numpy(x).permute(2, 0, 1)[None].float() / 255 for x in (left, right))
     with torch.no_grad():
         out = model.predict(tl, tr)

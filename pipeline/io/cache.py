@@ -6,6 +6,9 @@ inputs (raw files: size + content hash; upstream stages: their keys). The folder
 temporary name beside the target, ``manifest.json`` is written last, and the folder is renamed into
 place: a folder without ``manifest.json`` is never considered done. A file lock serialises two runs of
 the same stage key; the second one waits and then reuses the first one's result.
+
+Every stage declares itself as a ``Stage`` (name, version, params, deps, outs) and runs through ``run_stage``;
+"latest" is a pointer file a stage writes at publish time (``read_latest``), never guessed from timestamps.
 """
 from __future__ import annotations
 
@@ -169,6 +172,133 @@ def stage_output(final: Path, manifest: dict) -> Iterator[StageRun]:
 
 
 # ----------------------------------------------------------------------------------------------
+# the stage protocol: a declaration and one runner for every stage
+
+
+@dataclass(frozen=True)
+class Stage:
+    """A stage run's declaration, DVC-style: what it is, what it reads, how it is set, what it writes.
+
+    ``name`` is the stage (its folder under the cache root), ``version`` is bumped when the stage's code changes
+    the meaning of its outputs, ``params`` are the settings that change the result, ``deps`` the identities of
+    what it reads (raw files: ``file_identity``; upstream stages: their keys), ``outs`` the files the work must
+    leave in its folder. The cache key hashes name, version, params and deps; nothing else decides reuse.
+    """
+
+    name: str
+    version: int
+    params: dict
+    deps: dict
+    outs: tuple[str, ...] = ()
+
+    @property
+    def key(self) -> str:
+        return stage_key(self.name, self.version, self.params, self.deps)
+
+    @property
+    def folder(self) -> Path:
+        """``<cache_root>/<name>/<key>``: where the finished output lives."""
+        return cache_root() / self.name / self.key
+
+    @property
+    def work_folder(self) -> Path:
+        """``<cache_root>/<name>/.<key>.work``: where a resumable stage keeps its work in progress."""
+        return cache_root() / self.name / f".{self.key}.work"
+
+    def manifest(self) -> dict:
+        return {"stage": self.name, "version": self.version, "key": self.key, "params": self.params,
+                "deps": self.deps, "outs": list(self.outs)}
+
+
+@dataclass
+class StageResult:
+    """A finished stage run: its folder, its manifest, and whether an earlier run's output was reused."""
+
+    folder: Path
+    manifest: dict
+    reused: bool
+
+
+def run_stage(stage: Stage, work: Callable[[Path, dict], None], *, resume: bool = False,
+              latest: str | None = None, lead: bool = True) -> StageResult:
+    """Run ``stage`` once: key -> lock -> reuse when done -> work in a temporary folder -> check ``outs`` ->
+    ``manifest.json`` written last -> rename into place -> ``latest`` pointer.
+
+    ``work(folder, manifest)`` writes the stage's files into ``folder`` and may add entries to ``manifest``
+    (a dict already holding the declaration). When it raises, nothing appears at ``stage.folder``: the
+    temporary folder is deleted, or, with ``resume=True``, kept as ``stage.work_folder`` so that the next run
+    of the same key continues there (training). ``latest``: a pointer name (``read_latest``) set to this key
+    whether the output was built or reused. ``lead=False`` (a non-zero DDP rank) takes no lock and publishes
+    nothing: the work runs in ``stage.work_folder`` beside the lead's, which publishes.
+    """
+    final = stage.folder
+    final.parent.mkdir(parents=True, exist_ok=True)
+    if not lead:
+        if is_done(final):
+            return StageResult(final, read_manifest(final), True)
+        manifest = stage.manifest()
+        work(stage.work_folder, manifest)
+        return StageResult(final, manifest, False)
+    with file_lock(final.parent / f".{final.name}.lock"):
+        if is_done(final):
+            result = StageResult(final, read_manifest(final), True)
+        else:
+            result = _build(stage, work, resume)
+        if latest is not None:
+            write_latest(stage.name, final, latest)
+    return result
+
+
+def _build(stage: Stage, work: Callable[[Path, dict], None], resume: bool) -> StageResult:
+    final = stage.folder
+    for stale in final.parent.glob(f".{final.name}.tmp-*"):  # leftovers of killed runs (we hold the lock)
+        shutil.rmtree(stale, ignore_errors=True)
+    if final.exists():  # a folder without manifest: an unfinished leftover
+        shutil.rmtree(final)
+    if resume:
+        tmp = stage.work_folder
+        tmp.mkdir(exist_ok=True)
+    else:
+        tmp = final.parent / f".{final.name}.tmp-{uuid.uuid4().hex[:8]}"
+        tmp.mkdir()
+    manifest = stage.manifest()
+    try:
+        work(tmp, manifest)
+        missing = [o for o in stage.outs if not (tmp / o).exists()]
+        if missing:
+            raise RuntimeError(f"stage {stage.name} did not write {', '.join(missing)}")
+        manifest.setdefault("created", time.strftime("%Y-%m-%dT%H:%M:%S"))
+        write_json_atomic(tmp / MANIFEST, manifest)
+        os.rename(tmp, final)
+    except BaseException:
+        if not resume:
+            shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return StageResult(final, manifest, False)
+
+
+def latest_file(stage_name: str, name: str = "latest") -> Path:
+    """``<cache_root>/<stage>/<name>.json``: the pointer ``run_stage(..., latest=name)`` writes."""
+    return cache_root() / stage_name / f"{name}.json"
+
+
+def write_latest(stage_name: str, folder: Path, name: str = "latest") -> None:
+    write_json_atomic(latest_file(stage_name, name), {"key": Path(folder).name})
+
+
+def read_latest(stage_name: str, name: str = "latest") -> Path | None:
+    """The done folder the pointer ``name`` of ``stage_name`` names, else None (no pointer, or its entry is
+    gone or unfinished)."""
+    f = latest_file(stage_name, name)
+    try:
+        key = json.loads(f.read_text())["key"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+    folder = cache_root() / stage_name / str(key)
+    return folder if is_done(folder) else None
+
+
+# ----------------------------------------------------------------------------------------------
 # user-named output folders (``--out``): refuse someone else's, replace our own atomically
 
 
@@ -204,3 +334,22 @@ def publish_folder(tmp: Path, out: Path) -> None:
         os.rename(old, out)
         raise
     shutil.rmtree(old, ignore_errors=True)
+
+
+def export_folder(src: Path, out: Path, owned: Callable[[Path], bool], what: str, marker: str | None = None,
+                  marker_body: dict | None = None) -> None:
+    """Copy the finished cache folder ``src`` (its files, not its ``manifest.json``) to the user's ``out``:
+    refused (``check_replaceable``) when ``out`` holds anything else; written beside ``out`` and swapped in
+    (``publish_folder``); ``marker`` (a file name) is written with ``marker_body`` to claim the folder."""
+    out = Path(out)
+    check_replaceable(out, owned, what, marker)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.parent / f".{out.name}.tmp-{uuid.uuid4().hex[:8]}"
+    try:
+        shutil.copytree(src, tmp, ignore=shutil.ignore_patterns(MANIFEST))
+        if marker is not None:
+            write_json_atomic(tmp / marker, marker_body or {})
+        publish_folder(tmp, out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise

@@ -41,6 +41,7 @@ from tqdm import tqdm
 from pipeline import baselines, metrics
 from pipeline.errors import SiamdepthError
 from pipeline.io import cache
+from pipeline.precision import pick_device
 
 VERSION = 2
 DEFAULT_OUT = Path("outputs/eval")
@@ -128,12 +129,6 @@ def load_test_set(manifest_path: Path, split: str, size: tuple[int, int], stride
 # methods
 
 
-def pick_device(device: str | torch.device | None = None) -> torch.device:
-    if device is not None:
-        return torch.device(device)
-    return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-
-
 def network_name(config: dict) -> str:
     """``Basic`` / ``Siamese`` plus a suffix per non-default setting: ``-<loss preset>`` (e.g. ``-plus``),
     ``-w<width>``, ``-md<max_disp>``."""
@@ -206,10 +201,10 @@ def load_networks(checkpoints: list[Path], device: torch.device) -> list[NetMeth
 
     loaded = []
     for p in checkpoints:
-        model, config, ckpt = load_model(p, device)
-        config = dict(config)
-        config["_epoch"] = ckpt.get("epoch")
-        loaded.append((Path(p), model, config))
+        lm = load_model(p, device)
+        config = dict(lm.config)
+        config["_epoch"] = lm.epoch
+        loaded.append((Path(p), lm.model, config))
     names = unique_names([network_name(c) for _, _, c in loaded])
     return [NetMethod(n, m, device, p, c) for n, (p, m, c) in zip(names, loaded, strict=True)]
 

@@ -74,10 +74,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from pipeline.checkpoint import LoadedModel, load_model  # noqa: F401 (re-exported)
 from pipeline.errors import SiamdepthError
 from pipeline.io import cache
 from pipeline.io.threads import Worker, prefetch
-from pipeline.precision import PRECISIONS, cpu_has_bf16, pick_precision  # noqa: F401 (re-exported)
+from pipeline.precision import PRECISIONS, cpu_has_bf16, pick_device, pick_precision  # noqa: F401 (re-exported)
 
 STAGE = "infer"
 VERSION = 2  # 2: encoder single-threaded (other mp4 bytes)
@@ -105,41 +106,6 @@ DEFAULT_OUT_ROOT = Path("outputs")
 # device, precision, model
 
 
-def pick_device(device: str | torch.device | None = None) -> torch.device:
-    """``device`` if given, else CUDA (``cuda:$LOCAL_RANK`` under torchrun) when available, else CPU."""
-    if device is not None:
-        return torch.device(device)
-    if torch.cuda.is_available():
-        return torch.device("cuda", int(os.environ.get("LOCAL_RANK", 0)) % torch.cuda.device_count())
-    return torch.device("cpu")
-
-
-@dataclass
-class LoadedModel:
-    """A network ready for inference and where it came from. ``model`` has ``predict(left, right)``
-    returning ``StereoOutput``-like objects with ``disp_left``/``disp_right`` (B, 1, h, w) pixels;
-    ``config`` is the training config dict (``config["model"]``, ``config["size"]``)."""
-
-    model: torch.nn.Module
-    config: dict
-    path: Path | None
-    sha256: str
-
-    @property
-    def model_config(self) -> dict:
-        return dict(self.config.get("model", {}))
-
-    @property
-    def size(self) -> tuple[int, int] | None:
-        s = self.config.get("size")
-        return (int(s[0]), int(s[1])) if s else None
-
-    @property
-    def max_disp(self) -> float | None:
-        v = self.model_config.get("max_disp")
-        return None if v is None else float(v)
-
-
 def resolve_checkpoint(path: str | Path | None) -> tuple[Path, bool]:
     """``(checkpoint, defaulted)``: ``path``, or the most recent trained run's ``best.pt``."""
     if path is not None:
@@ -154,19 +120,6 @@ def resolve_checkpoint(path: str | Path | None) -> tuple[Path, bool]:
     if not best.is_file():
         raise SiamdepthError("the most recent training run has no best.pt (pass --checkpoint FILE)", run)
     return best, True
-
-
-def load_model(path: str | Path, device: torch.device) -> LoadedModel:
-    """Load a training checkpoint (``checkpoint.load_model``: SiamdepthError for corrupt files / another
-    architecture), in eval mode, channels_last, on ``device``."""
-    from pipeline.checkpoint import load_model as _load
-
-    path = Path(path)
-    model, config, _ = _load(path, device)
-    model.eval()
-    if hasattr(model, "to_channels_last"):
-        model.to_channels_last()
-    return LoadedModel(model, config, path, cache.file_identity(path)["sha256"])
 
 
 def check_net_size(size, where=None) -> tuple[int, int]:
