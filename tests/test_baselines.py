@@ -1,48 +1,12 @@
 """Classical matchers: fill and LR check on hand-built maps, SGBM/BM/ELAS on synthetic pairs of known disparity."""
 from __future__ import annotations
 
-import cv2
 import numpy as np
 import pytest
+from helpers import two_plane_scene
 
 from pipeline import baselines
 from pipeline.baselines import fill_invalid, lr_consistency
-
-
-def _texture(h: int, w: int, seed: int) -> np.ndarray:
-    rng = np.random.default_rng(seed)
-    t = (rng.random((h, w, 3)) * 255).astype(np.uint8)
-    return cv2.GaussianBlur(t, (3, 3), 0)
-
-
-def two_plane_scene(w: int = 96, h: int = 48, d_bg: int = 4, d_fg: int = 9, fg: tuple[int, int] = (40, 64),
-                    seed: int = 0):
-    """A rectified pair of a background plane (disparity ``d_bg``) and a nearer vertical band (columns
-    ``fg`` of the LEFT view, disparity ``d_fg``), with exact occlusions.
-
-    Returns ``left, right`` uint8 (h, w, 3) and ``gt_left, gt_right`` float32 px (NaN where the match is out of
-    view), ``occ_left, occ_right`` bool (seen in one view only)."""
-    a, b = fg
-    pad = 2 * d_fg + 2
-    bg_tex, fg_tex = _texture(h, w + pad, seed), _texture(h, w + pad, seed + 1)
-    x = np.arange(w)
-    in_fg_l = (x >= a) & (x < b)
-    left = np.where(in_fg_l[None, :, None], fg_tex[:, x], bg_tex[:, x])
-    # right pixel x' sees the foreground point u = x' + d_fg if u is in the band, else the background u = x' + d_bg
-    u_fg = x + d_fg
-    in_fg_r = (u_fg >= a) & (u_fg < b)
-    right = np.where(in_fg_r[None, :, None], fg_tex[:, u_fg], bg_tex[:, x + d_bg])
-    gt_l = np.where(in_fg_l, d_fg, d_bg).astype(np.float32)
-    gt_l = np.where(x - gt_l >= 0, gt_l, np.nan)
-    gt_r = np.where(in_fg_r, d_fg, d_bg).astype(np.float32)
-    gt_r = np.where(x + gt_r <= w - 1, gt_r, np.nan)
-    u_bg_l = x - d_bg + d_fg  # left background pixel x lands on right x - d_bg: hidden if the band covers it
-    occ_l = ~in_fg_l & (u_bg_l >= a) & (u_bg_l < b)
-    occ_r = ~in_fg_r & (x + d_bg >= a) & (x + d_bg < b)
-    tile = lambda v: np.repeat(v[None], h, 0)  # noqa: E731
-    return (np.ascontiguousarray(left), np.ascontiguousarray(right), tile(gt_l), tile(gt_r),
-            tile(occ_l), tile(occ_r))
-
 
 # ----------------------------------------------------------------------------------------------
 # pure helpers

@@ -13,8 +13,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from helpers import demo_calibration, write_clip
 
-from pipeline.bench.ingest import demo_calibration, write_clip
 from pipeline.cli import cli
 from pipeline.io import calib
 from pipeline.io.manifest import dump_manifest

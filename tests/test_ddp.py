@@ -15,7 +15,7 @@ import socket
 import pytest
 import torch
 import torch.multiprocessing as mp
-from test_train import make_pair_dataset, tiny_config
+from helpers import make_pair_dataset, tiny_config
 
 from models.stereo import StereoNet
 from pipeline.checkpoint import load_checkpoint

@@ -8,7 +8,7 @@ import json
 import numpy as np
 import pytest
 import torch
-from test_baselines import two_plane_scene
+from helpers import two_plane_scene
 
 from pipeline import baselines
 from pipeline.checkpoint import save_checkpoint

@@ -10,8 +10,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from helpers import demo_calibration, texture_frame, write_clip
 
-from pipeline.bench.ingest import demo_calibration, texture_frame, write_clip
 from pipeline.errors import SiamdepthError
 from pipeline.io import cache, calib, threads
 from pipeline.io.manifest import Recording

@@ -8,9 +8,9 @@ import cv2
 import numpy as np
 import pytest
 import torch
+from helpers import texture_frame, write_clip
 from torch.utils.data import DataLoader
 
-from pipeline.bench.ingest import texture_frame, write_clip
 from pipeline.errors import SiamdepthError
 from pipeline.io import cache, shards
 from pipeline.io.manifest import dump_manifest

@@ -10,77 +10,24 @@ from __future__ import annotations
 import csv
 import dataclasses
 import json
-import math
 
-import cv2
 import numpy as np
 import pytest
 import torch
+from helpers import H, W, make_pair_dataset, shifted_pair, tiny_config  # noqa: F401
 
 from pipeline import augment
 from pipeline.checkpoint import load_checkpoint
-from pipeline.config import AugmentConfig, LossSection, TrainConfig, load_config, preset_names
+from pipeline.config import AugmentConfig, LossSection, load_config, preset_names
 from pipeline.errors import SiamdepthError, SiamdepthWarning
 from pipeline.io import cache
 from pipeline.stages import train
-
-W, H = 64, 32
-
 
 # the tiny dataset's pairs are uniform shifts: a constant map is the right answer, and train warns about it
 pytestmark = pytest.mark.filterwarnings("ignore:.*spatially constant:pipeline.errors.SiamdepthWarning")
 
 # ------------------------------------------------------------------------------------------------
 # the tiny dataset
-
-
-def shifted_pair(rng: np.random.Generator, d: int, w: int = W, h: int = H) -> np.ndarray:
-    """(2, h, w, 3) uint8: a smooth random colour texture T, left = T[:, :w], right = T[:, d:d + w]."""
-    noise = rng.random((h, w + d + 16, 3)).astype(np.float32)
-    tex = cv2.GaussianBlur(noise, (0, 0), 1.5)
-    tex = (tex - tex.min()) / (tex.max() - tex.min() + 1e-6)
-    tex = (tex * 255).round().astype(np.uint8)
-    return np.stack([tex[:, :w], tex[:, d:d + w]])
-
-
-def make_pair_dataset(root, n_train: int = 48, n_val: int = 8, n_test: int = 8, seed: int = 0,
-                      shard_size: int = 32):
-    """A done dataset folder (plus the test recording's ingest folder) under ``root``."""
-    rng = np.random.default_rng(seed)
-    root.mkdir(parents=True, exist_ok=True)
-    ingest_dir = root / "ingest-test"
-    ingest_dir.mkdir()
-    test = np.stack([shifted_pair(rng, 3) for _ in range(n_test)])
-    np.save(ingest_dir / "frames.npy", test)
-    (ingest_dir / "rectification.json").write_text(json.dumps({"focal_px": 100.0, "baseline_mm": 5.0,
-                                                               "cx": W / 2, "cy": H / 2}))
-    (ingest_dir / "manifest.json").write_text(json.dumps({"stage": "ingest", "frames": n_test,
-                                                          "has_gt": False}))
-    ds = root / "dataset"
-    ds.mkdir()
-    pairs = np.stack([shifted_pair(rng, int(d)) for d in rng.integers(1, 6, n_train)])
-    shards = []
-    for i in range(math.ceil(n_train / shard_size)):
-        name = f"train-{i:04d}.npy"
-        np.save(ds / name, pairs[i * shard_size:(i + 1) * shard_size])
-        shards.append(name)
-    np.save(ds / "val.npy", np.stack([shifted_pair(rng, int(d)) for d in rng.integers(1, 6, n_val)]))
-    entry = {"id": "test00", "ingest_dir": str(ingest_dir), "ingest_key": "ingest-test", "frames": n_test,
-             "frame_start": 0, "has_gt": False}
-    (ds / "manifest.json").write_text(json.dumps({
-        "stage": "dataset", "key": f"tinyds{seed}", "size": [W, H], "pairs": n_train, "shards": shards,
-        "val_shard": "val.npy", "val_pairs": n_val, "train_recordings": [], "test_recordings": [entry]}))
-    return ds
-
-
-def tiny_config(**kw) -> TrainConfig:
-    from pipeline.config import EvalConfig, ModelConfig, OptimConfig
-
-    base = dict(name="tiny", model=ModelConfig("siamese", 0.125, 0.3), optim=OptimConfig(lr=1e-3, lr_step=1),
-                eval=EvalConfig(val_max_pairs=8, test_max_frames=8, test_stride=1, batch_size=8),
-                epochs=3, batch_size=8, size=(W, H), steps_per_epoch=4, seed=0)
-    base.update(kw)
-    return TrainConfig(**base).validate()
 
 
 @pytest.fixture(autouse=True)

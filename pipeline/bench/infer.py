@@ -3,7 +3,7 @@
 For two models, in one run on the same machine: the ``cpu-default`` preset's network (``config.load_config``)
 and the same at width 1.0 (the paper's 31.8 M parameters), random-initialised weights (the speed does not
 depend on them), saved as a checkpoint so that the real ``infer`` path loads it. Input: generated side-by-side
-H.264 clips (``bench_ingest.write_clip``: a moving texture, 1280x512 by default, with a calibration so that the
+H.264 clips (``bench.clips.write_clip``: a moving texture, 1280x512 by default, with a calibration so that the
 remap runs) of ``--frames`` frames and of 4x as many.
 
 Per stereo frame, in milliseconds, each stage ALONE (best of ``ROUNDS`` passes; the machine may be shared):
@@ -220,7 +220,7 @@ def _child(argv: list[str]) -> None:
 def run_bench(frames: int = 200, batch_size: int = inf.DEFAULT_BATCH, clip_size: tuple[int, int] = CLIP_SIZE,
               log=print, wide: bool = True) -> list[dict]:
     """The figures of both models (``wide=False``: cpu-default only, for a quick check)."""
-    from pipeline.bench.ingest import demo_calibration, write_clip
+    from pipeline.bench.clips import demo_calibration, write_clip
     from pipeline.io.calib import write_calibration_yaml
 
     device = inf.pick_device()
