@@ -21,7 +21,7 @@ CALIB ?=
 LAYOUT ?=
 CHECKPOINT ?=
 
-.PHONY: setup synth dataset train infer eval demo test lint bench clean
+.PHONY: setup synth dataset train infer eval demo test test-fast lint bench clean
 SPLIT ?=
 
 setup: $(STAMP)
@@ -69,8 +69,14 @@ bench: $(STAMP)
 	$(SD) bench train
 	$(SD) bench infer
 
+# the whole suite; CI adds --durations=15 (PYTEST_ARGS) to list the slowest tests
+PYTEST_ARGS ?=
 test: $(STAMP)
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q $(PYTEST_ARGS)
+
+# everything but the tests marked slow (subprocess, DDP, bench, end-to-end)
+test-fast: $(STAMP)
+	$(BIN)/python -m pytest -q -m "not slow" $(PYTEST_ARGS)
 
 lint: $(STAMP)
 	$(BIN)/ruff check pipeline models tests

@@ -237,6 +237,7 @@ def run_stage(stage: Stage, work: Callable[[Path, dict], None], *, resume: bool 
         if is_done(final):
             return StageResult(final, read_manifest(final), True)
         manifest = stage.manifest()
+        stage.work_folder.mkdir(exist_ok=True)
         work(stage.work_folder, manifest)
         return StageResult(final, manifest, False)
     with file_lock(final.parent / f".{final.name}.lock"):
