@@ -93,7 +93,7 @@ def test_gt_file_matches_renderer(tiny_set):
 # --- geometry ---------------------------------------------------------------------------------------
 def test_calibration_is_a_realistic_endoscope():
     for seed in range(40):
-        c = synth._draw_camera(np.random.default_rng(seed), (384, 192))
+        c = synth.params._draw_camera(np.random.default_rng(seed), (384, 192))
         K1, K2, T, R = np.array(c["K1"]), np.array(c["K2"]), np.array(c["T"]), np.array(c["R"])
         assert 4.0 <= np.linalg.norm(T) <= 6.0 and T[0] < 0
         assert 300 <= K1[0, 0] <= 400 and 300 <= K2[0, 0] <= 400 and not np.allclose(K1, K2)
@@ -167,7 +167,7 @@ def test_same_seed_same_files_different_seed_differs(tiny_set, tmp_path):
 
 def test_complete_set_is_kept_and_killed_run_resumes(tmp_path, monkeypatch):
     out = tmp_path / "set"
-    real = synth.write_recording
+    real = synth.write.write_recording
 
     def dies_on_second(cfg, spec, folder, **kw):
         if spec.index == 1:
@@ -175,7 +175,7 @@ def test_complete_set_is_kept_and_killed_run_resumes(tmp_path, monkeypatch):
             raise KeyboardInterrupt  # as if killed mid-recording
         return real(cfg, spec, folder, **kw)
 
-    monkeypatch.setattr(synth, "write_recording", dies_on_second)
+    monkeypatch.setattr(synth.write, "write_recording", dies_on_second)
     with pytest.raises(KeyboardInterrupt):
         synth.generate(TINY, out, progress=False)
     assert (out / "synth00" / "scene.json").is_file()
@@ -184,12 +184,12 @@ def test_complete_set_is_kept_and_killed_run_resumes(tmp_path, monkeypatch):
     assert not synth.is_complete(TINY, out)
     first = (out / "synth00" / "stereo.mp4").stat().st_mtime_ns
 
-    monkeypatch.setattr(synth, "write_recording", real)
+    monkeypatch.setattr(synth.write, "write_recording", real)
     _, made = synth.generate(TINY, out, progress=False)
     assert made and synth.is_complete(TINY, out)
     assert (out / "synth00" / "stereo.mp4").stat().st_mtime_ns == first  # finished recording kept
     calls = []
-    monkeypatch.setattr(synth, "write_recording", lambda *a, **k: calls.append(a))
+    monkeypatch.setattr(synth.write, "write_recording", lambda *a, **k: calls.append(a))
     _, made = synth.generate(TINY, out, progress=False)
     assert not made and not calls
     # other settings: not complete any more
@@ -284,7 +284,7 @@ def test_remap_of_point_lists_matches_opencv_grid():
     img = np.random.default_rng(0).random((50, 70)).astype(np.float32)
     rng = np.random.default_rng(1)
     mx, my = rng.uniform(-2, 72, 40000).astype(np.float32), rng.uniform(-2, 52, 40000).astype(np.float32)
-    flat = synth._remap(img, mx, my)  # a flat list of points (laid out in rows internally)
+    flat = synth.render._remap(img, mx, my)  # a flat list of points (laid out in rows internally)
     ref = cv2.remap(img, mx.reshape(200, 200), my.reshape(200, 200), cv2.INTER_LINEAR,
                     borderMode=cv2.BORDER_REPLICATE).ravel()
     np.testing.assert_array_equal(flat, ref)

@@ -1,0 +1,226 @@
+"""Writing recordings and sets: ``write_recording`` renders one recording's files, ``generate`` a set.
+
+Determinism: everything derives from ``(seed, recording index)``; the H.264 encoder runs with one thread,
+the npz entries carry a fixed timestamp, ``scene.json`` holds no time: the same seed gives byte-identical
+files (on the same machine and library versions).
+"""
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import os
+import shutil
+import uuid
+import zipfile
+from dataclasses import asdict
+from pathlib import Path
+
+import cv2
+import numpy as np
+from tqdm import tqdm
+
+from pipeline.errors import SiamdepthError
+from pipeline.io import cache, calib
+from pipeline.io.video import VideoWriter
+from pipeline.synth.params import (
+    GT_SCALE,
+    VERSION,
+    RecordingSpec,
+    SynthConfig,
+    manifest_text,
+    recording_specs,
+)
+from pipeline.synth.render import _crop, _gt, _raw_from_canvas, _render_canvas, draw_scene_params
+from pipeline.synth.scene import build_scene
+
+MANIFEST_NAME = "synthetic.toml"
+DONE_NAME = "synth.json"  # written last: the set is complete
+
+
+def _save_npz(path: Path, arrays: dict) -> None:
+    """``np.savez_compressed`` layout with fixed zip timestamps (byte-identical for identical arrays)."""
+    with zipfile.ZipFile(path, "w", compression=zipfile.ZIP_DEFLATED) as zf:
+        for name, arr in arrays.items():
+            info = zipfile.ZipInfo(name + ".npy", date_time=(1980, 1, 1, 0, 0, 0))
+            info.compress_type = zipfile.ZIP_DEFLATED
+            buf = io.BytesIO()
+            np.lib.format.write_array(buf, np.asanyarray(arr), allow_pickle=False)
+            zf.writestr(info, buf.getvalue(), compresslevel=3)
+
+
+def _recording_key(cfg: SynthConfig, spec: RecordingSpec) -> str:
+    return cache.hash_obj({"version": VERSION, "seed": cfg.seed, "frames": cfg.frames, "size": list(cfg.size),
+                           "fps": cfg.fps, "spec": asdict(spec)})[:20]
+
+
+def write_recording(cfg: SynthConfig, spec: RecordingSpec, folder: Path, on_frame=None, noise: bool = True,
+                    vignette: bool = True) -> dict:
+    """Render one recording into ``folder`` (which must exist and be empty): video(s), ``calib.yaml``,
+    ``gt_disparity.npz`` and, last, ``scene.json``. ``on_frame(1)`` is called after every frame (progress).
+    ``noise`` / ``vignette`` switch the sensor effects (tests). Returns the scene.json content."""
+    params = draw_scene_params(cfg, spec)
+    scene = build_scene(params)
+    w, h = cfg.size
+    calib.write_calibration_yaml(folder / "calib.yaml", scene.calib)
+    writers = [VideoWriter(folder / v, cfg.fps, crf=18, threads=1) for v in spec.videos]
+    gt = {k: np.zeros((cfg.frames, h, w), np.uint16 if k in ("left", "right") else bool)
+          for k in ("left", "right", "occ_left", "occ_right")}
+    zmin, zmax, dmin, dmax, occ_frac, ins_frac = np.inf, -np.inf, np.inf, -np.inf, 0.0, 0.0
+    try:
+        for i in range(cfg.frames):
+            rgb, depth, front = _render_canvas(scene, i / cfg.fps)
+            left, right = _raw_from_canvas(scene, rgb, i, noise=noise, vignette=vignette)
+            if spec.layout == "side-by-side":
+                writers[0].write(np.concatenate([left, right], 1))
+            elif spec.layout == "top-bottom":
+                writers[0].write(np.concatenate([left, right], 0))
+            else:
+                writers[0].write(left)
+                writers[1].write(right)
+            g = _gt(scene, depth)
+            d = np.clip(np.round(g["disp"] * GT_SCALE), 1, 65535).astype(np.uint16)
+            gt["left"][i], gt["right"][i] = d
+            gt["occ_left"][i], gt["occ_right"][i] = g["occ"]
+            zmin, zmax = min(zmin, float(g["depth"].min())), max(zmax, float(g["depth"].max()))
+            dmin, dmax = min(dmin, float(g["disp"].min())), max(dmax, float(g["disp"].max()))
+            occ_frac += float(g["occ"][0].mean()) / cfg.frames
+            if front is not None:
+                ins_frac += float(_crop(scene, front)[0].mean()) / cfg.frames
+            if on_frame is not None:
+                on_frame(1)
+    finally:
+        for wr in writers:
+            wr.close()
+    _save_npz(folder / "gt_disparity.npz", {**gt, "scale": np.array(GT_SCALE, np.int32)})
+    info = {
+        "key": _recording_key(cfg, spec), "version": VERSION, "id": spec.id, "split": spec.split,
+        "layout": spec.layout, "files": spec.videos + ["calib.yaml", "gt_disparity.npz"],
+        "frames": cfg.frames, "fps": cfg.fps, "view_size": list(cfg.size),
+        "rectified": {"focal_px": scene.f, "baseline_mm": scene.baseline, "cx": scene.cx, "cy": scene.cy},
+        "depth_range_mm": [zmin, zmax], "disparity_range_px": [dmin, dmax],
+        "occluded_fraction_left": occ_frac, "instrument_fraction_left": ins_frac,
+        "gt": {"file": "gt_disparity.npz", "scale": GT_SCALE, "invalid": 0,
+               "convention": "left (x,y) seen in right at (x-d,y); right (x,y) seen in left at (x+d,y)"},
+        "params": asdict(params),
+    }
+    (folder / "scene.json").write_text(json.dumps(info, indent=1, sort_keys=True) + "\n")
+    return info
+
+
+def _set_record(cfg: SynthConfig) -> dict:
+    specs = recording_specs(cfg)
+    return {"version": VERSION, "config": {**asdict(cfg), "size": list(cfg.size)},
+            "recordings": {s.id: _recording_key(cfg, s) for s in specs},
+            "manifest_sha256": hashlib.sha256(manifest_text(cfg).encode()).hexdigest()}
+
+
+def _recording_done(folder: Path, key: str) -> bool:
+    try:
+        return json.loads((folder / "scene.json").read_text()).get("key") == key
+    except (OSError, ValueError):
+        return False
+
+
+def is_complete(cfg: SynthConfig, out: Path) -> bool:
+    """The set in ``out`` is complete and made with ``cfg`` (done marker written last, and every recording)."""
+    out = Path(out)
+    try:
+        if json.loads((out / DONE_NAME).read_text()) != _set_record(cfg):
+            return False
+    except (OSError, ValueError):
+        return False
+    return (out / MANIFEST_NAME).is_file() and all(
+        _recording_done(out / s.id, _recording_key(cfg, s)) for s in recording_specs(cfg))
+
+
+def default_jobs() -> int:
+    """Recordings rendered in parallel by default: one per CPU core, at most 8."""
+    return max(1, min(8, os.cpu_count() or 1))
+
+
+def generate(cfg: SynthConfig, out: str | Path, progress: bool = True, jobs: int = 1) -> tuple[Path, bool]:
+    """Write the set into ``out``: ``out/<id>/...`` per recording, ``out/synthetic.toml`` (paths relative to
+    it) and, last, ``out/synth.json``. Each recording is written into a temporary folder and renamed into
+    place; recordings already finished with the same settings are kept (a killed run resumes). ``jobs``
+    recordings are rendered in parallel processes (the files do not depend on it).
+    Returns ``(manifest path, made)``; ``made`` is False when the set was already complete."""
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise SiamdepthError("exists and is not a folder", out)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise SiamdepthError(f"cannot create the output folder ({e.strerror})", out) from None
+    with cache.file_lock(out / ".synth.lock"):
+        if is_complete(cfg, out):
+            return out / MANIFEST_NAME, False
+        (out / DONE_NAME).unlink(missing_ok=True)
+        for stale in out.glob(".synth*.tmp-*"):
+            shutil.rmtree(stale, ignore_errors=True)
+        todo = [s for s in recording_specs(cfg) if not _recording_done(out / s.id, _recording_key(cfg, s))]
+        bar = tqdm(total=len(todo) * cfg.frames, desc=f"synth {len(todo)} recordings", unit="frame",
+                   disable=not progress or not todo, smoothing=0.05)
+        try:
+            if jobs <= 1 or len(todo) <= 1:
+                for spec in todo:
+                    _write_into(cfg, spec, out, bar.update)
+            else:
+                _generate_parallel(cfg, todo, out, min(jobs, len(todo)), bar)
+        finally:
+            bar.close()
+        _write_atomic(out / MANIFEST_NAME, manifest_text(cfg))
+        _write_atomic(out / DONE_NAME, json.dumps(_set_record(cfg), indent=1, sort_keys=True) + "\n")
+    return out / MANIFEST_NAME, True
+
+
+def _write_into(cfg: SynthConfig, spec: RecordingSpec, out: Path, on_frame=None) -> None:
+    """Render ``spec`` into a temporary folder beside ``out/<id>`` and rename it into place."""
+    tmp = out / f".{spec.id}.tmp-{uuid.uuid4().hex[:8]}"
+    tmp.mkdir()
+    try:
+        write_recording(cfg, spec, tmp, on_frame=on_frame)
+        folder = out / spec.id
+        if folder.exists():
+            shutil.rmtree(folder)
+        os.rename(tmp, folder)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+
+
+def _worker(cfg: SynthConfig, spec: RecordingSpec, out: str, queue) -> str:
+    cv2.setNumThreads(1)  # one process per core already
+    _write_into(cfg, spec, Path(out), lambda n=1: queue.put(n))
+    return spec.id
+
+
+def _generate_parallel(cfg: SynthConfig, todo: list, out: Path, jobs: int, bar) -> None:
+    import multiprocessing as mp
+    import queue as queue_mod
+    from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+
+    ctx = mp.get_context("spawn")
+    with ctx.Manager() as manager, ProcessPoolExecutor(jobs, mp_context=ctx) as pool:
+        q = manager.Queue()
+        pending = {pool.submit(_worker, cfg, spec, str(out), q) for spec in todo}
+        try:
+            while pending:
+                done, pending = wait(pending, timeout=0.5, return_when=FIRST_COMPLETED)
+                for fut in done:
+                    fut.result()  # re-raise a worker's error
+                try:
+                    while True:
+                        bar.update(q.get_nowait())
+                except queue_mod.Empty:
+                    pass
+        except BaseException:
+            for fut in pending:
+                fut.cancel()
+            raise
+
+
+def _write_atomic(path: Path, text: str) -> None:
+    tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}.tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
