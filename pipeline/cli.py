@@ -325,17 +325,20 @@ def infer(video, right, layout, calib_path, rectified, checkpoint, out_dir, batc
 @click.option("--device", default=None, help="torch device for the networks and SSIM [default: cuda if available].")
 @click.option("--batch-size", type=click.IntRange(min=1), default=8, show_default=True,
               help="Pairs per network batch (speed is measured with it).")
-@click.option("--out", "out_dir", type=click.Path(file_okay=False, path_type=Path), default=Path("outputs/eval"),
-              show_default=True, help="Output folder (replaced atomically; never one holding other files).")
+@click.option("--out", "out_dir", type=click.Path(file_okay=False, path_type=Path), default=None,
+              help="Output folder (replaced atomically; never one holding other files) [default: outputs/eval "
+                   "for the default manifest, outputs/eval-<manifest stem> for any other].")
 def eval_cmd(manifest_path: Path | None, split: str, checkpoints: tuple[Path, ...], methods: str,
              max_frames: int | None, stride: int, size: tuple[int, int] | None, device: str | None,
-             batch_size: int, out_dir: Path) -> None:
+             batch_size: int, out_dir: Path | None) -> None:
     """The paper's Table 2 on held-out recordings: networks vs ELAS / SGBM / BM.
 
     \b
     Writes table2.md, table2.csv (SSIM of reconstructions; EPE, bad-1/3, depth abs-rel/RMSE and density
-    where ground truth exists; frames/s), frames_<method>.csv, ssim_box.png and qualitative.png.
-    Prints the table, then the output folder as the last line.
+    where ground truth exists; frames/s), frames_<method>.csv, ssim_box.png, qualitative.png and eval.json
+    into --out (by default outputs/eval for data_manifests/synthetic.toml, outputs/eval-mine for
+    --manifest mine.toml). The result is cached: the same recordings, checkpoints and settings again
+    measure nothing. Prints the table, then the output folder as the last line.
     Example:
       siamdepth eval --checkpoint basic/best.pt --checkpoint siamese/best.pt
     """

@@ -1,6 +1,7 @@
-"""Evaluation metrics: reconstruction SSIM (the paper's Table 2) and ground-truth disparity / depth errors.
+"""Evaluation metrics: the pooling of the paper's Table 2 SSIMs and ground-truth disparity / depth errors.
 
-Pure functions on numpy arrays (GT metrics) and torch tensors (reconstruction SSIM); no file I/O.
+Pure functions on numpy arrays; no file I/O. The per-image SSIM of the reconstructions is
+``models.scoring.reconstruction_ssim`` (the one scoring path of train, infer and eval).
 
 Conventions (see ``models.warp``): disparities are positive, in pixels of the image they belong to;
 ``I_l*(x, y) = I_r(x - D_l(x, y), y)`` and ``I_r*(x, y) = I_l(x + D_r(x, y), y)``. Ground truth is float
@@ -17,7 +18,6 @@ of the same image size as the disparity.
   valid-GT pixels with positive GT disparity; predicted disparities are clamped to ``MIN_DISP`` first (a zero
   disparity would be an infinite depth).
 * ``density``: fraction of valid-GT pixels where the method had an estimate of its own (before filling).
-* ``reconstruction_ssim``: per-image SSIM (``models.ssim``, Wang et al.) of I_l vs I_l* and I_r vs I_r*.
 * ``pooled_ssim``: the paper's pooling, mean and std over ALL per-image SSIMs, both views together.
 
 ``GTAccumulator`` sums the per-pixel terms over many frames so that the totals are pixel-pooled (every
@@ -28,7 +28,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import torch
 
 MIN_DISP = 1.0 / 16  # px; predicted disparities are clamped to this before depth = f * b / d (SGBM's step)
 
@@ -178,28 +177,6 @@ class GTAccumulator:
                        absrel, rmse, 100.0 * self.dense / self.n, self.n)
 
 
-def reconstruction_ssim(left: torch.Tensor, right: torch.Tensor, disp_left: torch.Tensor,
-                        disp_right: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Per-image SSIM of the reconstructions, the paper's measure.
-
-    Args:
-        left, right: (B, 3, H, W) float images in [0, 1].
-        disp_left, disp_right: (B, 1, H, W) float disparities in pixels (any method's, filled).
-    Returns:
-        ``(ssim(I_l, I_l*), ssim(I_r, I_r*))``, each (B,), with ``I_l* = reconstruct_left(I_r, D_l)`` and
-        ``I_r* = reconstruct_right(I_l, D_r)`` (``models.warp``, the same warp for every method).
-    """
-    from models.ssim import ssim
-    from models.warp import reconstruct_left, reconstruct_right
-
-    if left.shape != right.shape or left.ndim != 4:
-        raise ValueError(f"left/right must be (B, 3, H, W) of one shape, got {tuple(left.shape)}, "
-                         f"{tuple(right.shape)}")
-    left_rec = reconstruct_left(right, disp_left.to(right.dtype)).clamp(0, 1)
-    right_rec = reconstruct_right(left, disp_right.to(left.dtype)).clamp(0, 1)
-    return ssim(left, left_rec), ssim(right, right_rec)
-
-
 def pooled_ssim(ssim_left: np.ndarray, ssim_right: np.ndarray) -> tuple[float, float]:
     """The paper's pooling: mean and (population) std over every per-image SSIM, left and right views
     together (``2N`` values for ``N`` frames)."""
@@ -210,4 +187,4 @@ def pooled_ssim(ssim_left: np.ndarray, ssim_right: np.ndarray) -> tuple[float, f
 
 
 __all__ = ["MIN_DISP", "epe", "epe_scaled", "median_scale", "bad_pct", "disparity_to_depth", "depth_errors",
-           "density", "FrameGT", "GTAccumulator", "reconstruction_ssim", "pooled_ssim"]
+           "density", "FrameGT", "GTAccumulator", "pooled_ssim"]

@@ -1,4 +1,5 @@
-"""Eval stage: naming/size rules, and `siamdepth eval` end to end on a tiny recording with ground truth."""
+"""Eval stage: naming/size rules, the one scoring path, the stage protocol (cache, reuse, export, default
+--out) and `siamdepth eval` end to end on a tiny recording with ground truth."""
 from __future__ import annotations
 
 import csv
@@ -10,12 +11,15 @@ import pytest
 import torch
 from helpers import two_plane_scene
 
-from pipeline import baselines
-from pipeline.checkpoint import save_checkpoint
+from models import scoring
+from pipeline import baselines, metrics
+from pipeline.checkpoint import load_model, save_checkpoint
 from pipeline.errors import SiamdepthError
+from pipeline.io import cache
 from pipeline.io.calib import StereoCalibration, write_calibration_yaml
 from pipeline.io.video import VideoWriter
-from pipeline.stages import evaluate
+from pipeline.precision import pick_precision
+from pipeline.stages import eval_report, evaluate
 
 W, H, N = 64, 32, 6
 FOCAL, BASELINE = 60.0, 5.0
@@ -99,6 +103,7 @@ def test_size_comes_from_checkpoints_and_must_agree(tmp_path):
 # end to end
 
 
+@pytest.mark.slow
 def test_eval_end_to_end_table_files_and_figures(tmp_path, run_cli):
     manifest = make_recording(tmp_path / "rec")
     ck_b = make_checkpoint(tmp_path / "basic.pt", arch="basic")
@@ -115,7 +120,7 @@ def test_eval_end_to_end_table_files_and_figures(tmp_path, run_cli):
     assert "eval SGBM" in stderr  # tqdm progress
 
     rows = read_csv(out / "table2.csv")
-    assert set(evaluate.COLUMNS) <= set(rows[0])
+    assert set(eval_report.COLUMNS) <= set(rows[0])
     by = {(x["method"], x["source"]): x for x in rows}
     elas_ok = baselines.elas_status() is None
     # tiny networks (width 0.125) carry the width suffix
@@ -140,7 +145,7 @@ def test_eval_end_to_end_table_files_and_figures(tmp_path, run_cli):
     assert float(by[(basic, "measured")]["density_pct"]) == 100.0
     assert 50 < float(by[("SGBM", "measured")]["density_pct"]) < 100  # occlusions / out of view: not estimated
     # the paper's rows, as the paper's
-    for name, mean, std in evaluate.PAPER_TABLE2:
+    for name, mean, std in eval_report.PAPER_TABLE2:
         p = by[(name, "paper")]
         assert (float(p["mean_ssim"]), float(p["std_ssim"])) == (mean, std)
         assert p["epe_px"] == "" and "not this data" in p["note"]
@@ -176,18 +181,29 @@ def test_eval_without_gt_and_elas_absent(tmp_path, run_cli, monkeypatch):
     assert not (out / "frames_ELAS.csv").exists()
 
 
-def test_eval_replaces_own_output_refuses_foreign_folder(tmp_path, run_cli):
+def test_eval_replaces_own_output_refuses_foreign_folder(tmp_path, run_cli, monkeypatch, isolated_cache):
     manifest = make_recording(tmp_path / "rec", n=2, gt=False)
     out = tmp_path / "eval"
     args = ("eval", "--manifest", str(manifest), "--methods", "BM", "--size", "64x32", "--out", str(out))
     assert run_cli(*args).exit_code == 0
     first = (out / "eval.json").read_text()
-    r = run_cli(*args)  # same recordings, checkpoints and settings: reused, nothing recomputed
-    assert r.exit_code == 0 and "eval: reused" in r.output, r.output
+    (entry,) = [p for p in (isolated_cache / "eval").iterdir() if cache.is_done(p)]
+    assert json.loads(first)["key"] == entry.name and not (out / cache.MANIFEST).exists()
+
+    def no_work(*a, **k):
+        raise AssertionError("an identical rerun measured again")
+
+    with monkeypatch.context() as m:  # same recordings, checkpoints and settings: reused, nothing measured
+        m.setattr(evaluate, "evaluate_method", no_work)
+        r = run_cli(*args)
+        assert r.exit_code == 0 and "eval: reused" in r.output, r.output
+        r = run_cli(*args, "--batch-size", "3")  # the batch size changes the speed only: not in the key
+        assert r.exit_code == 0 and "eval: reused" in r.output, r.output
     assert (out / "eval.json").read_text() == first
     r = run_cli(*args[:-2], "--stride", "2", "--out", str(out))  # a changed setting: recomputed, replaced
     assert r.exit_code == 0 and "eval: reused" not in r.output, r.output
     assert (out / "eval.json").read_text() != first
+    assert len([p for p in (isolated_cache / "eval").iterdir() if cache.is_done(p)]) == 2
     (out / "notes.txt").write_text("mine")
     r = run_cli(*args)
     assert r.exit_code == 1
@@ -195,17 +211,87 @@ def test_eval_replaces_own_output_refuses_foreign_folder(tmp_path, run_cli):
     assert (out / "notes.txt").read_text() == "mine" and (out / "table2.md").exists()
 
 
-def test_eval_failure_leaves_no_output(tmp_path, run_cli, monkeypatch):
+def test_eval_key_follows_inputs_not_batch_size(tmp_path):
+    """The stage declaration: ingest keys and checkpoint hashes are deps; precision and device type are
+    params; the batch size is not part of it."""
+    manifest = make_recording(tmp_path / "rec", n=2, gt=False)
+    ck = make_checkpoint(tmp_path / "s.pt")
+
+    def setup(batch_size=8, **kw):
+        args = dict(split="test", checkpoints=[ck], methods=["BM", "nets"], max_frames=None, stride=1, size=None,
+                    device="cpu", batch_size=batch_size, n_qualitative=3, progress=False, log=lambda s: None)
+        return evaluate.prepare(manifest, **{**args, **kw})
+
+    a = setup().stage()
+    assert a.name == "eval" and a.version == evaluate.VERSION
+    assert a.params["precision"] == pick_precision(torch.device("cpu"), "auto") and a.params["device"] == "cpu"
+    assert a.deps["checkpoints"] == [cache.file_identity(ck)["sha256"]]
+    assert len(a.deps["ingest"]) == 1 and "batch_size" not in a.params
+    assert setup(batch_size=2).stage().key == a.key
+    assert setup(stride=2).stage().key != a.key
+    assert setup(methods=["BM"], checkpoints=[]).stage().key != a.key
+    other = make_checkpoint(tmp_path / "t.pt", seed=5)
+    assert setup(checkpoints=[other]).stage().key != a.key
+
+
+def test_eval_failure_leaves_no_output(tmp_path, monkeypatch, isolated_cache):
     manifest = make_recording(tmp_path / "rec", n=2, gt=False)
     out = tmp_path / "eval"
 
     def boom(*a, **k):
         raise RuntimeError("plot failed")
 
-    monkeypatch.setattr(evaluate, "plot_qualitative", boom)
+    monkeypatch.setattr(eval_report, "plot_qualitative", boom)
     with pytest.raises(RuntimeError, match="plot failed"):
         evaluate.run_eval(manifest, methods=["BM"], size=(64, 32), out_dir=out, progress=False)
     assert not out.exists() and not list(tmp_path.glob(".eval*"))
+    assert not [p for p in (isolated_cache / "eval").iterdir() if p.is_dir()]  # no entry, no temporary folder
+
+
+def test_default_out_depends_on_the_manifest(tmp_path, run_cli, monkeypatch):
+    from pipeline.io.manifest import DEFAULT_MANIFEST
+
+    assert evaluate.default_out(DEFAULT_MANIFEST) == evaluate.DEFAULT_OUT == evaluate.Path("outputs/eval")
+    assert evaluate.default_out("some/where/mine.toml") == evaluate.Path("outputs/eval-mine")
+    assert evaluate.default_out("my list.toml") == evaluate.Path("outputs/eval-my_list")
+    manifest = make_recording(tmp_path / "rec", n=2, gt=False)
+    work = tmp_path / "work"
+    work.mkdir()
+    monkeypatch.chdir(work)
+    r = run_cli("eval", "--manifest", str(manifest), "--methods", "BM", "--size", "64x32")
+    assert r.exit_code == 0, r.output
+    assert r.stdout.strip().splitlines()[-1] == "outputs/eval-tiny"
+    assert (work / "outputs/eval-tiny/table2.csv").is_file() and not (work / "outputs/eval").exists()
+    r = run_cli("eval", "--help")
+    assert "outputs/eval-<manifest stem>" in " ".join(r.stdout.split())
+
+
+def test_scores_come_from_models_scoring(tmp_path):
+    """Networks: ``scoring.predict_disparity`` under the "auto" precision, matchers: their filled maps; both
+    through ``scoring.reconstruction_ssim``; Table 2 pools the per-image SSIMs of both views."""
+    manifest = make_recording(tmp_path / "rec", n=3, gt=False)
+    ck = make_checkpoint(tmp_path / "s.pt")
+    rep = evaluate.run_eval(manifest, checkpoints=[ck], methods=["SGBM", "nets"], out_dir=tmp_path / "o",
+                            device="cpu", batch_size=2, progress=False)
+    dev = torch.device("cpu")
+    (rec,) = evaluate.load_test_set(manifest, "test", (W, H), progress=False)
+    pair = np.asarray(rec.frames[rec.indices])
+    left, right = evaluate.to_tensor(pair[:, 0], dev), evaluate.to_tensor(pair[:, 1], dev)
+    lm = load_model(ck, dev)
+    _, _, s_l, s_r = scoring.score_network(lm.model, left, right, pick_precision(dev, "auto"))
+    sgbm = baselines.make_matcher("SGBM", (W, H))
+    maps = [sgbm.compute(a, b) for a, b in zip(pair[:, 0], pair[:, 1], strict=True)]
+    d_l = torch.from_numpy(np.stack([m.disp_left for m in maps]))[:, None]
+    d_r = torch.from_numpy(np.stack([m.disp_right for m in maps]))[:, None]
+    m_l, m_r = scoring.reconstruction_ssim(left, right, d_l, d_r)
+    by = {r["method"]: r for r in rep.rows if r["source"] == "measured"}
+    for name, (a, b) in (("Siamese-w0.125", (s_l, s_r)), ("SGBM", (m_l, m_r))):
+        frames = read_csv(tmp_path / "o" / f"frames_{name}.csv")
+        np.testing.assert_allclose([float(f["ssim_left"]) for f in frames], a.double().numpy(), atol=1e-5)
+        np.testing.assert_allclose([float(f["ssim_right"]) for f in frames], b.double().numpy(), atol=1e-5)
+        mean, std = metrics.pooled_ssim(a.double().numpy(), b.double().numpy())
+        assert float(by[name]["mean_ssim"]) == pytest.approx(mean, abs=1e-5)
+        assert float(by[name]["std_ssim"]) == pytest.approx(std, abs=1e-5)
 
 
 def test_eval_user_errors(tmp_path, run_cli):

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 import torch
 
+from models import scoring
 from pipeline import metrics
 
 
@@ -113,15 +114,19 @@ def _shifted_pair(w=64, h=32, d=3, seed=0):
     return left, right
 
 
+# Table 2 scores every method's disparities with models.scoring.reconstruction_ssim (tests/test_scoring.py
+# covers models.scoring itself); these check it as Table 2's measure on hand-checkable shifted pairs.
+
+
 def test_reconstruction_ssim_of_known_disparity_is_one():
     left, right = _shifted_pair(d=3)
     dl = torch.full((1, 1, 32, 64), 3.0)
-    s_l, s_r = metrics.reconstruction_ssim(left, right, dl, dl.clone())
+    s_l, s_r = scoring.reconstruction_ssim(left, right, dl, dl.clone())
     assert s_l.shape == (1,) and s_r.shape == (1,)
     assert s_l.item() == pytest.approx(1.0, abs=1e-5) and s_r.item() == pytest.approx(1.0, abs=1e-5)
     # wrong disparities reconstruct worse (the measure discriminates), the sign matters
     for wrong in (0.0, 5.0, -3.0):
-        w_l, w_r = metrics.reconstruction_ssim(left, right, torch.full_like(dl, wrong), torch.full_like(dl, wrong))
+        w_l, w_r = scoring.reconstruction_ssim(left, right, torch.full_like(dl, wrong), torch.full_like(dl, wrong))
         assert w_l.item() < 0.5 and w_r.item() < 0.5
 
 
@@ -130,7 +135,7 @@ def test_reconstruction_ssim_matches_skimage():
 
     left, right = _shifted_pair(d=3, seed=1)
     dl = torch.full((1, 1, 32, 64), 2.0)  # off by one: I_l*(x) = I_r(x - 2) = I_l(x + 1)
-    s_l, _ = metrics.reconstruction_ssim(left, right, dl, dl)
+    s_l, _ = scoring.reconstruction_ssim(left, right, dl, dl)
     rec = torch.cat([right[..., :1].expand(-1, -1, -1, 2), right[..., :-2]], dim=-1)  # I_r(x - 2), clamped
     ref = structural_similarity(left[0].numpy(), rec[0].numpy(), gaussian_weights=True, sigma=1.5,
                                 use_sample_covariance=False, data_range=1, channel_axis=0)

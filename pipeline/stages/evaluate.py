@@ -2,68 +2,71 @@
 
 ``run_eval(...) -> EvalReport`` reads the test recordings of a manifest through the ingest stage's cache
 (``ingest.ingest_recording(rec, size)``: rectified, resized to the training size), runs every method on the
-same frames, and writes into ``out_dir`` (default ``outputs/eval/``), atomically (a temporary folder beside
-it, renamed into place; a folder holding files that eval did not write is never replaced):
+same frames and writes the stage's cache entry ``<cache_root>/eval/<key>/`` through ``cache.run_stage``, then
+exports it into ``out_dir`` (``cache.export_folder``: a folder holding files that eval did not write is never
+replaced). ``out_dir`` defaults to ``default_out(manifest)``: ``outputs/eval`` for the default synthetic
+manifest, ``outputs/eval-<manifest stem>`` for any other, so that evaluating one's own recordings does not
+replace the demo's table. The files (``pipeline.stages.eval_report``): table2.md, table2.csv,
+frames_<method>.csv, ssim_box.png, qualitative.png, and eval.json (settings, matcher parameters, device,
+frame selection).
 
-    table2.md, table2.csv   one row per method: mean_ssim, std_ssim (the paper's measure), epe_px,
-                            epe_scaled_px (per-frame median scaling, ``metrics.epe_scaled``), bad1_pct,
-                            bad3_pct, absrel, rmse_mm, density_pct (where GT exists), fps, frames, source,
-                            note; plus the paper's own Table 2 figures as rows with source "paper"
-    frames_<method>.csv     per frame: ssim_left, ssim_right and the GT metrics
-    ssim_box.png            distribution of the per-image SSIMs per method (paper means as markers)
-    qualitative.png         the paper's Fig. 2 on this data: input, GT, each method's D_l, one colour scale
-    eval.json               settings, matcher parameters, device, frame selection (written last)
+The stage's key hashes the methods, the evaluation settings (split, size, stride, max_frames, qualitative
+frames), the networks' resolved precision and the device type (params), and the test recordings' ingest
+keys and the checkpoints' sha256 (deps). The network batch size is not in it: it changes the speed
+measured, not the result. A rerun with the same key reuses the entry and measures nothing.
 
-Measures (``pipeline.metrics``): SSIM (``models.ssim``) between I_l and I_l* = I_r(x - D_l) and between I_r
-and I_r* = I_l(x + D_r), every method's maps through the same warp (``models.warp``); mean and std over all
-per-image values, both views pooled (the paper: "SSIs are calculated between every pair of I_l and I_l*, and
-I_r and I_r*"). Ground-truth metrics are on the left view, pixel-pooled over the frames that have GT, in pixels
-of the evaluation resolution. Speed: frames/s of producing both disparity maps (networks: batches of
-``batch_size`` pairs, transfers included, after one untimed warm-up batch), measured in the same run.
+Measures: every method's disparities go through ``models.scoring.reconstruction_ssim`` (the one warp and
+SSIM: I_l vs I_l* = I_r(x - D_l), I_r vs I_r* = I_l(x + D_r)); the networks' disparities come from
+``models.scoring.predict_disparity`` under ``pipeline.precision.pick_precision(device, "auto")``, the rule
+train and infer use, so Table 2's mean SSIM of a checkpoint equals infer's ``summary.json`` on the same
+frames. Table 2 pools all per-image SSIMs of both views (``metrics.pooled_ssim``, the paper: "SSIs are
+calculated between every pair of I_l and I_l*, and I_r and I_r*"). Ground-truth metrics are on the left
+view, pixel-pooled over the frames that have GT, in pixels of the evaluation resolution. Speed: frames/s of
+producing both disparity maps (networks: batches of ``batch_size`` pairs, transfers included, after one
+untimed warm-up batch), measured in the same run.
 """
 from __future__ import annotations
 
-import csv
 import json
 import math
-import re
-import shutil
 import time
-import uuid
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
 from tqdm import tqdm
 
+from models import scoring
 from pipeline import baselines, metrics
+from pipeline.checkpoint import LoadedModel, load_model
 from pipeline.errors import SiamdepthError
 from pipeline.io import cache
-from pipeline.precision import pick_device
+from pipeline.io.manifest import DEFAULT_MANIFEST
+from pipeline.precision import pick_device, pick_precision
+from pipeline.stages import eval_report
+from pipeline.stages.eval_report import MethodResult
 
-VERSION = 2
+STAGE = "eval"
+VERSION = 3
 DEFAULT_OUT = Path("outputs/eval")
 DEFAULT_SIZE = (192, 96)
 DEFAULT_METHODS = ("ELAS", "SGBM", "BM", "nets")
 NET_BATCH = 8
-QUALITATIVE_FRAMES = 3
-
-#: Ye et al., Table 2 (in-vivo partial nephrectomy, 3000 test pairs at 192x96, SSIM of reconstructions)
-PAPER_TABLE2 = (("ELAS", 0.473, 0.079), ("SPS", 0.547, 0.092), ("Basic", 0.555, 0.106),
-                ("Siamese", 0.604, 0.066))
-PAPER_NOTE = "Ye et al. Table 2, their in-vivo nephrectomy test video (3000 pairs), not this data"
-SPS_NOTE = "SPS (Yamaguchi et al. 2014) has no maintained Python package; not run here (the paper's figure is below)"
-
-COLUMNS = ("method", "mean_ssim", "std_ssim", "epe_px", "epe_scaled_px", "bad1_pct", "bad3_pct", "absrel",
-           "rmse_mm", "density_pct", "fps", "frames", "source", "note")
-FRAME_COLUMNS = ("recording", "frame", "ssim_left", "ssim_right", "epe_px", "epe_scaled_px", "bad1_pct", "bad3_pct",
-                 "absrel", "rmse_mm", "density_pct")
-OUT_NAMES = ("table2.md", "table2.csv", "ssim_box.png", "qualitative.png", "eval.json")
-_FRAMES_RE = re.compile(r"^frames_[A-Za-z0-9._-]+\.csv$")
+EVAL_JSON = "eval.json"
+OUTS = (eval_report.TABLE_MD, eval_report.TABLE_CSV, eval_report.SSIM_BOX, eval_report.QUALITATIVE, EVAL_JSON)
+WHAT = "a siamdepth eval output"
 
 Log = Callable[[str], None]
+
+
+def default_out(manifest_path: str | Path) -> Path:
+    """``outputs/eval`` for the default synthetic manifest, else ``outputs/eval-<manifest stem>``."""
+    p = Path(manifest_path)
+    if p.resolve() == DEFAULT_MANIFEST.resolve():
+        return DEFAULT_OUT
+    return DEFAULT_OUT.with_name(f"{DEFAULT_OUT.name}-{eval_report.safe_name(p.stem)}")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -156,27 +159,38 @@ def unique_names(names: list[str]) -> list[str]:
     return out
 
 
+def to_tensor(images: np.ndarray, device: torch.device) -> torch.Tensor:
+    """(B, H, W, 3) uint8 -> (B, 3, H, W) float32 in [0, 1] on ``device`` (infer's conversion)."""
+    return torch.from_numpy(np.ascontiguousarray(images)).to(device).permute(0, 3, 1, 2).float().div_(255.0)
+
+
 class NetMethod:
-    """A trained StereoNet as a method: ``predict(left, right)`` on uint8 batches ``(B, H, W, 3)``."""
+    """A trained StereoNet as a method: ``predict(left, right)`` on uint8 batches ``(B, H, W, 3)``, through
+    ``models.scoring.predict_disparity`` under ``precision``."""
 
     dense = True
 
-    def __init__(self, name: str, model, device: torch.device, checkpoint: Path, config: dict):
-        self.name, self.model, self.device, self.checkpoint, self.config = name, model, device, checkpoint, config
+    def __init__(self, name: str, loaded: LoadedModel, device: torch.device, precision: str):
+        self.name, self.loaded, self.device, self.precision = name, loaded, device, precision
+
+    @property
+    def config(self) -> dict:
+        return self.loaded.config
+
+    @property
+    def checkpoint(self) -> Path:
+        return self.loaded.path
 
     def predict(self, left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, np.ndarray, None, None]:
-        def t(a):
-            x = torch.from_numpy(np.ascontiguousarray(a)).to(self.device).permute(0, 3, 1, 2)
-            return x.float().div_(255.0)
-
-        out = self.model.predict(t(left), t(right))
-        d_l, d_r = out.disp_left[:, 0].float().cpu().numpy(), out.disp_right[:, 0].float().cpu().numpy()
-        return d_l, d_r, None, None
+        d_l, d_r = scoring.predict_disparity(self.loaded.model, to_tensor(left, self.device),
+                                             to_tensor(right, self.device), self.precision)
+        return d_l[:, 0].cpu().numpy(), d_r[:, 0].cpu().numpy(), None, None
 
     def settings(self) -> dict:
-        return {"checkpoint": str(self.checkpoint), "model": self.config.get("model"),
-                "loss_preset": (self.config.get("loss") or {}).get("preset"), "size": self.config.get("size"),
-                "epoch": self.config.get("_epoch")}
+        c = self.config
+        return {"checkpoint": str(self.checkpoint), "sha256": self.loaded.sha256, "model": c.get("model"),
+                "loss_preset": (c.get("loss") or {}).get("preset"), "size": c.get("size"),
+                "epoch": self.loaded.epoch, "precision": self.precision}
 
 
 class MatcherMethod:
@@ -196,17 +210,11 @@ class MatcherMethod:
         return self.matcher.settings()
 
 
-def load_networks(checkpoints: list[Path], device: torch.device) -> list[NetMethod]:
-    from pipeline.checkpoint import load_model
-
-    loaded = []
-    for p in checkpoints:
-        lm = load_model(p, device)
-        config = dict(lm.config)
-        config["_epoch"] = lm.epoch
-        loaded.append((Path(p), lm.model, config))
-    names = unique_names([network_name(c) for _, _, c in loaded])
-    return [NetMethod(n, m, device, p, c) for n, (p, m, c) in zip(names, loaded, strict=True)]
+def load_networks(checkpoints: list[Path], device: torch.device, precision: str = "fp32") -> list[NetMethod]:
+    """Each checkpoint through ``checkpoint.load_model``, named by ``network_name`` (made unique)."""
+    loaded = [load_model(p, device) for p in checkpoints]
+    names = unique_names([network_name(lm.config) for lm in loaded])
+    return [NetMethod(n, lm, device, precision) for n, lm in zip(names, loaded, strict=True)]
 
 
 def resolve_size(nets: list[NetMethod], size: tuple[int, int] | None) -> tuple[int, int]:
@@ -252,25 +260,46 @@ def parse_methods(text: str | None) -> list[str]:
 
 
 @dataclass
-class MethodResult:
-    name: str
-    source: str = "measured"
-    note: str = ""
-    frames: list[dict] = field(default_factory=list)
-    ssim_left: np.ndarray | None = None
-    ssim_right: np.ndarray | None = None
-    gt: metrics.FrameGT | None = None
-    gt_frames: int = 0
-    density_all_pct: float = float("nan")  # % of all left-view pixels estimated (used where there is no GT)
-    fps: float = float("nan")
-    seconds: float = float("nan")
-    settings: dict = field(default_factory=dict)
-    qualitative: dict[int, np.ndarray] = field(default_factory=dict)  # global frame number -> D_l
+class BatchOutput:
+    """One batch of a method: disparities (B, H, W) float32 px (filled), validity before filling (B, H, W)
+    bool or None (a dense network), per-image SSIMs (B,) float64 of both views, and the predict time (s)."""
+
+    disp_left: np.ndarray
+    disp_right: np.ndarray
+    valid_left: np.ndarray | None
+    ssim_left: np.ndarray
+    ssim_right: np.ndarray
+    seconds: float
 
 
 def _sync(device: torch.device) -> None:
     if device.type == "cuda":
         torch.cuda.synchronize(device)
+
+
+def run_batch(method, left: np.ndarray, right: np.ndarray, device: torch.device) -> BatchOutput:
+    """``method.predict`` (timed) then ``models.scoring.reconstruction_ssim`` on ``device``.
+    left, right: (B, H, W, 3) uint8."""
+    _sync(device)
+    t0 = time.perf_counter()
+    d_l, d_r, v_l, _ = method.predict(left, right)
+    _sync(device)
+    seconds = time.perf_counter() - t0
+    disp = [torch.from_numpy(np.ascontiguousarray(d))[:, None].to(device) for d in (d_l, d_r)]
+    s_l, s_r = scoring.reconstruction_ssim(to_tensor(left, device), to_tensor(right, device), *disp)
+    return BatchOutput(d_l, d_r, v_l, s_l.double().cpu().numpy(), s_r.double().cpu().numpy(), seconds)
+
+
+def frame_row(rec: TestRecording, frame: int, out: BatchOutput, j: int, acc: metrics.GTAccumulator) -> dict:
+    """The per-frame CSV row of batch item ``j`` (``frame`` of ``rec``); GT metrics added to ``acc``."""
+    row = {"recording": rec.id, "frame": int(frame), "ssim_left": float(out.ssim_left[j]),
+           "ssim_right": float(out.ssim_right[j])}
+    valid = None if out.valid_left is None else out.valid_left[j]
+    if rec.gt_left is None:
+        return {**row, "density_pct": 100.0 * (float(valid.mean()) if valid is not None else 1.0)}
+    f = acc.add(out.disp_left[j], rec.gt_left[frame], valid, rec.focal_px, rec.baseline_mm)
+    return {**row, "epe_px": f.epe_px, "epe_scaled_px": f.epe_scaled_px, "bad1_pct": f.bad1_pct,
+            "bad3_pct": f.bad3_pct, "absrel": f.absrel, "rmse_mm": f.rmse_mm, "density_pct": f.density_pct}
 
 
 def evaluate_method(method, test_set: list[TestRecording], device: torch.device, batch_size: int = NET_BATCH,
@@ -279,280 +308,35 @@ def evaluate_method(method, test_set: list[TestRecording], device: torch.device,
     res = MethodResult(method.name, settings=method.settings())
     acc = metrics.GTAccumulator()
     ssl, ssr = [], []
-    elapsed, n_done, dens_num, dens_den = 0.0, 0, 0, 0
-    total = sum(len(r.indices) for r in test_set)
+    elapsed, dens_num, dens_den, g = 0.0, 0, 0, 0  # g: global frame number
     first = test_set[0]
     warm = first.frames[first.indices[: min(batch_size, len(first.indices))]]
     method.predict(warm[:, 0], warm[:, 1])  # warm-up (untimed)
-    _sync(device)
-    g = 0  # global frame number
+    total = sum(len(r.indices) for r in test_set)
     with tqdm(total=total, desc=f"eval {method.name}", unit="frame", disable=not progress, leave=False) as bar:
         for rec in test_set:
             for s in range(0, len(rec.indices), batch_size):
                 idx = rec.indices[s:s + batch_size]
                 pair = np.asarray(rec.frames[idx])  # (B, 2, H, W, 3)
-                left, right = pair[:, 0], pair[:, 1]
-                _sync(device)
-                t0 = time.perf_counter()
-                d_l, d_r, v_l, v_r = method.predict(left, right)
-                _sync(device)
-                elapsed += time.perf_counter() - t0
-                dens_num += int(v_l.sum()) if v_l is not None else d_l.size  # left view, like the GT metrics
-                dens_den += d_l.size
-                tl = torch.from_numpy(left).to(device).permute(0, 3, 1, 2).float() / 255
-                tr = torch.from_numpy(right).to(device).permute(0, 3, 1, 2).float() / 255
-                sl, sr = metrics.reconstruction_ssim(tl, tr, torch.from_numpy(d_l)[:, None].to(device),
-                                                     torch.from_numpy(d_r)[:, None].to(device))
-                sl, sr = sl.double().cpu().numpy(), sr.double().cpu().numpy()
-                ssl.append(sl)
-                ssr.append(sr)
+                out = run_batch(method, pair[:, 0], pair[:, 1], device)
+                elapsed += out.seconds
+                dens_num += int(out.valid_left.sum()) if out.valid_left is not None else out.disp_left.size
+                dens_den += out.disp_left.size  # left view, like the GT metrics
+                ssl.append(out.ssim_left)
+                ssr.append(out.ssim_right)
                 for j, fi in enumerate(idx):
-                    row = {"recording": rec.id, "frame": int(fi), "ssim_left": float(sl[j]),
-                           "ssim_right": float(sr[j])}
-                    if rec.gt_left is not None:
-                        f = acc.add(d_l[j], rec.gt_left[fi], None if v_l is None else v_l[j],
-                                    rec.focal_px, rec.baseline_mm)
-                        res.gt_frames += 1
-                        row.update({"epe_px": f.epe_px, "epe_scaled_px": f.epe_scaled_px,
-                                    "bad1_pct": f.bad1_pct, "bad3_pct": f.bad3_pct,
-                                    "absrel": f.absrel, "rmse_mm": f.rmse_mm, "density_pct": f.density_pct})
-                    else:
-                        dens = 100.0 * (float(v_l[j].mean()) if v_l is not None else 1.0)
-                        row.update({"density_pct": dens})
-                    res.frames.append(row)
+                    res.frames.append(frame_row(rec, fi, out, j, acc))
+                    res.gt_frames += rec.gt_left is not None
                     if g in qualitative:
-                        res.qualitative[g] = d_l[j].copy()
+                        res.qualitative[g] = out.disp_left[j].copy()
                     g += 1
-                n_done += len(idx)
                 bar.update(len(idx))
     res.ssim_left, res.ssim_right = np.concatenate(ssl), np.concatenate(ssr)
     res.gt = acc.totals() if res.gt_frames else None
     res.density_all_pct = 100.0 * dens_num / max(dens_den, 1)
     res.seconds = elapsed
-    res.fps = n_done / elapsed if elapsed > 0 else float("inf")
+    res.fps = total / elapsed if elapsed > 0 else float("inf")
     return res
-
-
-# ----------------------------------------------------------------------------------------------
-# tables
-
-
-def _nan() -> float:
-    return float("nan")
-
-
-def summary_rows(results: list[MethodResult], unavailable: list[tuple[str, str]] | None = None,
-                 paper: bool = True) -> list[dict]:
-    """Table rows: measured methods, the unavailable ones, SPS (not run), then the paper's rows."""
-    rows = []
-    for r in results:
-        mean, std = metrics.pooled_ssim(r.ssim_left, r.ssim_right)
-        gt = r.gt
-        rows.append({"method": r.name, "mean_ssim": mean, "std_ssim": std,
-                     "epe_px": gt.epe_px if gt else _nan(),
-                     "epe_scaled_px": gt.epe_scaled_px if gt else _nan(), "bad1_pct": gt.bad1_pct if gt else _nan(),
-                     "bad3_pct": gt.bad3_pct if gt else _nan(), "absrel": gt.absrel if gt else _nan(),
-                     "rmse_mm": gt.rmse_mm if gt else _nan(),
-                     "density_pct": gt.density_pct if gt else r.density_all_pct,
-                     "fps": r.fps, "frames": len(r.frames), "source": r.source, "note": r.note})
-    for name, why in unavailable or []:
-        rows.append({**{c: _nan() for c in COLUMNS}, "method": name, "frames": 0, "source": "not available",
-                     "note": why})
-    if paper:
-        rows.append({**{c: _nan() for c in COLUMNS}, "method": "SPS", "frames": 0, "source": "not run",
-                     "note": SPS_NOTE})
-        for name, mean, std in PAPER_TABLE2:
-            rows.append({**{c: _nan() for c in COLUMNS}, "method": name, "mean_ssim": mean, "std_ssim": std,
-                         "frames": 3000, "source": "paper", "note": PAPER_NOTE})
-    return rows
-
-
-def _fmt(v, digits: int) -> str:
-    if v is None or (isinstance(v, float) and not math.isfinite(v)):
-        return ""
-    if isinstance(v, float):
-        return f"{v:.{digits}f}"
-    return str(v)
-
-
-_DIGITS = {"mean_ssim": 3, "std_ssim": 3, "epe_px": 2, "epe_scaled_px": 2, "bad1_pct": 1, "bad3_pct": 1, "absrel": 3,
-           "rmse_mm": 2, "density_pct": 1, "fps": 1}
-
-
-def write_table_csv(rows: list[dict], path: Path) -> None:
-    with open(path, "w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=list(COLUMNS))
-        w.writeheader()
-        for r in rows:
-            w.writerow({c: ("" if isinstance(r.get(c), float) and not math.isfinite(r[c])
-                            else (f"{r[c]:.6g}" if isinstance(r.get(c), float) else r.get(c, "")))
-                        for c in COLUMNS})
-
-
-def format_markdown(rows: list[dict], meta: dict) -> str:
-    """Table 2 as markdown: measured rows first, then the paper's, with a header saying what was run."""
-    w, h = meta["size"]
-    head = ["Method", "Mean SSIM", "Std SSIM", f"EPE (px @ {w}x{h})", "EPE median-scaled", "bad-1 %", "bad-3 %", "abs-rel",
-            "RMSE (mm)", "density %", "frames/s", "source"]
-    keys = ["method", "mean_ssim", "std_ssim", "epe_px", "epe_scaled_px", "bad1_pct", "bad3_pct", "absrel", "rmse_mm",
-            "density_pct", "fps", "source"]
-    lines = [f"# Table 2: SSIM of reconstructions from estimated disparity ({meta['split']} split)", "",
-             f"Data: {meta['frames']} frames of {', '.join(meta['recordings'])} from `{meta['manifest']}`, "
-             f"rectified and resized to {w}x{h} (the training resolution); GT metrics (left view, pixel-pooled, "
-             f"in {w}x{h} pixels) on {meta['gt_frames']} frames with ground truth. Device: {meta['device']}.",
-             "", "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-    for r in rows:
-        cells = []
-        for k in keys:
-            v = r.get(k)
-            if k == "source" and v == "paper":
-                v = "paper (their in-vivo data)"
-            if k == "method" and r.get("source") == "measured" and r["method"] in meta.get("best", ()):
-                v = f"**{v}**"
-            cells.append(_fmt(v, _DIGITS.get(k, 3)))
-        lines.append("| " + " | ".join(cells) + " |")
-    notes = ["", "Notes:",
-             "- Mean/Std SSIM: per-image SSIM (Gaussian window sigma 1.5) of I_l vs I_l* and I_r vs I_r*, "
-             "both views pooled (as the paper); every method's disparity goes through the same warp.",
-             "- EPE median-scaled: EPE after scaling each frame's D_l by median(GT) / median(D_l): the error of "
-             "the map's shape without its global scale (an unseen scene's scale is a guess for a network that sees "
-             "one image; a matcher measures it).",
-             "- density: % of valid-GT pixels (all pixels without GT) that the method estimated itself, before "
-             "its invalid pixels were filled (classical matchers: LR check, then the background-side row fill).",
-             "- frames/s: both disparity maps per frame, measured in this run on this machine"
-             f" (networks in batches of {meta['batch_size']}).",
-             "- Rows with source `paper (their in-vivo data)` are the figures of Ye et al.'s Table 2, on their "
-             "in-vivo partial-nephrectomy test video (3000 pairs at 192x96): a reference, not measured on this "
-             "data."]
-    for r in rows:
-        if r.get("source") in ("not available", "not run"):
-            notes.append(f"- {r['method']}: {r['source']}: {r['note']}")
-    return "\n".join(lines + notes) + "\n"
-
-
-def write_frames_csv(result: MethodResult, path: Path) -> None:
-    with open(path, "w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=list(FRAME_COLUMNS))
-        w.writeheader()
-        for row in result.frames:
-            w.writerow({c: ("" if isinstance(row.get(c), float) and not math.isfinite(row[c])
-                            else (f"{row[c]:.6g}" if isinstance(row.get(c), float) else row.get(c, "")))
-                        for c in FRAME_COLUMNS})
-
-
-def safe_name(name: str) -> str:
-    return re.sub(r"[^A-Za-z0-9._-]", "_", name)
-
-
-# ----------------------------------------------------------------------------------------------
-# figures
-
-
-def plot_ssim_box(results: list[MethodResult], path: Path) -> None:
-    """Box plot of the pooled per-image SSIMs per method; the paper's mean +- std as grey markers."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(2.0 + 1.2 * max(len(results), 1), 4.4), dpi=120, layout="constrained")
-    data = [np.concatenate([r.ssim_left, r.ssim_right]) for r in results]
-    names = [r.name for r in results]
-    if data:
-        ax.boxplot(data, showmeans=True)
-        ax.set_xticks(range(1, len(names) + 1), names, rotation=25, ha="right")
-    paper = {n: (m, s) for n, m, s in PAPER_TABLE2}
-    labelled = False
-    for i, n in enumerate(names, start=1):
-        base = n.split("-")[0]
-        if base in paper:
-            m, s = paper[base]
-            ax.errorbar(i + 0.3, m, yerr=s, fmt="s", color="0.5", ms=4, capsize=3,
-                        label=None if labelled else "paper mean +- std (their data)")
-            labelled = True
-    if labelled:
-        ax.legend(loc="best", fontsize=8)
-    ax.set_ylabel("SSIM of reconstruction (I_l, I_r pooled)")
-    ax.set_title("Per-image SSIM per method")
-    ax.grid(axis="y", alpha=0.3)
-    fig.savefig(path)
-    plt.close(fig)
-
-
-def plot_qualitative(test_set: list[TestRecording], results: list[MethodResult], frames: tuple[int, ...],
-                     path: Path) -> None:
-    """The paper's Fig. 2 on this data: per chosen frame, the left input, the GT (where present) and each
-    method's D_l, all disparities on ONE colour scale (brighter = larger disparity = nearer)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from pipeline.plots import DEFAULT_CMAP, auto_disparity_range
-
-    flat = [(rec, i) for rec in test_set for i in rec.indices]
-    frames = tuple(f for f in frames if f < len(flat))
-    has_gt = any(flat[f][0].gt_left is not None for f in frames)
-    cols = 1 + int(has_gt) + len(results)
-    gt_maps, maps = [], []
-    for f in frames:
-        rec, i = flat[f]
-        if rec.gt_left is not None:
-            gt_maps.append(rec.gt_left[i])
-        maps += [r.qualitative[f] for r in results if f in r.qualitative]
-    # one scale for every panel: the GT's range where there is GT (so that a wild method cannot squash it),
-    # else the pooled range of the methods' maps
-    sample = gt_maps or maps
-    vmin, vmax = auto_disparity_range(np.stack(sample) if sample else np.zeros(1), limit=(0.0, np.inf))
-    h, w = test_set[0].frames.shape[2:4]
-    fig, axes = plt.subplots(len(frames), cols, figsize=(2.0 * cols + 0.8, (2.0 * h / w + 0.3) * len(frames)),
-                             dpi=120, squeeze=False, layout="constrained")
-    cmap = plt.get_cmap(DEFAULT_CMAP).with_extremes(bad="0.5")  # NaN (invalid GT) in grey
-    im = None
-    for row, f in enumerate(frames):
-        rec, i = flat[f]
-        ax = axes[row]
-        ax[0].imshow(np.asarray(rec.frames[i, 0]))
-        ax[0].set_title(f"{rec.id} #{i}: input I_l", fontsize=7)
-        c = 1
-        if has_gt:
-            if rec.gt_left is not None:
-                im = ax[c].imshow(rec.gt_left[i], cmap=cmap, vmin=vmin, vmax=vmax)
-            ax[c].set_title("ground truth D_l", fontsize=7)
-            c += 1
-        for r in results:
-            if f in r.qualitative:
-                im = ax[c].imshow(r.qualitative[f], cmap=cmap, vmin=vmin, vmax=vmax)
-            ax[c].set_title(r.name, fontsize=7)
-            c += 1
-        for a in ax:
-            a.set_xticks([])
-            a.set_yticks([])
-    if im is not None:
-        cb = fig.colorbar(im, ax=axes, fraction=0.03, pad=0.01)
-        cb.set_label("disparity (px), brighter = nearer", fontsize=7)
-    fig.savefig(path)
-    plt.close(fig)
-
-
-def qualitative_frames(total: int, n: int = QUALITATIVE_FRAMES) -> tuple[int, ...]:
-    """``n`` frame numbers spread evenly over ``total`` frames (global numbering)."""
-    if total <= 0 or n <= 0:
-        return ()
-    return tuple(sorted({int(round(x)) for x in np.linspace(0, total - 1, min(n, total) + 2)[1:-1]})) \
-        if total > n else tuple(range(total))
-
-
-# ----------------------------------------------------------------------------------------------
-# atomic output folder
-
-
-def _owned(p: Path) -> bool:
-    return p.name in OUT_NAMES or bool(_FRAMES_RE.match(p.name))
-
-
-def _check_replaceable(out: Path) -> None:
-    cache.check_replaceable(out, _owned, "a siamdepth eval output")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -560,51 +344,68 @@ def _check_replaceable(out: Path) -> None:
 
 
 @dataclass
+class EvalSetup:
+    """Everything a run is decided by, resolved before the work: what the stage key is made of."""
+
+    manifest: Path
+    split: str
+    methods: list[str]
+    runnable: list  # NetMethod | MatcherMethod, in table order
+    unavailable: list[tuple[str, str]]  # (method, why)
+    nets: list[NetMethod]
+    size: tuple[int, int]
+    test_set: list[TestRecording]
+    stride: int
+    max_frames: int | None
+    qualitative: tuple[int, ...]
+    device: torch.device
+    precision: str
+    batch_size: int
+
+    def stage(self) -> cache.Stage:
+        params = {"manifest": str(self.manifest), "split": self.split, "methods": self.methods,
+                  "unavailable": [m for m, _ in self.unavailable], "size": list(self.size),
+                  "recordings": [r.id for r in self.test_set], "stride": self.stride,
+                  "max_frames": self.max_frames, "qualitative": list(self.qualitative),
+                  "precision": self.precision, "device": self.device.type}
+        deps = {"ingest": [r.folder.name for r in self.test_set],  # keys: videos, calibration, ingest params
+                "checkpoints": [n.loaded.sha256 for n in self.nets]}
+        return cache.Stage(STAGE, VERSION, params, deps, OUTS)
+
+
+@dataclass
 class EvalReport:
+    """A finished eval: the exported folder, the cache entry, table2.csv's rows (strings, as read back),
+    the markdown, and the measured results (empty when the entry was reused)."""
+
     out_dir: Path
+    folder: Path
     rows: list[dict]
     markdown: str
     results: list[MethodResult]
+    reused: bool
 
 
-def _reuse(out: Path, key: str) -> EvalReport | None:
-    """The finished eval folder at ``out`` if it was made with this ``key`` (its ``eval.json`` is written
-    into the folder before the folder is renamed into place, so a present file means a complete folder)."""
-    try:
-        if json.loads((out / "eval.json").read_text()).get("key") != key:
-            return None
-        with open(out / "table2.csv", newline="") as fh:
-            rows = list(csv.DictReader(fh))
-        return EvalReport(out, rows, (out / "table2.md").read_text(), [])
-    except (OSError, ValueError):
-        return None
+def _owned(p: Path) -> bool:
+    return p.is_file() and not p.is_symlink() and (p.name == EVAL_JSON or eval_report.is_report_file(p.name))
 
 
-def run_eval(manifest_path: str | Path, split: str = "test", checkpoints: list[str | Path] = (),
-             methods: list[str] | None = None, max_frames: int | None = None, stride: int = 1,
-             size: tuple[int, int] | None = None, out_dir: str | Path = DEFAULT_OUT,
-             device: str | torch.device | None = None, batch_size: int = NET_BATCH,
-             n_qualitative: int = QUALITATIVE_FRAMES, progress: bool = True, log: Log | None = None
-             ) -> EvalReport:
-    """Evaluate every method on the same held-out frames and write the Table 2 folder (module docstring)."""
-    log = log or (lambda s: None)
-    manifest_path, out = Path(manifest_path), Path(out_dir)
-    methods = list(methods) if methods is not None else list(DEFAULT_METHODS)
-    _check_replaceable(out)  # fail before the work, not after
+def prepare(manifest_path: Path, *, split: str, checkpoints: list[Path], methods: list[str],
+            max_frames: int | None, stride: int, size: tuple[int, int] | None, device, batch_size: int,
+            n_qualitative: int, progress: bool, log: Log) -> EvalSetup:
+    """Load the networks, resolve size, device and precision, ingest the test set, build the matchers."""
     dev = pick_device(device)
-    checkpoints = [Path(c) for c in checkpoints]
+    precision = pick_precision(dev, "auto")
     if "nets" in methods and not checkpoints:
         if methods != list(DEFAULT_METHODS):
             raise SiamdepthError("--methods asks for 'nets' but no --checkpoint was given")
         log("note: no --checkpoint given, evaluating the classical matchers only")
-    nets = load_networks(checkpoints, dev) if "nets" in methods else []
+    nets = load_networks(checkpoints, dev, precision) if "nets" in methods else []
     eval_size = resolve_size(nets, size)
     if nets and (eval_size[0] % 32 or eval_size[1] % 32):
         raise SiamdepthError(f"the networks need sides divisible by 32, got {eval_size[0]}x{eval_size[1]}")
     test_set = load_test_set(manifest_path, split, eval_size, stride, max_frames, progress, log)
-    total = sum(len(r.indices) for r in test_set)
-    qual = qualitative_frames(total, n_qualitative)
-
+    qual = eval_report.qualitative_frames(sum(len(r.indices) for r in test_set), n_qualitative)
     runnable, unavailable = [], []
     for m in methods:
         if m == "nets":
@@ -615,50 +416,62 @@ def run_eval(manifest_path: str | Path, split: str = "test", checkpoints: list[s
         except baselines.BaselineUnavailable as e:
             log(f"note: {m}: not available ({e})")
             unavailable.append((m, str(e)))
-    key = cache.stage_key("eval", VERSION, {
-        "split": split, "methods": methods, "unavailable": [m for m, _ in unavailable], "stride": stride,
-        "max_frames": max_frames, "size": list(eval_size), "batch_size": batch_size, "device": dev.type,
-        "qualitative": n_qualitative}, {
-        "recordings": [r.folder.name for r in test_set],  # ingest keys: content of videos, calibration, params
-        "checkpoints": [cache.file_identity(c)["sha256"] for c in checkpoints]})
-    reused = _reuse(out, key)
-    if reused is not None:
-        log(f"eval: reused {out} (same recordings, checkpoints and settings)")
-        return reused
-    results = [evaluate_method(m, test_set, dev, batch_size, qual, progress) for m in runnable]
+    return EvalSetup(manifest_path, split, methods, runnable, unavailable, nets, eval_size, test_set, stride,
+                     max_frames, qual, dev, precision, batch_size)
 
-    gt_frames = sum(len(r.indices) for r in test_set if r.gt_left is not None)
-    rows = summary_rows(results, unavailable)
+
+def write_eval(setup: EvalSetup, folder: Path, key: str, progress: bool) -> list[MethodResult]:
+    """The stage's work: every method on the test set, then the report files and eval.json into ``folder``."""
+    results = [evaluate_method(m, setup.test_set, setup.device, setup.batch_size, setup.qualitative, progress)
+               for m in setup.runnable]
+    rows = eval_report.summary_rows(results, setup.unavailable)
     measured = [r for r in rows if r["source"] == "measured"]
     best = {max(measured, key=lambda r: r["mean_ssim"])["method"]} if measured else set()
-    meta = {"manifest": str(manifest_path), "split": split, "size": list(eval_size), "frames": total,
-            "gt_frames": gt_frames, "recordings": [r.id for r in test_set], "device": _device_desc(dev),
-            "batch_size": batch_size, "stride": stride, "max_frames": max_frames, "best": sorted(best)}
-    md = format_markdown(rows, meta)
+    ts = setup.test_set
+    meta = {"manifest": str(setup.manifest), "split": setup.split, "size": list(setup.size),
+            "frames": sum(len(r.indices) for r in ts),
+            "gt_frames": sum(len(r.indices) for r in ts if r.gt_left is not None), "recordings": [r.id for r in ts],
+            "device": _device_desc(setup.device), "precision": setup.precision, "batch_size": setup.batch_size,
+            "stride": setup.stride, "max_frames": setup.max_frames, "best": sorted(best)}
+    eval_report.write_report(folder, results, rows, meta, ts, setup.qualitative)
+    summary = {**meta, "version": VERSION, "key": key, "created": time.strftime("%Y-%m-%dT%H:%M:%S"),
+               "methods": {r.name: {"settings": r.settings, "seconds": r.seconds, "fps": r.fps,
+                                    "frames": len(r.frames), "gt_frames": r.gt_frames} for r in results},
+               "unavailable": dict(setup.unavailable), "ingest": {r.id: str(r.folder) for r in ts},
+               "qualitative_frames": list(setup.qualitative)}
+    (folder / EVAL_JSON).write_text(json.dumps(summary, indent=2, sort_keys=True, default=str))
+    return results
 
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.parent / f".{out.name}.tmp-{uuid.uuid4().hex[:8]}"
-    tmp.mkdir()
-    try:
-        (tmp / "table2.md").write_text(md)
-        write_table_csv(rows, tmp / "table2.csv")
-        for r in results:
-            write_frames_csv(r, tmp / f"frames_{safe_name(r.name)}.csv")
-        plot_ssim_box(results, tmp / "ssim_box.png")
-        plot_qualitative(test_set, results, qual, tmp / "qualitative.png")
-        summary = {**meta, "version": VERSION, "key": key, "created": time.strftime("%Y-%m-%dT%H:%M:%S"),
-                   "methods": {r.name: {"settings": r.settings, "seconds": r.seconds, "fps": r.fps,
-                                        "frames": len(r.frames), "gt_frames": r.gt_frames}
-                               for r in results},
-                   "unavailable": dict(unavailable),
-                   "ingest": {r.id: str(r.folder) for r in test_set}, "qualitative_frames": list(qual)}
-        (tmp / "eval.json").write_text(json.dumps(summary, indent=2, sort_keys=True, default=str))
-        _check_replaceable(out)
-        cache.publish_folder(tmp, out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-    return EvalReport(out, rows, md, results)
+
+def run_eval(manifest_path: str | Path, split: str = "test", checkpoints: list[str | Path] = (),
+             methods: list[str] | None = None, max_frames: int | None = None, stride: int = 1,
+             size: tuple[int, int] | None = None, out_dir: str | Path | None = None,
+             device: str | torch.device | None = None, batch_size: int = NET_BATCH,
+             n_qualitative: int = eval_report.QUALITATIVE_FRAMES, progress: bool = True, log: Log | None = None
+             ) -> EvalReport:
+    """Evaluate every method on the same held-out frames (cached stage) and export the Table 2 folder to
+    ``out_dir`` (default ``default_out(manifest_path)``); see the module docstring."""
+    log = log or (lambda s: None)
+    manifest_path = Path(manifest_path)
+    out = Path(out_dir) if out_dir is not None else default_out(manifest_path)
+    methods = list(methods) if methods is not None else list(DEFAULT_METHODS)
+    cache.check_replaceable(out, _owned, WHAT)  # fail before the work, not after
+    setup = prepare(manifest_path, split=split, checkpoints=[Path(c) for c in checkpoints], methods=methods,
+                    max_frames=max_frames, stride=stride, size=size, device=device, batch_size=batch_size,
+                    n_qualitative=n_qualitative, progress=progress, log=log)
+    stage = setup.stage()
+    results: list[MethodResult] = []
+
+    def work(folder: Path, manifest: dict) -> None:
+        results.extend(write_eval(setup, folder, stage.key, progress))
+
+    done = cache.run_stage(stage, work)
+    if done.reused:
+        log(f"eval: reused {done.folder} (same recordings, checkpoints and settings)")
+    cache.export_folder(done.folder, out, _owned, WHAT)
+    rows = eval_report.read_csv(done.folder / eval_report.TABLE_CSV)
+    md = (done.folder / eval_report.TABLE_MD).read_text()
+    return EvalReport(out, done.folder, rows, md, results, done.reused)
 
 
 def _device_desc(dev: torch.device) -> str:
@@ -669,6 +482,6 @@ def _device_desc(dev: torch.device) -> str:
     return f"cpu ({platform.processor() or platform.machine()}, {torch.get_num_threads()} threads)"
 
 
-__all__ = ["run_eval", "EvalReport", "evaluate_method", "summary_rows", "format_markdown", "network_name",
-           "unique_names", "resolve_size", "parse_methods", "select_frames", "load_test_set", "PAPER_TABLE2",
-           "COLUMNS"]
+__all__ = ["run_eval", "EvalReport", "EvalSetup", "default_out", "evaluate_method", "run_batch", "network_name",
+           "unique_names", "resolve_size", "parse_methods", "select_frames", "load_test_set", "load_networks",
+           "NetMethod", "MatcherMethod", "TestRecording", "VERSION", "STAGE"]
