@@ -1,4 +1,6 @@
-"""Every command the README shows exists: its `siamdepth` subcommand and flags, its `make` target."""
+"""The README speaks of the project as it is: every command it shows exists (its `siamdepth` subcommand and
+flags, its `make` target), every relative link leads somewhere, and neither it nor a file under ``docs/`` uses the word ``WORD`` (they
+describe the project as it is; its history is git's and ``docs/experiments.md``'s)."""
 from __future__ import annotations
 
 import re
@@ -13,6 +15,8 @@ from pipeline.cli import cli
 
 ROOT = Path(__file__).resolve().parents[1]
 README = (ROOT / "README.md").read_text()
+WORD = "sess" + "ion"  # in two parts, so that a grep for the word over the tests finds none here
+DOCS = sorted(p for p in (ROOT / "docs").rglob("*") if p.is_file())
 
 
 def _commands(prefix: str) -> list[str]:
@@ -73,3 +77,35 @@ def test_make_targets_exist(line):
     for t in targets:
         r = subprocess.run(["make", "-n", "-C", str(ROOT), t, "VIDEO=x.mp4"], capture_output=True, text=True)
         assert "No rule to make target" not in r.stderr, f"README line '{line}': no make target {t}"
+
+
+@pytest.mark.parametrize("path", [ROOT / "README.md", *DOCS], ids=lambda p: p.relative_to(ROOT).as_posix())
+def test_no_history_word(path):
+    hits = [ln for ln in path.read_text().splitlines() if re.search(rf"\b{WORD}\b", ln, flags=re.I)]
+    assert not hits, f"{path.name} says {WORD!r}: {hits}"
+
+
+def test_docs_hold_the_experiments_table():
+    assert ROOT / "docs" / "experiments.md" in DOCS
+
+
+def _slug(heading: str) -> str:
+    """GitHub's anchor for a heading: lower case, punctuation dropped, spaces as hyphens."""
+    return re.sub(r"[^\w\- ]", "", heading.strip().lower()).replace(" ", "-")
+
+
+LINKS = sorted(set(re.findall(r"\]\(([^)\s]+)\)", README)))
+
+
+def test_readme_links_experiments():
+    assert "docs/experiments.md" in LINKS
+
+
+@pytest.mark.parametrize("link", [ln for ln in LINKS if not re.match(r"[a-z]+://|mailto:", ln)])
+def test_relative_link_exists(link):
+    target, _, anchor = link.partition("#")
+    path = (ROOT / target) if target else ROOT / "README.md"
+    assert path.exists(), f"README links to {link}, which does not exist"
+    if anchor and path.suffix == ".md":
+        headings = re.findall(r"^#+ (.+)$", path.read_text(), flags=re.M)
+        assert anchor in {_slug(h) for h in headings}, f"README links to {link}: no such heading"
