@@ -218,6 +218,18 @@ def train(dataset_dir, config_name, arch, preset, width, epochs, batch_size, lr,
 
     Works as is under `torchrun --nproc_per_node=N -m pipeline.cli train ...` (DDP; --batch-size stays
     the global batch). Running the same command again reuses the finished run ("already trained").
+
+    \b
+    A --config JSON file may be partial: missing fields come from the preset
+    its "base" names, else from cpu-default; a section given in part keeps the
+    base's other fields. For example, cpu-default for 20 steps:
+      {"epochs": 1, "steps_per_epoch": 20}
+    and the paper's Siamese schedule at half width:
+      {"base": "paper-siamese", "model": {"width": 0.5}}
+    Fields: model (arch, width, max_disp), loss (preset paper|plus and the
+    LossConfig weights), optim (lr, lr_step, lr_gamma, weight_decay), augment,
+    eval, epochs, batch_size, size, steps_per_epoch, seed, num_workers, sync_bn,
+    precision (see pipeline/config.py). A run's config.json is a complete config.
     """
     import os
 

@@ -1,45 +1,46 @@
-"""Training configuration: frozen dataclasses, loaded from JSON presets in ``pipeline/configs/``.
+"""Training configuration: frozen dataclasses, read from JSON files (the presets are ``pipeline/configs/*.json``).
 
-A preset file holds a whole training configuration (model, loss, optimiser, schedule, augmentation,
-evaluation)::
+``TrainConfig`` holds the network's own config (``models.stereo.StereoNetConfig``, field ``model``) and the
+loss's (``models.losses.LossConfig``, field ``loss``) as they are (nanoGPT's ``model_args``), plus optimiser,
+schedule, augmentation and evaluation settings. A run's ``config.json`` (``TrainConfig.to_dict()``) holds every
+field, and its checkpoints carry the same dict, so the network is rebuilt from a checkpoint alone.
 
-    {"model": {"arch": "siamese", "width": 1.0, "max_disp": 0.3},
+Config files
+------------
+A JSON object; sections are objects, every field is optional::
+
+    {"base": "cpu-default",
+     "model": {"arch": "siamese", "width": 0.125, "max_disp": 0.3},
      "loss": {"preset": "paper"},
-     "optim": {"lr": 1e-4, "lr_step": 5, "lr_gamma": 0.5},
-     "epochs": 40, "batch_size": 16, "size": [192, 96], ...}
+     "optim": {"lr": 1e-3, "lr_step": 5, "lr_gamma": 0.5},
+     "epochs": 8, "batch_size": 8, "steps_per_epoch": 100, "size": [192, 96]}
 
-Missing fields take the defaults below. ``load_config(name_or_path, **overrides)`` applies overrides on
-top (the CLI flags): ``arch``, ``width``, ``max_disp`` go to ``model``; ``preset`` re-resolves the loss
-weights from that loss preset; ``lr`` goes to ``optim``; any other top-level field by name, and any
-nested field as ``"section.field"`` (e.g. ``"augment.flip"``). ``None`` overrides are ignored.
+- Missing fields come from the preset named by ``"base"`` (a name in ``pipeline/configs/``), else from
+  ``cpu-default``: ``{"epochs": 1, "steps_per_epoch": 20}`` is ``cpu-default`` trained for 20 steps.
+  A section given in part keeps the base's other fields of that section. ``cpu-default.json`` itself names no
+  base; it is read on top of the dataclass defaults below (the paper's values).
+- ``"loss": {"preset": "paper" | "plus", ...}``: the loss is ``LossConfig.paper()`` / ``.plus()`` with the
+  section's other fields on top (a file that names a loss preset does not inherit its base's loss fields).
+  A run's ``config.json`` stores the resolved loss fields, without the preset name.
+- ``"name"`` defaults to the file's stem (it is not inherited from the base).
 
-Loss weights are stored resolved (the preset's values plus any explicit fields of the file's ``loss``
-section), so ``config.json`` of a run says exactly what was optimised.
+``load_config(name_or_path, **overrides)`` reads a preset or a file, then applies ``overrides`` (the CLI flags)
+as one more layer: ``arch``, ``width``, ``max_disp`` go to ``model``; ``preset`` to ``loss`` (re-resolving it
+from that preset); ``lr`` to ``optim``; any other top-level field by name, and a nested field as
+``"section.field"`` (e.g. ``"augment.flip"``). ``None`` overrides are ignored.
 
 Presets
 -------
-``paper-siamese`` / ``paper-basic``: the paper's schedule for a GPU (Adam 1e-4 halved every 5 epochs,
-40 epochs, batch 16 / 25, width 1.0, 192x96, paper loss).
+``paper-siamese`` / ``paper-basic``: the paper's schedule for a GPU: Adam 1e-4 halved every 5 epochs, 40 epochs,
+batch 16 / 25, width 1.0, 192x96, the paper's loss.
 
-``cpu-default`` (``make train``; ``cpu-default-basic`` is the same with ``arch: basic``): siamese, width
-0.125, paper loss, batch 8, Adam 1e-3 halved every 5 epochs, 8 epochs of 100 steps (6,400 pairs, 1.6
-passes over the default 4,000-pair dataset). Chosen on the val shard of the default synthetic dataset
-(the test recording was logged but not used to choose), in sessions 1-3 while that shard was frames held out
-of the training recordings (since session 3 it is the validation recording synth09):
-- lr: session 1 chose 3e-3 because at <= 1e-3 the disparity stayed at its initial ~2.7 px for hundreds of
-  steps -- measured with l_c in pixels inside the loss, which also drove the net to a constant map. With
-  l_c / W (``lc_units="width"``, the default since session 2), on the version-2 default set: Siamese best
-  val SSIM 0.894 at 3e-3 vs 0.934 at 1e-3; Basic 0.912 vs 0.941 (8 epochs each; lower training loss too).
-  Also tried there (Siamese, lr 3e-3): alpha_c = 0.1 -> best val 0.885, alpha_c = 0 -> 0.887 (and a
-  lower held-out SSIM, 0.80-0.82), so the paper's alpha_c = 1 is kept.
-- width: 0.25 made the same val progress per step as 0.125 at ~2.5x the time per pair (session 1, fp32).
-  Session 3, bf16 autocast (``precision`` "auto" on this AMX CPU): 0.125 bf16 3.6 min, best val 0.942
-  (held-out 0.898 at that epoch) against session 2's fp32 run 4.2 min, 0.917 (0.886); 0.25 bf16 4.5 min,
-  best val 0.938 but held-out 0.858 (falling after epoch 5: it fits the training scenes, not new ones).
-  So 0.125 is kept, and bf16 is what "auto" picks on such CPUs.
-- loss: the ``plus`` preset (lr 3e-3, version-2 set) reached val 0.848 after 6 epochs against ``paper``'s
-  0.882, at ~40% more time per step, so the paper loss is kept.
-- length: val SSIM plateaus after ~400 steps; 800 leave margin for a slower start.
+``cpu-default`` (``make train``; ``cpu-default-basic`` is the same with ``arch: basic``): a CPU run of a few
+minutes, chosen on the val shard of the default synthetic dataset (figures in ``docs/experiments.md``):
+
+- width 0.125: the same val SSIM per step as 0.25 at about 2.5x less time per pair, and better on new scenes;
+- Adam lr 1e-3, halved every 5 epochs: the best val SSIM of 1e-3 and 3e-3, for Siamese and Basic;
+- loss ``paper``: ``plus`` costs ~40 % more per step and reached a lower val SSIM;
+- 8 epochs of 100 steps at batch 8 (6,400 pairs): val SSIM plateaus after ~400 steps, 800 leave margin.
 """
 from __future__ import annotations
 
@@ -49,68 +50,32 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from models.losses import LossConfig
+from models.stereo import StereoNetConfig
 from pipeline.errors import SiamdepthError
 from pipeline.precision import PRECISIONS
 
 CONFIG_DIR = Path(__file__).parent / "configs"
-ARCHS = ("siamese", "basic")
+#: the preset a config file without ``"base"`` is read on top of.
+DEFAULT_BASE = "cpu-default"
 LOSS_PRESETS = ("paper", "plus")
 
 
-@dataclass(frozen=True)
-class ModelConfig:
-    """Fields of ``models.stereo.StereoNetConfig``: architecture, channel width multiplier, and the
-    maximum disparity as a fraction of the image width."""
-
-    arch: str = "siamese"
-    width: float = 1.0
-    max_disp: float = 0.3
-
-    def stereo_config(self):
-        from models.stereo import StereoNetConfig
-
-        return StereoNetConfig(arch=self.arch, width=self.width, max_disp=self.max_disp)
-
-
-@dataclass(frozen=True)
-class LossSection:
-    """Loss preset name plus the resolved fields of ``models.losses.LossConfig``."""
-
-    preset: str = "paper"
-    alpha_l: float = 0.5
-    alpha_r: float = 0.5
-    alpha_c: float = 1.0
-    ssim_alpha: float = 0.0
-    smooth_weight: float = 0.0
-    scales: int = 1
-    lr_symmetric: bool = False
-    lc_units: str = "width"
-
-    @classmethod
-    def resolve(cls, preset: str, **explicit: Any) -> LossSection:
-        """The preset's weights (``LossConfig.paper()`` / ``.plus()``) with ``explicit`` fields on top."""
-        from models.losses import LossConfig
-
-        if preset not in LOSS_PRESETS:
-            raise SiamdepthError(f"unknown loss preset '{preset}' (choose from {', '.join(LOSS_PRESETS)})")
-        base = dataclasses.asdict(getattr(LossConfig, preset)())
-        unknown = set(explicit) - set(base)
-        if unknown:
-            raise SiamdepthError(f"unknown loss field(s) {sorted(unknown)} (known: {sorted(base)})")
-        base.update(explicit)
-        names = {f.name for f in dataclasses.fields(cls)}
-        try:
-            getattr(LossConfig, preset)(**explicit)
-        except (TypeError, ValueError) as e:
-            raise SiamdepthError(f"bad loss settings: {e}") from None
-        return cls(preset=preset, **{k: v for k, v in base.items() if k in names})
-
-    def loss_config(self):
-        """The ``models.losses.LossConfig``: the preset's, with every field stored here on top."""
-        from models.losses import LossConfig
-
-        d = dataclasses.asdict(self)
-        return dataclasses.replace(getattr(LossConfig, d.pop("preset"))(), **d)
+def resolve_loss(section: dict) -> LossConfig:
+    """A config file's ``loss`` section -> ``LossConfig``: ``preset`` (default "paper") picks
+    ``LossConfig.paper()`` / ``.plus()``, the section's other fields go on top."""
+    fields = dict(section)
+    preset = fields.pop("preset", "paper")
+    if preset not in LOSS_PRESETS:
+        raise SiamdepthError(f"unknown loss preset '{preset}' (choose from {', '.join(LOSS_PRESETS)})")
+    known = {f.name for f in dataclasses.fields(LossConfig)}
+    unknown = set(fields) - known
+    if unknown:
+        raise SiamdepthError(f"unknown loss field(s) {sorted(unknown)} (known: {sorted(known)})")
+    try:
+        return getattr(LossConfig, preset)(**fields)
+    except (TypeError, ValueError) as e:
+        raise SiamdepthError(f"bad loss settings: {e}") from None
 
 
 @dataclass(frozen=True)
@@ -167,8 +132,8 @@ class TrainConfig:
     optimiser steps per epoch (None: one pass over the train shards)."""
 
     name: str = "custom"
-    model: ModelConfig = field(default_factory=ModelConfig)
-    loss: LossSection = field(default_factory=LossSection)
+    model: StereoNetConfig = field(default_factory=StereoNetConfig)
+    loss: LossConfig = field(default_factory=LossConfig)
     optim: OptimConfig = field(default_factory=OptimConfig)
     augment: AugmentConfig = field(default_factory=AugmentConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)
@@ -198,10 +163,6 @@ class TrainConfig:
         return d
 
     def validate(self) -> TrainConfig:
-        if self.model.arch not in ARCHS:
-            raise SiamdepthError(f"unknown arch '{self.model.arch}' (choose from {', '.join(ARCHS)})")
-        if self.model.width <= 0:
-            raise SiamdepthError(f"width must be positive, got {self.model.width}")
         checks = [
             (self.epochs >= 1, f"epochs must be >= 1, got {self.epochs}"),
             (self.batch_size >= 2, f"batch_size must be >= 2 (batch norm), got {self.batch_size}"),
@@ -219,34 +180,34 @@ class TrainConfig:
         return self
 
 
-_SECTIONS = {"model": ModelConfig, "optim": OptimConfig, "augment": AugmentConfig, "eval": EvalConfig}
+_SECTIONS = {"model": StereoNetConfig, "optim": OptimConfig, "augment": AugmentConfig, "eval": EvalConfig}
 _SHORTCUTS = {"arch": ("model", "arch"), "width": ("model", "width"), "max_disp": ("model", "max_disp"),
-              "lr": ("optim", "lr")}
+              "lr": ("optim", "lr"), "preset": ("loss", "preset")}
 
 
 def _build(cls, data: dict, where: str):
-    names = {f.name: f for f in dataclasses.fields(cls)}
-    unknown = set(data) - set(names)
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = set(data) - names
     if unknown:
         raise SiamdepthError(f"unknown field(s) {sorted(unknown)} in '{where}' (known: {sorted(names)})")
-    kw = {k: tuple(v) if isinstance(v, list) else v for k, v in data.items()}
-    return cls(**kw)
+    try:
+        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in data.items()})
+    except (TypeError, ValueError) as e:
+        raise SiamdepthError(f"bad '{where}' settings: {e}") from None
 
 
 def config_from_dict(data: dict, name: str = "custom") -> TrainConfig:
-    """Build a ``TrainConfig`` from the JSON form (the form ``TrainConfig.to_dict()`` writes)."""
+    """Build a ``TrainConfig`` from a complete JSON form (what ``TrainConfig.to_dict()`` writes; missing
+    fields take the dataclass defaults, the loss section is resolved by ``resolve_loss``)."""
     data = dict(data)
     data.setdefault("name", name)
-    kw: dict[str, Any] = {}
-    for sec, cls in _SECTIONS.items():
-        if sec in data:
-            kw[sec] = _build(cls, data.pop(sec) or {}, sec)
-    loss = dict(data.pop("loss", None) or {})
-    kw["loss"] = LossSection.resolve(loss.pop("preset", "paper"), **loss)
+    kw: dict[str, Any] = {sec: _build(cls, data.pop(sec) or {}, sec) for sec, cls in _SECTIONS.items()
+                          if sec in data}
+    kw["loss"] = resolve_loss(data.pop("loss", None) or {})
     top = {f.name for f in dataclasses.fields(TrainConfig)} - set(_SECTIONS) - {"loss"}
     unknown = set(data) - top
     if unknown:
-        raise SiamdepthError(f"unknown config field(s) {sorted(unknown)} (known: {sorted(top)})")
+        raise SiamdepthError(f"unknown config field(s) {sorted(unknown)} (known: {sorted(top | {'base'})})")
     for k, v in data.items():
         kw[k] = tuple(v) if isinstance(v, list) else v
     return TrainConfig(**kw).validate()
@@ -256,7 +217,7 @@ def preset_names() -> list[str]:
     return sorted(p.stem for p in CONFIG_DIR.glob("*.json"))
 
 
-def _read(name_or_path: str | Path) -> tuple[dict, str, Path]:
+def _read(name_or_path: str | Path) -> tuple[dict, Path]:
     p = Path(name_or_path)
     if not p.suffix and not p.exists():
         p = CONFIG_DIR / f"{name_or_path}.json"
@@ -271,32 +232,61 @@ def _read(name_or_path: str | Path) -> tuple[dict, str, Path]:
         raise SiamdepthError(f"not valid JSON ({e})", p) from None
     if not isinstance(data, dict):
         raise SiamdepthError("a training config must be a JSON object", p)
-    return data, p.stem, p
+    return data, p
 
 
-def load_config(name_or_path: str | Path = "cpu-default", **overrides: Any) -> TrainConfig:
-    """Read a preset (``pipeline/configs/<name>.json``) or a JSON file, then apply ``overrides``."""
-    data, stem, path = _read(name_or_path)
-    data = json.loads(json.dumps(data))  # deep copy
+def _merge(base: dict, top: dict) -> dict:
+    """``top`` over ``base``: sections (objects) field by field, other fields replaced; a ``loss`` section that
+    names a ``preset`` replaces the base's loss section whole."""
+    out = dict(base)
+    for k, v in top.items():
+        keep = isinstance(v, dict) and isinstance(out.get(k), dict) and not (k == "loss" and "preset" in v)
+        out[k] = {**out[k], **v} if keep else v
+    return out
+
+
+def _with_base(data: dict, path: Path, seen: tuple[str, ...] = ()) -> dict:
+    """``data`` (read from ``path``) on top of its base chain (module doc), without ``base`` and the base's
+    ``name``."""
+    data = dict(data)
+    root = path.resolve() == (CONFIG_DIR / f"{DEFAULT_BASE}.json").resolve()
+    base = data.pop("base", None if root else DEFAULT_BASE)
+    if base is None:
+        return data
+    if base not in preset_names():
+        raise SiamdepthError(f"unknown base '{base}' (presets: {', '.join(preset_names())})", path)
+    if base in seen:
+        raise SiamdepthError(f"config bases form a loop ({' -> '.join((*seen, base))})", path)
+    base_data, base_path = _read(base)
+    under = _with_base(base_data, base_path, (*seen, base))
+    under.pop("name", None)
+    return _merge(under, data)
+
+
+def _override_layer(overrides: dict[str, Any]) -> dict:
+    """CLI overrides (module doc) as one more config layer."""
+    layer: dict[str, Any] = {}
     for key, value in overrides.items():
         if value is None:
             continue
-        if key == "preset":
-            loss = data.setdefault("loss", {}) or {}
-            loss["preset"] = value
-            data["loss"] = loss
-            continue
+        value = list(value) if isinstance(value, tuple) else value
         sec, _, sub = key.partition(".")
         if key in _SHORTCUTS:
             sec, sub = _SHORTCUTS[key]
         if sub:
-            section = data.get(sec) or {}
-            section[sub] = list(value) if isinstance(value, tuple) else value
-            data[sec] = section
+            layer.setdefault(sec, {})[sub] = value
         else:
-            data[key] = list(value) if isinstance(value, tuple) else value
+            layer[key] = value
+    return layer
+
+
+def load_config(name_or_path: str | Path = DEFAULT_BASE, **overrides: Any) -> TrainConfig:
+    """Read a preset (``pipeline/configs/<name>.json``) or a JSON file on top of its base, then apply
+    ``overrides`` (see the module doc)."""
+    data, path = _read(name_or_path)
     try:
-        return config_from_dict(data, name=stem)
+        data = _merge(_with_base(data, path), _override_layer(overrides))
+        return config_from_dict(data, name=path.stem)
     except SiamdepthError as e:
         if e.path is None:
             raise SiamdepthError(str(e), path) from None

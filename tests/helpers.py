@@ -63,9 +63,10 @@ def make_pair_dataset(root, n_train: int = 48, n_val: int = 8, n_test: int = 8, 
 
 
 def tiny_config(**kw) -> TrainConfig:
-    from pipeline.config import EvalConfig, ModelConfig, OptimConfig
+    from models.stereo import StereoNetConfig
+    from pipeline.config import EvalConfig, OptimConfig
 
-    base = dict(name="tiny", model=ModelConfig("siamese", 0.125, 0.3), optim=OptimConfig(lr=1e-3, lr_step=1),
+    base = dict(name="tiny", model=StereoNetConfig("siamese", 0.125, 0.3), optim=OptimConfig(lr=1e-3, lr_step=1),
                 eval=EvalConfig(val_max_pairs=8, test_max_frames=8, test_stride=1, batch_size=8),
                 epochs=3, batch_size=8, size=(W, H), steps_per_epoch=4, seed=0)
     base.update(kw)

@@ -73,7 +73,7 @@ def test_two_ranks_equal_one_process(tmp_path):
         torch.set_num_threads(n)
     ref = single.model.state_dict()
     torch.manual_seed(cfg.seed)
-    init = StereoNet(cfg.model.stereo_config()).double().state_dict()
+    init = StereoNet(cfg.model).double().state_dict()
     for k in r0:
         if r0[k].is_floating_point():
             assert (ref[k] - init[k]).abs().max() > 1e-6, k  # the weight did move

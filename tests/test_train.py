@@ -17,8 +17,8 @@ import torch
 from helpers import H, W, make_pair_dataset, shifted_pair, tiny_config  # noqa: F401
 
 from pipeline import augment
-from pipeline.checkpoint import load_checkpoint
-from pipeline.config import AugmentConfig, LossSection, load_config, preset_names
+from pipeline.checkpoint import load_checkpoint, load_model
+from pipeline.config import AugmentConfig, load_config, preset_names
 from pipeline.errors import SiamdepthError, SiamdepthWarning
 from pipeline.io import cache
 from pipeline.stages import train
@@ -55,40 +55,83 @@ def read_metrics(folder):
 
 
 def test_presets_match_the_paper():
+    from models.losses import LossConfig
+    from models.stereo import StereoNetConfig
+
     assert {"paper-siamese", "paper-basic", "cpu-default", "cpu-default-basic"} <= set(preset_names())
     s = load_config("paper-siamese")
-    assert (s.model.arch, s.model.width, s.batch_size, s.epochs, s.size) == ("siamese", 1.0, 16, 40, (192, 96))
+    assert s.model == StereoNetConfig("siamese", 1.0, 0.3)  # the network's own config, held as it is
+    assert (s.batch_size, s.epochs, s.size) == (16, 40, (192, 96))
     assert (s.optim.lr, s.optim.lr_step, s.optim.lr_gamma) == (1e-4, 5, 0.5)
-    assert s.loss.preset == "paper" and (s.loss.alpha_l, s.loss.alpha_r, s.loss.alpha_c) == (0.5, 0.5, 1.0)
+    assert s.loss == LossConfig.paper() and (s.loss.alpha_l, s.loss.alpha_r, s.loss.alpha_c) == (0.5, 0.5, 1.0)
     assert s.loss.ssim_alpha == 0 and s.loss.smooth_weight == 0 and s.steps_per_epoch is None
     b = load_config("paper-basic")
-    assert (b.model.arch, b.batch_size, b.epochs, b.optim.lr) == ("basic", 25, 40, 1e-4)
+    assert (b.model.arch, b.batch_size, b.epochs, b.optim.lr, b.steps_per_epoch) == ("basic", 25, 40, 1e-4, None)
     cpu, cpub = load_config("cpu-default"), load_config("cpu-default-basic")
-    assert cpu.model.width < 1.0 and cpub.model.arch == "basic"
+    assert cpu.model == StereoNetConfig("siamese", 0.125, 0.3) and (cpu.epochs, cpu.steps_per_epoch) == (8, 100)
+    assert cpub.name == "cpu-default-basic" and cpub.model.arch == "basic"
     assert dataclasses.replace(cpub, name="x", model=cpu.model) == dataclasses.replace(cpu, name="x")
 
 
 def test_overrides_and_loss_presets(tmp_path):
+    from models.losses import LossConfig
+
     c = load_config("cpu-default", arch="basic", width=0.5, epochs=2, batch_size=4, lr=3e-4, preset="plus",
                     **{"augment.flip": False})
     assert (c.model.arch, c.model.width, c.epochs, c.batch_size, c.optim.lr) == ("basic", 0.5, 2, 4, 3e-4)
-    assert c.augment.flip is False and c.loss.preset == "plus"
-    from models.losses import LossConfig
-
-    assert c.loss.loss_config() == LossConfig.plus()
-    # every LossConfig field is stored in the config (nothing silently left at a default)
-    assert {f.name for f in dataclasses.fields(LossConfig)} <= {f.name for f in dataclasses.fields(LossSection)}
-    # a run's config.json loads back to the same config
+    assert c.augment.flip is False and c.loss == LossConfig.plus()
+    # a run's config.json (every field, the loss resolved) loads back to the same config
     p = tmp_path / "c.json"
     p.write_text(json.dumps(c.to_dict()))
-    assert load_config(p) == c
+    assert "preset" not in c.to_dict()["loss"] and load_config(p) == c
+    # --preset re-resolves the loss from that preset, also over a file holding resolved loss fields
+    assert load_config(p, preset="paper").loss == LossConfig.paper()
+    # a loss preset with fields on top
+    p.write_text('{"loss": {"preset": "plus", "smooth_weight": 0.0}}')
+    assert load_config(p).loss == LossConfig.plus(smooth_weight=0.0)
+
+
+def test_partial_config_files_fill_from_their_base(tmp_path):
+    """A partial file is read on top of the preset its "base" names, else on top of cpu-default (what
+    `make train` uses), section by section; its name is its own."""
+    cpu, paper = load_config("cpu-default"), load_config("paper-siamese")
+    short = tmp_path / "short.json"
+    short.write_text('{"epochs": 1, "steps_per_epoch": 20, "optim": {"lr": 5e-4}}')
+    c = load_config(short)
+    assert c == dataclasses.replace(cpu, name="short", epochs=1, steps_per_epoch=20,
+                                    optim=dataclasses.replace(cpu.optim, lr=5e-4))
+    on_paper = tmp_path / "on-paper.json"
+    on_paper.write_text('{"base": "paper-siamese", "epochs": 2, "model": {"width": 0.5}}')
+    c = load_config(on_paper)
+    assert c == dataclasses.replace(paper, name="on-paper", epochs=2,
+                                    model=dataclasses.replace(paper.model, width=0.5))
+    named = tmp_path / "named.json"
+    named.write_text('{"base": "cpu-default-basic", "name": "mine"}')  # a base that has a base itself
+    assert load_config(named) == dataclasses.replace(load_config("cpu-default-basic"), name="mine")
+    bad = tmp_path / "bad-base.json"
+    bad.write_text('{"base": "gpu-default"}')
+    with pytest.raises(SiamdepthError, match="unknown base 'gpu-default'") as e:
+        load_config(bad)
+    assert str(bad) in str(e.value)
+
+
+def test_train_help_documents_the_config_file_format(runner):
+    from pipeline.cli import cli
+
+    r = runner.invoke(cli, ["train", "--help"])
+    assert r.exit_code == 0
+    text = " ".join(r.output.split())
+    assert '"base"' in text and "cpu-default" in text and "missing fields" in text.lower()
 
 
 @pytest.mark.parametrize("content, match", [
     ('{"epochs": 0}', "epochs must be >= 1"),
-    ('{"model": {"arch": "resnet"}}', "unknown arch"),
+    ('{"model": {"arch": "resnet"}}', "arch must be one of"),
+    ('{"model": {"depth": 3}}', "unknown field"),
     ('{"bogus": 1}', "unknown config field"),
     ('{"loss": {"preset": "fancy"}}', "unknown loss preset"),
+    ('{"loss": {"alpha_x": 1}}', "unknown loss field"),
+    ('{"loss": {"lc_units": "mm"}}', "bad loss settings"),
     ('{"size": [100, 96]}', "divisible by 32"),
     ('{"precision": "fp16"}', "precision must be one of"),
     ("{not json", "not valid JSON"),
@@ -177,6 +220,9 @@ def test_tiny_run_outputs_cache_and_rerun(tiny_ds, monkeypatch, capsys):
     assert best["epoch"] == 1 + int(np.argmax(vals))
     last = load_checkpoint(folder / "last.pt")
     assert last["epoch"] == 3 and len(last["metrics"]) == 4
+    # the checkpoint carries the config and rebuilds its network from the file alone
+    lm = load_model(folder / "best.pt", expect_arch="siamese")
+    assert lm.config == cfg.to_dict() and lm.model.cfg == cfg.model and lm.epoch == best["epoch"]
     m = cache.read_manifest(folder)
     assert m["collapsed"] is True and m["final_val_disp_std_px"] < train.COLLAPSE_STD_PX
     assert m["untrained_val_ssim"] == pytest.approx(float(rows[0]["val_ssim"]))

@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from pipeline.config import ModelConfig, TrainConfig, load_config
+from pipeline.config import TrainConfig, load_config
 from pipeline.stages import train
 
 
@@ -56,7 +56,7 @@ def _setup(cfg: TrainConfig, device: torch.device):
     from models.stereo import StereoNet
 
     torch.manual_seed(cfg.seed)
-    model = train.wrap_model(StereoNet(cfg.model.stereo_config()), cfg, device, train.DistInfo(),
+    model = train.wrap_model(StereoNet(cfg.model), cfg, device, train.DistInfo(),
                              channels_last=_amp(cfg, device))
     opt = torch.optim.Adam(model.parameters(), lr=cfg.optim.lr)
     return model, opt
@@ -72,7 +72,7 @@ def model_only(cfg: TrainConfig, device: torch.device, steps: int, model, opt) -
     fmt = torch.channels_last if device.type == "cuda" or amp else torch.contiguous_format
     left = torch.rand(b, 3, h, w, device=device).contiguous(memory_format=fmt)
     right = torch.rand(b, 3, h, w, device=device).contiguous(memory_format=fmt)
-    loss_cfg = cfg.loss.loss_config()
+    loss_cfg = cfg.loss
     model.train()
     _sync(device)
     t0 = time.perf_counter()
@@ -92,7 +92,7 @@ def model_only(cfg: TrainConfig, device: torch.device, steps: int, model, opt) -
 def loop(cfg: TrainConfig, device: torch.device, steps: int, model, opt, loader, sampler, epoch: int) -> float:
     """Pairs/s of the real training loop (``train.train_one_epoch``) for ``steps`` steps."""
     sampler.set_epoch(epoch)
-    stats = train.train_one_epoch(model, loader, opt, cfg.loss.loss_config(), device, epoch=epoch,
+    stats = train.train_one_epoch(model, loader, opt, cfg.loss, device, epoch=epoch,
                                   arch=cfg.model.arch, augment_cfg=cfg.augment, seed=cfg.seed,
                                   amp=_amp(cfg, device), max_steps=steps, progress=False)
     return stats.pairs_per_s
@@ -124,7 +124,7 @@ def main(config: str = "cpu-default", dataset_dir: Path | None = None, steps: in
          trials: int = 2, json_path: Path | None = None) -> list[dict]:
     cfg = load_config(config)
     device = train.pick_device(train.DistInfo())
-    wide = dataclasses.replace(cfg, model=ModelConfig(cfg.model.arch, 1.0, cfg.model.max_disp))
+    wide = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, width=1.0))
     runs = [(f"{cfg.name} (width {cfg.model.width})", cfg, steps), ("width 1.0", wide, wide_steps)]
     results = []
     with tempfile.TemporaryDirectory(prefix="siamdepth-bench-") as tmp:

@@ -68,7 +68,7 @@ from pipeline.io import cache
 from pipeline.precision import pick_precision
 
 STAGE = "train"
-VERSION = 2
+VERSION = 3
 LOSS_TERMS = ("loss", "l_l", "l_r", "l_c", "smooth")
 METRIC_FIELDS = ("epoch", *LOSS_TERMS, "lr", "val_ssim", "test_ssim", "val_disp_std_px", "test_disp_std_px",
                  "seconds", "pairs_per_s", "eval_seconds")
@@ -562,12 +562,6 @@ def plot_curves(path: Path, rows: list[dict], title: str = "") -> None:
     os.replace(tmp, path)
 
 
-def _checkpoint_config(cfg: TrainConfig) -> dict:
-    d = cfg.to_dict()
-    d["model"] = dataclasses.asdict(cfg.model.stereo_config())
-    return d
-
-
 # ------------------------------------------------------------------------------------------------
 # the stage
 
@@ -652,7 +646,7 @@ def _fit_locked(cfg, dataset_dir, final, work, info, resume, stop_after_epoch, p
 
     # model, optimiser, schedule
     seed_everything(cfg.seed)
-    net = StereoNet(cfg.model.stereo_config()).to(dtype)
+    net = StereoNet(cfg.model).to(dtype)
     ckpt = None
     last_pt = work / "last.pt"
     error = None
@@ -676,12 +670,12 @@ def _fit_locked(cfg, dataset_dir, final, work, info, resume, stop_after_epoch, p
     model = wrap_model(net, cfg, device, info, channels_last=amp)
     optimizer = torch.optim.Adam(model.parameters(), lr=cfg.optim.lr, weight_decay=cfg.optim.weight_decay)
     scheduler = torch.optim.lr_scheduler.StepLR(optimizer, step_size=cfg.optim.lr_step, gamma=cfg.optim.lr_gamma)
-    loss_cfg = cfg.loss.loss_config()
+    loss_cfg = cfg.loss
 
     rows: list[dict] = []
     start_epoch = 0
     best_val = -math.inf
-    ck_config = _checkpoint_config(cfg)
+    ck_config = cfg.to_dict()
     extra = {"version": VERSION, "key": final.name, "dataset_key": dataset_key(dataset_dir),
              "dataset_dir": str(dataset_dir.resolve()), "precision": precision, "device": device.type}
     if ckpt is not None:
