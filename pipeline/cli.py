@@ -355,10 +355,10 @@ def eval_cmd(manifest_path: Path | None, split: str, checkpoints: tuple[Path, ..
       siamdepth eval --checkpoint basic/best.pt --checkpoint siamese/best.pt
     """
     from pipeline.io.manifest import DEFAULT_MANIFEST
-    from pipeline.stages import evaluate
+    from pipeline.stages import eval_methods, evaluate
 
     report = evaluate.run_eval(manifest_path or DEFAULT_MANIFEST, split=split, checkpoints=list(checkpoints),
-                               methods=evaluate.parse_methods(methods), max_frames=max_frames, stride=stride,
+                               methods=eval_methods.parse_methods(methods), max_frames=max_frames, stride=stride,
                                size=size, out_dir=out_dir, device=device, batch_size=batch_size,
                                log=lambda s: click.echo(s, err=True))
     click.echo(report.markdown)

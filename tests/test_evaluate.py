@@ -19,7 +19,7 @@ from pipeline.io import cache
 from pipeline.io.calib import StereoCalibration, write_calibration_yaml
 from pipeline.io.video import VideoWriter
 from pipeline.precision import pick_precision
-from pipeline.stages import eval_report, evaluate
+from pipeline.stages import eval_methods, eval_report, evaluate
 
 W, H, N = 64, 32, 6
 FOCAL, BASELINE = 60.0, 5.0
@@ -70,33 +70,33 @@ def read_csv(path):
 
 
 def test_network_names_and_uniqueness():
-    assert evaluate.network_name({"model": {"arch": "basic", "width": 1.0}, "loss": {"preset": "paper"}}) == "Basic"
-    assert evaluate.network_name({"model": {"arch": "siamese"}, "loss": {"preset": "plus"}}) == "Siamese-plus"
-    assert evaluate.network_name({"model": {"arch": "siamese", "width": 0.25, "max_disp": 0.2}}) == \
+    assert eval_methods.network_name({"model": {"arch": "basic", "width": 1.0}, "loss": {"preset": "paper"}}) == "Basic"
+    assert eval_methods.network_name({"model": {"arch": "siamese"}, "loss": {"preset": "plus"}}) == "Siamese-plus"
+    assert eval_methods.network_name({"model": {"arch": "siamese", "width": 0.25, "max_disp": 0.2}}) == \
         "Siamese-w0.25-md0.2"
-    assert evaluate.unique_names(["Basic", "Siamese", "Siamese", "Siamese-2", "Siamese"]) == \
+    assert eval_methods.unique_names(["Basic", "Siamese", "Siamese", "Siamese-2", "Siamese"]) == \
         ["Basic", "Siamese", "Siamese-3", "Siamese-2", "Siamese-4"]
 
 
 def test_select_frames_and_methods():
     assert evaluate.select_frames([5, 4], stride=2) == [[0, 2, 4], [0, 2]]
     assert evaluate.select_frames([5, 4], stride=1, max_frames=6) == [[0, 1, 2, 3, 4], [0]]
-    assert evaluate.parse_methods("sgbm, nets,SGBM") == ["SGBM", "nets"]
+    assert eval_methods.parse_methods("sgbm, nets,SGBM") == ["SGBM", "nets"]
     with pytest.raises(SiamdepthError, match="unknown method 'SPS'"):
-        evaluate.parse_methods("SGBM,SPS")
+        eval_methods.parse_methods("SGBM,SPS")
 
 
 def test_size_comes_from_checkpoints_and_must_agree(tmp_path):
     dev = torch.device("cpu")
-    a = evaluate.load_networks([make_checkpoint(tmp_path / "a.pt", size=(64, 32))], dev)
-    b = evaluate.load_networks([make_checkpoint(tmp_path / "b.pt", arch="basic", size=(96, 64))], dev)
-    assert evaluate.resolve_size(a, None) == (64, 32)
-    assert evaluate.resolve_size([], None) == (192, 96)
-    assert evaluate.resolve_size([], (96, 64)) == (96, 64)
+    a = eval_methods.load_networks([make_checkpoint(tmp_path / "a.pt", size=(64, 32))], dev)
+    b = eval_methods.load_networks([make_checkpoint(tmp_path / "b.pt", arch="basic", size=(96, 64))], dev)
+    assert eval_methods.resolve_size(a, None) == (64, 32)
+    assert eval_methods.resolve_size([], None) == (192, 96)
+    assert eval_methods.resolve_size([], (96, 64)) == (96, 64)
     with pytest.raises(SiamdepthError, match="different sizes"):
-        evaluate.resolve_size(a + b, None)
+        eval_methods.resolve_size(a + b, None)
     with pytest.raises(SiamdepthError, match="differs from the checkpoints"):
-        evaluate.resolve_size(a, (96, 64))
+        eval_methods.resolve_size(a, (96, 64))
 
 
 # ----------------------------------------------------------------------------------------------
@@ -189,6 +189,7 @@ def test_eval_replaces_own_output_refuses_foreign_folder(tmp_path, run_cli, monk
     first = (out / "eval.json").read_text()
     (entry,) = [p for p in (isolated_cache / "eval").iterdir() if cache.is_done(p)]
     assert json.loads(first)["key"] == entry.name and not (out / cache.MANIFEST).exists()
+    stamp = (out / "table2.md").stat().st_mtime_ns
 
     def no_work(*a, **k):
         raise AssertionError("an identical rerun measured again")
@@ -200,6 +201,12 @@ def test_eval_replaces_own_output_refuses_foreign_folder(tmp_path, run_cli, monk
         r = run_cli(*args, "--batch-size", "3")  # the batch size changes the speed only: not in the key
         assert r.exit_code == 0 and "eval: reused" in r.output, r.output
     assert (out / "eval.json").read_text() == first
+    assert (out / "table2.md").stat().st_mtime_ns == stamp  # --out held it already: nothing copied
+    (out / "qualitative.png").unlink()  # our own folder, one file gone: exported again from the cache
+    with monkeypatch.context() as m:
+        m.setattr(evaluate, "evaluate_method", no_work)
+        assert run_cli(*args).exit_code == 0
+    assert (out / "qualitative.png").read_bytes() == (entry / "qualitative.png").read_bytes()
     r = run_cli(*args[:-2], "--stride", "2", "--out", str(out))  # a changed setting: recomputed, replaced
     assert r.exit_code == 0 and "eval: reused" not in r.output, r.output
     assert (out / "eval.json").read_text() != first
@@ -276,7 +283,7 @@ def test_scores_come_from_models_scoring(tmp_path):
     dev = torch.device("cpu")
     (rec,) = evaluate.load_test_set(manifest, "test", (W, H), progress=False)
     pair = np.asarray(rec.frames[rec.indices])
-    left, right = evaluate.to_tensor(pair[:, 0], dev), evaluate.to_tensor(pair[:, 1], dev)
+    left, right = eval_methods.to_tensor(pair[:, 0], dev), eval_methods.to_tensor(pair[:, 1], dev)
     lm = load_model(ck, dev)
     _, _, s_l, s_r = scoring.score_network(lm.model, left, right, pick_precision(dev, "auto"))
     sgbm = baselines.make_matcher("SGBM", (W, H))
@@ -307,3 +314,23 @@ def test_eval_user_errors(tmp_path, run_cli):
     r = run_cli("eval", "--manifest", str(tmp_path / "missing.toml"), "--out", str(tmp_path / "o"))
     assert r.exit_code == 1 and "manifest not found" in r.output
     assert not (tmp_path / "o").exists()
+
+
+@pytest.mark.slow
+def test_table2_mean_equals_infer_summary(tmp_path):
+    """One checkpoint, one recording, all its frames: infer's summary.json and Table 2 give the same mean SSIM
+    (both go through models.scoring under the "auto" precision and pool both views) to 1e-4."""
+    from pipeline.stages import infer
+
+    manifest = make_recording(tmp_path / "rec", n=5, gt=False)
+    ck = make_checkpoint(tmp_path / "s.pt", seed=3)
+    code = infer.main(None, manifest_path=manifest, split="test", checkpoint=ck, out=tmp_path / "inf",
+                      device="cpu", progress=False, log=lambda s: None)
+    assert code == 0
+    summary = json.loads((tmp_path / "inf" / "tiny" / "summary.json").read_text())
+    evaluate.run_eval(manifest, checkpoints=[ck], methods=["nets"], out_dir=tmp_path / "ev", device="cpu",
+                      progress=False)
+    (row,) = [r for r in read_csv(tmp_path / "ev" / "table2.csv") if r["source"] == "measured"]
+    assert summary["frames"] == int(row["frames"]) == 5
+    assert float(row["mean_ssim"]) == pytest.approx(summary["table2"]["mean_ssim"], abs=1e-4)
+    assert float(row["std_ssim"]) == pytest.approx(summary["table2"]["std_ssim"], abs=1e-4)

@@ -3,8 +3,8 @@
 ``run_eval(...) -> EvalReport`` reads the test recordings of a manifest through the ingest stage's cache
 (``ingest.ingest_recording(rec, size)``: rectified, resized to the training size), runs every method on the
 same frames and writes the stage's cache entry ``<cache_root>/eval/<key>/`` through ``cache.run_stage``, then
-exports it into ``out_dir`` (``cache.export_folder``: a folder holding files that eval did not write is never
-replaced). ``out_dir`` defaults to ``default_out(manifest)``: ``outputs/eval`` for the default synthetic
+exports it into ``out_dir`` unless it holds that entry already (``cache.export_folder``: a folder holding files
+that eval did not write is never replaced). ``out_dir`` defaults to ``default_out(manifest)``: ``outputs/eval`` for the default synthetic
 manifest, ``outputs/eval-<manifest stem>`` for any other, so that evaluating one's own recordings does not
 replace the demo's table. The files (``pipeline.stages.eval_report``): table2.md, table2.csv,
 frames_<method>.csv, ssim_box.png, qualitative.png, and eval.json (settings, matcher parameters, device,
@@ -40,19 +40,17 @@ from tqdm import tqdm
 
 from models import scoring
 from pipeline import baselines, metrics
-from pipeline.checkpoint import LoadedModel, load_model
 from pipeline.errors import SiamdepthError
 from pipeline.io import cache
 from pipeline.io.manifest import DEFAULT_MANIFEST
 from pipeline.precision import pick_device, pick_precision
-from pipeline.stages import eval_report
+from pipeline.stages import eval_methods, eval_report
+from pipeline.stages.eval_methods import NetMethod, to_tensor
 from pipeline.stages.eval_report import MethodResult
 
 STAGE = "eval"
 VERSION = 3
 DEFAULT_OUT = Path("outputs/eval")
-DEFAULT_SIZE = (192, 96)
-DEFAULT_METHODS = ("ELAS", "SGBM", "BM", "nets")
 NET_BATCH = 8
 EVAL_JSON = "eval.json"
 OUTS = (eval_report.TABLE_MD, eval_report.TABLE_CSV, eval_report.SSIM_BOX, eval_report.QUALITATIVE, EVAL_JSON)
@@ -125,133 +123,6 @@ def load_test_set(manifest_path: Path, split: str, size: tuple[int, int], stride
         out.append(TestRecording(rec.id, folder, fr, idx, gl, gr, rect.get("focal_px"), rect.get("baseline_mm")))
     if not out:
         raise SiamdepthError("no test frames selected (check --max-frames / --stride)", manifest_path)
-    return out
-
-
-# ----------------------------------------------------------------------------------------------
-# methods
-
-
-def network_name(config: dict) -> str:
-    """``Basic`` / ``Siamese`` plus a suffix per non-default setting: ``-<loss preset>`` (e.g. ``-plus``),
-    ``-w<width>``, ``-md<max_disp>``."""
-    m = config.get("model", {}) or {}
-    name = {"basic": "Basic", "siamese": "Siamese"}.get(m.get("arch", "siamese"), str(m.get("arch")))
-    preset = (config.get("loss") or {}).get("preset", "paper")
-    if preset and preset != "paper":
-        name += f"-{preset}"
-    if float(m.get("width", 1.0)) != 1.0:
-        name += f"-w{float(m['width']):g}"
-    if float(m.get("max_disp", 0.3)) != 0.3:
-        name += f"-md{float(m['max_disp']):g}"
-    return name
-
-
-def unique_names(names: list[str]) -> list[str]:
-    """Make names unique in order: a repeated name gets ``-2``, ``-3``, ..."""
-    out: list[str] = []
-    for n in names:
-        cand, k = n, 1
-        while cand in out or (k > 1 and cand in names):
-            k += 1
-            cand = f"{n}-{k}"
-        out.append(cand)
-    return out
-
-
-def to_tensor(images: np.ndarray, device: torch.device) -> torch.Tensor:
-    """(B, H, W, 3) uint8 -> (B, 3, H, W) float32 in [0, 1] on ``device`` (infer's conversion)."""
-    return torch.from_numpy(np.ascontiguousarray(images)).to(device).permute(0, 3, 1, 2).float().div_(255.0)
-
-
-class NetMethod:
-    """A trained StereoNet as a method: ``predict(left, right)`` on uint8 batches ``(B, H, W, 3)``, through
-    ``models.scoring.predict_disparity`` under ``precision``."""
-
-    dense = True
-
-    def __init__(self, name: str, loaded: LoadedModel, device: torch.device, precision: str):
-        self.name, self.loaded, self.device, self.precision = name, loaded, device, precision
-
-    @property
-    def config(self) -> dict:
-        return self.loaded.config
-
-    @property
-    def checkpoint(self) -> Path:
-        return self.loaded.path
-
-    def predict(self, left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, np.ndarray, None, None]:
-        d_l, d_r = scoring.predict_disparity(self.loaded.model, to_tensor(left, self.device),
-                                             to_tensor(right, self.device), self.precision)
-        return d_l[:, 0].cpu().numpy(), d_r[:, 0].cpu().numpy(), None, None
-
-    def settings(self) -> dict:
-        c = self.config
-        return {"checkpoint": str(self.checkpoint), "sha256": self.loaded.sha256, "model": c.get("model"),
-                "loss_preset": (c.get("loss") or {}).get("preset"), "size": c.get("size"),
-                "epoch": self.loaded.epoch, "precision": self.precision}
-
-
-class MatcherMethod:
-    """A classical matcher (``pipeline.baselines``) as a method, frame by frame."""
-
-    dense = False
-
-    def __init__(self, matcher: baselines.Matcher):
-        self.matcher, self.name = matcher, matcher.name
-
-    def predict(self, left: np.ndarray, right: np.ndarray):
-        res = [self.matcher.compute(a, b) for a, b in zip(left, right, strict=True)]
-        return (np.stack([r.disp_left for r in res]), np.stack([r.disp_right for r in res]),
-                np.stack([r.valid_left for r in res]), np.stack([r.valid_right for r in res]))
-
-    def settings(self) -> dict:
-        return self.matcher.settings()
-
-
-def load_networks(checkpoints: list[Path], device: torch.device, precision: str = "fp32") -> list[NetMethod]:
-    """Each checkpoint through ``checkpoint.load_model``, named by ``network_name`` (made unique)."""
-    loaded = [load_model(p, device) for p in checkpoints]
-    names = unique_names([network_name(lm.config) for lm in loaded])
-    return [NetMethod(n, lm, device, precision) for n, lm in zip(names, loaded, strict=True)]
-
-
-def resolve_size(nets: list[NetMethod], size: tuple[int, int] | None) -> tuple[int, int]:
-    """The evaluation size: the checkpoints' training size (all must agree), else ``size``, else 192x96."""
-    sizes = {}
-    for n in nets:
-        s = n.config.get("size")
-        if s is None:
-            raise SiamdepthError("checkpoint config has no training 'size'", n.checkpoint)
-        sizes[tuple(int(v) for v in s)] = n.checkpoint
-    if len(sizes) > 1:
-        desc = ", ".join(f"{w}x{h} ({p})" for (w, h), p in sizes.items())
-        raise SiamdepthError(f"checkpoints were trained at different sizes: {desc}; evaluate them separately")
-    if sizes:
-        (ck,) = sizes
-        if size is not None and tuple(size) != ck:
-            raise SiamdepthError(f"--size {size[0]}x{size[1]} differs from the checkpoints' training size "
-                                 f"{ck[0]}x{ck[1]}", next(iter(sizes.values())))
-        return ck
-    return tuple(size) if size is not None else DEFAULT_SIZE
-
-
-def parse_methods(text: str | None) -> list[str]:
-    """``"ELAS,SGBM,BM,nets"`` (case-insensitive) -> canonical names, in the given order."""
-    if text is None:
-        return list(DEFAULT_METHODS)
-    canon = {m.lower(): m for m in DEFAULT_METHODS}
-    out = []
-    for part in (p.strip() for p in text.split(",")):
-        if not part:
-            continue
-        if part.lower() not in canon:
-            raise SiamdepthError(f"unknown method '{part}' in --methods (choose from {', '.join(DEFAULT_METHODS)})")
-        if canon[part.lower()] not in out:
-            out.append(canon[part.lower()])
-    if not out:
-        raise SiamdepthError("--methods is empty")
     return out
 
 
@@ -350,7 +221,7 @@ class EvalSetup:
     manifest: Path
     split: str
     methods: list[str]
-    runnable: list  # NetMethod | MatcherMethod, in table order
+    runnable: list  # NetMethod | MatcherMethod (eval_methods), in table order
     unavailable: list[tuple[str, str]]  # (method, why)
     nets: list[NetMethod]
     size: tuple[int, int]
@@ -390,6 +261,17 @@ def _owned(p: Path) -> bool:
     return p.is_file() and not p.is_symlink() and (p.name == EVAL_JSON or eval_report.is_report_file(p.name))
 
 
+def holds_export(out: Path, entry: Path) -> bool:
+    """True when ``out`` already holds exactly the files of the cache ``entry`` (the same eval.json, every
+    other file present with its size): an identical rerun then copies nothing."""
+    files = {p.name: p.stat().st_size for p in entry.iterdir() if p.name != cache.MANIFEST}
+    try:
+        have = {p.name: p.stat().st_size for p in out.iterdir()}
+        return have == files and (out / EVAL_JSON).read_bytes() == (entry / EVAL_JSON).read_bytes()
+    except OSError:
+        return False
+
+
 def prepare(manifest_path: Path, *, split: str, checkpoints: list[Path], methods: list[str],
             max_frames: int | None, stride: int, size: tuple[int, int] | None, device, batch_size: int,
             n_qualitative: int, progress: bool, log: Log) -> EvalSetup:
@@ -397,11 +279,11 @@ def prepare(manifest_path: Path, *, split: str, checkpoints: list[Path], methods
     dev = pick_device(device)
     precision = pick_precision(dev, "auto")
     if "nets" in methods and not checkpoints:
-        if methods != list(DEFAULT_METHODS):
+        if methods != list(eval_methods.DEFAULT_METHODS):
             raise SiamdepthError("--methods asks for 'nets' but no --checkpoint was given")
         log("note: no --checkpoint given, evaluating the classical matchers only")
-    nets = load_networks(checkpoints, dev, precision) if "nets" in methods else []
-    eval_size = resolve_size(nets, size)
+    nets = eval_methods.load_networks(checkpoints, dev, precision) if "nets" in methods else []
+    eval_size = eval_methods.resolve_size(nets, size)
     if nets and (eval_size[0] % 32 or eval_size[1] % 32):
         raise SiamdepthError(f"the networks need sides divisible by 32, got {eval_size[0]}x{eval_size[1]}")
     test_set = load_test_set(manifest_path, split, eval_size, stride, max_frames, progress, log)
@@ -412,7 +294,7 @@ def prepare(manifest_path: Path, *, split: str, checkpoints: list[Path], methods
             runnable += nets
             continue
         try:
-            runnable.append(MatcherMethod(baselines.make_matcher(m, eval_size)))
+            runnable.append(eval_methods.MatcherMethod(baselines.make_matcher(m, eval_size)))
         except baselines.BaselineUnavailable as e:
             log(f"note: {m}: not available ({e})")
             unavailable.append((m, str(e)))
@@ -454,7 +336,7 @@ def run_eval(manifest_path: str | Path, split: str = "test", checkpoints: list[s
     log = log or (lambda s: None)
     manifest_path = Path(manifest_path)
     out = Path(out_dir) if out_dir is not None else default_out(manifest_path)
-    methods = list(methods) if methods is not None else list(DEFAULT_METHODS)
+    methods = list(methods) if methods is not None else list(eval_methods.DEFAULT_METHODS)
     cache.check_replaceable(out, _owned, WHAT)  # fail before the work, not after
     setup = prepare(manifest_path, split=split, checkpoints=[Path(c) for c in checkpoints], methods=methods,
                     max_frames=max_frames, stride=stride, size=size, device=device, batch_size=batch_size,
@@ -468,7 +350,8 @@ def run_eval(manifest_path: str | Path, split: str = "test", checkpoints: list[s
     done = cache.run_stage(stage, work)
     if done.reused:
         log(f"eval: reused {done.folder} (same recordings, checkpoints and settings)")
-    cache.export_folder(done.folder, out, _owned, WHAT)
+    if not holds_export(out, done.folder):
+        cache.export_folder(done.folder, out, _owned, WHAT)
     rows = eval_report.read_csv(done.folder / eval_report.TABLE_CSV)
     md = (done.folder / eval_report.TABLE_MD).read_text()
     return EvalReport(out, done.folder, rows, md, results, done.reused)
@@ -482,6 +365,5 @@ def _device_desc(dev: torch.device) -> str:
     return f"cpu ({platform.processor() or platform.machine()}, {torch.get_num_threads()} threads)"
 
 
-__all__ = ["run_eval", "EvalReport", "EvalSetup", "default_out", "evaluate_method", "run_batch", "network_name",
-           "unique_names", "resolve_size", "parse_methods", "select_frames", "load_test_set", "load_networks",
-           "NetMethod", "MatcherMethod", "TestRecording", "VERSION", "STAGE"]
+__all__ = ["run_eval", "EvalReport", "EvalSetup", "default_out", "prepare", "evaluate_method", "run_batch",
+           "frame_row", "select_frames", "load_test_set", "TestRecording", "VERSION", "STAGE"]

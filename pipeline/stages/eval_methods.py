@@ -1,0 +1,149 @@
+"""The methods of Table 2: trained networks and classical matchers behind one ``predict`` interface.
+
+``method.predict(left, right)`` takes (B, H, W, 3) uint8 rectified views and returns ``(D_l, D_r, valid_l,
+valid_r)``: disparities (B, H, W) float32 in pixels, positive, filled (every pixel can be reconstructed), and the
+masks of the pixels the method estimated itself before filling (None for a dense network). Networks run through
+``models.scoring.predict_disparity`` under the precision ``pipeline.precision.pick_precision`` resolves;
+matchers are ``pipeline.baselines``. ``method.settings()`` is what eval.json records about it.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from models import scoring
+from pipeline import baselines
+from pipeline.checkpoint import LoadedModel, load_model
+from pipeline.errors import SiamdepthError
+
+DEFAULT_SIZE = (192, 96)
+DEFAULT_METHODS = ("ELAS", "SGBM", "BM", "nets")
+
+
+def network_name(config: dict) -> str:
+    """``Basic`` / ``Siamese`` plus a suffix per non-default setting: ``-<loss preset>`` (e.g. ``-plus``),
+    ``-w<width>``, ``-md<max_disp>``."""
+    m = config.get("model", {}) or {}
+    name = {"basic": "Basic", "siamese": "Siamese"}.get(m.get("arch", "siamese"), str(m.get("arch")))
+    preset = (config.get("loss") or {}).get("preset", "paper")
+    if preset and preset != "paper":
+        name += f"-{preset}"
+    if float(m.get("width", 1.0)) != 1.0:
+        name += f"-w{float(m['width']):g}"
+    if float(m.get("max_disp", 0.3)) != 0.3:
+        name += f"-md{float(m['max_disp']):g}"
+    return name
+
+
+def unique_names(names: list[str]) -> list[str]:
+    """Make names unique in order: a repeated name gets ``-2``, ``-3``, ..."""
+    out: list[str] = []
+    for n in names:
+        cand, k = n, 1
+        while cand in out or (k > 1 and cand in names):
+            k += 1
+            cand = f"{n}-{k}"
+        out.append(cand)
+    return out
+
+
+def to_tensor(images: np.ndarray, device: torch.device) -> torch.Tensor:
+    """(B, H, W, 3) uint8 -> (B, 3, H, W) float32 in [0, 1] on ``device`` (infer's conversion)."""
+    return torch.from_numpy(np.ascontiguousarray(images)).to(device).permute(0, 3, 1, 2).float().div_(255.0)
+
+
+class NetMethod:
+    """A trained StereoNet as a method: ``predict(left, right)`` on uint8 batches ``(B, H, W, 3)``, through
+    ``models.scoring.predict_disparity`` under ``precision``."""
+
+    dense = True
+
+    def __init__(self, name: str, loaded: LoadedModel, device: torch.device, precision: str):
+        self.name, self.loaded, self.device, self.precision = name, loaded, device, precision
+
+    @property
+    def config(self) -> dict:
+        return self.loaded.config
+
+    @property
+    def checkpoint(self) -> Path:
+        return self.loaded.path
+
+    def predict(self, left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, np.ndarray, None, None]:
+        d_l, d_r = scoring.predict_disparity(self.loaded.model, to_tensor(left, self.device),
+                                             to_tensor(right, self.device), self.precision)
+        return d_l[:, 0].cpu().numpy(), d_r[:, 0].cpu().numpy(), None, None
+
+    def settings(self) -> dict:
+        c = self.config
+        return {"checkpoint": str(self.checkpoint), "sha256": self.loaded.sha256, "model": c.get("model"),
+                "loss_preset": (c.get("loss") or {}).get("preset"), "size": c.get("size"),
+                "epoch": self.loaded.epoch, "precision": self.precision}
+
+
+class MatcherMethod:
+    """A classical matcher (``pipeline.baselines``) as a method, frame by frame."""
+
+    dense = False
+
+    def __init__(self, matcher: baselines.Matcher):
+        self.matcher, self.name = matcher, matcher.name
+
+    def predict(self, left: np.ndarray, right: np.ndarray):
+        res = [self.matcher.compute(a, b) for a, b in zip(left, right, strict=True)]
+        return (np.stack([r.disp_left for r in res]), np.stack([r.disp_right for r in res]),
+                np.stack([r.valid_left for r in res]), np.stack([r.valid_right for r in res]))
+
+    def settings(self) -> dict:
+        return self.matcher.settings()
+
+
+def load_networks(checkpoints: list[Path], device: torch.device, precision: str = "fp32") -> list[NetMethod]:
+    """Each checkpoint through ``checkpoint.load_model``, named by ``network_name`` (made unique)."""
+    loaded = [load_model(p, device) for p in checkpoints]
+    names = unique_names([network_name(lm.config) for lm in loaded])
+    return [NetMethod(n, lm, device, precision) for n, lm in zip(names, loaded, strict=True)]
+
+
+def resolve_size(nets: list[NetMethod], size: tuple[int, int] | None) -> tuple[int, int]:
+    """The evaluation size: the checkpoints' training size (all must agree), else ``size``, else 192x96."""
+    sizes = {}
+    for n in nets:
+        s = n.config.get("size")
+        if s is None:
+            raise SiamdepthError("checkpoint config has no training 'size'", n.checkpoint)
+        sizes[tuple(int(v) for v in s)] = n.checkpoint
+    if len(sizes) > 1:
+        desc = ", ".join(f"{w}x{h} ({p})" for (w, h), p in sizes.items())
+        raise SiamdepthError(f"checkpoints were trained at different sizes: {desc}; evaluate them separately")
+    if sizes:
+        (ck,) = sizes
+        if size is not None and tuple(size) != ck:
+            raise SiamdepthError(f"--size {size[0]}x{size[1]} differs from the checkpoints' training size "
+                                 f"{ck[0]}x{ck[1]}", next(iter(sizes.values())))
+        return ck
+    return tuple(size) if size is not None else DEFAULT_SIZE
+
+
+def parse_methods(text: str | None) -> list[str]:
+    """``"ELAS,SGBM,BM,nets"`` (case-insensitive) -> canonical names, in the given order."""
+    if text is None:
+        return list(DEFAULT_METHODS)
+    canon = {m.lower(): m for m in DEFAULT_METHODS}
+    out = []
+    for part in (p.strip() for p in text.split(",")):
+        if not part:
+            continue
+        if part.lower() not in canon:
+            raise SiamdepthError(f"unknown method '{part}' in --methods (choose from {', '.join(DEFAULT_METHODS)})")
+        if canon[part.lower()] not in out:
+            out.append(canon[part.lower()])
+    if not out:
+        raise SiamdepthError("--methods is empty")
+    return out
+
+
+__all__ = ["DEFAULT_METHODS", "DEFAULT_SIZE", "NetMethod", "MatcherMethod", "load_networks", "network_name",
+           "unique_names", "resolve_size", "parse_methods", "to_tensor"]
