@@ -274,7 +274,8 @@ def _passive_omp() -> None:
               help="Calibration (OpenCV YAML/XML or a Hamlyn folder) of VIDEO.")
 @click.option("--rectified", is_flag=True, help="VIDEO is already rectified (no calibration).")
 @click.option("--checkpoint", type=click.Path(path_type=Path), default=None,
-              help="Trained checkpoint (.pt) [default: best.pt of the most recent training run].")
+              help="Trained checkpoint (.pt) [default: best.pt of the latest Siamese training run, else of "
+                   "the latest Basic one; a run that collapsed to a constant map is refused].")
 @click.option("--out", "out_dir", type=click.Path(file_okay=False, path_type=Path), default=None,
               help="Output folder [default: outputs/<recording>]; with --manifest: the parent of one folder "
                    "per recording [default: outputs/].")
@@ -309,6 +310,13 @@ def infer(video, right, layout, calib_path, rectified, checkpoint, out_dir, batc
     Identical reruns reuse the cached result. A manifest run ends with a done/reused/failed table and
     exits non-zero if any recording failed.
     """
+    if video is None and manifest_path is None:
+        raise SiamdepthError("give a VIDEO (file or recording id) or --manifest FILE")
+    if video is not None and (shard is not None or split is not None):
+        raise SiamdepthError("--shard and --split apply to whole-manifest runs (no VIDEO)")
+    if video is None and (any(x is not None for x in (right, layout, calib_path)) or rectified):
+        raise SiamdepthError("--right/--layout/--calib/--rectified describe one VIDEO; a manifest gives them "
+                             "per recording", manifest_path)
     _passive_omp()
     from pipeline.stages import infer as infer_stage
 

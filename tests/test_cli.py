@@ -5,7 +5,10 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
 
+
+@pytest.mark.slow
 def test_console_script_help():
     exe = Path(sys.executable).with_name("siamdepth")
     out = subprocess.run([str(exe), "--help"], capture_output=True, text=True, timeout=60)

@@ -1,4 +1,5 @@
-"""Tests of the infer stage (pipeline/infer.py), its CLI and the plotting helpers (pipeline/plots.py).
+"""Tests of the infer stage (pipeline/stages/infer.py, infer_stream.py, bulk.py; pipeline/io/infer_outputs.py),
+its CLI and the plotting helpers (pipeline/plots.py).
 
 Inputs are tiny (views 128x64, network 64x32, 14 frames, a width-0.125 StereoNet), generated here:
 lossless FFV1 side-by-side clips of a texture shifted by a known disparity, an OpenCV YAML calibration.
@@ -17,11 +18,14 @@ import torch
 from torch import nn
 
 from models.stereo import StereoNet, StereoNetConfig, StereoOutput
-from pipeline.checkpoint import save_checkpoint
+from pipeline.checkpoint import LoadedModel, save_checkpoint
+from pipeline.errors import SiamdepthError
+from pipeline.io import cache
 from pipeline.io import calib as C
+from pipeline.io import infer_outputs as outputs
 from pipeline.io.video import VideoWriter, iter_frames, probe
 from pipeline.plots import auto_disparity_range, colorize_disparity, colormap_lut
-from pipeline.stages import infer
+from pipeline.stages import bulk, infer, infer_stream
 
 VIEW_W, VIEW_H, NET = 128, 64, (64, 32)
 TRUE_D = 8  # input pixels (4 network pixels)
@@ -170,12 +174,12 @@ def shifted_batch(d_net: int, n: int = 2):
     base = texture(NET[1], NET[0] + d_net, 3)
     left, right = base[:, :NET[0]], base[:, d_net:d_net + NET[0]]
     t = torch.from_numpy(np.stack([left, right]))[None].repeat(n, 1, 1, 1, 1)
-    return infer.frames_to_tensors(t)
+    return infer_stream.frames_to_tensors(t)
 
 
 def test_infer_batch_known_disparity_stub():
     left, right = shifted_batch(4)
-    res = infer.infer_batch(ShiftStub(4.0), left, right, disp_scale=2.0, focal_baseline=FOCAL * BASELINE)
+    res = infer_stream.infer_batch(ShiftStub(4.0), left, right, disp_scale=2.0, focal_baseline=FOCAL * BASELINE)
     s = res.stats
     assert torch.all(s["ssim_left"] > 0.9) and torch.all(s["ssim_right"] > 0.9)
     torch.testing.assert_close(s["disp_mean_px"], torch.full((2,), 8.0))  # 4 network px x 2 = input px
@@ -185,7 +189,7 @@ def test_infer_batch_known_disparity_stub():
     # away from the border columns the reconstruction is the left image exactly
     torch.testing.assert_close(res.recon_left[..., 4:], left.float()[..., 4:])
     # a wrong disparity reconstructs worse
-    wrong = infer.infer_batch(ShiftStub(0.0), left, right).stats
+    wrong = infer_stream.infer_batch(ShiftStub(0.0), left, right).stats
     assert torch.all(wrong["ssim_left"] < s["ssim_left"] - 0.2)
 
 
@@ -196,8 +200,8 @@ def test_bf16_matches_fp32_within_tolerance():
     (A random network is a worst case: its max-unpooling indices flip at near-ties; trained nets are smoother.)"""
     net = tiny_net(seed=1, calibrated=True).to_channels_last()
     left, right = shifted_batch(4, n=3)
-    ref = infer.infer_batch(net, left, right, precision="fp32")
-    low = infer.infer_batch(net, left, right, precision="bf16")
+    ref = infer_stream.infer_batch(net, left, right, precision="fp32")
+    low = infer_stream.infer_batch(net, left, right, precision="bf16")
     rng = 0.3 * NET[0]
     for a, b in ((low.disp_left, ref.disp_left), (low.disp_right, ref.disp_right)):
         diff = (a - b).abs()
@@ -238,19 +242,37 @@ def independent_reference(data, frame: int) -> dict:
             "disp_mean_px": float(out.disp_left.mean()) * VIEW_W / NET[0]}
 
 
+def scoring_core_pooled(data) -> float:
+    """The recording's mean SSIM as eval computes it: ``models.scoring.score_network`` (fp32) over every frame
+    in one batch, pooled by ``metrics.pooled_ssim``."""
+    from models.scoring import score_network
+    from pipeline.checkpoint import load_model
+    from pipeline.io import stereo_io
+    from pipeline.metrics import pooled_ssim
+
+    src = stereo_io.open_source(data["clip"], "side-by-side")
+    rect = stereo_io.load_rectification(data["calib"], src.view_size)
+    with src:
+        frames = np.concatenate(list(infer_stream.decode_batches(src, rect, NET, batch_size=8)))
+    left, right = infer_stream.frames_to_tensors(torch.from_numpy(frames))
+    with torch.inference_mode():
+        _, _, s_l, s_r = score_network(load_model(data["ckpt"]).model, left, right, "fp32")
+    return pooled_ssim(s_l.numpy(), s_r.numpy())[0]
+
+
 def test_infer_outputs(data, tmp_path, run_cli):
     out = tmp_path / "out"
     r = run_cli(*infer_args(data, out, "--save-raw"))
     assert r.exit_code == 0, r.output
     assert str(out) in r.output and "SSIM mean" in r.output
-    assert {p.name for p in out.iterdir()} == {*infer.OUTPUT_FILES, infer.MARKER, infer.RAW_DIR}
+    assert {p.name for p in out.iterdir()} == {*outputs.OUTPUT_FILES, outputs.MARKER, outputs.RAW_DIR}
     # the video: as many frames as the input, same fps, left view | colour-mapped disparity
     src, vid = probe(data["clip"]), probe(out / "disparity.mp4")
     assert count_frames(out / "disparity.mp4") == FRAMES == count_frames(data["clip"])
     assert (vid.width, vid.height) == (2 * NET[0], NET[1]) and vid.fps == pytest.approx(src.fps)
     # the CSV: every column, one row per frame
     rows = read_csv(out / "ssim.csv")
-    assert list(rows[0]) == [*infer.CSV_COLUMNS, infer.DEPTH_COLUMN]
+    assert list(rows[0]) == [*outputs.CSV_COLUMNS, outputs.DEPTH_COLUMN]
     assert [int(r["frame"]) for r in rows] == list(range(FRAMES))
     assert float(rows[5]["time_s"]) == pytest.approx(5 / 25)
     for row in rows:
@@ -270,17 +292,18 @@ def test_infer_outputs(data, tmp_path, run_cli):
     assert s["table2"]["mean_ssim"] == pytest.approx(np.mean(both), abs=1e-5)
     assert s["table2"]["std_ssim"] == pytest.approx(np.std(both), abs=1e-5)
     assert s["ssim_left"]["mean"] == pytest.approx(np.mean(both[:FRAMES]), abs=1e-5)
+    assert s["table2"]["mean_ssim"] == pytest.approx(scoring_core_pooled(data), abs=1e-5)  # what eval computes
     import hashlib
 
     assert s["checkpoint"]["sha256"] == hashlib.sha256(data["ckpt"].read_bytes()).hexdigest()
     assert s["model"]["width"] == 0.125 and s["colour_scale"]["vmax_px"] > s["colour_scale"]["vmin_px"]
     # raw disparity: network pixels, documented scale, depth in mm
-    chunks = list(infer.load_raw(out))
+    chunks = list(outputs.load_raw(out))
     frames = np.concatenate([c["frames"] for c in chunks])
     assert frames.tolist() == list(range(FRAMES))
     d = np.concatenate([c["disp_left"] for c in chunks]).astype(np.float64)
     assert d.shape == (FRAMES, NET[1], NET[0])
-    scale = json.loads((out / infer.RAW_DIR / "index.json").read_text())["disp_scale_to_input_px"]
+    scale = json.loads((out / outputs.RAW_DIR / "index.json").read_text())["disp_scale_to_input_px"]
     assert scale == VIEW_W / NET[0]
     assert d[11].mean() * scale == pytest.approx(float(rows[11]["disp_mean_px"]), rel=2e-3)  # float16
     depth = np.concatenate([c["depth_mm"] for c in chunks])
@@ -291,7 +314,7 @@ def test_infer_outputs(data, tmp_path, run_cli):
 def test_known_disparity_end_to_end(data, tmp_path):
     """Replace the network by a stub returning the true disparity: SSIM is high and the CSV gives the true
     disparity in INPUT pixels (stub: 4 network px, input 2x the network width -> 8 px) and its depth."""
-    lm = infer.LoadedModel(ShiftStub(TRUE_D * NET[0] / VIEW_W),
+    lm = LoadedModel(ShiftStub(TRUE_D * NET[0] / VIEW_W),
                            {"model": {"arch": "stub", "max_disp": 0.3}, "size": list(NET)}, None, "stub")
     inp = infer.InferInput(video=data["clip"], layout="side-by-side", name="clip", calibration=data["calib"])
     r = infer.infer_recording(inp, lm, out=tmp_path / "stub", progress=False)
@@ -305,25 +328,82 @@ def test_known_disparity_end_to_end(data, tmp_path):
         assert float(row["depth_median_mm"]) == pytest.approx(rect.focal_px * BASELINE / TRUE_D, rel=1e-5)
 
 
-def test_cache_reuse(data, tmp_path, run_cli, monkeypatch):
+def test_stage_clock_times_the_real_loop(data, tmp_path):
+    """A ``StageClock`` passed to ``infer_recording`` receives every stage of the real stream, each frame once."""
+    lm = LoadedModel(ShiftStub(4.0), {"model": {"arch": "stub", "max_disp": 0.3}, "size": list(NET)}, None, "stub")
+    inp = infer.InferInput(video=data["clip"], layout="side-by-side", name="clip", calibration=data["calib"])
+    clock = infer_stream.StageClock()
+    infer.infer_recording(inp, lm, out=tmp_path / "timed", batch_size=4, progress=False, clock=clock)
+    assert clock.frames == dict.fromkeys(infer_stream.STAGES, FRAMES)
+    assert all(v > 0 for v in clock.seconds.values()), clock.seconds
+    ms = clock.ms_per_frame()
+    assert ms["network"] == pytest.approx(1000 * clock.seconds["network"] / FRAMES)
+    # the default clock keeps nothing
+    infer_stream.NO_CLOCK.add("decode", 1.0, 1)
+    assert infer_stream.NO_CLOCK.frames["decode"] == 0
+
+
+def test_cache_reuse_and_export(data, tmp_path, run_cli, monkeypatch, isolated_cache):
     out = tmp_path / "out"
     assert run_cli(*infer_args(data, out)).exit_code == 0
+    # the result lives in the cache entry of its key; --out is an export of it (its manifest.json excepted)
+    key = json.loads((out / "summary.json").read_text())["key"]
+    entry = isolated_cache / "infer" / key
+    assert cache.read_manifest(entry)["key"] == key and cache.read_manifest(entry)["frames"] == FRAMES
+    assert json.loads((out / outputs.MARKER).read_text())["key"] == key
+    assert sorted(p.name for p in entry.iterdir()) == sorted([*outputs.OUTPUT_FILES, cache.MANIFEST])
+    assert (entry / "ssim.csv").read_bytes() == (out / "ssim.csv").read_bytes()
     before = {p.name: p.stat().st_mtime_ns for p in out.iterdir()}
 
     def no_work(*a, **k):
-        raise infer.SiamdepthError("recomputed")
+        raise SiamdepthError("recomputed")
 
-    monkeypatch.setattr(infer, "stream", no_work)
+    monkeypatch.setattr(infer_stream, "stream", no_work)
+    # an identical rerun: no work, and --out, which holds the result already, is left as it is
     r = run_cli(*infer_args(data, out))
-    assert r.exit_code == 0 and "reused" in r.output, r.output
+    assert r.exit_code == 0 and "reused" in r.output and "already holds it" in r.output, r.output
     assert {p.name: p.stat().st_mtime_ns for p in out.iterdir()} == before
+    # --out differs from the cached result (a file gone, one edited): exported again, not recomputed
+    (out / "ssim.png").unlink()
+    (out / "ssim.csv").write_text("edited")
+    r = run_cli(*infer_args(data, out))
+    assert r.exit_code == 0 and "reused" in r.output and "copied" in r.output, r.output
+    assert (out / "ssim.png").is_file() and (out / "ssim.csv").read_bytes() == (entry / "ssim.csv").read_bytes()
     # another output folder: copied from the cached result, not recomputed
     r = run_cli(*infer_args(data, tmp_path / "elsewhere"))
     assert r.exit_code == 0 and "reused" in r.output and "copied" in r.output, r.output
     assert (tmp_path / "elsewhere" / "ssim.csv").read_bytes() == (out / "ssim.csv").read_bytes()
-    # a changed parameter is new work
+    # a changed parameter is new work; the batch size is not one
+    r = run_cli(*infer_args(data, out, "--batch-size", "3"))
+    assert r.exit_code == 0 and "reused" in r.output, r.output
     r = run_cli(*infer_args(data, out, "--size", "32x32"))
     assert r.exit_code != 0 and "recomputed" in r.output
+
+
+def test_stage_declaration(data):
+    """The key holds what changes the bytes (name, size, precision, device type, save_raw, input, calibration,
+    checkpoint) and not the batch size."""
+    from pipeline.checkpoint import load_model
+    from pipeline.io import stereo_io
+
+    lm = load_model(data["ckpt"])
+    inp = infer.InferInput(video=data["clip"], layout="side-by-side", name="clip", calibration=data["calib"])
+    cpu = torch.device("cpu")
+    with stereo_io.open_source(data["clip"], "side-by-side") as src:
+        def key(inp=inp, **kw):
+            st = {"size": NET, "batch_size": 8, "device": cpu, "precision": "fp32"} | kw
+            return infer.declare(inp, src, lm, infer_stream.StreamSettings(**st)).key
+
+        base = key()
+        assert key(batch_size=3) == base
+        others = [key(size=(32, 32)), key(precision="bf16"), key(device=torch.device("cuda")), key(save_raw=True),
+                  key(inp=infer.InferInput(data["clip"], "side-by-side", "other", calibration=data["calib"])),
+                  key(inp=infer.InferInput(data["clip"], "side-by-side", "clip", rectified=True))]
+        assert len({base, *others}) == 1 + len(others)
+        stage = infer.declare(inp, src, lm, infer_stream.StreamSettings(NET, 8, cpu, "fp32"))
+    assert stage.name == "infer" and stage.version == infer.VERSION
+    assert stage.deps["checkpoint"] == lm.sha256 and stage.deps["calibration"] == cache.file_identity(data["calib"])
+    assert stage.deps["input"]["video"] == cache.file_identity(data["clip"])
 
 
 def test_atomic_output_on_failure(data, tmp_path, run_cli, monkeypatch, isolated_cache):
@@ -331,7 +411,7 @@ def test_atomic_output_on_failure(data, tmp_path, run_cli, monkeypatch, isolated
     assert run_cli(*infer_args(data, out)).exit_code == 0
     old = {p.name: p.read_bytes() for p in out.iterdir()}
     calls = []
-    real = infer.OutputWriter.write
+    real = outputs.OutputWriter.write
 
     def fail_midway(self, item):
         calls.append(item.first)
@@ -339,34 +419,61 @@ def test_atomic_output_on_failure(data, tmp_path, run_cli, monkeypatch, isolated
             raise OSError("disk full (test)")
         real(self, item)
 
-    monkeypatch.setattr(infer.OutputWriter, "write", fail_midway)
+    monkeypatch.setattr(outputs.OutputWriter, "write", fail_midway)
     with pytest.raises(OSError, match="disk full"):  # new parameters: new work, fails mid-way
         run_cli(*infer_args(data, out, "--size", "64x64"))
     assert len(calls) == 2
     assert {p.name: p.read_bytes() for p in out.iterdir()} == old  # the previous output is intact
-    assert [p.name for p in tmp_path.iterdir() if p.name.startswith(".out.tmp")] == []
+    assert [p.name for p in tmp_path.iterdir() if p.name.startswith(".out.")] == []
     fresh = tmp_path / "fresh"
     calls.clear()
     with pytest.raises(OSError, match="disk full"):
         run_cli(*infer_args(data, fresh, "--size", "32x32"))
-    assert not fresh.exists()  # nothing that looks finished
-    assert sorted(p.name for p in tmp_path.iterdir() if "fresh" in p.name) == [".fresh.lock"]
-    assert len([p for p in (isolated_cache / "infer").iterdir() if not p.name.startswith(".")]) == 1  # 1st run
+    assert not fresh.exists() and [p.name for p in tmp_path.iterdir() if "fresh" in p.name] == []
+    entries = [p for p in (isolated_cache / "infer").iterdir() if not p.name.startswith(".")]
+    assert len(entries) == 1 and cache.is_done(entries[0])  # the first run's; nothing that looks finished
+    assert [p.name for p in (isolated_cache / "infer").iterdir() if ".tmp-" in p.name] == []
 
 
-def test_default_checkpoint_is_the_latest_training_run(data, tmp_path, run_cli, isolated_cache):
-    args = ["infer", str(data["clip"]), "--calib", str(data["calib"]), "--out", str(tmp_path / "o")]
-    r = run_cli(*args)
-    assert r.exit_code == 1 and "no trained model found" in one_error_line(r.output)
-    run = isolated_cache / "train" / "somekey"
+def fake_train_run(root: Path, key: str, ckpt: Path, *, arch: str, collapsed: bool = False) -> Path:
+    """A done train run folder (manifest.json + best.pt) and its "latest-<arch>" pointer."""
+    run = root / "train" / key
     run.mkdir(parents=True)
-    (run / "best.pt").write_bytes(data["ckpt"].read_bytes())
-    (run / "manifest.json").write_text("{}")
-    r = run_cli(*args)
+    (run / "best.pt").write_bytes(ckpt.read_bytes())
+    (run / "manifest.json").write_text(json.dumps({"stage": "train", "arch": arch, "collapsed": collapsed}))
+    cache.write_latest("train", run, f"latest-{arch}")
+    return run
+
+
+def test_default_checkpoint_is_the_latest_siamese_run(data, tmp_path, run_cli, isolated_cache):
+    args = ["infer", str(data["clip"]), "--calib", str(data["calib"]), "--precision", "fp32"]
+    r = run_cli(*args, "--out", str(tmp_path / "o"))
+    line = one_error_line(r.output)
+    assert r.exit_code == 1 and "no trained model found" in line and "latest-siamese.json" in line
+    assert str(isolated_cache / "train") in line
+    # only a Basic run: taken, and the line says why
+    basic = write_ckpt(tmp_path / "basic.pt", StereoNet(StereoNetConfig(arch="basic", width=0.125)).eval())
+    b = fake_train_run(isolated_cache, "basickey", basic, arch="basic")
+    r = run_cli(*args, "--out", str(tmp_path / "b"))
     assert r.exit_code == 0, r.output
-    assert f"checkpoint: {run / 'best.pt'} (the most recent training run)" in r.output
+    assert (f"checkpoint: {b / 'best.pt'} (the latest basic training run, pointer "
+            f"{isolated_cache / 'train' / 'latest-basic.json'}, as there is no Siamese run)") in r.output
+    # a Siamese run wins over the Basic one, whichever finished last
+    s = fake_train_run(isolated_cache, "siamkey", data["ckpt"], arch="siamese")
+    r = run_cli(*args, "--out", str(tmp_path / "o"))
+    assert r.exit_code == 0, r.output
+    assert f"checkpoint: {s / 'best.pt'} (the latest siamese training run, pointer " in r.output
     assert json.loads((tmp_path / "o" / "summary.json").read_text())["checkpoint"]["path"] == str(
-        (run / "best.pt").resolve())
+        (s / "best.pt").resolve())
+    # a collapsed latest run is refused, with the way out
+    bad = fake_train_run(isolated_cache, "collapsedkey", data["ckpt"], arch="siamese", collapsed=True)
+    r = run_cli(*args, "--out", str(tmp_path / "c"))
+    line = one_error_line(r.output)
+    assert r.exit_code == 1 and str(bad) in line and "collapsed" in line and "--checkpoint FILE" in line
+    assert not (tmp_path / "c").exists()
+    # an explicit --checkpoint is used as given
+    r = run_cli(*args, "--out", str(tmp_path / "c"), "--checkpoint", str(data["ckpt"]))
+    assert r.exit_code == 0 and f"checkpoint: {data['ckpt']}: siamese" in r.output, r.output
 
 
 def test_refuses_foreign_output_folder(data, tmp_path, run_cli):
@@ -410,6 +517,9 @@ def test_bad_inputs_one_line_each(data, tmp_path, run_cli):
         (["infer", str(data["clip"]), "--rectified", "--checkpoint", str(corrupt)], "corrupt.pt"),
         (["infer", str(data["clip"]), "--rectified", "--checkpoint", str(other_arch)], "do not fit"),
         (["infer", str(data["clip"]), *base], "--calib"),
+        (["infer", *base], "give a VIDEO"),
+        (["infer", str(data["clip"]), "--rectified", "--shard", "0/2", *base], "--shard and --split"),
+        (["infer", "--manifest", str(tmp_path / "m.toml"), "--rectified", *base], "describe one VIDEO"),
     ]
     for args, needle in cases:
         r = run_cli(*args)
@@ -430,16 +540,16 @@ def test_shards_cover_manifest_exactly_once():
 
     recs = [R(f"rec{i:02d}") for i in (5, 3, 0, 6, 1, 4, 2)]
     for n in (1, 2, 3, 7, 9):
-        parts = [[r.id for r in infer.shard_recordings(recs, k, n)] for k in range(n)]
+        parts = [[r.id for r in bulk.shard_recordings(recs, k, n)] for k in range(n)]
         flat = [x for p in parts for x in p]
         assert sorted(flat) == sorted(r.id for r in recs) and len(flat) == len(set(flat))
-    assert [r.id for r in infer.shard_recordings(recs, 1, 3)] == ["rec01", "rec04"]
-    assert infer.parse_shard("1/2") == (1, 2)
-    assert infer.parse_shard(None, {"RANK": "3", "WORLD_SIZE": "4"}) == (3, 4)
-    assert infer.parse_shard(None, {}) == (0, 1)
+    assert [r.id for r in bulk.shard_recordings(recs, 1, 3)] == ["rec01", "rec04"]
+    assert bulk.parse_shard("1/2") == (1, 2)
+    assert bulk.parse_shard(None, {"RANK": "3", "WORLD_SIZE": "4"}) == (3, 4)
+    assert bulk.parse_shard(None, {}) == (0, 1)
     for bad in ("2/2", "1", "a/b", "0/0"):
-        with pytest.raises(infer.SiamdepthError, match="K/N|0 <= K < N"):
-            infer.parse_shard(bad)
+        with pytest.raises(SiamdepthError, match="K/N|0 <= K < N"):
+            bulk.parse_shard(bad)
 
 
 def table(output: str) -> dict[str, str]:
@@ -525,13 +635,14 @@ def test_infer_sees_the_pixels_training_saw(data, tmp_path, isolated_cache):
     src = stereo_io.open_source(data["clip"], "side-by-side")
     rect = stereo_io.load_rectification(cal_path, src.view_size)
     with src:
-        seen = np.concatenate(list(infer.decode_batches(src, rect, NET, batch_size=8)))
+        seen = np.concatenate(list(infer_stream.decode_batches(src, rect, NET, batch_size=8)))
     assert seen.shape == trained_on.shape == (FRAMES, 2, NET[1], NET[0], 3)
     np.testing.assert_array_equal(seen, trained_on)
     plain = cv2.resize(next(iter_frames(data["clip"]))[:, :VIEW_W], NET, interpolation=cv2.INTER_AREA)
     assert np.abs(plain.astype(float) - seen[0, 0]).mean() > 2  # the remap did something
 
 
+@pytest.mark.slow
 def test_bench_infer_figures_are_consistent(tmp_path):
     """``bench infer`` (cpu-default only, a tiny clip) reports every figure the issue names, from one run, and
     its ratios are the quotients of its own numbers (the speeds themselves are not asserted: not a timed test)."""

@@ -1,0 +1,306 @@
+"""What the infer stage writes, and how an infer output folder is recognised as ours.
+
+Files of one recording (a cache entry ``cache_root()/infer/<key>/``, exported to ``--out``)
+------------------------------------------------------------------------------------------
+- ``disparity.mp4``: H.264, the input's frame rate and frame count; each frame = the rectified left view at the
+  network resolution | its colour-mapped left disparity (``magma``, bright = high disparity = near, as the
+  paper's Fig. 2). ONE colour scale for the whole video, chosen from the first frame
+  (``plots.auto_disparity_range``: its 1st..99th percentile widened by ``COLOUR_MARGIN`` of the span on each
+  side, clipped to the model's range) and frozen; ``summary.json`` records it (``colour_scale``). The encoder is
+  single-threaded: its frames are small, and its bytes are then identical across machines.
+- ``ssim.csv``: one row per frame: ``frame`` (index in the source video, frame_range included), ``time_s``
+  (= frame / fps), ``ssim_left`` (I_l vs I_l*), ``ssim_right`` (I_r vs I_r*), ``ssim_mean``,
+  ``disp_mean_px``, ``disp_p5_px``, ``disp_p95_px`` (of D_l; nearest-rank percentiles), ``lr_consistency_px``
+  and, when a calibration gives focal length and baseline, ``depth_median_mm`` (median of f B / d over the left
+  map). Disparities are in pixels of the RECTIFIED INPUT resolution (network pixels x ``in_w / net_w``); SSIM is
+  computed at the network resolution, as in the paper (192x96).
+- ``summary.json``: frames, mean/std of each CSV column, and ``table2``: the recording's mean SSIM as the
+  paper's Table 2 pools it (``metrics.pooled_ssim``: mean and population std over all 2N per-image SSIMs, the N
+  left and N right ones together); seconds, frames/s, checkpoint path + sha256, model config, input identity,
+  colour scale, the cache ``key``.
+- ``ssim.png`` (SSIM over time), ``preview.png`` (a few frames: input, disparity, reconstruction, error).
+- with ``--save-raw``: ``disparity_raw/chunk_NNNNN.npz`` (``frames`` int64 (n,), ``disp_left``,
+  ``disp_right`` float16 (n, h, w) in NETWORK pixels, ``depth_mm`` float32 (n, h, w) when calibrated) and
+  ``disparity_raw/index.json`` documenting the scale (``disp_scale_to_input_px``: multiply to get
+  rectified-input pixels; ``depth_mm = focal_px * baseline_mm / (disp * scale)``). ``load_raw`` reads them.
+
+Ownership of ``--out``: an exported folder holds these files and the marker ``MARKER`` (naming the cache key);
+a folder holding anything else is a user's and is never replaced (``owned``, ``cache.check_replaceable``).
+"""
+from __future__ import annotations
+
+import array
+import csv
+import json
+import shutil
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.errors import SiamdepthError
+from pipeline.io import cache
+
+MARKER = ".siamdepth-infer.json"
+WHAT = "a siamdepth infer output"
+VIDEO = "disparity.mp4"
+CSV_NAME = "ssim.csv"
+SUMMARY = "summary.json"
+SSIM_PNG = "ssim.png"
+PREVIEW_PNG = "preview.png"
+RAW_DIR = "disparity_raw"
+OUTPUT_FILES = (VIDEO, CSV_NAME, SUMMARY, SSIM_PNG, PREVIEW_PNG)
+CSV_COLUMNS = ("frame", "time_s", "ssim_left", "ssim_right", "ssim_mean", "disp_mean_px", "disp_p5_px",
+               "disp_p95_px", "lr_consistency_px")
+DEPTH_COLUMN = "depth_median_mm"
+RAW_CHUNK = 128  # frames per raw npz chunk
+COLOUR_MARGIN = 0.5  # the first frame's 1..99th percentile span, widened by this fraction on each side
+
+
+def depth_mm(disp_net: np.ndarray, disp_scale: float, focal_baseline: float) -> np.ndarray:
+    """Depth (mm) of network-size disparities: ``f B / (d * disp_scale)``; inf where d <= 0."""
+    d = np.asarray(disp_net, np.float32) * np.float32(disp_scale)
+    with np.errstate(divide="ignore"):
+        return np.where(d > 0, np.float32(focal_baseline) / np.maximum(d, 1e-12), np.inf).astype(np.float32)
+
+
+# ----------------------------------------------------------------------------------------------
+# the writer (encode thread)
+
+
+@dataclass
+class WriteItem:
+    """One batch's results on the CPU."""
+
+    first: int  # index of the batch's first frame in the output (0-based)
+    frames: np.ndarray  # (n, 2, h, w, 3) uint8, rectified + resized
+    disp_left: np.ndarray  # (n, h, w) float32 network px
+    disp_right: np.ndarray
+    recon_left: np.ndarray | None  # (n, h, w, 3) uint8, only for batches holding a preview frame
+    stats: dict[str, np.ndarray]
+
+
+class OutputWriter:
+    """Consumes model results: video frames, CSV rows, raw chunks, preview frames."""
+
+    def __init__(self, folder: Path, *, fps: float, frame_offset: int, columns: tuple[str, ...],
+                 colour_limit: tuple[float, float] | None, preview_at: list[int], save_raw: bool,
+                 disp_scale: float, focal_baseline: float | None):
+        from pipeline.io.video import VideoWriter
+
+        self.folder = folder
+        self.fps, self.offset, self.columns = fps, frame_offset, columns
+        self.colour_limit = colour_limit
+        self.colour: tuple[float, float] | None = None
+        self.preview_at = set(preview_at)
+        self.previews: list[tuple[int, list[np.ndarray]]] = []
+        self.save_raw, self.disp_scale, self.fb = save_raw, disp_scale, focal_baseline
+        # per-frame values for the summary's mean/std and ssim.png: 8 bytes per value (~80 bytes per frame)
+        self.values: dict[str, array.array] = {c: array.array("d") for c in columns}
+        self.frames = 0
+        self.video = VideoWriter(folder / VIDEO, fps, threads=1)
+        self._csv_fh = open(folder / CSV_NAME, "w", newline="")
+        self._csv = csv.writer(self._csv_fh)
+        self._csv.writerow(columns)
+        self._raw: dict[str, list[np.ndarray]] = {"frames": [], "disp_left": [], "disp_right": []}
+        self.raw_chunks: list[dict] = []
+        if save_raw:
+            (folder / RAW_DIR).mkdir()
+
+    def write(self, item: WriteItem) -> None:
+        from pipeline.plots import auto_disparity_range, colorize_disparity, side_by_side
+
+        if self.colour is None:  # frozen from the first frame for the whole video
+            self.colour = auto_disparity_range(item.disp_left[0], margin=COLOUR_MARGIN, limit=self.colour_limit)
+        colour = colorize_disparity(item.disp_left, *self.colour)  # (n, h, w, 3)
+        n = item.frames.shape[0]
+        for i in range(n):
+            self.video.write(side_by_side(item.frames[i, 0], colour[i]))
+        for i in range(n):
+            self._row(item, i, colour[i])
+        if self.save_raw:
+            self._raw["frames"].append(np.arange(self.offset + item.first, self.offset + item.first + n))
+            self._raw["disp_left"].append(item.disp_left.astype(np.float16))
+            self._raw["disp_right"].append(item.disp_right.astype(np.float16))
+            if sum(len(a) for a in self._raw["frames"]) >= RAW_CHUNK:
+                self._flush_raw()
+        self.frames += n
+
+    def _row(self, item: WriteItem, i: int, colour: np.ndarray) -> None:
+        k = item.first + i
+        frame = self.offset + k
+        row = {"frame": frame, "time_s": frame / self.fps}
+        row.update({c: float(v[i]) for c, v in item.stats.items()})
+        self._csv.writerow([row["frame"], f"{row['time_s']:.6f}"] + [f"{row[c]:.6f}" for c in self.columns[2:]])
+        for c in self.columns:
+            self.values[c].append(row[c])
+        if k in self.preview_at and item.recon_left is not None:
+            left = item.frames[i, 0]
+            err = np.abs(left.astype(np.int16) - item.recon_left[i]).astype(np.uint16) * 4
+            self.previews.append((frame, [left.copy(), colour.copy(), item.recon_left[i].copy(),
+                                          np.clip(err, 0, 255).astype(np.uint8)]))
+
+    def _flush_raw(self) -> None:
+        if not self._raw["frames"]:
+            return
+        arrays = {k: np.concatenate(v) for k, v in self._raw.items()}
+        if self.fb is not None:
+            arrays["depth_mm"] = depth_mm(arrays["disp_left"], self.disp_scale, self.fb)
+        name = f"chunk_{len(self.raw_chunks):05d}.npz"
+        np.savez_compressed(self.folder / RAW_DIR / name, **arrays)
+        self.raw_chunks.append({"file": name, "first_frame": int(arrays["frames"][0]),
+                                "frames": int(len(arrays["frames"]))})
+        self._raw = {k: [] for k in self._raw}
+
+    def close(self) -> None:
+        self.video.close()
+        self._csv_fh.close()
+        if self.save_raw:
+            self._flush_raw()
+
+    def abort(self) -> None:
+        for close in (self.video.close, self._csv_fh.close):
+            try:
+                close()
+            except Exception:  # noqa: BLE001 - already failing; the folder is deleted
+                pass
+
+
+# ----------------------------------------------------------------------------------------------
+# summary, raw index, plots
+
+
+def column_stats(values) -> dict:
+    a = np.asarray(values, np.float64)
+    a = a[np.isfinite(a)]
+    return {"mean": float(a.mean()) if a.size else None, "std": float(a.std()) if a.size else None}
+
+
+def write_summary(folder: Path, head: dict, res) -> dict:
+    """``summary.json`` = ``head`` (what was run on what) + the stream's figures (``res``: a ``StreamResult``)."""
+    from pipeline.metrics import pooled_ssim
+
+    scale = head["disp_scale_to_input_px"]
+    vmin, vmax = res.colour
+    left, right = np.frombuffer(res.values["ssim_left"]), np.frombuffer(res.values["ssim_right"])
+    mean, std = pooled_ssim(left, right)
+    summary = {
+        **head, "frames": res.frames,
+        "table2": {"mean_ssim": mean, "std_ssim": std, "n": int(left.size + right.size),
+                   "pooling": "metrics.pooled_ssim: mean and population std over every per-image SSIM, the left "
+                              "(I_l vs I_l*) and right (I_r vs I_r*) ones together, as the paper's Table 2"},
+        **{c: column_stats(res.values[c]) for c in res.values if c not in ("frame", "time_s")},
+        "seconds": res.seconds, "frames_per_s": res.frames / res.seconds if res.seconds > 0 else None,
+        "colour_scale": {"colormap": "magma", "high": "near (large disparity = bright)",
+                         "vmin_px": vmin, "vmax_px": vmax, "units": "network pixels (video resolution)",
+                         "vmin_input_px": vmin * scale, "vmax_input_px": vmax * scale,
+                         "chosen": f"1st..99th percentile of the first frame's left disparity, widened by "
+                                   f"{COLOUR_MARGIN:.0%} of its span on each side (clipped to 0..max_disp * W), "
+                                   "then fixed for the whole video"},
+        "video_layout": "rectified left view | colour-mapped left disparity, at the network resolution",
+        "files": list(OUTPUT_FILES) + ([RAW_DIR] if res.raw_chunks else []),
+        "csv_units": "disparities in pixels of the rectified input resolution; depth_median_mm = median of "
+                     "focal_px * baseline_mm / disparity",
+        "created": time.strftime("%Y-%m-%dT%H:%M:%S"),
+    }
+    if res.raw_chunks:
+        _write_raw_index(folder, summary, res)
+        summary["raw"] = {"folder": RAW_DIR, "chunks": len(res.raw_chunks), "disp_scale_to_input_px": scale}
+    cache.write_json_atomic(folder / SUMMARY, summary)
+    return summary
+
+
+def _write_raw_index(folder: Path, summary: dict, res) -> None:
+    calibrated = summary["focal_px"] is not None
+    index = {"chunks": res.raw_chunks, "frames": res.frames, "network_size": summary["network_size"],
+             "disp_scale_to_input_px": summary["disp_scale_to_input_px"], "dtype": "float16",
+             "arrays": {"frames": "int64 (n,): source frame index",
+                        "disp_left": "float16 (n, h, w): left disparity in NETWORK pixels",
+                        "disp_right": "float16 (n, h, w): right disparity in NETWORK pixels",
+                        **({"depth_mm": "float32 (n, h, w): depth of the left map in mm = focal_px * "
+                                        "baseline_mm / (disp_left * disp_scale_to_input_px)"} if calibrated else {})},
+             "focal_px": summary["focal_px"], "baseline_mm": summary["baseline_mm"],
+             "convention": "a left pixel (x, y) with disparity d is seen in the right view at (x - d, y)"}
+    cache.write_json_atomic(folder / RAW_DIR / "index.json", index)
+
+
+def write_plots(folder: Path, name: str, res, summary: dict) -> None:
+    """``ssim.png`` and ``preview.png`` of a stream (``res``: a ``StreamResult``)."""
+    from pipeline.plots import plot_ssim_over_time, save_preview_grid
+
+    v = res.values
+    plot_ssim_over_time(folder / SSIM_PNG, v["time_s"],
+                        {"left": v["ssim_left"], "right": v["ssim_right"], "mean": v["ssim_mean"]},
+                        title=f"{name}: SSIM of reconstructions (I_l vs I_l*, I_r vs I_r*)")
+    rows = [imgs for _, imgs in res.previews] or [[np.zeros((32, 32, 3), np.uint8)]]
+    vmin, vmax = res.colour
+    save_preview_grid(folder / PREVIEW_PNG, rows,
+                      ["rectified left I_l", "left disparity D_l", "reconstruction I_l*", "|I_l - I_l*| x4"],
+                      row_titles=[f"frame {f}" for f, _ in res.previews],
+                      title=f"{name} (SSIM mean {summary['table2']['mean_ssim']:.3f})",
+                      colorbar=(vmin, vmax, "disparity (network px), bright = near"))
+
+
+def load_raw(out_dir: str | Path) -> Iterator[dict[str, np.ndarray]]:
+    """Iterate the ``--save-raw`` chunks of an infer output: dicts ``frames, disp_left, disp_right[, depth_mm]``
+    (one chunk in memory at a time). The scale to input pixels is in ``disparity_raw/index.json``."""
+    folder = Path(out_dir) / RAW_DIR
+    index = folder / "index.json"
+    if not index.is_file():
+        raise SiamdepthError("no raw disparity here (run infer with --save-raw)", out_dir)
+    for chunk in json.loads(index.read_text())["chunks"]:
+        with np.load(folder / chunk["file"]) as z:
+            yield {k: z[k] for k in z.files}
+
+
+# ----------------------------------------------------------------------------------------------
+# ownership of the user's --out folder
+
+
+def read_marker(folder: Path) -> dict | None:
+    try:
+        m = json.loads((folder / MARKER).read_text())
+    except (OSError, json.JSONDecodeError, UnicodeDecodeError):
+        return None
+    return m if isinstance(m, dict) and m.get("stage") == "infer" else None
+
+
+def owned(p: Path) -> bool:
+    """Whether ``p``, an entry of an output folder, is one that an infer output holds."""
+    if p.name == MARKER:
+        return p.is_file() and read_marker(p.parent) is not None
+    if p.name == RAW_DIR:
+        return p.is_dir() and all(q.is_file() and (q.name == "index.json" or
+                                                   (q.name.startswith("chunk_") and q.suffix == ".npz"))
+                                  for q in p.iterdir())
+    return p.name in OUTPUT_FILES and not p.is_dir()
+
+
+def check_out(out: Path) -> None:
+    """SiamdepthError when ``out`` exists and holds anything that is not an infer output of ours."""
+    cache.check_replaceable(out, owned, WHAT, marker=MARKER)
+
+
+def _signature(folder: Path) -> dict[str, tuple[int, int]]:
+    return {p.relative_to(folder).as_posix(): (p.stat().st_size, p.stat().st_mtime_ns)
+            for p in folder.rglob("*") if p.is_file() and p.name not in (cache.MANIFEST, MARKER)}
+
+
+def holds_export(out: Path, src: Path, key: str) -> bool:
+    """Whether ``out`` already is the export of cache entry ``src`` (key ``key``): its marker names the key and
+    it holds the same files with the same sizes and modification times (the export copies them with theirs)."""
+    marker = read_marker(out) if out.is_dir() else None
+    return marker is not None and marker.get("key") == key and _signature(out) == _signature(src)
+
+
+def clean_leftovers(out: Path) -> None:
+    """Remove what a killed export left beside ``out`` (its temporary and set-aside folders)."""
+    for pattern in (f".{out.name}.tmp-*", f".{out.name}.old-*"):
+        for stale in out.parent.glob(pattern):
+            shutil.rmtree(stale, ignore_errors=True)
+
+
+__all__ = ["OUTPUT_FILES", "CSV_COLUMNS", "DEPTH_COLUMN", "RAW_DIR", "MARKER", "WriteItem", "OutputWriter",
+           "write_summary", "write_plots", "load_raw", "owned", "check_out", "holds_export", "depth_mm"]

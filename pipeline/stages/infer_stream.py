@@ -1,0 +1,287 @@
+"""The infer stage's per-batch maths and its streaming loop (decode -> network -> score + encode threads).
+
+Pipeline (streamed, memory bounded whatever the recording's length)::
+
+    decode -> split -> rectify -> resize   (decode thread, bounded queue of batches)
+      -> network forward, both views       (main thread: ``models.scoring.predict_disparity``)
+      -> I_l* = I_r(x - D_l), I_r* = I_l(x + D_r) and their SSIM (``models.scoring.reconstruction_ssim``),
+         per-frame disparity statistics, then colour map + H.264 + CSV rows   (encode thread, bounded queue)
+
+The network runs under the precision ``pipeline.precision.pick_precision`` resolves; warps and SSIM run in
+float32 (the one rule of ``models.scoring``, which train's evaluation and eval follow too). The main thread only
+runs the network, so it never waits for scoring. Queues hold at most ``QUEUE_DEPTH`` batches.
+
+``StageClock`` is the loop's timer: the stream adds each stage's seconds and frames to it (``bench infer`` passes
+one; the default ``NO_CLOCK`` drops them).
+"""
+from __future__ import annotations
+
+import array
+import sys
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from models import scoring
+from pipeline.errors import SiamdepthError
+from pipeline.io.infer_outputs import CSV_COLUMNS, DEPTH_COLUMN, OutputWriter, WriteItem
+from pipeline.io.threads import Worker, prefetch
+
+QUEUE_DEPTH = 3  # batches in flight between decode -> model and model -> encode
+PREVIEW_FRAMES = 4
+STAGES = ("decode", "rectify_resize", "network", "warp_ssim", "encode_csv")
+
+
+# ----------------------------------------------------------------------------------------------
+# timing hooks
+
+
+class StageClock:
+    """Seconds and frames per stage of a stream (``STAGES``), each added by the thread that runs the stage.
+
+    ``sync``: on CUDA, synchronise the device before the network's time is read (its kernels run
+    asynchronously); this stalls the main thread once per batch, so only a timed run pays it."""
+
+    sync = True
+
+    def __init__(self) -> None:
+        self.seconds = dict.fromkeys(STAGES, 0.0)
+        self.frames = dict.fromkeys(STAGES, 0)
+
+    def add(self, stage: str, seconds: float, frames: int) -> None:
+        self.seconds[stage] += seconds
+        self.frames[stage] += frames
+
+    def ms_per_frame(self) -> dict[str, float]:
+        return {s: 1000.0 * self.seconds[s] / max(self.frames[s], 1) for s in STAGES}
+
+
+class _NoClock(StageClock):
+    sync = False
+
+    def add(self, stage: str, seconds: float, frames: int) -> None:
+        pass
+
+
+NO_CLOCK = _NoClock()
+
+
+# ----------------------------------------------------------------------------------------------
+# the pure per-batch function
+
+
+@dataclass
+class BatchResult:
+    """Per-batch outputs. Maps at the network resolution (h, w); ``stats`` per frame, disparities in
+    rectified-INPUT pixels (network pixels x ``disp_scale``)."""
+
+    disp_left: torch.Tensor  # (B, 1, h, w) float32, network pixels
+    disp_right: torch.Tensor  # (B, 1, h, w) float32, network pixels
+    stats: dict[str, torch.Tensor]  # name -> (B,) float32 (CSV columns without frame/time)
+    recon_left: torch.Tensor | None = None  # (B, 3, h, w) float32 in [0, 1]: I_l* = I_r(x - D_l), when asked
+
+
+def disparity_stats(d_l: torch.Tensor, d_r: torch.Tensor, *, disp_scale: float = 1.0,
+                    focal_baseline: float | None = None) -> dict[str, torch.Tensor]:
+    """Per-frame statistics of D_l (B, 1, h, w) network pixels, in rectified-input pixels: mean, nearest-rank
+    5th / 95th percentiles, left-right consistency mean |D_l(x) - D_r(x - D_l(x))| (Eq. 3 in ``models.warp``'s
+    sign convention) and, with ``focal_baseline`` (f B of the input resolution), the median depth (mm)."""
+    from models.warp import warp_horizontal
+
+    lr = (d_l - warp_horizontal(d_r, d_l, -1)).abs().mean(dim=(1, 2, 3))
+    flat = d_l.flatten(1)
+    n = flat.shape[1]
+    p5, p95 = (flat.kthvalue(int(round(q * (n - 1))) + 1, dim=1).values for q in (0.05, 0.95))
+    stats = {"disp_mean_px": flat.mean(1) * disp_scale, "disp_p5_px": p5 * disp_scale,
+             "disp_p95_px": p95 * disp_scale, "lr_consistency_px": lr * disp_scale}
+    if focal_baseline is not None:
+        depth = focal_baseline / (flat * disp_scale).clamp_min(1e-6)
+        stats[DEPTH_COLUMN] = depth.median(dim=1).values
+    return stats
+
+
+def score_batch(left: torch.Tensor, right: torch.Tensor, d_l: torch.Tensor, d_r: torch.Tensor, *,
+                disp_scale: float = 1.0, focal_baseline: float | None = None, with_recon: bool = False
+                ) -> BatchResult:
+    """Per-frame SSIM of both reconstructions (``models.scoring.reconstruction_ssim``) and disparity statistics
+    (``disparity_stats``); ``with_recon``: also I_l* (``models.scoring.reconstruct``), for previews."""
+    s_l, s_r = scoring.reconstruction_ssim(left, right, d_l, d_r)
+    stats = {"ssim_left": s_l, "ssim_right": s_r, "ssim_mean": 0.5 * (s_l + s_r),
+             **disparity_stats(d_l, d_r, disp_scale=disp_scale, focal_baseline=focal_baseline)}
+    recon = scoring.reconstruct(left, right, d_l, d_r)[0] if with_recon else None
+    return BatchResult(d_l, d_r, stats, recon)
+
+
+def infer_batch(model: torch.nn.Module, left: torch.Tensor, right: torch.Tensor, *, precision: str = "fp32",
+                disp_scale: float = 1.0, focal_baseline: float | None = None) -> BatchResult:
+    """Network forward on both views -> reconstructions -> per-frame SSIM and disparity statistics.
+
+    Args:
+        model: eval-mode network with ``predict(left, right)`` (both disparity maps, positive pixels).
+        left, right: (B, 3, h, w) float in [0, 1], rectified, at the network size, on the model's device.
+        precision: "bf16" | "fp32" for the network (``models.scoring``); warp and SSIM run in float32.
+        disp_scale: network pixels -> rectified-input pixels (``in_w / net_w``).
+        focal_baseline: ``focal_px * baseline_mm`` of the rectified INPUT resolution, for depth (mm).
+    Returns:
+        ``BatchResult`` with ``recon_left``; ``stats`` holds ``ssim_left, ssim_right, ssim_mean, disp_mean_px,
+        disp_p5_px, disp_p95_px, lr_consistency_px`` (+ ``depth_median_mm`` when ``focal_baseline`` is given).
+    """
+    d_l, d_r = scoring.predict_disparity(model, left, right, precision)
+    return score_batch(left, right, d_l, d_r, disp_scale=disp_scale, focal_baseline=focal_baseline,
+                       with_recon=True)
+
+
+def frames_to_tensors(frames: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """(B, 2, h, w, 3) uint8 (view 0 left, 1 right) -> two (B, 3, h, w) float [0, 1] (channels_last strides)."""
+    x = frames.permute(1, 0, 4, 2, 3).float().div_(255.0)
+    return x[0], x[1]
+
+
+def to_item(res: BatchResult, frames: np.ndarray, first: int) -> WriteItem:
+    """Move a batch's results to the CPU for the writer (the reconstruction as uint8 when it was computed)."""
+    recon = None
+    if res.recon_left is not None:
+        recon = (res.recon_left.clamp(0, 1) * 255 + 0.5).to(torch.uint8).permute(0, 2, 3, 1).cpu().numpy()
+    return WriteItem(first, frames, res.disp_left[:, 0].cpu().numpy(), res.disp_right[:, 0].cpu().numpy(), recon,
+                     {k: v.float().cpu().numpy() for k, v in res.stats.items()})
+
+
+def decode_batches(source, rect, size: tuple[int, int], batch_size: int, clock: StageClock = NO_CLOCK
+                   ) -> Iterator[np.ndarray]:
+    """Raw pairs from ``source`` -> rectified, resized ``(n, 2, h, w, 3) uint8`` batches (n <= batch_size).
+
+    Rectify + resize is the ingest stage's ``PairProcessor`` (the same pixels as the training data: remap onto
+    a 2x-output grid, then 2x2 means; ``rect=None``: resize only)."""
+    from pipeline.stages.ingest import PairProcessor
+
+    proc = PairProcessor(rect, source.view_size, size)
+    w, h = size
+    buf = np.empty((batch_size, 2, h, w, 3), np.uint8)
+    n = 0
+    pairs = iter(source)
+    while True:
+        t0 = time.perf_counter()
+        pair = next(pairs, None)
+        t1 = time.perf_counter()
+        if pair is None:
+            break
+        proc(pair[0], pair[1], buf[n])
+        clock.add("decode", t1 - t0, 1)
+        clock.add("rectify_resize", time.perf_counter() - t1, 1)
+        n += 1
+        if n == batch_size:
+            yield buf
+            buf, n = np.empty_like(buf), 0
+    if n:
+        yield buf[:n]
+
+
+# ----------------------------------------------------------------------------------------------
+# streaming one recording
+
+
+@dataclass
+class StreamResult:
+    frames: int
+    seconds: float
+    values: dict[str, array.array]
+    colour: tuple[float, float]
+    previews: list[tuple[int, list[np.ndarray]]]
+    raw_chunks: list[dict]
+
+
+@dataclass(frozen=True)
+class StreamSettings:
+    """How a recording is streamed: network size, batch, device + resolved precision, what is written."""
+
+    size: tuple[int, int]
+    batch_size: int
+    device: torch.device
+    precision: str
+    save_raw: bool = False
+    focal_baseline: float | None = None
+
+
+def preview_frames(total: int) -> list[int]:
+    """Output indices of the preview frames: ``PREVIEW_FRAMES`` evenly spaced over ``total`` frames."""
+    return sorted({int(round(x)) for x in np.linspace(0, max(total - 1, 0), PREVIEW_FRAMES)}) if total else [0]
+
+
+def _writer(source, lm, folder: Path, st: StreamSettings, preview_at: list[int]) -> OutputWriter:
+    net_w = st.size[0]
+    columns = CSV_COLUMNS + ((DEPTH_COLUMN,) if st.focal_baseline is not None else ())
+    max_disp = lm.max_disp
+    return OutputWriter(folder, fps=source.fps, frame_offset=(source.frame_range or (0, 0))[0], columns=columns,
+                        colour_limit=(0.0, max_disp * net_w) if max_disp else None, preview_at=preview_at,
+                        save_raw=st.save_raw, disp_scale=source.view_size[0] / net_w,
+                        focal_baseline=st.focal_baseline)
+
+
+def stream(source, rect, lm, folder: Path, st: StreamSettings, *, progress: bool = True, desc: str = "infer",
+           clock: StageClock = NO_CLOCK) -> StreamResult:
+    """Run the whole recording through decode -> model -> encode threads, writing into ``folder``."""
+    from tqdm import tqdm
+
+    total = max(int(source.num_frames or 0), 0)
+    preview_at = preview_frames(total)
+    writer = _writer(source, lm, folder, st, preview_at)
+    disp_scale = source.view_size[0] / st.size[0]
+
+    def score_and_write(job: tuple) -> None:  # the encode thread
+        left, right, d_l, d_r, frames, first, with_recon = job
+        t0 = time.perf_counter()
+        with torch.inference_mode():
+            res = score_batch(left, right, d_l, d_r, disp_scale=disp_scale, focal_baseline=st.focal_baseline,
+                              with_recon=with_recon)
+            item = to_item(res, frames, first)
+        t1 = time.perf_counter()
+        writer.write(item)
+        clock.add("warp_ssim", t1 - t0, len(frames))
+        clock.add("encode_csv", time.perf_counter() - t1, len(frames))
+
+    worker = Worker(score_and_write, QUEUE_DEPTH, "siamdepth-infer-encode")
+    bar = tqdm(total=total or None, desc=desc, unit="frame", file=sys.stderr, disable=not progress,
+               dynamic_ncols=True, leave=False)
+    batches = prefetch(decode_batches(source, rect, st.size, st.batch_size, clock), QUEUE_DEPTH,
+                       "siamdepth-infer-decode")
+    cuda = st.device.type == "cuda"
+    t_start = time.perf_counter()
+    done, ok = 0, False
+    try:
+        with torch.inference_mode():
+            for frames in batches:
+                n = frames.shape[0]
+                t0 = time.perf_counter()
+                t = torch.from_numpy(frames)
+                left, right = frames_to_tensors((t.pin_memory() if cuda else t).to(st.device, non_blocking=True))
+                d_l, d_r = scoring.predict_disparity(lm.model, left, right, st.precision)
+                if cuda and clock.sync:
+                    torch.cuda.synchronize(st.device)
+                clock.add("network", time.perf_counter() - t0, n)
+                worker.put((left, right, d_l, d_r, frames, done, any(done <= k < done + n for k in preview_at)))
+                done += n
+                bar.update(n)
+        worker.close()
+        t0 = time.perf_counter()
+        writer.close()
+        clock.add("encode_csv", time.perf_counter() - t0, 0)
+        ok = True
+    finally:
+        bar.close()
+        batches.close()
+        source.close()
+        if not ok:
+            worker.close(abort=True)
+            writer.abort()
+    if writer.frames == 0:
+        raise SiamdepthError("no frames decoded", source.paths[0])
+    return StreamResult(writer.frames, time.perf_counter() - t_start, writer.values, writer.colour, writer.previews,
+                        writer.raw_chunks)
+
+
+__all__ = ["StageClock", "NO_CLOCK", "STAGES", "BatchResult", "disparity_stats", "score_batch", "infer_batch",
+           "frames_to_tensors", "decode_batches", "StreamSettings", "StreamResult", "stream"]
