@@ -1,0 +1,332 @@
+"""The ``adapt`` stage: a trained network fine-tuned on one recording by the paper's own self-supervised loss.
+
+The paper's loss needs no labels, so every new recording can train the network on itself before it is processed.
+Frames come from the recording's ingest entry (``frames.npy``, memory-mapped: memory does not grow with the
+recording's length). ``holdout = F`` keeps a trailing contiguous block of ``round(F * frames)`` frames out of
+adaptation, for measurement only; ``holdout = 0`` adapts on every frame (what ``infer --adapt`` does).
+
+Declaration (``Stage``): name ``adapt``; deps: the ingest entry's key and the base checkpoint's sha256; params:
+``AdaptConfig`` (steps, lr, loss preset, batch size, seed, holdout, evaluation cadence) and the resolved precision.
+Outs: ``config.json`` (the settings and the base checkpoint), ``metrics.csv`` (every ``eval_every`` steps: loss
+terms, and SSIM -- with ground truth also EPE -- on the adapted frames and on the held-out block), ``loss.png``,
+``best.pt`` (highest SSIM on the adapted frames: a self-supervised criterion, the held-out block never chooses)
+and ``last.pt``. Resumable: a killed run continues from its last ``last.pt`` in the stage's work folder.
+
+The optimiser steps are ``pipeline.stages.train.train_one_epoch`` (the training stage's own loop: NaN stop,
+autocast, tqdm), one call per ``eval_every`` steps; the measurements are ``models.scoring``'s, like everywhere.
+"""
+from __future__ import annotations
+
+import csv
+import json
+import os
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch.utils.data import DataLoader, Dataset, RandomSampler
+
+from pipeline.checkpoint import load_checkpoint, load_model, save_checkpoint, set_rng_state
+from pipeline.errors import SiamdepthError
+from pipeline.io import cache
+from pipeline.precision import pick_device, pick_precision
+
+STAGE = "adapt"
+VERSION = 1
+LOSS_PRESETS = ("plus", "paper")
+OUTS = ("config.json", "metrics.csv", "loss.png", "best.pt", "last.pt")
+METRIC_FIELDS = ("step", "loss", "l_l", "l_r", "l_c", "smooth", "lr", "seconds", "adapted_ssim", "adapted_epe_px",
+                 "heldout_ssim", "heldout_epe_px")
+MAX_HOLDOUT = 0.5
+
+
+@dataclass(frozen=True)
+class AdaptConfig:
+    """Settings of one adaptation. ``eval_frames``: evenly spaced frames of each block measured every
+    ``eval_every`` steps (bounded work whatever the recording's length)."""
+
+    steps: int = 400
+    lr: float = 1e-3
+    loss: str = "plus"
+    batch_size: int = 8
+    seed: int = 0
+    precision: str = "auto"
+    holdout: float = 0.0
+    eval_every: int = 50
+    eval_frames: int = 32
+
+    def validate(self, where: str | Path | None = None) -> AdaptConfig:
+        if self.steps < 1:
+            raise SiamdepthError(f"--steps must be at least 1, got {self.steps}", where)
+        if not self.lr > 0:
+            raise SiamdepthError(f"--lr must be positive, got {self.lr}", where)
+        if self.loss not in LOSS_PRESETS:
+            raise SiamdepthError(f"unknown loss preset '{self.loss}' (one of {', '.join(LOSS_PRESETS)})", where)
+        if self.batch_size < 1 or self.eval_every < 1 or self.eval_frames < 1:
+            raise SiamdepthError("batch size, eval_every and eval_frames must be at least 1", where)
+        if self.holdout != 0 and not 0 < self.holdout <= MAX_HOLDOUT:
+            raise SiamdepthError(f"--holdout must be in (0, {MAX_HOLDOUT}] (or 0: adapt on every frame), "
+                                 f"got {self.holdout}", where)
+        return self
+
+
+def split_frames(n: int, holdout: float) -> tuple[np.ndarray, np.ndarray]:
+    """``(adapt_rows, held_rows)`` of a recording of ``n`` frames: the held-out block is the trailing
+    ``round(holdout * n)`` frames (none for ``holdout = 0``), the rest is adapted on. int64 arrays."""
+    n_held = int(round(holdout * n))
+    rows = np.arange(n, dtype=np.int64)
+    return rows[: n - n_held], rows[n - n_held:]
+
+
+def spaced(rows: np.ndarray, k: int) -> np.ndarray:
+    """At most ``k`` evenly spaced entries of ``rows`` (all of them when there are fewer)."""
+    if len(rows) <= k:
+        return rows
+    return rows[np.unique(np.linspace(0, len(rows) - 1, k).round().astype(np.int64))]
+
+
+class FramePairs(Dataset):
+    """``(row, left, right)`` of an ingest memmap ``(F, 2, H, W, 3)`` uint8, restricted to ``rows``: left and
+    right as (3, H, W) uint8 tensors (the training loader's format)."""
+
+    def __init__(self, frames: np.ndarray, rows: np.ndarray):
+        self.frames, self.rows = frames, np.asarray(rows, np.int64)
+
+    def __len__(self) -> int:
+        return len(self.rows)
+
+    def __getitem__(self, i: int):
+        r = int(self.rows[i])
+        pair = torch.from_numpy(np.array(self.frames[r])).permute(0, 3, 1, 2)  # (2, 3, H, W), a writable copy
+        return r, pair[0], pair[1]
+
+
+def make_loader(frames: np.ndarray, rows: np.ndarray, cfg: AdaptConfig, chunk: int) -> DataLoader:
+    """``eval_every`` batches of ``batch_size`` pairs drawn with replacement from ``rows``; the draw of chunk
+    ``chunk`` depends only on ``(seed, chunk)``, so a resumed run draws what an uninterrupted one would."""
+    g = torch.Generator().manual_seed(cfg.seed * 1_000_003 + chunk)
+    ds = FramePairs(frames, rows)
+    sampler = RandomSampler(ds, replacement=True, num_samples=cfg.eval_every * cfg.batch_size, generator=g)
+    return DataLoader(ds, batch_size=cfg.batch_size, sampler=sampler, drop_last=True)
+
+
+@torch.no_grad()
+def measure(model: torch.nn.Module, frames: np.ndarray, rows: np.ndarray, gt: np.ndarray | None,
+            device: torch.device, precision: str, batch_size: int = 8) -> dict:
+    """Pooled SSIM of both reconstructions (``models.scoring``) over ``rows``, and the EPE (px) of D_l against
+    ``gt`` (F, H, W) float32 px (NaN invalid) where given. ``{"ssim": nan, "epe_px": nan}`` for no rows."""
+    from models.scoring import score_network
+
+    if len(rows) == 0:
+        return {"ssim": float("nan"), "epe_px": float("nan")}
+    was = model.training
+    model.eval()
+    s_all, err, n_px = [], 0.0, 0
+    try:
+        for i in range(0, len(rows), batch_size):
+            idx = rows[i:i + batch_size]
+            pair = torch.from_numpy(np.array(frames[idx])).to(device)
+            x = pair.permute(1, 0, 4, 2, 3).float().div_(255.0)  # (2, B, 3, H, W)
+            d_l, _, s_l, s_r = score_network(model, x[0], x[1], precision)
+            s_all += [s_l.double().cpu(), s_r.double().cpu()]
+            if gt is not None:
+                pred = d_l[:, 0].float().cpu().numpy()
+                for j, r in enumerate(idx):
+                    valid = np.isfinite(gt[r]) & (gt[r] > 0)
+                    err += float(np.abs(pred[j] - gt[r])[valid].sum())
+                    n_px += int(valid.sum())
+    finally:
+        model.train(was)
+    ssim = float(torch.cat(s_all).mean())
+    return {"ssim": ssim, "epe_px": err / n_px if n_px else float("nan")}
+
+
+def adapt_stage(ingest_key: str, checkpoint_sha256: str, cfg: AdaptConfig, precision: str) -> cache.Stage:
+    """The stage declaration of adapting the checkpoint ``checkpoint_sha256`` to the ingest entry ``ingest_key``
+    (``precision``: the resolved "bf16" | "fp32")."""
+    params = {**asdict(cfg), "precision": precision}
+    deps = {"ingest": ingest_key, "checkpoint": checkpoint_sha256}
+    return cache.Stage(STAGE, VERSION, params, deps, OUTS)
+
+
+def _nan_to_none(row: dict) -> dict:
+    return {k: (None if isinstance(v, float) and not np.isfinite(v) else v) for k, v in row.items()}
+
+
+def write_metrics(path: Path, rows: list[dict]) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    with open(tmp, "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=METRIC_FIELDS, extrasaction="ignore")
+        w.writeheader()
+        for r in rows:
+            w.writerow({k: ("" if r.get(k) is None else r.get(k)) for k in METRIC_FIELDS})
+    os.replace(tmp, path)
+
+
+def plot_adaptation(path: Path, rows: list[dict], title: str) -> None:
+    """loss.png: the loss over steps (left); SSIM and, where measured, EPE of both blocks (right)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (a1, a2) = plt.subplots(1, 2, figsize=(10, 4))
+    pts = [(r["step"], r["loss"]) for r in rows if r.get("loss") is not None]
+    if pts:
+        a1.plot(*zip(*pts, strict=True), marker="o", label="loss")
+    a1.set_xlabel("step")
+    a1.set_ylabel("training loss (mean over the steps since the last row)")
+    a2e = None
+    for i, block in enumerate(("adapted", "heldout")):
+        for metric, style in (("ssim", "-"), ("epe_px", "--")):
+            pts = [(r["step"], r[f"{block}_{metric}"]) for r in rows if r.get(f"{block}_{metric}") is not None]
+            if not pts:
+                continue
+            ax = a2
+            if metric == "epe_px":
+                ax = a2e = a2e or a2.twinx()
+                ax.set_ylabel("EPE (px, dashed)")
+            ax.plot(*zip(*pts, strict=True), style, marker="o", color=f"C{i}", label=f"{block} {metric}")
+    a2.set_xlabel("step (0 = base network)")
+    a2.set_ylabel("mean SSIM of reconstructions (solid)")
+    handles = [h for ax in (a2, a2e) if ax is not None for h in ax.get_legend_handles_labels()[0]]
+    if handles:
+        a2.legend(handles=handles, fontsize=8)
+    for ax in (a1, a2):
+        ax.grid(alpha=0.3)
+    fig.suptitle(title)
+    fig.tight_layout()
+    tmp = path.with_name(f".{path.name}.tmp.png")
+    fig.savefig(tmp, dpi=90)
+    plt.close(fig)
+    os.replace(tmp, path)
+
+
+@dataclass
+class AdaptInput:
+    """What the work needs: the opened ingest entry, the base checkpoint, the device."""
+
+    frames: np.ndarray
+    gt: np.ndarray | None
+    checkpoint: Path
+    device: torch.device
+    precision: str
+    name: str
+
+
+def _resume_state(work: Path, model, optimizer) -> tuple[int, list[dict]]:
+    """(steps done, metric rows) from ``work/last.pt`` of a killed run, else (0, [])."""
+    last = work / "last.pt"
+    if not last.is_file():
+        return 0, []
+    ck = load_checkpoint(last)
+    model.load_state_dict(ck["model"])
+    optimizer.load_state_dict(ck["optimizer"])
+    set_rng_state(ck["rng"])
+    return int(ck["epoch"]), list(ck["metrics"])
+
+
+def run_adaptation(inp: AdaptInput, cfg: AdaptConfig, work: Path, manifest: dict, *, progress: bool = True,
+                   log: Callable[[str], None] = print) -> None:
+    """The stage's work: adapt, measuring every ``eval_every`` steps, checkpointing into ``work``."""
+    from models.losses import LossConfig
+    from pipeline.config import AugmentConfig
+    from pipeline.stages.train import train_one_epoch
+
+    lm = load_model(inp.checkpoint, inp.device)
+    model, arch = lm.model, lm.arch
+    loss_cfg = getattr(LossConfig, cfg.loss)()
+    optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+    adapt_rows, held_rows = split_frames(len(inp.frames), cfg.holdout)
+    if len(adapt_rows) < cfg.batch_size:
+        raise SiamdepthError(f"{len(adapt_rows)} frames to adapt on, fewer than one batch ({cfg.batch_size})",
+                             inp.name)
+    probe = {"adapted": spaced(adapt_rows, cfg.eval_frames), "heldout": spaced(held_rows, cfg.eval_frames)}
+    config = {"base_checkpoint": str(inp.checkpoint), "base_sha256": lm.sha256, "base_config": lm.config,
+              "adapt": asdict(cfg), "precision": inp.precision, "recording": inp.name,
+              "adapted_frames": [int(adapt_rows[0]), int(adapt_rows[-1]) + 1],
+              "heldout_frames": [int(held_rows[0]), int(held_rows[-1]) + 1] if len(held_rows) else None}
+    cache.write_json_atomic(work / "config.json", config)
+    done, rows = _resume_state(work, model, optimizer)
+
+    def measure_row(step: int, stats=None) -> dict:
+        row = {"step": step}
+        if stats is not None:
+            row.update(loss=stats.loss, l_l=stats.l_l, l_r=stats.l_r, l_c=stats.l_c, smooth=stats.smooth,
+                       lr=stats.lr, seconds=stats.seconds)
+        for block, rws in probe.items():
+            m = measure(model, inp.frames, rws, inp.gt, inp.device, inp.precision, cfg.batch_size)
+            row[f"{block}_ssim"], row[f"{block}_epe_px"] = m["ssim"], m["epe_px"]
+        return _nan_to_none(row)
+
+    if not rows:
+        rows = [measure_row(0)]
+        save_checkpoint(work / "best.pt", model=model, epoch=0, config=lm.config, metrics=rows)
+    no_aug = AugmentConfig(flip=False, colour=False)
+    amp = inp.precision == "bf16"
+    n_chunks = -(-cfg.steps // cfg.eval_every)
+    for chunk in range(done // cfg.eval_every, n_chunks):
+        steps = min(cfg.eval_every, cfg.steps - chunk * cfg.eval_every)
+        loader = make_loader(inp.frames, adapt_rows, cfg, chunk)
+        stats = train_one_epoch(model, loader, optimizer, loss_cfg, inp.device, epoch=chunk, arch=arch,
+                                augment_cfg=no_aug, seed=cfg.seed, amp=amp, max_steps=steps, progress=progress,
+                                desc=f"adapt {inp.name} {chunk * cfg.eval_every + steps}/{cfg.steps}")
+        done = chunk * cfg.eval_every + steps
+        rows.append(measure_row(done, stats))
+        best = max(rows, key=lambda r: -1.0 if r["adapted_ssim"] is None else r["adapted_ssim"])
+        if best is rows[-1]:
+            save_checkpoint(work / "best.pt", model=model, epoch=done, config=lm.config, metrics=rows)
+        save_checkpoint(work / "last.pt", model=model, optimizer=optimizer, epoch=done, config=lm.config,
+                        metrics=rows)
+        write_metrics(work / "metrics.csv", rows)
+    if not (work / "last.pt").is_file():  # steps == 0 cannot happen (validated); keep outs complete anyway
+        save_checkpoint(work / "last.pt", model=model, optimizer=optimizer, epoch=done, config=lm.config,
+                        metrics=rows)
+    write_metrics(work / "metrics.csv", rows)
+    plot_adaptation(work / "loss.png", rows, f"adapt {inp.name} ({arch}, {cfg.loss} loss, lr {cfg.lr:g})")
+    best = max(rows, key=lambda r: -1.0 if r["adapted_ssim"] is None else r["adapted_ssim"])
+    manifest.update(recording=inp.name, base_checkpoint=str(inp.checkpoint), base_sha256=lm.sha256,
+                    steps=done, best_step=best["step"], first=rows[0], final=rows[-1], best=best)
+
+
+def adapt_recording(rec, checkpoint: str | Path, cfg: AdaptConfig = AdaptConfig(), *, device=None,
+                    progress: bool = True, log: Callable[[str], None] = print) -> cache.StageResult:
+    """Adapt ``checkpoint`` to the manifest ``Recording`` ``rec`` (ingested at the checkpoint's training size
+    first, cached). Returns the stage result; ``result.folder / "best.pt"`` is the adapted network."""
+    from pipeline.stages import ingest
+
+    cfg.validate(rec.video)
+    checkpoint = Path(checkpoint)
+    ck = load_checkpoint(checkpoint)  # refuses non-checkpoints and pickle payloads before any work
+    size = tuple(int(v) for v in ck["config"].get("size") or ingest.DEFAULT_SIZE)
+    dev = pick_device(device)
+    prec = pick_precision(dev, cfg.precision)
+    folder = ingest.ingest_recording(rec, size, progress=progress, log=log)
+    frames = ingest.open_frames(folder)
+    gt = None
+    if (folder / "gt.npz").is_file():
+        with np.load(folder / "gt.npz") as z:
+            gt = z["left"]
+    stage = adapt_stage(folder.name, cache.file_identity(checkpoint)["sha256"], cfg, prec)
+    inp = AdaptInput(frames, gt, checkpoint, dev, prec, rec.id)
+    res = cache.run_stage(stage, lambda work, m: run_adaptation(inp, cfg, work, m, progress=progress, log=log),
+                          resume=True)
+    m = res.manifest
+    log(f"adapt {rec.id}: {'reused' if res.reused else 'adapted'} {res.folder} "
+        f"(SSIM {_fmt(m['first'].get('adapted_ssim'))} -> {_fmt(m['best'].get('adapted_ssim'))} on the adapted frames"
+        + (f", held-out {_fmt(m['first'].get('heldout_ssim'))} -> {_fmt(m['best'].get('heldout_ssim'))}"
+           if m["best"].get("heldout_ssim") is not None else "") + ")")
+    return res
+
+
+def _fmt(v) -> str:
+    return "n/a" if v is None else f"{v:.4f}"
+
+
+def read_config(folder: Path) -> dict:
+    return json.loads((Path(folder) / "config.json").read_text())
+
+
+__all__ = ["AdaptConfig", "adapt_recording", "adapt_stage", "split_frames", "measure", "run_adaptation"]

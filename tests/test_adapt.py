@@ -1,0 +1,167 @@
+"""The adapt stage: a trained network fine-tuned on one recording by the self-supervised loss.
+
+The recording is a lossless side-by-side clip of a smooth random texture whose right view is the left shifted by
+``D`` pixels (left(x) = right(x - D)), rectified, with ground truth D everywhere: adaptation must lower both the
+loss and the EPE against it, from a base network whose map is spread over its whole range.
+"""
+from __future__ import annotations
+
+import csv
+from dataclasses import asdict, replace
+
+import cv2
+import numpy as np
+import pytest
+import torch
+from torch import nn
+
+from models.stereo import StereoNet, StereoNetConfig
+from pipeline.checkpoint import load_checkpoint, save_checkpoint
+from pipeline.errors import SiamdepthError
+from pipeline.io import cache
+from pipeline.io.manifest import Recording
+from pipeline.io.video import VideoWriter
+from pipeline.stages import adapt
+
+W, H, D, FRAMES = 64, 32, 3, 24
+CFG = adapt.AdaptConfig(steps=30, lr=2e-3, loss="plus", batch_size=4, eval_every=10, eval_frames=8)
+
+
+def _texture(h: int, w: int, seed: int) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    return cv2.GaussianBlur(rng.integers(0, 256, (h, w, 3), dtype=np.uint8), (0, 0), 1.5)
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+@pytest.fixture(scope="module")
+def rec(tmp_path_factory) -> Recording:
+    root = tmp_path_factory.mktemp("adapt")
+    base = _texture(H, W + D + FRAMES, 0)
+    with VideoWriter(root / "clip.mkv", 25, lossless=True) as vw:
+        for t in range(FRAMES):
+            b = base[:, t:t + W + D]
+            vw.write(np.concatenate([b[:, :W], b[:, D:D + W]], axis=1))
+    gt = np.full((FRAMES, H, W), D * 256, np.uint16)
+    np.savez(root / "gt.npz", left=gt, right=gt)
+    return Recording(id="shift3", layout="side-by-side", video=root / "clip.mkv", rectified=True,
+                     split="test", ground_truth=root / "gt.npz")
+
+
+@pytest.fixture(scope="module")
+def base_ckpt(tmp_path_factory):
+    """A width-0.125 network with BatchNorm statistics of textures and a map of the wrong scale: about
+    ``D + 2.5`` px with some spread (a base network trained on other scenes)."""
+    torch.manual_seed(0)
+    net = StereoNet(StereoNetConfig(width=0.125))
+    for m in net.modules():
+        if isinstance(m, nn.BatchNorm2d):
+            m.momentum = None
+    x = torch.from_numpy(np.stack([_texture(H, W, s) for s in range(4)])).permute(0, 3, 1, 2) / 255
+    with torch.no_grad():
+        net.train()(x, x.flip(-1))
+        net.autoencoder.conv0.weight.normal_(0, 0.05)
+        net.autoencoder.conv0.bias.fill_(float(torch.logit(torch.tensor((D + 2.5) / (0.3 * W)))))
+    path = tmp_path_factory.mktemp("ckpt") / "base.pt"
+    return save_checkpoint(path, model=net.eval(), epoch=1, config={"name": "tiny", "model": asdict(net.cfg),
+                                                                    "size": [W, H]})
+
+
+def read_rows(folder):
+    with open(folder / "metrics.csv") as fh:
+        return list(csv.DictReader(fh))
+
+
+def test_split_frames_keeps_a_trailing_block_out():
+    a, h = adapt.split_frames(10, 0.3)
+    assert a.tolist() == list(range(7)) and h.tolist() == [7, 8, 9]
+    a, h = adapt.split_frames(10, 0.0)
+    assert a.tolist() == list(range(10)) and h.size == 0
+    assert adapt.spaced(np.arange(10), 3).tolist() == [0, 4, 9] and adapt.spaced(np.arange(2), 5).tolist() == [0, 1]
+
+
+def test_loader_never_draws_held_out_frames_and_is_a_function_of_seed_and_chunk(rec):
+    frames = np.zeros((FRAMES, 2, H, W, 3), np.uint8)
+    rows, held = adapt.split_frames(FRAMES, 0.25)
+    drawn = [int(i) for b in adapt.make_loader(frames, rows, CFG, 0) for i in b[0]]
+    assert len(drawn) == CFG.eval_every * CFG.batch_size and not set(drawn) & set(held.tolist())
+    again = [int(i) for b in adapt.make_loader(frames, rows, CFG, 0) for i in b[0]]
+    other = [int(i) for b in adapt.make_loader(frames, rows, CFG, 1) for i in b[0]]
+    assert drawn == again and drawn != other
+
+
+def test_adaptation_lowers_loss_and_epe_and_reruns_reuse(rec, base_ckpt):
+    res = adapt.adapt_recording(rec, base_ckpt, replace(CFG, holdout=0.25), progress=False, log=lambda m: None)
+    assert not res.reused
+    for name in adapt.OUTS:
+        assert (res.folder / name).is_file(), name
+    rows = read_rows(res.folder)
+    assert [int(r["step"]) for r in rows] == [0, 10, 20, 30]
+    first, last = rows[0], rows[-1]
+    assert float(rows[-1]["loss"]) < float(rows[1]["loss"])
+    assert float(last["adapted_epe_px"]) < 0.5 * float(first["adapted_epe_px"])
+    assert float(last["heldout_epe_px"]) < 0.5 * float(first["heldout_epe_px"])  # frames it never saw
+    assert float(last["adapted_ssim"]) > float(first["adapted_ssim"])
+    config = adapt.read_config(res.folder)
+    assert config["base_sha256"] == cache.file_identity(base_ckpt)["sha256"]
+    assert config["heldout_frames"] == [18, 24] and config["adapted_frames"] == [0, 18]
+    best = load_checkpoint(res.folder / "best.pt")
+    assert best["epoch"] == res.manifest["best_step"] and best["config"]["model"]["width"] == 0.125
+    again = adapt.adapt_recording(rec, base_ckpt, replace(CFG, holdout=0.25), progress=False, log=lambda m: None)
+    assert again.reused and again.folder == res.folder
+
+
+def test_key_changes_with_checkpoint_steps_and_holdout():
+    base = adapt.adapt_stage("ing", "sha", CFG, "fp32").key
+    assert len({base, adapt.adapt_stage("ing", "sha2", CFG, "fp32").key,
+                adapt.adapt_stage("ing2", "sha", CFG, "fp32").key,
+                adapt.adapt_stage("ing", "sha", replace(CFG, steps=31), "fp32").key,
+                adapt.adapt_stage("ing", "sha", replace(CFG, holdout=0.1), "fp32").key,
+                adapt.adapt_stage("ing", "sha", CFG, "bf16").key}) == 6
+
+
+def test_killed_run_resumes_where_it_stopped(rec, base_ckpt, monkeypatch):
+    cfg = replace(CFG, steps=20, seed=1)
+    real = adapt.write_metrics
+    calls = []
+
+    def dies_after_first_chunk(path, rows):
+        real(path, rows)
+        calls.append(len(rows))
+        if len(rows) == 2:
+            raise KeyboardInterrupt  # killed after the first 10 steps were checkpointed
+
+    monkeypatch.setattr(adapt, "write_metrics", dies_after_first_chunk)
+    with pytest.raises(KeyboardInterrupt):
+        adapt.adapt_recording(rec, base_ckpt, cfg, progress=False, log=lambda m: None)
+    stage_dir = cache.cache_root() / "adapt"
+    assert not [p for p in stage_dir.iterdir() if cache.is_done(p)]  # nothing looks finished
+    monkeypatch.setattr(adapt, "write_metrics", real)
+    res = adapt.adapt_recording(rec, base_ckpt, cfg, progress=False, log=lambda m: None)
+    assert [int(r["step"]) for r in read_rows(res.folder)] == [0, 10, 20]
+    fresh = adapt.adapt_recording(rec, base_ckpt, replace(cfg, seed=1, eval_frames=7), progress=False,
+                                  log=lambda m: None)  # another key, uninterrupted: the same trajectory
+    a, b = read_rows(res.folder), read_rows(fresh.folder)
+    assert abs(float(a[-1]["loss"]) - float(b[-1]["loss"])) < 1e-6
+
+
+def test_bad_settings_and_inputs_fail_cleanly(rec, base_ckpt, tmp_path):
+    for bad, msg in ((replace(CFG, holdout=0.6), "holdout"), (replace(CFG, steps=0), "steps"),
+                     (replace(CFG, loss="l2"), "loss preset")):
+        with pytest.raises(SiamdepthError, match=msg):
+            adapt.adapt_recording(rec, base_ckpt, bad, progress=False, log=lambda m: None)
+    with pytest.raises(SiamdepthError, match="fewer than one batch"):
+        adapt.adapt_recording(rec, base_ckpt, replace(CFG, batch_size=FRAMES + 1), progress=False,
+                              log=lambda m: None)
+    fake = tmp_path / "fake.pt"
+    fake.write_bytes(b"not a checkpoint")
+    with pytest.raises(SiamdepthError, match="fake.pt"):
+        adapt.adapt_recording(rec, fake, CFG, progress=False, log=lambda m: None)
+    assert not (cache.cache_root() / "adapt").exists() or not any(
+        cache.is_done(p) for p in (cache.cache_root() / "adapt").iterdir())
