@@ -295,8 +295,12 @@ def _passive_omp() -> None:
 @click.option("--precision", type=click.Choice(["auto", "bf16", "fp32"]), default="auto", show_default=True,
               help="Network precision: auto = bf16 autocast where the CPU/GPU has bf16, else fp32.")
 @click.option("--device", default=None, help="torch device [default: cuda if available, else cpu].")
+@click.option("--adapt", "adapt_flag", is_flag=True,
+              help="First adapt the network to each recording by the self-supervised loss (siamdepth adapt, "
+                   "cached), then infer with the adapted weights.")
+@click.option("--adapt-steps", type=int, default=None, help="Adaptation steps with --adapt [default: adapt's].")
 def infer(video, right, layout, calib_path, rectified, checkpoint, out_dir, batch_size, save_raw, size,
-          manifest_path, split, shard, precision, device):
+          manifest_path, split, shard, precision, device, adapt_flag, adapt_steps):
     """Disparity video, per-frame SSIM CSV and summary of a stereo recording (or of a whole manifest).
 
     \b
@@ -323,7 +327,71 @@ def infer(video, right, layout, calib_path, rectified, checkpoint, out_dir, batc
     infer_stage.main(video, right=right, layout=layout, calib=calib_path, rectified=rectified,
                      checkpoint=checkpoint, out=out_dir, batch_size=batch_size, save_raw=save_raw, size=size,
                      manifest_path=manifest_path, split=split, shard=shard, precision=precision, device=device,
+                     adapt_cfg=_adapt_config(adapt_steps, precision=precision) if adapt_flag else None,
                      log=click.echo)
+
+
+def _adapt_config(steps: int | None = None, **kw):
+    """The ``AdaptConfig`` of the command's options (None: the stage's default)."""
+    from dataclasses import replace
+
+    from pipeline.stages.adapt import AdaptConfig
+
+    given = {k: v for k, v in (("steps", steps), *kw.items()) if v is not None}
+    return replace(AdaptConfig(), **given).validate()
+
+
+@cli.command()
+@click.argument("video")
+@click.option("--right", type=click.Path(path_type=Path), default=None,
+              help="Right view (separate layout: a video; frames layout: an image folder).")
+@click.option("--layout", type=click.Choice(_RECTIFY_LAYOUTS), default=None,
+              help="How the two views are stored [default: side-by-side, or separate/frames with --right].")
+@click.option("--calib", "calib_path", type=click.Path(path_type=Path), default=None,
+              help="Stereo calibration of VIDEO (OpenCV YAML or a Hamlyn folder).")
+@click.option("--rectified", is_flag=True, help="VIDEO is already rectified (no calibration).")
+@click.option("--manifest", "manifest_path", type=click.Path(dir_okay=False, path_type=Path), default=None,
+              help="Manifest in which VIDEO is a recording id [default: data_manifests/synthetic.toml].")
+@click.option("--checkpoint", type=click.Path(path_type=Path), default=None,
+              help="Base network [default: the latest Siamese training run].")
+@click.option("--steps", type=int, default=None, help="Optimiser steps [default: 400].")
+@click.option("--lr", type=float, default=None, help="Adam learning rate [default: 1e-3].")
+@click.option("--loss", type=click.Choice(["plus", "paper"]), default=None,
+              help="Loss preset [default: plus = SSIM + L1, edge-aware smoothness, 4 scales].")
+@click.option("--holdout", type=float, default=None,
+              help="Keep the trailing fraction F in (0, 0.5] of the frames out of adaptation, for measurement "
+                   "only [default: 0, adapt on every frame].")
+@click.option("--batch-size", type=int, default=None, help="Pairs per step [default: 8].")
+@click.option("--seed", type=int, default=None, help="Seed of the frame draw [default: 0].")
+@click.option("--precision", type=click.Choice(["auto", "bf16", "fp32"]), default=None,
+              help="Network precision [default: auto].")
+@click.option("--device", default=None, help="torch device [default: cuda if available, else cpu].")
+def adapt(video, right, layout, calib_path, rectified, manifest_path, checkpoint, steps, lr, loss, holdout,
+          batch_size, seed, precision, device):
+    """Fine-tune a trained network on one recording by the paper's self-supervised loss (no labels).
+
+    \b
+    Examples:
+      siamdepth adapt stereo.mp4 --calib calib.yaml
+      siamdepth adapt synth08 --holdout 0.25        # measure on the last quarter, never trained on
+    Writes a cached run folder (config.json naming the base checkpoint, metrics.csv, loss.png, best.pt,
+    last.pt) and prints it as the last line; `siamdepth infer VIDEO --adapt` adapts, then infers.
+    Identical reruns reuse it; a killed run resumes.
+    """
+    cfg = _adapt_config(steps, lr=lr, loss=loss, holdout=holdout, batch_size=batch_size, seed=seed,
+                        precision=precision)
+    _passive_omp()
+    from pipeline.stages import adapt as adapt_stage
+    from pipeline.stages import infer as infer_stage
+
+    inp = infer_stage.resolve_input(video, right=right, layout=layout, calib=calib_path, rectified=rectified,
+                                    manifest_path=manifest_path)
+    infer_stage.check_input(inp)
+    ckpt, why, _ = infer_stage.resolve_checkpoint(checkpoint)
+    if why is not None:
+        click.echo(f"checkpoint: {ckpt} ({why})")
+    res = adapt_stage.adapt_recording(inp.to_recording(), ckpt, cfg, device=device, log=click.echo)
+    click.echo(str(res.folder))
 
 
 # --- eval -------------------------------------------------------------------------------------

@@ -7,7 +7,9 @@ loss and the EPE against it, from a base network whose map is spread over its wh
 from __future__ import annotations
 
 import csv
+import json
 from dataclasses import asdict, replace
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -165,3 +167,34 @@ def test_bad_settings_and_inputs_fail_cleanly(rec, base_ckpt, tmp_path):
         adapt.adapt_recording(rec, fake, CFG, progress=False, log=lambda m: None)
     assert not (cache.cache_root() / "adapt").exists() or not any(
         cache.is_done(p) for p in (cache.cache_root() / "adapt").iterdir())
+
+
+def test_infer_adapt_uses_the_adapted_weights_and_names_both(rec, base_ckpt, tmp_path, run_cli):
+    out = tmp_path / "out"
+    args = ["infer", str(rec.video), "--rectified", "--checkpoint", str(base_ckpt), "--out", str(out),
+            "--adapt", "--adapt-steps", "10", "--batch-size", "4"]
+    r = run_cli(*args)
+    assert r.exit_code == 0, r.output
+    summary = json.loads((out / "summary.json").read_text())
+    runs = [p for p in (cache.cache_root() / "adapt").iterdir() if cache.is_done(p)]
+    assert len(runs) == 1
+    adapted = runs[0] / "best.pt"
+    assert summary["checkpoint"]["sha256"] == cache.file_identity(adapted)["sha256"]
+    assert summary["adapted_from"]["sha256"] == cache.file_identity(base_ckpt)["sha256"]
+    assert summary["adapted_from"]["adapt"]["steps"] == 10
+    again = run_cli(*args)  # adapt and infer both reused
+    assert again.exit_code == 0 and "reused" in again.output
+
+
+def test_adapt_cli_prints_its_folder_and_fails_cleanly(rec, base_ckpt, run_cli):
+    r = run_cli("adapt", str(rec.video), "--rectified", "--checkpoint", str(base_ckpt), "--steps", "10",
+                "--batch-size", "4", "--holdout", "0.25")
+    assert r.exit_code == 0, r.output
+    folder = Path(r.stdout.strip().splitlines()[-1])
+    assert cache.is_done(folder) and (folder / "best.pt").is_file() and folder.parent.name == "adapt"
+    for extra, msg in ((["--holdout", "0.7"], "holdout"), (["--steps", "0"], "steps")):
+        bad = run_cli("adapt", str(rec.video), "--rectified", "--checkpoint", str(base_ckpt), *extra)
+        assert bad.exit_code == 1 and msg in bad.output and "Traceback" not in bad.output
+        assert len(bad.output.strip().splitlines()) == 1
+    missing = run_cli("adapt", "nope.mp4", "--rectified", "--checkpoint", str(base_ckpt))
+    assert missing.exit_code == 1 and "nope.mp4" in missing.output

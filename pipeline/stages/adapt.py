@@ -249,6 +249,8 @@ def run_adaptation(inp: AdaptInput, cfg: AdaptConfig, work: Path, manifest: dict
               "adapted_frames": [int(adapt_rows[0]), int(adapt_rows[-1]) + 1],
               "heldout_frames": [int(held_rows[0]), int(held_rows[-1]) + 1] if len(held_rows) else None}
     cache.write_json_atomic(work / "config.json", config)
+    ck_config = {**lm.config, "adapted_from": {"checkpoint": str(inp.checkpoint), "sha256": lm.sha256,
+                                               "recording": inp.name, "adapt": asdict(cfg)}}
     done, rows = _resume_state(work, model, optimizer)
 
     def measure_row(step: int, stats=None) -> dict:
@@ -263,7 +265,7 @@ def run_adaptation(inp: AdaptInput, cfg: AdaptConfig, work: Path, manifest: dict
 
     if not rows:
         rows = [measure_row(0)]
-        save_checkpoint(work / "best.pt", model=model, epoch=0, config=lm.config, metrics=rows)
+        save_checkpoint(work / "best.pt", model=model, epoch=0, config=ck_config, metrics=rows)
     no_aug = AugmentConfig(flip=False, colour=False)
     amp = inp.precision == "bf16"
     n_chunks = -(-cfg.steps // cfg.eval_every)
@@ -277,13 +279,10 @@ def run_adaptation(inp: AdaptInput, cfg: AdaptConfig, work: Path, manifest: dict
         rows.append(measure_row(done, stats))
         best = max(rows, key=lambda r: -1.0 if r["adapted_ssim"] is None else r["adapted_ssim"])
         if best is rows[-1]:
-            save_checkpoint(work / "best.pt", model=model, epoch=done, config=lm.config, metrics=rows)
-        save_checkpoint(work / "last.pt", model=model, optimizer=optimizer, epoch=done, config=lm.config,
+            save_checkpoint(work / "best.pt", model=model, epoch=done, config=ck_config, metrics=rows)
+        save_checkpoint(work / "last.pt", model=model, optimizer=optimizer, epoch=done, config=ck_config,
                         metrics=rows)
         write_metrics(work / "metrics.csv", rows)
-    if not (work / "last.pt").is_file():  # steps == 0 cannot happen (validated); keep outs complete anyway
-        save_checkpoint(work / "last.pt", model=model, optimizer=optimizer, epoch=done, config=lm.config,
-                        metrics=rows)
     write_metrics(work / "metrics.csv", rows)
     plot_adaptation(work / "loss.png", rows, f"adapt {inp.name} ({arch}, {cfg.loss} loss, lr {cfg.lr:g})")
     best = max(rows, key=lambda r: -1.0 if r["adapted_ssim"] is None else r["adapted_ssim"])
@@ -321,6 +320,16 @@ def adapt_recording(rec, checkpoint: str | Path, cfg: AdaptConfig = AdaptConfig(
     return res
 
 
+def adapted_model(rec, base, cfg: AdaptConfig, device: torch.device, *, progress: bool = True,
+                  log: Callable[[str], None] = print):
+    """``base`` (a ``LoadedModel`` of a checkpoint file) adapted to ``rec``: the adapted ``best.pt`` loaded
+    (its config's ``adapted_from`` names the base checkpoint)."""
+    if base.path is None:
+        raise SiamdepthError("adaptation needs a base checkpoint file")
+    res = adapt_recording(rec, base.path, cfg, device=device, progress=progress, log=log)
+    return load_model(res.folder / "best.pt", device, expect_arch=base.arch)
+
+
 def _fmt(v) -> str:
     return "n/a" if v is None else f"{v:.4f}"
 
@@ -329,4 +338,4 @@ def read_config(folder: Path) -> dict:
     return json.loads((Path(folder) / "config.json").read_text())
 
 
-__all__ = ["AdaptConfig", "adapt_recording", "adapt_stage", "split_frames", "measure", "run_adaptation"]
+__all__ = ["AdaptConfig", "adapt_recording", "adapted_model", "adapt_stage", "split_frames", "measure", "run_adaptation"]

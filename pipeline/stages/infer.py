@@ -38,6 +38,7 @@ from pipeline.errors import SiamdepthError
 from pipeline.io import cache, infer_outputs
 from pipeline.precision import pick_device, pick_precision
 from pipeline.stages import bulk, infer_stream
+from pipeline.stages.adapt import adapted_model
 
 STAGE = "infer"
 VERSION = 3  # 3: a run_stage cache entry exported to --out; table2 = metrics.pooled_ssim; name and device in params
@@ -95,11 +96,20 @@ class InferInput:
     calibration: Path | None = None
     rectified: bool = False
     frame_range: tuple[int, int] | None = None
+    ground_truth: Path | None = None  # only adaptation's measurements read it
 
     @classmethod
     def from_recording(cls, rec) -> InferInput:
         return cls(video=rec.video, layout=rec.layout, name=rec.id, right=rec.right, calibration=rec.calibration,
-                   rectified=rec.rectified, frame_range=rec.frame_range)
+                   rectified=rec.rectified, frame_range=rec.frame_range, ground_truth=rec.ground_truth)
+
+    def to_recording(self):
+        """The manifest ``Recording`` of this input (what the ingest and adapt stages read)."""
+        from pipeline.io.manifest import Recording
+
+        return Recording(id=self.name, layout=self.layout, video=Path(self.video), right=self.right,
+                         calibration=self.calibration, rectified=self.rectified, split="test",
+                         frame_range=self.frame_range, ground_truth=self.ground_truth)
 
 
 def resolve_input(video: str, *, right: Path | None, layout: str | None, calib: Path | None,
@@ -175,6 +185,7 @@ def _summary_head(stage: cache.Stage, inp: InferInput, source, rect, lm: LoadedM
     return {
         "stage": STAGE, "version": VERSION, "key": stage.key, "recording": inp.name, "fps": source.fps,
         "checkpoint": {"path": None if lm.path is None else str(Path(lm.path).resolve()), "sha256": lm.sha256},
+        "adapted_from": lm.config.get("adapted_from"),
         "model": lm.model_config, "train_config": lm.config.get("name"),
         "input": {"video": str(Path(inp.video).resolve()), "right": None if inp.right is None else str(inp.right),
                   "layout": inp.layout, "frame_range": None if inp.frame_range is None else list(inp.frame_range),
@@ -259,10 +270,10 @@ def describe(r: InferResult) -> str:
 
 
 def infer_manifest(manifest_path: str | Path, lm: LoadedModel, *, split: str | None = None,
-                   shard: tuple[int, int] = (0, 1), out_root: Path | None = None,
+                   shard: tuple[int, int] = (0, 1), out_root: Path | None = None, adapt_cfg=None,
                    log: Callable[[str], None] = print, **kw) -> list[bulk.BulkRow]:
     """Infer every recording of a manifest (this shard's share) into ``out_root/<id>``; failures are reported
-    and skipped."""
+    and skipped. ``adapt_cfg`` (an ``AdaptConfig``): adapt ``lm`` to each recording first."""
     from pipeline.io.manifest import load_manifest, select
 
     recs = select(load_manifest(manifest_path), split)
@@ -274,7 +285,9 @@ def infer_manifest(manifest_path: str | Path, lm: LoadedModel, *, split: str | N
     root = DEFAULT_OUT_ROOT if out_root is None else Path(out_root)
 
     def run_one(rec) -> bulk.BulkRow:
-        r = infer_recording(InferInput.from_recording(rec), lm, out=root / rec.id, **kw)
+        use = lm if adapt_cfg is None else adapted_model(rec, lm, adapt_cfg, kw.get("device"), log=log,
+                                                          progress=kw.get("progress", True))
+        r = infer_recording(InferInput.from_recording(rec), use, out=root / rec.id, **kw)
         return bulk.BulkRow(rec.id, r.status, r.out, r.summary["frames"], r.summary["table2"]["mean_ssim"])
 
     return bulk.run_recordings(mine, run_one, log)
@@ -284,10 +297,11 @@ def main(video: str | None, *, right: Path | None = None, layout: str | None = N
          rectified: bool = False, checkpoint: Path | None = None, out: Path | None = None,
          batch_size: int = DEFAULT_BATCH, save_raw: bool = False, size: tuple[int, int] | None = None,
          manifest_path: Path | None = None, split: str | None = None, shard: str | None = None,
-         precision: str = "auto", device: str | None = None, progress: bool = True,
+         precision: str = "auto", device: str | None = None, progress: bool = True, adapt_cfg=None,
          log: Callable[[str], None] = print) -> int:
     """``siamdepth infer``: one recording (VIDEO) or every recording of ``manifest_path`` (the CLI has checked
-    that the options fit together). Returns the exit code."""
+    that the options fit together); ``adapt_cfg`` (an ``AdaptConfig``): adapt the network to each recording
+    first (``siamdepth infer --adapt``). Returns the exit code."""
     inp = None
     if video is not None:  # bad input and a user's --out fail before a model is loaded
         inp = resolve_input(video, right=right, layout=layout, calib=calib, rectified=rectified,
@@ -303,12 +317,17 @@ def main(video: str | None, *, right: Path | None = None, layout: str | None = N
     log(f"checkpoint: {ckpt}{'' if why is None else f' ({why})'}: {cfg.get('arch')} width {cfg.get('width')}; "
         f"device {dev}, {prec}")
     kw = dict(size=size, batch_size=batch_size, save_raw=save_raw, device=dev, precision=prec, progress=progress)
+    if adapt_cfg is not None:
+        adapt_cfg.validate()
     if inp is not None:
-        r = infer_recording(inp, lm, out=out, **kw)
+        use = lm if adapt_cfg is None else adapted_model(inp.to_recording(), lm, adapt_cfg, dev, log=log,
+                                                          progress=progress)
+        r = infer_recording(inp, use, out=out, **kw)
         log(describe(r))
         log(str(r.out))
         return 0
-    rows = infer_manifest(manifest_path, lm, split=split, shard=shard_kn, out_root=out, log=log, **kw)
+    rows = infer_manifest(manifest_path, lm, split=split, shard=shard_kn, out_root=out, adapt_cfg=adapt_cfg,
+                          log=log, **kw)
     log(bulk.format_table(rows))
     failed = [r for r in rows if r.status == "failed"]
     if failed:
