@@ -21,7 +21,7 @@ CALIB ?=
 LAYOUT ?=
 CHECKPOINT ?=
 
-.PHONY: setup synth dataset train infer eval demo test test-fast lint bench clean
+.PHONY: setup synth dataset train infer eval demo calibrate test test-fast lint bench clean
 SPLIT ?=
 
 setup: $(STAMP)
@@ -59,6 +59,16 @@ infer: $(STAMP)
 
 eval: $(STAMP)
 	$(SD) eval $(MANIFEST_OPT) --split test $(foreach c,$(CHECKPOINT),--checkpoint $(c))
+
+# a stereo calibration from a checkerboard recording: VIDEO (+ LAYOUT, RIGHT) or LEFT + RIGHT image folders/globs;
+# writes CALIB (default calib.yaml) with calibration_report.json and calibration_preview.png beside it
+BOARD ?=
+SQUARE ?=
+LEFT ?=
+calibrate: $(STAMP)
+	$(SD) calibrate $(VIDEO) $(if $(LAYOUT),--layout $(LAYOUT)) $(if $(LEFT),--left '$(LEFT)') \
+	  $(if $(RIGHT),--right '$(RIGHT)') $(if $(BOARD),--board $(BOARD)) $(if $(SQUARE),--square-mm $(SQUARE)) \
+	  $(if $(CALIB),--out $(CALIB))
 
 # the whole chain on the embedded synthetic default: synth, dataset, train Basic + Siamese, infer, eval
 demo: $(STAMP)
