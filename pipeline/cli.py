@@ -521,8 +521,9 @@ def eval_cmd(manifest_path: Path | None, split: str, checkpoints: tuple[Path, ..
 def demo(pairs: int | None) -> None:
     """The whole chain on the embedded synthetic default (what `make demo` runs).
 
-    synth -> dataset -> train Siamese and Basic (cpu-default) -> infer on the held-out recording -> eval.
-    Every stage is cached: a second run only prints the results.
+    synth -> dataset -> train Basic then Siamese (cpu-default-basic, cpu-default) -> infer on the
+    held-out recording with the Siamese best.pt -> eval (Table 2, printed). Every stage is cached: a
+    second run only prints the results.
     """
     _passive_omp()
     from pipeline import demo as demo_stage
@@ -532,7 +533,8 @@ def demo(pairs: int | None) -> None:
     click.echo(f"dataset:         {res.dataset}")
     for name, folder in res.runs.items():
         click.echo(f"training run:    {folder}  ({name}: metrics.csv, loss.png, best.pt)")
-    click.echo(f"inference:       {res.infer_out}  (disparity.mp4, ssim.csv, summary.json, ssim.png, preview.png)")
+    for folder in res.infer_outs:
+        click.echo(f"inference:       {folder}  (disparity.mp4, ssim.csv, summary.json, ssim.png, preview.png)")
     click.echo(f"evaluation:      {res.eval_out}  (table2.md, table2.csv, ssim_box.png, qualitative.png)")
     click.echo(f"demo finished in {res.seconds / 60:.1f} min")
 

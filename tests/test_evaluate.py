@@ -334,3 +334,43 @@ def test_table2_mean_equals_infer_summary(tmp_path):
     assert summary["frames"] == int(row["frames"]) == 5
     assert float(row["mean_ssim"]) == pytest.approx(summary["table2"]["mean_ssim"], abs=1e-4)
     assert float(row["std_ssim"]) == pytest.approx(summary["table2"]["std_ssim"], abs=1e-4)
+
+
+@pytest.mark.slow
+def test_demo_trains_basic_then_siamese_infers_with_siamese_and_prints_table2(tmp_path, run_cli, monkeypatch):
+    """`siamdepth demo` on a tiny recording: synth, dataset and training stand in (tiny checkpoints), infer and
+    eval are the real stages. Basic trains first, infer uses the Siamese best.pt (not whatever is latest),
+    Table 2 is printed and its Siamese mean SSIM equals infer's summary.json (1e-4)."""
+    from pipeline import demo
+    from pipeline.stages import infer
+
+    manifest = make_recording(tmp_path / "rec", n=4, gt=False)
+    monkeypatch.setattr(demo, "DEFAULT_MANIFEST", manifest)
+    monkeypatch.setattr(evaluate, "DEFAULT_MANIFEST", manifest)  # the demo's Table 2 goes to outputs/eval
+    monkeypatch.setattr(demo.synth, "generate", lambda *a, **k: (manifest, False))
+    monkeypatch.setattr(demo.sample, "build_dataset", lambda m, pairs, seed, log: tmp_path / "dataset")
+    trained = []
+
+    def fake_train(cfg, dataset, resume=False):
+        assert dataset == tmp_path / "dataset" and resume
+        trained.append(cfg.model.arch)
+        run = tmp_path / "runs" / cfg.name
+        make_checkpoint(run / "best.pt", arch=cfg.model.arch, width=cfg.model.width, seed=len(trained))
+        return run
+
+    monkeypatch.setattr(demo.train, "main", fake_train)
+    monkeypatch.chdir(tmp_path)
+    r = run_cli("demo", "--pairs", "10")
+    assert r.exit_code == 0, r.output
+    assert trained == ["basic", "siamese"]
+    summary = json.loads((tmp_path / infer.DEFAULT_OUT_ROOT / "tiny" / "summary.json").read_text())
+    siamese = tmp_path / "runs" / demo.SIAMESE / "best.pt"
+    assert summary["checkpoint"]["sha256"] == cache.file_identity(siamese)["sha256"]
+    rows = read_csv(tmp_path / evaluate.DEFAULT_OUT / "table2.csv")
+    measured = [x["method"] for x in rows if x["source"] == "measured"]
+    assert [m.split("-")[0] for m in measured][-2:] == ["Siamese", "Basic"]  # after the matchers
+    printed = [ln.split("|")[1].strip(" *") for ln in r.stdout.splitlines() if ln.startswith("| ")]
+    assert set(measured) <= set(printed)  # Table 2 printed, the networks' own rows included
+    (row,) = [x for x in rows if x["source"] == "measured" and x["method"].startswith("Siamese")]
+    assert float(row["mean_ssim"]) == pytest.approx(summary["table2"]["mean_ssim"], abs=1e-4)
+    assert f"evaluation:      {evaluate.DEFAULT_OUT}" in r.stdout
