@@ -92,7 +92,9 @@ def synth(out: Path | None, use_default: bool, recordings: int | None, frames: i
 
     Each recording gets raw (distorted, unrectified) H.264 video, calib.yaml (OpenCV M1 D1 M2 D2 R T),
     gt_disparity.npz (rectified disparity x256 as uint16, 0 = invalid, with occlusion masks) and
-    scene.json. OUT/synthetic.toml lists them. A complete set with the same settings is left as it is.
+    scene.json. OUT/synthetic.toml lists them. Each recording is rendered once into the cache
+    (<cache>/synth/<key>/) and OUT holds hardlinks to it; a complete set with the same settings is left
+    as it is, and a changed setting renders only the recordings it changes.
     """
     from pipeline import synth as synth_stage
 

@@ -249,3 +249,24 @@ def test_export_folder_copies_claims_and_refuses_foreign(tmp_path):
         cache.export_folder(s.folder, out, owned, "a toy output", ".mine")
     assert (out / "notes.txt").read_text() == "the user's"
     assert not [p for p in out.parent.iterdir() if p.name.startswith(".")]  # no temporary left behind
+
+
+def test_export_folder_link_hardlinks_instead_of_copying(tmp_path, monkeypatch):
+    s = _stage()
+    cache.run_stage(s, _writer([]))
+    owned = lambda p: p.name == "out.txt"  # noqa: E731
+    linked, copied = tmp_path / "linked", tmp_path / "copied"
+    cache.export_folder(s.folder, linked, owned, "a toy output", link=True)
+    cache.export_folder(s.folder, copied, owned, "a toy output")
+    src = (s.folder / "out.txt").stat()
+    assert (linked / "out.txt").stat().st_ino == src.st_ino and src.st_nlink == 2
+    assert (copied / "out.txt").stat().st_ino != src.st_ino
+    assert not (linked / "manifest.json").exists()
+
+    def no_links(a, b):
+        raise OSError(18, "Invalid cross-device link")
+
+    monkeypatch.setattr(cache.os, "link", no_links)  # another file system: a copy instead
+    cache.export_folder(s.folder, tmp_path / "other-device", owned, "a toy output", link=True)
+    assert (tmp_path / "other-device" / "out.txt").read_text() == "3"
+    assert (tmp_path / "other-device" / "out.txt").stat().st_ino != src.st_ino

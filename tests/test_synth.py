@@ -1,4 +1,5 @@
-"""Synthetic recordings: ground-truth consistency, geometry, determinism, atomic writes, manifest, CLI."""
+"""Synthetic recordings: ground-truth consistency, geometry, determinism, the stage (cache entries exported
+into the set folder: reuse, killed runs, changed settings, hardlinks), manifest, CLI."""
 from __future__ import annotations
 
 import hashlib
@@ -10,7 +11,8 @@ import numpy as np
 import pytest
 
 from pipeline import synth
-from pipeline.io import calib, manifest, video
+from pipeline.errors import SiamdepthError
+from pipeline.io import cache, calib, manifest, video
 
 REPO = Path(__file__).resolve().parents[1]
 TINY = synth.SynthConfig(recordings=2, frames=3, size=(64, 32), seed=5)
@@ -35,9 +37,18 @@ def _files(folder: Path) -> dict[str, str]:
 
 @pytest.fixture(scope="module")
 def tiny_set(tmp_path_factory) -> Path:
-    out = tmp_path_factory.mktemp("synth") / "set"
-    synth.generate(TINY, out, progress=False, jobs=1)
-    return out
+    root = tmp_path_factory.mktemp("synth")
+    with pytest.MonkeyPatch.context() as mp:  # built before the per-test cache root: give it its own
+        mp.setenv(cache.ENV_CACHE, str(root / "cache"))
+        synth.generate(TINY, root / "set", progress=False, jobs=1)
+    return root / "set"
+
+
+def _entries(root: Path) -> tuple[list[str], list[str]]:
+    """Done entries and temporary folders of the synth stage under the cache ``root``."""
+    d = root / synth.STAGE
+    names = sorted(p.name for p in d.iterdir() if p.is_dir()) if d.is_dir() else []
+    return [n for n in names if not n.startswith(".")], [n for n in names if n.startswith(".")]
 
 
 # --- ground truth ---------------------------------------------------------------------------------
@@ -165,11 +176,13 @@ def test_same_seed_same_files_different_seed_differs(tiny_set, tmp_path):
         assert a[name] != b[name]
 
 
-def test_complete_set_is_kept_and_killed_run_resumes(tmp_path, monkeypatch):
+def test_complete_set_is_kept_and_killed_run_resumes(tmp_path, monkeypatch, isolated_cache):
     out = tmp_path / "set"
     real = synth.write.write_recording
+    rendered = []
 
     def dies_on_second(cfg, spec, folder, **kw):
+        rendered.append(spec.id)
         if spec.index == 1:
             (folder / "stereo.mp4").write_bytes(b"half")
             raise KeyboardInterrupt  # as if killed mid-recording
@@ -178,22 +191,70 @@ def test_complete_set_is_kept_and_killed_run_resumes(tmp_path, monkeypatch):
     monkeypatch.setattr(synth.write, "write_recording", dies_on_second)
     with pytest.raises(KeyboardInterrupt):
         synth.generate(TINY, out, progress=False)
-    assert (out / "synth00" / "scene.json").is_file()
-    assert not (out / "synth01").exists() and not list(out.glob(".synth01.tmp-*"))
+    assert (out / "synth00" / "scene.json").is_file()  # finished and exported before the kill
+    assert not (out / "synth01").exists() and not list(out.glob(".synth01.*"))
     assert not (out / synth.DONE_NAME).exists() and not (out / synth.MANIFEST_NAME).exists()
     assert not synth.is_complete(TINY, out)
+    done, temporary = _entries(isolated_cache)
+    assert done == [synth.recording_stage(TINY, synth.recording_specs(TINY)[0]).key] and not temporary
     first = (out / "synth00" / "stereo.mp4").stat().st_mtime_ns
 
-    monkeypatch.setattr(synth.write, "write_recording", real)
+    rendered.clear()
+    monkeypatch.setattr(synth.write, "write_recording",
+                        lambda cfg, spec, folder, **kw: rendered.append(spec.id) or real(cfg, spec, folder, **kw))
     _, made = synth.generate(TINY, out, progress=False)
-    assert made and synth.is_complete(TINY, out)
-    assert (out / "synth00" / "stereo.mp4").stat().st_mtime_ns == first  # finished recording kept
-    calls = []
-    monkeypatch.setattr(synth.write, "write_recording", lambda *a, **k: calls.append(a))
+    assert made and synth.is_complete(TINY, out) and rendered == ["synth01"]  # the finished one is reused
+    assert (out / "synth00" / "stereo.mp4").stat().st_mtime_ns == first
+    rendered.clear()
     _, made = synth.generate(TINY, out, progress=False)
-    assert not made and not calls
+    assert not made and not rendered  # an identical rerun does nothing
     # other settings: not complete any more
     assert not synth.is_complete(synth.SynthConfig(recordings=2, frames=4, size=(64, 32), seed=5), out)
+
+
+def test_set_folder_hardlinks_the_cache_entries(tmp_path, monkeypatch, isolated_cache):
+    out = tmp_path / "set"
+    synth.generate(TINY, out, progress=False)
+    spec = synth.recording_specs(TINY)[1]
+    entry = synth.recording_stage(TINY, spec).folder
+    assert cache.read_manifest(entry)["recording"] == spec.id
+    for name in synth.write.recording_files(spec):
+        linked, cached = (out / spec.id / name).stat(), (entry / name).stat()
+        assert linked.st_ino == cached.st_ino and cached.st_nlink == 2  # one copy on disk
+    assert not (out / spec.id / "manifest.json").exists()
+    # the set folder deleted: exported again from the cache, nothing rendered
+    rendered = []
+    monkeypatch.setattr(synth.write, "write_recording", lambda *a, **k: rendered.append(a))
+    import shutil
+    shutil.rmtree(out)
+    _, made = synth.generate(TINY, out, progress=False)
+    assert made and not rendered and synth.is_complete(TINY, out)
+
+
+def test_changed_setting_renders_only_what_depends_on_it(tmp_path, monkeypatch, isolated_cache):
+    out = tmp_path / "set"
+    synth.generate(TINY, out, progress=False)
+    real, rendered = synth.write.write_recording, []
+    monkeypatch.setattr(synth.write, "write_recording",
+                        lambda cfg, spec, folder, **kw: rendered.append(spec.id) or real(cfg, spec, folder, **kw))
+    more = synth.SynthConfig(recordings=3, frames=3, size=(64, 32), seed=5)  # synth00 keeps its spec
+    assert synth.recording_specs(more)[0] == synth.recording_specs(TINY)[0]
+    _, made = synth.generate(more, out, progress=False)
+    assert made and rendered == ["synth01", "synth02"] and synth.is_complete(more, out)
+    assert [r.split for r in manifest.load_manifest(out / "synthetic.toml")] == ["train", "train", "test"]
+    rendered.clear()
+    _, made = synth.generate(TINY, out, progress=False)  # back: both entries are in the cache
+    assert made and not rendered and synth.is_complete(TINY, out)
+    assert len(_entries(isolated_cache)[0]) == 4
+
+
+def test_recording_folder_holding_a_users_file_is_refused(tmp_path, isolated_cache):
+    out = tmp_path / "set"
+    (out / "synth00").mkdir(parents=True)
+    (out / "synth00" / "notes.txt").write_text("mine")
+    with pytest.raises(SiamdepthError, match="notes.txt"):
+        synth.generate(TINY, out, progress=False)
+    assert (out / "synth00" / "notes.txt").read_text() == "mine" and not (out / synth.DONE_NAME).exists()
 
 
 # --- manifests ---------------------------------------------------------------------------------------

@@ -337,17 +337,28 @@ def publish_folder(tmp: Path, out: Path) -> None:
     shutil.rmtree(old, ignore_errors=True)
 
 
+def _link_or_copy(src: str, dst: str) -> None:
+    """Hardlink ``src`` to ``dst``; copy it where the file system refuses (another device, no links)."""
+    try:
+        os.link(src, dst)
+    except OSError:
+        shutil.copy2(src, dst)
+
+
 def export_folder(src: Path, out: Path, owned: Callable[[Path], bool], what: str, marker: str | None = None,
-                  marker_body: dict | None = None) -> None:
+                  marker_body: dict | None = None, *, link: bool = False) -> None:
     """Copy the finished cache folder ``src`` (its files, not its ``manifest.json``) to the user's ``out``:
     refused (``check_replaceable``) when ``out`` holds anything else; written beside ``out`` and swapped in
-    (``publish_folder``); ``marker`` (a file name) is written with ``marker_body`` to claim the folder."""
+    (``publish_folder``); ``marker`` (a file name) is written with ``marker_body`` to claim the folder.
+    ``link=True`` hardlinks the files instead (one copy on disk for large outputs; a file changed in place
+    in ``out`` then changes in the cache entry too), copying only where the file system cannot link."""
     out = Path(out)
     check_replaceable(out, owned, what, marker)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.parent / f".{out.name}.tmp-{uuid.uuid4().hex[:8]}"
     try:
-        shutil.copytree(src, tmp, ignore=shutil.ignore_patterns(MANIFEST))
+        shutil.copytree(src, tmp, ignore=shutil.ignore_patterns(MANIFEST),
+                        copy_function=_link_or_copy if link else shutil.copy2)
         if marker is not None:
             write_json_atomic(tmp / marker, marker_body or {})
         publish_folder(tmp, out)

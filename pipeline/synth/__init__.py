@@ -58,13 +58,17 @@ from pipeline.synth.scene import Scene, build_scene, rig_pose
 from pipeline.synth.write import (
     DONE_NAME,
     MANIFEST_NAME,
+    STAGE,
     default_jobs,
     generate,
     is_complete,
+    recording_stage,
+    render_recording,
     write_recording,
 )
 
-__all__ = ["DEFAULT", "DEFAULT_OUT", "DEPTH_RANGE_MM", "DONE_NAME", "FPS", "GT_SCALE", "MANIFEST_NAME", "VERSION",
-           "RecordingSpec", "Scene", "SceneParams", "SynthConfig", "build_scene", "default_jobs",
+__all__ = ["DEFAULT", "DEFAULT_OUT", "DEPTH_RANGE_MM", "DONE_NAME", "FPS", "GT_SCALE", "MANIFEST_NAME", "STAGE",
+           "VERSION", "RecordingSpec", "Scene", "SceneParams", "SynthConfig", "build_scene", "default_jobs",
            "default_manifest_text", "draw_scene_params", "generate", "is_complete", "manifest_text",
-           "recording_specs", "render_ideal_pair", "rig_pose", "write_recording"]
+           "recording_specs", "recording_stage", "render_ideal_pair", "render_recording", "rig_pose",
+           "write_recording"]

@@ -1,5 +1,13 @@
 """Writing recordings and sets: ``write_recording`` renders one recording's files, ``generate`` a set.
 
+Each recording is a cache entry of the stage ``synth`` (``recording_stage``: params = everything its files
+depend on, no deps), built by ``cache.run_stage`` (one lock per recording, a temporary folder, ``manifest.json``
+last, renamed into place, reused when done). The set folder (``--out``, ``data/synthetic`` by default) is an
+export of those entries: ``<out>/<id>/`` hardlinks the entry's files (``cache.export_folder(link=True)``, so
+the recordings are on disk once), then ``<out>/synthetic.toml`` and, last, ``<out>/synth.json`` (the set is
+complete) are written. An identical rerun finds ``synth.json`` and the recordings in place and does nothing;
+a changed setting renders only the recordings whose entry it changes.
+
 Determinism: everything derives from ``(seed, recording index)``; the H.264 encoder runs with one thread,
 the npz entries carry a fixed timestamp, ``scene.json`` holds no time: the same seed gives byte-identical
 files (on the same machine and library versions).
@@ -34,8 +42,21 @@ from pipeline.synth.params import (
 from pipeline.synth.render import _crop, _gt, _raw_from_canvas, _render_canvas, draw_scene_params
 from pipeline.synth.scene import build_scene
 
+STAGE = "synth"
 MANIFEST_NAME = "synthetic.toml"
 DONE_NAME = "synth.json"  # written last: the set is complete
+
+
+def recording_files(spec: RecordingSpec) -> list[str]:
+    """The files of one recording, ``scene.json`` (written last) at the end."""
+    return [*spec.videos, "calib.yaml", "gt_disparity.npz", "scene.json"]
+
+
+def recording_stage(cfg: SynthConfig, spec: RecordingSpec) -> cache.Stage:
+    """The cache entry of one recording: its files depend on the set's seed, frames, size and fps and on the
+    recording's spec (id, index, layout, split, instrument), and read nothing."""
+    params = {"seed": cfg.seed, "frames": cfg.frames, "size": list(cfg.size), "fps": cfg.fps, "spec": asdict(spec)}
+    return cache.Stage(STAGE, VERSION, params, {}, tuple(recording_files(spec)))
 
 
 def _save_npz(path: Path, arrays: dict) -> None:
@@ -47,11 +68,6 @@ def _save_npz(path: Path, arrays: dict) -> None:
             buf = io.BytesIO()
             np.lib.format.write_array(buf, np.asanyarray(arr), allow_pickle=False)
             zf.writestr(info, buf.getvalue(), compresslevel=3)
-
-
-def _recording_key(cfg: SynthConfig, spec: RecordingSpec) -> str:
-    return cache.hash_obj({"version": VERSION, "seed": cfg.seed, "frames": cfg.frames, "size": list(cfg.size),
-                           "fps": cfg.fps, "spec": asdict(spec)})[:20]
 
 
 def write_recording(cfg: SynthConfig, spec: RecordingSpec, folder: Path, on_frame=None, noise: bool = True,
@@ -94,7 +110,7 @@ def write_recording(cfg: SynthConfig, spec: RecordingSpec, folder: Path, on_fram
             wr.close()
     _save_npz(folder / "gt_disparity.npz", {**gt, "scale": np.array(GT_SCALE, np.int32)})
     info = {
-        "key": _recording_key(cfg, spec), "version": VERSION, "id": spec.id, "split": spec.split,
+        "key": recording_stage(cfg, spec).key, "version": VERSION, "id": spec.id, "split": spec.split,
         "layout": spec.layout, "files": spec.videos + ["calib.yaml", "gt_disparity.npz"],
         "frames": cfg.frames, "fps": cfg.fps, "view_size": list(cfg.size),
         "rectified": {"focal_px": scene.f, "baseline_mm": scene.baseline, "cx": scene.cx, "cy": scene.cy},
@@ -108,18 +124,30 @@ def write_recording(cfg: SynthConfig, spec: RecordingSpec, folder: Path, on_fram
     return info
 
 
+def render_recording(cfg: SynthConfig, spec: RecordingSpec, on_frame=None) -> cache.StageResult:
+    """The recording's cache entry: rendered (``write_recording``) through ``cache.run_stage``, or reused."""
+    def work(folder: Path, manifest: dict) -> None:
+        manifest["recording"] = spec.id
+        write_recording(cfg, spec, folder, on_frame=on_frame)
+
+    return cache.run_stage(recording_stage(cfg, spec), work)
+
+
 def _set_record(cfg: SynthConfig) -> dict:
     specs = recording_specs(cfg)
     return {"version": VERSION, "config": {**asdict(cfg), "size": list(cfg.size)},
-            "recordings": {s.id: _recording_key(cfg, s) for s in specs},
+            "recordings": {s.id: recording_stage(cfg, s).key for s in specs},
             "manifest_sha256": hashlib.sha256(manifest_text(cfg).encode()).hexdigest()}
 
 
-def _recording_done(folder: Path, key: str) -> bool:
+def _recording_done(cfg: SynthConfig, spec: RecordingSpec, out: Path) -> bool:
+    """``out/<id>`` holds the recording's files, exported from its current cache entry."""
+    folder = out / spec.id
     try:
-        return json.loads((folder / "scene.json").read_text()).get("key") == key
-    except (OSError, ValueError):
+        key = json.loads((folder / "scene.json").read_text()).get("key")
+    except (OSError, ValueError, AttributeError):
         return False
+    return key == recording_stage(cfg, spec).key and all((folder / f).is_file() for f in recording_files(spec))
 
 
 def is_complete(cfg: SynthConfig, out: Path) -> bool:
@@ -130,8 +158,7 @@ def is_complete(cfg: SynthConfig, out: Path) -> bool:
             return False
     except (OSError, ValueError):
         return False
-    return (out / MANIFEST_NAME).is_file() and all(
-        _recording_done(out / s.id, _recording_key(cfg, s)) for s in recording_specs(cfg))
+    return (out / MANIFEST_NAME).is_file() and all(_recording_done(cfg, s, out) for s in recording_specs(cfg))
 
 
 def default_jobs() -> int:
@@ -139,12 +166,7 @@ def default_jobs() -> int:
     return max(1, min(8, os.cpu_count() or 1))
 
 
-def generate(cfg: SynthConfig, out: str | Path, progress: bool = True, jobs: int = 1) -> tuple[Path, bool]:
-    """Write the set into ``out``: ``out/<id>/...`` per recording, ``out/synthetic.toml`` (paths relative to
-    it) and, last, ``out/synth.json``. Each recording is written into a temporary folder and renamed into
-    place; recordings already finished with the same settings are kept (a killed run resumes). ``jobs``
-    recordings are rendered in parallel processes (the files do not depend on it).
-    Returns ``(manifest path, made)``; ``made`` is False when the set was already complete."""
+def _set_folder(out: str | Path) -> Path:
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise SiamdepthError("exists and is not a folder", out)
@@ -152,21 +174,43 @@ def generate(cfg: SynthConfig, out: str | Path, progress: bool = True, jobs: int
         out.mkdir(parents=True, exist_ok=True)
     except OSError as e:
         raise SiamdepthError(f"cannot create the output folder ({e.strerror})", out) from None
+    return out
+
+
+def _export(cfg: SynthConfig, spec: RecordingSpec, out: Path) -> None:
+    """``out/<id>`` = hardlinks of the recording's cache entry (refused where it holds other files)."""
+    names = set(recording_files(spec))
+    cache.export_folder(recording_stage(cfg, spec).folder, out / spec.id, lambda p: p.name in names,
+                        "a siamdepth synth recording", link=True)
+
+
+def generate(cfg: SynthConfig, out: str | Path, progress: bool = True, jobs: int = 1) -> tuple[Path, bool]:
+    """Write the set into ``out`` (see the module doc): ``out/<id>/...`` per recording, ``out/synthetic.toml``
+    (paths relative to it) and, last, ``out/synth.json``. Recordings missing from the cache are rendered,
+    ``jobs`` in parallel processes (the files do not depend on it), and each is exported as soon as it is done,
+    so a killed run keeps what it finished. Returns ``(manifest path, made)``; ``made`` is False when the set
+    was already complete."""
+    out = _set_folder(out)
     with cache.file_lock(out / ".synth.lock"):
         if is_complete(cfg, out):
             return out / MANIFEST_NAME, False
         (out / DONE_NAME).unlink(missing_ok=True)
-        for stale in out.glob(".synth*.tmp-*"):
+        for stale in [*out.glob(".synth*.tmp-*"), *out.glob(".synth*.old-*")]:  # a killed export's leftovers
             shutil.rmtree(stale, ignore_errors=True)
-        todo = [s for s in recording_specs(cfg) if not _recording_done(out / s.id, _recording_key(cfg, s))]
+        specs = [s for s in recording_specs(cfg) if not _recording_done(cfg, s, out)]
+        todo = [s for s in specs if not cache.is_done(recording_stage(cfg, s).folder)]
+        for spec in specs:
+            if spec not in todo:
+                _export(cfg, spec, out)
         bar = tqdm(total=len(todo) * cfg.frames, desc=f"synth {len(todo)} recordings", unit="frame",
                    disable=not progress or not todo, smoothing=0.05)
         try:
             if jobs <= 1 or len(todo) <= 1:
                 for spec in todo:
-                    _write_into(cfg, spec, out, bar.update)
+                    render_recording(cfg, spec, bar.update)
+                    _export(cfg, spec, out)
             else:
-                _generate_parallel(cfg, todo, out, min(jobs, len(todo)), bar)
+                _render_parallel(cfg, todo, min(jobs, len(todo)), bar, lambda spec: _export(cfg, spec, out))
         finally:
             bar.close()
         _write_atomic(out / MANIFEST_NAME, manifest_text(cfg))
@@ -174,41 +218,29 @@ def generate(cfg: SynthConfig, out: str | Path, progress: bool = True, jobs: int
     return out / MANIFEST_NAME, True
 
 
-def _write_into(cfg: SynthConfig, spec: RecordingSpec, out: Path, on_frame=None) -> None:
-    """Render ``spec`` into a temporary folder beside ``out/<id>`` and rename it into place."""
-    tmp = out / f".{spec.id}.tmp-{uuid.uuid4().hex[:8]}"
-    tmp.mkdir()
-    try:
-        write_recording(cfg, spec, tmp, on_frame=on_frame)
-        folder = out / spec.id
-        if folder.exists():
-            shutil.rmtree(folder)
-        os.rename(tmp, folder)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-
-
-def _worker(cfg: SynthConfig, spec: RecordingSpec, out: str, queue) -> str:
+def _worker(cfg: SynthConfig, spec: RecordingSpec, root: str, queue) -> RecordingSpec:
     cv2.setNumThreads(1)  # one process per core already
-    _write_into(cfg, spec, Path(out), lambda n=1: queue.put(n))
-    return spec.id
+    cache.set_cache_root(root)  # a spawned process does not inherit --cache-dir
+    render_recording(cfg, spec, lambda n=1: queue.put(n))
+    return spec
 
 
-def _generate_parallel(cfg: SynthConfig, todo: list, out: Path, jobs: int, bar) -> None:
+def _render_parallel(cfg: SynthConfig, todo: list, jobs: int, bar, on_done) -> None:
+    """Render ``todo`` in ``jobs`` spawned processes; ``on_done(spec)`` in this process as each finishes."""
     import multiprocessing as mp
     import queue as queue_mod
     from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 
     ctx = mp.get_context("spawn")
+    root = str(cache.cache_root())
     with ctx.Manager() as manager, ProcessPoolExecutor(jobs, mp_context=ctx) as pool:
         q = manager.Queue()
-        pending = {pool.submit(_worker, cfg, spec, str(out), q) for spec in todo}
+        pending = {pool.submit(_worker, cfg, spec, root, q) for spec in todo}
         try:
             while pending:
                 done, pending = wait(pending, timeout=0.5, return_when=FIRST_COMPLETED)
                 for fut in done:
-                    fut.result()  # re-raise a worker's error
+                    on_done(fut.result())  # re-raises a worker's error
                 try:
                     while True:
                         bar.update(q.get_nowait())
