@@ -308,10 +308,7 @@ def train(dataset_dir, config_name, arch, preset, width, epochs, batch_size, lr,
     """
     import os
 
-    # Idle OpenMP threads sleep instead of spinning. Measured on the 2-core machine with one other busy
-    # process: 1.4 pairs/s with spinning threads vs 15.6 with passive ones (18 with 1 thread). Only takes
-    # effect before torch is first imported, i.e. from the console entry; the user's setting wins.
-    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+    _passive_omp()  # idle OpenMP workers sleep instead of spinning: other processes share the cores
     from pipeline.config import load_config
     from pipeline.stages import train as train_stage
 
@@ -323,8 +320,7 @@ def train(dataset_dir, config_name, arch, preset, width, epochs, batch_size, lr,
         if dataset_dir is None:
             raise SiamdepthError("no dataset found; run `siamdepth dataset` or pass --dataset",
                                  train_stage.cache.cache_root() / "dataset")
-    stop = os.environ.get("SIAMDEPTH_STOP_AFTER_EPOCH")  # testing aid: stop like a kill after epoch N
-    folder = train_stage.main(cfg, dataset_dir, resume=resume, stop_after_epoch=int(stop) if stop else None)
+    folder = train_stage.main(cfg, dataset_dir, resume=resume)
     if int(os.environ.get("RANK", "0")) == 0:
         click.echo(str(folder))
 

@@ -1,12 +1,14 @@
-"""Two CPU ranks (gloo) through the real training entry (``train.fit``, with torchrun's environment
+"""Two CPU ranks (gloo) through the real training entry (``train.main``, with torchrun's environment
 variables) end with identical weights, equal to one process with the same global batch.
 
-Batch norm is synchronised across ranks (``train.CPUSyncBatchNorm``): with per-rank statistics the runs
+Batch norm is synchronised across ranks (``distributed.CPUSyncBatchNorm``): with per-rank statistics the runs
 would differ by far more than rounding. The comparison runs in float64: in float32 a rounding-level
 difference (summation order of the all-reduce) can move a max-pool argmax among tied ReLU zeros, and
 max-unpooling then puts an O(1) decoder value at another pixel, so two float32 runs that differ only by
 rounding drift apart visibly within a few Adam steps (perturbing the input by 1e-7 does the same to a
-single process). In float64 that does not happen and the runs agree to ~1e-9.
+single process). In float64 that does not happen and the runs agree to ~1e-9: both runs build their network
+through a patched ``train.build_model`` that makes it float64 (and keeps it, to read its trained weights), with
+``precision = "fp32"`` (no autocast).
 """
 from __future__ import annotations
 
@@ -18,9 +20,10 @@ import torch.multiprocessing as mp
 from helpers import make_pair_dataset, tiny_config
 
 from models.stereo import StereoNet
+from pipeline import distributed
 from pipeline.checkpoint import load_checkpoint
 from pipeline.io import cache
-from pipeline.stages import train
+from pipeline.stages import train, train_loop
 
 # the tiny dataset's pairs are uniform shifts: a constant map is the right answer, and train warns about it
 pytestmark = pytest.mark.filterwarnings("ignore:.*spatially constant:pipeline.errors.SiamdepthWarning")
@@ -34,6 +37,20 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
+def float64_networks(setattr_=setattr) -> list:
+    """Patch ``train.build_model`` (with ``setattr_``: ``monkeypatch.setattr`` in the test process) to build
+    float64 networks; returns the list that receives each one built."""
+    real, built = train.build_model, []
+
+    def build(cfg):
+        net = real(cfg).double()
+        built.append(net)
+        return net
+
+    setattr_(train, "build_model", build)
+    return built
+
+
 def _worker(rank: int, world: int, port: int, cfg, ds, cache_dir, out_dir) -> None:
     import os
 
@@ -41,15 +58,18 @@ def _worker(rank: int, world: int, port: int, cfg, ds, cache_dir, out_dir) -> No
                        "MASTER_ADDR": "127.0.0.1", "MASTER_PORT": str(port)})
     torch.set_num_threads(1)
     cache.set_cache_root(cache_dir)
-    res = train.fit(cfg, ds, progress=False, dtype=torch.float64)
-    torch.save({k: v.detach().cpu() for k, v in res.model.state_dict().items()}, out_dir / f"rank{rank}.pt")
+    built = float64_networks()  # a spawned process of its own: the patch dies with it
+    folder = train.main(cfg, ds, progress=False)
+    torch.save({k: v.detach().cpu() for k, v in built[0].state_dict().items()}, out_dir / f"rank{rank}.pt")
     if rank == 0:
-        (out_dir / "run_dir.txt").write_text(str(res.run_dir))
+        (out_dir / "run_dir.txt").write_text(str(folder))
 
 
-def test_two_ranks_equal_one_process(tmp_path):
+@pytest.mark.slow
+def test_two_ranks_equal_one_process(tmp_path, monkeypatch):
     ds = make_pair_dataset(tmp_path / "data", n_train=32, n_val=4, n_test=4)
-    cfg = tiny_config(epochs=1, steps_per_epoch=STEPS, batch_size=8)  # 4 pairs per rank, augmentation on
+    # 4 pairs per rank, augmentation on; float64 networks never autocast
+    cfg = tiny_config(epochs=1, steps_per_epoch=STEPS, batch_size=8, precision="fp32")
     ddp_cache = tmp_path / "ddp-cache"
     mp.spawn(_worker, args=(2, _free_port(), cfg, ds, ddp_cache, tmp_path), nprocs=2, join=True)
     r0, r1 = torch.load(tmp_path / "rank0.pt"), torch.load(tmp_path / "rank1.pt")
@@ -68,10 +88,11 @@ def test_two_ranks_equal_one_process(tmp_path):
     torch.set_num_threads(1)
     try:
         cache.set_cache_root(tmp_path / "single-cache")
-        single = train.fit(cfg, ds, progress=False, dtype=torch.float64)
+        built = float64_networks(monkeypatch.setattr)
+        single = train.main(cfg, ds, progress=False)
     finally:
         torch.set_num_threads(n)
-    ref = single.model.state_dict()
+    ref = built[0].state_dict()
     torch.manual_seed(cfg.seed)
     init = StereoNet(cfg.model).double().state_dict()
     for k in r0:
@@ -82,7 +103,7 @@ def test_two_ranks_equal_one_process(tmp_path):
             assert torch.equal(r0[k], ref[k]), k  # num_batches_tracked
     assert int(r0["autoencoder.conv1_1.bn.num_batches_tracked"]) == STEPS
     # the logged (all-reduced) epoch losses and the evaluation agree too (models.losses works in float32)
-    ddp_rows, one_rows = (load_checkpoint(d / "last.pt")["metrics"] for d in (run_dir, single.run_dir))
+    ddp_rows, one_rows = (load_checkpoint(d / "last.pt")["metrics"] for d in (run_dir, single))
     for a, b in zip(ddp_rows, one_rows, strict=True):
         for col in ("loss", "l_l", "l_r", "l_c", "val_ssim", "test_ssim"):
             assert (a[col] is None and b[col] is None) or a[col] == pytest.approx(b[col], rel=1e-6), col
@@ -96,8 +117,8 @@ def test_batch_must_divide_over_ranks(world, batch, tmp_path):
     from pipeline.io import shards
 
     with pytest.raises(SiamdepthError, match="not divisible by the 3 ranks"):
-        train.make_loader(shards.PairDataset(ds), tiny_config(batch_size=batch), train.DistInfo(0, world, 0),
-                          torch.device("cpu"))
+        train_loop.make_loader(shards.PairDataset(ds), tiny_config(batch_size=batch),
+                               distributed.DistInfo(0, world, 0), torch.device("cpu"))
 
 
 def _bn_worker(rank: int, world: int, port: int, x, out_dir) -> None:
@@ -108,7 +129,7 @@ def _bn_worker(rank: int, world: int, port: int, x, out_dir) -> None:
     os.environ.update({"MASTER_ADDR": "127.0.0.1", "MASTER_PORT": str(port)})
     dist.init_process_group("gloo", rank=rank, world_size=world)
     try:
-        bn = train.CPUSyncBatchNorm(x.shape[1]).train()
+        bn = distributed.CPUSyncBatchNorm(x.shape[1]).train()
         half = x.chunk(world)[rank].to(torch.bfloat16)  # what a conv hands on under CPU bf16 autocast
         with torch.autocast("cpu", dtype=torch.bfloat16):
             y = bn(half)
@@ -118,6 +139,7 @@ def _bn_worker(rank: int, world: int, port: int, x, out_dir) -> None:
         dist.destroy_process_group()
 
 
+@pytest.mark.slow
 def test_cpu_sync_batchnorm_keeps_float32_statistics_under_bf16(tmp_path):
     """Under bf16 autocast the synchronised BN's statistics are float32, as ``nn.BatchNorm2d``'s are: its
     output and running statistics over 2 ranks match one BatchNorm2d over the whole (bf16-rounded) batch."""

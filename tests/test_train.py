@@ -1,6 +1,6 @@
-"""Training stage: config presets, augmentation, a tiny run, caching, resume, NaN stop, CLI.
+"""Training stage: config presets, augmentation, a tiny run, caching, latest pointers, resume, NaN stop, CLI.
 
-The tiny dataset is built here in the dataset stage's documented format (manifest.json + train/val
+The tiny dataset (``helpers.make_pair_dataset``) is in the dataset stage's documented format (manifest.json + train/val
 shards of uint8 (N, 2, H, W, 3), a test recording's ingest folder with frames.npy), from random smooth
 textures where the right view is the left shifted by a known integer disparity:
 I_l(x) = T(x), I_r(x) = T(x + d), so that I_l(x) = I_r(x - d) (positive disparity d).
@@ -10,6 +10,7 @@ from __future__ import annotations
 import csv
 import dataclasses
 import json
+import shutil
 
 import numpy as np
 import pytest
@@ -21,7 +22,7 @@ from pipeline.checkpoint import load_checkpoint, load_model
 from pipeline.config import AugmentConfig, load_config, preset_names
 from pipeline.errors import SiamdepthError, SiamdepthWarning
 from pipeline.io import cache
-from pipeline.stages import train
+from pipeline.stages import train, train_loop
 
 # the tiny dataset's pairs are uniform shifts: a constant map is the right answer, and train warns about it
 pytestmark = pytest.mark.filterwarnings("ignore:.*spatially constant:pipeline.errors.SiamdepthWarning")
@@ -192,6 +193,22 @@ def test_colour_augmentation_same_for_both_views_and_deterministic():
 # the stage
 
 
+class Killed(BaseException):
+    """What a kill looks like to the code around the loop: an exception no handler catches."""
+
+
+def kill_in_epoch(monkeypatch, n: int, exc: type[BaseException] = Killed) -> None:
+    """Make the run die when epoch ``n`` (0-based) starts, after epochs 0..n-1 were checkpointed."""
+    real = train.train_one_epoch
+
+    def dying(*args, epoch, **kw):
+        if epoch >= n:
+            raise exc()
+        return real(*args, epoch=epoch, **kw)
+
+    monkeypatch.setattr(train, "train_one_epoch", dying)
+
+
 def test_tiny_run_outputs_cache_and_rerun(tiny_ds, monkeypatch, capsys):
     from pipeline.config import OptimConfig
 
@@ -199,10 +216,11 @@ def test_tiny_run_outputs_cache_and_rerun(tiny_ds, monkeypatch, capsys):
     # the tiny pairs ARE uniform shifts, so the trained map is constant and the run says so
     with pytest.warns(SiamdepthWarning, match="spatially constant"):
         folder = train.main(cfg, tiny_ds, progress=False)
-    assert folder.parent == cache.cache_root() / "train" and cache.is_done(folder)
+    stage = train.declare(cfg, tiny_ds)
+    assert folder == stage.folder and folder.parent == cache.cache_root() / "train" and cache.is_done(folder)
     for name in ("config.json", "metrics.csv", "loss.png", "best.pt", "last.pt", "manifest.json"):
         assert (folder / name).is_file(), name
-    assert not any(p.name.startswith(".work-") for p in folder.parent.iterdir())
+    assert not stage.work_folder.exists() and not list(folder.parent.glob(".*.tmp-*"))
     assert load_config(folder / "config.json") == cfg
     rows = read_metrics(folder)
     assert [int(r["epoch"]) for r in rows] == [0, 1, 2, 3]
@@ -224,9 +242,11 @@ def test_tiny_run_outputs_cache_and_rerun(tiny_ds, monkeypatch, capsys):
     lm = load_model(folder / "best.pt", expect_arch="siamese")
     assert lm.config == cfg.to_dict() and lm.model.cfg == cfg.model and lm.epoch == best["epoch"]
     m = cache.read_manifest(folder)
-    assert m["collapsed"] is True and m["final_val_disp_std_px"] < train.COLLAPSE_STD_PX
+    assert m["collapsed"] is True and m["final_val_disp_std_px"] < train_loop.COLLAPSE_STD_PX
     assert m["untrained_val_ssim"] == pytest.approx(float(rows[0]["val_ssim"]))
-    assert train.latest_run() == folder
+    assert m["key"] == folder.name and m["deps"] == {"dataset": "tinyds0"} and m["params"]["epochs"] == 3
+    assert m["best_epoch"] == best["epoch"] and m["best_val_ssim"] == pytest.approx(max(vals))
+    assert cache.read_latest("train", "latest-siamese") == folder
 
     # same command again: "already trained", no work
     capsys.readouterr()
@@ -240,8 +260,23 @@ def test_tiny_run_outputs_cache_and_rerun(tiny_ds, monkeypatch, capsys):
     assert f"already trained: {folder}" in capsys.readouterr().out
     assert (folder / "last.pt").stat().st_mtime_ns == mtime
     # a changed parameter is a different run
-    assert train.run_folder(dataclasses.replace(cfg, seed=1), tiny_ds) != folder
-    assert train.run_folder(dataclasses.replace(cfg, num_workers=2), tiny_ds) == folder
+    assert train.declare(dataclasses.replace(cfg, seed=1), tiny_ds).folder != folder
+    assert train.declare(dataclasses.replace(cfg, num_workers=2), tiny_ds).folder == folder
+
+
+def test_latest_pointer_per_architecture(tiny_ds):
+    """Each run, built or reused, sets its architecture's pointer, never the other's."""
+    siamese = train.main(tiny_config(epochs=1, steps_per_epoch=1), tiny_ds, progress=False)
+    basic_cfg = tiny_config(epochs=1, steps_per_epoch=1, model=dataclasses.replace(tiny_config().model,
+                                                                                   arch="basic"))
+    basic = train.main(basic_cfg, tiny_ds, progress=False)
+    assert cache.read_latest("train", "latest-siamese") == siamese
+    assert cache.read_latest("train", "latest-basic") == basic
+    other = train.main(tiny_config(epochs=1, steps_per_epoch=1, seed=1), tiny_ds, progress=False)
+    assert cache.read_latest("train", "latest-siamese") == other != siamese
+    assert train.main(tiny_config(epochs=1, steps_per_epoch=1), tiny_ds, progress=False) == siamese  # reused
+    assert cache.read_latest("train", "latest-siamese") == siamese
+    assert cache.read_latest("train", "latest-basic") == basic
 
 
 class _ConstantOrRamp(torch.nn.Module):
@@ -265,31 +300,53 @@ def test_evaluate_reports_spatial_spread_and_flags_a_constant_map():
     rng = np.random.default_rng(0)
     left = torch.from_numpy(rng.integers(0, 256, (3, 3, 16, 32), dtype=np.uint8))
     right = torch.from_numpy(rng.integers(0, 256, (3, 3, 16, 32), dtype=np.uint8))
-    flat = train.evaluate(_ConstantOrRamp(2.0, False), left, right, torch.device("cpu"), batch_size=2)
-    ramp = train.evaluate(_ConstantOrRamp(2.0, True), left, right, torch.device("cpu"), batch_size=2)
+    cpu = torch.device("cpu")
+    flat = train_loop.evaluate(_ConstantOrRamp(2.0, False), left, right, cpu, "fp32", batch_size=2)
+    ramp = train_loop.evaluate(_ConstantOrRamp(2.0, True), left, right, cpu, "fp32", batch_size=2)
     assert flat.disp_std_px == 0.0 and 0 < flat.ssim < 1
     expect = torch.arange(32, dtype=torch.float64).repeat(16).std().item()  # std of x over a 16x32 map
     assert ramp.disp_std_px == pytest.approx(expect, rel=1e-6)
     rows = [{"epoch": 0, "val_disp_std_px": 3.0}, {"epoch": 1, "val_disp_std_px": 0.01, "test_disp_std_px": 2.0}]
-    assert "spatially constant" in train.collapse_message(rows) and "val pairs" in train.collapse_message(rows)
+    msg = train_loop.collapse_message(rows)
+    assert "spatially constant" in msg and "val pairs" in msg
     rows[-1]["val_disp_std_px"] = 0.5
-    assert train.collapse_message(rows) is None  # val decides when present
+    assert train_loop.collapse_message(rows) is None  # val decides when present
     rows[-1].update(val_disp_std_px=None, test_disp_std_px=0.0)
-    assert "test pairs" in train.collapse_message(rows)
+    assert "test pairs" in train_loop.collapse_message(rows)
 
 
-def test_resume_gives_the_same_result(tiny_ds, tmp_path):
+@pytest.mark.parametrize("precision", ["fp32", "bf16"])
+def test_evaluate_is_the_scoring_core(precision):
+    """Training's evaluation is ``models.scoring`` under the given precision: its mean SSIM is the mean of
+    ``score_network``'s per-image SSIMs on the same frames (what infer and eval report)."""
+    from models.scoring import score_network
+    from models.stereo import StereoNet, StereoNetConfig
+
+    torch.manual_seed(0)
+    net = StereoNet(StereoNetConfig("siamese", 0.125)).eval()
+    rng = np.random.default_rng(1)
+    pairs = torch.from_numpy(np.stack([shifted_pair(rng, 3) for _ in range(5)])).permute(0, 1, 4, 2, 3)
+    left, right = pairs[:, 0].contiguous(), pairs[:, 1].contiguous()  # uint8 (5, 3, H, W)
+    r = train_loop.evaluate(net, left, right, torch.device("cpu"), precision, batch_size=2)
+    _, _, s_l, s_r = score_network(net, left.float() / 255, right.float() / 255, precision)
+    assert r.ssim == pytest.approx(float(torch.cat([s_l, s_r]).double().mean()), abs=1e-6)
+
+
+def test_resume_gives_the_same_result(tiny_ds, tmp_path, monkeypatch):
     cfg = tiny_config(epochs=3, steps_per_epoch=3)
-    # interrupted after epoch 1: nothing published, last.pt resumable
-    r1 = train.fit(cfg, tiny_ds, stop_after_epoch=1, progress=False)
-    final = train.run_folder(cfg, tiny_ds)
-    assert not r1.finished and r1.run_dir == train.work_folder(final)
-    assert not final.exists() and not cache.is_done(r1.run_dir)
-    assert load_checkpoint(r1.run_dir / "last.pt")["epoch"] == 1
-    with pytest.raises(SiamdepthError, match="--resume"):
+    stage = train.declare(cfg, tiny_ds)
+    # killed in epoch 2: nothing published, the work folder keeps last.pt of epoch 1
+    with monkeypatch.context() as m:
+        kill_in_epoch(m, 1)
+        with pytest.raises(Killed):
+            train.main(cfg, tiny_ds, progress=False)
+    assert not stage.folder.exists() and not cache.is_done(stage.work_folder)
+    assert load_checkpoint(stage.work_folder / "last.pt")["epoch"] == 1
+    with pytest.raises(SiamdepthError, match="--resume") as e:
         train.main(cfg, tiny_ds, progress=False)
+    assert str(stage.work_folder) in str(e.value) and (stage.work_folder / "last.pt").is_file()
     resumed = train.main(cfg, tiny_ds, resume=True, progress=False)
-    assert resumed == final and cache.is_done(final)
+    assert resumed == stage.folder and cache.is_done(resumed) and not stage.work_folder.exists()
     # the same run uninterrupted, in another cache
     cache.set_cache_root(tmp_path / "other-cache")
     straight = train.main(cfg, tiny_ds, progress=False)
@@ -303,6 +360,18 @@ def test_resume_gives_the_same_result(tiny_ds, tmp_path):
             assert (x[col] == y[col] == "") or float(x[col]) == pytest.approx(float(y[col]), rel=1e-5)
 
 
+def test_a_run_killed_before_its_first_checkpoint_starts_over(tiny_ds, monkeypatch):
+    cfg = tiny_config(epochs=1, steps_per_epoch=1)
+    stage = train.declare(cfg, tiny_ds)
+    with monkeypatch.context() as m:
+        kill_in_epoch(m, 0)
+        with pytest.raises(Killed):
+            train.main(cfg, tiny_ds, progress=False)
+    assert (stage.work_folder / "config.json").is_file() and not (stage.work_folder / "last.pt").exists()
+    assert train.main(cfg, tiny_ds, progress=False) == stage.folder  # no --resume needed: nothing to resume
+    assert cache.is_done(stage.folder)
+
+
 def test_precision_is_resolved_recorded_and_part_of_the_key(tiny_ds):
     """``precision``: fp32 and bf16 runs are different cache entries, each manifest says what ran, "auto"
     resolves as ``pick_precision`` does for the device, and a bf16 run optimises the same loss to within a
@@ -314,33 +383,38 @@ def test_precision_is_resolved_recorded_and_part_of_the_key(tiny_ds):
         cfg = tiny_config(epochs=1, precision=p)
         with pytest.warns(SiamdepthWarning, match="spatially constant"):  # uniform shifts (see above)
             runs[p] = train.main(cfg, tiny_ds, progress=False)
-        assert cache.read_manifest(runs[p])["precision"] == p
+        m = cache.read_manifest(runs[p])
+        assert m["precision"] == m["params"]["precision"] == p
     assert runs["fp32"] != runs["bf16"]
     loss = {p: float(read_metrics(f)[1]["loss"]) for p, f in runs.items()}
     assert loss["bf16"] == pytest.approx(loss["fp32"], rel=0.05), loss
-    auto = train.run_folder(tiny_config(epochs=1), tiny_ds)
+    auto = train.declare(tiny_config(epochs=1), tiny_ds).folder
     assert auto == runs[pick_precision(torch.device("cpu"))]  # the same settings, the same key
 
 
-def test_nan_loss_stops_naming_epoch_and_step(tiny_ds):
+def test_nan_loss_stops_naming_epoch_and_step(tiny_ds, monkeypatch):
     cfg = tiny_config(epochs=3)
+    real, steps = augment.augment_batch, {}
 
-    def poison(epoch, step, left, right):
+    def poisoned(left, right, idx, epoch, seed, augment_cfg):  # a bad image in epoch 2, step 3
+        left, right = real(left, right, idx, epoch, seed, augment_cfg)
+        steps[epoch] = step = steps.get(epoch, -1) + 1
         if (epoch, step) == (1, 2):
             left = left.clone()
             left[0, :, 5, 5] = float("nan")
         return left, right
 
+    monkeypatch.setattr(augment, "augment_batch", poisoned)
     with pytest.raises(SiamdepthError) as e:
-        train.fit(cfg, tiny_ds, progress=False, on_batch=poison)
+        train.main(cfg, tiny_ds, progress=False)
     msg = str(e.value)
     assert "non-finite loss" in msg and "epoch 2, step 3" in msg and "\n" not in msg
-    work = train.work_folder(train.run_folder(cfg, tiny_ds))
+    work = train.declare(cfg, tiny_ds).work_folder
     assert str(work) in msg
     good = load_checkpoint(work / "last.pt")  # the last good checkpoint survives
     assert good["epoch"] == 1
     assert all(torch.isfinite(v).all() for v in good["model"].values() if v.is_floating_point())
-    assert not cache.is_done(train.run_folder(cfg, tiny_ds))
+    assert not cache.is_done(train.declare(cfg, tiny_ds).folder)
 
 
 def test_dataset_size_mismatch(tiny_ds):
@@ -351,22 +425,27 @@ def test_dataset_size_mismatch(tiny_ds):
 def test_cli_train(tiny_ds, tmp_path, run_cli, monkeypatch):
     cfg_file = tmp_path / "tiny.json"
     cfg_file.write_text(json.dumps(tiny_config(epochs=2, steps_per_epoch=2).to_dict()))
-    monkeypatch.setenv("SIAMDEPTH_STOP_AFTER_EPOCH", "1")
-    r = run_cli("train", "--dataset", str(tiny_ds), "--config", str(cfg_file), "--lr", "5e-4")
+    args = ("train", "--dataset", str(tiny_ds), "--config", str(cfg_file), "--lr", "5e-4")
+    with monkeypatch.context() as m:  # Ctrl-C in epoch 2: the command says how to continue
+        kill_in_epoch(m, 1, KeyboardInterrupt)
+        r = run_cli(*args)
+    assert r.exit_code == 130 and "interrupted after epoch 1/2; continue with --resume" in r.output, r.output
+    r = run_cli(*args, "--resume")
     assert r.exit_code == 0, r.output
-    assert "continue with --resume" in r.output
-    monkeypatch.delenv("SIAMDEPTH_STOP_AFTER_EPOCH")
-    r = run_cli("train", "--dataset", str(tiny_ds), "--config", str(cfg_file), "--lr", "5e-4", "--resume")
-    assert r.exit_code == 0, r.output
-    folders = [ln for ln in r.output.splitlines() if ln.startswith(str(cache.cache_root() / "train"))]
-    folder = type(tiny_ds)(folders[-1])
-    assert cache.is_done(folder) and json.loads((folder / "config.json").read_text())["optim"]["lr"] == 5e-4
-    r = run_cli("train", "--dataset", str(tiny_ds), "--config", str(cfg_file), "--lr", "5e-4")
+    folder = type(tiny_ds)(r.stdout.splitlines()[-1])  # the run folder: stdout's last line
+    assert folder.parent == cache.cache_root() / "train" and cache.is_done(folder)
+    assert json.loads((folder / "config.json").read_text())["optim"]["lr"] == 5e-4
+    r = run_cli(*args)
     assert r.exit_code == 0 and "already trained" in r.output
-    # without --dataset: the newest dataset folder in the cache
-    monkeypatch.setattr(train, "latest_dataset", lambda: tiny_ds)
+    # without --dataset: the dataset the latest-dataset pointer names
+    r = run_cli("train", "--config", str(cfg_file))
+    assert r.exit_code == 1 and "no dataset found" in r.output and r.output.count("\n") == 1
+    latest = cache.cache_root() / "dataset" / "tinyds0"
+    shutil.copytree(tiny_ds, latest)
+    cache.write_latest("dataset", latest)
+    assert train.latest_dataset() == latest
     r = run_cli("train", "--config", str(cfg_file), "--lr", "5e-4")
-    assert r.exit_code == 0 and str(folder) in r.output.splitlines()
+    assert r.exit_code == 0 and str(folder) in r.output.splitlines()  # same dataset key, same run
     # user errors: one line
     r = run_cli("train", "--dataset", str(tmp_path / "nope"), "--config", str(cfg_file))
     assert r.exit_code == 1 and r.output.count("\n") == 1 and "nope" in r.output
@@ -376,6 +455,7 @@ def test_cli_train(tiny_ds, tmp_path, run_cli, monkeypatch):
     assert r.exit_code == 1 and "batch_size" in r.output
 
 
+@pytest.mark.slow
 def test_bench_train_command_smoke(tmp_path, run_cli):
     """The benchmark runs end to end and writes its JSON (figures are not asserted: not a timed test)."""
     cfg_file = tmp_path / "tiny.json"
@@ -401,6 +481,6 @@ def test_val_subset_is_spread_over_the_whole_shard(tiny_ds):
     ds = shards.PairDataset(tiny_ds, "val")
     assert len(ds) == 8
     cfg = tiny_config(eval=EvalConfig(val_max_pairs=4, test_max_frames=8, test_stride=1, batch_size=8))
-    (left, right), _ = train.load_eval_sets(tiny_ds, cfg)
+    (left, right), _ = train_loop.load_eval_sets(tiny_ds, cfg)
     for j, i in enumerate([0, 2, 5, 7]):  # round(linspace(0, 7, 4))
         assert torch.equal(left[j], ds[i][0]) and torch.equal(right[j], ds[i][1])

@@ -4,7 +4,7 @@ Measured in one run, for the ``cpu-default`` model and for width 1.0 (same arch,
 
 * ``model_only_pairs_per_s``: forward + loss + backward + Adam step on random tensors already on the
   device (the training step with no data loading and no augmentation);
-* ``loop_pairs_per_s``: the real training loop (``train.train_one_epoch``: DataLoader over a shard
+* ``loop_pairs_per_s``: the real training loop (``train_loop.train_one_epoch``: DataLoader over a shard
   dataset with the config's workers, uint8 transfer, augmentation on the device, the same loss and
   optimiser);
 * ``ratio`` = loop / model-only (target >= 0.9).
@@ -25,7 +25,9 @@ import numpy as np
 import torch
 
 from pipeline.config import TrainConfig, load_config
-from pipeline.stages import train
+from pipeline.distributed import DistInfo, wrap_model
+from pipeline.precision import pick_device
+from pipeline.stages import train, train_loop
 
 
 def make_temp_dataset(folder: Path, pairs: int, size: tuple[int, int], seed: int = 0) -> Path:
@@ -53,11 +55,9 @@ def _amp(cfg: TrainConfig, device: torch.device) -> bool:
 
 
 def _setup(cfg: TrainConfig, device: torch.device):
-    from models.stereo import StereoNet
-
     torch.manual_seed(cfg.seed)
-    model = train.wrap_model(StereoNet(cfg.model), cfg, device, train.DistInfo(),
-                             channels_last=_amp(cfg, device))
+    model = wrap_model(train.build_model(cfg), device, DistInfo(), sync_bn=cfg.sync_bn,
+                       channels_last=_amp(cfg, device))
     opt = torch.optim.Adam(model.parameters(), lr=cfg.optim.lr)
     return model, opt
 
@@ -90,9 +90,9 @@ def model_only(cfg: TrainConfig, device: torch.device, steps: int, model, opt) -
 
 
 def loop(cfg: TrainConfig, device: torch.device, steps: int, model, opt, loader, sampler, epoch: int) -> float:
-    """Pairs/s of the real training loop (``train.train_one_epoch``) for ``steps`` steps."""
+    """Pairs/s of the real training loop (``train_loop.train_one_epoch``) for ``steps`` steps."""
     sampler.set_epoch(epoch)
-    stats = train.train_one_epoch(model, loader, opt, cfg.loss, device, epoch=epoch,
+    stats = train_loop.train_one_epoch(model, loader, opt, cfg.loss, device, epoch=epoch,
                                   arch=cfg.model.arch, augment_cfg=cfg.augment, seed=cfg.seed,
                                   amp=_amp(cfg, device), max_steps=steps, progress=False)
     return stats.pairs_per_s
@@ -103,7 +103,7 @@ def bench_one(label: str, cfg: TrainConfig, dataset_dir: Path, device: torch.dev
     from pipeline.io import shards
 
     model, opt = _setup(cfg, device)
-    loader, sampler = train.make_loader(shards.PairDataset(dataset_dir, "train"), cfg, train.DistInfo(), device)
+    loader, sampler = train_loop.make_loader(shards.PairDataset(dataset_dir, "train"), cfg, DistInfo(), device)
     # warm-up: allocator, kernels, DataLoader workers (persistent)
     model_only(cfg, device, 1, model, opt)
     loop(cfg, device, 2, model, opt, loader, sampler, epoch=0)
@@ -123,7 +123,7 @@ def bench_one(label: str, cfg: TrainConfig, dataset_dir: Path, device: torch.dev
 def main(config: str = "cpu-default", dataset_dir: Path | None = None, steps: int = 10, wide_steps: int = 3,
          trials: int = 2, json_path: Path | None = None) -> list[dict]:
     cfg = load_config(config)
-    device = train.pick_device(train.DistInfo())
+    device = pick_device()
     wide = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, width=1.0))
     runs = [(f"{cfg.name} (width {cfg.model.width})", cfg, steps), ("width 1.0", wide, wide_steps)]
     results = []

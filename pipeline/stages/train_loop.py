@@ -1,0 +1,239 @@
+"""The training stage's loop, torchvision-references style: batches of pairs, one epoch, the per-epoch evaluation.
+
+``train_one_epoch(model, loader, optimizer, loss_cfg, device, ...) -> EpochStats`` runs the optimiser steps
+(also used by ``adapt``); ``evaluate(model, left, right, device, precision) -> EvalResult`` is the paper's
+measure through ``models.scoring`` (network under the run's precision, warps and SSIM in float32), the same
+path ``infer`` and ``eval`` take. The stage around them (cache entry, checkpoints, resume) is
+``pipeline.stages.train``.
+"""
+from __future__ import annotations
+
+import math
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+from torch.utils.data import DataLoader, Dataset
+from tqdm import tqdm
+
+from models.scoring import predict_disparity, reconstruction_ssim
+from pipeline import augment as aug
+from pipeline.config import TrainConfig
+from pipeline.distributed import DistInfo, all_reduce_mean, make_sampler, unwrap
+from pipeline.errors import SiamdepthError
+
+LOSS_TERMS = ("loss", "l_l", "l_r", "l_c", "smooth")
+#: below this mean spatial std of D_l (pixels) the disparity maps count as constant (a collapsed network).
+COLLAPSE_STD_PX = 0.05
+
+
+# ------------------------------------------------------------------------------------------------
+# data
+
+
+class IndexedPairs(Dataset):
+    """``(index, left, right)`` items of a pair dataset (the index keys the augmentation)."""
+
+    def __init__(self, base):
+        self.base = base
+
+    def __len__(self) -> int:
+        return len(self.base)
+
+    def __getitem__(self, i: int):
+        left, right = self.base[i]
+        return i, left, right
+
+
+def make_loader(dataset, cfg: TrainConfig, info: DistInfo, device: torch.device):
+    """DataLoader of uint8 ``(idx, left, right)`` batches of ``batch_size // world_size`` pairs per rank,
+    ordered by ``distributed.make_sampler`` seeded with ``cfg.seed`` (call ``sampler.set_epoch``)."""
+    if cfg.batch_size % info.world_size:
+        raise SiamdepthError(f"batch_size {cfg.batch_size} is not divisible by the {info.world_size} ranks")
+    per_rank = cfg.batch_size // info.world_size
+    ds = IndexedPairs(dataset)
+    if len(ds) < cfg.batch_size:
+        raise SiamdepthError(f"the train split has {len(ds)} pairs, fewer than one batch ({cfg.batch_size})")
+    sampler = make_sampler(ds, info, cfg.seed)
+    loader = DataLoader(ds, batch_size=per_rank, sampler=sampler, drop_last=True,
+                        num_workers=cfg.num_workers, pin_memory=device.type == "cuda",
+                        persistent_workers=cfg.num_workers > 0,
+                        prefetch_factor=4 if cfg.num_workers > 0 else None)
+    return loader, sampler
+
+
+def to_float(x: torch.Tensor, device: torch.device, dtype: torch.dtype = torch.float32,
+             channels_last: bool = False) -> torch.Tensor:
+    """uint8 (B, 3, H, W) -> float [0, 1] on ``device`` (copied as uint8; channels_last on CUDA and where
+    asked)."""
+    x = x.to(device, non_blocking=True).to(dtype).div_(255.0)
+    if device.type == "cuda" or channels_last:
+        x = x.contiguous(memory_format=torch.channels_last)
+    return x
+
+
+def load_eval_sets(dataset_dir: Path, cfg: TrainConfig):
+    """(val_left, val_right), (test_left, test_right): uint8 (N, 3, H, W) CPU tensors, or None if absent."""
+    from pipeline.io import shards
+
+    val = None
+    try:
+        ds = shards.PairDataset(dataset_dir, split="val")
+        n = len(ds) if cfg.eval.val_max_pairs is None else min(len(ds), cfg.eval.val_max_pairs)
+        if n:  # evenly spaced over the (sorted) val pairs: every validation recording, not a prefix
+            rows = np.unique(np.linspace(0, len(ds) - 1, n).round().astype(np.int64))
+            items = [ds[int(i)] for i in rows]
+            val = (torch.stack([a for a, _ in items]), torch.stack([b for _, b in items]))
+    except (FileNotFoundError, KeyError):
+        val = None
+    test = None
+    try:
+        left, right = shards.load_test_frames(dataset_dir, max_frames=cfg.eval.test_max_frames,
+                                              stride=cfg.eval.test_stride)
+        if len(left):
+            test = (left, right)
+    except (FileNotFoundError, KeyError):
+        test = None
+    return val, test
+
+
+# ------------------------------------------------------------------------------------------------
+# one epoch
+
+
+@dataclass
+class EpochStats:
+    """Means over the epoch's steps (all ranks) of each loss term; lr used; wall time; pairs/s."""
+
+    epoch: int
+    loss: float
+    l_l: float
+    l_r: float
+    l_c: float
+    smooth: float
+    lr: float
+    seconds: float
+    pairs_per_s: float
+    steps: int
+
+
+def _terms_vector(terms) -> torch.Tensor:
+    vals = []
+    for name in ("total", "l_l", "l_r", "l_c", "smooth"):
+        v = getattr(terms, name, None)
+        vals.append(torch.zeros((), device=terms.total.device) if v is None else v.detach().float().reshape(()))
+    return torch.stack(vals)
+
+
+def train_one_epoch(model: nn.Module, loader, optimizer, loss_cfg, device: torch.device, *, epoch: int,
+                    arch: str, augment_cfg, seed: int, amp: bool = False, max_steps: int | None = None,
+                    world_size: int = 1, progress: bool = True, desc: str = "") -> EpochStats:
+    """One pass over ``loader`` (at most ``max_steps`` steps), in the model's float dtype, the network under
+    bf16 autocast when ``amp``, the losses in float32. ``epoch`` is 0-based (messages say ``epoch+1``). A
+    non-finite loss raises SiamdepthError naming the epoch and step, BEFORE the optimiser step (the weights
+    stay those of the last good step)."""
+    from models.losses import stereo_loss
+    from models.stereo import StereoOutput
+
+    model.train()
+    dtype = next(model.parameters()).dtype
+    n_steps = len(loader) if max_steps is None else min(len(loader), max_steps)
+    sums = torch.zeros(5, dtype=torch.float64)
+    lr = optimizer.param_groups[0]["lr"]
+    pairs = 0
+    t0 = time.perf_counter()
+    bar = tqdm(total=n_steps, desc=desc or f"epoch {epoch + 1}", disable=not progress, leave=False,
+               file=sys.stderr, dynamic_ncols=True)
+    for step, (idx, left_u8, right_u8) in enumerate(loader):
+        if step >= n_steps:
+            break
+        left, right = to_float(left_u8, device, dtype, amp), to_float(right_u8, device, dtype, amp)
+        left, right = aug.augment_batch(left, right, idx, epoch, seed, augment_cfg)
+        with torch.autocast(device.type, dtype=torch.bfloat16, enabled=amp):
+            out = model(left, right)
+        out = StereoOutput(out.disp_left.to(dtype), None if out.disp_right is None else out.disp_right.to(dtype))
+        terms = stereo_loss(left, right, out, loss_cfg, arch)
+        vec = all_reduce_mean(_terms_vector(terms), world_size).cpu().double()
+        if not torch.isfinite(vec).all():
+            bad = [n for n, v in zip(LOSS_TERMS, vec.tolist(), strict=True) if not math.isfinite(v)]
+            raise SiamdepthError(f"non-finite loss ({', '.join(bad)} = {vec[LOSS_TERMS.index(bad[0])].item()}) "
+                                 f"at epoch {epoch + 1}, step {step + 1}; training stopped")
+        optimizer.zero_grad(set_to_none=True)
+        terms.total.backward()
+        optimizer.step()
+        sums += vec
+        pairs += left.shape[0] * world_size
+        bar.update(1)
+        bar.set_postfix(loss=f"{vec[0].item():.4f}")
+    bar.close()
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+    seconds = time.perf_counter() - t0
+    mean = (sums / max(n_steps, 1)).tolist()
+    return EpochStats(epoch + 1, *mean, lr=lr, seconds=seconds, pairs_per_s=pairs / max(seconds, 1e-9),
+                      steps=n_steps)
+
+
+# ------------------------------------------------------------------------------------------------
+# evaluation
+
+
+@dataclass
+class EvalResult:
+    """ssim: mean SSIM of I_l vs I_l* and I_r vs I_r* over all pairs; disp_std_px: mean over the pairs of the
+    spatial standard deviation of D_l in pixels (~0 means the network predicts one constant disparity)."""
+
+    ssim: float
+    disp_std_px: float
+
+
+@torch.no_grad()
+def evaluate(model: nn.Module, left: torch.Tensor, right: torch.Tensor, device: torch.device,
+             precision: str = "fp32", batch_size: int = 32) -> EvalResult:
+    """SSIM of the reconstructions (pooled over both views and all pairs) and the spatial spread of D_l, both
+    disparity maps from ``models.scoring.predict_disparity`` in eval mode under ``precision`` ("bf16" |
+    "fp32"), SSIM by ``reconstruction_ssim``. left, right: uint8 (N, 3, H, W)."""
+    net = unwrap(model)
+    dtype = next(net.parameters()).dtype
+    was_training = net.training
+    net.eval()
+    total, count, std_sum = 0.0, 0, 0.0
+    try:
+        for i in range(0, len(left), batch_size):
+            lf, rf = to_float(left[i:i + batch_size], device, dtype), to_float(right[i:i + batch_size], device, dtype)
+            d_l, d_r = predict_disparity(net, lf, rf, precision)
+            s_l, s_r = reconstruction_ssim(lf, rf, d_l, d_r)
+            total += float(s_l.double().sum() + s_r.double().sum())
+            count += s_l.numel() + s_r.numel()
+            std_sum += float(d_l.double().flatten(1).std(dim=1).sum())
+    finally:
+        net.train(was_training)
+    return EvalResult(total / max(count, 1), std_sum / max(len(left), 1))
+
+
+def evaluate_sets(model: nn.Module, val, test, device: torch.device, precision: str, batch_size: int) -> dict:
+    """metrics.csv's evaluation columns for the val pairs and the test slice (None where a set is absent)."""
+    row = {}
+    for name, pair in (("val", val), ("test", test)):
+        r = None if pair is None else evaluate(model, *pair, device, precision, batch_size)
+        row[f"{name}_ssim"] = None if r is None else r.ssim
+        row[f"{name}_disp_std_px"] = None if r is None else r.disp_std_px
+    return row
+
+
+def collapse_message(rows: list[dict]) -> str | None:
+    """A warning when the last epoch's disparity maps are spatially constant (std below ``COLLAPSE_STD_PX`` on
+    the val pairs, or the test slice without val), else None."""
+    last = rows[-1]
+    for name in ("val", "test"):
+        std = last.get(f"{name}_disp_std_px")
+        if std is not None:
+            if std < COLLAPSE_STD_PX:
+                return (f"the trained network predicts a spatially constant disparity (mean spatial std "
+                        f"{std:.3f} px on the {name} pairs): its SSIM gain is a global shift, not depth structure")
+            return None
+    return None
