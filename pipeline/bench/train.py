@@ -11,7 +11,8 @@ Measured in one run, for the ``cpu-default`` model and for width 1.0 (same arch,
 
 Both are timed in alternating trials after a warm-up and the best trial of each is kept, so that a
 burst of load from another process on a shared machine does not decide the ratio. The dataset is the
-newest ``siamdepth dataset`` folder of the right size, else a temporary one of random textures.
+latest ``siamdepth dataset`` folder (its ``latest`` pointer) when of the right size, else a temporary one of random
+textures.
 """
 from __future__ import annotations
 
