@@ -19,13 +19,19 @@ WORD = "sess" + "ion"  # in two parts, so that a grep for the word over the test
 DOCS = sorted(p for p in (ROOT / "docs").rglob("*") if p.is_file())
 
 
+def _inline_code(text: str) -> list[str]:
+    """The inline code spans of markdown ``text`` (outside fenced blocks; a span may cross a line break)."""
+    prose = re.sub(r"```.*?```", "", text, flags=re.S)
+    return [c.replace("\n", " ") for c in re.findall(r"`([^`]+)`", prose)]
+
+
 def _commands(prefix: str) -> list[str]:
     """Commands starting with ``prefix`` in code blocks and inline code of the README."""
     text = README.replace("\\\n", " ")
     found = []
     for block in re.findall(r"```(?:\w*)\n(.*?)```", text, flags=re.S):
         found += [ln.split("#")[0].strip() for ln in block.splitlines()]
-    found += re.findall(r"`([^`\n]+)`", text)
+    found += _inline_code(text)
     out = []
     for c in found:
         i = c.find(prefix)
@@ -109,3 +115,16 @@ def test_relative_link_exists(link):
     if anchor and path.suffix == ".md":
         headings = re.findall(r"^#+ (.+)$", path.read_text(), flags=re.M)
         assert anchor in {_slug(h) for h in headings}, f"README links to {link}: no such heading"
+
+
+PATHS = sorted({m.rstrip("/.") for c in _inline_code(README)
+                for m in re.findall(r"(?<![\w<])(?:pipeline|models|data_manifests|docs|tests)/[\w./-]*", c)})
+
+
+def test_readme_names_code_paths():
+    assert "pipeline/io/cache.py" in PATHS and "models/scoring.py" in PATHS
+
+
+@pytest.mark.parametrize("path", PATHS)
+def test_code_path_exists(path):
+    assert (ROOT / path).exists(), f"README names {path}, which does not exist"
