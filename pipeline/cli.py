@@ -560,6 +560,19 @@ def bench_ingest_cmd(frames: int, size: tuple[int, int], clip_size: tuple[int, i
     bench_ingest.main(frames=frames, size=size, clip_size=clip_size, json_path=json_path)
 
 
+@bench.command("adapt")
+@click.option("--frames", type=click.IntRange(min=16), default=120, show_default=True,
+              help="Frames of the short clip (the long one has 4x as many).")
+@click.option("--json", "json_path", type=click.Path(dir_okay=False, path_type=Path), default=None,
+              help="Also write the figures to this JSON file.")
+def bench_adapt_cmd(frames: int, json_path: Path | None) -> None:
+    """Adapt loop steps/s vs model-only fwd+bwd (ratio), peak memory for a clip and a 4x longer one."""
+    _passive_omp()
+    from pipeline.bench import adapt as bench_adapt
+
+    bench_adapt.main(frames=frames, json_path=json_path)
+
+
 @bench.command("train")
 @click.option("--config", "config_name", default="cpu-default", show_default=True,
               help="Training config whose model, batch and size are measured (plus the same at width 1.0).")

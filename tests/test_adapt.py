@@ -198,3 +198,13 @@ def test_adapt_cli_prints_its_folder_and_fails_cleanly(rec, base_ckpt, run_cli):
         assert len(bad.output.strip().splitlines()) == 1
     missing = run_cli("adapt", "nope.mp4", "--rectified", "--checkpoint", str(base_ckpt))
     assert missing.exit_code == 1 and "nope.mp4" in missing.output
+
+
+def test_ground_truth_is_memory_mapped_not_loaded(tmp_path):
+    a = np.random.default_rng(0).random((5, 4, 6)).astype(np.float32)
+    np.savez(tmp_path / "gt.npz", left=a, right=a + 1)  # np.savez stores members uncompressed, like ingest
+    m = adapt.open_gt_left(tmp_path / "gt.npz")
+    assert isinstance(m, np.memmap) and np.array_equal(m, a)
+    np.savez_compressed(tmp_path / "z.npz", left=a, right=a)
+    with pytest.raises(SiamdepthError, match="compressed"):
+        adapt.open_gt_left(tmp_path / "z.npz")

@@ -143,6 +143,28 @@ def measure(model: torch.nn.Module, frames: np.ndarray, rows: np.ndarray, gt: np
     return {"ssim": ssim, "epe_px": err / n_px if n_px else float("nan")}
 
 
+def open_gt_left(path: Path) -> np.ndarray:
+    """The ``left`` ground-truth array of an ingest ``gt.npz`` memory-mapped read-only, (F, H, W) float32 px:
+    ingest stores its members uncompressed, so each ``.npy`` is a contiguous run of the file."""
+    import zipfile
+
+    with zipfile.ZipFile(path) as zf:
+        info = zf.getinfo("left.npy")
+        if info.compress_type != zipfile.ZIP_STORED:
+            raise SiamdepthError("ground truth is compressed; expected the ingest stage's stored gt.npz", path)
+    with open(path, "rb") as fh:
+        fh.seek(info.header_offset)
+        local = fh.read(30)  # the local file header: name and extra-field lengths at bytes 26..29
+        start = info.header_offset + 30 + int.from_bytes(local[26:28], "little") + int.from_bytes(local[28:30],
+                                                                                                  "little")
+        fh.seek(start)
+        version = np.lib.format.read_magic(fh)
+        read = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
+        shape, fortran, dtype = read(fh)
+        offset = fh.tell()
+    return np.memmap(path, dtype=dtype, mode="r", offset=offset, shape=shape, order="F" if fortran else "C")
+
+
 def adapt_stage(ingest_key: str, checkpoint_sha256: str, cfg: AdaptConfig, precision: str) -> cache.Stage:
     """The stage declaration of adapting the checkpoint ``checkpoint_sha256`` to the ingest entry ``ingest_key``
     (``precision``: the resolved "bf16" | "fp32")."""
@@ -304,10 +326,7 @@ def adapt_recording(rec, checkpoint: str | Path, cfg: AdaptConfig = AdaptConfig(
     prec = pick_precision(dev, cfg.precision)
     folder = ingest.ingest_recording(rec, size, progress=progress, log=log)
     frames = ingest.open_frames(folder)
-    gt = None
-    if (folder / "gt.npz").is_file():
-        with np.load(folder / "gt.npz") as z:
-            gt = z["left"]
+    gt = open_gt_left(folder / "gt.npz") if (folder / "gt.npz").is_file() else None
     stage = adapt_stage(folder.name, cache.file_identity(checkpoint)["sha256"], cfg, prec)
     inp = AdaptInput(frames, gt, checkpoint, dev, prec, rec.id)
     res = cache.run_stage(stage, lambda work, m: run_adaptation(inp, cfg, work, m, progress=progress, log=log),
