@@ -356,6 +356,17 @@ def test_fit_recovers_an_alternative_model(pairs):
     assert fit.calib.D1[4] == 0.0 and len(kept) == len(pairs)
 
 
+def test_every_nth_frame_and_an_outlier_pair(pairs):
+    views = calibrate.scan(iter_source(pairs), BOARD, 2, progress=False)
+    assert views.examined == 10 and views.frames == list(range(0, 20, 2))
+    views = calibrate.scan(iter_source(pairs), BOARD, None, progress=False)
+    views.right[5] = views.right[5] + np.random.default_rng(0).normal(0, 1.5, views.right[5].shape).astype(np.float32)
+    fit, kept = calibrate.calibrate_views(views, CFG, None)
+    assert 5 not in kept and len(kept) == len(pairs) - 1
+    assert [r["reason"].split(":")[0] for r in views.rejected] == ["outlier"] and views.rejected[0]["frame"] == 5
+    check_recovered(fit.calib)
+
+
 def test_check_out_tells_our_files_from_foreign_ones(tmp_path):
     calibrate.check_out(tmp_path / "y.yaml")  # nothing there: fine
     (tmp_path / "calibration_report.json").write_text("[1, 2]")  # JSON, but not our report
