@@ -110,3 +110,41 @@ def two_plane_scene(w: int = 96, h: int = 48, d_bg: int = 4, d_fg: int = 9, fg: 
     tile = lambda v: np.repeat(v[None], h, 0)  # noqa: E731
     return (np.ascontiguousarray(left), np.ascontiguousarray(right), tile(gt_l), tile(gt_r),
             tile(occ_l), tile(occ_r))
+
+
+# ----------------------------------------------------------------------------------------------
+# the CLI in a subprocess, slowed down so that a test can kill it in the middle of a stage
+
+_SLOW_CLI = """
+import sys, time
+from pipeline.stages import ingest
+
+delay, append = float(sys.argv[1]), ingest.NpyStreamWriter.append
+
+
+def slow_append(self, rows):  # ingest appends one frame at a time, sample a chunk of pairs
+    append(self, rows)
+    time.sleep(delay * (1 if rows.shape == self.row_shape else len(rows)))
+
+
+ingest.NpyStreamWriter.append = slow_append
+from pipeline.cli import main
+main(sys.argv[2:])
+"""
+
+
+def spawn_cli(*args: str, delay: float = 0.0):
+    """``siamdepth ARGS`` in a new Python process (``python -c``, from the repository root, ``$SIAMDEPTH_CACHE``
+    unset), where every row a stage streams into a ``.npy`` file (an ingested frame, a sampled pair) is followed
+    by ``delay`` seconds of sleep (a monkeypatch in the child). Returns the ``Popen``, stdout and stderr piped
+    as text."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    repo = Path(__file__).resolve().parents[1]
+    env = {**os.environ, "PYTHONPATH": str(repo)}
+    env.pop("SIAMDEPTH_CACHE", None)
+    return subprocess.Popen([sys.executable, "-c", _SLOW_CLI, str(delay), *args], cwd=repo, env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)

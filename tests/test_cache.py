@@ -46,62 +46,6 @@ def test_file_identity_is_content_not_mtime(tmp_path):
     assert cache.file_identity(d) != ident1
 
 
-def test_stage_output_atomic_and_cached(tmp_path):
-    final = tmp_path / "stage" / "key1"
-    with cache.stage_output(final, {"stage": "s"}) as run:
-        assert not run.cached
-        (run.tmp / "out.txt").write_text("data")
-        assert not final.exists()  # nothing visible until done
-    assert cache.is_done(final) and (final / "out.txt").read_text() == "data"
-    assert json.loads((final / "manifest.json").read_text())["stage"] == "s"
-    with cache.stage_output(final, {"stage": "s"}) as run:
-        assert run.cached
-
-
-def test_stage_output_failure_leaves_nothing(tmp_path):
-    final = tmp_path / "stage" / "key2"
-    with pytest.raises(RuntimeError):
-        with cache.stage_output(final, {}) as run:
-            (run.tmp / "half.txt").write_text("x")
-            raise RuntimeError("killed")
-    assert not final.exists()
-    assert not [p for p in final.parent.iterdir() if not p.name.endswith(".lock")]
-
-
-def test_leftover_without_manifest_is_redone(tmp_path):
-    final = tmp_path / "stage" / "key3"
-    final.mkdir(parents=True)
-    (final / "stale.txt").write_text("from a killed run")
-    (final.parent / ".key3.tmp-dead").mkdir()
-    with cache.stage_output(final, {}) as run:
-        assert not run.cached
-        (run.tmp / "ok.txt").write_text("y")
-    assert sorted(p.name for p in final.iterdir()) == ["manifest.json", "ok.txt"]
-    assert not (final.parent / ".key3.tmp-dead").exists()
-
-
-def _slow_writer(final, tag, q):
-    with cache.stage_output(final, {"tag": tag}) as run:
-        if not run.cached:
-            time.sleep(0.5)
-            (run.tmp / "who.txt").write_text(tag)
-        q.put(run.cached)
-
-
-def test_concurrent_runs_one_result(tmp_path):
-    final = tmp_path / "stage" / "key4"
-    ctx = mp.get_context("fork")
-    q = ctx.Queue()
-    ps = [ctx.Process(target=_slow_writer, args=(final, t, q)) for t in ("a", "b")]
-    for p in ps:
-        p.start()
-    for p in ps:
-        p.join(10)
-    cached = sorted(q.get() for _ in ps)
-    assert cached == [False, True]  # one did the work, the other waited and reused it
-    assert (final / "who.txt").read_text() == cache.read_manifest(final)["tag"]
-
-
 # ----------------------------------------------------------------------------------------------
 # the stage protocol: Stage + run_stage
 

@@ -3,23 +3,19 @@ and bad input (one error line naming the file, exit != 0, no cache entry)."""
 from __future__ import annotations
 
 import json
-import os
 import signal
-import subprocess
-import sys
 import time
 from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
-from helpers import demo_calibration, write_clip
+from helpers import demo_calibration, spawn_cli, write_clip
 
 from pipeline.cli import cli
 from pipeline.io import calib
 from pipeline.io.manifest import dump_manifest
 
-REPO = Path(__file__).resolve().parents[1]
 VIEW = (64, 32)
 ARGS = ["--pairs", "40", "--size", "32x16", "--seed", "0"]
 
@@ -66,12 +62,9 @@ def snapshot(root: Path) -> dict[str, bytes]:
     return out
 
 
-def spawn(cache_dir: Path, manifest: Path, delay: float = 0.0) -> subprocess.Popen:
-    env = {**os.environ, "SIAMDEPTH_TEST_DELAY": str(delay), "PYTHONPATH": str(REPO)}
-    env.pop("SIAMDEPTH_CACHE", None)
-    return subprocess.Popen([sys.executable, "-m", "pipeline.cli", "--cache-dir", str(cache_dir), "dataset",
-                             "--manifest", str(manifest), *ARGS], cwd=REPO, env=env,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+def spawn(cache_dir: Path, manifest: Path, delay: float = 0.0):
+    """``siamdepth dataset`` in a subprocess, ``delay`` seconds per frame ingested and per pair sampled."""
+    return spawn_cli("--cache-dir", str(cache_dir), "dataset", "--manifest", str(manifest), *ARGS, delay=delay)
 
 
 def wait_for(pred, timeout=30.0):
@@ -93,6 +86,7 @@ def reference(tmp_path_factory):
     return m, tmp / "cache", snapshot(tmp / "cache"), out.strip().splitlines()[-1]
 
 
+@pytest.mark.slow
 def test_dataset_prints_folder_last_and_reuses(reference, runner, tmp_path):
     m, ref_cache, ref_files, ref_last = reference
     assert Path(ref_last).is_dir() and Path(ref_last).parent.parent == ref_cache
@@ -106,6 +100,7 @@ def test_dataset_prints_folder_last_and_reuses(reference, runner, tmp_path):
     assert all("reused" in ln for ln in lines[:-1])
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("stage", ["ingest", "dataset"])
 def test_kill_9_mid_run_then_rerun_is_identical(reference, tmp_path, run_cli, stage):
     m, _, ref_files, _ = reference
@@ -127,6 +122,7 @@ def test_kill_9_mid_run_then_rerun_is_identical(reference, tmp_path, run_cli, st
     assert not tmp_dirs(cache_dir)  # the killed run's temporary folder was cleared by the rerun
 
 
+@pytest.mark.slow
 def test_two_concurrent_runs_give_one_identical_result(reference, tmp_path):
     m, _, ref_files, _ = reference
     cache_dir = tmp_path / "cache"
@@ -203,6 +199,7 @@ def test_default_manifest_with_missing_videos_says_make_synth(tmp_path, run_cli,
     assert r.exit_code == 1 and len(lines) == 1 and "make synth" in lines[0] and "stereo.mp4" in lines[0]
 
 
+@pytest.mark.slow
 def test_bench_ingest_writes_the_figures(runner, tmp_path):
     out = tmp_path / "bench.json"
     r = runner.invoke(cli, ["bench", "ingest", "--frames", "8", "--clip-size", "128x64", "--size", "32x16",

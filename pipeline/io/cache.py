@@ -122,55 +122,6 @@ def file_lock(lock_path: Path) -> Iterator[None]:
             fcntl.flock(fh, fcntl.LOCK_UN)
 
 
-@dataclass
-class StageRun:
-    """What ``stage_output`` hands the stage body: write into ``tmp``; ``final`` is where it lands."""
-
-    final: Path
-    tmp: Path
-    cached: bool
-    manifest: dict
-
-
-@contextlib.contextmanager
-def stage_output(final: Path, manifest: dict) -> Iterator[StageRun]:
-    """Produce a stage folder atomically.
-
-    Usage::
-
-        with stage_output(folder, {"stage": ..., "key": ..., ...}) as run:
-            if not run.cached:
-                ...write files into run.tmp...
-        # here run.final is complete (manifest.json written last)
-
-    If the folder is already done, ``run.cached`` is True and nothing is written. If the body raises,
-    the temporary folder is deleted and nothing appears at ``final``. Leftovers of killed runs
-    (temporary folders, folders without a manifest) are removed before writing.
-    """
-    final = Path(final)
-    final.parent.mkdir(parents=True, exist_ok=True)
-    with file_lock(final.parent / f".{final.name}.lock"):
-        if is_done(final):
-            yield StageRun(final, final, True, read_manifest(final))
-            return
-        for stale in final.parent.glob(f".{final.name}.tmp-*"):
-            shutil.rmtree(stale, ignore_errors=True)
-        if final.exists():  # a folder without manifest: an unfinished leftover
-            shutil.rmtree(final)
-        tmp = final.parent / f".{final.name}.tmp-{uuid.uuid4().hex[:8]}"
-        tmp.mkdir()
-        run = StageRun(final, tmp, False, dict(manifest))
-        try:
-            yield run
-            run.manifest.setdefault("created", time.strftime("%Y-%m-%dT%H:%M:%S"))
-            write_json_atomic(tmp / MANIFEST, run.manifest)
-            os.rename(tmp, final)
-        except BaseException:
-            shutil.rmtree(tmp, ignore_errors=True)
-            raise
-        run.tmp = final
-
-
 # ----------------------------------------------------------------------------------------------
 # the stage protocol: a declaration and one runner for every stage
 

@@ -12,7 +12,7 @@
   invalid; ``occ_left``, ``occ_right`` bool).
 * ``test_recordings(dataset_dir)``: the test recordings' entries with their ``rectification`` (the
   output-size camera: ``depth_mm = focal_px * baseline_mm / disparity``).
-* ``latest_dataset()``: the most recently finished dataset folder of the cache (for ``train``'s default).
+* ``latest_dataset()``: the dataset the last ``siamdepth dataset`` returned (for ``train``'s default).
 """
 from __future__ import annotations
 
@@ -44,21 +44,9 @@ def read_dataset(dataset_dir: str | Path) -> dict:
 
 
 def latest_dataset() -> Path | None:
-    """The dataset folder the last ``siamdepth dataset`` returned (built or reused; ``latest.json``), else
-    the most recently finished one under ``cache_root()/dataset``; ``None`` if there is none."""
-    from pipeline.stages.sample import latest_file
-
-    root = cache.cache_root() / "dataset"
-    if not root.is_dir():
-        return None
-    try:
-        d = root / json.loads(latest_file().read_text())["key"]
-        if cache.is_done(d):
-            return d
-    except (OSError, ValueError, KeyError, TypeError):
-        pass
-    done = [p for p in root.iterdir() if p.is_dir() and not p.name.startswith(".") and cache.is_done(p)]
-    return max(done, key=lambda p: (p / cache.MANIFEST).stat().st_mtime_ns, default=None)
+    """The dataset folder the last ``siamdepth dataset`` returned, built or reused (the stage's ``latest``
+    pointer, ``cache_root()/dataset/latest.json``); ``None`` if there is none or it is gone."""
+    return cache.read_latest("dataset")
 
 
 def _npy_rows(path: Path) -> int:

@@ -32,7 +32,7 @@ iteration reaches the damage. The message tells the user to set ``frame_range = 
 decoded frame may be partly damaged) to use the readable part explicitly: a damaged copy is never silently cached as if it were the whole recording. (A shortfall of
 one frame is tolerated: some containers count one frame more than they decode.) Because the check can only
 finish at the end of the stream, consumers must treat an error raised during iteration as fatal (the cache's
-``stage_output`` then leaves no entry).
+``run_stage`` then leaves no entry).
 """
 from __future__ import annotations
 

@@ -7,11 +7,12 @@
                          rois) plus the full-size originals under "full" (see ``scale_rectification``)
     gt.npz               only when the recording has ground truth: ``left``, ``right`` float32 (F, H, W)
                          disparity in output-size pixels (NaN = invalid), ``occ_left``, ``occ_right`` bool
-    manifest.json        written last (``cache.stage_output``): params, input identities, frame count
+    manifest.json        written last (``cache.run_stage``): the declaration (params, deps), frame count
 
-The key hashes the recording's identity (video size + content hash, layout, frame range), the
-calibration file's content, the ground-truth file's content, the params (size, rectified, alpha,
-interpolation) and ``VERSION``. Same inputs -> the folder is reused; any change -> a new folder.
+``declare`` is the stage: its deps are the recording's identity (video size + content hash), the calibration
+file's content and the ground-truth file's content; its params the size, layout, frame range, rectified,
+alpha, interpolation; with ``VERSION`` they make the key. Same inputs -> the folder is reused; any change ->
+a new folder.
 
 Streaming: a decode thread (PyAV, threaded decoding) feeds a bounded queue; the calling thread rectifies
 (OpenCV fixed-point ``remap``, maps computed once per recording; see ``PairProcessor`` for the
@@ -23,17 +24,11 @@ header is rewritten when the file is closed.
 Truncated videos are rejected (``stereo_io``'s decision, shared here): a stream that stops before the
 frame count its container declares raises ``SiamdepthError`` naming the file during iteration, and the
 stage leaves no cache entry. The message says how to use the readable part (``frame_range``).
-
-Test hook: ``SIAMDEPTH_TEST_DELAY=<seconds>`` sleeps that long per frame written (ingest) and per pair
-written (sample, after each chunk), so that fault tests can kill a run in the middle of either stage.
-Unset, it costs nothing.
 """
 from __future__ import annotations
 
 import io
 import json
-import os
-import time
 import zipfile
 import zlib
 from collections.abc import Callable
@@ -53,7 +48,6 @@ VERSION = 1
 DEFAULT_SIZE = (192, 96)
 ALPHA = 0.0  # stereoRectify alpha used by stereo_io.load_rectification (valid pixels only)
 GT_SCALE = 256.0  # synthetic GT: uint16 = round(disparity_px * 256), 0 = invalid
-ENV_TEST_DELAY = "SIAMDEPTH_TEST_DELAY"
 PREFETCH = 4  # decoded pairs waiting in the queue (bounded memory)
 GT_CHUNK_BYTES = 8 << 20  # ground truth is streamed in blocks of about this size
 
@@ -311,53 +305,34 @@ def resize_mask(mask: np.ndarray, size: tuple[int, int]) -> np.ndarray:
 
 
 # ----------------------------------------------------------------------------------------------
-# streaming helpers
-
-
-def test_delay() -> float:
-    """Seconds to sleep per unit of work (fault-test hook, ``$SIAMDEPTH_TEST_DELAY``); 0 when unset."""
-    v = os.environ.get(ENV_TEST_DELAY, "")
-    try:
-        return max(float(v), 0.0) if v else 0.0
-    except ValueError:
-        return 0.0
-
-
-test_delay.__test__ = False  # not a pytest test
-
-
-# ----------------------------------------------------------------------------------------------
 # the stage
 
-
-def ingest_dir(key: str) -> Path:
-    return cache.cache_root() / STAGE / key
+OUTS = ("frames.npy", "rectification.json")
 
 
-def stage_params(rec, size: tuple[int, int]) -> dict:
-    return {"size": list(size), "layout": rec.layout,
-            "frame_range": None if rec.frame_range is None else list(rec.frame_range),
-            "rectified": bool(rec.rectified), "alpha": ALPHA, "interpolation": "area",
-            "rectify_grid": "supersample-2"}
-
-
-def stage_inputs(rec, source: stereo_io.StereoSource) -> dict:
-    calib = rec.calibration
+def declare(rec, size: tuple[int, int], source: stereo_io.StereoSource) -> cache.Stage:
+    """The ingest stage of one recording: params (how it is processed) and deps (the identities of the files
+    it reads: the opened ``source``, the calibration, the ground truth)."""
+    params = {"size": list(size), "layout": rec.layout,
+              "frame_range": None if rec.frame_range is None else list(rec.frame_range),
+              "rectified": bool(rec.rectified), "alpha": ALPHA, "interpolation": "area",
+              "rectify_grid": "supersample-2"}
+    calib, gt = rec.calibration, rec.ground_truth
     if calib is not None and not Path(calib).exists():
         raise SiamdepthError("calibration file not found", calib)
-    gt = rec.ground_truth
     if gt is not None and not Path(gt).is_file():
         raise SiamdepthError("ground-truth file not found", gt)
-    return {"source": source.identity,
+    deps = {"source": source.identity,
             "calibration": None if rec.rectified or calib is None else cache.file_identity(calib),
             "ground_truth": None if gt is None else cache.file_identity(gt)}
+    return cache.Stage(STAGE, VERSION, params, deps, OUTS)
 
 
 def ingest_key(rec, size=DEFAULT_SIZE) -> str:
     """The cache key ``ingest_recording`` would use (opens the recording, hashes its files)."""
     size = check_size(size)
     with stereo_io.open_recording(rec) as src:
-        return cache.stage_key(STAGE, VERSION, stage_params(rec, size), stage_inputs(rec, src))
+        return declare(rec, size, src).key
 
 
 def _check_gt(path: Path, view_size: tuple[int, int], need: int) -> dict:
@@ -436,53 +411,44 @@ def ingest_recording(rec, size=DEFAULT_SIZE, *, threads: int = 0, progress: bool
     naming the file, and no cache entry is left.
     """
     size = check_size(size)
-    src = stereo_io.open_recording(rec, threads=threads)
-    with src:
-        params, inputs = stage_params(rec, size), stage_inputs(rec, src)
-        key = cache.stage_key(STAGE, VERSION, params, inputs)
-        folder = ingest_dir(key)
-        if cache.is_done(folder):
-            if log:
-                log(f"ingest {rec.id}: reused {folder}")
-            return folder
-        rect = stereo_io.load_rectification(rec, src.view_size, rec.rectified)
-        start = rec.frame_range[0] if rec.frame_range else 0
-        gt_info = None
-        if rec.ground_truth is not None:
-            # frame count checked exactly after decoding; here allow the container's one-frame slack
-            gt_info = _check_gt(Path(rec.ground_truth), src.view_size, start + max(src.num_frames - 1, 1))
-        manifest = {"stage": STAGE, "key": key, "version": VERSION, "params": params, "inputs": inputs,
-                    "recording": rec.id, "view_size_in": list(src.view_size), "size": list(size),
-                    "fps": src.fps, "frame_start": start}
-        delay = test_delay()
-        with cache.stage_output(folder, manifest) as run:
-            if run.cached:
-                if log:
-                    log(f"ingest {rec.id}: reused {folder}")
-                return run.final
-            w, h = size
-            proc = PairProcessor(rect, src.view_size, size)
-            buf = np.empty((2, h, w, 3), np.uint8)
-            bar = tqdm(total=src.num_frames or None, desc=f"ingest {rec.id}", unit="frame",
-                       disable=not progress, leave=False)
-            with bar, NpyStreamWriter(run.tmp / "frames.npy", (2, h, w, 3)) as writer:
-                for left, right in prefetch(src, PREFETCH, "siamdepth-decode"):
-                    writer.append(proc(left, right, out=buf))
-                    bar.update(1)
-                    if delay:
-                        time.sleep(delay)
-            n = writer.rows
-            if n == 0:
-                raise SiamdepthError("no frames decoded", rec.video)
-            (run.tmp / "rectification.json").write_text(
-                json.dumps(scale_rectification(rect, src.view_size, size), indent=2, sort_keys=True))
-            if gt_info is not None:
-                _check_gt(Path(rec.ground_truth), src.view_size, start + n)
-                _write_gt(Path(rec.ground_truth), run.tmp / "gt.npz", start, n, size, gt_info["scale"])
-            run.manifest.update({"frames": n, "has_gt": gt_info is not None})
+    with stereo_io.open_recording(rec, threads=threads) as src:
+        result = cache.run_stage(declare(rec, size, src),
+                                 lambda folder, manifest: _write_entry(folder, manifest, rec, src, size, progress))
     if log:
-        log(f"ingest {rec.id}: wrote {n} frames to {folder}")
-    return folder
+        log(f"ingest {rec.id}: reused {result.folder}" if result.reused else
+            f"ingest {rec.id}: wrote {result.manifest['frames']} frames to {result.folder}")
+    return result.folder
+
+
+def _write_entry(folder: Path, manifest: dict, rec, src: stereo_io.StereoSource, size: tuple[int, int],
+                 progress: bool) -> None:
+    """The work of the stage: stream the recording's pairs into ``folder``, then its rectification and GT."""
+    rect = stereo_io.load_rectification(rec, src.view_size, rec.rectified)
+    start = rec.frame_range[0] if rec.frame_range else 0
+    gt_info = None
+    if rec.ground_truth is not None:
+        # frame count checked exactly after decoding; here allow the container's one-frame slack
+        gt_info = _check_gt(Path(rec.ground_truth), src.view_size, start + max(src.num_frames - 1, 1))
+    manifest.update({"recording": rec.id, "view_size_in": list(src.view_size), "size": list(size),
+                     "fps": src.fps, "frame_start": start})
+    w, h = size
+    proc = PairProcessor(rect, src.view_size, size)
+    buf = np.empty((2, h, w, 3), np.uint8)
+    bar = tqdm(total=src.num_frames or None, desc=f"ingest {rec.id}", unit="frame", disable=not progress,
+               leave=False)
+    with bar, NpyStreamWriter(folder / "frames.npy", (2, h, w, 3)) as writer:
+        for left, right in prefetch(src, PREFETCH, "siamdepth-decode"):
+            writer.append(proc(left, right, out=buf))
+            bar.update(1)
+    n = writer.rows
+    if n == 0:
+        raise SiamdepthError("no frames decoded", rec.video)
+    (folder / "rectification.json").write_text(
+        json.dumps(scale_rectification(rect, src.view_size, size), indent=2, sort_keys=True))
+    if gt_info is not None:
+        _check_gt(Path(rec.ground_truth), src.view_size, start + n)
+        _write_gt(Path(rec.ground_truth), folder / "gt.npz", start, n, size, gt_info["scale"])
+    manifest.update({"frames": n, "has_gt": gt_info is not None})
 
 
 def read_ingest(folder: str | Path) -> dict:

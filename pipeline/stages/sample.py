@@ -28,18 +28,16 @@ Sampling (as the paper's 20,000 pairs from 11 videos), a pure function of the fr
   proportion to its length; without replacement while there are enough frames, else every frame the
   same number of times plus a random subset (never a frame twice more than another).
 
-``latest.json`` beside the dataset folders names the one the last call returned (built or reused):
-``shards.latest_dataset()`` is what ``siamdepth train`` uses by default.
-
-Key: hash of the ingest keys (with each recording's id and split), pairs, size, seed, resolved val_pairs,
-shard size and ``VERSION``.
+``declare`` is the stage: deps = the ingest keys (with each recording's id and split), params = pairs, size,
+seed, resolved val_pairs and shard size; it runs through ``cache.run_stage`` with the pointer ``latest``:
+``cache_root()/dataset/latest.json`` names the dataset the last call returned (built or reused), which
+``shards.latest_dataset()`` (``siamdepth train``'s default) reads.
 """
 from __future__ import annotations
 
 import csv
 import io
 import math
-import time
 from pathlib import Path
 
 import numpy as np
@@ -132,19 +130,6 @@ def plan_val_recordings(lengths: list[int], val_pairs: int) -> np.ndarray:
 # the stage
 
 
-def dataset_dir(key: str) -> Path:
-    return cache.cache_root() / STAGE / key
-
-
-def latest_file() -> Path:
-    """``cache_root()/dataset/latest.json``: the key of the dataset the last ``build_dataset`` returned."""
-    return cache.cache_root() / STAGE / "latest.json"
-
-
-def _mark_latest(folder: Path) -> None:
-    cache.write_json_atomic(latest_file(), {"key": folder.name})
-
-
 def shard_name(i: int) -> str:
     return f"train-{i:04d}.npy"
 
@@ -156,8 +141,7 @@ def _check_files(recs: list[Recording], hint: str | None) -> None:
                 raise SiamdepthError("file not found" + (f" ({hint})" if hint else ""), p)
 
 
-def _write_split(dst: Path, plan: np.ndarray, frames: list[np.ndarray], size: tuple[int, int],
-                 bar: tqdm, delay: float) -> None:
+def _write_split(dst: Path, plan: np.ndarray, frames: list[np.ndarray], size: tuple[int, int], bar: tqdm) -> None:
     w, h = size
     with ingest.NpyStreamWriter(dst, (2, h, w, 3)) as writer:
         for i in range(0, len(plan), CHUNK):
@@ -165,8 +149,24 @@ def _write_split(dst: Path, plan: np.ndarray, frames: list[np.ndarray], size: tu
             writer.append(np.stack([frames[r][f] for r, f in block]) if len(block) else
                           np.zeros((0, 2, h, w, 3), np.uint8))
             bar.update(len(block))
-            if delay:
-                time.sleep(delay * len(block))
+
+
+def _resolve_val_pairs(pairs: int, val_pairs: int | None, lengths: list[int], val_lengths: list[int],
+                       manifest_path: Path) -> int:
+    """The validation pairs: ``val_pairs``, else the default capped by what the frames allow (all the frames
+    of the validation recordings, else a fifth of the training frames); too many raise ``SiamdepthError``."""
+    total = sum(lengths)
+    if val_lengths:
+        n_val = default_val_pairs(pairs, sum(val_lengths)) if val_pairs is None else val_pairs
+        if n_val > sum(val_lengths):
+            raise SiamdepthError(f"--val-pairs {n_val} exceeds the {sum(val_lengths)} frames of the validation "
+                                 "recordings", manifest_path)
+    else:
+        n_val = default_val_pairs(pairs, int(total * MAX_VAL_FRACTION)) if val_pairs is None else val_pairs
+        if n_val >= total:
+            raise SiamdepthError(f"--val-pairs {n_val} leaves no training frames: the training recordings hold "
+                                 f"{total} frames", manifest_path)
+    return n_val
 
 
 def build_dataset(manifest_path: str | Path, pairs: int = DEFAULT_PAIRS, size=ingest.DEFAULT_SIZE,
@@ -196,75 +196,65 @@ def build_dataset(manifest_path: str | Path, pairs: int = DEFAULT_PAIRS, size=in
     val_recs = [r for r in recs if r.split == "val"]
     lengths = [ingested[r.id][1]["frames"] for r in train_recs]
     val_lengths = [ingested[r.id][1]["frames"] for r in val_recs]
-    total = sum(lengths)
-    if val_recs:
-        n_val = default_val_pairs(pairs, sum(val_lengths)) if val_pairs is None else val_pairs
-        if n_val > sum(val_lengths):
-            raise SiamdepthError(f"--val-pairs {n_val} exceeds the {sum(val_lengths)} frames of the validation "
-                                 "recordings", manifest_path)
-    else:
-        n_val = default_val_pairs(pairs, int(total * MAX_VAL_FRACTION)) if val_pairs is None else val_pairs
-        if n_val >= total:
-            raise SiamdepthError(f"--val-pairs {n_val} leaves no training frames: the training recordings hold "
-                                 f"{total} frames", manifest_path)
+    n_val = _resolve_val_pairs(pairs, val_pairs, lengths, val_lengths, manifest_path)
+    val_from = val_recs or train_recs
+    stage = declare(recs, ingested, pairs, size, seed, n_val)
 
-    params = {"pairs": pairs, "size": list(size), "seed": seed, "val_pairs": n_val, "shard_size": SHARD_SIZE}
-    inputs = {"recordings": [{"id": r.id, "split": r.split, "ingest": ingested[r.id][0].name} for r in recs]}
-    key = cache.stage_key(STAGE, VERSION, params, inputs)
-    folder = dataset_dir(key)
+    def work(folder: Path, manifest: dict) -> None:
+        def rec_entry(r: Recording) -> dict:
+            d, m = ingested[r.id]
+            return {"id": r.id, "ingest_dir": str(d.resolve()), "ingest_key": d.name, "frames": m["frames"],
+                    "frame_start": m["frame_start"], "has_gt": m["has_gt"]}
 
-    def rec_entry(r: Recording) -> dict:
-        d, m = ingested[r.id]
-        return {"id": r.id, "ingest_dir": str(d.resolve()), "ingest_key": d.name, "frames": m["frames"],
-                "frame_start": m["frame_start"], "has_gt": m["has_gt"]}
-
-    n_shards = math.ceil(pairs / SHARD_SIZE)
-    manifest = {"stage": STAGE, "key": key, "version": VERSION, "params": params, "inputs": inputs,
-                "manifest_path": str(manifest_path.resolve()), "size": list(size), "pairs": pairs,
-                "shards": [shard_name(i) for i in range(n_shards)], "shard_size": SHARD_SIZE,
-                "val_shard": "val.npy", "val_pairs": n_val, "index": "index.csv",
-                "val_source": "recordings" if val_recs else "frames",
-                "train_recordings": [rec_entry(r) for r in train_recs],
-                "val_recordings": [rec_entry(r) for r in val_recs],
-                "test_recordings": [rec_entry(r) for r in recs if r.split == "test"]}
-    if cache.is_done(folder):
-        if log:
-            log(f"dataset: reused {folder}")
-        _mark_latest(folder)
-        return folder
-    delay = ingest.test_delay()
-    with cache.stage_output(folder, manifest) as run:
-        if run.cached:
-            if log:
-                log(f"dataset: reused {folder}")
-            _mark_latest(folder)
-            return run.final
+        manifest.update({"manifest_path": str(manifest_path.resolve()), "size": list(size), "pairs": pairs,
+                         "shards": [o for o in stage.outs if o.startswith("train-")], "shard_size": SHARD_SIZE, "val_shard": "val.npy",
+                         "val_pairs": n_val, "index": "index.csv",
+                         "val_source": "recordings" if val_recs else "frames",
+                         "train_recordings": [rec_entry(r) for r in train_recs],
+                         "val_recordings": [rec_entry(r) for r in val_recs],
+                         "test_recordings": [rec_entry(r) for r in recs if r.split == "test"]})
         if val_recs:
             train, _ = plan_samples(lengths, pairs, 0, seed)
-            val, val_from = plan_val_recordings(val_lengths, n_val), val_recs
+            val = plan_val_recordings(val_lengths, n_val)
         else:
             train, val = plan_samples(lengths, pairs, n_val, seed)
-            val_from = train_recs
         frames = [ingest.open_frames(ingested[r.id][0]) for r in train_recs]
         val_frames = [ingest.open_frames(ingested[r.id][0]) for r in val_recs] if val_recs else frames
-        index = io.StringIO()
-        out = csv.writer(index, lineterminator="\n")
-        out.writerow(["split", "shard", "row", "recording", "frame"])
-        with tqdm(total=pairs + n_val, desc="dataset", unit="pair", disable=not progress, leave=False) as bar:
-            for s in range(n_shards):
-                block = train[s * SHARD_SIZE: (s + 1) * SHARD_SIZE]
-                _write_split(run.tmp / shard_name(s), block, frames, size, bar, delay)
-                for row, (r, f) in enumerate(block):
-                    out.writerow(["train", shard_name(s), row, train_recs[r].id,
-                                  int(f) + ingested[train_recs[r].id][1]["frame_start"]])
-            _write_split(run.tmp / "val.npy", val, val_frames, size, bar, delay)
-            for row, (r, f) in enumerate(val):
-                out.writerow(["val", "val.npy", row, val_from[r].id,
-                              int(f) + ingested[val_from[r].id][1]["frame_start"]])
-        (run.tmp / "index.csv").write_text(index.getvalue())
-        del frames, val_frames
-    _mark_latest(folder)
+        _write_pairs(folder, train, val, frames, val_frames, [r.id for r in train_recs], [r.id for r in val_from],
+                     {r: m["frame_start"] for r, (_, m) in ingested.items()}, size, progress)
+
+    result = cache.run_stage(stage, work, latest="latest")
     if log:
         src = f"{len(val_recs)} validation recording(s)" if val_recs else "held-out training frames"
-        log(f"dataset: wrote {pairs} train + {n_val} val pairs (from {src}) to {folder}")
-    return folder
+        log(f"dataset: reused {result.folder}" if result.reused else
+            f"dataset: wrote {pairs} train + {n_val} val pairs (from {src}) to {result.folder}")
+    return result.folder
+
+
+def declare(recs: list[Recording], ingested: dict, pairs: int, size: tuple[int, int], seed: int,
+            val_pairs: int) -> cache.Stage:
+    """The dataset stage: deps = every recording's ingest key (with its id and split); params = how the pairs
+    are sampled; outs = the shards, the validation shard and the index. ``ingested``: id -> (folder, manifest)."""
+    params = {"pairs": pairs, "size": list(size), "seed": seed, "val_pairs": val_pairs, "shard_size": SHARD_SIZE}
+    deps = {"recordings": [{"id": r.id, "split": r.split, "ingest": ingested[r.id][0].name} for r in recs]}
+    shards = tuple(shard_name(i) for i in range(math.ceil(pairs / SHARD_SIZE)))
+    return cache.Stage(STAGE, VERSION, params, deps, (*shards, "val.npy", "index.csv"))
+
+
+def _write_pairs(folder: Path, train: np.ndarray, val: np.ndarray, frames: list, val_frames: list,
+                 train_ids: list[str], val_ids: list[str], frame_start: dict, size: tuple[int, int],
+                 progress: bool) -> None:
+    """The training shards, ``val.npy`` and ``index.csv`` (where each pair came from) into ``folder``."""
+    index = io.StringIO()
+    out = csv.writer(index, lineterminator="\n")
+    out.writerow(["split", "shard", "row", "recording", "frame"])
+    with tqdm(total=len(train) + len(val), desc="dataset", unit="pair", disable=not progress, leave=False) as bar:
+        for s in range(math.ceil(len(train) / SHARD_SIZE)):
+            block = train[s * SHARD_SIZE: (s + 1) * SHARD_SIZE]
+            _write_split(folder / shard_name(s), block, frames, size, bar)
+            for row, (r, f) in enumerate(block):
+                out.writerow(["train", shard_name(s), row, train_ids[r], int(f) + frame_start[train_ids[r]]])
+        _write_split(folder / "val.npy", val, val_frames, size, bar)
+        for row, (r, f) in enumerate(val):
+            out.writerow(["val", "val.npy", row, val_ids[r], int(f) + frame_start[val_ids[r]]])
+    (folder / "index.csv").write_text(index.getvalue())
