@@ -487,9 +487,13 @@ def adapt(video, right, layout, calib_path, rectified, manifest_path, checkpoint
 @click.option("--out", "out_dir", type=click.Path(file_okay=False, path_type=Path), default=None,
               help="Output folder (replaced atomically; never one holding other files) [default: outputs/eval "
                    "for the default manifest, outputs/eval-<manifest stem> for any other].")
+@click.option("--adapt", "adapt_flag", is_flag=True,
+              help="Add per network a '+adapt' row (each test recording adapted to itself, `siamdepth adapt`) and "
+                   "a '+adapt (held-out block)' row (adapted without its last quarter, measured on it).")
+@click.option("--adapt-steps", type=int, default=None, help="Adaptation steps with --adapt [default: adapt's].")
 def eval_cmd(manifest_path: Path | None, split: str, checkpoints: tuple[Path, ...], methods: str,
              max_frames: int | None, stride: int, size: tuple[int, int] | None, device: str | None,
-             batch_size: int, out_dir: Path | None) -> None:
+             batch_size: int, out_dir: Path | None, adapt_flag: bool, adapt_steps: int | None) -> None:
     """The paper's Table 2 on held-out recordings: networks vs ELAS / SGBM / BM.
 
     \b
@@ -507,6 +511,7 @@ def eval_cmd(manifest_path: Path | None, split: str, checkpoints: tuple[Path, ..
     report = evaluate.run_eval(manifest_path or DEFAULT_MANIFEST, split=split, checkpoints=list(checkpoints),
                                methods=eval_methods.parse_methods(methods), max_frames=max_frames, stride=stride,
                                size=size, out_dir=out_dir, device=device, batch_size=batch_size,
+                               adapt_cfg=_adapt_config(adapt_steps) if adapt_flag else None,
                                log=lambda s: click.echo(s, err=True))
     click.echo(report.markdown)
     click.echo(str(report.out_dir))

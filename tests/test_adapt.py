@@ -208,3 +208,27 @@ def test_ground_truth_is_memory_mapped_not_loaded(tmp_path):
     np.savez_compressed(tmp_path / "z.npz", left=a, right=a)
     with pytest.raises(SiamdepthError, match="compressed"):
         adapt.open_gt_left(tmp_path / "z.npz")
+
+
+def test_eval_adapt_adds_the_adapted_and_held_out_rows(rec, base_ckpt, tmp_path):
+    from pipeline.stages import evaluate
+
+    manifest = tmp_path / "m.toml"
+    manifest.write_text(f'[[recording]]\nid = "shift3"\nlayout = "side-by-side"\nvideo = "{rec.video}"\n'
+                        f'rectified = true\nsplit = "test"\nground_truth = "{rec.ground_truth}"\n')
+    cfg = replace(CFG, steps=20)
+    report = evaluate.run_eval(manifest, "test", [base_ckpt], methods=["nets"], out_dir=tmp_path / "eval",
+                               adapt_cfg=cfg, progress=False)
+    rows = {r["method"]: r for r in report.rows if r["source"] == "measured"}
+    base = next(n for n in rows if "adapt" not in n)
+    assert set(rows) == {base, f"{base}+adapt", f"{base}+adapt (held-out block)"}
+    assert float(rows[f"{base}+adapt"]["epe_px"]) < 0.5 * float(rows[base]["epe_px"])
+    assert float(rows[f"{base}+adapt (held-out block)"]["epe_px"]) < 0.5 * float(rows[base]["epe_px"])
+    held = list(csv.DictReader(open(next((tmp_path / "eval").glob("frames_*held-out*.csv")))))
+    assert sorted(int(r["frame"]) for r in held) == list(range(18, 24))  # only frames never adapted on
+    done = [p for p in (cache.cache_root() / "adapt").iterdir() if cache.is_done(p)]
+    holdouts = sorted(adapt.read_config(p)["adapt"]["holdout"] for p in done)
+    assert holdouts == [0.0, evaluate.HELDOUT]
+    again = evaluate.run_eval(manifest, "test", [base_ckpt], methods=["nets"], out_dir=tmp_path / "eval",
+                              adapt_cfg=cfg, progress=False)
+    assert again.reused and again.rows == report.rows

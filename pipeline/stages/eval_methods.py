@@ -100,6 +100,32 @@ class MatcherMethod:
         return self.matcher.settings()
 
 
+class AdaptedNetMethod:
+    """A network adapted to each test recording by itself (``siamdepth adapt``): one ``NetMethod`` per recording
+    id. ``held_from``: recording id -> first frame of the trailing block kept out of adaptation; then only those
+    frames are measured (the ``(held-out block)`` row)."""
+
+    dense = True
+
+    def __init__(self, name: str, per_recording: dict[str, NetMethod], held_from: dict[str, int] | None = None):
+        self.name, self.per_recording, self.held_from = name, per_recording, held_from
+        self.current = next(iter(per_recording.values()))
+
+    def for_recording(self, rec_id: str, indices: list[int]) -> list[int]:
+        """Switch to ``rec_id``'s adapted network; the frames of ``indices`` this row measures."""
+        self.current = self.per_recording[rec_id]
+        if self.held_from is None:
+            return indices
+        return [i for i in indices if i >= self.held_from[rec_id]]
+
+    def predict(self, left: np.ndarray, right: np.ndarray):
+        return self.current.predict(left, right)
+
+    def settings(self) -> dict:
+        return {"adapted": {rid: m.settings() for rid, m in self.per_recording.items()},
+                "adapted_from": self.current.config.get("adapted_from"), "held_from": self.held_from}
+
+
 def load_networks(checkpoints: list[Path], device: torch.device, precision: str = "fp32") -> list[NetMethod]:
     """Each checkpoint through ``checkpoint.load_model``, named by ``network_name`` (made unique)."""
     loaded = [load_model(p, device) for p in checkpoints]

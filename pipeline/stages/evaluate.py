@@ -27,6 +27,7 @@ untimed warm-up batch), measured in the same run.
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import time
@@ -84,6 +85,7 @@ class TestRecording:
     gt_right: np.ndarray | None
     focal_px: float | None
     baseline_mm: float | None
+    recording: object = None  # the manifest Recording (what adaptation ingests)
 
 
 def select_frames(counts: list[int], stride: int = 1, max_frames: int | None = None) -> list[list[int]]:
@@ -120,7 +122,8 @@ def load_test_set(manifest_path: Path, split: str, size: tuple[int, int], stride
         if (folder / "gt.npz").is_file():
             with np.load(folder / "gt.npz") as z:
                 gl, gr = z["left"], z["right"]
-        out.append(TestRecording(rec.id, folder, fr, idx, gl, gr, rect.get("focal_px"), rect.get("baseline_mm")))
+        out.append(TestRecording(rec.id, folder, fr, idx, gl, gr, rect.get("focal_px"), rect.get("baseline_mm"),
+                                 rec))
     if not out:
         raise SiamdepthError("no test frames selected (check --max-frames / --stride)", manifest_path)
     return out
@@ -179,15 +182,21 @@ def evaluate_method(method, test_set: list[TestRecording], device: torch.device,
     res = MethodResult(method.name, settings=method.settings())
     acc = metrics.GTAccumulator()
     ssl, ssr = [], []
-    elapsed, dens_num, dens_den, g = 0.0, 0, 0, 0  # g: global frame number
-    first = test_set[0]
-    warm = first.frames[first.indices[: min(batch_size, len(first.indices))]]
+    elapsed, dens_num, dens_den, offset = 0.0, 0, 0, 0  # offset: global number of the recording's first frame
+    picks = {r.id: (method.for_recording(r.id, r.indices) if hasattr(method, "for_recording") else r.indices)
+             for r in test_set}
+    first = next(r for r in test_set if picks[r.id])
+    if hasattr(method, "for_recording"):
+        method.for_recording(first.id, first.indices)
+    warm = first.frames[picks[first.id][: min(batch_size, len(picks[first.id]))]]
     method.predict(warm[:, 0], warm[:, 1])  # warm-up (untimed)
-    total = sum(len(r.indices) for r in test_set)
+    total = sum(len(v) for v in picks.values())
     with tqdm(total=total, desc=f"eval {method.name}", unit="frame", disable=not progress, leave=False) as bar:
         for rec in test_set:
-            for s in range(0, len(rec.indices), batch_size):
-                idx = rec.indices[s:s + batch_size]
+            indices = method.for_recording(rec.id, rec.indices) if hasattr(method, "for_recording") else rec.indices
+            position = {fi: k for k, fi in enumerate(rec.indices)}
+            for s in range(0, len(indices), batch_size):
+                idx = indices[s:s + batch_size]
                 pair = np.asarray(rec.frames[idx])  # (B, 2, H, W, 3)
                 out = run_batch(method, pair[:, 0], pair[:, 1], device)
                 elapsed += out.seconds
@@ -198,10 +207,11 @@ def evaluate_method(method, test_set: list[TestRecording], device: torch.device,
                 for j, fi in enumerate(idx):
                     res.frames.append(frame_row(rec, fi, out, j, acc))
                     res.gt_frames += rec.gt_left is not None
+                    g = offset + position[fi]  # global frame number (the same for every method)
                     if g in qualitative:
                         res.qualitative[g] = out.disp_left[j].copy()
-                    g += 1
                 bar.update(len(idx))
+            offset += len(rec.indices)
     res.ssim_left, res.ssim_right = np.concatenate(ssl), np.concatenate(ssr)
     res.gt = acc.totals() if res.gt_frames else None
     res.density_all_pct = 100.0 * dens_num / max(dens_den, 1)
@@ -232,15 +242,16 @@ class EvalSetup:
     device: torch.device
     precision: str
     batch_size: int
+    adapt: dict | None = None  # AdaptConfig as a dict (and the held-out fraction) when --adapt
 
     def stage(self) -> cache.Stage:
         params = {"manifest": str(self.manifest), "split": self.split, "methods": self.methods,
                   "unavailable": [m for m, _ in self.unavailable], "size": list(self.size),
                   "recordings": [r.id for r in self.test_set], "stride": self.stride,
                   "max_frames": self.max_frames, "qualitative": list(self.qualitative),
-                  "precision": self.precision, "device": self.device.type}
+                  "precision": self.precision, "device": self.device.type, "adapt": self.adapt}
         deps = {"ingest": [r.folder.name for r in self.test_set],  # keys: videos, calibration, ingest params
-                "checkpoints": [n.loaded.sha256 for n in self.nets]}
+                "checkpoints": [n.loaded.sha256 for n in self.nets]}  # adapted weights follow from these
         return cache.Stage(STAGE, VERSION, params, deps, OUTS)
 
 
@@ -274,7 +285,7 @@ def holds_export(out: Path, entry: Path) -> bool:
 
 def prepare(manifest_path: Path, *, split: str, checkpoints: list[Path], methods: list[str],
             max_frames: int | None, stride: int, size: tuple[int, int] | None, device, batch_size: int,
-            n_qualitative: int, progress: bool, log: Log) -> EvalSetup:
+            n_qualitative: int, progress: bool, log: Log, adapt_cfg=None) -> EvalSetup:
     """Load the networks, resolve size, device and precision, ingest the test set, build the matchers."""
     dev = pick_device(device)
     precision = pick_precision(dev, "auto")
@@ -291,15 +302,40 @@ def prepare(manifest_path: Path, *, split: str, checkpoints: list[Path], methods
     runnable, unavailable = [], []
     for m in methods:
         if m == "nets":
-            runnable += nets
+            for net in nets:
+                runnable += [net, *adapted_methods(net, test_set, adapt_cfg, dev, progress, log)]
             continue
         try:
             runnable.append(eval_methods.MatcherMethod(baselines.make_matcher(m, eval_size)))
         except baselines.BaselineUnavailable as e:
             log(f"note: {m}: not available ({e})")
             unavailable.append((m, str(e)))
+    adapt = None if adapt_cfg is None else {**dataclasses.asdict(adapt_cfg), "heldout_row": HELDOUT}
     return EvalSetup(manifest_path, split, methods, runnable, unavailable, nets, eval_size, test_set, stride,
-                     max_frames, qual, dev, precision, batch_size)
+                     max_frames, qual, dev, precision, batch_size, adapt)
+
+
+HELDOUT = 0.25  # the (held-out block) row: the network adapted on all but the last quarter, measured on it
+
+
+def adapted_methods(net: NetMethod, test_set: list[TestRecording], adapt_cfg, device: torch.device,
+                    progress: bool, log: Log) -> list:
+    """``<net>+adapt`` (each recording adapted to itself on all its frames) and ``<net>+adapt (held-out block)``
+    (adapted with the trailing ``HELDOUT`` kept out, measured on that block only); [] without ``adapt_cfg``."""
+    from pipeline.stages import adapt
+
+    if adapt_cfg is None:
+        return []
+    rows = []
+    for holdout, suffix in ((0.0, "+adapt"), (HELDOUT, "+adapt (held-out block)")):
+        cfg = dataclasses.replace(adapt_cfg, holdout=holdout)
+        per = {r.id: eval_methods.NetMethod(net.name, adapt.adapted_model(r.recording, net.loaded, cfg, device,
+                                                                          progress=progress, log=log),
+                                            device, net.precision) for r in test_set}
+        held = None if holdout == 0 else {r.id: len(adapt.split_frames(len(r.frames), holdout)[0])
+                                          for r in test_set}
+        rows.append(eval_methods.AdaptedNetMethod(net.name + suffix, per, held))
+    return rows
 
 
 def write_eval(setup: EvalSetup, folder: Path, key: str, progress: bool) -> list[MethodResult]:
@@ -329,8 +365,8 @@ def run_eval(manifest_path: str | Path, split: str = "test", checkpoints: list[s
              methods: list[str] | None = None, max_frames: int | None = None, stride: int = 1,
              size: tuple[int, int] | None = None, out_dir: str | Path | None = None,
              device: str | torch.device | None = None, batch_size: int = NET_BATCH,
-             n_qualitative: int = eval_report.QUALITATIVE_FRAMES, progress: bool = True, log: Log | None = None
-             ) -> EvalReport:
+             n_qualitative: int = eval_report.QUALITATIVE_FRAMES, progress: bool = True, log: Log | None = None,
+             adapt_cfg=None) -> EvalReport:
     """Evaluate every method on the same held-out frames (cached stage) and export the Table 2 folder to
     ``out_dir`` (default ``default_out(manifest_path)``); see the module docstring."""
     log = log or (lambda s: None)
@@ -340,7 +376,7 @@ def run_eval(manifest_path: str | Path, split: str = "test", checkpoints: list[s
     cache.check_replaceable(out, _owned, WHAT)  # fail before the work, not after
     setup = prepare(manifest_path, split=split, checkpoints=[Path(c) for c in checkpoints], methods=methods,
                     max_frames=max_frames, stride=stride, size=size, device=device, batch_size=batch_size,
-                    n_qualitative=n_qualitative, progress=progress, log=log)
+                    n_qualitative=n_qualitative, progress=progress, log=log, adapt_cfg=adapt_cfg)
     stage = setup.stage()
     results: list[MethodResult] = []
 
