@@ -20,6 +20,10 @@ VIDEO ?=
 CALIB ?=
 LAYOUT ?=
 CHECKPOINT ?=
+# ADAPT=1: adapt the network to each recording first (infer, eval); ADAPT_STEPS=N: its steps
+ADAPT ?=
+ADAPT_STEPS ?=
+ADAPT_OPT = $(if $(ADAPT),--adapt $(if $(ADAPT_STEPS),--adapt-steps $(ADAPT_STEPS)))
 
 .PHONY: setup synth dataset train infer eval demo calibrate test test-fast lint bench clean
 SPLIT ?=
@@ -55,10 +59,11 @@ INFER_MANIFEST = $(if $(MANIFEST),--manifest $(MANIFEST),$(if $(wildcard $(VIDEO
 infer: $(STAMP)
 	$(SD) infer $(if $(VIDEO),$(VIDEO) $(INFER_MANIFEST),--manifest $(or $(MANIFEST),data_manifests/synthetic.toml)) \
 	  $(if $(RIGHT),--right $(RIGHT)) $(if $(LAYOUT),--layout $(LAYOUT)) $(if $(CALIB),--calib $(CALIB)) \
-	  $(if $(RECTIFIED),--rectified) $(if $(CHECKPOINT),--checkpoint $(CHECKPOINT)) $(if $(SPLIT),--split $(SPLIT))
+	  $(if $(RECTIFIED),--rectified) $(if $(CHECKPOINT),--checkpoint $(CHECKPOINT)) $(if $(SPLIT),--split $(SPLIT)) \
+	  $(ADAPT_OPT)
 
 eval: $(STAMP)
-	$(SD) eval $(MANIFEST_OPT) --split test $(foreach c,$(CHECKPOINT),--checkpoint $(c))
+	$(SD) eval $(MANIFEST_OPT) --split test $(foreach c,$(CHECKPOINT),--checkpoint $(c)) $(ADAPT_OPT)
 
 # a stereo calibration from a checkerboard recording: VIDEO (+ LAYOUT, RIGHT) or LEFT + RIGHT image folders/globs;
 # writes CALIB (default calib.yaml) with calibration_report.json and calibration_preview.png beside it
@@ -78,6 +83,7 @@ bench: $(STAMP)
 	$(SD) bench ingest
 	$(SD) bench train
 	$(SD) bench infer
+	$(SD) bench adapt
 
 # the whole suite; CI adds --durations=15 (PYTEST_ARGS) to list the slowest tests
 PYTEST_ARGS ?=
