@@ -13,6 +13,7 @@ Every stage declares itself as a ``Stage`` (name, version, params, deps, outs) a
 from __future__ import annotations
 
 import contextlib
+import csv
 import fcntl
 import hashlib
 import json
@@ -107,6 +108,18 @@ def write_json_atomic(path: Path, obj: Any) -> None:
     """Write JSON to ``path`` via a temporary file and ``os.replace``."""
     tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}.tmp")
     tmp.write_text(json.dumps(obj, indent=2, sort_keys=True, default=str))
+    os.replace(tmp, path)
+
+
+def write_csv_atomic(path: Path, rows: list[dict], fields: tuple[str, ...]) -> None:
+    """Write ``rows`` as CSV with the columns ``fields`` (None -> empty; other keys ignored) via a temporary file
+    and ``os.replace``."""
+    tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}.tmp")
+    with open(tmp, "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=fields, extrasaction="ignore")
+        w.writeheader()
+        for r in rows:
+            w.writerow({k: ("" if r.get(k) is None else r.get(k)) for k in fields})
     os.replace(tmp, path)
 
 

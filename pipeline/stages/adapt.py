@@ -17,7 +17,6 @@ autocast, tqdm), one call per ``eval_every`` steps; the measurements are ``model
 """
 from __future__ import annotations
 
-import csv
 import json
 import os
 from collections.abc import Callable
@@ -178,13 +177,7 @@ def _nan_to_none(row: dict) -> dict:
 
 
 def write_metrics(path: Path, rows: list[dict]) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    with open(tmp, "w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=METRIC_FIELDS, extrasaction="ignore")
-        w.writeheader()
-        for r in rows:
-            w.writerow({k: ("" if r.get(k) is None else r.get(k)) for k in METRIC_FIELDS})
-    os.replace(tmp, path)
+    cache.write_csv_atomic(path, rows, METRIC_FIELDS)
 
 
 def plot_adaptation(path: Path, rows: list[dict], title: str) -> None:

@@ -40,7 +40,6 @@ the manifest hold the resolved precision; the manifest also the device that ran.
 """
 from __future__ import annotations
 
-import csv
 import dataclasses
 import json
 import math
@@ -377,13 +376,7 @@ def _summary(run: Run, rows: list[dict]) -> dict:
 
 
 def write_metrics_csv(path: Path, rows: list[dict]) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    with open(tmp, "w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=METRIC_FIELDS, extrasaction="ignore")
-        w.writeheader()
-        for r in rows:
-            w.writerow({k: ("" if r.get(k) is None else r.get(k)) for k in METRIC_FIELDS})
-    os.replace(tmp, path)
+    cache.write_csv_atomic(path, rows, METRIC_FIELDS)
 
 
 def plot_curves(path: Path, rows: list[dict], title: str = "") -> None:
