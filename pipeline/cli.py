@@ -242,8 +242,9 @@ def calibrate(video: Path | None, layout: str | None, right: Path | None, left: 
 @cli.command()
 @click.option("--manifest", "manifest_path", type=click.Path(dir_okay=False, path_type=Path), default=None,
               help="Recording manifest (TOML). Default: data_manifests/synthetic.toml (made by `make synth`).")
-@click.option("--pairs", type=click.IntRange(min=1), default=20000, show_default=True,
-              help="Training pairs to sample (the paper: 20,000 from 11 videos).")
+@click.option("--pairs", type=click.IntRange(min=1), default=4000, show_default=True,
+              help="Training pairs to sample (the paper: 20,000 from 11 videos). More than 20 per training "
+                   "frame only repeats them: a warning says so.")
 @click.option("--size", type=SIZE, default="192x96", show_default=True, help="Training size WxH.")
 @click.option("--seed", type=int, default=0, show_default=True, help="Sampling seed.")
 @click.option("--val-pairs", type=click.IntRange(min=0), default=None,

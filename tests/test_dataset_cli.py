@@ -211,3 +211,16 @@ def test_bench_ingest_writes_the_figures(runner, tmp_path):
     assert fig["ratio"] == pytest.approx(fig["ingest_fps"] / fig["decode_fps"])
     assert 10 < fig["peak_rss_mb_short"] < 4000 and 10 < fig["peak_rss_mb_long"] < 4000
     assert "ratio ingest / decode" in r.stdout and "peak RSS" in r.stdout
+
+
+def test_dataset_default_pairs_and_small_data_warning(tmp_path, run_cli):
+    r = run_cli("dataset", "--help")
+    assert r.exit_code == 0 and "[default: 4000;" in " ".join(r.output.split())
+    m = make_manifest(tmp_path)  # 40 training frames
+    r = run_cli("dataset", "--manifest", str(m), "--pairs", "2000", "--size", "32x16", "--val-pairs", "8")
+    assert r.exit_code == 0, r.output
+    warned = [ln for ln in r.stderr.splitlines() if ln.startswith("warning: ")]
+    assert warned == [f"warning: {m}: 2000 pairs from 32 usable training frames repeat each frame about 62 times "
+                      "(6 MB of shards); for this little footage, adapt a network trained on more to it rather "
+                      "than train on it (or lower --pairs)"]
+    assert Path(r.stdout.strip().splitlines()[-1]).is_dir()

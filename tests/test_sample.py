@@ -3,6 +3,7 @@ frames through index.csv, random access with DataLoader workers, test frames and
 from __future__ import annotations
 
 import csv
+import warnings
 
 import cv2
 import numpy as np
@@ -11,7 +12,7 @@ import torch
 from helpers import texture_frame, write_clip
 from torch.utils.data import DataLoader
 
-from pipeline.errors import SiamdepthError
+from pipeline.errors import SiamdepthError, SiamdepthWarning
 from pipeline.io import cache, shards
 from pipeline.io.manifest import dump_manifest
 from pipeline.stages import sample
@@ -228,3 +229,31 @@ def test_plan_val_recordings_spreads_over_all_of_them():
     assert sample.plan_val_recordings([3], 0).shape == (0, 2)
     with pytest.raises(ValueError):
         sample.plan_val_recordings([3], 4)
+
+
+def test_small_data_warns_with_the_figures(tmp_path):
+    """Too many pairs for the training frames, and validation pairs capped below the default: one warning
+    each, with the figures; sensible settings warn about nothing."""
+    m, _ = make_manifest(tmp_path)  # 30 + 10 training frames
+    with pytest.warns(SiamdepthWarning) as got:
+        sample.build_dataset(m, pairs=1000, size=SIZE, seed=0, progress=False)
+    msgs = [str(w.message) for w in got]
+    assert len(msgs) == 2 and all(x.startswith(f"{m}: ") for x in msgs)
+    capped = [x for x in msgs if "validation pairs" in x][0]
+    assert "8 validation pairs, not the default 64" in capped and "fifth of the 40 training frames" in capped
+    repeated = [x for x in msgs if "repeat" in x][0]  # 40 frames less 8 held out; (1000 + 8) pairs of 32x16
+    assert "1000 pairs from 32 usable training frames repeat each frame about 31 times (3 MB" in repeated
+    assert "adapt a network trained on more" in repeated and "--pairs" in repeated
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        sample.build_dataset(m, pairs=720, size=SIZE, seed=0, val_pairs=4, progress=False)  # 20 x 36 frames
+    with pytest.warns(SiamdepthWarning, match="repeat each frame about 20 times"):
+        sample.build_dataset(m, pairs=721, size=SIZE, seed=0, val_pairs=4, progress=False)
+
+
+def test_validation_recordings_too_short_for_the_default_warn(tmp_path):
+    m, _ = make_manifest(tmp_path, splits={"tr0": "train", "tr1": "val", "te0": "test"})
+    with pytest.warns(SiamdepthWarning, match="10 validation pairs, not the default 64 .*: the validation "
+                                              "recordings hold 10 frames"):
+        folder = sample.build_dataset(m, pairs=100, size=SIZE, seed=0, progress=False)
+    assert len(shards.PairDataset(folder, "val")) == 10

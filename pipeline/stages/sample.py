@@ -43,7 +43,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from pipeline.errors import SiamdepthError
+from pipeline.errors import SiamdepthError, warn
 from pipeline.io import cache
 from pipeline.io.manifest import Recording, load_manifest
 from pipeline.stages import ingest
@@ -52,7 +52,8 @@ STAGE = "dataset"
 VERSION = 1
 SHARD_SIZE = 2048
 CHUNK = 64  # pairs gathered per write (bounded memory)
-DEFAULT_PAIRS = 20000  # the paper's training set size
+DEFAULT_PAIRS = 4000  # the synthetic default set's ~2,400 training frames (the paper: 20,000 from 11 videos)
+MAX_REPEATS = 20  # more pairs than this many per usable training frame: warn (heavy repetition)
 DEFAULT_SEED = 0
 VAL_FRACTION = 0.05
 MIN_VAL = 64
@@ -157,16 +158,34 @@ def _resolve_val_pairs(pairs: int, val_pairs: int | None, lengths: list[int], va
     of the validation recordings, else a fifth of the training frames); too many raise ``SiamdepthError``."""
     total = sum(lengths)
     if val_lengths:
-        n_val = default_val_pairs(pairs, sum(val_lengths)) if val_pairs is None else val_pairs
-        if n_val > sum(val_lengths):
-            raise SiamdepthError(f"--val-pairs {n_val} exceeds the {sum(val_lengths)} frames of the validation "
-                                 "recordings", manifest_path)
+        limit, why = sum(val_lengths), f"the validation recordings hold {sum(val_lengths)} frames"
     else:
-        n_val = default_val_pairs(pairs, int(total * MAX_VAL_FRACTION)) if val_pairs is None else val_pairs
-        if n_val >= total:
-            raise SiamdepthError(f"--val-pairs {n_val} leaves no training frames: the training recordings hold "
-                                 f"{total} frames", manifest_path)
-    return n_val
+        limit = int(total * MAX_VAL_FRACTION)
+        why = f"at most a fifth of the {total} training frames is held out"
+    if val_pairs is None:
+        n_val, wanted = default_val_pairs(pairs, limit), max(MIN_VAL, math.ceil(VAL_FRACTION * pairs))
+        if n_val < wanted:
+            warn(f"{n_val} validation pairs, not the default {wanted} (max({MIN_VAL}, 5% of --pairs)): {why}",
+                 manifest_path)
+        return n_val
+    if val_lengths and val_pairs > limit:
+        raise SiamdepthError(f"--val-pairs {val_pairs} exceeds the {limit} frames of the validation "
+                             "recordings", manifest_path)
+    if not val_lengths and val_pairs >= total:
+        raise SiamdepthError(f"--val-pairs {val_pairs} leaves no training frames: the training recordings hold "
+                             f"{total} frames", manifest_path)
+    return val_pairs
+
+
+def _warn_repetition(pairs: int, n_val: int, usable: int, size: tuple[int, int], manifest_path: Path) -> None:
+    """One line when ``pairs`` would repeat each of the ``usable`` training frames more than ``MAX_REPEATS``
+    times: the figures, and that adapting a trained network suits so little footage better."""
+    if pairs <= MAX_REPEATS * usable:
+        return
+    mb = (pairs + n_val) * 2 * size[0] * size[1] * 3 / 2**20
+    warn(f"{pairs} pairs from {usable} usable training frames repeat each frame about {pairs / usable:.0f} times "
+         f"({mb:.0f} MB of shards); for this little footage, adapt a network trained on more to it rather than "
+         f"train on it (or lower --pairs)", manifest_path)
 
 
 def build_dataset(manifest_path: str | Path, pairs: int = DEFAULT_PAIRS, size=ingest.DEFAULT_SIZE,
@@ -197,6 +216,7 @@ def build_dataset(manifest_path: str | Path, pairs: int = DEFAULT_PAIRS, size=in
     lengths = [ingested[r.id][1]["frames"] for r in train_recs]
     val_lengths = [ingested[r.id][1]["frames"] for r in val_recs]
     n_val = _resolve_val_pairs(pairs, val_pairs, lengths, val_lengths, manifest_path)
+    _warn_repetition(pairs, n_val, sum(lengths) - (0 if val_recs else n_val), size, manifest_path)
     val_from = val_recs or train_recs
     stage = declare(recs, ingested, pairs, size, seed, n_val)
 
