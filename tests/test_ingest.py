@@ -290,6 +290,7 @@ def _photometric_l1(pair: np.ndarray, disp: np.ndarray, occ: np.ndarray) -> floa
     return float(np.abs(rec - L)[ok].mean())
 
 
+@pytest.mark.slow
 def test_synthetic_ground_truth_aligns_with_ingested_frames(tmp_path):
     """End to end with the synthetic renderer (raw, distorted, unrectified videos with GT in the rectified
     frame): after rectify + resize, warping the right view by the resized GT reproduces the left view,

@@ -165,6 +165,7 @@ def test_raw_video_is_not_rectified(tmp_path):
 
 
 # --- determinism, atomic writes --------------------------------------------------------------------
+@pytest.mark.slow  # parallel (spawned) processes
 def test_same_seed_same_files_different_seed_differs(tiny_set, tmp_path):
     again = tmp_path / "again"
     synth.generate(TINY, again, progress=False, jobs=2)  # parallel processes: same bytes
