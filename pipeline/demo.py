@@ -2,7 +2,9 @@
 
 synth (data/synthetic) -> dataset (ingest + shards) -> train Basic then Siamese (``cpu-default-basic``,
 ``cpu-default``) -> infer on the held-out recordings with the Siamese run's ``best.pt``, named explicitly ->
-eval (Table 2: the matchers, Siamese and Basic). Every stage is cached, so a second run only prints the
+eval (Table 2: the matchers, Siamese and Basic, and each network adapted to the test recording by the
+self-supervised loss: ``+adapt`` on all its frames, ``+adapt (held-out block)`` measured on its last quarter,
+never adapted on). Every stage is cached, so a second run only prints the
 results. Nothing here knows a path of its own: each stage's public function returns its output folder and
 this module hands it to the next one.
 """
@@ -18,11 +20,13 @@ from pipeline.checkpoint import load_model
 from pipeline.io.manifest import DEFAULT_MANIFEST, load_manifest, select
 from pipeline.precision import pick_device
 from pipeline.stages import evaluate, infer, sample, train
+from pipeline.stages.adapt import AdaptConfig
 
 DEFAULT_PAIRS = 4000  # the synthetic set has ~2,400 training frames; more pairs only repeat them
 BASIC, SIAMESE = "cpu-default-basic", "cpu-default"
 TRAIN_CONFIGS = (BASIC, SIAMESE)  # training order
 EVAL_CONFIGS = (SIAMESE, BASIC)  # Table 2's network rows, in this order
+ADAPT = AdaptConfig()  # each network adapted to each test recording (the +adapt rows)
 
 Log = Callable[[str], None]
 
@@ -74,5 +78,6 @@ def run(pairs: int = DEFAULT_PAIRS, seed: int = 0, log: Log = print) -> DemoResu
     infer_outs = infer_test(runs[SIAMESE] / "best.pt", log)
 
     log("== 5/5 eval: Table 2 on the held-out recordings")
-    report = evaluate.run_eval(DEFAULT_MANIFEST, "test", [runs[n] / "best.pt" for n in EVAL_CONFIGS], log=log)
+    report = evaluate.run_eval(DEFAULT_MANIFEST, "test", [runs[n] / "best.pt" for n in EVAL_CONFIGS], log=log,
+                               adapt_cfg=ADAPT)
     return DemoResult(dataset, runs, infer_outs, report.out_dir, report.markdown, time.time() - t0)

@@ -20,6 +20,7 @@ from pipeline.io.calib import StereoCalibration, write_calibration_yaml
 from pipeline.io.video import VideoWriter
 from pipeline.precision import pick_precision
 from pipeline.stages import eval_methods, eval_report, evaluate
+from pipeline.stages.adapt import AdaptConfig
 
 W, H, N = 64, 32, 6
 FOCAL, BASELINE = 60.0, 5.0
@@ -359,6 +360,7 @@ def test_demo_trains_basic_then_siamese_infers_with_siamese_and_prints_table2(tm
         return run
 
     monkeypatch.setattr(demo.train, "main", fake_train)
+    monkeypatch.setattr(demo, "ADAPT", AdaptConfig(steps=2, batch_size=2, eval_every=2, eval_frames=2))
     monkeypatch.chdir(tmp_path)
     r = run_cli("demo", "--pairs", "10")
     assert r.exit_code == 0, r.output
@@ -368,9 +370,12 @@ def test_demo_trains_basic_then_siamese_infers_with_siamese_and_prints_table2(tm
     assert summary["checkpoint"]["sha256"] == cache.file_identity(siamese)["sha256"]
     rows = read_csv(tmp_path / evaluate.DEFAULT_OUT / "table2.csv")
     measured = [x["method"] for x in rows if x["source"] == "measured"]
-    assert [m.split("-")[0] for m in measured][-2:] == ["Siamese", "Basic"]  # after the matchers
+    nets = [m.split("-")[0] + m[len(m.split("+")[0]):] for m in measured if m.split("-")[0] in ("Siamese", "Basic")]
+    assert nets == ["Siamese", "Siamese+adapt", "Siamese+adapt (held-out block)",  # after the matchers
+                    "Basic", "Basic+adapt", "Basic+adapt (held-out block)"]
     printed = [ln.split("|")[1].strip(" *") for ln in r.stdout.splitlines() if ln.startswith("| ")]
     assert set(measured) <= set(printed)  # Table 2 printed, the networks' own rows included
-    (row,) = [x for x in rows if x["source"] == "measured" and x["method"].startswith("Siamese")]
+    (row,) = [x for x in rows if x["source"] == "measured" and x["method"].startswith("Siamese")
+              and "adapt" not in x["method"]]
     assert float(row["mean_ssim"]) == pytest.approx(summary["table2"]["mean_ssim"], abs=1e-4)
     assert f"evaluation:      {evaluate.DEFAULT_OUT}" in r.stdout
