@@ -16,6 +16,16 @@ PAIRS ?= 4000
 # training preset for `make train` (a file in pipeline/configs/)
 CONFIG ?= cpu-default
 ARCH ?=
+# training overrides on top of CONFIG (empty = the config's): EPOCHS, STEPS (per epoch), WIDTH, LR, and
+# OVERRIDES="key=value ..." for any field (`siamdepth train --set`, e.g. OVERRIDES="batch_size=4 optim.lr_step=2")
+EPOCHS ?=
+STEPS ?=
+WIDTH ?=
+LR ?=
+OVERRIDES ?=
+TRAIN_OPT = $(if $(ARCH),--arch $(ARCH)) $(if $(EPOCHS),--epochs $(EPOCHS)) \
+  $(if $(STEPS),--steps-per-epoch $(STEPS)) $(if $(WIDTH),--width $(WIDTH)) $(if $(LR),--lr $(LR)) \
+  $(foreach o,$(OVERRIDES),--set '$(o)')
 VIDEO ?=
 CALIB ?=
 LAYOUT ?=
@@ -51,7 +61,7 @@ dataset: $(STAMP) $(NEEDS_SYNTH)
 
 # trains on the dataset that `siamdepth dataset` builds (or reuses) and prints as its last line
 train: $(STAMP) $(NEEDS_SYNTH)
-	set -o pipefail; d="$$($(DATASET_CMD) | tail -n 1)" && $(SD) train --dataset "$$d" --config $(CONFIG) $(if $(ARCH),--arch $(ARCH))
+	set -o pipefail; d="$$($(DATASET_CMD) | tail -n 1)" && $(SD) train --dataset "$$d" --config $(CONFIG) $(TRAIN_OPT)
 
 # one recording (VIDEO=file or manifest id) or every recording of MANIFEST (optionally SPLIT=test)
 # VIDEO that is not a file is a recording id of MANIFEST

@@ -287,9 +287,13 @@ def dataset(manifest_path: Path | None, pairs: int, size: tuple[int, int], seed:
 @click.option("--precision", type=click.Choice(["auto", "bf16", "fp32"]), default=None,
               help="Override the network's precision (auto: bf16 where the device has it).")
 @click.option("--num-workers", type=int, default=None, help="DataLoader workers (does not change the result).")
+@click.option("--set", "sets", multiple=True, metavar="KEY=VALUE",
+              help="Override any config field on top of --config (repeatable): KEY is a field or section.field "
+                   "(epochs=1, optim.lr=3e-4, model.width=0.25), VALUE is read as JSON, else as a string. The "
+                   "flags above win over --set.")
 @click.option("--resume", is_flag=True, help="Continue an interrupted run of this configuration from its last.pt.")
 def train(dataset_dir, config_name, arch, preset, width, epochs, batch_size, lr, steps_per_epoch, seed,
-          precision, num_workers, resume):
+          precision, num_workers, sets, resume):
     """Train the Basic or Siamese autoencoder; prints the run folder (a cache entry) as the last line.
 
     Works as is under `torchrun --nproc_per_node=N -m pipeline.cli train ...` (DDP; --batch-size stays
@@ -306,16 +310,17 @@ def train(dataset_dir, config_name, arch, preset, width, epochs, batch_size, lr,
     LossConfig weights), optim (lr, lr_step, lr_gamma, weight_decay), augment,
     eval, epochs, batch_size, size, steps_per_epoch, seed, num_workers, sync_bn,
     precision (see pipeline/config.py). A run's config.json is a complete config.
+    The same without a file: --config cpu-default --set epochs=1 --set steps_per_epoch=20.
     """
     import os
 
     _passive_omp()  # idle OpenMP workers sleep instead of spinning: other processes share the cores
-    from pipeline.config import load_config
+    from pipeline.config import load_config, parse_sets
     from pipeline.stages import train as train_stage
 
-    cfg = load_config(config_name, arch=arch, preset=preset, width=width, epochs=epochs, batch_size=batch_size,
-                      lr=lr, steps_per_epoch=steps_per_epoch, seed=seed, precision=precision,
-                      num_workers=num_workers)
+    cfg = load_config(config_name, sets=parse_sets(sets), arch=arch, preset=preset, width=width, epochs=epochs,
+                      batch_size=batch_size, lr=lr, steps_per_epoch=steps_per_epoch, seed=seed,
+                      precision=precision, num_workers=num_workers)
     if dataset_dir is None:
         dataset_dir = train_stage.latest_dataset()
         if dataset_dir is None:

@@ -27,7 +27,8 @@ A JSON object; sections are objects, every field is optional::
 ``load_config(name_or_path, **overrides)`` reads a preset or a file, then applies ``overrides`` (the CLI flags)
 as one more layer: ``arch``, ``width``, ``max_disp`` go to ``model``; ``preset`` to ``loss`` (re-resolving it
 from that preset); ``lr`` to ``optim``; any other top-level field by name, and a nested field as
-``"section.field"`` (e.g. ``"augment.flip"``). ``None`` overrides are ignored.
+``"section.field"`` (e.g. ``"augment.flip"``). ``None`` overrides are ignored. ``siamdepth train --set KEY=VALUE``
+(repeatable; ``parse_sets``: the value as JSON, else a string) is the same with any key, applied before the flags.
 
 Presets
 -------
@@ -46,6 +47,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -263,11 +265,60 @@ def _with_base(data: dict, path: Path, seen: tuple[str, ...] = ()) -> dict:
     return _merge(under, data)
 
 
-def _override_layer(overrides: dict[str, Any]) -> dict:
-    """CLI overrides (module doc) as one more config layer."""
+def known_keys() -> list[str]:
+    """Every key ``--set`` accepts: the top-level fields, then ``section.field`` for each section (``loss``:
+    ``preset`` and the ``LossConfig`` fields)."""
+    top = [f.name for f in dataclasses.fields(TrainConfig) if f.name not in (*_SECTIONS, "loss")]
+    nested = [f"{sec}.{f.name}" for sec, cls in _SECTIONS.items() for f in dataclasses.fields(cls)]
+    return top + nested + ["loss.preset"] + [f"loss.{f.name}" for f in dataclasses.fields(LossConfig)]
+
+
+def parse_sets(items: Sequence[str]) -> dict[str, Any]:
+    """``--set key=value`` items -> ``{key: value}``: the value parsed as JSON (``3e-4``, ``true``, ``[256, 128]``,
+    ``null``), else kept as a string (``bf16``). A key is a top-level field, ``section.field`` (``optim.lr``,
+    ``model.width``) or a shortcut of ``load_config`` (``lr``, ``width``, ``arch``, ...); anything else is an
+    error naming the known keys."""
+    known = known_keys()
+    out: dict[str, Any] = {}
+    for item in items:
+        key, sep, raw = item.partition("=")
+        key = key.strip()
+        if not sep or not key:
+            raise SiamdepthError(f"--set {item!r}: expected KEY=VALUE, e.g. --set optim.lr=3e-4")
+        if key not in known and key not in _SHORTCUTS:
+            raise SiamdepthError(f"--set {key}: unknown key (known: {', '.join(known)}; shortcuts: "
+                                 f"{', '.join(_SHORTCUTS)})")
+        try:
+            value = json.loads(raw)
+        except json.JSONDecodeError:
+            value = raw
+        _check_type(key, value)
+        out[key] = value
+    return out
+
+
+def _check_type(key: str, value: Any) -> None:
+    """A ``--set`` value of another JSON type than the field's default (``epochs=zero``) is an error naming
+    both; ``null`` and fields whose default is ``None`` are left to ``TrainConfig.validate``."""
+    sec, sub = _SHORTCUTS.get(key, tuple(key.partition(".")[::2]))
+    default = dataclasses.asdict(TrainConfig()).get(sec)
+    if sub:
+        default = (default or {}).get(sub) if sec != "loss" else getattr(LossConfig.paper(), sub, None)
+    if value is None or default is None or isinstance(default, dict):
+        return
+    kinds = {bool: ((bool,), "true or false"), int: ((int,), "an integer"), float: ((int, float), "a number"),
+             str: ((str,), "a string"), tuple: ((list,), "a JSON list"), list: ((list,), "a JSON list")}
+    want, words = kinds.get(type(default), ((type(default),), type(default).__name__))
+    if not isinstance(value, want) or (isinstance(value, bool) and not isinstance(default, bool)):
+        raise SiamdepthError(f"--set {key}={json.dumps(value)}: expected {words} (like {json.dumps(default)})")
+
+
+def _override_layer(overrides: Mapping[str, Any], keep_none: bool = False) -> dict:
+    """CLI overrides (module doc) as one more config layer; ``None`` values are unset flags unless ``keep_none``
+    (a ``--set key=null``)."""
     layer: dict[str, Any] = {}
     for key, value in overrides.items():
-        if value is None:
+        if value is None and not keep_none:
             continue
         value = list(value) if isinstance(value, tuple) else value
         sec, _, sub = key.partition(".")
@@ -280,12 +331,15 @@ def _override_layer(overrides: dict[str, Any]) -> dict:
     return layer
 
 
-def load_config(name_or_path: str | Path = DEFAULT_BASE, **overrides: Any) -> TrainConfig:
-    """Read a preset (``pipeline/configs/<name>.json``) or a JSON file on top of its base, then apply
-    ``overrides`` (see the module doc)."""
+def load_config(name_or_path: str | Path = DEFAULT_BASE, *, sets: Mapping[str, Any] | None = None,
+                **overrides: Any) -> TrainConfig:
+    """Read a preset (``pipeline/configs/<name>.json``) or a JSON file on top of its base, then apply ``sets``
+    (``parse_sets`` of the ``--set`` items; ``None`` values kept) and ``overrides`` (the CLI flags; ``None``
+    ignored), each as one more layer (see the module doc)."""
     data, path = _read(name_or_path)
     try:
-        data = _merge(_with_base(data, path), _override_layer(overrides))
+        data = _merge(_with_base(data, path), _override_layer(sets or {}, keep_none=True))
+        data = _merge(data, _override_layer(overrides))
         return config_from_dict(data, name=path.stem)
     except SiamdepthError as e:
         if e.path is None:

@@ -92,6 +92,70 @@ def test_overrides_and_loss_presets(tmp_path):
     assert load_config(p).loss == LossConfig.plus(smooth_weight=0.0)
 
 
+def test_set_overrides_any_field_on_top_of_the_config(tmp_path):
+    from pipeline.config import known_keys, parse_sets
+
+    sets = parse_sets(["epochs=1", "optim.lr=3e-4", "model.width=0.25", "precision=bf16", "size=[256, 128]",
+                       "steps_per_epoch=null", "augment.flip=false"])
+    assert sets == {"epochs": 1, "optim.lr": 3e-4, "model.width": 0.25, "precision": "bf16", "size": [256, 128],
+                    "steps_per_epoch": None, "augment.flip": False}
+    cpu = load_config("cpu-default")
+    c = load_config("cpu-default", sets=sets)
+    assert c == dataclasses.replace(cpu, epochs=1, precision="bf16", size=(256, 128), steps_per_epoch=None,
+                                    optim=dataclasses.replace(cpu.optim, lr=3e-4),
+                                    model=dataclasses.replace(cpu.model, width=0.25),
+                                    augment=dataclasses.replace(cpu.augment, flip=False))
+    # on top of a partial file (itself on top of its base); the flags win over --set
+    f = tmp_path / "f.json"
+    f.write_text('{"base": "paper-siamese", "epochs": 3}')
+    c = load_config(f, sets=parse_sets(["epochs=2", "lr=5e-4"]), lr=1e-2)
+    assert (c.epochs, c.optim.lr, c.batch_size) == (2, 1e-2, load_config("paper-siamese").batch_size)
+    # a loss preset with a field on top
+    from models.losses import LossConfig
+
+    c = load_config("cpu-default", sets=parse_sets(["loss.preset=plus", "loss.smooth_weight=0.0"]))
+    assert c.loss == LossConfig.plus(smooth_weight=0.0)
+    with pytest.raises(SiamdepthError, match=r"--set optim\.rate: unknown key \(known: .*optim\.lr") as e:
+        parse_sets(["optim.rate=1"])
+    assert "model.width" in str(e.value) and "loss.preset" in str(e.value)
+    with pytest.raises(SiamdepthError, match="expected KEY=VALUE"):
+        parse_sets(["epochs"])
+    assert "optim.lr" in known_keys() and "eval.val_max_pairs" in known_keys()
+
+
+def test_cli_train_set_and_its_errors(tiny_ds, run_cli, monkeypatch):
+    seen = []
+    monkeypatch.setattr(train, "main", lambda cfg, ds, resume=False: seen.append(cfg) or ds)
+    r = run_cli("train", "--dataset", str(tiny_ds), "--set", "epochs=1", "--set", "optim.lr=3e-4",
+                "--set", "model.width=0.25")
+    assert r.exit_code == 0, r.output
+    assert (seen[0].epochs, seen[0].optim.lr, seen[0].model.width) == (1, 3e-4, 0.25)
+    assert seen[0].batch_size == load_config("cpu-default").batch_size
+    r = run_cli("train", "--dataset", str(tiny_ds), "--set", "model.depth=3")
+    lines = r.output.strip().splitlines()
+    assert r.exit_code == 1 and len(lines) == 1, r.output
+    assert lines[0].startswith("error: --set model.depth: unknown key (known: ") and "model.width" in lines[0]
+    r = run_cli("train", "--dataset", str(tiny_ds), "--set", "epochs=zero")
+    assert r.exit_code == 1 and r.output == 'error: --set epochs="zero": expected an integer (like 40)\n', r.output
+    r = run_cli("train", "--dataset", str(tiny_ds), "--set", "augment.flip=1")
+    assert r.exit_code == 1 and "expected true or false" in r.output, r.output
+
+
+def test_make_train_knobs():
+    import subprocess
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    r = subprocess.run(["make", "-n", "-C", str(root), "train", "EPOCHS=1", "STEPS=20", "WIDTH=0.25", "LR=3e-4",
+                        "OVERRIDES=batch_size=4 optim.lr_step=2"], capture_output=True, text=True, timeout=60)
+    line = next(ln for ln in r.stdout.splitlines() if " train --dataset" in ln)
+    assert ("--config cpu-default" in line and "--epochs 1 --steps-per-epoch 20 --width 0.25 --lr 3e-4 "
+            "--set 'batch_size=4' --set 'optim.lr_step=2'" in line), line
+    r = subprocess.run(["make", "-n", "-C", str(root), "train"], capture_output=True, text=True, timeout=60)
+    line = next(ln for ln in r.stdout.splitlines() if " train --dataset" in ln)
+    assert "--epochs" not in line and "--set" not in line and "--width" not in line, line
+
+
 def test_partial_config_files_fill_from_their_base(tmp_path):
     """A partial file is read on top of the preset its "base" names, else on top of cpu-default (what
     `make train` uses), section by section; its name is its own."""
