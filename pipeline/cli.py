@@ -1,7 +1,8 @@
 """``siamdepth`` command line: one click group, thin commands that call the stages.
 
 Errors a user can cause (``SiamdepthError``) are printed as one line ``error: <file>: <problem>``
-with exit code 1; ``--debug`` shows the traceback instead.
+with exit code 1; ``--debug`` shows the traceback instead. Usage errors (a missing or unknown option, a bad
+value: click's ``UsageError`` / ``BadParameter``) print the same way, ``error: <problem>``, and exit 1 too.
 """
 from __future__ import annotations
 
@@ -647,8 +648,16 @@ def _install_warning_format() -> None:
     warnings.showwarning = show
 
 
+def _one_line(e: click.ClickException) -> str:
+    """A click usage error as one line: its message, and where the command's help is."""
+    msg = " ".join(e.format_message().split()).rstrip(".")
+    ctx = getattr(e, "ctx", None)
+    return f"{msg} (see `{ctx.command_path} --help`)" if ctx is not None else msg
+
+
 def main(argv: list[str] | None = None) -> None:
-    """Console entry point: runs the group, turning ``SiamdepthError`` into one line + exit 1."""
+    """Console entry point: runs the group, turning ``SiamdepthError`` and click's usage errors into one line
+    ``error: <problem>`` + exit 1."""
     args = sys.argv[1:] if argv is None else argv
     debug = "--debug" in args
     _install_warning_format()
@@ -662,9 +671,12 @@ def main(argv: list[str] | None = None) -> None:
     except click.exceptions.Abort:
         click.echo("aborted", err=True)
         sys.exit(130)
-    except click.ClickException as e:
-        e.show()
-        sys.exit(e.exit_code)
+    except click.exceptions.NoArgsIsHelpError as e:  # a bare `siamdepth` / `siamdepth bench`: the help
+        click.echo(e.format_message())
+        sys.exit(0)
+    except click.ClickException as e:  # usage errors (bad or missing options, bad values): the same one line
+        click.echo(f"error: {_one_line(e)}", err=True)
+        sys.exit(1)
     except click.exceptions.Exit as e:
         sys.exit(e.exit_code)
 

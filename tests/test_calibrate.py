@@ -285,7 +285,7 @@ def test_foreign_files_are_not_replaced(tmp_path, pairs, run_cli):
 def test_cli_argument_checks(args, message, run_cli):
     base = ["calibrate", "--board", "9x6", "--square-mm", "2.5"]
     res = run_cli(*base, *args) if "--board" not in args else run_cli("calibrate", "--square-mm", "2", *args)
-    assert res.exit_code == 2 and message in res.output, res.output
+    assert res.exit_code == 1 and message in res.output, res.output
 
 
 def test_cli_distortion_choices_are_the_stages():

@@ -323,10 +323,10 @@ def test_cli_synth(run_cli, tmp_path):
 
 
 @pytest.mark.parametrize("args, code, text", [
-    (("--default", "--seed", "2"), 2, "--default fixes all settings"),
-    (("--size", "65x32"), 2, "even"),
-    (("--size", "abc"), 2, "WIDTHxHEIGHT"),
-    (("--frames", "0"), 2, "--frames"),
+    (("--default", "--seed", "2"), 1, "--default fixes all settings"),
+    (("--size", "65x32"), 1, "even"),
+    (("--size", "abc"), 1, "WIDTHxHEIGHT"),
+    (("--frames", "0"), 1, "--frames"),
 ])
 def test_cli_synth_bad_options(run_cli, tmp_path, args, code, text):
     res = run_cli("synth", "--out", str(tmp_path / "x"), *args)
