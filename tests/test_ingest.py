@@ -252,15 +252,21 @@ def test_bad_input_names_the_file_and_leaves_no_entry(tmp_path, isolated_cache, 
     assert not done_entries(isolated_cache) and not leftovers(isolated_cache)
 
 
-def test_truncated_video_is_rejected_with_a_frame_range_hint(tmp_path, isolated_cache):
-    """Decision (shared with stereo_io): a video that decodes fewer frames than its container declares is
-    rejected, and the message says how to use the readable part."""
+def test_truncated_video_is_refused_above_max_damaged_and_ingested_below(tmp_path, isolated_cache):
+    """Decision (shared with stereo_io): a truncated video's lost tail counts as damage; above --max-damaged the
+    message gives the figure and the override, and the override ingests the readable part with true numbers."""
     rec, _ = _bad_inputs(tmp_path)["truncated"]
-    with pytest.raises(SiamdepthError, match=r"truncated.*frame_range = \[0, (\d+)\]") as e:
+    with pytest.raises(SiamdepthError, match=r"(\d+) of 40 frames .* pass --max-damaged (0\.\d+)") as e:
         ingest.ingest_recording(rec, (32, 16), progress=False)
-    n = int(e.value.args[0].rsplit("[0, ", 1)[1].split("]")[0])
-    ok = ingest.ingest_recording(replace(rec, frame_range=(0, n)), (32, 16), progress=False)
-    assert cache.read_manifest(ok)["frames"] == n
+    need = float(e.value.args[0].rsplit("--max-damaged ", 1)[1].split()[0])
+    with pytest.warns(UserWarning, match=r"of 40 frames .* could not be decoded"):
+        ok = ingest.ingest_recording(rec, (32, 16), progress=False, max_damaged=need)
+    m = cache.read_manifest(ok)
+    n = m["frames"]
+    assert m["damaged_frames"] == {"count": 40 - n, "expected": 40, "ranges": [[n, 39]]}
+    np.testing.assert_array_equal(ingest.frame_numbers(ok), np.arange(n))
+    with pytest.raises(SiamdepthError, match="more than --max-damaged 0.05"):  # the entry is checked on reuse
+        ingest.ingest_recording(rec, (32, 16), progress=False)
 
 
 def test_prefetch_forwards_errors_and_stops():

@@ -196,9 +196,11 @@ def test_odd_side_by_side_width_names_file(tmp_path):
         open_source(write_video(tmp_path / "oddh.mkv", [np.zeros((11, 30, 3), np.uint8)]), "top-bottom")
 
 
-def test_truncated_video_is_rejected_and_readable_part_usable(tmp_path):
-    """Decision (see module doc): a truncated file is rejected with the decodable count, and
-    frame_range = [0, N] then reads the intact part."""
+def test_truncated_video_delivers_its_readable_part_and_counts_the_tail(tmp_path):
+    """Decision (see module doc): a truncated file delivers its readable part with true indices; the tail
+    the container declares is reported missing; check_damage refuses it above the threshold."""
+    from pipeline.io.stereo_io import check_damage
+
     pairs = views(40, w=48, h=32, seed=7)
     full = write_video(tmp_path / "full.mkv", [compose(lv, rv, "top-bottom") for lv, rv in pairs])
     data = full.read_bytes()
@@ -206,15 +208,23 @@ def test_truncated_video_is_rejected_and_readable_part_usable(tmp_path):
     cut.write_bytes(data[: len(data) // 2])
     src = open_source(cut, "top-bottom")
     assert src.num_frames == 40  # the header still claims the full duration
-    with pytest.raises(SiamdepthError, match=r"truncated or damaged: decoded (\d+) of about 40") as e:
-        for _ in src:
-            pass
-    assert e.value.path == cut
-    n = int(str(e.value).split("decoded ")[1].split()[0])
+    got = list(src.indexed())
+    n = len(got)
     assert 5 < n < 35
-    got = list(open_source(cut, "top-bottom", frame_range=(0, n - 1)))
-    assert len(got) == n - 1
-    np.testing.assert_array_equal(got[-1][0], pairs[n - 2][0])
+    assert [i for i, *_ in got] == list(range(n))
+    for i, lg, rg in got[:-1]:  # the last decoded frame may be partly damaged
+        np.testing.assert_array_equal(lg, pairs[i][0])
+        np.testing.assert_array_equal(rg, pairs[i][1])
+    assert src.damage.expected == 40 and src.damage.ranges == ((n, 39),)
+    with pytest.raises(SiamdepthError, match=rf"{40 - n} of 40 frames .* \(source frames {n}-39\), more than "
+                                             r"--max-damaged 0.05; .* pass --max-damaged") as e:
+        check_damage(src.damage, 0.05, cut)
+    assert e.value.path == cut
+    with pytest.warns(UserWarning, match=rf"{40 - n} of 40 frames .*{n}-39"):
+        check_damage(src.damage, 1.0, cut)
+    # a frame_range inside the readable part is undamaged
+    part = open_source(cut, "top-bottom", frame_range=(0, n - 1))
+    assert len(list(part)) == n - 1 and part.damage.count == 0
     # an mp4 whose index (moov atom, written last) was cut off cannot be opened at all
     mp4 = tmp_path / "v.mp4"
     with VideoWriter(mp4, 25) as wr:
@@ -249,10 +259,14 @@ def test_frames_folders_bad_counts_sizes_and_images(tmp_path):
         list(open_source(ld, "frames", right=rd))
     assert e.value.path == rd / "0002.png"
     ld, rd = write_folders(tmp_path / "c", pairs)
-    (ld / "0001.png").write_bytes(b"broken")
+    (ld / "0001.png").write_bytes(b"broken")  # an unreadable image drops its pair, the others keep their index
+    src = open_source(ld, "frames", right=rd)
+    assert [i for i, *_ in src.indexed()] == [0, 2, 3] and src.damage.ranges == ((1, 1),)
+    for name in ("0000.png", "0002.png", "0003.png"):
+        (ld / name).write_bytes(b"broken")
     with pytest.raises(SiamdepthError, match="cannot read image") as e:
-        list(open_source(ld, "frames", right=rd))
-    assert e.value.path == ld / "0001.png"
+        open_source(ld, "frames", right=rd)
+    assert e.value.path == ld / "0000.png"
     with pytest.raises(SiamdepthError, match="folder not found"):
         open_source(tmp_path / "none", "frames", right=rd)
     (tmp_path / "emptydir").mkdir()

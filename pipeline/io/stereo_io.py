@@ -25,31 +25,112 @@ Bad input raises one ``SiamdepthError`` naming the file: missing, empty, a folde
 not a video (no decodable video stream), an unknown layout, an odd split dimension, separate files or frame
 folders of different lengths or sizes, a ``frame_range`` past the end.
 
-Truncated videos are REJECTED (decision): a file that stops decoding before the frame count its container
-declares (``nb_frames``, or duration x fps for containers without a count, e.g. Matroska), or whose decoder
-fails mid-stream, raises ``SiamdepthError("truncated or damaged: decoded N of about M frames ...")`` when the
-iteration reaches the damage. The message tells the user to set ``frame_range = [0, N - 1]`` (the last
-decoded frame may be partly damaged) to use the readable part explicitly: a damaged copy is never silently cached as if it were the whole recording. (A shortfall of
-one frame is tolerated: some containers count one frame more than they decode.) Because the check can only
-finish at the end of the stream, consumers must treat an error raised during iteration as fatal (the cache's
-``run_stage`` then leaves no entry).
+Damaged and truncated recordings are read past their damage (decision): every reader numbers what it
+delivers with its SOURCE frame index (``StereoSource.indexed()`` yields ``(index, left, right)``; videos number
+frames by timestamp, see ``pipeline.io.video``; image folders by position in the sorted list), so a frame that
+cannot be decoded leaves a gap and never shifts a later frame, nor one view against the other: separate files are
+paired by index and a frame lost on one side drops that pair; an unreadable image drops its pair. A file that
+ends early (truncated: it stops before the frame count its container declares, ``nb_frames`` or duration x fps)
+has its readable part delivered and its lost tail counted as missing (a shortfall of one frame with no decoder
+error is tolerated: some containers count one frame more than they hold). After a complete pass
+``StereoSource.damage`` is a ``Damage`` (the missing indices of ``frame_range``); consumers record it and
+``check_damage`` it: one warning line with the count and the ranges, or, above ``max_damaged``
+(``refuse_damage``) (default
+``DEFAULT_MAX_DAMAGED`` = 5 % of the frames; ``--max-damaged``), one ``SiamdepthError`` with the figure and how
+to override. A recording with no decodable frame raises one ``SiamdepthError`` naming the file at the end of
+the pass.
 """
 from __future__ import annotations
 
+import math
 from collections.abc import Iterator
+from dataclasses import dataclass
 from pathlib import Path
 
 import av
 import cv2
 import numpy as np
 
-from pipeline.errors import SiamdepthError, SiamdepthWarning
+from pipeline.errors import SiamdepthError, SiamdepthWarning, warn
 from pipeline.io import cache
 from pipeline.io.manifest import LAYOUTS
+from pipeline.io.video import DecodeTally, decode_indexed
 
 IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".ppm", ".pgm")
 FRAMES_FPS = 25.0
 TRUNCATION_TOLERANCE = 1  # frames a container may over-count before a stream counts as truncated
+DEFAULT_MAX_DAMAGED = 0.05  # fraction of a recording's frames that may be lost before it is refused
+SHOWN_RANGES = 8  # missing ranges written out in a message (the rest summarised)
+
+
+# ----------------------------------------------------------------------------------------------
+# what a pass could not deliver
+
+
+@dataclass(frozen=True)
+class Damage:
+    """The source frames of a recording's range that could not be delivered.
+
+    ``expected``: frames in the range (delivered + missing); ``ranges``: the missing source indices as
+    inclusive ``[first, last]`` runs, sorted."""
+
+    expected: int
+    ranges: tuple[tuple[int, int], ...] = ()
+
+    @classmethod
+    def of(cls, expected: int, missing) -> Damage:
+        """From the missing indices (any order)."""
+        m = np.unique(np.asarray(missing, np.int64))
+        if not m.size:
+            return cls(int(expected))
+        breaks = np.flatnonzero(np.diff(m) != 1)
+        firsts, lasts = m[np.r_[0, breaks + 1]], m[np.r_[breaks, m.size - 1]]
+        return cls(int(expected), tuple((int(a), int(b)) for a, b in zip(firsts, lasts, strict=True)))
+
+    @classmethod
+    def from_json(cls, d: dict | None, expected: int) -> Damage:
+        """From ``to_json()``; ``None`` (an entry written for an undamaged recording) is no damage."""
+        if not d:
+            return cls(int(expected))
+        return cls(int(d["expected"]), tuple((int(a), int(b)) for a, b in d["ranges"]))
+
+    @property
+    def count(self) -> int:
+        return sum(b - a + 1 for a, b in self.ranges)
+
+    def to_json(self) -> dict:
+        """``{"count", "expected", "ranges": [[first, last], ...]}`` (inclusive source indices)."""
+        return {"count": self.count, "expected": self.expected, "ranges": [list(r) for r in self.ranges]}
+
+    def describe(self) -> str:
+        """``"24-34, 61"`` (the first ``SHOWN_RANGES`` runs, then how many more)."""
+        shown = [f"{a}" if a == b else f"{a}-{b}" for a, b in self.ranges[:SHOWN_RANGES]]
+        more = len(self.ranges) - SHOWN_RANGES
+        return ", ".join(shown) + (f" and {more} more ranges" if more > 0 else "")
+
+
+def refuse_damage(damage: Damage | None, max_damaged: float, path: str | Path) -> None:
+    """Raise ``SiamdepthError`` when more than ``max_damaged`` (a fraction) of the expected frames are
+    missing, with the figure and how to override."""
+    if damage is None or damage.count <= max_damaged * damage.expected:
+        return
+    frac = damage.count / max(damage.expected, 1)
+    need = math.ceil(frac * 100) / 100
+    raise SiamdepthError(f"{_lost(damage)}, more than --max-damaged {max_damaged:g}; to use the "
+                         f"{damage.expected - damage.count} readable frames pass --max-damaged {need:g} "
+                         "(or set frame_range to an intact part)", path)
+
+
+def check_damage(damage: Damage | None, max_damaged: float, path: str | Path) -> None:
+    """``refuse_damage``, else one warning line (count and ranges) when frames are missing."""
+    refuse_damage(damage, max_damaged, path)
+    if damage is not None and damage.count:
+        warn(f"{_lost(damage)}; they are skipped and the other frames keep their source numbers", path)
+
+
+def _lost(damage: Damage) -> str:
+    return (f"{damage.count} of {damage.expected} frames ({damage.count / max(damage.expected, 1):.1%}) could "
+            f"not be decoded (source frames {damage.describe()})")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -127,36 +208,23 @@ class _VideoFile:
         if not self.width or not self.height:
             raise SiamdepthError("video stream has no frame size (not a video, or damaged)", self.path)
 
-    def decode(self, start: int = 0, stop: int | None = None) -> Iterator[np.ndarray]:
-        """Frames ``[start, stop)`` as RGB arrays; the end-of-stream checks are described in the module doc."""
-        i = 0
+    def decode(self, start: int = 0, stop: int | None = None, tally: DecodeTally | None = None
+               ) -> Iterator[tuple[int, np.ndarray]]:
+        """``(source index, frame)`` of the decodable frames of ``[start, stop)`` (``decode_indexed``)."""
         try:
-            with av.open(str(self.path)) as c:
-                s = c.streams.video[0]
-                s.thread_type = "AUTO"
-                s.thread_count = self.threads
-                for frame in c.decode(s):
-                    if stop is not None and i >= stop:
-                        return
-                    if i >= start:
-                        yield frame.to_ndarray(format="rgb24")
-                    i += 1
+            yield from decode_indexed(self.path, self.threads, start, stop, tally)
         except av.error.FFmpegError as e:
-            raise SiamdepthError(self._truncated_msg(i, f"decoder error: {e.strerror or type(e).__name__}"),
-                                 self.path) from None
-        # clean end of stream after i frames
-        if stop is not None and i < stop:
-            if self.frames and i < self.frames - TRUNCATION_TOLERANCE:
-                raise SiamdepthError(self._truncated_msg(i), self.path)
-            raise SiamdepthError(f"frame_range stops at {stop} but the video has only {i} frames", self.path)
-        if self.frames and i < self.frames - TRUNCATION_TOLERANCE:
-            raise SiamdepthError(self._truncated_msg(i), self.path)
+            raise SiamdepthError(f"not a readable video ({e.strerror or type(e).__name__})", self.path) from None
 
-    def _truncated_msg(self, n: int, why: str = "") -> str:
-        total = f"{'' if self.exact else 'about '}{self.frames}" if self.frames else "an unknown number of"
-        extra = f"; {why}" if why else ""
-        return (f"truncated or damaged: decoded {n} of {total} frames{extra}. "
-                f"To use the readable part set frame_range = [0, {max(n - 1, 1)}]")
+    def length(self, tally: DecodeTally) -> int:
+        """Frames the video holds after a pass: the container's count when the stream ended short of it
+        (truncated: the tail is lost), else what was decoded (module doc)."""
+        n = tally.last + 1
+        if tally.stopped or not self.frames or self.frames <= n:
+            return n
+        if tally.rejected or self.frames - n > TRUNCATION_TOLERANCE:
+            return self.frames
+        return n
 
 
 def _check_split(vf: _VideoFile, layout: str) -> None:
@@ -189,15 +257,28 @@ def _read_image(path: Path) -> np.ndarray:
     return cv2.cvtColor(im, cv2.COLOR_BGR2RGB)
 
 
+def _first_readable(lf: list[Path], rf: list[Path]) -> tuple[int, np.ndarray, np.ndarray]:
+    """The first pair of images that both read (its position, left, right); none: the first error."""
+    first_error = None
+    for k, (lp, rp) in enumerate(zip(lf, rf, strict=True)):
+        try:
+            return k, _read_image(lp), _read_image(rp)
+        except SiamdepthError as e:
+            first_error = first_error or e
+    raise first_error
+
+
 # ----------------------------------------------------------------------------------------------
 # the source
 
 
 class StereoSource:
-    """An opened stereo recording. Iterate for raw ``(left, right)`` RGB uint8 views.
+    """An opened stereo recording. Iterate for raw ``(left, right)`` RGB uint8 views (``indexed()``: with their
+    source frame indices).
 
-    Attributes: ``view_size (w, h)``, ``fps``, ``num_frames`` (frames the iteration will yield: exact for
-    image folders and containers with a frame count, else estimated from the duration), ``identity``
+    Attributes: ``view_size (w, h)``, ``fps``, ``num_frames`` (source frames in the range: exact for image
+    folders and containers with a frame count, else estimated from the duration; damaged ones are not
+    delivered), ``damage`` (after a complete pass: ``Damage``), ``identity``
     (dict for cache keys: file identities + layout + frame range), ``layout``, ``paths``.
     """
 
@@ -223,16 +304,17 @@ class StereoSource:
         self._videos: list[_VideoFile] = []
         self._images: tuple[list[Path], list[Path]] | None = None
         self._gen = None
+        self.damage: Damage | None = None  # set by each complete pass (module doc)
 
         if layout == "frames":
             lf, rf = _list_images(video), _list_images(Path(right))
             if len(lf) != len(rf):
                 raise SiamdepthError(f"left folder has {len(lf)} images but right folder {right} has {len(rf)}",
                                      video)
-            l0, r0 = _read_image(lf[0]), _read_image(rf[0])
+            k, l0, r0 = _first_readable(lf, rf)
             if l0.shape != r0.shape:
                 raise SiamdepthError(f"left images are {l0.shape[1]}x{l0.shape[0]} but right images "
-                                     f"({rf[0]}) are {r0.shape[1]}x{r0.shape[0]}", lf[0])
+                                     f"({rf[k]}) are {r0.shape[1]}x{r0.shape[0]}", lf[k])
             self._images = (lf, rf)
             self.view_size = (l0.shape[1], l0.shape[0])
             self.fps = FRAMES_FPS
@@ -281,6 +363,14 @@ class StereoSource:
 
     # -- iteration -----------------------------------------------------------------------------
     def __iter__(self) -> Iterator[tuple[np.ndarray, np.ndarray]]:
+        """The ``(left, right)`` views of ``indexed()`` (without their indices)."""
+        self.close()
+        self._gen = (pair for _, *pair in self._frames())
+        return self._gen
+
+    def indexed(self) -> Iterator[tuple[int, np.ndarray, np.ndarray]]:
+        """``(source frame index, left, right)`` for every deliverable frame of the range, in order;
+        ``damage`` is set when the pass completes (module doc)."""
         self.close()
         self._gen = self._frames()
         return self._gen
@@ -288,50 +378,67 @@ class StereoSource:
     def _range(self) -> tuple[int, int | None]:
         return self.frame_range if self.frame_range is not None else (0, None)
 
-    def _frames(self) -> Iterator[tuple[np.ndarray, np.ndarray]]:
+    def _frames(self) -> Iterator[tuple[int, np.ndarray, np.ndarray]]:
         start, stop = self._range()
+        self.damage = None
+        delivered: list[int] = []
         if self._images is not None:
-            lf, rf = self._images
-            if stop is not None and stop > len(lf):
-                raise SiamdepthError(f"frame_range stops at {stop} but the folder has only {len(lf)} images",
-                                     self.paths[0])
-            h, w = self.view_size[1], self.view_size[0]
-            for lp, rp in zip(lf[start:stop], rf[start:stop], strict=True):
-                pair = _read_image(lp), _read_image(rp)
-                for p, im in zip((lp, rp), pair, strict=True):
-                    if im.shape[:2] != (h, w):
-                        raise SiamdepthError(f"image is {im.shape[1]}x{im.shape[0]}, the others are {w}x{h}", p)
-                yield pair
-            return
-        if self.layout == "separate":
-            vl, vr = self._videos
-            gl, gr = vl.decode(start, stop), vr.decode(start, stop)
-            try:
-                n = 0
-                for lf_ in gl:
-                    try:
-                        rf_ = next(gr)
-                    except StopIteration:
-                        raise SiamdepthError(f"left video has more frames than right video {vr.path} "
-                                             f"(right ends after {start + n}): separate views must have the "
-                                             "same length", vl.path) from None
-                    n += 1
-                    yield lf_, rf_
-                for _ in gr:
-                    raise SiamdepthError(f"right video {vr.path} has more frames than the left one (left ends "
-                                         f"after {start + n}): separate views must have the same length",
-                                         vl.path)
-            finally:
-                gl.close()
-                gr.close()
-            return
-        v = self._videos[0]
-        g = v.decode(start, stop)
+            pairs, end = self._image_pairs(start, stop), len(self._images[0])
+        elif self.layout == "separate":
+            tallies = (DecodeTally(), DecodeTally())
+            pairs = self._separate_pairs(start, stop, tallies)
+        else:
+            tallies = (DecodeTally(),)
+            pairs = ((i, *split_views(f, self.layout)) for i, f in self._videos[0].decode(start, stop, tallies[0]))
         try:
-            for frame in g:
-                yield split_views(frame, self.layout)
+            for item in pairs:
+                delivered.append(item[0])
+                yield item
         finally:
-            g.close()
+            pairs.close()
+        if self._images is None:
+            end = max(v.length(t) for v, t in zip(self._videos, tallies, strict=True))
+        if stop is not None and stop > end:
+            raise SiamdepthError(f"frame_range stops at {stop} but the recording has only {end} frames",
+                                 self.paths[0])
+        end = end if stop is None else stop
+        if not delivered:
+            raise SiamdepthError("no decodable frame" + (f" in frame_range [{start}, {end})" if self.frame_range
+                                                         else " (every packet was rejected by the decoder)"),
+                                 self.paths[0])
+        have = np.zeros(max(end - start, 0), bool)
+        have[np.asarray(delivered, np.int64) - start] = True
+        self.damage = Damage.of(end - start, np.flatnonzero(~have) + start)
+
+    def _image_pairs(self, start: int, stop: int | None) -> Iterator[tuple[int, np.ndarray, np.ndarray]]:
+        """Image folders: an image that cannot be read drops its pair; one of another size is an error."""
+        lf, rf = self._images
+        h, w = self.view_size[1], self.view_size[0]
+        for i in range(start, len(lf) if stop is None else min(stop, len(lf))):
+            try:
+                pair = _read_image(lf[i]), _read_image(rf[i])
+            except SiamdepthError:
+                continue
+            for p, im in zip((lf[i], rf[i]), pair, strict=True):
+                if im.shape[:2] != (h, w):
+                    raise SiamdepthError(f"image is {im.shape[1]}x{im.shape[0]}, the others are {w}x{h}", p)
+            yield i, *pair
+
+    def _separate_pairs(self, start: int, stop: int | None, tallies) -> Iterator[tuple[int, np.ndarray, np.ndarray]]:
+        """Two files paired by source index: a frame lost on either side drops that pair."""
+        gl, gr = (v.decode(start, stop, t) for v, t in zip(self._videos, tallies, strict=True))
+        try:
+            right = next(gr, None)
+            for i, left in gl:
+                while right is not None and right[0] < i:
+                    right = next(gr, None)
+                if right is not None and right[0] == i:
+                    yield i, left, right[1]
+            for _ in gr:  # both files are read to their end: their lengths tell a lost tail
+                pass
+        finally:
+            gl.close()
+            gr.close()
 
     def close(self) -> None:
         """Stop a running iteration and release its decoder."""
@@ -393,5 +500,5 @@ def load_rectification(rec_or_calib_path, view_size: tuple[int, int], rectified:
     return calib_mod.compute_rectification(c, tuple(view_size), alpha=0.0)
 
 
-__all__ = ["StereoSource", "open_source", "open_recording", "load_rectification", "split_views",
+__all__ = ["StereoSource", "Damage", "check_damage", "refuse_damage", "DEFAULT_MAX_DAMAGED", "open_source", "open_recording", "load_rectification", "split_views",
            "view_size_of", "SiamdepthWarning", "IMAGE_EXTS"]

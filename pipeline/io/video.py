@@ -1,6 +1,11 @@
-"""Video I/O with PyAV: probing, threaded frame decoding, and H.264 / lossless encoding.
+"""Video I/O with PyAV: probing, threaded frame decoding past damaged packets, and H.264 / lossless encoding.
 
 Frames are ``(H, W, 3) uint8`` RGB arrays throughout the pipeline.
+
+Damaged files (``decode_indexed``): each packet is decoded on its own, and a packet the demuxer or decoder
+rejects (``av.error.InvalidDataError`` and the other FFmpeg errors) is counted and skipped, as players do.
+Every decoded frame is numbered by its timestamp, ``round((pts - start_time) * time_base * average_rate)``,
+so a lost frame leaves a gap in the numbers instead of shifting every later frame onto the wrong index.
 """
 from __future__ import annotations
 
@@ -45,28 +50,103 @@ def probe(path: str | Path) -> VideoInfo:
         raise SiamdepthError(f"not a readable video ({e.strerror or type(e).__name__})", path) from None
 
 
-def iter_frames(path: str | Path, threads: int = 0, start: int = 0, stop: int | None = None) -> Iterator[np.ndarray]:
-    """Decode frames ``[start, stop)`` as RGB arrays, streaming (one frame in memory at a time).
+MAX_DEMUX_RETRIES = 64  # consecutive demuxer errors after which the rest of the file counts as lost
 
-    ``threads=0`` lets FFmpeg pick (``thread_type="AUTO"``); use 1 inside DataLoader workers.
-    A stream that fails mid-way raises ``SiamdepthError`` naming the file and the frame.
+
+@dataclass
+class DecodeTally:
+    """What one pass of ``decode_indexed`` met: ``rejected`` packets (demuxer or decoder errors), the
+    ``last`` source index decoded (-1: none) and its ``last_pts``, ``stopped``: the pass ended at ``stop``
+    (not at the end of the file)."""
+
+    rejected: int = 0
+    last: int = -1
+    last_pts: int | None = None
+    stopped: bool = False
+
+
+class _Restart(Exception):
+    """A frame-threaded decoder met damage: decode on single-threaded from the last frame delivered."""
+
+
+def _packets(c, s, tally: DecodeTally) -> Iterator:
+    """The stream's packets; a demuxer error is counted and reading resumes after it (up to
+    ``MAX_DEMUX_RETRIES`` in a row), then the decoder is drained."""
+    retries = 0
+    while retries <= MAX_DEMUX_RETRIES:
+        try:
+            for packet in c.demux(s):
+                retries = 0
+                yield packet
+            return  # the end of the file (demux's last packet flushes the decoder)
+        except av.error.FFmpegError:
+            tally.rejected += 1
+            retries += 1
+    yield None  # gave up: drain the decoder
+
+
+def decode_indexed(path: str | Path, threads: int = 0, start: int = 0, stop: int | None = None,
+                   tally: DecodeTally | None = None) -> Iterator[tuple[int, np.ndarray]]:
+    """``(source index, RGB frame)`` for the decodable frames with index in ``[start, stop)``, in order,
+    streaming (one frame in memory at a time), past damaged packets (module doc); ``tally`` is filled in.
+
+    ``threads=0`` lets FFmpeg pick (``thread_type="AUTO"``: frame threading); use 1 inside DataLoader
+    workers. Frame threading drops the frames in flight when a packet fails, so at the first damage the
+    file is reopened and decoded on single-threaded from the keyframe before the last frame delivered:
+    every decoder setting then delivers the frames a packet-by-packet single-threaded decode does. Only
+    opening the file can raise (``av.error.FFmpegError``); damage inside it never does.
     """
+    tally = DecodeTally() if tally is None else tally
+    try:
+        yield from _decode_pass(path, threads, start, stop, tally, restart=threads != 1)
+    except _Restart:
+        yield from _decode_pass(path, 1, start, stop, tally, restart=False)
+
+
+def _decode_pass(path, threads: int, start: int, stop: int | None, tally: DecodeTally, restart: bool
+                 ) -> Iterator[tuple[int, np.ndarray]]:
+    """One opening of the file for ``decode_indexed``; ``restart``: raise ``_Restart`` at the first damage."""
+    with av.open(str(path)) as c:
+        s = c.streams.video[0]
+        s.thread_type = "AUTO"
+        s.thread_count = threads
+        origin = s.start_time or 0
+        step = s.time_base * (s.average_rate or s.guessed_rate or 25) if s.time_base else None
+        if tally.last_pts is not None:
+            try:
+                c.seek(tally.last_pts, backward=True, stream=s)
+            except av.error.FFmpegError:
+                pass  # not seekable: decode from the start (frames up to ``last`` are skipped)
+        for packet in _packets(c, s, tally):
+            try:
+                frames = s.decode(packet)
+            except av.error.FFmpegError:
+                if restart:
+                    raise _Restart from None
+                tally.rejected += 1
+                continue
+            for frame in frames:
+                i = tally.last + 1 if frame.pts is None or step is None else round((frame.pts - origin) * step)
+                if i <= tally.last:  # a repeated or out-of-order timestamp: the first frame keeps the index
+                    continue
+                tally.last, tally.last_pts = i, frame.pts
+                if stop is not None and i >= stop:
+                    tally.stopped = True
+                    return
+                if i >= start:
+                    yield i, frame.to_ndarray(format="rgb24")
+
+
+def iter_frames(path: str | Path, threads: int = 0, start: int = 0, stop: int | None = None) -> Iterator[np.ndarray]:
+    """Decode frames ``[start, stop)`` (source indices) as RGB arrays, streaming, past damaged packets
+    (``decode_indexed``; a lost frame is simply absent). ``threads=0`` lets FFmpeg pick."""
     path = Path(path)
     probe(path)
-    i = 0
     try:
-        with av.open(str(path)) as c:
-            s = c.streams.video[0]
-            s.thread_type = "AUTO"
-            s.thread_count = threads
-            for frame in c.decode(s):
-                if stop is not None and i >= stop:
-                    break
-                if i >= start:
-                    yield frame.to_ndarray(format="rgb24")
-                i += 1
+        for _, frame in decode_indexed(path, threads, start, stop):
+            yield frame
     except av.error.FFmpegError as e:
-        raise SiamdepthError(f"decoding failed at frame {i} ({e.strerror or type(e).__name__})", path) from None
+        raise SiamdepthError(f"decoding failed ({e.strerror or type(e).__name__})", path) from None
 
 
 class VideoWriter:

@@ -2,12 +2,18 @@
 
 ``ingest_recording(rec, size=(192, 96)) -> Path`` writes ``cache_root()/ingest/<key>/``::
 
-    frames.npy           uint8 (F, 2, H, W, 3): [:, 0] left, [:, 1] right, rectified, resized to ``size``
+    frames.npy           uint8 (F, 2, H, W, 3): [:, 0] left, [:, 1] right, rectified, resized to ``size``:
+                         the source frames that could be decoded, in order
+    frame_index.npy      only for a damaged recording: int64 (F,) source frame number of each row of
+                         ``frames.npy`` (absent: rows are frames ``frame_start, frame_start + 1, ...``);
+                         ``frame_numbers(folder)`` reads either
     rectification.json   the rectified camera at the output size (focal_px, cx, cy, baseline_mm, Q, valid
                          rois) plus the full-size originals under "full" (see ``scale_rectification``)
     gt.npz               only when the recording has ground truth: ``left``, ``right`` float32 (F, H, W)
-                         disparity in output-size pixels (NaN = invalid), ``occ_left``, ``occ_right`` bool
-    manifest.json        written last (``cache.run_stage``): the declaration (params, deps), frame count
+                         disparity in output-size pixels (NaN = invalid), ``occ_left``, ``occ_right`` bool,
+                         row k the ground truth of source frame ``frame_numbers(folder)[k]``
+    manifest.json        written last (``cache.run_stage``): the declaration (params, deps), frame count,
+                         ``damaged_frames`` (``stereo_io.Damage.to_json()``: count, expected, ranges)
 
 ``declare`` is the stage: its deps are the recording's identity (video size + content hash), the calibration
 file's content and the ground-truth file's content; its params the size, layout, frame range, rectified,
@@ -21,12 +27,16 @@ Streaming: a decode thread (PyAV, threaded decoding) feeds a bounded queue; the 
 length of the video. The frame count is only known at the end (containers may lie), so the ``.npy``
 header is rewritten when the file is closed.
 
-Truncated videos are rejected (``stereo_io``'s decision, shared here): a stream that stops before the
-frame count its container declares raises ``SiamdepthError`` naming the file during iteration, and the
-stage leaves no cache entry. The message says how to use the readable part (``frame_range``).
+Damaged recordings (``stereo_io``'s decision, shared here): frames that cannot be decoded are skipped, the
+rows keep their source numbers (``frame_index.npy``) and the ground truth follows them. Above ``max_damaged``
+the recording is refused (``SiamdepthError``, no entry left); the entry records the damage, and every use of
+it (``ingest_recording``, built or reused) checks it with ``stereo_io.check_damage``: one warning line, or the
+error for an entry built under a higher ``--max-damaged``. An undamaged recording's files are the same bytes as before
+frame numbering existed (no ``frame_index.npy``), hence the unchanged ``VERSION``.
 """
 from __future__ import annotations
 
+import array
 import io
 import json
 import zipfile
@@ -308,6 +318,7 @@ def resize_mask(mask: np.ndarray, size: tuple[int, int]) -> np.ndarray:
 # the stage
 
 OUTS = ("frames.npy", "rectification.json")
+FRAME_INDEX = "frame_index.npy"
 
 
 def declare(rec, size: tuple[int, int], source: stereo_io.StereoSource) -> cache.Stage:
@@ -371,11 +382,12 @@ def _check_gt(path: Path, view_size: tuple[int, int], need: int) -> dict:
     return {"scale": scale, "arrays": shapes}
 
 
-def _write_gt(src: Path, dst: Path, start: int, n: int, size: tuple[int, int], scale: float,
+def _write_gt(src: Path, dst: Path, frames: np.ndarray, size: tuple[int, int], scale: float,
               chunk_bytes: int | None = None) -> None:
-    """Stream GT frames ``[start, start + n)`` from ``src`` into ``dst`` at the output size, reading about
-    ``chunk_bytes`` of input at a time."""
+    """Stream the GT of source frames ``frames`` (sorted, int64) from ``src`` into ``dst`` at the output size,
+    reading about ``chunk_bytes`` of input at a time."""
     w, h = size
+    n, stop = len(frames), int(frames[-1]) + 1
     with zipfile.ZipFile(src) as zin, zipfile.ZipFile(dst, "w", zipfile.ZIP_STORED, allowZip64=True) as zout:
         names = {x[:-4] for x in zin.namelist() if x.endswith(".npy")}
         for key in ("left", "right", "occ_left", "occ_right"):
@@ -390,10 +402,11 @@ def _write_gt(src: Path, dst: Path, start: int, n: int, size: tuple[int, int], s
             fi, shape, dtype = _npz_member_reader(src, zin, key)
             chunk = max(1, (chunk_bytes or GT_CHUNK_BYTES) // (int(np.prod(shape[1:])) * dtype.itemsize))
             try:
-                for i in range(0, start, chunk):  # skip to the range
-                    _read_frames(fi, min(chunk, start - i), shape[1:], dtype)
-                for i in range(0, n, chunk):
-                    block = _read_frames(fi, min(chunk, n - i), shape[1:], dtype)
+                for i in range(0, stop, chunk):  # read up to the last frame, keep the listed ones
+                    block = _read_frames(fi, min(chunk, stop - i), shape[1:], dtype)
+                    block = block[frames[(frames >= i) & (frames < i + len(block))] - i]
+                    if not len(block):
+                        continue
                     res = resize_disparity(block, size, scale) if is_disp else resize_mask(block != 0, size)
                     fo.write(np.ascontiguousarray(res).data)
             except (ValueError, EOFError, OSError, zipfile.BadZipFile, zlib.error) as e:
@@ -404,16 +417,19 @@ def _write_gt(src: Path, dst: Path, start: int, n: int, size: tuple[int, int], s
 
 
 def ingest_recording(rec, size=DEFAULT_SIZE, *, threads: int = 0, progress: bool = True,
-                     log: Log | None = None) -> Path:
+                     log: Log | None = None, max_damaged: float = stereo_io.DEFAULT_MAX_DAMAGED) -> Path:
     """Decode, rectify and resize one manifest ``Recording`` into its cache folder (see module doc).
 
     ``size = (W, H)`` of the output views. Returns the done folder. Bad input raises ``SiamdepthError``
-    naming the file, and no cache entry is left.
+    naming the file, and no cache entry is left; a recording with more than ``max_damaged`` (a fraction)
+    of its frames lost raises one too (module doc).
     """
     size = check_size(size)
     with stereo_io.open_recording(rec, threads=threads) as src:
         result = cache.run_stage(declare(rec, size, src),
-                                 lambda folder, manifest: _write_entry(folder, manifest, rec, src, size, progress))
+                                 lambda folder, manifest: _write_entry(folder, manifest, rec, src, size, progress,
+                                                                       max_damaged))
+    stereo_io.check_damage(damage_of(result.manifest), max_damaged, rec.video)
     if log:
         log(f"ingest {rec.id}: reused {result.folder}" if result.reused else
             f"ingest {rec.id}: wrote {result.manifest['frames']} frames to {result.folder}")
@@ -421,7 +437,7 @@ def ingest_recording(rec, size=DEFAULT_SIZE, *, threads: int = 0, progress: bool
 
 
 def _write_entry(folder: Path, manifest: dict, rec, src: stereo_io.StereoSource, size: tuple[int, int],
-                 progress: bool) -> None:
+                 progress: bool, max_damaged: float) -> None:
     """The work of the stage: stream the recording's pairs into ``folder``, then its rectification and GT."""
     rect = stereo_io.load_rectification(rec, src.view_size, rec.rectified)
     start = rec.frame_range[0] if rec.frame_range else 0
@@ -429,6 +445,7 @@ def _write_entry(folder: Path, manifest: dict, rec, src: stereo_io.StereoSource,
     if rec.ground_truth is not None:
         # frame count checked exactly after decoding; here allow the container's one-frame slack
         gt_info = _check_gt(Path(rec.ground_truth), src.view_size, start + max(src.num_frames - 1, 1))
+    numbers = array.array("q")
     manifest.update({"recording": rec.id, "view_size_in": list(src.view_size), "size": list(size),
                      "fps": src.fps, "frame_start": start})
     w, h = size
@@ -437,18 +454,21 @@ def _write_entry(folder: Path, manifest: dict, rec, src: stereo_io.StereoSource,
     bar = tqdm(total=src.num_frames or None, desc=f"ingest {rec.id}", unit="frame", disable=not progress,
                leave=False)
     with bar, NpyStreamWriter(folder / "frames.npy", (2, h, w, 3)) as writer:
-        for left, right in prefetch(src, PREFETCH, "siamdepth-decode"):
+        for index, left, right in prefetch(src.indexed(), PREFETCH, "siamdepth-decode"):
             writer.append(proc(left, right, out=buf))
+            numbers.append(index)
             bar.update(1)
-    n = writer.rows
-    if n == 0:
-        raise SiamdepthError("no frames decoded", rec.video)
+    n = writer.rows  # at least one: the source raises when nothing decodes
+    stereo_io.refuse_damage(src.damage, max_damaged, rec.video)
+    frames = np.frombuffer(numbers, np.int64)
+    if src.damage.count:
+        np.save(folder / FRAME_INDEX, frames)
     (folder / "rectification.json").write_text(
         json.dumps(scale_rectification(rect, src.view_size, size), indent=2, sort_keys=True))
     if gt_info is not None:
-        _check_gt(Path(rec.ground_truth), src.view_size, start + n)
-        _write_gt(Path(rec.ground_truth), folder / "gt.npz", start, n, size, gt_info["scale"])
-    manifest.update({"frames": n, "has_gt": gt_info is not None})
+        _check_gt(Path(rec.ground_truth), src.view_size, int(frames[-1]) + 1)
+        _write_gt(Path(rec.ground_truth), folder / "gt.npz", frames, size, gt_info["scale"])
+    manifest.update({"frames": n, "has_gt": gt_info is not None, "damaged_frames": src.damage.to_json()})
 
 
 def read_ingest(folder: str | Path) -> dict:
@@ -457,6 +477,20 @@ def read_ingest(folder: str | Path) -> dict:
     if not cache.is_done(folder):
         raise SiamdepthError("not a finished ingest folder (no manifest.json)", folder)
     return cache.read_manifest(folder)
+
+
+def damage_of(manifest: dict) -> stereo_io.Damage:
+    """The ``stereo_io.Damage`` an ingest manifest records (none for entries written before it was)."""
+    return stereo_io.Damage.from_json(manifest.get("damaged_frames"), manifest["frames"])
+
+
+def frame_numbers(folder: str | Path) -> np.ndarray:
+    """int64 (F,): the source frame number of each row of ``frames.npy`` (module doc)."""
+    folder = Path(folder)
+    if (folder / FRAME_INDEX).exists():
+        return np.load(folder / FRAME_INDEX)
+    m = read_ingest(folder)
+    return np.arange(m["frame_start"], m["frame_start"] + m["frames"], dtype=np.int64)
 
 
 def open_frames(folder: str | Path) -> np.ndarray:
