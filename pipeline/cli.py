@@ -28,10 +28,17 @@ def parse_size(value: str | None) -> tuple[int, int] | None:
 
 
 class SizeType(click.ParamType):
+    """``WxH`` -> ``(w, h)``; with ``auto=True`` the word ``auto`` is also accepted (and passed on as is)."""
+
     name = "WxH"
 
+    def __init__(self, auto: bool = False):
+        self.auto = auto
+        if auto:
+            self.name = "WxH|auto"
+
     def convert(self, value, param, ctx):
-        if isinstance(value, tuple):
+        if isinstance(value, tuple) or (self.auto and value == "auto"):
             return value
         try:
             return parse_size(value)
@@ -40,6 +47,7 @@ class SizeType(click.ParamType):
 
 
 SIZE = SizeType()
+SIZE_OR_AUTO = SizeType(auto=True)
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
@@ -325,8 +333,10 @@ def train(dataset_dir, config_name, arch, preset, width, epochs, batch_size, lr,
     if dataset_dir is None:
         dataset_dir = train_stage.latest_dataset()
         if dataset_dir is None:
-            raise SiamdepthError("no dataset found; run `siamdepth dataset` or pass --dataset",
-                                 train_stage.cache.cache_root() / "dataset")
+            root = train_stage.cache.cache_root().resolve()
+            raise SiamdepthError(f"no dataset found in the cache root {root} (run `siamdepth dataset` there, point "
+                                 f"--cache-dir or ${train_stage.cache.ENV_CACHE} at the cache that holds it, or "
+                                 "pass --dataset DIR)", root / "dataset")
     folder = train_stage.main(cfg, dataset_dir, resume=resume)
     if int(os.environ.get("RANK", "0")) == 0:
         click.echo(str(folder))
@@ -356,13 +366,18 @@ def _passive_omp() -> None:
                    "the latest Basic one; a run that collapsed to a constant map is refused].")
 @click.option("--out", "out_dir", type=click.Path(file_okay=False, path_type=Path), default=None,
               help="Output folder [default: outputs/<recording>]; with --manifest: the parent of one folder "
-                   "per recording [default: outputs/].")
+                   "per recording [default: outputs/]. One holding the result of another checkpoint or "
+                   "settings is refused unless --overwrite.")
+@click.option("--overwrite", is_flag=True,
+              help="Replace an earlier infer result of another checkpoint or settings in --out.")
 @click.option("--batch-size", type=click.IntRange(min=1), default=8, show_default=True,
               help="Stereo frames per network batch.")
 @click.option("--save-raw", is_flag=True,
               help="Also write the raw disparity (float16, network pixels) and depth (mm) per frame.")
-@click.option("--size", type=SIZE, default=None,
-              help="Network input size WxH (multiples of 32) [default: the checkpoint's training size].")
+@click.option("--size", type=SIZE_OR_AUTO, default=None,
+              help="Network input size WxH (multiples of 32), or auto: the checkpoint's training width and the "
+                   "input's aspect (height rounded to 32) [default: the checkpoint's training size; a warning "
+                   "says when that changes the aspect by over 10%].")
 @click.option("--manifest", "manifest_path", type=click.Path(dir_okay=False, path_type=Path), default=None,
               help="Recording manifest (TOML): without VIDEO, infer every recording; with VIDEO = an id, that one.")
 @click.option("--split", type=click.Choice(["train", "val", "test"]), default=None,
@@ -377,7 +392,7 @@ def _passive_omp() -> None:
               help="First adapt the network to each recording by the self-supervised loss (siamdepth adapt, "
                    "cached), then infer with the adapted weights.")
 @click.option("--adapt-steps", type=int, default=None, help="Adaptation steps with --adapt [default: adapt's].")
-def infer(video, right, layout, calib_path, rectified, checkpoint, out_dir, batch_size, save_raw, size,
+def infer(video, right, layout, calib_path, rectified, checkpoint, out_dir, overwrite, batch_size, save_raw, size,
           manifest_path, split, shard, precision, device, adapt_flag, adapt_steps):
     """Disparity video, per-frame SSIM CSV and summary of a stereo recording (or of a whole manifest).
 
@@ -406,7 +421,7 @@ def infer(video, right, layout, calib_path, rectified, checkpoint, out_dir, batc
                      checkpoint=checkpoint, out=out_dir, batch_size=batch_size, save_raw=save_raw, size=size,
                      manifest_path=manifest_path, split=split, shard=shard, precision=precision, device=device,
                      adapt_cfg=_adapt_config(adapt_steps, precision=precision) if adapt_flag else None,
-                     log=click.echo)
+                     overwrite=overwrite, log=click.echo)
 
 
 def _adapt_config(steps: int | None = None, **kw):

@@ -58,7 +58,7 @@ def infer_test(checkpoint: Path, log: Log) -> list[Path]:
     lm = load_model(checkpoint, pick_device(), expect_arch="siamese")
     outs = []
     for rec in recs:
-        r = infer.infer_recording(infer.InferInput.from_recording(rec), lm)
+        r = infer.infer_recording(infer.InferInput.from_recording(rec), lm, overwrite=True)  # the demo's own
         log(infer.describe(r))
         outs.append(r.out)
     return outs

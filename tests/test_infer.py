@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import csv
 import json
+import warnings
 from dataclasses import asdict
 from pathlib import Path
 
@@ -19,7 +20,7 @@ from torch import nn
 
 from models.stereo import StereoNet, StereoNetConfig, StereoOutput
 from pipeline.checkpoint import LoadedModel, save_checkpoint
-from pipeline.errors import SiamdepthError
+from pipeline.errors import SiamdepthError, SiamdepthWarning
 from pipeline.io import cache
 from pipeline.io import calib as C
 from pipeline.io import infer_outputs as outputs
@@ -376,7 +377,16 @@ def test_cache_reuse_and_export(data, tmp_path, run_cli, monkeypatch, isolated_c
     # a changed parameter is new work; the batch size is not one
     r = run_cli(*infer_args(data, out, "--batch-size", "3"))
     assert r.exit_code == 0 and "reused" in r.output, r.output
+    # ... which never silently replaces the earlier result in --out: refused, naming what is there
+    before = {p.name: p.stat().st_mtime_ns for p in out.iterdir()}
     r = run_cli(*infer_args(data, out, "--size", "32x32"))
+    line = [ln for ln in r.output.splitlines() if ln.startswith("error: ")]
+    assert r.exit_code == 1 and len(line) == 1 and "recomputed" not in r.output, r.output
+    assert line[0] == (f"error: {out}: holds the infer result of another checkpoint or settings (checkpoint "
+                       f"{data['ckpt'].resolve()}, network size 64x32); pass --overwrite to replace it, or another "
+                       "--out")
+    assert {p.name: p.stat().st_mtime_ns for p in out.iterdir()} == before
+    r = run_cli(*infer_args(data, out, "--size", "32x32", "--overwrite"))
     assert r.exit_code != 0 and "recomputed" in r.output
 
 
@@ -421,7 +431,7 @@ def test_atomic_output_on_failure(data, tmp_path, run_cli, monkeypatch, isolated
 
     monkeypatch.setattr(outputs.OutputWriter, "write", fail_midway)
     with pytest.raises(OSError, match="disk full"):  # new parameters: new work, fails mid-way
-        run_cli(*infer_args(data, out, "--size", "64x64"))
+        run_cli(*infer_args(data, out, "--size", "64x64", "--overwrite"))
     assert len(calls) == 2
     assert {p.name: p.read_bytes() for p in out.iterdir()} == old  # the previous output is intact
     assert [p.name for p in tmp_path.iterdir() if p.name.startswith(".out.")] == []
@@ -490,6 +500,38 @@ def test_refuses_foreign_output_folder(data, tmp_path, run_cli):
     r = run_cli(*infer_args(data, ours, "--size", "32x32"))
     assert r.exit_code == 1 and "keep-me.mp4" in one_error_line(r.output)
     assert (ours / "keep-me.mp4").is_file()
+
+
+def test_size_auto_keeps_the_aspect_and_a_squash_is_warned(data, tmp_path, run_cli):
+    class Ckpt:  # what net_size reads of a LoadedModel
+        size, path = (128, 64), Path("c.pt")
+
+    with pytest.warns(SiamdepthWarning) as w:  # the training size on 4:3 views: squashed, said once
+        assert infer.net_size(None, Ckpt, (640, 480), "v.mp4") == (128, 64)
+    assert [str(x.message) for x in w] == ["v.mp4: the network size 128x64 (aspect 2.00) squashes the 640x480 "
+                                           "input views (aspect 1.33); --size auto keeps the input's aspect"]
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert infer.net_size("auto", Ckpt, (640, 480)) == (128, 96)  # training width, height to the aspect
+        assert infer.net_size("auto", Ckpt, (740, 500)) == (128, 96)  # 86.5 rounds to 96: 1.33 vs 1.48, 9.9 %
+        assert infer.net_size(None, Ckpt, (1280, 600)) == (128, 64)  # 2.13 vs 2.00: within 10 %
+        assert infer.net_size((64, 64), Ckpt, (100, 100)) == (64, 64)
+    with pytest.raises(SiamdepthError, match="multiples of 32"):
+        infer.net_size((100, 64), Ckpt, (640, 480))
+    # through the CLI: a square clip, the checkpoint trained at 64x32
+    clip = write_clip(tmp_path / "square.mkv", frames=3, w=64, h=64)
+    calib = write_calib(tmp_path / "square.yaml", (64, 64))
+    args = ["infer", str(clip), "--calib", str(calib), "--checkpoint", str(data["ckpt"]), "--precision", "fp32"]
+    r = run_cli(*args, "--out", str(tmp_path / "default"))
+    assert r.exit_code == 0, r.output
+    assert ("warning: " + str(clip) + ": the network size 64x32 (aspect 2.00) squashes the 64x64 input views "
+            "(aspect 1.00); --size auto keeps the input's aspect") in r.output
+    r = run_cli(*args, "--size", "auto", "--out", str(tmp_path / "auto"))
+    assert r.exit_code == 0 and "warning" not in r.output, r.output
+    s = json.loads((tmp_path / "auto" / "summary.json").read_text())
+    assert s["network_size"] == [64, 64] and s["params"]["size"] == [64, 64]
+    r = run_cli(*args, "--size", "auto64")
+    assert r.exit_code == 1 and "is not WIDTHxHEIGHT" in one_error_line(r.output)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -614,7 +656,9 @@ split = "test"
     r = run_cli("infer", "good1", "--manifest", str(m), "--layout", "top-bottom", "--checkpoint", str(data["ckpt"]))
     assert r.exit_code == 1 and "drop --layout" in one_error_line(r.output)
     r = run_cli("infer", "nosuch", "--manifest", str(m), "--checkpoint", str(data["ckpt"]))
-    assert r.exit_code == 1 and "no recording 'nosuch'" in one_error_line(r.output)
+    line = one_error_line(r.output)  # the file is named first, the manifest's ids second
+    assert r.exit_code == 1 and line == f"error: nosuch: no such file (nor a recording id of the manifest {m}: " \
+        "broken, good1, good2)"
 
 
 def test_infer_sees_the_pixels_training_saw(data, tmp_path, isolated_cache):

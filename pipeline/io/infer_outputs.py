@@ -283,6 +283,22 @@ def check_out(out: Path) -> None:
     cache.check_replaceable(out, owned, WHAT, marker=MARKER)
 
 
+def check_same_result(out: Path, key: str) -> None:
+    """SiamdepthError when ``out`` holds our export of ANOTHER cache key (another checkpoint or settings), naming
+    what is there: such a result is replaced only with ``--overwrite`` (an export of ``key`` itself, or a
+    folder that holds no export, passes)."""
+    marker = read_marker(out) if out.is_dir() else None
+    if marker is None or marker.get("key") == key:
+        return
+    try:
+        there = json.loads((out / SUMMARY).read_text())
+        what = f"checkpoint {there['checkpoint']['path']}, network size {'x'.join(map(str, there['network_size']))}"
+    except (OSError, ValueError, KeyError, TypeError):
+        what = f"cache key {marker.get('key')}"
+    raise SiamdepthError(f"holds the infer result of another checkpoint or settings ({what}); pass --overwrite "
+                         "to replace it, or another --out", out)
+
+
 def _signature(folder: Path) -> dict[str, tuple[int, int]]:
     return {p.relative_to(folder).as_posix(): (p.stat().st_size, p.stat().st_mtime_ns)
             for p in folder.rglob("*") if p.is_file() and p.name not in (cache.MANIFEST, MARKER)}
@@ -303,4 +319,5 @@ def clean_leftovers(out: Path) -> None:
 
 
 __all__ = ["OUTPUT_FILES", "CSV_COLUMNS", "DEPTH_COLUMN", "RAW_DIR", "MARKER", "WriteItem", "OutputWriter",
-           "write_summary", "write_plots", "load_raw", "owned", "check_out", "holds_export", "depth_mm"]
+           "write_summary", "write_plots", "load_raw", "owned", "check_out", "check_same_result", "holds_export",
+           "depth_mm"]

@@ -34,7 +34,7 @@ from pathlib import Path
 import torch
 
 from pipeline.checkpoint import LoadedModel, load_model
-from pipeline.errors import SiamdepthError
+from pipeline.errors import SiamdepthError, warn
 from pipeline.io import cache, infer_outputs
 from pipeline.precision import pick_device, pick_precision
 from pipeline.stages import bulk, infer_stream
@@ -46,6 +46,8 @@ DEFAULT_BATCH = 8
 DEFAULT_OUT_ROOT = Path("outputs")
 #: the train stage's "latest" pointers a bare ``siamdepth infer`` reads, in order: (pointer, architecture)
 LATEST = (("latest-siamese", "siamese"), ("latest-basic", "basic"))
+#: a network size whose aspect differs from the input's by more than this fraction is warned about
+ASPECT_TOLERANCE = 0.10
 
 
 # ----------------------------------------------------------------------------------------------
@@ -73,8 +75,28 @@ def resolve_checkpoint(path: str | Path | None) -> tuple[Path, str | None, str |
         fallback = "" if arch == "siamese" else ", as there is no Siamese run"
         return best, f"the latest {arch} training run, pointer {where}{fallback}", arch
     names = " or ".join(f"{p}.json" for p, _ in LATEST)
-    raise SiamdepthError(f"no trained model found (no {names} pointer here: run `make train`, or pass "
-                         "--checkpoint FILE)", cache.cache_root() / "train")
+    raise SiamdepthError(f"no trained model found (no {names} pointer in the cache root "
+                         f"{cache.cache_root().resolve()}: run `make train` there, point --cache-dir or "
+                         f"${cache.ENV_CACHE} at the cache that holds your training runs, or pass --checkpoint FILE)",
+                         cache.cache_root().resolve() / "train")
+
+
+def net_size(size, lm: LoadedModel, view_size: tuple[int, int], where=None) -> tuple[int, int]:
+    """The network input size for ``--size``: WxH as given, ``"auto"`` (the checkpoint's training width, the
+    height from the input views' aspect rounded to a multiple of 32) or None (the checkpoint's training size).
+    Warns in one line when it changes the views' aspect by more than 10 % (``ASPECT_TOLERANCE``)."""
+    train = tuple(lm.size or (192, 96))
+    vw, vh = view_size
+    if size == "auto":
+        size = (train[0], max(32, round(train[0] * vh / vw / 32) * 32))
+        hint = ""
+    else:
+        hint = "; --size auto keeps the input's aspect"
+    w, h = check_net_size(size or train, lm.path)
+    if abs((w / h) / (vw / vh) - 1) > ASPECT_TOLERANCE:
+        warn(f"the network size {w}x{h} (aspect {w / h:.2f}) squashes the {vw}x{vh} input views (aspect "
+             f"{vw / vh:.2f}){hint}", where)
+    return w, h
 
 
 def check_net_size(size, where=None) -> tuple[int, int]:
@@ -128,7 +150,9 @@ def resolve_input(video: str, *, right: Path | None, layout: str | None, calib: 
                                      "calibration: drop --layout/--right/--calib/--rectified", mpath)
             return InferInput.from_recording(recs[video])
         if not path.exists():
-            raise SiamdepthError(f"no such file, and no recording '{video}' in the manifest", mpath)
+            ids = sorted(recs)
+            raise SiamdepthError(f"no such file (nor a recording id of the manifest {mpath}: "
+                                 f"{', '.join(ids[:6]) + (', ...' if len(ids) > 6 else '') or 'it has none'})", path)
     if not path.exists():
         raise SiamdepthError("file not found", path)
     if rectified == (calib is not None):
@@ -200,10 +224,11 @@ def _summary_head(stage: cache.Stage, inp: InferInput, source, rect, lm: LoadedM
 
 def infer_recording(inp: InferInput, lm: LoadedModel, *, out: Path | None = None, size: tuple[int, int] | None = None,
                     batch_size: int = DEFAULT_BATCH, save_raw: bool = False, device: torch.device | None = None,
-                    precision: str = "auto", progress: bool = True,
+                    precision: str = "auto", progress: bool = True, overwrite: bool = False,
                     clock: infer_stream.StageClock = infer_stream.NO_CLOCK) -> InferResult:
-    """Infer one recording into the cache and export it to ``out`` (default ``outputs/<name>``); ``clock``
-    receives the stream's per-stage times (``bench infer``)."""
+    """Infer one recording into the cache and export it to ``out`` (default ``outputs/<name>``); ``size``: see
+    ``net_size``. An ``out`` holding our export of another key (checkpoint, settings) is refused before any
+    work unless ``overwrite``. ``clock`` receives the stream's per-stage times (``bench infer``)."""
     from pipeline.io import stereo_io
 
     device = pick_device(device)
@@ -218,10 +243,12 @@ def infer_recording(inp: InferInput, lm: LoadedModel, *, out: Path | None = None
                                    threads=1 if device.type == "cpu" else 0)
     try:
         rect = stereo_io.load_rectification(inp.calibration, source.view_size, rectified=inp.rectified)
-        st = infer_stream.StreamSettings(check_net_size(size or lm.size or (192, 96), lm.path), batch_size, device,
+        st = infer_stream.StreamSettings(net_size(size, lm, source.view_size, inp.video), batch_size, device,
                                          pick_precision(device, precision), save_raw,
                                          None if rect is None else rect.focal_px * rect.baseline_mm)
         stage = declare(inp, source, lm, st)
+        if not overwrite:
+            infer_outputs.check_same_result(out, stage.key)
 
         def work(folder: Path, manifest: dict) -> None:
             res = infer_stream.stream(source, rect, lm, folder, st, progress=progress, desc=inp.name, clock=clock)
@@ -298,7 +325,7 @@ def main(video: str | None, *, right: Path | None = None, layout: str | None = N
          batch_size: int = DEFAULT_BATCH, save_raw: bool = False, size: tuple[int, int] | None = None,
          manifest_path: Path | None = None, split: str | None = None, shard: str | None = None,
          precision: str = "auto", device: str | None = None, progress: bool = True, adapt_cfg=None,
-         log: Callable[[str], None] = print) -> int:
+         overwrite: bool = False, log: Callable[[str], None] = print) -> int:
     """``siamdepth infer``: one recording (VIDEO) or every recording of ``manifest_path`` (the CLI has checked
     that the options fit together); ``adapt_cfg`` (an ``AdaptConfig``): adapt the network to each recording
     first (``siamdepth infer --adapt``). Returns the exit code."""
@@ -316,7 +343,8 @@ def main(video: str | None, *, right: Path | None = None, layout: str | None = N
     cfg = lm.model_config
     log(f"checkpoint: {ckpt}{'' if why is None else f' ({why})'}: {cfg.get('arch')} width {cfg.get('width')}; "
         f"device {dev}, {prec}")
-    kw = dict(size=size, batch_size=batch_size, save_raw=save_raw, device=dev, precision=prec, progress=progress)
+    kw = dict(size=size, batch_size=batch_size, save_raw=save_raw, device=dev, precision=prec, progress=progress,
+              overwrite=overwrite)
     if adapt_cfg is not None:
         adapt_cfg.validate()
     if inp is not None:
@@ -337,4 +365,4 @@ def main(video: str | None, *, right: Path | None = None, layout: str | None = N
 
 
 __all__ = ["STAGE", "VERSION", "DEFAULT_OUT_ROOT", "InferInput", "InferResult", "declare", "infer_recording",
-           "infer_manifest", "resolve_checkpoint", "resolve_input", "main"]
+           "infer_manifest", "net_size", "resolve_checkpoint", "resolve_input", "main"]
