@@ -247,6 +247,12 @@ def calibrate(video: Path | None, layout: str | None, right: Path | None, left: 
     click.echo(str(res.out))
 
 
+MAX_DAMAGED = click.option(
+    "--max-damaged", type=click.FloatRange(0, 1), default=0.05, show_default=True,
+    help="Fraction of a recording's frames that may be lost to damage (skipped, with a warning naming them); "
+         "above it the recording is refused.")
+
+
 # --- dataset ----------------------------------------------------------------------------------
 @cli.command()
 @click.option("--manifest", "manifest_path", type=click.Path(dir_okay=False, path_type=Path), default=None,
@@ -258,8 +264,9 @@ def calibrate(video: Path | None, layout: str | None, right: Path | None, left: 
 @click.option("--seed", type=int, default=0, show_default=True, help="Sampling seed.")
 @click.option("--val-pairs", type=click.IntRange(min=0), default=None,
               help="Validation pairs held out of the training shards [default: max(64, 5% of pairs)].")
+@MAX_DAMAGED
 def dataset(manifest_path: Path | None, pairs: int, size: tuple[int, int], seed: int,
-            val_pairs: int | None) -> None:
+            val_pairs: int | None, max_damaged: float) -> None:
     """Ingest (decode, rectify, resize) every recording, then sample random pairs into shards.
 
     Prints the dataset folder as the last line. Identical reruns reuse the cache.
@@ -274,7 +281,7 @@ def dataset(manifest_path: Path | None, pairs: int, size: tuple[int, int], seed:
         if not manifest_path.is_file():
             raise SiamdepthError(f"default manifest not found ({hint}, or pass --manifest)", manifest_path)
     folder = sample.build_dataset(manifest_path, pairs=pairs, size=size, seed=seed, val_pairs=val_pairs,
-                                  log=click.echo, missing_hint=hint)
+                                  log=click.echo, missing_hint=hint, max_damaged=max_damaged)
     click.echo(str(folder))
 
 

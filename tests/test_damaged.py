@@ -6,6 +6,8 @@ here with PyAV directly (packet by packet, a rejected packet skipped, frames num
 """
 from __future__ import annotations
 
+from pathlib import Path
+
 import av
 import numpy as np
 import pytest
@@ -134,3 +136,100 @@ def test_a_file_with_no_decodable_frame_is_one_clear_error(tmp_path):
     with pytest.raises(SiamdepthError, match="no decodable frame") as e:
         list(open_source(bad, "side-by-side"))
     assert e.value.path == bad
+
+
+# ----------------------------------------------------------------------------------------------
+# ingest, sample
+
+
+def gt_for(path, n: int = FRAMES):
+    """Ground truth whose every pixel codes its source frame: left = (i + 1) px, right = (i + 2) px."""
+    w, h = VIEW
+    left = np.repeat(((np.arange(n) + 1) * 256).astype(np.uint16)[:, None, None], h, 1).repeat(w, 2)
+    occ = np.zeros((n, h, w), bool)
+    occ[np.arange(n), 0, np.arange(n) % w] = True
+    np.savez(path, left=left, right=left + 256, occ_left=occ, occ_right=occ)
+    return path
+
+
+def damaged_recording(tmp_path, where: str = "middle", **kw):
+    from pipeline.io.manifest import Recording
+
+    bad = damage(write_h264(tmp_path / "v.mp4"), where)
+    return Recording(id="d", layout="side-by-side", video=bad, rectified=True,
+                     ground_truth=gt_for(tmp_path / "gt.npz"), **kw), sorted(reference_decode(bad))
+
+
+def test_ingest_keeps_source_numbers_and_aligns_the_ground_truth(tmp_path, isolated_cache):
+    from pipeline.stages import ingest
+
+    rec, ref = damaged_recording(tmp_path)
+    size = (32, 16)
+    with pytest.warns(UserWarning, match=rf"{FRAMES - len(ref)} of {FRAMES} frames .*could not be decoded"):
+        folder = ingest.ingest_recording(rec, size, progress=False)
+    np.testing.assert_array_equal(ingest.frame_numbers(folder), ref)
+    frames = ingest.open_frames(folder)
+    proc = ingest.PairProcessor(None, VIEW, size)
+    full = reference_decode(rec.video)
+    for k, i in enumerate(ref):
+        from pipeline.io.stereo_io import split_views
+
+        np.testing.assert_array_equal(frames[k], proc(*split_views(full[i], "side-by-side")))
+    gt = np.load(folder / "gt.npz")
+    src = np.load(rec.ground_truth)
+    assert len(gt["left"]) == len(ref)
+    for key in ("left", "right"):  # EPE of the GT against the source's GT at the row's frame number: 0
+        expect = ingest.resize_disparity(src[key][ref], size)
+        assert np.abs(gt[key] - expect).max() == 0
+    np.testing.assert_array_equal(gt["occ_left"], ingest.resize_mask(src["occ_left"][ref], size))
+    m = ingest.read_ingest(folder)
+    assert m["damaged_frames"]["count"] == FRAMES - len(ref) and m["frames"] == len(ref)
+
+
+def test_sample_never_picks_a_missing_frame(tmp_path, isolated_cache):
+    import csv
+
+    from pipeline.stages import ingest, sample
+
+    rec, ref = damaged_recording(tmp_path)
+    manifest = tmp_path / "m.toml"
+    manifest.write_text(f'[[recording]]\nid = "d"\nlayout = "side-by-side"\nvideo = "{rec.video}"\n'
+                        f'rectified = true\nground_truth = "{rec.ground_truth}"\nsplit = "train"\n')
+    with pytest.warns(UserWarning):
+        folder = sample.build_dataset(manifest, pairs=200, size=(32, 16), val_pairs=4, progress=False)
+    rows = list(csv.DictReader(open(folder / "index.csv")))
+    picked = {int(r["frame"]) for r in rows}
+    assert picked == set(ref)  # 200 draws from fewer frames: every delivered frame, never a missing one
+    ing = ingest.ingest_recording(rec, (32, 16), progress=False)
+    row_of = {int(f): k for k, f in enumerate(ingest.frame_numbers(ing))}
+    shard = np.load(folder / sample.shard_name(0))
+    for r in rows[:20]:
+        if r["split"] == "train":
+            np.testing.assert_array_equal(shard[int(r["row"])], ingest.open_frames(ing)[row_of[int(r["frame"])]])
+
+
+def test_max_damaged_refuses_cleanly_and_the_cli_says_how_to_override(tmp_path, isolated_cache, run_cli):
+    from pipeline.io import cache
+    from pipeline.stages import ingest
+
+    rec, ref = damaged_recording(tmp_path, "start")  # the first group of pictures lost
+    lost = FRAMES - len(ref)
+    assert lost / FRAMES > 0.05
+    with pytest.raises(SiamdepthError, match=rf"{lost} of {FRAMES} frames .*more than --max-damaged 0.05") as e:
+        ingest.ingest_recording(rec, (32, 16), progress=False)
+    assert e.value.path == rec.video
+    assert not list((isolated_cache / "ingest").glob("*/manifest.json"))  # refused: no cache entry
+    manifest = tmp_path / "m.toml"
+    manifest.write_text(f'[[recording]]\nid = "d"\nlayout = "side-by-side"\nvideo = "{rec.video}"\n'
+                        'rectified = true\nsplit = "train"\n')
+    args = ["--cache-dir", str(isolated_cache), "dataset", "--manifest", str(manifest), "--pairs", "20",
+            "--size", "32x16", "--val-pairs", "2"]
+    r = run_cli(*args)
+    err = [ln for ln in r.stderr.splitlines() if "max-damaged" in ln]
+    assert r.exit_code != 0 and len(err) == 1 and "pass --max-damaged 0.2" in err[0], r.output
+    assert "Traceback" not in r.output
+    r = run_cli(*args, "--max-damaged", "0.2")
+    assert r.exit_code == 0, r.output
+    warned = [ln for ln in r.stderr.splitlines() if "could not be decoded" in ln]
+    assert len(warned) == 1 and f"{lost} of {FRAMES} frames" in warned[0] and "source frames 0-" in warned[0]
+    assert cache.is_done(Path(r.stdout.strip().splitlines()[-1]))

@@ -6,7 +6,8 @@ manifest (``pipeline.stages.ingest``), then writes ``cache_root()/dataset/<key>/
     train-0000.npy ...   uint8 (N, 2, H, W, 3) pairs, ``SHARD_SIZE`` per shard, in random order
     val.npy              uint8 (M, 2, H, W, 3) pairs for model selection (validation recordings, or
                          frames held out of the training recordings when the manifest has none)
-    index.csv            split, shard, row, recording, frame: where every stored pair came from
+    index.csv            split, shard, row, recording, frame: where every stored pair came from (``frame``:
+                         its source frame number, ``ingest.frame_numbers``)
     manifest.json        size [w, h], pairs, shards, val_shard, val_pairs, val_source ("recordings" |
                          "frames"), train_recordings, val_recordings, test_recordings
                          [{id, ingest_dir, ingest_key, frames, has_gt}], params ...
@@ -27,6 +28,8 @@ Sampling (as the paper's 20,000 pairs from 11 videos), a pure function of the fr
 * Training: ``pairs`` frames drawn uniformly from the remaining frames, so each recording contributes in
   proportion to its length; without replacement while there are enough frames, else every frame the
   same number of times plus a random subset (never a frame twice more than another).
+* Frames are the rows of each ingest entry, i.e. the source frames that could be decoded: a frame lost to
+  damage is never drawn (``max_damaged``: see ``ingest``).
 
 ``declare`` is the stage: deps = the ingest keys (with each recording's id and split), params = pairs, size,
 seed, resolved val_pairs and shard size; it runs through ``cache.run_stage`` with the pointer ``latest``:
@@ -44,7 +47,7 @@ import numpy as np
 from tqdm import tqdm
 
 from pipeline.errors import SiamdepthError, warn
-from pipeline.io import cache
+from pipeline.io import cache, stereo_io
 from pipeline.io.manifest import Recording, load_manifest
 from pipeline.stages import ingest
 
@@ -190,11 +193,13 @@ def _warn_repetition(pairs: int, n_val: int, usable: int, size: tuple[int, int],
 
 def build_dataset(manifest_path: str | Path, pairs: int = DEFAULT_PAIRS, size=ingest.DEFAULT_SIZE,
                   seed: int = DEFAULT_SEED, val_pairs: int | None = None, *, progress: bool = True,
-                  log: ingest.Log | None = None, missing_hint: str | None = None) -> Path:
+                  log: ingest.Log | None = None, missing_hint: str | None = None,
+                  max_damaged: float = stereo_io.DEFAULT_MAX_DAMAGED) -> Path:
     """Ingest every recording of ``manifest_path`` and sample the training shards (see module doc).
 
     ``missing_hint`` is appended to the error when a listed file is missing (the CLI says to run
-    ``make synth`` for the default manifest). Returns the done dataset folder.
+    ``make synth`` for the default manifest); ``max_damaged``: the fraction of a recording's frames that
+    may be lost to damage (``ingest.ingest_recording``). Returns the done dataset folder.
     """
     manifest_path = Path(manifest_path)
     size = ingest.check_size(size)
@@ -210,7 +215,7 @@ def build_dataset(manifest_path: str | Path, pairs: int = DEFAULT_PAIRS, size=in
 
     ingested = {}
     for r in recs:
-        folder = ingest.ingest_recording(r, size, progress=progress, log=log)
+        folder = ingest.ingest_recording(r, size, progress=progress, log=log, max_damaged=max_damaged)
         ingested[r.id] = (folder, ingest.read_ingest(folder))
     val_recs = [r for r in recs if r.split == "val"]
     lengths = [ingested[r.id][1]["frames"] for r in train_recs]
@@ -241,7 +246,7 @@ def build_dataset(manifest_path: str | Path, pairs: int = DEFAULT_PAIRS, size=in
         frames = [ingest.open_frames(ingested[r.id][0]) for r in train_recs]
         val_frames = [ingest.open_frames(ingested[r.id][0]) for r in val_recs] if val_recs else frames
         _write_pairs(folder, train, val, frames, val_frames, [r.id for r in train_recs], [r.id for r in val_from],
-                     {r: m["frame_start"] for r, (_, m) in ingested.items()}, size, progress)
+                     {r: ingest.frame_numbers(d) for r, (d, _) in ingested.items()}, size, progress)
 
     result = cache.run_stage(stage, work, latest="latest")
     if log:
@@ -262,9 +267,10 @@ def declare(recs: list[Recording], ingested: dict, pairs: int, size: tuple[int, 
 
 
 def _write_pairs(folder: Path, train: np.ndarray, val: np.ndarray, frames: list, val_frames: list,
-                 train_ids: list[str], val_ids: list[str], frame_start: dict, size: tuple[int, int],
+                 train_ids: list[str], val_ids: list[str], numbers: dict, size: tuple[int, int],
                  progress: bool) -> None:
-    """The training shards, ``val.npy`` and ``index.csv`` (where each pair came from) into ``folder``."""
+    """The training shards, ``val.npy`` and ``index.csv`` (where each pair came from) into ``folder``;
+    ``numbers``: recording id -> source frame number of each ingested row."""
     index = io.StringIO()
     out = csv.writer(index, lineterminator="\n")
     out.writerow(["split", "shard", "row", "recording", "frame"])
@@ -273,8 +279,8 @@ def _write_pairs(folder: Path, train: np.ndarray, val: np.ndarray, frames: list,
             block = train[s * SHARD_SIZE: (s + 1) * SHARD_SIZE]
             _write_split(folder / shard_name(s), block, frames, size, bar)
             for row, (r, f) in enumerate(block):
-                out.writerow(["train", shard_name(s), row, train_ids[r], int(f) + frame_start[train_ids[r]]])
+                out.writerow(["train", shard_name(s), row, train_ids[r], int(numbers[train_ids[r]][f])])
         _write_split(folder / "val.npy", val, val_frames, size, bar)
         for row, (r, f) in enumerate(val):
-            out.writerow(["val", "val.npy", row, val_ids[r], int(f) + frame_start[val_ids[r]]])
+            out.writerow(["val", "val.npy", row, val_ids[r], int(numbers[val_ids[r]][f])])
     (folder / "index.csv").write_text(index.getvalue())
