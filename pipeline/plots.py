@@ -92,12 +92,11 @@ def _figure(w_in: float, h_in: float):
     return fig
 
 
-def plot_ssim_over_time(path: str | Path, time_s: Sequence[float], series: Mapping[str, Sequence[float]],
-                        title: str = "SSIM over time", ylabel: str = "SSIM") -> Path:
-    """Line plot of per-frame values (e.g. ``{"left": ..., "right": ..., "mean": ...}``) against time (s);
-    the legend carries each series' mean and std (the paper's Table 2 figures). Writes a PNG."""
-    path = Path(path)
-    fig = _figure(8, 3.2)
+def ssim_figure(time_s: Sequence[float], series: Mapping[str, Sequence[float]], title: str = "SSIM over time",
+                ylabel: str = "SSIM"):
+    """The figure of ``plot_ssim_over_time``: the legend sits outside the axes, on their right, so that it
+    covers no curve."""
+    fig = _figure(9, 3.2)
     ax = fig.add_subplot(1, 1, 1)
     t = np.asarray(time_s, dtype=np.float64)
     for name, ys in series.items():
@@ -108,9 +107,17 @@ def plot_ssim_over_time(path: str | Path, time_s: Sequence[float], series: Mappi
     ax.set_ylabel(ylabel)
     ax.set_title(title)
     ax.grid(alpha=0.3)
-    ax.legend(loc="best", fontsize=8)
+    ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0, fontsize=8)
     fig.tight_layout()
-    fig.savefig(path)
+    return fig
+
+
+def plot_ssim_over_time(path: str | Path, time_s: Sequence[float], series: Mapping[str, Sequence[float]],
+                        title: str = "SSIM over time", ylabel: str = "SSIM") -> Path:
+    """Line plot of per-frame values (e.g. ``{"left": ..., "right": ..., "mean": ...}``) against time (s);
+    the legend carries each series' mean and std (the paper's Table 2 figures). Writes a PNG."""
+    path = Path(path)
+    ssim_figure(time_s, series, title, ylabel).savefig(path)
     return path
 
 
@@ -158,5 +165,6 @@ def save_preview_grid(path: str | Path, rows: Sequence[Sequence[np.ndarray]], co
     return path
 
 
-__all__ = ["colormap_lut", "colorize_disparity", "auto_disparity_range", "side_by_side", "plot_ssim_over_time",
+__all__ = ["colormap_lut", "colorize_disparity", "auto_disparity_range", "side_by_side", "ssim_figure",
+           "plot_ssim_over_time",
            "save_preview_grid", "DEFAULT_CMAP"]

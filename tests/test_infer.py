@@ -155,6 +155,35 @@ def test_colorize_fixed_scale_high_is_bright():
     assert lo == pytest.approx(10.1 - 0.98) and hi == 19
 
 
+def test_ssim_legend_covers_no_curve():
+    from pipeline.plots import ssim_figure
+
+    t = np.arange(300) / 25
+    series = {"left": 0.80 + 0.15 * np.sin(t), "right": 0.95 - 0.1 * np.cos(t), "mean": 0.9 + 0 * t}
+    fig = ssim_figure(t, series)
+    fig.canvas.draw()
+    ax, = fig.axes
+    legend, plot_area = ax.get_legend().get_window_extent(), ax.get_window_extent()
+    assert not legend.overlaps(plot_area)  # beside the axes, whatever the curves do
+    assert legend.x1 <= fig.bbox.x1 + 1 and legend.y0 >= fig.bbox.y0 - 1  # and inside the picture
+    assert [t.get_text().split(" (")[0] for t in ax.get_legend().get_texts()] == ["left", "right", "mean"]
+
+
+def test_preview_colour_bar_is_in_input_pixels(tmp_path, monkeypatch):
+    """preview.png's bar uses the unit of ssim.csv and summary.json's colour_scale.*_input_px."""
+    import array
+
+    from pipeline import plots
+
+    bars = []
+    monkeypatch.setattr(plots, "plot_ssim_over_time", lambda *a, **k: None)
+    monkeypatch.setattr(plots, "save_preview_grid", lambda *a, colorbar=None, **k: bars.append(colorbar))
+    values = {c: array.array("d", [0.5]) for c in ("time_s", "ssim_left", "ssim_right", "ssim_mean")}
+    res = infer_stream.StreamResult(1, 1.0, values, (2.0, 6.0), [], [])
+    outputs.write_plots(tmp_path, "rec", res, {"disp_scale_to_input_px": 2.5, "table2": {"mean_ssim": 0.5}})
+    assert bars == [(5.0, 15.0, "disparity (input px), bright = near")]
+
+
 # ----------------------------------------------------------------------------------------------
 # the per-batch function
 

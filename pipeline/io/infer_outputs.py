@@ -18,7 +18,8 @@ Files of one recording (a cache entry ``cache_root()/infer/<key>/``, exported to
   paper's Table 2 pools it (``metrics.pooled_ssim``: mean and population std over all 2N per-image SSIMs, the N
   left and N right ones together); seconds, frames/s, checkpoint path + sha256, model config, input identity,
   colour scale, the cache ``key``.
-- ``ssim.png`` (SSIM over time), ``preview.png`` (a few frames: input, disparity, reconstruction, error).
+- ``ssim.png`` (SSIM over time, the legend beside the axes), ``preview.png`` (a few frames: input, disparity,
+  reconstruction, error; its colour bar in rectified-input pixels, as the CSV and ``colour_scale.*_input_px``).
 - with ``--save-raw``: ``disparity_raw/chunk_NNNNN.npz`` (``frames`` int64 (n,), ``disp_left``,
   ``disp_right`` float16 (n, h, w) in NETWORK pixels, ``depth_mm`` float32 (n, h, w) when calibrated) and
   ``disparity_raw/index.json`` documenting the scale (``disp_scale_to_input_px``: multiply to get
@@ -235,12 +236,13 @@ def write_plots(folder: Path, name: str, res, summary: dict) -> None:
                         {"left": v["ssim_left"], "right": v["ssim_right"], "mean": v["ssim_mean"]},
                         title=f"{name}: SSIM of reconstructions (I_l vs I_l*, I_r vs I_r*)")
     rows = [imgs for _, imgs in res.previews] or [[np.zeros((32, 32, 3), np.uint8)]]
+    scale = summary["disp_scale_to_input_px"]  # the bar in the CSV's and summary's unit
     vmin, vmax = res.colour
     save_preview_grid(folder / PREVIEW_PNG, rows,
                       ["rectified left I_l", "left disparity D_l", "reconstruction I_l*", "|I_l - I_l*| x4"],
                       row_titles=[f"frame {f}" for f, _ in res.previews],
                       title=f"{name} (SSIM mean {summary['table2']['mean_ssim']:.3f})",
-                      colorbar=(vmin, vmax, "disparity (network px), bright = near"))
+                      colorbar=(vmin * scale, vmax * scale, "disparity (input px), bright = near"))
 
 
 def load_raw(out_dir: str | Path) -> Iterator[dict[str, np.ndarray]]:
