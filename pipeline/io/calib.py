@@ -363,22 +363,34 @@ def scale_intrinsics(K: np.ndarray, sx: float, sy: float) -> np.ndarray:
 ASPECT_TOL = 2e-3
 
 
-def fit_to_size(calib: StereoCalibration, view_size: tuple[int, int],
-                path: str | Path | None = None) -> StereoCalibration:
+#: a principal point further than this fraction of the image size from its centre means the declared image size
+#: is probably not the one the intrinsics were calibrated at (a factor-2 mix-up puts it at 1/4 or at the edge)
+CENTRE_TOL = 0.15
+#: a layout and the one a factor-2 size mismatch suggests instead, with the view size that one would give
+_OTHER_LAYOUT = {"side-by-side": ("top-bottom", lambda w, h: (2 * w, h / 2)),
+                 "top-bottom": ("side-by-side", lambda w, h: (w / 2, 2 * h))}
+
+
+def fit_to_size(calib: StereoCalibration, view_size: tuple[int, int], path: str | Path | None = None,
+                layout: str | None = None) -> StereoCalibration:
     """Make ``calib`` apply to views of ``view_size = (w, h)``.
 
     Decision: no size in the calibration -> accepted as is (assumed to be the view size); the same size ->
     unchanged; another size with the same aspect ratio (within 0.2 %) -> intrinsics rescaled, with a
     ``SiamdepthWarning`` naming both sizes (e.g. a calibration made at 1920x1080 used on a 960x540 copy);
-    a different aspect ratio -> ``SiamdepthError`` naming both sizes (with a hint when the calibration's
-    size is that of the whole stacked frame).
+    a different aspect ratio -> ``SiamdepthError`` naming both sizes, with a hint when the sizes disagree by a
+    factor of two: the calibration fits the views of the other stacked ``layout`` (the video's views as read
+    under ``layout``), or is the size of both views together. Either way the principal points are checked
+    against the declared size (``check_principal_points``).
     """
     from pipeline.errors import warn
 
     vw, vh = view_size
     if calib.image_size is None:
+        check_principal_points(calib, (vw, vh), path)
         return StereoCalibration(calib.K1, calib.D1, calib.K2, calib.D2, calib.R, calib.T, (vw, vh))
     cw, ch = calib.image_size
+    check_principal_points(calib, (cw, ch), path)
     if (cw, ch) == (vw, vh):
         return calib
     sx, sy = vw / cw, vh / ch
@@ -386,9 +398,71 @@ def fit_to_size(calib: StereoCalibration, view_size: tuple[int, int],
         warn(f"calibration is for {cw}x{ch} images but the video's views are {vw}x{vh}: same aspect ratio, "
              f"intrinsics rescaled by {sx:.4g}", path)
         return scale_calibration(calib, (vw, vh))
-    hint = ""
+    raise SiamdepthError(f"calibration is for {cw}x{ch} images but the video's views are {vw}x{vh}"
+                         f"{_size_hint((cw, ch), (vw, vh), layout)}", path)
+
+
+def _size_hint(calib_size: tuple[int, int], view_size: tuple[int, int], layout: str | None) -> str:
+    """What a factor-2 size mismatch suggests (``fit_to_size``), or ``""``."""
+    (cw, ch), (vw, vh) = calib_size, view_size
+    if layout in _OTHER_LAYOUT:
+        other, views = _OTHER_LAYOUT[layout]
+        ow, oh = views(vw, vh)
+        if abs(ow / oh - cw / ch) <= ASPECT_TOL * (cw / ch):
+            return f" ({layout} assumed; try --layout {other})"
     if (cw, ch) in ((2 * vw, vh), (vw, 2 * vh)):
-        hint = " (the calibration's size is that of both views together: check the layout)"
-    elif (cw, ch) in ((vw // 2, vh), (vw, vh // 2)):
-        hint = " (the video's view is twice the calibration's: is the layout right?)"
-    raise SiamdepthError(f"calibration is for {cw}x{ch} images but the video's views are {vw}x{vh}{hint}", path)
+        return " (the calibration's size is that of both views together: check the layout)"
+    if (cw, ch) in ((vw // 2, vh), (vw, vh // 2)):
+        return " (the video's view is twice the calibration's: is the layout right?)"
+    return ""
+
+
+def check_principal_points(calib: StereoCalibration, size: tuple[int, int], path: str | Path | None = None) -> None:
+    """Warn (one line) when a camera's principal point lies further than ``CENTRE_TOL`` of the image size from
+    the centre of the ``size`` images the calibration declares: its intrinsics were then most likely made at
+    another size (rescaling them to the video would give nonsense)."""
+    from pipeline.errors import warn
+
+    w, h = size
+    for name, K in (("left", calib.K1), ("right", calib.K2)):
+        cx, cy = float(K[0, 2]), float(K[1, 2])
+        if abs(cx - w / 2) > CENTRE_TOL * w or abs(cy - h / 2) > CENTRE_TOL * h:
+            warn(f"the {name} camera's principal point ({cx:.1f}, {cy:.1f}) is far from the centre of the "
+                 f"{w}x{h} images the calibration is declared for: were the intrinsics made at another size?",
+                 path)
+            return
+
+
+#: ``--rectified`` inputs whose feature matches lie further apart vertically than this (median, px) are warned
+RECTIFIED_TOL_PX = 1.0
+#: fewer matches than this over the frames checked (too little texture) say nothing either way
+MIN_MATCHES = 20
+
+
+def vertical_offsets(left: np.ndarray, right: np.ndarray, features: int = 500) -> np.ndarray:
+    """``|y_r - y_l|`` (px) of the cross-checked ORB matches of one pair of views ``(H, W, 3)`` uint8 RGB; in a
+    rectified pair a point lies on the same row in both views, so these are ~0."""
+    orb = cv2.ORB_create(nfeatures=features)
+    (k1, d1), (k2, d2) = (orb.detectAndCompute(cv2.cvtColor(np.ascontiguousarray(v), cv2.COLOR_RGB2GRAY), None)
+                          for v in (left, right))
+    if d1 is None or d2 is None:
+        return np.zeros(0)
+    matches = cv2.BFMatcher(cv2.NORM_HAMMING, crossCheck=True).match(d1, d2)
+    return np.array([abs(k2[m.trainIdx].pt[1] - k1[m.queryIdx].pt[1]) for m in matches], np.float64)
+
+
+def check_rectified(pairs, path: str | Path | None = None) -> float | None:
+    """The median vertical offset (px) of ORB matches over ``pairs`` (``(left, right)`` views; a handful of
+    frames), warning in one line when it exceeds ``RECTIFIED_TOL_PX``: the input said to be rectified is not.
+    None, and no warning, when fewer than ``MIN_MATCHES`` matches are found."""
+    from pipeline.errors import warn
+
+    offsets = [o for left, right in pairs for o in vertical_offsets(left, right)]
+    if len(offsets) < MIN_MATCHES:
+        return None
+    median = float(np.median(offsets))
+    if median > RECTIFIED_TOL_PX:
+        warn(f"marked rectified, but feature matches in its first frames lie {median:.1f} px apart vertically "
+             f"(median of {len(offsets)}; a rectified pair has them on the same row): give its calibration "
+             "(--calib) instead?", path)
+    return median

@@ -115,6 +115,20 @@ def parse_recording(entry: dict, base: Path, path: Path, where: str) -> Recordin
                      rectified=rectified, split=split, frame_range=fr, ground_truth=p("ground_truth"))
 
 
+#: the keys of a recording that name files, in the order ``check_files`` looks at them
+FILE_KEYS = ("video", "right", "calibration", "ground_truth")
+
+
+def check_files(rec: Recording) -> Recording:
+    """``rec`` itself, or a SiamdepthError naming its first missing file with the key and the recording id (a
+    manifest is read before its files are needed; the stages that open them call this)."""
+    for key in FILE_KEYS:
+        f = getattr(rec, key)
+        if f is not None and not Path(f).exists():
+            raise SiamdepthError(f"no such file (key '{key}' of recording '{rec.id}')", f)
+    return rec
+
+
 def load_manifest(path: str | Path) -> list[Recording]:
     """Read and validate a manifest. Raises ``SiamdepthError`` naming file, entry and key."""
     path = Path(path)

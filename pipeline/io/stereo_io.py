@@ -464,7 +464,11 @@ def open_source(video: str | Path, layout: str, right: str | Path | None = None,
 
 
 def open_recording(rec, threads: int = 0) -> StereoSource:
-    """Open a manifest ``Recording`` (``pipeline.io.manifest.Recording``)."""
+    """Open a manifest ``Recording`` (``pipeline.io.manifest.Recording``); a missing file is named with its
+    recording id (``manifest.check_files``)."""
+    from pipeline.io.manifest import check_files
+
+    check_files(rec)
     return open_source(rec.video, rec.layout, right=rec.right, frame_range=rec.frame_range, threads=threads)
 
 
@@ -472,7 +476,8 @@ def open_recording(rec, threads: int = 0) -> StereoSource:
 # calibration -> rectification
 
 
-def load_rectification(rec_or_calib_path, view_size: tuple[int, int], rectified: bool = False):
+def load_rectification(rec_or_calib_path, view_size: tuple[int, int], rectified: bool = False,
+                       layout: str | None = None):
     """Read, check and compute the rectification of a recording.
 
     ``rec_or_calib_path``: a manifest ``Recording`` (its ``calibration`` / ``rectified`` are used) or a
@@ -481,7 +486,8 @@ def load_rectification(rec_or_calib_path, view_size: tuple[int, int], rectified:
     else ``calib.Rectification`` at ``view_size`` (``alpha=0``: only valid pixels, as the synthetic ground
     truth assumes). Raises ``SiamdepthError`` for bad files, bad orientation (views swapped, vertical
     baseline) and a calibration made for another image size (a same-aspect-ratio size is rescaled with
-    a ``SiamdepthWarning``; see ``calib.fit_to_size``).
+    a ``SiamdepthWarning``; see ``calib.fit_to_size``, whose size-mismatch hint names the other stacked layout:
+    ``layout`` is the one the views were split by, a ``Recording``'s own by default).
     """
     from pipeline.io import calib as calib_mod
 
@@ -489,6 +495,7 @@ def load_rectification(rec_or_calib_path, view_size: tuple[int, int], rectified:
         rec = rec_or_calib_path
         rectified = rec.rectified
         path = rec.calibration
+        layout = layout or rec.layout
     else:
         path = rec_or_calib_path
     if rectified:
@@ -496,7 +503,7 @@ def load_rectification(rec_or_calib_path, view_size: tuple[int, int], rectified:
     if path is None:
         raise SiamdepthError("no calibration given and the recording is not marked rectified")
     c = calib_mod.load_calibration(path)
-    c = calib_mod.fit_to_size(c, tuple(view_size), path)
+    c = calib_mod.fit_to_size(c, tuple(view_size), path, layout=layout)
     return calib_mod.compute_rectification(c, tuple(view_size), alpha=0.0)
 
 

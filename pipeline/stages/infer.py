@@ -26,6 +26,7 @@ imported: spinning OpenMP workers starve the decode and encode threads on small 
 """
 from __future__ import annotations
 
+import itertools
 import json
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -48,6 +49,8 @@ DEFAULT_OUT_ROOT = Path("outputs")
 LATEST = (("latest-siamese", "siamese"), ("latest-basic", "basic"))
 #: a network size whose aspect differs from the input's by more than this fraction is warned about
 ASPECT_TOLERANCE = 0.10
+#: frames of a ``--rectified`` input whose feature matches are checked for a vertical offset
+RECTIFIED_CHECK_FRAMES = 5
 
 
 # ----------------------------------------------------------------------------------------------
@@ -122,6 +125,10 @@ class InferInput:
 
     @classmethod
     def from_recording(cls, rec) -> InferInput:
+        """The input of a manifest ``Recording``; a missing file is named with the recording's id."""
+        from pipeline.io.manifest import check_files
+
+        check_files(rec)
         return cls(video=rec.video, layout=rec.layout, name=rec.id, right=rec.right, calibration=rec.calibration,
                    rectified=rec.rectified, frame_range=rec.frame_range, ground_truth=rec.ground_truth)
 
@@ -165,13 +172,16 @@ def resolve_input(video: str, *, right: Path | None, layout: str | None, calib: 
 
 def check_input(inp: InferInput) -> None:
     """Open the recording and its calibration once (SiamdepthError for missing / non-video files, a wrong
-    layout for the frame size, a calibration of another image size, ...)."""
-    from pipeline.io import stereo_io
+    layout for the frame size, a calibration of another image size, ...); a ``--rectified`` input whose first
+    frames' feature matches are vertically offset is warned about (``calib.check_rectified``)."""
+    from pipeline.io import calib, stereo_io
 
     if inp.calibration is None and not inp.rectified:
         raise SiamdepthError("no calibration given and the input is not marked rectified", inp.video)
     with stereo_io.open_source(inp.video, inp.layout, right=inp.right, frame_range=inp.frame_range) as src:
-        stereo_io.load_rectification(inp.calibration, src.view_size, rectified=inp.rectified)
+        stereo_io.load_rectification(inp.calibration, src.view_size, rectified=inp.rectified, layout=inp.layout)
+        if inp.rectified:  # a cheap look at a few frames: is it really?
+            calib.check_rectified(itertools.islice(src, RECTIFIED_CHECK_FRAMES), inp.video)
 
 
 def default_out(name: str) -> Path:
@@ -242,7 +252,8 @@ def infer_recording(inp: InferInput, lm: LoadedModel, *, out: Path | None = None
     source = stereo_io.open_source(inp.video, inp.layout, right=inp.right, frame_range=inp.frame_range,
                                    threads=1 if device.type == "cpu" else 0)
     try:
-        rect = stereo_io.load_rectification(inp.calibration, source.view_size, rectified=inp.rectified)
+        rect = stereo_io.load_rectification(inp.calibration, source.view_size, rectified=inp.rectified,
+                                            layout=inp.layout)
         st = infer_stream.StreamSettings(net_size(size, lm, source.view_size, inp.video), batch_size, device,
                                          pick_precision(device, precision), save_raw,
                                          None if rect is None else rect.focal_px * rect.baseline_mm)
