@@ -34,6 +34,9 @@ CHECKPOINT ?=
 ADAPT ?=
 ADAPT_STEPS ?=
 ADAPT_OPT = $(if $(ADAPT),--adapt $(if $(ADAPT_STEPS),--adapt-steps $(ADAPT_STEPS)))
+# ENGINE=ray: a manifest's recordings as Ray tasks (infer; see README "Bulk processing")
+ENGINE ?=
+ENGINE_OPT = $(if $(ENGINE),--engine $(ENGINE))
 
 .PHONY: setup synth dataset train infer eval demo calibrate test test-fast lint bench clean
 SPLIT ?=
@@ -44,7 +47,7 @@ $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install -q --upgrade pip
 	$(BIN)/pip install -q "$(TORCH)"
-	$(BIN)/pip install -q -e '.[dev]'
+	$(BIN)/pip install -q -e '.[dev,ray]'
 	@# ELAS baseline (optional): libelas needs numpy's headers (CPATH, as setuptools ignores CFLAGS for C++), so no build isolation.
 	-$(BIN)/pip install -q "setuptools>=70" && CPATH="$$($(BIN)/python -c 'import numpy; print(numpy.get_include())')" $(BIN)/pip install -q --no-build-isolation pyelas >/dev/null 2>&1 || echo "note: pyelas did not build; ELAS rows will say 'not available'"
 	touch $(STAMP)
@@ -70,7 +73,7 @@ infer: $(STAMP)
 	$(SD) infer $(if $(VIDEO),$(VIDEO) $(INFER_MANIFEST),--manifest $(or $(MANIFEST),data_manifests/synthetic.toml)) \
 	  $(if $(RIGHT),--right $(RIGHT)) $(if $(LAYOUT),--layout $(LAYOUT)) $(if $(CALIB),--calib $(CALIB)) \
 	  $(if $(RECTIFIED),--rectified) $(if $(CHECKPOINT),--checkpoint $(CHECKPOINT)) $(if $(SPLIT),--split $(SPLIT)) \
-	  $(ADAPT_OPT)
+	  $(ADAPT_OPT) $(ENGINE_OPT)
 
 eval: $(STAMP)
 	$(SD) eval $(MANIFEST_OPT) --split test $(foreach c,$(CHECKPOINT),--checkpoint $(c)) $(ADAPT_OPT)
@@ -94,6 +97,7 @@ bench: $(STAMP)
 	$(SD) bench train
 	$(SD) bench infer
 	$(SD) bench adapt
+	$(SD) bench bulk
 
 # the whole suite; CI adds --durations=15 (PYTEST_ARGS) to list the slowest tests
 PYTEST_ARGS ?=

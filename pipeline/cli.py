@@ -50,6 +50,36 @@ SIZE = SizeType()
 SIZE_OR_AUTO = SizeType(auto=True)
 
 
+def engine_options(command):
+    """``--engine``, ``--address``, ``--cpus-per-task`` and ``--gpus-per-task`` of a command's --manifest run,
+    handed to ``command`` as one ``engine`` (``pipeline.engine.make_engine``)."""
+    import functools
+
+    @functools.wraps(command)
+    def run(*args, engine, address, cpus_per_task, gpus_per_task, **kw):
+        from pipeline.engine import make_engine
+
+        if engine != "local" and kw.get("video") is not None:
+            raise SiamdepthError(f"--engine {engine} runs the recordings of a --manifest (no VIDEO)")
+        return command(*args, engine=make_engine(engine, address=address, cpus_per_task=cpus_per_task,
+                                                 gpus_per_task=gpus_per_task), **kw)
+
+    per_task = click.FloatRange(min=0)
+    for option in reversed((
+        click.option("--engine", type=click.Choice(["local", "ray"]), default="local", show_default=True,
+                     help="How a --manifest run processes its recordings: local = one after another here; ray = "
+                          "one Ray task per recording on a Ray cluster (pip install 'siamdepth[ray]')."),
+        click.option("--address", default=None, metavar="ADDR",
+                     help="With --engine ray: an existing Ray cluster, HOST:6379 (`ray start --head` prints it) "
+                          "[default: a local cluster sized to this machine]."),
+        click.option("--cpus-per-task", type=per_task, default=None, help="With --engine ray: CPUs per recording "
+                     "[default: 1]."),
+        click.option("--gpus-per-task", type=per_task, default=None, help="With --engine ray: GPUs per recording "
+                     "[default: 0]."))):
+        run = option(run)
+    return run
+
+
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
 @click.option("--cache-dir", type=click.Path(file_okay=False, path_type=Path), default=None,
               help="Cache root (default ./cache, or $SIAMDEPTH_CACHE).")
@@ -265,8 +295,9 @@ MAX_DAMAGED = click.option(
 @click.option("--val-pairs", type=click.IntRange(min=0), default=None,
               help="Validation pairs held out of the training shards [default: max(64, 5% of pairs)].")
 @MAX_DAMAGED
+@engine_options
 def dataset(manifest_path: Path | None, pairs: int, size: tuple[int, int], seed: int,
-            val_pairs: int | None, max_damaged: float) -> None:
+            val_pairs: int | None, max_damaged: float, engine) -> None:
     """Ingest (decode, rectify, resize) every recording, then sample random pairs into shards.
 
     Prints the dataset folder as the last line. Identical reruns reuse the cache.
@@ -281,7 +312,7 @@ def dataset(manifest_path: Path | None, pairs: int, size: tuple[int, int], seed:
         if not manifest_path.is_file():
             raise SiamdepthError(f"default manifest not found ({hint}, or pass --manifest)", manifest_path)
     folder = sample.build_dataset(manifest_path, pairs=pairs, size=size, seed=seed, val_pairs=val_pairs,
-                                  log=click.echo, missing_hint=hint, max_damaged=max_damaged)
+                                  log=click.echo, missing_hint=hint, max_damaged=max_damaged, engine=engine)
     click.echo(str(folder))
 
 
@@ -399,8 +430,9 @@ def _passive_omp() -> None:
               help="First adapt the network to each recording by the self-supervised loss (siamdepth adapt, "
                    "cached), then infer with the adapted weights.")
 @click.option("--adapt-steps", type=int, default=None, help="Adaptation steps with --adapt [default: adapt's].")
+@engine_options
 def infer(video, right, layout, calib_path, rectified, checkpoint, out_dir, overwrite, batch_size, save_raw, size,
-          manifest_path, split, shard, precision, device, adapt_flag, adapt_steps):
+          manifest_path, split, shard, precision, device, adapt_flag, adapt_steps, engine):
     """Disparity video, per-frame SSIM CSV and summary of a stereo recording (or of a whole manifest).
 
     \b
@@ -409,6 +441,7 @@ def infer(video, right, layout, calib_path, rectified, checkpoint, out_dir, over
       siamdepth infer synth03 --manifest data_manifests/synthetic.toml
       siamdepth infer --manifest data_manifests/synthetic.toml --split test
       siamdepth infer --manifest m.toml --shard 0/2     # and --shard 1/2 on a second machine
+      siamdepth infer --manifest m.toml --engine ray    # one Ray task per recording
     Writes disparity.mp4 (rectified left | colour-mapped disparity, bright = near), ssim.csv (one row
     per frame), summary.json (mean/std SSIM = the paper's Table 2 figures), ssim.png, preview.png.
     Identical reruns reuse the cached result. A manifest run ends with a done/reused/failed table and
@@ -428,7 +461,7 @@ def infer(video, right, layout, calib_path, rectified, checkpoint, out_dir, over
                      checkpoint=checkpoint, out=out_dir, batch_size=batch_size, save_raw=save_raw, size=size,
                      manifest_path=manifest_path, split=split, shard=shard, precision=precision, device=device,
                      adapt_cfg=_adapt_config(adapt_steps, precision=precision) if adapt_flag else None,
-                     overwrite=overwrite, log=click.echo)
+                     overwrite=overwrite, engine=engine, log=click.echo)
 
 
 def _adapt_config(steps: int | None = None, **kw):
@@ -442,7 +475,7 @@ def _adapt_config(steps: int | None = None, **kw):
 
 
 @cli.command()
-@click.argument("video")
+@click.argument("video", required=False)
 @click.option("--right", type=click.Path(path_type=Path), default=None,
               help="Right view (separate layout: a video; frames layout: an image folder).")
 @click.option("--layout", type=click.Choice(_RECTIFY_LAYOUTS), default=None,
@@ -451,7 +484,10 @@ def _adapt_config(steps: int | None = None, **kw):
               help="Stereo calibration of VIDEO (OpenCV YAML or a Hamlyn folder).")
 @click.option("--rectified", is_flag=True, help="VIDEO is already rectified (no calibration).")
 @click.option("--manifest", "manifest_path", type=click.Path(dir_okay=False, path_type=Path), default=None,
-              help="Manifest in which VIDEO is a recording id [default: data_manifests/synthetic.toml].")
+              help="Manifest in which VIDEO is a recording id [default: data_manifests/synthetic.toml]; "
+                   "without VIDEO, adapt to every recording of it.")
+@click.option("--split", type=click.Choice(["train", "val", "test"]), default=None,
+              help="With --manifest and no VIDEO: only the recordings of this split.")
 @click.option("--checkpoint", type=click.Path(path_type=Path), default=None,
               help="Base network [default: the latest Siamese training run].")
 @click.option("--steps", type=int, default=None, help="Optimiser steps [default: 400].")
@@ -466,24 +502,40 @@ def _adapt_config(steps: int | None = None, **kw):
 @click.option("--precision", type=click.Choice(["auto", "bf16", "fp32"]), default=None,
               help="Network precision [default: auto].")
 @click.option("--device", default=None, help="torch device [default: cuda if available, else cpu].")
-def adapt(video, right, layout, calib_path, rectified, manifest_path, checkpoint, steps, lr, loss, holdout,
-          batch_size, seed, precision, device):
+@engine_options
+def adapt(video, right, layout, calib_path, rectified, manifest_path, split, checkpoint, steps, lr, loss, holdout,
+          batch_size, seed, precision, device, engine):
     """Fine-tune a trained network on one recording by the paper's self-supervised loss (no labels).
 
     \b
     Examples:
       siamdepth adapt stereo.mp4 --calib calib.yaml
       siamdepth adapt synth08 --holdout 0.25        # measure on the last quarter, never trained on
+      siamdepth adapt --manifest m.toml --split test [--engine ray]   # every recording, then a table
     Writes a cached run folder (config.json naming the base checkpoint, metrics.csv, loss.png, best.pt,
     last.pt) and prints it as the last line; `siamdepth infer VIDEO --adapt` adapts, then infers.
     Identical reruns reuse it; a killed run resumes.
     """
     cfg = _adapt_config(steps, lr=lr, loss=loss, holdout=holdout, batch_size=batch_size, seed=seed,
                         precision=precision)
+    if video is None and (manifest_path is None or any(x is not None for x in (right, layout, calib_path))
+                          or rectified):
+        raise SiamdepthError("give a VIDEO (file or recording id), or --manifest FILE alone to adapt to every "
+                             "recording of it")
+    if video is not None and split is not None:
+        raise SiamdepthError("--split applies to whole-manifest runs (no VIDEO)")
     _passive_omp()
     from pipeline.stages import adapt as adapt_stage
+    from pipeline.stages import bulk
     from pipeline.stages import infer as infer_stage
 
+    if video is None:
+        ckpt, why, _ = infer_stage.resolve_checkpoint(checkpoint)
+        click.echo(f"checkpoint: {ckpt}{'' if why is None else f' ({why})'}")
+        rows = adapt_stage.adapt_manifest(manifest_path, ckpt, cfg, split=split, device=device, engine=engine,
+                                          log=click.echo)
+        bulk.report(rows, manifest_path, click.echo)
+        return
     inp = infer_stage.resolve_input(video, right=right, layout=layout, calib=calib_path, rectified=rectified,
                                     manifest_path=manifest_path)
     infer_stage.check_input(inp)
@@ -630,6 +682,19 @@ def bench_train_cmd(config_name, dataset_dir, steps, wide_steps, trials, json_pa
 
     bench_train.main(config=config_name, dataset_dir=dataset_dir, steps=steps, wide_steps=wide_steps,
                      trials=trials, json_path=json_path)
+
+
+@bench.command("bulk")
+@click.option("--frames", type=click.IntRange(min=16), default=100, show_default=True,
+              help="Frames of each of the 4 generated recordings.")
+@click.option("--json", "json_path", type=click.Path(dir_okay=False, path_type=Path), default=None,
+              help="Also write the figures to this JSON file.")
+def bench_bulk_cmd(frames: int, json_path: Path | None) -> None:
+    """infer of 4 recordings with the local and the Ray engine: both wall times and their ratio (Ray's overhead)."""
+    _passive_omp()
+    from pipeline.bench import bulk as bench_bulk
+
+    bench_bulk.main(frames=frames, json_path=json_path)
 
 
 @bench.command("infer")

@@ -342,6 +342,25 @@ def adapted_model(rec, base, cfg: AdaptConfig, device: torch.device, *, progress
     return load_model(res.folder / "best.pt", device, expect_arch=base.arch)
 
 
+def adapt_manifest(manifest_path: str | Path, checkpoint: str | Path, cfg: AdaptConfig = AdaptConfig(), *,
+                   split: str | None = None, device=None, engine=None, log: Callable[[str], None] = print) -> list:
+    """Adapt ``checkpoint`` to every recording of a manifest (of ``split``): one ``bulk.BulkRow`` each, its SSIM
+    the best on the adapted frames; a failure is reported and the others go on. ``engine`` (``pipeline.engine``;
+    default local): how the recordings are run."""
+    from pipeline.engine import LocalEngine
+    from pipeline.stages import bulk
+
+    engine = engine or LocalEngine()
+    recs = bulk.manifest_recordings(manifest_path, split)
+
+    def run_one(rec) -> bulk.BulkRow:
+        res = adapt_recording(rec, checkpoint, cfg, device=device, progress=engine.inner_progress, log=log)
+        return bulk.BulkRow(rec.id, "reused" if res.reused else "done", res.folder,
+                            ssim=res.manifest["best"].get("adapted_ssim"))
+
+    return engine.run(recs, run_one, log)
+
+
 def _fmt(v) -> str:
     return "n/a" if v is None else f"{v:.4f}"
 
@@ -350,4 +369,4 @@ def read_config(folder: Path) -> dict:
     return json.loads((Path(folder) / "config.json").read_text())
 
 
-__all__ = ["AdaptConfig", "adapt_recording", "adapted_model", "adapt_stage", "split_frames", "measure", "run_adaptation"]
+__all__ = ["AdaptConfig", "adapt_recording", "adapt_manifest", "adapted_model", "adapt_stage", "split_frames", "measure", "run_adaptation"]

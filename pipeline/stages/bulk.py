@@ -7,6 +7,7 @@ A recording that fails is reported and skipped: the others still run, and the ta
 from __future__ import annotations
 
 import os
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -43,6 +44,16 @@ def shard_recordings(recs: list, k: int, n: int) -> list:
     return [r for i, r in enumerate(sorted(recs, key=lambda r: r.id)) if i % n == k]
 
 
+def manifest_recordings(manifest_path: str | Path, split: str | None = None) -> list:
+    """The recordings of a manifest (of ``split``); none is an error."""
+    from pipeline.io.manifest import load_manifest, select
+
+    recs = select(load_manifest(manifest_path), split)
+    if not recs:
+        raise SiamdepthError(f"no recordings{'' if split is None else f' in split {split!r}'}", manifest_path)
+    return recs
+
+
 @dataclass
 class BulkRow:
     name: str
@@ -51,38 +62,69 @@ class BulkRow:
     frames: int | None = None
     ssim: float | None = None
     error: str | None = None
+    seconds: float | None = None  # wall time of the recording's stage, reuse included
+
+
+def run_row(rec, run_one: Callable[[object], BulkRow]) -> BulkRow:
+    """``run_one(rec)`` timed (``seconds``); an exception becomes a ``failed`` row naming it."""
+    t0 = time.perf_counter()
+    try:
+        row = run_one(rec)
+    except SiamdepthError as e:
+        row = BulkRow(rec.id, "failed", error=str(e))
+    except Exception as e:  # noqa: BLE001 - one bad recording must not stop the others
+        row = BulkRow(rec.id, "failed", error=f"{type(e).__name__}: {e}")
+    row.seconds = time.perf_counter() - t0
+    return row
+
+
+def row_line(row: BulkRow) -> str:
+    """The line logged when a recording finishes."""
+    return f"{row.name}: failed: {row.error}" if row.status == "failed" else f"{row.name}: {row.status} -> {row.out}"
 
 
 def run_recordings(recs: list, run_one: Callable[[object], BulkRow], log: Callable[[str], None] = print
                    ) -> list[BulkRow]:
-    """``run_one(rec)`` for every recording; a failure becomes a ``failed`` row and the next one runs."""
+    """``run_one(rec)`` for every recording, one after another; a failure becomes a ``failed`` row and the next
+    one runs."""
     rows = []
     for rec in recs:
-        try:
-            row = run_one(rec)
-            log(f"{rec.id}: {row.status} -> {row.out}")
-        except SiamdepthError as e:
-            row = BulkRow(rec.id, "failed", error=str(e))
-            log(f"{rec.id}: failed: {e}")
-        except Exception as e:  # noqa: BLE001 - one bad recording must not stop the others
-            row = BulkRow(rec.id, "failed", error=f"{type(e).__name__}: {e}")
-            log(f"{rec.id}: failed: {type(e).__name__}: {e}")
-        rows.append(row)
+        rows.append(run_row(rec, run_one))
+        log(row_line(rows[-1]))
     return rows
 
 
 def format_table(rows: list[BulkRow]) -> str:
     """The done / reused / failed table printed at the end of a bulk run."""
-    head = ("recording", "status", "frames", "ssim_mean", "output / error")
+    head = ("recording", "status", "frames", "ssim_mean", "seconds", "frames/s", "output / error")
     body = [(r.name, r.status, "-" if r.frames is None else str(r.frames),
-             "-" if r.ssim is None else f"{r.ssim:.4f}", str(r.out) if r.error is None else r.error)
+             "-" if r.ssim is None else f"{r.ssim:.4f}", "-" if r.seconds is None else f"{r.seconds:.1f}",
+             _rate(r), str(r.out) if r.error is None else r.error)
             for r in rows]
-    widths = [max(len(x[i]) for x in [head, *body]) for i in range(4)]
-    lines = ["  ".join(c.ljust(w) for c, w in zip(x[:4], widths, strict=True)) + "  " + x[4] for x in [head, *body]]
+    n = len(head) - 1
+    widths = [max(len(x[i]) for x in [head, *body]) for i in range(n)]
+    lines = ["  ".join(c.ljust(w) for c, w in zip(x[:n], widths, strict=True)) + "  " + x[n] for x in [head, *body]]
     counts = {s: sum(r.status == s for r in rows) for s in ("done", "reused", "failed")}
     lines.append(f"done {counts['done']}, reused {counts['reused']}, failed {counts['failed']} "
                  f"(of {len(rows)})")
     return "\n".join(lines)
 
 
-__all__ = ["parse_shard", "shard_recordings", "BulkRow", "run_recordings", "format_table"]
+def report(rows: list[BulkRow], where: str | Path | None, log: Callable[[str], None] = print) -> int:
+    """Log the table; a ``SiamdepthError`` naming the failed recordings when any failed, else exit code 0."""
+    log(format_table(rows))
+    failed = [r for r in rows if r.status == "failed"]
+    if failed:
+        raise SiamdepthError(f"{len(failed)} of {len(rows)} recordings failed: {', '.join(r.name for r in failed)}",
+                             where)
+    return 0
+
+
+def _rate(r: BulkRow) -> str:
+    """Frames per second of a recording this run processed ("-" for a reused or failed one)."""
+    if r.status != "done" or not r.frames or not r.seconds:
+        return "-"
+    return f"{r.frames / r.seconds:.1f}"
+
+
+__all__ = ["parse_shard", "shard_recordings", "manifest_recordings", "BulkRow", "run_row", "row_line", "run_recordings", "format_table", "report"]

@@ -309,14 +309,15 @@ def describe(r: InferResult) -> str:
 
 def infer_manifest(manifest_path: str | Path, lm: LoadedModel, *, split: str | None = None,
                    shard: tuple[int, int] = (0, 1), out_root: Path | None = None, adapt_cfg=None,
-                   log: Callable[[str], None] = print, **kw) -> list[bulk.BulkRow]:
+                   engine=None, log: Callable[[str], None] = print, **kw) -> list[bulk.BulkRow]:
     """Infer every recording of a manifest (this shard's share) into ``out_root/<id>``; failures are reported
-    and skipped. ``adapt_cfg`` (an ``AdaptConfig``): adapt ``lm`` to each recording first."""
-    from pipeline.io.manifest import load_manifest, select
+    and skipped. ``adapt_cfg`` (an ``AdaptConfig``): adapt ``lm`` to each recording first. ``engine``
+    (``pipeline.engine``; default local): how the recordings are run."""
+    from pipeline.engine import LocalEngine
 
-    recs = select(load_manifest(manifest_path), split)
-    if not recs:
-        raise SiamdepthError(f"no recordings{'' if split is None else f' in split {split!r}'}", manifest_path)
+    engine = engine or LocalEngine()
+    kw["progress"] = kw.get("progress", True) and engine.inner_progress
+    recs = bulk.manifest_recordings(manifest_path, split)
     mine = bulk.shard_recordings(recs, *shard)
     if shard[1] > 1:
         log(f"shard {shard[0]}/{shard[1]}: {len(mine)} of {len(recs)} recordings")
@@ -328,7 +329,7 @@ def infer_manifest(manifest_path: str | Path, lm: LoadedModel, *, split: str | N
         r = infer_recording(InferInput.from_recording(rec), use, out=root / rec.id, **kw)
         return bulk.BulkRow(rec.id, r.status, r.out, r.summary["frames"], r.summary["table2"]["mean_ssim"])
 
-    return bulk.run_recordings(mine, run_one, log)
+    return engine.run(mine, run_one, log)
 
 
 def main(video: str | None, *, right: Path | None = None, layout: str | None = None, calib: Path | None = None,
@@ -336,10 +337,10 @@ def main(video: str | None, *, right: Path | None = None, layout: str | None = N
          batch_size: int = DEFAULT_BATCH, save_raw: bool = False, size: tuple[int, int] | None = None,
          manifest_path: Path | None = None, split: str | None = None, shard: str | None = None,
          precision: str = "auto", device: str | None = None, progress: bool = True, adapt_cfg=None,
-         overwrite: bool = False, log: Callable[[str], None] = print) -> int:
+         overwrite: bool = False, engine=None, log: Callable[[str], None] = print) -> int:
     """``siamdepth infer``: one recording (VIDEO) or every recording of ``manifest_path`` (the CLI has checked
     that the options fit together); ``adapt_cfg`` (an ``AdaptConfig``): adapt the network to each recording
-    first (``siamdepth infer --adapt``). Returns the exit code."""
+    first (``siamdepth infer --adapt``); ``engine``: how a manifest's recordings are run. Returns the exit code."""
     inp = None
     if video is not None:  # bad input and a user's --out fail before a model is loaded
         inp = resolve_input(video, right=right, layout=layout, calib=calib, rectified=rectified,
@@ -366,13 +367,8 @@ def main(video: str | None, *, right: Path | None = None, layout: str | None = N
         log(str(r.out))
         return 0
     rows = infer_manifest(manifest_path, lm, split=split, shard=shard_kn, out_root=out, adapt_cfg=adapt_cfg,
-                          log=log, **kw)
-    log(bulk.format_table(rows))
-    failed = [r for r in rows if r.status == "failed"]
-    if failed:
-        raise SiamdepthError(f"{len(failed)} of {len(rows)} recordings failed: {', '.join(r.name for r in failed)}",
-                             manifest_path)
-    return 0
+                          engine=engine, log=log, **kw)
+    return bulk.report(rows, manifest_path, log)
 
 
 __all__ = ["STAGE", "VERSION", "DEFAULT_OUT_ROOT", "InferInput", "InferResult", "declare", "infer_recording",

@@ -49,7 +49,7 @@ from tqdm import tqdm
 from pipeline.errors import SiamdepthError, warn
 from pipeline.io import cache, stereo_io
 from pipeline.io.manifest import Recording, load_manifest
-from pipeline.stages import ingest
+from pipeline.stages import bulk, ingest
 
 STAGE = "dataset"
 VERSION = 1
@@ -194,12 +194,13 @@ def _warn_repetition(pairs: int, n_val: int, usable: int, size: tuple[int, int],
 def build_dataset(manifest_path: str | Path, pairs: int = DEFAULT_PAIRS, size=ingest.DEFAULT_SIZE,
                   seed: int = DEFAULT_SEED, val_pairs: int | None = None, *, progress: bool = True,
                   log: ingest.Log | None = None, missing_hint: str | None = None,
-                  max_damaged: float = stereo_io.DEFAULT_MAX_DAMAGED) -> Path:
+                  max_damaged: float = stereo_io.DEFAULT_MAX_DAMAGED, engine=None) -> Path:
     """Ingest every recording of ``manifest_path`` and sample the training shards (see module doc).
 
     ``missing_hint`` is appended to the error when a listed file is missing (the CLI says to run
     ``make synth`` for the default manifest); ``max_damaged``: the fraction of a recording's frames that
-    may be lost to damage (``ingest.ingest_recording``). Returns the done dataset folder.
+    may be lost to damage (``ingest.ingest_recording``); ``engine`` (``pipeline.engine``; default local): how
+    the recordings are ingested, the first failure stopping the dataset. Returns the done dataset folder.
     """
     manifest_path = Path(manifest_path)
     size = ingest.check_size(size)
@@ -213,10 +214,16 @@ def build_dataset(manifest_path: str | Path, pairs: int = DEFAULT_PAIRS, size=in
         raise SiamdepthError("no recording has split = \"train\": nothing to sample", manifest_path)
     _check_files(recs, missing_hint)
 
-    ingested = {}
-    for r in recs:
-        folder = ingest.ingest_recording(r, size, progress=progress, log=log, max_damaged=max_damaged)
-        ingested[r.id] = (folder, ingest.read_ingest(folder))
+    from pipeline.engine import LocalEngine
+
+    engine = engine or LocalEngine()
+
+    def ingest_one(r: Recording) -> bulk.BulkRow:
+        return bulk.BulkRow(r.id, "done", ingest.ingest_recording(r, size, progress=progress and engine.inner_progress,
+                                                                  log=log, max_damaged=max_damaged))
+
+    rows = engine.run(recs, ingest_one, log or (lambda m: None), stop_on_failure=True)
+    ingested = {row.name: (row.out, ingest.read_ingest(row.out)) for row in rows}
     val_recs = [r for r in recs if r.split == "val"]
     lengths = [ingested[r.id][1]["frames"] for r in train_recs]
     val_lengths = [ingested[r.id][1]["frames"] for r in val_recs]
