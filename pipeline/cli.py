@@ -430,9 +430,10 @@ def _passive_omp() -> None:
               help="First adapt the network to each recording by the self-supervised loss (siamdepth adapt, "
                    "cached), then infer with the adapted weights.")
 @click.option("--adapt-steps", type=int, default=None, help="Adaptation steps with --adapt [default: adapt's].")
+@MAX_DAMAGED
 @engine_options
 def infer(video, right, layout, calib_path, rectified, checkpoint, out_dir, overwrite, batch_size, save_raw, size,
-          manifest_path, split, shard, precision, device, adapt_flag, adapt_steps, engine):
+          manifest_path, split, shard, precision, device, adapt_flag, adapt_steps, max_damaged, engine):
     """Disparity video, per-frame SSIM CSV and summary of a stereo recording (or of a whole manifest).
 
     \b
@@ -461,7 +462,7 @@ def infer(video, right, layout, calib_path, rectified, checkpoint, out_dir, over
                      checkpoint=checkpoint, out=out_dir, batch_size=batch_size, save_raw=save_raw, size=size,
                      manifest_path=manifest_path, split=split, shard=shard, precision=precision, device=device,
                      adapt_cfg=_adapt_config(adapt_steps, precision=precision) if adapt_flag else None,
-                     overwrite=overwrite, engine=engine, log=click.echo)
+                     overwrite=overwrite, engine=engine, max_damaged=max_damaged, log=click.echo)
 
 
 def _adapt_config(steps: int | None = None, **kw):

@@ -11,6 +11,7 @@ from pathlib import Path
 import av
 import numpy as np
 import pytest
+import torch
 from helpers import texture_frame
 
 from pipeline.errors import SiamdepthError
@@ -233,3 +234,121 @@ def test_max_damaged_refuses_cleanly_and_the_cli_says_how_to_override(tmp_path, 
     warned = [ln for ln in r.stderr.splitlines() if "could not be decoded" in ln]
     assert len(warned) == 1 and f"{lost} of {FRAMES} frames" in warned[0] and "source frames 0-" in warned[0]
     assert cache.is_done(Path(r.stdout.strip().splitlines()[-1]))
+
+
+# ----------------------------------------------------------------------------------------------
+# infer
+
+
+class ConstantStub(torch.nn.Module):
+    """A 'network' predicting 2 px everywhere (both views)."""
+
+    def predict(self, left, right):
+        from models.stereo import StereoOutput
+
+        d = torch.full_like(left[:, :1], 2.0)
+        return StereoOutput(d, d.clone())
+
+
+def stub_model(size=VIEW):
+    from pipeline.checkpoint import LoadedModel
+
+    return LoadedModel(ConstantStub(), {"model": {"arch": "stub", "max_disp": 0.3}, "size": list(size)}, None, "stub")
+
+
+def read_video(path) -> list[np.ndarray]:
+    with av.open(str(path)) as c:
+        return [f.to_ndarray(format="rgb24") for f in c.decode(c.streams.video[0])]
+
+
+@pytest.mark.slow
+def test_infer_csv_keeps_source_numbers_and_the_video_its_timing(tmp_path, isolated_cache):
+    import csv
+
+    from pipeline.stages import infer
+
+    bad = damage(write_h264(tmp_path / "v.mp4"), "middle")
+    ref = sorted(reference_decode(bad))
+    inp = infer.InferInput(video=bad, layout="side-by-side", name="d", rectified=True)
+    with pytest.warns(UserWarning, match=rf"{FRAMES - len(ref)} of {FRAMES} frames"):
+        r = infer.infer_recording(inp, stub_model(), out=tmp_path / "out", progress=False,
+                                  device=torch.device("cpu"))
+    rows = list(csv.DictReader(open(r.out / "ssim.csv")))
+    assert [int(x["frame"]) for x in rows] == ref  # missing frames have no row
+    assert [float(x["time_s"]) for x in rows] == pytest.approx([i / 25 for i in ref])
+    s = r.summary
+    assert s["frames"] == len(ref)
+    assert s["damaged_frames"]["count"] == FRAMES - len(ref) and s["damaged_frames"]["expected"] == FRAMES
+    assert [i for a, b in s["damaged_frames"]["ranges"] for i in range(a, b + 1)] == missing_of(ref)
+    video = read_video(r.out / "disparity.mp4")
+    assert len(video) == FRAMES  # the input's timing: one output frame per source frame
+    for i in missing_of(ref):  # a missing frame repeats the previous output frame
+        assert np.abs(video[i].astype(int) - video[i - 1]).mean() < 2
+    rows_end = damage(write_h264(tmp_path / "e.mp4"), "end")
+    r = infer.infer_recording(infer.InferInput(video=rows_end, layout="side-by-side", name="e", rectified=True),
+                              stub_model(), out=tmp_path / "out-e", progress=False, device=torch.device("cpu"),
+                              max_damaged=0.5)
+    assert len(read_video(r.out / "disparity.mp4")) == FRAMES  # a lost tail is filled too
+
+
+@pytest.mark.slow
+def test_infer_threshold_and_the_bulk_table(tmp_path, isolated_cache, run_cli):
+    from pipeline.stages import bulk, infer
+
+    bad = damage(write_h264(tmp_path / "v.mp4"), "start")
+    lost = FRAMES - len(reference_decode(bad))
+    inp = infer.InferInput(video=bad, layout="side-by-side", name="d", rectified=True)
+    with pytest.raises(SiamdepthError, match=rf"{lost} of {FRAMES} frames .*pass --max-damaged 0\.2"):
+        infer.infer_recording(inp, stub_model(), out=tmp_path / "out", progress=False, device=torch.device("cpu"))
+    assert not (tmp_path / "out").exists()
+    assert not list((isolated_cache / "infer").glob("*/manifest.json"))
+    manifest = tmp_path / "m.toml"
+    manifest.write_text(f'[[recording]]\nid = "d"\nlayout = "side-by-side"\nvideo = "{bad}"\nrectified = true\n')
+    kw = dict(out_root=tmp_path / "outs", progress=False, device=torch.device("cpu"), log=lambda s: None)
+    (row,) = infer.infer_manifest(manifest, stub_model(), **kw)
+    assert row.status == "failed" and "--max-damaged" in row.error
+    with pytest.warns(UserWarning):
+        (row,) = infer.infer_manifest(manifest, stub_model(), max_damaged=0.25, **kw)
+    assert row.status == "done" and row.damaged == lost and row.frames == FRAMES - lost
+    table = bulk.format_table([row]).splitlines()
+    assert table[0].split()[:4] == ["recording", "status", "frames", "damaged"]
+    assert table[1].split()[:4] == ["d", "done", str(FRAMES - lost), str(lost)]
+
+
+# ----------------------------------------------------------------------------------------------
+# an undamaged recording: the same bytes as before frames were numbered
+
+# sha256 of the outputs of a fixed undamaged clip, measured with the code of commit 2cfdd5b (before damaged
+# recordings were read): frames.npy of ingest, ssim.csv and disparity.mp4 of infer with ConstantStub.
+BEFORE = {"frames.npy": "ada37eacea5ef96a9fe9ba68fa597287c4b62d99daf6bef255d6d53ebd8d4203",
+          "ssim.csv": "7cea6a3c7d467c49f0653ac33883ae879b4312a74e8d3c4d1e85142b96ad69f1",
+          "disparity.mp4": "7f171ef03774e1c96969b637ce26423ea13029e90c78df2dc703ee814ad895e8"}
+
+
+@pytest.mark.slow
+def test_an_undamaged_recording_gives_the_same_bytes_as_before(tmp_path, isolated_cache):
+    import hashlib
+
+    from helpers import demo_calibration, write_clip
+
+    from pipeline.io import calib
+    from pipeline.io.manifest import Recording
+    from pipeline.stages import infer, ingest
+
+    def sha(p):
+        return hashlib.sha256(p.read_bytes()).hexdigest()
+
+    view = (128, 64)
+    clip = write_clip(tmp_path / "c.mkv", 12, (2 * view[0], view[1]), lossless=True)
+    cal = tmp_path / "c.yaml"
+    calib.write_calibration_yaml(cal, demo_calibration(view))
+    folder = ingest.ingest_recording(Recording(id="c", layout="side-by-side", video=clip, calibration=cal),
+                                     (32, 16), progress=False)
+    assert sha(folder / "frames.npy") == BEFORE["frames.npy"]
+    assert not (folder / ingest.FRAME_INDEX).exists()
+    np.testing.assert_array_equal(ingest.frame_numbers(folder), np.arange(12))
+    r = infer.infer_recording(infer.InferInput(video=clip, layout="side-by-side", name="c", calibration=cal),
+                              stub_model((64, 32)), out=tmp_path / "o", progress=False, device=torch.device("cpu"))
+    assert sha(r.out / "ssim.csv") == BEFORE["ssim.csv"]
+    assert sha(r.out / "disparity.mp4") == BEFORE["disparity.mp4"]
+    assert r.summary["damaged_frames"] == {"count": 0, "expected": 12, "ranges": []}

@@ -2,13 +2,17 @@
 
 Files of one recording (a cache entry ``cache_root()/infer/<key>/``, exported to ``--out``)
 ------------------------------------------------------------------------------------------
-- ``disparity.mp4``: H.264, the input's frame rate and frame count; each frame = the rectified left view at the
+- ``disparity.mp4``: H.264, the input's frame rate and frame count, frame k showing source frame
+  ``frame_range start + k``, so it stays in sync with the input: a source frame that could not be decoded
+  (a damaged recording, see ``summary.json``'s ``damaged_frames``) repeats the previous output frame, and one
+  before the first decoded frame is black. Each frame = the rectified left view at the
   network resolution | its colour-mapped left disparity (``magma``, bright = high disparity = near, as the
   paper's Fig. 2). ONE colour scale for the whole video, chosen from the first frame
   (``plots.auto_disparity_range``: its 1st..99th percentile widened by ``COLOUR_MARGIN`` of the span on each
   side, clipped to the model's range) and frozen; ``summary.json`` records it (``colour_scale``). The encoder is
   single-threaded: its frames are small, and its bytes are then identical across machines.
-- ``ssim.csv``: one row per frame: ``frame`` (index in the source video, frame_range included), ``time_s``
+- ``ssim.csv``: one row per decoded frame: ``frame`` (index in the source video, frame_range included; a frame
+  that could not be decoded has no row), ``time_s``
   (= frame / fps), ``ssim_left`` (I_l vs I_l*), ``ssim_right`` (I_r vs I_r*), ``ssim_mean``,
   ``disp_mean_px``, ``disp_p5_px``, ``disp_p95_px`` (of D_l; nearest-rank percentiles), ``lr_consistency_px``
   and, when a calibration gives focal length and baseline, ``depth_median_mm`` (median of f B / d over the left
@@ -16,8 +20,9 @@ Files of one recording (a cache entry ``cache_root()/infer/<key>/``, exported to
   computed at the network resolution, as in the paper (192x96).
 - ``summary.json``: frames, mean/std of each CSV column, and ``table2``: the recording's mean SSIM as the
   paper's Table 2 pools it (``metrics.pooled_ssim``: mean and population std over all 2N per-image SSIMs, the N
-  left and N right ones together); seconds, frames/s, checkpoint path + sha256, model config, input identity,
-  colour scale, the cache ``key``.
+  left and N right ones together); ``damaged_frames`` (``pipeline.io.damage.Damage.to_json()``: ``count``, ``expected``
+  and the inclusive ``ranges`` of source frames that could not be decoded); seconds, frames/s, checkpoint path
+  + sha256, model config, input identity, colour scale, the cache ``key``.
 - ``ssim.png`` (SSIM over time, the legend beside the axes), ``preview.png`` (a few frames: input, disparity,
   reconstruction, error; its colour bar in rectified-input pixels, as the CSV and ``colour_scale.*_input_px``).
 - with ``--save-raw``: ``disparity_raw/chunk_NNNNN.npz`` (``frames`` int64 (n,), ``disp_left``,
@@ -81,10 +86,12 @@ class WriteItem:
     disp_right: np.ndarray
     recon_left: np.ndarray | None  # (n, h, w, 3) uint8, only for batches holding a preview frame
     stats: dict[str, np.ndarray]
+    numbers: np.ndarray  # (n,) int64: the source frame number of each frame
 
 
 class OutputWriter:
-    """Consumes model results: video frames, CSV rows, raw chunks, preview frames."""
+    """Consumes model results: video frames, CSV rows, raw chunks, preview frames. ``frame_offset``: the source
+    frame number of the video's first frame (the range's start); gaps in the numbers are filled (module doc)."""
 
     def __init__(self, folder: Path, *, fps: float, frame_offset: int, columns: tuple[str, ...],
                  colour_limit: tuple[float, float] | None, preview_at: list[int], save_raw: bool,
@@ -92,7 +99,7 @@ class OutputWriter:
         from pipeline.io.video import VideoWriter
 
         self.folder = folder
-        self.fps, self.offset, self.columns = fps, frame_offset, columns
+        self.fps, self.columns = fps, columns
         self.colour_limit = colour_limit
         self.colour: tuple[float, float] | None = None
         self.preview_at = set(preview_at)
@@ -102,6 +109,8 @@ class OutputWriter:
         self.values: dict[str, array.array] = {c: array.array("d") for c in columns}
         self.frames = 0
         self.video = VideoWriter(folder / VIDEO, fps, threads=1)
+        self._shown: np.ndarray | None = None  # the video's last frame
+        self._next = frame_offset  # the source frame number the video's next frame shows
         self._csv_fh = open(folder / CSV_NAME, "w", newline="")
         self._csv = csv.writer(self._csv_fh)
         self._csv.writerow(columns)
@@ -118,20 +127,29 @@ class OutputWriter:
         colour = colorize_disparity(item.disp_left, *self.colour)  # (n, h, w, 3)
         n = item.frames.shape[0]
         for i in range(n):
-            self.video.write(side_by_side(item.frames[i, 0], colour[i]))
+            shown = side_by_side(item.frames[i, 0], colour[i])
+            self._fill(int(item.numbers[i]), np.zeros_like(shown) if self._shown is None else self._shown)
+            self.video.write(shown)
+            self._shown, self._next = shown, int(item.numbers[i]) + 1
         for i in range(n):
             self._row(item, i, colour[i])
         if self.save_raw:
-            self._raw["frames"].append(np.arange(self.offset + item.first, self.offset + item.first + n))
+            self._raw["frames"].append(np.asarray(item.numbers, np.int64))
             self._raw["disp_left"].append(item.disp_left.astype(np.float16))
             self._raw["disp_right"].append(item.disp_right.astype(np.float16))
             if sum(len(a) for a in self._raw["frames"]) >= RAW_CHUNK:
                 self._flush_raw()
         self.frames += n
 
+    def _fill(self, until: int, frame: np.ndarray) -> None:
+        """Video frames for the source frames ``[next, until)`` that were not decoded: ``frame`` repeated."""
+        for _ in range(until - self._next):
+            self.video.write(frame)
+        self._next = max(self._next, until)
+
     def _row(self, item: WriteItem, i: int, colour: np.ndarray) -> None:
         k = item.first + i
-        frame = self.offset + k
+        frame = int(item.numbers[i])
         row = {"frame": frame, "time_s": frame / self.fps}
         row.update({c: float(v[i]) for c, v in item.stats.items()})
         self._csv.writerow([row["frame"], f"{row['time_s']:.6f}"] + [f"{row[c]:.6f}" for c in self.columns[2:]])
@@ -155,7 +173,10 @@ class OutputWriter:
                                 "frames": int(len(arrays["frames"]))})
         self._raw = {k: [] for k in self._raw}
 
-    def close(self) -> None:
+    def close(self, until: int | None = None) -> None:
+        """Flush everything; ``until``: the source frame number after the range's last, for a lost tail."""
+        if until is not None and self._shown is not None:
+            self._fill(until, self._shown)
         self.video.close()
         self._csv_fh.close()
         if self.save_raw:
@@ -181,6 +202,7 @@ def column_stats(values) -> dict:
 
 def write_summary(folder: Path, head: dict, res) -> dict:
     """``summary.json`` = ``head`` (what was run on what) + the stream's figures (``res``: a ``StreamResult``)."""
+    from pipeline.io.damage import Damage
     from pipeline.metrics import pooled_ssim
 
     scale = head["disp_scale_to_input_px"]
@@ -188,7 +210,7 @@ def write_summary(folder: Path, head: dict, res) -> dict:
     left, right = np.frombuffer(res.values["ssim_left"]), np.frombuffer(res.values["ssim_right"])
     mean, std = pooled_ssim(left, right)
     summary = {
-        **head, "frames": res.frames,
+        **head, "frames": res.frames, "damaged_frames": (res.damage or Damage(res.frames)).to_json(),
         "table2": {"mean_ssim": mean, "std_ssim": std, "n": int(left.size + right.size),
                    "pooling": "metrics.pooled_ssim: mean and population std over every per-image SSIM, the left "
                               "(I_l vs I_l*) and right (I_r vs I_r*) ones together, as the paper's Table 2"},

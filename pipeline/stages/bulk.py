@@ -63,6 +63,7 @@ class BulkRow:
     ssim: float | None = None
     error: str | None = None
     seconds: float | None = None  # wall time of the recording's stage, reuse included
+    damaged: int | None = None  # source frames that could not be decoded (skipped)
 
 
 def run_row(rec, run_one: Callable[[object], BulkRow]) -> BulkRow:
@@ -96,8 +97,8 @@ def run_recordings(recs: list, run_one: Callable[[object], BulkRow], log: Callab
 
 def format_table(rows: list[BulkRow]) -> str:
     """The done / reused / failed table printed at the end of a bulk run."""
-    head = ("recording", "status", "frames", "ssim_mean", "seconds", "frames/s", "output / error")
-    body = [(r.name, r.status, "-" if r.frames is None else str(r.frames),
+    head = ("recording", "status", "frames", "damaged", "ssim_mean", "seconds", "frames/s", "output / error")
+    body = [(r.name, r.status, "-" if r.frames is None else str(r.frames), "-" if r.damaged is None else str(r.damaged),
              "-" if r.ssim is None else f"{r.ssim:.4f}", "-" if r.seconds is None else f"{r.seconds:.1f}",
              _rate(r), str(r.out) if r.error is None else r.error)
             for r in rows]

@@ -235,12 +235,16 @@ def _summary_head(stage: cache.Stage, inp: InferInput, source, rect, lm: LoadedM
 def infer_recording(inp: InferInput, lm: LoadedModel, *, out: Path | None = None, size: tuple[int, int] | None = None,
                     batch_size: int = DEFAULT_BATCH, save_raw: bool = False, device: torch.device | None = None,
                     precision: str = "auto", progress: bool = True, overwrite: bool = False,
+                    max_damaged: float | None = None,
                     clock: infer_stream.StageClock = infer_stream.NO_CLOCK) -> InferResult:
     """Infer one recording into the cache and export it to ``out`` (default ``outputs/<name>``); ``size``: see
     ``net_size``. An ``out`` holding our export of another key (checkpoint, settings) is refused before any
-    work unless ``overwrite``. ``clock`` receives the stream's per-stage times (``bench infer``)."""
+    work unless ``overwrite``. ``max_damaged``: the fraction of frames that may be lost to damage (default
+    ``stereo_io.DEFAULT_MAX_DAMAGED``), checked on the cached result too (``stereo_io.check_damage``).
+    ``clock`` receives the stream's per-stage times (``bench infer``)."""
     from pipeline.io import stereo_io
 
+    max_damaged = stereo_io.DEFAULT_MAX_DAMAGED if max_damaged is None else max_damaged
     device = pick_device(device)
     if batch_size < 1:
         raise SiamdepthError(f"batch size must be >= 1, got {batch_size}")
@@ -263,6 +267,7 @@ def infer_recording(inp: InferInput, lm: LoadedModel, *, out: Path | None = None
 
         def work(folder: Path, manifest: dict) -> None:
             res = infer_stream.stream(source, rect, lm, folder, st, progress=progress, desc=inp.name, clock=clock)
+            stereo_io.refuse_damage(res.damage, max_damaged, inp.video)
             summary = infer_outputs.write_summary(folder, _summary_head(stage, inp, source, rect, lm, st), res)
             infer_outputs.write_plots(folder, inp.name, res, summary)
             manifest.update(recording=inp.name, frames=summary["frames"], table2=summary["table2"])
@@ -270,8 +275,10 @@ def infer_recording(inp: InferInput, lm: LoadedModel, *, out: Path | None = None
         result = cache.run_stage(stage, work)
     finally:
         source.close()
-    exported = export(result.folder, out, stage.key)
     summary = json.loads((result.folder / infer_outputs.SUMMARY).read_text())
+    stereo_io.check_damage(stereo_io.Damage.from_json(summary.get("damaged_frames"), summary["frames"]),
+                           max_damaged, inp.video)
+    exported = export(result.folder, out, stage.key)
     return InferResult(inp.name, out, "reused" if result.reused else "done", summary, result.folder, exported)
 
 
@@ -327,7 +334,8 @@ def infer_manifest(manifest_path: str | Path, lm: LoadedModel, *, split: str | N
         use = lm if adapt_cfg is None else adapted_model(rec, lm, adapt_cfg, kw.get("device"), log=log,
                                                           progress=kw.get("progress", True))
         r = infer_recording(InferInput.from_recording(rec), use, out=root / rec.id, **kw)
-        return bulk.BulkRow(rec.id, r.status, r.out, r.summary["frames"], r.summary["table2"]["mean_ssim"])
+        return bulk.BulkRow(rec.id, r.status, r.out, r.summary["frames"], r.summary["table2"]["mean_ssim"],
+                            damaged=(r.summary.get("damaged_frames") or {}).get("count", 0))
 
     return engine.run(mine, run_one, log)
 
@@ -337,7 +345,8 @@ def main(video: str | None, *, right: Path | None = None, layout: str | None = N
          batch_size: int = DEFAULT_BATCH, save_raw: bool = False, size: tuple[int, int] | None = None,
          manifest_path: Path | None = None, split: str | None = None, shard: str | None = None,
          precision: str = "auto", device: str | None = None, progress: bool = True, adapt_cfg=None,
-         overwrite: bool = False, engine=None, log: Callable[[str], None] = print) -> int:
+         overwrite: bool = False, engine=None, max_damaged: float | None = None,
+         log: Callable[[str], None] = print) -> int:
     """``siamdepth infer``: one recording (VIDEO) or every recording of ``manifest_path`` (the CLI has checked
     that the options fit together); ``adapt_cfg`` (an ``AdaptConfig``): adapt the network to each recording
     first (``siamdepth infer --adapt``); ``engine``: how a manifest's recordings are run. Returns the exit code."""
@@ -356,7 +365,7 @@ def main(video: str | None, *, right: Path | None = None, layout: str | None = N
     log(f"checkpoint: {ckpt}{'' if why is None else f' ({why})'}: {cfg.get('arch')} width {cfg.get('width')}; "
         f"device {dev}, {prec}")
     kw = dict(size=size, batch_size=batch_size, save_raw=save_raw, device=dev, precision=prec, progress=progress,
-              overwrite=overwrite)
+              overwrite=overwrite, max_damaged=max_damaged)
     if adapt_cfg is not None:
         adapt_cfg.validate()
     if inp is not None:

@@ -27,7 +27,7 @@ import numpy as np
 import torch
 
 from models import scoring
-from pipeline.errors import SiamdepthError
+from pipeline.io.damage import Damage
 from pipeline.io.infer_outputs import CSV_COLUMNS, DEPTH_COLUMN, OutputWriter, WriteItem
 from pipeline.io.threads import Worker, prefetch
 
@@ -141,13 +141,14 @@ def frames_to_tensors(frames: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]
     return x[0], x[1]
 
 
-def to_item(res: BatchResult, frames: np.ndarray, first: int) -> WriteItem:
-    """Move a batch's results to the CPU for the writer (the reconstruction as uint8 when it was computed)."""
+def to_item(res: BatchResult, frames: np.ndarray, first: int, numbers: np.ndarray) -> WriteItem:
+    """Move a batch's results to the CPU for the writer (the reconstruction as uint8 when it was computed);
+    ``numbers``: the source frame number of each frame."""
     recon = None
     if res.recon_left is not None:
         recon = (res.recon_left.clamp(0, 1) * 255 + 0.5).to(torch.uint8).permute(0, 2, 3, 1).cpu().numpy()
     return WriteItem(first, frames, res.disp_left[:, 0].cpu().numpy(), res.disp_right[:, 0].cpu().numpy(), recon,
-                     {k: v.float().cpu().numpy() for k, v in res.stats.items()})
+                     {k: v.float().cpu().numpy() for k, v in res.stats.items()}, numbers)
 
 
 def decode_batches(source, rect, size: tuple[int, int], batch_size: int, clock: StageClock = NO_CLOCK
@@ -156,28 +157,36 @@ def decode_batches(source, rect, size: tuple[int, int], batch_size: int, clock: 
 
     Rectify + resize is the ingest stage's ``PairProcessor`` (the same pixels as the training data: remap onto
     a 2x-output grid, then 2x2 means; ``rect=None``: resize only)."""
+    for frames, _ in indexed_batches(source, rect, size, batch_size, clock):
+        yield frames
+
+
+def indexed_batches(source, rect, size: tuple[int, int], batch_size: int, clock: StageClock = NO_CLOCK
+                    ) -> Iterator[tuple[np.ndarray, np.ndarray]]:
+    """``decode_batches`` with the source frame number of each frame: ``(frames, numbers int64 (n,))``."""
     from pipeline.stages.ingest import PairProcessor
 
     proc = PairProcessor(rect, source.view_size, size)
     w, h = size
-    buf = np.empty((batch_size, 2, h, w, 3), np.uint8)
+    buf, numbers = np.empty((batch_size, 2, h, w, 3), np.uint8), np.empty(batch_size, np.int64)
     n = 0
-    pairs = iter(source)
+    pairs = source.indexed()
     while True:
         t0 = time.perf_counter()
         pair = next(pairs, None)
         t1 = time.perf_counter()
         if pair is None:
             break
-        proc(pair[0], pair[1], buf[n])
+        numbers[n] = pair[0]
+        proc(pair[1], pair[2], buf[n])
         clock.add("decode", t1 - t0, 1)
         clock.add("rectify_resize", time.perf_counter() - t1, 1)
         n += 1
         if n == batch_size:
-            yield buf
-            buf, n = np.empty_like(buf), 0
+            yield buf, numbers
+            buf, numbers, n = np.empty_like(buf), np.empty_like(numbers), 0
     if n:
-        yield buf[:n]
+        yield buf[:n], numbers[:n]
 
 
 # ----------------------------------------------------------------------------------------------
@@ -192,6 +201,7 @@ class StreamResult:
     colour: tuple[float, float]
     previews: list[tuple[int, list[np.ndarray]]]
     raw_chunks: list[dict]
+    damage: Damage | None = None  # the source frames that could not be decoded (None: all were)
 
 
 @dataclass(frozen=True)
@@ -232,12 +242,12 @@ def stream(source, rect, lm, folder: Path, st: StreamSettings, *, progress: bool
     disp_scale = source.view_size[0] / st.size[0]
 
     def score_and_write(job: tuple) -> None:  # the encode thread
-        left, right, d_l, d_r, frames, first, with_recon = job
+        left, right, d_l, d_r, frames, first, numbers, with_recon = job
         t0 = time.perf_counter()
         with torch.inference_mode():
             res = score_batch(left, right, d_l, d_r, disp_scale=disp_scale, focal_baseline=st.focal_baseline,
                               with_recon=with_recon)
-            item = to_item(res, frames, first)
+            item = to_item(res, frames, first, numbers)
         t1 = time.perf_counter()
         writer.write(item)
         clock.add("warp_ssim", t1 - t0, len(frames))
@@ -246,14 +256,14 @@ def stream(source, rect, lm, folder: Path, st: StreamSettings, *, progress: bool
     worker = Worker(score_and_write, QUEUE_DEPTH, "siamdepth-infer-encode")
     bar = tqdm(total=total or None, desc=desc, unit="frame", file=sys.stderr, disable=not progress,
                dynamic_ncols=True, leave=False)
-    batches = prefetch(decode_batches(source, rect, st.size, st.batch_size, clock), QUEUE_DEPTH,
+    batches = prefetch(indexed_batches(source, rect, st.size, st.batch_size, clock), QUEUE_DEPTH,
                        "siamdepth-infer-decode")
     cuda = st.device.type == "cuda"
     t_start = time.perf_counter()
     done, ok = 0, False
     try:
         with torch.inference_mode():
-            for frames in batches:
+            for frames, numbers in batches:
                 n = frames.shape[0]
                 t0 = time.perf_counter()
                 t = torch.from_numpy(frames)
@@ -262,12 +272,14 @@ def stream(source, rect, lm, folder: Path, st: StreamSettings, *, progress: bool
                 if cuda and clock.sync:
                     torch.cuda.synchronize(st.device)
                 clock.add("network", time.perf_counter() - t0, n)
-                worker.put((left, right, d_l, d_r, frames, done, any(done <= k < done + n for k in preview_at)))
+                worker.put((left, right, d_l, d_r, frames, done, numbers,
+                            any(done <= k < done + n for k in preview_at)))
                 done += n
                 bar.update(n)
         worker.close()
         t0 = time.perf_counter()
-        writer.close()
+        start = (source.frame_range or (0, 0))[0]
+        writer.close(until=start + source.damage.expected)
         clock.add("encode_csv", time.perf_counter() - t0, 0)
         ok = True
     finally:
@@ -277,11 +289,9 @@ def stream(source, rect, lm, folder: Path, st: StreamSettings, *, progress: bool
         if not ok:
             worker.close(abort=True)
             writer.abort()
-    if writer.frames == 0:
-        raise SiamdepthError("no frames decoded", source.paths[0])
     return StreamResult(writer.frames, time.perf_counter() - t_start, writer.values, writer.colour, writer.previews,
-                        writer.raw_chunks)
+                        writer.raw_chunks, source.damage)
 
 
 __all__ = ["StageClock", "NO_CLOCK", "STAGES", "BatchResult", "disparity_stats", "score_batch", "infer_batch",
-           "frames_to_tensors", "decode_batches", "StreamSettings", "StreamResult", "stream"]
+           "frames_to_tensors", "decode_batches", "indexed_batches", "StreamSettings", "StreamResult", "stream"]

@@ -13,7 +13,7 @@
                          disparity in output-size pixels (NaN = invalid), ``occ_left``, ``occ_right`` bool,
                          row k the ground truth of source frame ``frame_numbers(folder)[k]``
     manifest.json        written last (``cache.run_stage``): the declaration (params, deps), frame count,
-                         ``damaged_frames`` (``stereo_io.Damage.to_json()``: count, expected, ranges)
+                         ``damaged_frames`` (``pipeline.io.damage.Damage.to_json()``: count, expected, ranges)
 
 ``declare`` is the stage: its deps are the recording's identity (video size + content hash), the calibration
 file's content and the ground-truth file's content; its params the size, layout, frame range, rectified,
