@@ -11,73 +11,18 @@ from pathlib import Path
 
 import click
 
+from pipeline.bench import commands as bench_commands
+from pipeline.cli_options import (
+    LAYOUTS,
+    MAX_DAMAGED,
+    SIZE,
+    SIZE_OR_AUTO,
+    adapt_config,
+    engine_options,
+    input_options,
+    passive_omp,
+)
 from pipeline.errors import SiamdepthError
-
-
-def parse_size(value: str | None) -> tuple[int, int] | None:
-    """``"192x96"`` -> ``(192, 96)`` (width, height)."""
-    if value is None:
-        return None
-    try:
-        w, h = (int(x) for x in value.lower().split("x"))
-    except ValueError:
-        raise click.BadParameter(f"'{value}' is not WIDTHxHEIGHT, e.g. 192x96") from None
-    if w <= 0 or h <= 0:
-        raise click.BadParameter(f"'{value}': width and height must be positive")
-    return w, h
-
-
-class SizeType(click.ParamType):
-    """``WxH`` -> ``(w, h)``; with ``auto=True`` the word ``auto`` is also accepted (and passed on as is)."""
-
-    name = "WxH"
-
-    def __init__(self, auto: bool = False):
-        self.auto = auto
-        if auto:
-            self.name = "WxH|auto"
-
-    def convert(self, value, param, ctx):
-        if isinstance(value, tuple) or (self.auto and value == "auto"):
-            return value
-        try:
-            return parse_size(value)
-        except click.BadParameter as e:
-            self.fail(str(e), param, ctx)
-
-
-SIZE = SizeType()
-SIZE_OR_AUTO = SizeType(auto=True)
-
-
-def engine_options(command):
-    """``--engine``, ``--address``, ``--cpus-per-task`` and ``--gpus-per-task`` of a command's --manifest run,
-    handed to ``command`` as one ``engine`` (``pipeline.engine.make_engine``)."""
-    import functools
-
-    @functools.wraps(command)
-    def run(*args, engine, address, cpus_per_task, gpus_per_task, **kw):
-        from pipeline.engine import make_engine
-
-        if engine != "local" and kw.get("video") is not None:
-            raise SiamdepthError(f"--engine {engine} runs the recordings of a --manifest (no VIDEO)")
-        return command(*args, engine=make_engine(engine, address=address, cpus_per_task=cpus_per_task,
-                                                 gpus_per_task=gpus_per_task), **kw)
-
-    per_task = click.FloatRange(min=0)
-    for option in reversed((
-        click.option("--engine", type=click.Choice(["local", "ray"]), default="local", show_default=True,
-                     help="How a --manifest run processes its recordings: local = one after another here; ray = "
-                          "one Ray task per recording on a Ray cluster (pip install 'siamdepth[ray]')."),
-        click.option("--address", default=None, metavar="ADDR",
-                     help="With --engine ray: an existing Ray cluster, HOST:6379 (`ray start --head` prints it) "
-                          "[default: a local cluster sized to this machine]."),
-        click.option("--cpus-per-task", type=per_task, default=None, help="With --engine ray: CPUs per recording "
-                     "[default: 1]."),
-        click.option("--gpus-per-task", type=per_task, default=None, help="With --engine ray: GPUs per recording "
-                     "[default: 0]."))):
-        run = option(run)
-    return run
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
@@ -161,14 +106,11 @@ def synth(out: Path | None, use_default: bool, recordings: int | None, frames: i
 
 
 # --- rectify ----------------------------------------------------------------------------------
-_RECTIFY_LAYOUTS = ("side-by-side", "top-bottom", "separate", "interleaved", "frames")
-
-
 @cli.command()
 @click.argument("video", type=click.Path(path_type=Path))
 @click.option("--right", type=click.Path(path_type=Path), default=None,
               help="Right-view video (layout 'separate') or image folder (layout 'frames').")
-@click.option("--layout", required=True, type=click.Choice(_RECTIFY_LAYOUTS),
+@click.option("--layout", required=True, type=click.Choice(LAYOUTS),
               help="How the two views are stored: side-by-side (left | right), top-bottom (left on top), "
                    "separate (two videos), interleaved (even rows left, odd rows right), frames (two image "
                    "folders).")
@@ -210,7 +152,7 @@ _DISTORTION_MODELS = ("standard", "no-k3", "radial", "rational")  # = pipeline.s
 
 @cli.command()
 @click.argument("video", type=click.Path(path_type=Path), required=False)
-@click.option("--layout", type=click.Choice(_RECTIFY_LAYOUTS), default=None,
+@click.option("--layout", type=click.Choice(LAYOUTS), default=None,
               help="How VIDEO stores the two views [default: side-by-side; separate/frames with --right].")
 @click.option("--right", type=click.Path(path_type=Path), default=None,
               help="With VIDEO: the right-view video (separate) or image folder (frames). With --left: the right "
@@ -275,12 +217,6 @@ def calibrate(video: Path | None, layout: str | None, right: Path | None, left: 
                f"{r['rectified_focal_px']:.1f} px, vertical offset median {r['vertical_offset_px']['median']:.3f} px "
                f"(95%: {r['vertical_offset_px']['p95']:.3f})")
     click.echo(str(res.out))
-
-
-MAX_DAMAGED = click.option(
-    "--max-damaged", type=click.FloatRange(0, 1), default=0.05, show_default=True,
-    help="Fraction of a recording's frames that may be lost to damage (skipped, with a warning naming them); "
-         "above it the recording is refused.")
 
 
 # --- dataset ----------------------------------------------------------------------------------
@@ -361,7 +297,7 @@ def train(dataset_dir, config_name, arch, preset, width, epochs, batch_size, lr,
     """
     import os
 
-    _passive_omp()  # idle OpenMP workers sleep instead of spinning: other processes share the cores
+    passive_omp()  # idle OpenMP workers sleep instead of spinning: other processes share the cores
     from pipeline.config import load_config, parse_sets
     from pipeline.stages import train as train_stage
 
@@ -381,24 +317,9 @@ def train(dataset_dir, config_name, arch, preset, width, epochs, batch_size, lr,
 
 
 # --- infer ------------------------------------------------------------------------------------
-def _passive_omp() -> None:
-    """Idle OpenMP workers sleep instead of spinning (set before torch is imported; a user's value wins): the
-    model loop shares the cores with the decode and encode threads, which spinning workers starve (measured
-    on 2 shared cores: infer end to end 6x faster)."""
-    import os
-
-    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
-
-
 @cli.command()
 @click.argument("video", required=False)
-@click.option("--right", type=click.Path(path_type=Path), default=None,
-              help="Right-view video (layout 'separate') or image folder (layout 'frames').")
-@click.option("--layout", type=click.Choice(_RECTIFY_LAYOUTS), default=None,
-              help="How the two views are stored [default: side-by-side; separate/frames with --right].")
-@click.option("--calib", "calib_path", type=click.Path(path_type=Path), default=None,
-              help="Calibration (OpenCV YAML/XML or a Hamlyn folder) of VIDEO.")
-@click.option("--rectified", is_flag=True, help="VIDEO is already rectified (no calibration).")
+@input_options
 @click.option("--checkpoint", type=click.Path(path_type=Path), default=None,
               help="Trained checkpoint (.pt) [default: best.pt of the latest Siamese training run, else of "
                    "the latest Basic one; a run that collapsed to a constant map is refused].")
@@ -455,35 +376,19 @@ def infer(video, right, layout, calib_path, rectified, checkpoint, out_dir, over
     if video is None and (any(x is not None for x in (right, layout, calib_path)) or rectified):
         raise SiamdepthError("--right/--layout/--calib/--rectified describe one VIDEO; a manifest gives them "
                              "per recording", manifest_path)
-    _passive_omp()
+    passive_omp()
     from pipeline.stages import infer as infer_stage
 
     infer_stage.main(video, right=right, layout=layout, calib=calib_path, rectified=rectified,
                      checkpoint=checkpoint, out=out_dir, batch_size=batch_size, save_raw=save_raw, size=size,
                      manifest_path=manifest_path, split=split, shard=shard, precision=precision, device=device,
-                     adapt_cfg=_adapt_config(adapt_steps, precision=precision) if adapt_flag else None,
+                     adapt_cfg=adapt_config(adapt_steps, precision=precision) if adapt_flag else None,
                      overwrite=overwrite, engine=engine, max_damaged=max_damaged, log=click.echo)
-
-
-def _adapt_config(steps: int | None = None, **kw):
-    """The ``AdaptConfig`` of the command's options (None: the stage's default)."""
-    from dataclasses import replace
-
-    from pipeline.stages.adapt import AdaptConfig
-
-    given = {k: v for k, v in (("steps", steps), *kw.items()) if v is not None}
-    return replace(AdaptConfig(), **given).validate()
 
 
 @cli.command()
 @click.argument("video", required=False)
-@click.option("--right", type=click.Path(path_type=Path), default=None,
-              help="Right view (separate layout: a video; frames layout: an image folder).")
-@click.option("--layout", type=click.Choice(_RECTIFY_LAYOUTS), default=None,
-              help="How the two views are stored [default: side-by-side, or separate/frames with --right].")
-@click.option("--calib", "calib_path", type=click.Path(path_type=Path), default=None,
-              help="Stereo calibration of VIDEO (OpenCV YAML or a Hamlyn folder).")
-@click.option("--rectified", is_flag=True, help="VIDEO is already rectified (no calibration).")
+@input_options
 @click.option("--manifest", "manifest_path", type=click.Path(dir_okay=False, path_type=Path), default=None,
               help="Manifest in which VIDEO is a recording id [default: data_manifests/synthetic.toml]; "
                    "without VIDEO, adapt to every recording of it.")
@@ -517,7 +422,7 @@ def adapt(video, right, layout, calib_path, rectified, manifest_path, split, che
     last.pt) and prints it as the last line; `siamdepth infer VIDEO --adapt` adapts, then infers.
     Identical reruns reuse it; a killed run resumes.
     """
-    cfg = _adapt_config(steps, lr=lr, loss=loss, holdout=holdout, batch_size=batch_size, seed=seed,
+    cfg = adapt_config(steps, lr=lr, loss=loss, holdout=holdout, batch_size=batch_size, seed=seed,
                         precision=precision)
     if video is None and (manifest_path is None or any(x is not None for x in (right, layout, calib_path))
                           or rectified):
@@ -525,7 +430,7 @@ def adapt(video, right, layout, calib_path, rectified, manifest_path, split, che
                              "recording of it")
     if video is not None and split is not None:
         raise SiamdepthError("--split applies to whole-manifest runs (no VIDEO)")
-    _passive_omp()
+    passive_omp()
     from pipeline.stages import adapt as adapt_stage
     from pipeline.stages import bulk
     from pipeline.stages import infer as infer_stage
@@ -593,7 +498,7 @@ def eval_cmd(manifest_path: Path | None, split: str, checkpoints: tuple[Path, ..
     report = evaluate.run_eval(manifest_path or DEFAULT_MANIFEST, split=split, checkpoints=list(checkpoints),
                                methods=eval_methods.parse_methods(methods), max_frames=max_frames, stride=stride,
                                size=size, out_dir=out_dir, device=device, batch_size=batch_size,
-                               adapt_cfg=_adapt_config(adapt_steps) if adapt_flag else None,
+                               adapt_cfg=adapt_config(adapt_steps) if adapt_flag else None,
                                log=lambda s: click.echo(s, err=True))
     click.echo(report.markdown)
     click.echo(str(report.out_dir))
@@ -610,7 +515,7 @@ def demo(pairs: int | None) -> None:
     held-out recording with the Siamese best.pt -> eval (Table 2, printed). Every stage is cached: a
     second run only prints the results.
     """
-    _passive_omp()
+    passive_omp()
     from pipeline import demo as demo_stage
 
     res = demo_stage.run(pairs=pairs or demo_stage.DEFAULT_PAIRS, log=lambda s: click.echo(s, err=True))
@@ -624,96 +529,7 @@ def demo(pairs: int | None) -> None:
     click.echo(f"demo finished in {res.seconds / 60:.1f} min")
 
 
-# --- bench ------------------------------------------------------------------------------------
-@cli.group()
-def bench() -> None:
-    """Speed and memory benchmarks (figures measured in one run, printed as ratios)."""
-
-
-@bench.command("ingest")
-@click.option("--frames", type=click.IntRange(min=8), default=200, show_default=True,
-              help="Frames in the short clip (the long clip has 4x as many).")
-@click.option("--size", type=SIZE, default="192x96", show_default=True, help="Ingest output size WxH.")
-@click.option("--clip-size", type=SIZE, default="1280x512", show_default=True,
-              help="Side-by-side frame size of the generated clip.")
-@click.option("--json", "json_path", type=click.Path(dir_okay=False, path_type=Path), default=None,
-              help="Also write the figures to this JSON file.")
-def bench_ingest_cmd(frames: int, size: tuple[int, int], clip_size: tuple[int, int],
-                     json_path: Path | None) -> None:
-    """Bare PyAV decode vs ingest frames/s, and peak memory for a clip and a 4x longer one."""
-
-    from pipeline.bench import ingest as bench_ingest
-
-    bench_ingest.main(frames=frames, size=size, clip_size=clip_size, json_path=json_path)
-
-
-@bench.command("adapt")
-@click.option("--frames", type=click.IntRange(min=16), default=120, show_default=True,
-              help="Frames of the short clip (the long one has 4x as many).")
-@click.option("--json", "json_path", type=click.Path(dir_okay=False, path_type=Path), default=None,
-              help="Also write the figures to this JSON file.")
-def bench_adapt_cmd(frames: int, json_path: Path | None) -> None:
-    """Adapt loop steps/s vs model-only fwd+bwd (ratio), peak memory for a clip and a 4x longer one."""
-    _passive_omp()
-    from pipeline.bench import adapt as bench_adapt
-
-    bench_adapt.main(frames=frames, json_path=json_path)
-
-
-@bench.command("train")
-@click.option("--config", "config_name", default="cpu-default", show_default=True,
-              help="Training config whose model, batch and size are measured (plus the same at width 1.0).")
-@click.option("--dataset", "dataset_dir", type=click.Path(file_okay=False, path_type=Path), default=None,
-              help="Dataset folder for the loop (default: newest of the right size, else a temporary one).")
-@click.option("--steps", type=click.IntRange(min=1), default=10, show_default=True,
-              help="Steps per trial for the config's model.")
-@click.option("--wide-steps", type=click.IntRange(min=1), default=3, show_default=True,
-              help="Steps per trial at width 1.0.")
-@click.option("--trials", type=click.IntRange(min=1), default=2, show_default=True,
-              help="Alternating trials of each measurement (the best is kept).")
-@click.option("--json", "json_path", type=click.Path(dir_okay=False, path_type=Path), default=None,
-              help="Also write the figures to this JSON file.")
-def bench_train_cmd(config_name, dataset_dir, steps, wide_steps, trials, json_path) -> None:
-    """Model-only step vs the real training loop, pairs/s and their ratio (target >= 0.9)."""
-    import os
-
-    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # as `siamdepth train` (see there)
-
-    from pipeline.bench import train as bench_train
-
-    bench_train.main(config=config_name, dataset_dir=dataset_dir, steps=steps, wide_steps=wide_steps,
-                     trials=trials, json_path=json_path)
-
-
-@bench.command("bulk")
-@click.option("--frames", type=click.IntRange(min=16), default=100, show_default=True,
-              help="Frames of each of the 4 generated recordings.")
-@click.option("--json", "json_path", type=click.Path(dir_okay=False, path_type=Path), default=None,
-              help="Also write the figures to this JSON file.")
-def bench_bulk_cmd(frames: int, json_path: Path | None) -> None:
-    """infer of 4 recordings with the local and the Ray engine: both wall times and their ratio (Ray's overhead)."""
-    _passive_omp()
-    from pipeline.bench import bulk as bench_bulk
-
-    bench_bulk.main(frames=frames, json_path=json_path)
-
-
-@bench.command("infer")
-@click.option("--frames", type=click.IntRange(min=16), default=200, show_default=True,
-              help="Frames in the short clip (the long clip has 4x as many).")
-@click.option("--batch-size", type=click.IntRange(min=1), default=8, show_default=True,
-              help="Stereo frames per network batch.")
-@click.option("--clip-size", type=SIZE, default="1280x512", show_default=True,
-              help="Side-by-side frame size of the generated clip.")
-@click.option("--json", "json_path", type=click.Path(dir_okay=False, path_type=Path), default=None,
-              help="Also write the figures to this JSON file (one object per model).")
-def bench_infer_cmd(frames: int, batch_size: int, clip_size: tuple[int, int], json_path: Path | None) -> None:
-    """Per-stage and end-to-end ms/frame of infer, network-only fps, peak memory (cpu-default and width 1.0)."""
-    _passive_omp()
-
-    from pipeline.bench import infer as bench_infer
-
-    bench_infer.main(frames=frames, batch_size=batch_size, clip_size=clip_size, json_path=json_path)
+cli.add_command(bench_commands.bench)
 
 
 # --- end of commands --------------------------------------------------------------------------

@@ -1,0 +1,115 @@
+"""Option types and option groups shared by several ``siamdepth`` commands (``pipeline/cli.py``)."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+
+from pipeline.errors import SiamdepthError
+
+LAYOUTS = ("side-by-side", "top-bottom", "separate", "interleaved", "frames")
+
+
+def parse_size(value: str | None) -> tuple[int, int] | None:
+    """``"192x96"`` -> ``(192, 96)`` (width, height)."""
+    if value is None:
+        return None
+    try:
+        w, h = (int(x) for x in value.lower().split("x"))
+    except ValueError:
+        raise click.BadParameter(f"'{value}' is not WIDTHxHEIGHT, e.g. 192x96") from None
+    if w <= 0 or h <= 0:
+        raise click.BadParameter(f"'{value}': width and height must be positive")
+    return w, h
+
+
+class SizeType(click.ParamType):
+    """``WxH`` -> ``(w, h)``; with ``auto=True`` the word ``auto`` is also accepted (and passed on as is)."""
+
+    name = "WxH"
+
+    def __init__(self, auto: bool = False):
+        self.auto = auto
+        if auto:
+            self.name = "WxH|auto"
+
+    def convert(self, value, param, ctx):
+        if isinstance(value, tuple) or (self.auto and value == "auto"):
+            return value
+        try:
+            return parse_size(value)
+        except click.BadParameter as e:
+            self.fail(str(e), param, ctx)
+
+
+SIZE = SizeType()
+SIZE_OR_AUTO = SizeType(auto=True)
+
+
+def engine_options(command):
+    """``--engine``, ``--address``, ``--cpus-per-task`` and ``--gpus-per-task`` of a command's --manifest run,
+    handed to ``command`` as one ``engine`` (``pipeline.engine.make_engine``)."""
+    import functools
+
+    @functools.wraps(command)
+    def run(*args, engine, address, cpus_per_task, gpus_per_task, **kw):
+        from pipeline.engine import make_engine
+
+        if engine != "local" and kw.get("video") is not None:
+            raise SiamdepthError(f"--engine {engine} runs the recordings of a --manifest (no VIDEO)")
+        return command(*args, engine=make_engine(engine, address=address, cpus_per_task=cpus_per_task,
+                                                 gpus_per_task=gpus_per_task), **kw)
+
+    per_task = click.FloatRange(min=0)
+    for option in reversed((
+        click.option("--engine", type=click.Choice(["local", "ray"]), default="local", show_default=True,
+                     help="How a --manifest run processes its recordings: local = one after another here; ray = "
+                          "one Ray task per recording on a Ray cluster (pip install 'siamdepth[ray]')."),
+        click.option("--address", default=None, metavar="ADDR",
+                     help="With --engine ray: an existing Ray cluster, HOST:6379 (`ray start --head` prints it) "
+                          "[default: a local cluster sized to this machine]."),
+        click.option("--cpus-per-task", type=per_task, default=None, help="With --engine ray: CPUs per recording "
+                     "[default: 1]."),
+        click.option("--gpus-per-task", type=per_task, default=None, help="With --engine ray: GPUs per recording "
+                     "[default: 0]."))):
+        run = option(run)
+    return run
+
+
+MAX_DAMAGED = click.option(
+    "--max-damaged", type=click.FloatRange(0, 1), default=0.05, show_default=True,
+    help="Fraction of a recording's frames that may be lost to damage (skipped, with a warning naming them); "
+         "above it the recording is refused.")
+
+
+def input_options(command):
+    """``--right``, ``--layout``, ``--calib``, ``--rectified``: how one VIDEO is read (infer, adapt)."""
+    for option in reversed((
+        click.option("--right", type=click.Path(path_type=Path), default=None,
+                     help="Right-view video (layout 'separate') or image folder (layout 'frames')."),
+        click.option("--layout", type=click.Choice(LAYOUTS), default=None,
+                     help="How the two views are stored [default: side-by-side; separate/frames with --right]."),
+        click.option("--calib", "calib_path", type=click.Path(path_type=Path), default=None,
+                     help="Calibration (OpenCV YAML/XML or a Hamlyn folder) of VIDEO."),
+        click.option("--rectified", is_flag=True, help="VIDEO is already rectified (no calibration)."))):
+        command = option(command)
+    return command
+
+
+def passive_omp() -> None:
+    """Idle OpenMP workers sleep instead of spinning (set before torch is imported; a user's value wins): the
+    model loop shares the cores with the decode and encode threads, which spinning workers starve (measured
+    on 2 shared cores: infer end to end 6x faster)."""
+    import os
+
+    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+
+def adapt_config(steps: int | None = None, **kw):
+    """The ``AdaptConfig`` of the command's options (None: the stage's default)."""
+    from dataclasses import replace
+
+    from pipeline.stages.adapt import AdaptConfig
+
+    given = {k: v for k, v in (("steps", steps), *kw.items()) if v is not None}
+    return replace(AdaptConfig(), **given).validate()
