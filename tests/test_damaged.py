@@ -153,12 +153,12 @@ def gt_for(path, n: int = FRAMES):
     return path
 
 
-def damaged_recording(tmp_path, where: str = "middle", **kw):
+def damaged_recording(tmp_path, where: str = "middle", n: int = FRAMES, **kw):
     from pipeline.io.manifest import Recording
 
-    bad = damage(write_h264(tmp_path / "v.mp4"), where)
+    bad = damage(write_h264(tmp_path / "v.mp4", n), where)
     return Recording(id="d", layout="side-by-side", video=bad, rectified=True,
-                     ground_truth=gt_for(tmp_path / "gt.npz"), **kw), sorted(reference_decode(bad))
+                     ground_truth=gt_for(tmp_path / "gt.npz", n), **kw), sorted(reference_decode(bad))
 
 
 def test_ingest_keeps_source_numbers_and_aligns_the_ground_truth(tmp_path, isolated_cache):
@@ -234,6 +234,26 @@ def test_max_damaged_refuses_cleanly_and_the_cli_says_how_to_override(tmp_path, 
     warned = [ln for ln in r.stderr.splitlines() if "could not be decoded" in ln]
     assert len(warned) == 1 and f"{lost} of {FRAMES} frames" in warned[0] and "source frames 0-" in warned[0]
     assert cache.is_done(Path(r.stdout.strip().splitlines()[-1]))
+
+
+def test_eval_rows_name_the_frame_numbers(tmp_path, isolated_cache):
+    from pipeline import metrics
+    from pipeline.stages import evaluate
+
+    rec, ref = damaged_recording(tmp_path, n=100)  # 2 frames lost of 98: under the default 5 %
+    manifest = tmp_path / "m.toml"
+    manifest.write_text(f'[[recording]]\nid = "d"\nlayout = "side-by-side"\nvideo = "{rec.video}"\n'
+                        f'rectified = true\nground_truth = "{rec.ground_truth}"\nsplit = "test"\n'
+                        'frame_range = [2, 100]\n')
+    with pytest.warns(UserWarning):
+        (t,) = evaluate.load_test_set(manifest, "test", (32, 16), progress=False)
+    want = [i - 2 for i in ref if i >= 2]
+    np.testing.assert_array_equal(t.numbers, want)
+    k = len(want) - 1  # a row after the gap: its number, and the GT of that row
+    gt = t.gt_left[k:k + 1]
+    out = evaluate.BatchOutput(gt, t.gt_right[k:k + 1], None, np.ones(1), np.ones(1), 0.0)
+    row = evaluate.frame_row(t, k, out, 0, metrics.GTAccumulator())
+    assert row["frame"] == want[k] and row["epe_px"] == 0  # GT against itself after the gap
 
 
 # ----------------------------------------------------------------------------------------------

@@ -75,7 +75,9 @@ def default_out(manifest_path: str | Path) -> Path:
 @dataclass
 class TestRecording:
     """One held-out recording at the evaluation size. ``frames``: (F, 2, H, W, 3) uint8 memmap; ``indices``:
-    the evaluated frames; ``gt_left``/``gt_right``: (F, H, W) float32 px (NaN invalid) or None."""
+    the evaluated frames; ``gt_left``/``gt_right``: (F, H, W) float32 px (NaN invalid) or None; ``numbers``:
+    (F,) int64, each row's frame number in the recording's range (source number - frame_range start: a frame
+    lost to damage is absent, ``ingest.frame_numbers``), the CSVs' ``frame``; None: the row index."""
 
     id: str
     folder: Path
@@ -86,6 +88,7 @@ class TestRecording:
     focal_px: float | None
     baseline_mm: float | None
     recording: object = None  # the manifest Recording (what adaptation ingests)
+    numbers: np.ndarray | None = None
 
 
 def select_frames(counts: list[int], stride: int = 1, max_frames: int | None = None) -> list[list[int]]:
@@ -122,8 +125,9 @@ def load_test_set(manifest_path: Path, split: str, size: tuple[int, int], stride
         if (folder / "gt.npz").is_file():
             with np.load(folder / "gt.npz") as z:
                 gl, gr = z["left"], z["right"]
+        numbers = ingest.frame_numbers(folder) - ingest.read_ingest(folder)["frame_start"]
         out.append(TestRecording(rec.id, folder, fr, idx, gl, gr, rect.get("focal_px"), rect.get("baseline_mm"),
-                                 rec))
+                                 rec, numbers))
     if not out:
         raise SiamdepthError("no test frames selected (check --max-frames / --stride)", manifest_path)
     return out
@@ -166,7 +170,8 @@ def run_batch(method, left: np.ndarray, right: np.ndarray, device: torch.device)
 
 def frame_row(rec: TestRecording, frame: int, out: BatchOutput, j: int, acc: metrics.GTAccumulator) -> dict:
     """The per-frame CSV row of batch item ``j`` (``frame`` of ``rec``); GT metrics added to ``acc``."""
-    row = {"recording": rec.id, "frame": int(frame), "ssim_left": float(out.ssim_left[j]),
+    number = frame if rec.numbers is None else rec.numbers[frame]
+    row = {"recording": rec.id, "frame": int(number), "ssim_left": float(out.ssim_left[j]),
            "ssim_right": float(out.ssim_right[j])}
     valid = None if out.valid_left is None else out.valid_left[j]
     if rec.gt_left is None:
