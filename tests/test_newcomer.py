@@ -164,3 +164,14 @@ def test_a_missing_file_of_a_manifest_names_the_recording(run_cli, tmp_path):
     with pytest.raises(SiamdepthError, match=r"gone\.yaml: no such file \(key 'calibration' of recording 'case01'\)"):
         stereo_io.open_recording(rec)
     assert manifest.check_files(dataclasses.replace(rec, calibration=None)) is not None
+
+
+def test_rectify_checks_rectified_input_and_names_the_other_layout(run_cli, tmp_path):
+    off = write_pair_clip(tmp_path / "off.mkv", 3)
+    r = run_cli("rectify", str(off), "--layout", "side-by-side", "--rectified", "--out", str(tmp_path / "o"))
+    warn_lines = [ln for ln in r.output.splitlines() if ln.startswith("warning: ")]
+    assert r.exit_code == 0 and len(warn_lines) == 1 and "lie 3.0 px apart vertically" in warn_lines[0], r.output
+    calib = tmp_path / "c.yaml"
+    write_calibration_yaml(calib, centred_calib((320, 240)))  # the clip's views: 320x240 side by side
+    r = run_cli("rectify", str(off), "--layout", "top-bottom", "--calib", str(calib), "--out", str(tmp_path / "p"))
+    assert r.exit_code == 1 and "(top-bottom assumed; try --layout side-by-side)" in r.output, r.output

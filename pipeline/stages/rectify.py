@@ -16,6 +16,7 @@ nothing but a previous rectify output; a folder with other files is refused (nev
 """
 from __future__ import annotations
 
+import itertools
 import json
 import shutil
 import uuid
@@ -153,7 +154,13 @@ def run_rectify(video: str | Path, right: str | Path | None, layout: str, calib_
                              "(--rectified)", video)
     _check_out_dir(out)
     src = open_source(video, layout, right=right, frame_range=frame_range)
-    rect = load_rectification(calib_path, src.view_size, rectified=rectified)
+    rect = load_rectification(calib_path, src.view_size, rectified=rectified, layout=layout)
+    if rectified:  # a cheap look at a few frames: is it really? (the check infer makes too)
+        from pipeline.io.calib import check_rectified
+        from pipeline.stages.infer import RECTIFIED_CHECK_FRAMES
+
+        with open_source(video, layout, right=right, frame_range=frame_range) as probe:
+            check_rectified(itertools.islice(probe, RECTIFIED_CHECK_FRAMES), video)
     out_size = tuple(size) if size is not None else src.view_size
     record = rectification_record(rect, out_size, src.view_size)
     out.parent.mkdir(parents=True, exist_ok=True)
