@@ -197,6 +197,7 @@ def test_default_manifest_with_missing_videos_says_make_synth(tmp_path, run_cli,
     r = run_cli("dataset", *ARGS)
     lines = [ln for ln in r.output.strip().splitlines() if ln.strip()]
     assert r.exit_code == 1 and len(lines) == 1 and "make synth" in lines[0] and "stereo.mp4" in lines[0]
+    assert "no such file (key 'video' of recording 's0')" in lines[0]  # the recording named too
 
 
 @pytest.mark.slow

@@ -119,13 +119,14 @@ def parse_recording(entry: dict, base: Path, path: Path, where: str) -> Recordin
 FILE_KEYS = ("video", "right", "calibration", "ground_truth")
 
 
-def check_files(rec: Recording) -> Recording:
+def check_files(rec: Recording, hint: str | None = None) -> Recording:
     """``rec`` itself, or a SiamdepthError naming its first missing file with the key and the recording id (a
-    manifest is read before its files are needed; the stages that open them call this)."""
+    manifest is read before its files are needed; the stages that open them call this); ``hint`` is appended."""
     for key in FILE_KEYS:
         f = getattr(rec, key)
         if f is not None and not Path(f).exists():
-            raise SiamdepthError(f"no such file (key '{key}' of recording '{rec.id}')", f)
+            raise SiamdepthError(f"no such file (key '{key}' of recording '{rec.id}')"
+                                 + (f"; {hint}" if hint else ""), f)
     return rec
 
 

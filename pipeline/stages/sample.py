@@ -48,7 +48,7 @@ from tqdm import tqdm
 
 from pipeline.errors import SiamdepthError, warn
 from pipeline.io import cache, stereo_io
-from pipeline.io.manifest import Recording, load_manifest
+from pipeline.io.manifest import Recording, check_files, load_manifest
 from pipeline.stages import bulk, ingest
 
 STAGE = "dataset"
@@ -138,13 +138,6 @@ def shard_name(i: int) -> str:
     return f"train-{i:04d}.npy"
 
 
-def _check_files(recs: list[Recording], hint: str | None) -> None:
-    for r in recs:
-        for p in (r.video, r.right, r.calibration, r.ground_truth):
-            if p is not None and not Path(p).exists():
-                raise SiamdepthError("file not found" + (f" ({hint})" if hint else ""), p)
-
-
 def _write_split(dst: Path, plan: np.ndarray, frames: list[np.ndarray], size: tuple[int, int], bar: tqdm) -> None:
     w, h = size
     with ingest.NpyStreamWriter(dst, (2, h, w, 3)) as writer:
@@ -212,7 +205,8 @@ def build_dataset(manifest_path: str | Path, pairs: int = DEFAULT_PAIRS, size=in
     train_recs = [r for r in recs if r.split == "train"]
     if not train_recs:
         raise SiamdepthError("no recording has split = \"train\": nothing to sample", manifest_path)
-    _check_files(recs, missing_hint)
+    for r in recs:
+        check_files(r, missing_hint)
 
     from pipeline.engine import LocalEngine
 
