@@ -92,6 +92,23 @@ def _figure(w_in: float, h_in: float):
     return fig
 
 
+def save_figure(fig, path: str | Path, dpi: int = 90) -> None:
+    """Save a matplotlib figure to ``path`` atomically (a temporary file beside it, then ``os.replace``) and close
+    it: a reader never sees a half-written picture."""
+    import os
+
+    import matplotlib.pyplot as plt
+
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.tmp{path.suffix}")
+    try:
+        fig.savefig(tmp, dpi=dpi)
+        os.replace(tmp, path)
+    finally:
+        plt.close(fig)
+        tmp.unlink(missing_ok=True)
+
+
 def ssim_figure(time_s: Sequence[float], series: Mapping[str, Sequence[float]], title: str = "SSIM over time",
                 ylabel: str = "SSIM"):
     """The figure of ``plot_ssim_over_time``: the legend sits outside the axes, on their right, so that it

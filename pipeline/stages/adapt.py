@@ -18,7 +18,6 @@ autocast, tqdm), one call per ``eval_every`` steps; the measurements are ``model
 from __future__ import annotations
 
 import json
-import os
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -187,6 +186,8 @@ def plot_adaptation(path: Path, rows: list[dict], title: str) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    from pipeline.plots import save_figure
+
     fig, (a1, a2) = plt.subplots(1, 2, figsize=(10, 4))
     pts = [(r["step"], r["loss"]) for r in rows if r.get("loss") is not None]
     if pts:
@@ -213,10 +214,7 @@ def plot_adaptation(path: Path, rows: list[dict], title: str) -> None:
         ax.grid(alpha=0.3)
     fig.suptitle(title)
     fig.tight_layout()
-    tmp = path.with_name(f".{path.name}.tmp.png")
-    fig.savefig(tmp, dpi=90)
-    plt.close(fig)
-    os.replace(tmp, path)
+    save_figure(fig, path)
 
 
 @dataclass

@@ -385,6 +385,8 @@ def plot_curves(path: Path, rows: list[dict], title: str = "") -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    from pipeline.plots import save_figure
+
     fig, (a1, a2) = plt.subplots(1, 2, figsize=(10, 4))
     trained = [r for r in rows if r["epoch"] > 0]
     a1c = None
@@ -416,7 +418,4 @@ def plot_curves(path: Path, rows: list[dict], title: str = "") -> None:
         ax.xaxis.set_major_locator(MaxNLocator(integer=True))
     fig.suptitle(title)
     fig.tight_layout()
-    tmp = path.with_name(f".{path.name}.tmp.png")
-    fig.savefig(tmp, dpi=90)
-    plt.close(fig)
-    os.replace(tmp, path)
+    save_figure(fig, path)
