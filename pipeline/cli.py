@@ -442,13 +442,13 @@ def adapt(video, right, layout, calib_path, rectified, manifest_path, split, che
                                           log=click.echo)
         bulk.report(rows, manifest_path, click.echo)
         return
-    inp = infer_stage.resolve_input(video, right=right, layout=layout, calib=calib_path, rectified=rectified,
+    rec = infer_stage.resolve_input(video, right=right, layout=layout, calib=calib_path, rectified=rectified,
                                     manifest_path=manifest_path)
-    infer_stage.check_input(inp)
+    infer_stage.check_input(rec)
     ckpt, why, _ = infer_stage.resolve_checkpoint(checkpoint)
     if why is not None:
         click.echo(f"checkpoint: {ckpt} ({why})")
-    res = adapt_stage.adapt_recording(inp.to_recording(), ckpt, cfg, device=device, log=click.echo)
+    res = adapt_stage.adapt_recording(rec, ckpt, cfg, device=device, log=click.echo)
     click.echo(str(res.folder))
 
 

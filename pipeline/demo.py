@@ -17,7 +17,7 @@ from pathlib import Path
 
 from pipeline import config, synth
 from pipeline.checkpoint import load_model
-from pipeline.io.manifest import DEFAULT_MANIFEST, load_manifest, select
+from pipeline.io.manifest import DEFAULT_MANIFEST, check_files, load_manifest, select
 from pipeline.precision import pick_device
 from pipeline.stages import evaluate, infer, sample, train
 from pipeline.stages.adapt import AdaptConfig
@@ -58,7 +58,7 @@ def infer_test(checkpoint: Path, log: Log) -> list[Path]:
     lm = load_model(checkpoint, pick_device(), expect_arch="siamese")
     outs = []
     for rec in recs:
-        r = infer.infer_recording(infer.InferInput.from_recording(rec), lm, overwrite=True)  # the demo's own
+        r = infer.infer_recording(check_files(rec), lm, overwrite=True)  # the demo's own
         log(infer.describe(r))
         outs.append(r.out)
     return outs

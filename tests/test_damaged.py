@@ -15,6 +15,7 @@ import torch
 from helpers import texture_frame
 
 from pipeline.errors import SiamdepthError
+from pipeline.io.manifest import Recording
 from pipeline.io.stereo_io import open_source
 
 GOP = 8
@@ -154,8 +155,6 @@ def gt_for(path, n: int = FRAMES):
 
 
 def damaged_recording(tmp_path, where: str = "middle", n: int = FRAMES, **kw):
-    from pipeline.io.manifest import Recording
-
     bad = damage(write_h264(tmp_path / "v.mp4", n), where)
     return Recording(id="d", layout="side-by-side", video=bad, rectified=True,
                      ground_truth=gt_for(tmp_path / "gt.npz", n), **kw), sorted(reference_decode(bad))
@@ -289,7 +288,7 @@ def test_infer_csv_keeps_source_numbers_and_the_video_its_timing(tmp_path, isola
 
     bad = damage(write_h264(tmp_path / "v.mp4"), "middle")
     ref = sorted(reference_decode(bad))
-    inp = infer.InferInput(video=bad, layout="side-by-side", name="d", rectified=True)
+    inp = Recording(id="d", layout="side-by-side", video=bad, rectified=True)
     with pytest.warns(UserWarning, match=rf"{FRAMES - len(ref)} of {FRAMES} frames"):
         r = infer.infer_recording(inp, stub_model(), out=tmp_path / "out", progress=False,
                                   device=torch.device("cpu"))
@@ -305,7 +304,7 @@ def test_infer_csv_keeps_source_numbers_and_the_video_its_timing(tmp_path, isola
     for i in missing_of(ref):  # a missing frame repeats the previous output frame
         assert np.abs(video[i].astype(int) - video[i - 1]).mean() < 2
     rows_end = damage(write_h264(tmp_path / "e.mp4"), "end")
-    r = infer.infer_recording(infer.InferInput(video=rows_end, layout="side-by-side", name="e", rectified=True),
+    r = infer.infer_recording(Recording(id="e", layout="side-by-side", video=rows_end, rectified=True),
                               stub_model(), out=tmp_path / "out-e", progress=False, device=torch.device("cpu"),
                               max_damaged=0.5)
     assert len(read_video(r.out / "disparity.mp4")) == FRAMES  # a lost tail is filled too
@@ -317,7 +316,7 @@ def test_infer_threshold_and_the_bulk_table(tmp_path, isolated_cache, run_cli):
 
     bad = damage(write_h264(tmp_path / "v.mp4"), "start")
     lost = FRAMES - len(reference_decode(bad))
-    inp = infer.InferInput(video=bad, layout="side-by-side", name="d", rectified=True)
+    inp = Recording(id="d", layout="side-by-side", video=bad, rectified=True)
     with pytest.raises(SiamdepthError, match=rf"{lost} of {FRAMES} frames .*pass --max-damaged 0\.2"):
         infer.infer_recording(inp, stub_model(), out=tmp_path / "out", progress=False, device=torch.device("cpu"))
     assert not (tmp_path / "out").exists()
@@ -352,7 +351,6 @@ def test_an_undamaged_recording_gives_the_same_bytes_as_before(tmp_path, isolate
     from helpers import demo_calibration, write_clip
 
     from pipeline.io import calib
-    from pipeline.io.manifest import Recording
     from pipeline.stages import infer, ingest
 
     def sha(p):
@@ -367,7 +365,7 @@ def test_an_undamaged_recording_gives_the_same_bytes_as_before(tmp_path, isolate
     assert sha(folder / "frames.npy") == BEFORE["frames.npy"]
     assert not (folder / ingest.FRAME_INDEX).exists()
     np.testing.assert_array_equal(ingest.frame_numbers(folder), np.arange(12))
-    r = infer.infer_recording(infer.InferInput(video=clip, layout="side-by-side", name="c", calibration=cal),
+    r = infer.infer_recording(Recording(id="c", layout="side-by-side", video=clip, calibration=cal),
                               stub_model((64, 32)), out=tmp_path / "o", progress=False, device=torch.device("cpu"))
     assert sha(r.out / "ssim.csv") == BEFORE["ssim.csv"]
     assert sha(r.out / "disparity.mp4") == BEFORE["disparity.mp4"]

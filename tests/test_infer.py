@@ -24,6 +24,7 @@ from pipeline.errors import SiamdepthError, SiamdepthWarning
 from pipeline.io import cache
 from pipeline.io import calib as C
 from pipeline.io import infer_outputs as outputs
+from pipeline.io.manifest import Recording
 from pipeline.io.video import VideoWriter, iter_frames, probe
 from pipeline.plots import auto_disparity_range, colorize_disparity, colormap_lut
 from pipeline.stages import bulk, infer, infer_stream
@@ -346,7 +347,7 @@ def test_known_disparity_end_to_end(data, tmp_path):
     disparity in INPUT pixels (stub: 4 network px, input 2x the network width -> 8 px) and its depth."""
     lm = LoadedModel(ShiftStub(TRUE_D * NET[0] / VIEW_W),
                            {"model": {"arch": "stub", "max_disp": 0.3}, "size": list(NET)}, None, "stub")
-    inp = infer.InferInput(video=data["clip"], layout="side-by-side", name="clip", calibration=data["calib"])
+    inp = Recording(id="clip", layout="side-by-side", video=data["clip"], calibration=data["calib"])
     r = infer.infer_recording(inp, lm, out=tmp_path / "stub", progress=False)
     rows = read_csv(r.out / "ssim.csv")
     assert len(rows) == FRAMES
@@ -361,7 +362,7 @@ def test_known_disparity_end_to_end(data, tmp_path):
 def test_stage_clock_times_the_real_loop(data, tmp_path):
     """A ``StageClock`` passed to ``infer_recording`` receives every stage of the real stream, each frame once."""
     lm = LoadedModel(ShiftStub(4.0), {"model": {"arch": "stub", "max_disp": 0.3}, "size": list(NET)}, None, "stub")
-    inp = infer.InferInput(video=data["clip"], layout="side-by-side", name="clip", calibration=data["calib"])
+    inp = Recording(id="clip", layout="side-by-side", video=data["clip"], calibration=data["calib"])
     clock = infer_stream.StageClock()
     infer.infer_recording(inp, lm, out=tmp_path / "timed", batch_size=4, progress=False, clock=clock)
     assert clock.frames == dict.fromkeys(infer_stream.STAGES, FRAMES)
@@ -426,7 +427,7 @@ def test_stage_declaration(data):
     from pipeline.io import stereo_io
 
     lm = load_model(data["ckpt"])
-    inp = infer.InferInput(video=data["clip"], layout="side-by-side", name="clip", calibration=data["calib"])
+    inp = Recording(id="clip", layout="side-by-side", video=data["clip"], calibration=data["calib"])
     cpu = torch.device("cpu")
     with stereo_io.open_source(data["clip"], "side-by-side") as src:
         def key(inp=inp, **kw):
@@ -436,8 +437,8 @@ def test_stage_declaration(data):
         base = key()
         assert key(batch_size=3) == base
         others = [key(size=(32, 32)), key(precision="bf16"), key(device=torch.device("cuda")), key(save_raw=True),
-                  key(inp=infer.InferInput(data["clip"], "side-by-side", "other", calibration=data["calib"])),
-                  key(inp=infer.InferInput(data["clip"], "side-by-side", "clip", rectified=True))]
+                  key(inp=Recording("other", "side-by-side", data["clip"], calibration=data["calib"])),
+                  key(inp=Recording("clip", "side-by-side", data["clip"], rectified=True))]
         assert len({base, *others}) == 1 + len(others)
         stage = infer.declare(inp, src, lm, infer_stream.StreamSettings(NET, 8, cpu, "fp32"))
     assert stage.name == "infer" and stage.version == infer.VERSION

@@ -12,6 +12,7 @@ import pytest
 from pipeline.errors import SiamdepthError, SiamdepthWarning
 from pipeline.io import cache, calib
 from pipeline.io.calib import StereoCalibration, fit_to_size, write_calibration_yaml
+from pipeline.io.manifest import Recording
 from pipeline.io.video import VideoWriter
 from pipeline.stages import infer
 
@@ -136,9 +137,9 @@ def test_rectified_input_with_a_vertical_offset_warns(run_cli, tmp_path):
     good, off = write_pair_clip(tmp_path / "good.mkv", 0), write_pair_clip(tmp_path / "off.mkv", 3)
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        infer.check_input(infer.InferInput(good, "side-by-side", "good", rectified=True))
+        infer.check_input(Recording("good", "side-by-side", good, rectified=True))
     with pytest.warns(SiamdepthWarning, match=r"lie 3\.0 px apart vertically"):
-        infer.check_input(infer.InferInput(off, "side-by-side", "off", rectified=True))
+        infer.check_input(Recording("off", "side-by-side", off, rectified=True))
     # through the CLI: one warning line, before the run goes on (here: to the missing model)
     r = run_cli("infer", str(off), "--rectified")
     warn_lines = [ln for ln in r.output.splitlines() if ln.startswith("warning: ")]

@@ -51,6 +51,7 @@ from models.scoring import predict_disparity
 from pipeline.bench.procmem import peak_mb, reset_peak, vm_mb
 from pipeline.checkpoint import load_model
 from pipeline.io import cache
+from pipeline.io.manifest import Recording
 from pipeline.precision import pick_device, pick_precision
 from pipeline.stages import infer as inf
 from pipeline.stages.infer_stream import STAGES, StageClock
@@ -125,10 +126,10 @@ def _child(argv: list[str]) -> None:
     hwm = reset_peak()
     out = Path(tempfile.mkdtemp(prefix="out-", dir=workdir)) / "rec"
     clock = StageClock()
+    rec = Recording("bench", "side-by-side", Path(clip), calibration=Path(calib), split="test")
     t0 = time.perf_counter()
-    r = inf.infer_recording(inf.InferInput(Path(clip), "side-by-side", "bench", calibration=Path(calib)), lm,
-                            out=out, batch_size=int(batch), device=device, precision=precision, progress=False,
-                            clock=clock)
+    r = inf.infer_recording(rec, lm, out=out, batch_size=int(batch), device=device, precision=precision,
+                            progress=False, clock=clock)
     wall = time.perf_counter() - t0
     peak = peak_mb(hwm)
     print(json.dumps({"frames": r.summary["frames"], "stream_s": r.summary["seconds"], "wall_s": wall,

@@ -37,6 +37,7 @@ import torch
 from pipeline.checkpoint import LoadedModel, load_model
 from pipeline.errors import SiamdepthError, warn
 from pipeline.io import cache, infer_outputs
+from pipeline.io.manifest import DEFAULT_MANIFEST, Recording, check_files, load_manifest
 from pipeline.precision import pick_device, pick_precision
 from pipeline.stages import bulk, infer_stream
 from pipeline.stages.adapt import adapted_model
@@ -110,43 +111,11 @@ def check_net_size(size, where=None) -> tuple[int, int]:
     return w, h
 
 
-@dataclass(frozen=True)
-class InferInput:
-    """What to read: a video (+ right file), its layout, calibration or ``rectified``, and a name."""
-
-    video: Path
-    layout: str
-    name: str
-    right: Path | None = None
-    calibration: Path | None = None
-    rectified: bool = False
-    frame_range: tuple[int, int] | None = None
-    ground_truth: Path | None = None  # only adaptation's measurements read it
-
-    @classmethod
-    def from_recording(cls, rec) -> InferInput:
-        """The input of a manifest ``Recording``; a missing file is named with the recording's id."""
-        from pipeline.io.manifest import check_files
-
-        check_files(rec)
-        return cls(video=rec.video, layout=rec.layout, name=rec.id, right=rec.right, calibration=rec.calibration,
-                   rectified=rec.rectified, frame_range=rec.frame_range, ground_truth=rec.ground_truth)
-
-    def to_recording(self):
-        """The manifest ``Recording`` of this input (what the ingest and adapt stages read)."""
-        from pipeline.io.manifest import Recording
-
-        return Recording(id=self.name, layout=self.layout, video=Path(self.video), right=self.right,
-                         calibration=self.calibration, rectified=self.rectified, split="test",
-                         frame_range=self.frame_range, ground_truth=self.ground_truth)
-
-
 def resolve_input(video: str, *, right: Path | None, layout: str | None, calib: Path | None,
-                  rectified: bool, manifest_path: Path | None) -> InferInput:
-    """VIDEO as a file (layout/calibration from the options) or a recording id of ``manifest_path`` (or of
-    the default manifest when VIDEO is no file)."""
-    from pipeline.io.manifest import DEFAULT_MANIFEST, load_manifest
-
+                  rectified: bool, manifest_path: Path | None) -> Recording:
+    """The ``Recording`` to infer: VIDEO as a file (id: its stem, split "test", layout/calibration from the
+    options) or a recording id of ``manifest_path`` (or of the default manifest when VIDEO is no file; a missing
+    file is named with the recording's id)."""
     path = Path(video)
     if manifest_path is not None or (not path.exists() and DEFAULT_MANIFEST.is_file() and "/" not in video):
         mpath = manifest_path or DEFAULT_MANIFEST
@@ -155,7 +124,7 @@ def resolve_input(video: str, *, right: Path | None, layout: str | None, calib: 
             if layout is not None or calib is not None or rectified or right is not None:
                 raise SiamdepthError(f"'{video}' is a recording of the manifest, which gives its layout and "
                                      "calibration: drop --layout/--right/--calib/--rectified", mpath)
-            return InferInput.from_recording(recs[video])
+            return check_files(recs[video])
         if not path.exists():
             ids = sorted(recs)
             raise SiamdepthError(f"no such file (nor a recording id of the manifest {mpath}: "
@@ -166,22 +135,22 @@ def resolve_input(video: str, *, right: Path | None, layout: str | None, calib: 
         raise SiamdepthError("give exactly one of --calib FILE and --rectified", path)
     if layout is None:
         layout = "side-by-side" if right is None else ("frames" if Path(right).is_dir() else "separate")
-    return InferInput(video=path, layout=layout, name=path.stem if path.is_file() else path.name, right=right,
-                      calibration=calib, rectified=rectified)
+    return Recording(id=path.stem if path.is_file() else path.name, layout=layout, video=path, right=right,
+                     calibration=calib, rectified=rectified, split="test")
 
 
-def check_input(inp: InferInput) -> None:
+def check_input(rec: Recording) -> None:
     """Open the recording and its calibration once (SiamdepthError for missing / non-video files, a wrong
     layout for the frame size, a calibration of another image size, ...); a ``--rectified`` input whose first
     frames' feature matches are vertically offset is warned about (``calib.check_rectified``)."""
     from pipeline.io import calib, stereo_io
 
-    if inp.calibration is None and not inp.rectified:
-        raise SiamdepthError("no calibration given and the input is not marked rectified", inp.video)
-    with stereo_io.open_source(inp.video, inp.layout, right=inp.right, frame_range=inp.frame_range) as src:
-        stereo_io.load_rectification(inp.calibration, src.view_size, rectified=inp.rectified, layout=inp.layout)
-        if inp.rectified:  # a cheap look at a few frames: is it really?
-            calib.check_rectified(itertools.islice(src, RECTIFIED_CHECK_FRAMES), inp.video)
+    if rec.calibration is None and not rec.rectified:
+        raise SiamdepthError("no calibration given and the input is not marked rectified", rec.video)
+    with stereo_io.open_source(rec.video, rec.layout, right=rec.right, frame_range=rec.frame_range) as src:
+        stereo_io.load_rectification(rec.calibration, src.view_size, rectified=rec.rectified, layout=rec.layout)
+        if rec.rectified:  # a cheap look at a few frames: is it really?
+            calib.check_rectified(itertools.islice(src, RECTIFIED_CHECK_FRAMES), rec.video)
 
 
 def default_out(name: str) -> Path:
@@ -202,29 +171,29 @@ class InferResult:
     exported: bool  # False: --out already held this result
 
 
-def declare(inp: InferInput, source, lm: LoadedModel, st: infer_stream.StreamSettings) -> cache.Stage:
+def declare(rec: Recording, source, lm: LoadedModel, st: infer_stream.StreamSettings) -> cache.Stage:
     """The stage declaration of one recording (module doc): params, deps, outs."""
-    params = {"recording": inp.name, "size": list(st.size), "precision": st.precision, "device": st.device.type,
+    params = {"recording": rec.id, "size": list(st.size), "precision": st.precision, "device": st.device.type,
               "save_raw": bool(st.save_raw)}
-    deps = {"input": source.identity, "rectified": inp.rectified,
-            "calibration": None if inp.rectified else cache.file_identity(inp.calibration),
+    deps = {"input": source.identity, "rectified": rec.rectified,
+            "calibration": None if rec.rectified else cache.file_identity(rec.calibration),
             "checkpoint": lm.sha256}
     outs = infer_outputs.OUTPUT_FILES + ((infer_outputs.RAW_DIR,) if st.save_raw else ())
     return cache.Stage(STAGE, VERSION, params, deps, outs)
 
 
-def _summary_head(stage: cache.Stage, inp: InferInput, source, rect, lm: LoadedModel,
+def _summary_head(stage: cache.Stage, rec: Recording, source, rect, lm: LoadedModel,
                   st: infer_stream.StreamSettings) -> dict:
     """What ran on what, for ``summary.json`` (``infer_outputs.write_summary`` adds the figures)."""
     return {
-        "stage": STAGE, "version": VERSION, "key": stage.key, "recording": inp.name, "fps": source.fps,
+        "stage": STAGE, "version": VERSION, "key": stage.key, "recording": rec.id, "fps": source.fps,
         "checkpoint": {"path": None if lm.path is None else str(Path(lm.path).resolve()), "sha256": lm.sha256},
         "adapted_from": lm.config.get("adapted_from"),
         "model": lm.model_config, "train_config": lm.config.get("name"),
-        "input": {"video": str(Path(inp.video).resolve()), "right": None if inp.right is None else str(inp.right),
-                  "layout": inp.layout, "frame_range": None if inp.frame_range is None else list(inp.frame_range),
-                  "calibration": None if inp.calibration is None else str(Path(inp.calibration).resolve()),
-                  "rectified": inp.rectified, "view_size": list(source.view_size), "identity": stage.deps},
+        "input": {"video": str(Path(rec.video).resolve()), "right": None if rec.right is None else str(rec.right),
+                  "layout": rec.layout, "frame_range": None if rec.frame_range is None else list(rec.frame_range),
+                  "calibration": None if rec.calibration is None else str(Path(rec.calibration).resolve()),
+                  "rectified": rec.rectified, "view_size": list(source.view_size), "identity": stage.deps},
         "network_size": list(st.size), "disp_scale_to_input_px": source.view_size[0] / st.size[0],
         "focal_px": None if rect is None else rect.focal_px,
         "baseline_mm": None if rect is None else rect.baseline_mm,
@@ -232,7 +201,7 @@ def _summary_head(stage: cache.Stage, inp: InferInput, source, rect, lm: LoadedM
     }
 
 
-def infer_recording(inp: InferInput, lm: LoadedModel, *, out: Path | None = None, size: tuple[int, int] | None = None,
+def infer_recording(rec: Recording, lm: LoadedModel, *, out: Path | None = None, size: tuple[int, int] | None = None,
                     batch_size: int = DEFAULT_BATCH, save_raw: bool = False, device: torch.device | None = None,
                     precision: str = "auto", progress: bool = True, overwrite: bool = False,
                     max_damaged: float | None = None,
@@ -248,38 +217,38 @@ def infer_recording(inp: InferInput, lm: LoadedModel, *, out: Path | None = None
     device = pick_device(device)
     if batch_size < 1:
         raise SiamdepthError(f"batch size must be >= 1, got {batch_size}")
-    out = Path(out) if out is not None else default_out(inp.name)
-    if inp.calibration is None and not inp.rectified:
+    out = Path(out) if out is not None else default_out(rec.id)
+    if rec.calibration is None and not rec.rectified:
         raise SiamdepthError("no calibration given and the input is not marked rectified (--calib or --rectified)",
-                             inp.video)
+                             rec.video)
     infer_outputs.check_out(out)  # a user's folder is refused before any work
-    source = stereo_io.open_source(inp.video, inp.layout, right=inp.right, frame_range=inp.frame_range,
+    source = stereo_io.open_source(rec.video, rec.layout, right=rec.right, frame_range=rec.frame_range,
                                    threads=1 if device.type == "cpu" else 0)
     try:
-        rect = stereo_io.load_rectification(inp.calibration, source.view_size, rectified=inp.rectified,
-                                            layout=inp.layout)
-        st = infer_stream.StreamSettings(net_size(size, lm, source.view_size, inp.video), batch_size, device,
+        rect = stereo_io.load_rectification(rec.calibration, source.view_size, rectified=rec.rectified,
+                                            layout=rec.layout)
+        st = infer_stream.StreamSettings(net_size(size, lm, source.view_size, rec.video), batch_size, device,
                                          pick_precision(device, precision), save_raw,
                                          None if rect is None else rect.focal_px * rect.baseline_mm)
-        stage = declare(inp, source, lm, st)
+        stage = declare(rec, source, lm, st)
         if not overwrite:
             infer_outputs.check_same_result(out, stage.key)
 
         def work(folder: Path, manifest: dict) -> None:
-            res = infer_stream.stream(source, rect, lm, folder, st, progress=progress, desc=inp.name, clock=clock)
-            stereo_io.refuse_damage(res.damage, max_damaged, inp.video)
-            summary = infer_outputs.write_summary(folder, _summary_head(stage, inp, source, rect, lm, st), res)
-            infer_outputs.write_plots(folder, inp.name, res, summary)
-            manifest.update(recording=inp.name, frames=summary["frames"], table2=summary["table2"])
+            res = infer_stream.stream(source, rect, lm, folder, st, progress=progress, desc=rec.id, clock=clock)
+            stereo_io.refuse_damage(res.damage, max_damaged, rec.video)
+            summary = infer_outputs.write_summary(folder, _summary_head(stage, rec, source, rect, lm, st), res)
+            infer_outputs.write_plots(folder, rec.id, res, summary)
+            manifest.update(recording=rec.id, frames=summary["frames"], table2=summary["table2"])
 
         result = cache.run_stage(stage, work)
     finally:
         source.close()
     summary = json.loads((result.folder / infer_outputs.SUMMARY).read_text())
     stereo_io.check_damage(stereo_io.Damage.from_json(summary.get("damaged_frames"), summary["frames"]),
-                           max_damaged, inp.video)
+                           max_damaged, rec.video)
     exported = export(result.folder, out, stage.key)
-    return InferResult(inp.name, out, "reused" if result.reused else "done", summary, result.folder, exported)
+    return InferResult(rec.id, out, "reused" if result.reused else "done", summary, result.folder, exported)
 
 
 def export(src: Path, out: Path, key: str) -> bool:
@@ -333,7 +302,7 @@ def infer_manifest(manifest_path: str | Path, lm: LoadedModel, *, split: str | N
     def run_one(rec) -> bulk.BulkRow:
         use = lm if adapt_cfg is None else adapted_model(rec, lm, adapt_cfg, kw.get("device"), log=log,
                                                           progress=kw.get("progress", True))
-        r = infer_recording(InferInput.from_recording(rec), use, out=root / rec.id, **kw)
+        r = infer_recording(check_files(rec), use, out=root / rec.id, **kw)
         return bulk.BulkRow(rec.id, r.status, r.out, r.summary["frames"], r.summary["table2"]["mean_ssim"],
                             damaged=(r.summary.get("damaged_frames") or {}).get("count", 0))
 
@@ -350,12 +319,12 @@ def main(video: str | None, *, right: Path | None = None, layout: str | None = N
     """``siamdepth infer``: one recording (VIDEO) or every recording of ``manifest_path`` (the CLI has checked
     that the options fit together); ``adapt_cfg`` (an ``AdaptConfig``): adapt the network to each recording
     first (``siamdepth infer --adapt``); ``engine``: how a manifest's recordings are run. Returns the exit code."""
-    inp = None
+    rec = None
     if video is not None:  # bad input and a user's --out fail before a model is loaded
-        inp = resolve_input(video, right=right, layout=layout, calib=calib, rectified=rectified,
+        rec = resolve_input(video, right=right, layout=layout, calib=calib, rectified=rectified,
                             manifest_path=manifest_path)
-        check_input(inp)
-        infer_outputs.check_out(Path(out) if out is not None else default_out(inp.name))
+        check_input(rec)
+        infer_outputs.check_out(Path(out) if out is not None else default_out(rec.id))
     shard_kn = bulk.parse_shard(shard) if video is None else (0, 1)
     ckpt, why, arch = resolve_checkpoint(checkpoint)
     dev = pick_device(device)
@@ -368,10 +337,9 @@ def main(video: str | None, *, right: Path | None = None, layout: str | None = N
               overwrite=overwrite, max_damaged=max_damaged)
     if adapt_cfg is not None:
         adapt_cfg.validate()
-    if inp is not None:
-        use = lm if adapt_cfg is None else adapted_model(inp.to_recording(), lm, adapt_cfg, dev, log=log,
-                                                          progress=progress)
-        r = infer_recording(inp, use, out=out, **kw)
+    if rec is not None:
+        use = lm if adapt_cfg is None else adapted_model(rec, lm, adapt_cfg, dev, log=log, progress=progress)
+        r = infer_recording(rec, use, out=out, **kw)
         log(describe(r))
         log(str(r.out))
         return 0
@@ -380,5 +348,5 @@ def main(video: str | None, *, right: Path | None = None, layout: str | None = N
     return bulk.report(rows, manifest_path, log)
 
 
-__all__ = ["STAGE", "VERSION", "DEFAULT_OUT_ROOT", "InferInput", "InferResult", "declare", "infer_recording",
+__all__ = ["STAGE", "VERSION", "DEFAULT_OUT_ROOT", "InferResult", "declare", "infer_recording",
            "infer_manifest", "net_size", "resolve_checkpoint", "resolve_input", "main"]
