@@ -98,6 +98,7 @@ def test_loader_never_draws_held_out_frames_and_is_a_function_of_seed_and_chunk(
     assert drawn == again and drawn != other
 
 
+@pytest.mark.slow  # end to end: ingest, adapt (and infer / eval)
 def test_adaptation_lowers_loss_and_epe_and_reruns_reuse(rec, base_ckpt):
     res = adapt.adapt_recording(rec, base_ckpt, replace(CFG, holdout=0.25), progress=False, log=lambda m: None)
     assert not res.reused
@@ -128,6 +129,7 @@ def test_key_changes_with_checkpoint_steps_and_holdout():
                 adapt.adapt_stage("ing", "sha", CFG, "bf16").key}) == 6
 
 
+@pytest.mark.slow  # end to end: ingest, adapt (and infer / eval)
 def test_killed_run_resumes_where_it_stopped(rec, base_ckpt, monkeypatch):
     cfg = replace(CFG, steps=20, seed=1)
     real = adapt.write_metrics
@@ -169,6 +171,7 @@ def test_bad_settings_and_inputs_fail_cleanly(rec, base_ckpt, tmp_path):
         cache.is_done(p) for p in (cache.cache_root() / "adapt").iterdir())
 
 
+@pytest.mark.slow  # end to end: ingest, adapt (and infer / eval)
 def test_infer_adapt_uses_the_adapted_weights_and_names_both(rec, base_ckpt, tmp_path, run_cli):
     out = tmp_path / "out"
     args = ["infer", str(rec.video), "--rectified", "--checkpoint", str(base_ckpt), "--out", str(out),
@@ -210,6 +213,7 @@ def test_ground_truth_is_memory_mapped_not_loaded(tmp_path):
         adapt.open_gt_left(tmp_path / "z.npz")
 
 
+@pytest.mark.slow  # end to end: ingest, adapt (and infer / eval)
 def test_eval_adapt_adds_the_adapted_and_held_out_rows(rec, base_ckpt, tmp_path):
     from pipeline.stages import evaluate
 
