@@ -165,7 +165,8 @@ def _check_split(vf: _VideoFile, layout: str) -> None:
 # image folders
 
 
-def _list_images(folder: Path) -> list[Path]:
+def list_images(folder: Path) -> list[Path]:
+    """The images (``IMAGE_EXTS``) of ``folder``, sorted by name; SiamdepthError for none or no folder."""
     if not folder.exists():
         raise SiamdepthError("folder not found", folder)
     if not folder.is_dir():
@@ -177,7 +178,8 @@ def _list_images(folder: Path) -> list[Path]:
     return files
 
 
-def _read_image(path: Path) -> np.ndarray:
+def read_image(path: Path) -> np.ndarray:
+    """An image file as RGB uint8 (H, W, 3); SiamdepthError naming it when it cannot be read."""
     im = cv2.imread(str(path), cv2.IMREAD_COLOR)
     if im is None:
         raise SiamdepthError("cannot read image (empty, damaged or not an image)", path)
@@ -189,7 +191,7 @@ def _first_readable(lf: list[Path], rf: list[Path]) -> tuple[int, np.ndarray, np
     first_error = None
     for k, (lp, rp) in enumerate(zip(lf, rf, strict=True)):
         try:
-            return k, _read_image(lp), _read_image(rp)
+            return k, read_image(lp), read_image(rp)
         except SiamdepthError as e:
             first_error = first_error or e
     raise first_error
@@ -234,7 +236,7 @@ class StereoSource:
         self.damage: Damage | None = None  # set by each complete pass (module doc)
 
         if layout == "frames":
-            lf, rf = _list_images(video), _list_images(Path(right))
+            lf, rf = list_images(video), list_images(Path(right))
             if len(lf) != len(rf):
                 raise SiamdepthError(f"left folder has {len(lf)} images but right folder {right} has {len(rf)}",
                                      video)
@@ -343,7 +345,7 @@ class StereoSource:
         h, w = self.view_size[1], self.view_size[0]
         for i in range(start, len(lf) if stop is None else min(stop, len(lf))):
             try:
-                pair = _read_image(lf[i]), _read_image(rf[i])
+                pair = read_image(lf[i]), read_image(rf[i])
             except SiamdepthError:
                 continue
             for p, im in zip((lf[i], rf[i]), pair, strict=True):

@@ -41,7 +41,7 @@ from pipeline.errors import SiamdepthError
 from pipeline.io import cache
 from pipeline.io import calib as calib_io
 from pipeline.io.checkerboard import Board, align_order, detect, edge_width, pose_descriptor, select_views
-from pipeline.io.stereo_io import IMAGE_EXTS, open_source
+from pipeline.io.stereo_io import IMAGE_EXTS, list_images, open_source, read_image
 
 NAME, VERSION = "calibrate", 1
 CALIB_FILE, REPORT_FILE, PREVIEW_FILE = "calib.yaml", "calibration_report.json", "calibration_preview.png"
@@ -87,20 +87,16 @@ class CalibrateConfig:
 
 
 def image_list(spec: str | Path) -> list[Path]:
-    """The images of a folder, or the files a glob pattern matches, sorted by name (``IMAGE_EXTS`` only)."""
+    """The images of a folder (``stereo_io.list_images``), or the files a glob pattern matches, sorted by name
+    (``IMAGE_EXTS`` only)."""
     p = Path(spec)
-    files = sorted(p.iterdir()) if p.is_dir() else sorted(Path(f) for f in glob.glob(str(spec)))
-    files = [f for f in files if f.is_file() and not f.name.startswith(".") and f.suffix.lower() in IMAGE_EXTS]
+    if p.is_dir():
+        return list_images(p)
+    files = [f for f in sorted(Path(f) for f in glob.glob(str(spec)))
+             if f.is_file() and not f.name.startswith(".") and f.suffix.lower() in IMAGE_EXTS]
     if not files:
-        raise SiamdepthError(f"no images ({', '.join(IMAGE_EXTS)}) {'in folder' if p.is_dir() else 'match'}", spec)
+        raise SiamdepthError(f"no images ({', '.join(IMAGE_EXTS)}) match", spec)
     return files
-
-
-def _read_rgb(path: Path) -> np.ndarray:
-    im = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    if im is None:
-        raise SiamdepthError("cannot read image (empty, damaged or not an image)", path)
-    return cv2.cvtColor(im, cv2.COLOR_BGR2RGB)
 
 
 class ImagePairs:
@@ -113,7 +109,7 @@ class ImagePairs:
         if len(self.left) != len(self.right):
             raise SiamdepthError(f"{len(self.left)} left images but {len(self.right)} right images ({right}); "
                                  "left and right images are paired by sorted name", left)
-        l0, r0 = _read_rgb(self.left[0]), _read_rgb(self.right[0])
+        l0, r0 = read_image(self.left[0]), read_image(self.right[0])
         if l0.shape != r0.shape:
             raise SiamdepthError(f"left image is {l0.shape[1]}x{l0.shape[0]} but right image {self.right[0]} is "
                                  f"{r0.shape[1]}x{r0.shape[0]}", self.left[0])
@@ -131,7 +127,7 @@ class ImagePairs:
     def __iter__(self):
         w, h = self.view_size
         for lp, rp in zip(self.left, self.right, strict=True):
-            pair = _read_rgb(lp), _read_rgb(rp)
+            pair = read_image(lp), read_image(rp)
             for p, im in zip((lp, rp), pair, strict=True):
                 if im.shape[:2] != (h, w):
                     raise SiamdepthError(f"image is {im.shape[1]}x{im.shape[0]}, the first ones are {w}x{h}", p)
