@@ -118,13 +118,16 @@ class EvalConfig:
     out of the train shards when the manifest has none; used for model selection, ``best.pt``), at most
     ``val_max_pairs`` of them, evenly spaced over the shard. ``test``: a fixed slice of the
     held-out test recording(s): frames 0, stride, 2*stride, ... up to ``test_max_frames`` (reported
-    only, never used to choose anything).
+    only, never used to choose anything). ``select_window``: ``best.pt`` is the epoch with the best mean val
+    SSIM over it and the ``select_window - 1`` epochs before it (a smoothed curve: one validation scene's
+    epoch-to-epoch noise does not pick an early epoch; 1 = the raw per-epoch value).
     """
 
     val_max_pairs: int | None = 256
     test_max_frames: int | None = 64
     test_stride: int = 8
     batch_size: int = 32
+    select_window: int = 3
 
 
 @dataclass(frozen=True)
@@ -171,6 +174,7 @@ class TrainConfig:
             (self.optim.lr > 0, f"lr must be positive, got {self.optim.lr}"),
             (self.precision in PRECISIONS, f"precision must be one of {', '.join(PRECISIONS)}, got {self.precision!r}"),
             (self.optim.lr_step >= 1, f"lr_step must be >= 1, got {self.optim.lr_step}"),
+            (self.eval.select_window >= 1, f"eval.select_window must be >= 1, got {self.eval.select_window}"),
             (self.steps_per_epoch is None or self.steps_per_epoch >= 1,
              f"steps_per_epoch must be >= 1, got {self.steps_per_epoch}"),
             (len(self.size) == 2 and self.size[0] % 32 == 0 and self.size[1] % 32 == 0,

@@ -299,7 +299,9 @@ def test_tiny_run_outputs_cache_and_rerun(tiny_ds, monkeypatch, capsys):
     assert [float(r["lr"]) for r in rows[1:]] == pytest.approx([3e-3, 1.5e-3, 7.5e-4])  # StepLR(1, 0.5)
     best = load_checkpoint(folder / "best.pt")
     vals = [float(r["val_ssim"]) for r in rows[1:]]
-    assert best["epoch"] == 1 + int(np.argmax(vals))
+    smooth = [np.mean(vals[max(0, i - 2):i + 1]) for i in range(len(vals))]  # select_window 3, recomputed
+    assert [float(r["val_ssim_smooth"]) for r in rows[1:]] == pytest.approx(smooth)
+    assert best["epoch"] == 1 + int(np.argmax(smooth))
     last = load_checkpoint(folder / "last.pt")
     assert last["epoch"] == 3 and len(last["metrics"]) == 4
     # the checkpoint carries the config and rebuilds its network from the file alone
@@ -309,7 +311,8 @@ def test_tiny_run_outputs_cache_and_rerun(tiny_ds, monkeypatch, capsys):
     assert m["collapsed"] is True and m["final_val_disp_std_px"] < train_loop.COLLAPSE_STD_PX
     assert m["untrained_val_ssim"] == pytest.approx(float(rows[0]["val_ssim"]))
     assert m["key"] == folder.name and m["deps"] == {"dataset": "tinyds0"} and m["params"]["epochs"] == 3
-    assert m["best_epoch"] == best["epoch"] and m["best_val_ssim"] == pytest.approx(max(vals))
+    assert m["best_epoch"] == best["epoch"] and m["best_val_ssim_smooth"] == pytest.approx(max(smooth))
+    assert m["best_val_ssim"] == pytest.approx(vals[best["epoch"] - 1])
     assert cache.read_latest("train", "latest-siamese") == folder
 
     # same command again: "already trained", no work
@@ -545,6 +548,55 @@ def test_val_subset_is_spread_over_the_whole_shard(tiny_ds):
     ds = shards.PairDataset(tiny_ds, "val")
     assert len(ds) == 8
     cfg = tiny_config(eval=EvalConfig(val_max_pairs=4, test_max_frames=8, test_stride=1, batch_size=8))
-    (left, right), _ = train_loop.load_eval_sets(tiny_ds, cfg)
+    val, _ = train_loop.load_eval_sets(tiny_ds, cfg)
+    left, right = val.left, val.right
+    assert val.gt_left is None  # a hand-made shard without validation recordings
     for j, i in enumerate([0, 2, 5, 7]):  # round(linspace(0, 7, 4))
         assert torch.equal(left[j], ds[i][0]) and torch.equal(right[j], ds[i][1])
+
+
+def _dataset_with_val_gt(root):
+    """A dataset folder whose val shard comes from one validation recording with ground truth: recording
+    ``v0``'s source frames 10..14 (ingest rows 0..4) have the constant GT disparity ``frame / 4`` px."""
+    ds = make_pair_dataset(root)
+    ing = root / "ingest-v0"
+    ing.mkdir()
+    (ing / "manifest.json").write_text(json.dumps({"stage": "ingest", "frames": 5, "frame_start": 10,
+                                                  "has_gt": True}))
+    gt = np.stack([np.full((H, W), f / 4, np.float32) for f in range(10, 15)])
+    gt[:, 0, 0] = np.nan  # an invalid pixel: not counted
+    np.savez(ing / "gt.npz", left=gt, right=gt)
+    (ds / "index.csv").write_text("split,shard,row,recording,frame\n" +
+                                  "".join(f"val,val.npy,{r},v0,{f}\n" for r, f in enumerate([12, 10, 14, 11])))
+    np.save(ds / "val.npy", np.load(ds / "val.npy")[:4])
+    m = json.loads((ds / "manifest.json").read_text())
+    m.update(val_source="recordings", index="index.csv", val_pairs=4,
+             val_recordings=[{"id": "v0", "ingest_dir": str(ing), "ingest_key": "ingest-v0", "frames": 5,
+                              "frame_start": 10, "has_gt": True}])
+    (ds / "manifest.json").write_text(json.dumps(m))
+    return ds
+
+
+def test_val_ground_truth_follows_the_index_and_gives_the_epe(tmp_path):
+    from pipeline.io import shards
+
+    ds = _dataset_with_val_gt(tmp_path / "data")
+    gt = shards.load_val_gt(ds, np.array([2, 0, 3]))  # source frames 14, 12, 11
+    assert gt.shape == (3, H, W)
+    assert [float(g[1, 1]) for g in gt] == [14 / 4, 12 / 4, 11 / 4] and torch.isnan(gt[:, 0, 0]).all()
+    val, _ = train_loop.load_eval_sets(ds, tiny_config())
+    assert torch.allclose(val.gt_left, shards.load_val_gt(ds, np.arange(4)), equal_nan=True)
+    r = train_loop.evaluate(_ConstantOrRamp(2.0, False), val.left, val.right, torch.device("cpu"), "fp32",
+                            batch_size=3, gt_left=val.gt_left)
+    expect = np.mean([abs(2.0 - f / 4) for f in (12, 10, 14, 11)])  # every valid pixel of a frame errs alike
+    assert r.epe_px == pytest.approx(expect, rel=1e-6)
+
+
+def test_smoothed_val_ssim_is_a_trailing_mean():
+    rows = [{"epoch": 0, "val_ssim": 0.1}] + [{"epoch": e, "val_ssim": v} for e, v in
+                                              enumerate([0.5, 0.9, 0.6, 0.7], start=1)]
+    assert train_loop.smoothed_val_ssim(rows[:2], 3) == pytest.approx(0.5)  # the untrained row is not counted
+    assert train_loop.smoothed_val_ssim(rows[:3], 3) == pytest.approx(0.7)
+    assert train_loop.smoothed_val_ssim(rows, 3) == pytest.approx((0.9 + 0.6 + 0.7) / 3)
+    assert train_loop.smoothed_val_ssim(rows, 1) == pytest.approx(0.7)
+    assert train_loop.smoothed_val_ssim(rows + [{"epoch": 5, "val_ssim": None}], 3) is None

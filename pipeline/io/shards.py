@@ -207,3 +207,31 @@ def load_test_gt(dataset_dir: str | Path, max_frames: int | None = None,
                 parts[k].append(z[k][idx])
     cat = {k: torch.from_numpy(np.ascontiguousarray(np.concatenate(v))) for k, v in parts.items()}
     return TestGroundTruth(cat["left"], cat["right"], cat["occ_left"], cat["occ_right"])
+
+
+def load_val_gt(dataset_dir: str | Path, rows: np.ndarray) -> torch.Tensor | None:
+    """Left ground truth of the val pairs ``rows`` (rows of ``val.npy``): float32 ``(N, H, W)`` output-size
+    pixels, NaN = invalid; ``None`` unless the pairs come from validation recordings that all have ground truth
+    (``val_source = "recordings"``). Each pair is found through ``index.csv`` (recording, source frame number)."""
+    import csv
+
+    from pipeline.stages import ingest
+
+    d = Path(dataset_dir)
+    m = read_dataset(d)
+    recs = {e["id"]: e for e in m.get("val_recordings", [])}
+    if m.get("val_source") != "recordings" or not recs or not all(e["has_gt"] for e in recs.values()):
+        return None
+    with open(d / m.get("index", "index.csv"), newline="") as f:
+        where = [(r["recording"], int(r["frame"])) for r in csv.DictReader(f) if r["split"] == "val"]
+    out, gts, numbers = [], {}, {}
+    for i in np.asarray(rows, np.int64):
+        rec, frame = where[int(i)]
+        if rec not in gts:
+            folder = _ingest_dir(recs[rec], d)
+            with np.load(folder / "gt.npz") as z:
+                gts[rec] = z["left"]
+            numbers[rec] = ingest.frame_numbers(folder)
+        row = int(np.searchsorted(numbers[rec], frame))
+        out.append(np.asarray(gts[rec][row], np.float32))
+    return torch.from_numpy(np.stack(out)) if out else None

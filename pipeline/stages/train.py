@@ -5,11 +5,13 @@
 <the dataset's key>})`` run through ``cache.run_stage``, at ``cache_root()/train/<key>/``::
 
     config.json    the TrainConfig (load it back with ``config.load_config(path)``)
-    metrics.csv    one row per epoch: epoch, loss, l_l, l_r, l_c, smooth, lr, val_ssim, test_ssim,
-                   val_disp_std_px, test_disp_std_px (mean spatial std of D_l: ~0 = a constant map),
+    metrics.csv    one row per epoch: epoch, loss, l_l, l_r, l_c, smooth, lr, val_ssim, val_ssim_smooth (the
+                   mean over ``eval.select_window`` epochs that picks best.pt), test_ssim, val_epe_px,
+                   test_epe_px (EPE of D_l where the recordings have ground truth: reported, never used to
+                   choose), val_disp_std_px, test_disp_std_px (mean spatial std of D_l: ~0 = a constant map),
                    seconds, pairs_per_s, eval_seconds. Row ``epoch = 0`` is the UNTRAINED network (evaluation only).
     loss.png       loss terms and SSIMs per epoch
-    last.pt        checkpoint after the last epoch; best.pt: the epoch with the best val_ssim (both hold the
+    last.pt        checkpoint after the last epoch; best.pt: the epoch with the best val_ssim_smooth (both hold the
                    config: ``checkpoint.load_model`` rebuilds the network from the file alone)
     manifest.json  written last: the declaration, untrained / best / final SSIMs, ``collapsed``, timings
 
@@ -24,7 +26,7 @@ uninterrupted one (bitwise on CPU).
 "latest-siamese")``), which a bare ``siamdepth infer`` reads.
 
 Evaluation = the paper's measure: mean SSIM of I_l vs I_l* and I_r vs I_r*, pooled, through ``models.scoring``
-under the run's precision (``train_loop.evaluate``). ``val_ssim`` on the val shard picks ``best.pt``;
+under the run's precision (``train_loop.evaluate``). ``val_ssim`` on the val shard, smoothed over ``eval.select_window`` epochs, picks ``best.pt``;
 ``test_ssim`` on a fixed slice of the held-out test recording is reported only. A run whose final disparity
 maps are spatially constant warns and is marked ``"collapsed": true`` in its manifest.
 
@@ -76,13 +78,15 @@ from pipeline.stages.train_loop import (
     evaluate_sets,
     load_eval_sets,
     make_loader,
+    smoothed_val_ssim,
     train_one_epoch,
 )
 
 STAGE = "train"
 VERSION = 3
 OUTS = ("config.json", "metrics.csv", "loss.png", "best.pt", "last.pt")
-METRIC_FIELDS = ("epoch", *LOSS_TERMS, "lr", "val_ssim", "test_ssim", "val_disp_std_px", "test_disp_std_px",
+METRIC_FIELDS = ("epoch", *LOSS_TERMS, "lr", "val_ssim", "val_ssim_smooth", "test_ssim", "val_epe_px", "test_epe_px",
+                 "val_disp_std_px", "test_disp_std_px",
                  "seconds", "pairs_per_s", "eval_seconds")
 
 
@@ -236,7 +240,7 @@ def _train(run: Run, resume: bool, folder: Path, manifest: dict) -> RunState:
     elif info.is_main:
         cache.write_json_atomic(folder / "config.json", cfg.to_dict())
         state.rows.append({"epoch": 0, "lr": None, **dict.fromkeys(LOSS_TERMS), "seconds": 0.0,
-                           "pairs_per_s": None, **_evaluated(run, state, evalsets)})
+                           "pairs_per_s": None, "val_ssim_smooth": None, **_evaluated(run, state, evalsets)})
     del ckpt
     try:
         for epoch in range(state.epochs_done, cfg.epochs):
@@ -330,9 +334,10 @@ def _record_epoch(run: Run, state: RunState, stats: EpochStats, evalsets, folder
     row = {k: v for k, v in dataclasses.asdict(stats).items() if k != "steps"}
     row.update(_evaluated(run, state, evalsets))
     state.rows.append(row)
-    improved = row["val_ssim"] is not None and row["val_ssim"] > state.best_val
+    row["val_ssim_smooth"] = smoothed_val_ssim(state.rows, cfg.eval.select_window)
+    improved = row["val_ssim_smooth"] is not None and row["val_ssim_smooth"] > state.best_val
     if improved:
-        state.best_val = row["val_ssim"]
+        state.best_val = row["val_ssim_smooth"]
     last = folder / "last.pt"
     save_checkpoint(last, model=state.model, optimizer=state.optimizer, scheduler=state.scheduler,
                     epoch=state.epochs_done, config=cfg.to_dict(), metrics=state.rows, best_val_ssim=state.best_val,
@@ -344,6 +349,7 @@ def _record_epoch(run: Run, state: RunState, stats: EpochStats, evalsets, folder
     write_metrics_csv(folder / "metrics.csv", state.rows)
     plot_curves(folder / "loss.png", state.rows, title=f"{cfg.name}: {cfg.model.arch}, width {cfg.model.width}")
     tqdm.write(f"epoch {state.epochs_done}/{cfg.epochs}: loss {stats.loss:.4f}  val_ssim {_fmt(row['val_ssim'])}  "
+               f"(smoothed {_fmt(row['val_ssim_smooth'])})  val_epe {_fmt(row['val_epe_px'])}  "
                f"test_ssim {_fmt(row['test_ssim'])}  {stats.pairs_per_s:.1f} pairs/s", file=sys.stderr)
 
 
@@ -355,14 +361,16 @@ def _summary(run: Run, rows: list[dict]) -> dict:
     """The manifest's entries beside the declaration: what ran, and the untrained / best / final figures."""
     cfg = run.cfg
     trained = [r for r in rows if r["epoch"] > 0]
-    with_val = [r for r in trained if r.get("val_ssim") is not None]
-    best = max(with_val, key=lambda r: r["val_ssim"]) if with_val else trained[-1]
+    with_val = [r for r in trained if r.get("val_ssim_smooth") is not None]
+    best = max(with_val, key=lambda r: r["val_ssim_smooth"]) if with_val else trained[-1]
     untrained = rows[0] if rows[0]["epoch"] == 0 else {}
     return {
         "dataset_dir": str(run.dataset_dir.resolve()), "precision": run.precision, "device": run.device.type,
         "config": cfg.name, "arch": cfg.model.arch, "width": cfg.model.width, "epochs": cfg.epochs,
         "untrained_val_ssim": untrained.get("val_ssim"), "untrained_test_ssim": untrained.get("test_ssim"),
-        "best_epoch": best["epoch"], "best_val_ssim": best.get("val_ssim"), "best_test_ssim": best.get("test_ssim"),
+        "best_epoch": best["epoch"], "best_val_ssim": best.get("val_ssim"),
+        "best_val_ssim_smooth": best.get("val_ssim_smooth"), "best_test_ssim": best.get("test_ssim"),
+        "best_val_epe_px": best.get("val_epe_px"), "best_test_epe_px": best.get("test_epe_px"),
         "final_val_ssim": trained[-1].get("val_ssim"), "final_test_ssim": trained[-1].get("test_ssim"),
         "final_val_disp_std_px": trained[-1].get("val_disp_std_px"),
         "final_test_disp_std_px": trained[-1].get("test_disp_std_px"),
@@ -404,7 +412,7 @@ def plot_curves(path: Path, rows: list[dict], title: str = "") -> None:
     if handles:
         a1.legend(handles=handles)
     a1.grid(alpha=0.3)
-    for key in ("val_ssim", "test_ssim"):
+    for key in ("val_ssim", "val_ssim_smooth", "test_ssim"):
         pts = [(r["epoch"], r[key]) for r in rows if r.get(key) is not None]
         if pts:
             a2.plot(*zip(*pts, strict=True), marker="o", label=key)

@@ -76,8 +76,19 @@ def to_float(x: torch.Tensor, device: torch.device, dtype: torch.dtype = torch.f
     return x
 
 
-def load_eval_sets(dataset_dir: Path, cfg: TrainConfig):
-    """(val_left, val_right), (test_left, test_right): uint8 (N, 3, H, W) CPU tensors, or None if absent."""
+@dataclass
+class EvalSet:
+    """Frames scored every epoch: ``left``, ``right`` uint8 ``(N, 3, H, W)`` CPU tensors; ``gt_left`` float32
+    ``(N, H, W)`` px (NaN = invalid) where the frames' recordings have ground truth, else None."""
+
+    left: torch.Tensor
+    right: torch.Tensor
+    gt_left: torch.Tensor | None = None
+
+
+def load_eval_sets(dataset_dir: Path, cfg: TrainConfig) -> tuple[EvalSet | None, EvalSet | None]:
+    """The val pairs and the test slice as ``EvalSet`` (with ground truth where every recording of the set has
+    it), or None where absent."""
     from pipeline.io import shards
 
     val = None
@@ -87,15 +98,17 @@ def load_eval_sets(dataset_dir: Path, cfg: TrainConfig):
         if n:  # evenly spaced over the (sorted) val pairs: every validation recording, not a prefix
             rows = np.unique(np.linspace(0, len(ds) - 1, n).round().astype(np.int64))
             items = [ds[int(i)] for i in rows]
-            val = (torch.stack([a for a, _ in items]), torch.stack([b for _, b in items]))
+            val = EvalSet(torch.stack([a for a, _ in items]), torch.stack([b for _, b in items]),
+                          shards.load_val_gt(dataset_dir, rows))
     except (FileNotFoundError, KeyError):
         val = None
     test = None
     try:
-        left, right = shards.load_test_frames(dataset_dir, max_frames=cfg.eval.test_max_frames,
-                                              stride=cfg.eval.test_stride)
+        kw = {"max_frames": cfg.eval.test_max_frames, "stride": cfg.eval.test_stride}
+        left, right = shards.load_test_frames(dataset_dir, **kw)
         if len(left):
-            test = (left, right)
+            gt = shards.load_test_gt(dataset_dir, **kw)
+            test = EvalSet(left, right, None if gt is None else gt.disp_left)
     except (FileNotFoundError, KeyError):
         test = None
     return val, test
@@ -185,23 +198,29 @@ def train_one_epoch(model: nn.Module, loader, optimizer, loss_cfg, device: torch
 @dataclass
 class EvalResult:
     """ssim: mean SSIM of I_l vs I_l* and I_r vs I_r* over all pairs; disp_std_px: mean over the pairs of the
-    spatial standard deviation of D_l in pixels (~0 means the network predicts one constant disparity)."""
+    spatial standard deviation of D_l in pixels (~0 means the network predicts one constant disparity);
+    epe_px: pixel-pooled end-point error of D_l against ground truth (None without it)."""
 
     ssim: float
     disp_std_px: float
+    epe_px: float | None = None
 
 
 @torch.no_grad()
 def evaluate(model: nn.Module, left: torch.Tensor, right: torch.Tensor, device: torch.device,
-             precision: str = "fp32", batch_size: int = 32) -> EvalResult:
-    """SSIM of the reconstructions (pooled over both views and all pairs) and the spatial spread of D_l, both
-    disparity maps from ``models.scoring.predict_disparity`` in eval mode under ``precision`` ("bf16" |
-    "fp32"), SSIM by ``reconstruction_ssim``. left, right: uint8 (N, 3, H, W)."""
+             precision: str = "fp32", batch_size: int = 32, gt_left: torch.Tensor | None = None) -> EvalResult:
+    """SSIM of the reconstructions (pooled over both views and all pairs), the spatial spread of D_l and, with
+    ``gt_left`` (float32 (N, H, W) px, NaN = invalid), the pixel-pooled EPE of D_l (``metrics.GTAccumulator``,
+    as ``eval`` computes it). Both disparity maps from ``models.scoring.predict_disparity`` in eval mode under
+    ``precision`` ("bf16" | "fp32"), SSIM by ``reconstruction_ssim``. left, right: uint8 (N, 3, H, W)."""
+    from pipeline.metrics import GTAccumulator
+
     net = unwrap(model)
     dtype = next(net.parameters()).dtype
     was_training = net.training
     net.eval()
     total, count, std_sum = 0.0, 0, 0.0
+    acc = GTAccumulator()
     try:
         for i in range(0, len(left), batch_size):
             lf, rf = to_float(left[i:i + batch_size], device, dtype), to_float(right[i:i + batch_size], device, dtype)
@@ -210,19 +229,36 @@ def evaluate(model: nn.Module, left: torch.Tensor, right: torch.Tensor, device: 
             total += float(s_l.double().sum() + s_r.double().sum())
             count += s_l.numel() + s_r.numel()
             std_sum += float(d_l.double().flatten(1).std(dim=1).sum())
+            if gt_left is not None:
+                for d, g in zip(d_l[:, 0].float().cpu().numpy(), gt_left[i:i + batch_size].numpy(), strict=True):
+                    acc.add(d, g)
     finally:
         net.train(was_training)
-    return EvalResult(total / max(count, 1), std_sum / max(len(left), 1))
+    epe = acc.totals().epe_px if gt_left is not None else None
+    return EvalResult(total / max(count, 1), std_sum / max(len(left), 1), epe)
 
 
-def evaluate_sets(model: nn.Module, val, test, device: torch.device, precision: str, batch_size: int) -> dict:
-    """metrics.csv's evaluation columns for the val pairs and the test slice (None where a set is absent)."""
+def evaluate_sets(model: nn.Module, val: EvalSet | None, test: EvalSet | None, device: torch.device,
+                  precision: str, batch_size: int) -> dict:
+    """metrics.csv's evaluation columns for the val pairs and the test slice (None where a set or its ground
+    truth is absent)."""
     row = {}
-    for name, pair in (("val", val), ("test", test)):
-        r = None if pair is None else evaluate(model, *pair, device, precision, batch_size)
+    for name, s in (("val", val), ("test", test)):
+        r = None if s is None else evaluate(model, s.left, s.right, device, precision, batch_size, s.gt_left)
         row[f"{name}_ssim"] = None if r is None else r.ssim
         row[f"{name}_disp_std_px"] = None if r is None else r.disp_std_px
+        row[f"{name}_epe_px"] = None if r is None else r.epe_px
     return row
+
+
+def smoothed_val_ssim(rows: list[dict], window: int) -> float | None:
+    """Mean ``val_ssim`` of the last ``window`` trained epochs of ``rows`` (fewer at the start); None when the
+    last row has no val SSIM. The value ``best.pt`` is chosen by."""
+    trained = [r for r in rows if r["epoch"] > 0]
+    if not trained or trained[-1].get("val_ssim") is None:
+        return None
+    vals = [r["val_ssim"] for r in trained[-window:] if r.get("val_ssim") is not None]
+    return float(np.mean(vals))
 
 
 def collapse_message(rows: list[dict]) -> str | None:
