@@ -59,7 +59,8 @@ def test_presets_match_the_paper():
     from models.losses import LossConfig
     from models.stereo import StereoNetConfig
 
-    assert {"paper-siamese", "paper-basic", "cpu-default", "cpu-default-basic"} <= set(preset_names())
+    assert {"paper-siamese", "paper-basic", "cpu-default", "cpu-default-basic", "cpu-long",
+            "cpu-long-basic"} <= set(preset_names())
     s = load_config("paper-siamese")
     assert s.model == StereoNetConfig("siamese", 1.0, 0.3)  # the network's own config, held as it is
     assert (s.batch_size, s.epochs, s.size) == (16, 40, (192, 96))
@@ -600,3 +601,14 @@ def test_smoothed_val_ssim_is_a_trailing_mean():
     assert train_loop.smoothed_val_ssim(rows, 3) == pytest.approx((0.9 + 0.6 + 0.7) / 3)
     assert train_loop.smoothed_val_ssim(rows, 1) == pytest.approx(0.7)
     assert train_loop.smoothed_val_ssim(rows + [{"epoch": 5, "val_ssim": None}], 3) is None
+
+
+def test_cpu_long_is_cpu_default_for_longer():
+    """cpu-long: the cpu-default recipe for 7.5x its pair presentations (30 x 200 steps of batch 8), the lr
+    halved every 10 epochs; cpu-long-basic the same for Basic."""
+    d, long_, longb = load_config("cpu-default"), load_config("cpu-long"), load_config("cpu-long-basic")
+    assert long_.epochs * long_.steps_per_epoch * long_.batch_size == 48_000
+    assert (long_.optim.lr, long_.optim.lr_step, long_.optim.lr_gamma) == (1e-3, 10, 0.5)
+    assert dataclasses.replace(long_, name=d.name, epochs=d.epochs, steps_per_epoch=d.steps_per_epoch,
+                               optim=d.optim) == d
+    assert dataclasses.replace(longb, name="cpu-long", model=long_.model) == long_ and longb.model.arch == "basic"
