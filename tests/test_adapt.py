@@ -6,8 +6,11 @@ loss and the EPE against it, from a base network whose map is spread over its wh
 """
 from __future__ import annotations
 
+import contextlib
 import csv
 import json
+import threading
+import time
 from dataclasses import asdict, replace
 from pathlib import Path
 
@@ -16,11 +19,12 @@ import numpy as np
 import pytest
 import torch
 from torch import nn
+from torch.utils.data import DataLoader, Dataset, RandomSampler
 
 from models.stereo import StereoNet, StereoNetConfig
 from pipeline.checkpoint import load_checkpoint, save_checkpoint
 from pipeline.errors import SiamdepthError
-from pipeline.io import cache
+from pipeline.io import cache, threads
 from pipeline.io.manifest import Recording
 from pipeline.io.video import VideoWriter
 from pipeline.stages import adapt
@@ -88,14 +92,122 @@ def test_split_frames_keeps_a_trailing_block_out():
     assert adapt.spaced(np.arange(10), 3).tolist() == [0, 4, 9] and adapt.spaced(np.arange(2), 5).tolist() == [0, 1]
 
 
-def test_loader_never_draws_held_out_frames_and_is_a_function_of_seed_and_chunk(rec):
-    frames = np.zeros((FRAMES, 2, H, W, 3), np.uint8)
+def _shift_frames(tmp_path: Path) -> np.ndarray:
+    """The ``rec`` clip's frames as an ingest memmap (F, 2, H, W, 3) uint8, written without a video."""
+    base = _texture(H, W + D + FRAMES, 0)
+    frames = np.lib.format.open_memmap(tmp_path / "frames.npy", "w+", np.uint8, (FRAMES, 2, H, W, 3))
+    for t in range(FRAMES):
+        b = base[:, t:t + W + D]
+        frames[t, 0], frames[t, 1] = b[:, :W], b[:, D:D + W]
+    frames.flush()
+    return np.load(tmp_path / "frames.npy", mmap_mode="r")
+
+
+class _Pairs(Dataset):
+    """The reference reader: ``(row, left, right)`` items batched by a ``DataLoader`` (stack of (3, H, W))."""
+
+    def __init__(self, frames, rows):
+        self.frames, self.rows = frames, rows
+
+    def __len__(self):
+        return len(self.rows)
+
+    def __getitem__(self, i):
+        pair = torch.from_numpy(np.array(self.frames[int(self.rows[i])])).permute(0, 3, 1, 2)
+        return int(self.rows[i]), pair[0], pair[1]
+
+
+def _reference_loader(frames, rows, cfg, chunk) -> DataLoader:
+    """Batches drawn by ``RandomSampler`` with a ``(seed, chunk)`` generator and read by a ``DataLoader`` in the
+    calling thread: what the adapt loop must reproduce."""
+    g = torch.Generator().manual_seed(cfg.seed * 1_000_003 + chunk)
+    ds = _Pairs(frames, rows)
+    sampler = RandomSampler(ds, replacement=True, num_samples=cfg.eval_every * cfg.batch_size, generator=g)
+    return DataLoader(ds, batch_size=cfg.batch_size, sampler=sampler, drop_last=True)
+
+
+def test_batches_are_the_dataloaders_and_never_held_out_frames(tmp_path):
+    frames = _shift_frames(tmp_path)
     rows, held = adapt.split_frames(FRAMES, 0.25)
-    drawn = [int(i) for b in adapt.make_loader(frames, rows, CFG, 0) for i in b[0]]
-    assert len(drawn) == CFG.eval_every * CFG.batch_size and not set(drawn) & set(held.tolist())
-    again = [int(i) for b in adapt.make_loader(frames, rows, CFG, 0) for i in b[0]]
-    other = [int(i) for b in adapt.make_loader(frames, rows, CFG, 1) for i in b[0]]
-    assert drawn == again and drawn != other
+    drawn = adapt.batch_rows(rows, CFG, 0)
+    assert drawn.shape == (CFG.eval_every, CFG.batch_size) and not set(drawn.ravel()) & set(held.tolist())
+    assert np.array_equal(drawn, adapt.batch_rows(rows, CFG, 0))
+    assert not np.array_equal(drawn, adapt.batch_rows(rows, CFG, 1))
+    batches = list(adapt.FrameBatches(frames, drawn))
+    reference = list(_reference_loader(frames, rows, CFG, 0))
+    assert len(batches) == len(reference) == CFG.eval_every
+    for (i, left, right), (i0, left0, right0) in zip(batches, reference, strict=True):
+        assert torch.equal(i, i0) and i.dtype == torch.int64
+        assert torch.equal(left, left0) and torch.equal(right, right0)
+        assert left.is_contiguous() and left.dtype == torch.uint8 and left.shape == (CFG.batch_size, 3, H, W)
+
+
+def test_prefetched_reads_ahead_boundedly_and_stops_its_thread():
+    produced = []
+
+    class Items:
+        def __len__(self):
+            return 50
+
+        def __iter__(self):
+            for i in range(50):
+                produced.append(i)
+                yield i
+
+    def alive():
+        return [t for t in threading.enumerate() if t.name == "test-prefetch"]
+
+    with threads.Prefetched(Items(), 3, "test-prefetch") as items:
+        assert len(items) == 50
+        it = iter(items)
+        assert [next(it) for _ in range(5)] == list(range(5))
+        time.sleep(0.3)
+        assert len(produced) <= 5 + 3 + 1  # the queue, and the item waiting to enter it
+        assert alive()
+    assert not alive()  # leaving the block mid-iteration joined the thread
+    assert list(threads.Prefetched(Items(), 2, "test-prefetch")) == list(range(50)) and not alive()
+
+
+def _run(tmp_path, name, base_ckpt, cfg, frames) -> Path:
+    work = tmp_path / name
+    work.mkdir()
+    inp = adapt.AdaptInput(frames, None, Path(base_ckpt), torch.device("cpu"), "fp32", name)
+    adapt.run_adaptation(inp, cfg, work, {}, progress=False, log=lambda m: None)
+    return work
+
+
+def test_prefetched_adaptation_gives_the_weights_of_the_dataloader(tmp_path, base_ckpt, monkeypatch):
+    frames = _shift_frames(tmp_path)
+    cfg = replace(CFG, steps=15, holdout=0.25)  # a short last chunk too
+    threaded = _run(tmp_path, "threaded", base_ckpt, cfg, frames)
+
+    def dataloader(reader, depth, name):  # whole chunks of the DataLoader in this thread (the last one cut short)
+        return contextlib.nullcontext(_reference_loader(frames, adapt.split_frames(FRAMES, 0.25)[0], cfg,
+                                                        chunks.pop(0)))
+
+    chunks = [0, 1]
+    monkeypatch.setattr(adapt, "Prefetched", dataloader)
+    reference = _run(tmp_path, "reference", base_ckpt, cfg, frames)
+    a, b = load_checkpoint(threaded / "last.pt")["model"], load_checkpoint(reference / "last.pt")["model"]
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    untimed = [[{k: v for k, v in r.items() if k != "seconds"} for r in read_rows(w)] for w in (threaded, reference)]
+    assert untimed[0] == untimed[1] and len(untimed[0]) == 3  # steps 0, 10, 15: the same losses and measures
+
+
+def test_an_interrupted_step_stops_the_prefetch_thread(tmp_path, base_ckpt, monkeypatch):
+    from pipeline.stages import train
+
+    seen = []
+
+    def interrupted(model, loader, *args, **kwargs):
+        seen.append(next(iter(loader)))
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(train, "train_one_epoch", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        _run(tmp_path, "w", base_ckpt, CFG, _shift_frames(tmp_path))
+    assert len(seen) == 1 and seen[0][1].shape == (CFG.batch_size, 3, H, W)
+    assert not [t for t in threading.enumerate() if t.name == "siamdepth-adapt-batches"]
 
 
 @pytest.mark.slow  # end to end: ingest, adapt (and infer / eval)

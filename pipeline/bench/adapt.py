@@ -3,10 +3,13 @@
 Measured in one run on generated side-by-side clips (``pipeline.bench.clips``: a texture under a slow camera
 motion, with a calibration) and a base network of the ``cpu-default`` architecture:
 
-* ``adapt_steps_per_s``: the adapt stage's own optimiser loop (``train_one_epoch`` over pairs drawn from the
-  ingest memmap), from its ``metrics.csv`` (the loop's seconds, not the measurements between chunks);
+* ``adapt_steps_per_s``: the adapt stage's own optimiser loop (``train_one_epoch`` over batches that a
+  background thread reads out of the ingest memmap), from its ``metrics.csv``: the loop's seconds of the second
+  chunk of ``STEPS`` steps, the first being the warm-up (kernel and allocator set-up of a fresh process), as
+  model-only's; the measurements between chunks are not the loop's;
 * ``model_only_steps_per_s``: forward + loss + backward + Adam on random tensors already on the device
-  (``bench.train.model_only`` with the same batch, size, loss and precision);
+  (``bench.train.model_only`` with the same batch, size, loss and precision; best of two trials after a
+  warm-up);
 * ``ratio`` = adapt / model-only (target >= 0.9);
 * ``peak_rss_mb_short`` / ``peak_rss_mb_long``: peak resident memory of an adapt subprocess on a clip and on one
   4x longer (``VmHWM`` after the imports, as ``bench ingest`` measures it). Target: within 10 %.
@@ -51,25 +54,27 @@ def _base_checkpoint(path: Path, config: str) -> tuple[Path, object]:
 
 
 def adapt_cfg(steps: int = STEPS):
+    """The adapt defaults but two chunks of ``steps`` (warm-up, timed) and 8 measured frames."""
     from pipeline.stages.adapt import AdaptConfig
 
-    return AdaptConfig(steps=steps, eval_every=steps, eval_frames=8)
+    return AdaptConfig(steps=2 * steps, eval_every=steps, eval_frames=8)
 
 
 def loop_steps_per_s(folder: Path) -> float:
-    """Steps per second of the optimiser loop alone (``metrics.csv``'s per-row loop seconds)."""
+    """Steps per second of the optimiser loop in the last chunk of a run (``metrics.csv``'s last two rows: its
+    steps, and the loop's seconds)."""
     with open(folder / "metrics.csv") as fh:
         rows = list(csv.DictReader(fh))
-    timed = [r for r in rows if r["seconds"]]
-    return int(rows[-1]["step"]) / sum(float(r["seconds"]) for r in timed)
+    if len(rows) < 2 or not rows[-1]["seconds"]:
+        raise ValueError(f"{folder / 'metrics.csv'} has no timed chunk")
+    return (int(rows[-1]["step"]) - int(rows[-2]["step"])) / float(rows[-1]["seconds"])
 
 
 def model_only_steps_per_s(train_cfg, ad, steps: int) -> float:
-    from models.losses import LossConfig
     from pipeline.bench import train as bench_train
     from pipeline.precision import pick_device
 
-    cfg = dataclasses.replace(train_cfg, batch_size=ad.batch_size, loss=getattr(LossConfig, ad.loss)())
+    cfg = dataclasses.replace(train_cfg, batch_size=ad.batch_size, loss=ad.loss_config())
     device = pick_device()
     model, opt = bench_train._setup(cfg, device)
     bench_train.model_only(cfg, device, 2, model, opt)  # warm-up
@@ -91,7 +96,8 @@ def run_bench(frames: int = 120, config: str = "cpu-default", clip_size: tuple[i
         calib = tmp / "calib.yaml"
         write_calibration_yaml(calib, demo_calibration((clip_size[0] // 2, clip_size[1])))
         ckpt, train_cfg = _base_checkpoint(tmp / "base.pt", config)
-        log(f"bench adapt: {frames} and {4 * frames} frames, {STEPS} steps each, {torch.get_num_threads()} threads")
+        log(f"bench adapt: {frames} and {4 * frames} frames, {STEPS} warm-up + {STEPS} timed steps each, "
+            f"{torch.get_num_threads()} threads")
         res = {k: run_child(v, calib, ckpt, tmp / f"cache-{k}") for k, v in (("short", short), ("long", long))}
         mo = model_only_steps_per_s(train_cfg, adapt_cfg(), STEPS)
     loop = max(r["steps_per_s"] for r in res.values())

@@ -1,6 +1,8 @@
 """Background threads joined to the calling thread by bounded queues (memory does not grow with the input).
 
 ``prefetch``: a producer thread runs an iterator ahead of the consumer (decode overlaps the work).
+``Prefetched``: a sized iterable read ahead by ``prefetch`` each time it is iterated, for loops that need
+``len`` (``train_one_epoch``); ``close()`` (or leaving its ``with`` block) stops the thread of the iteration.
 ``Worker``: a consumer thread applies a function to the items the caller ``put``s (encode overlaps the work).
 Either way the thread's first exception is re-raised in the calling thread, and stopping early never hangs
 on a full queue.
@@ -71,6 +73,35 @@ def prefetch(items: Iterable, depth: int, name: str = "siamdepth-prefetch") -> I
     finally:
         stop.set()
         t.join()
+
+
+class Prefetched:
+    """``items`` (sized, re-iterable) read ahead through ``prefetch`` with at most ``depth`` items queued: the same
+    items in the same order, and ``len`` is theirs. Iterating again, ``close()`` or leaving the ``with`` block
+    stops the producer thread of the previous iteration (and joins it), however the loop ended."""
+
+    def __init__(self, items, depth: int, name: str = "siamdepth-prefetch"):
+        self.items, self.depth, self.name = items, depth, name
+        self._gen = None
+
+    def __len__(self) -> int:
+        return len(self.items)
+
+    def __iter__(self) -> Iterator:
+        self.close()
+        self._gen = prefetch(self.items, self.depth, self.name)
+        return self._gen
+
+    def close(self) -> None:
+        gen, self._gen = self._gen, None
+        if gen is not None:
+            gen.close()
+
+    def __enter__(self) -> Prefetched:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
 
 
 class Worker:

@@ -2,8 +2,10 @@
 
 The paper's loss needs no labels, so every new recording can train the network on itself before it is processed.
 Frames come from the recording's ingest entry (``frames.npy``, memory-mapped: memory does not grow with the
-recording's length). ``holdout = F`` keeps a trailing contiguous block of ``round(F * frames)`` frames out of
-adaptation, for measurement only; ``holdout = 0`` adapts on every frame (what ``infer --adapt`` does).
+recording's length); a background thread reads the next batches out of it while the optimiser works
+(``pipeline.io.threads.Prefetched``, ``PREFETCH_BATCHES`` queued). ``holdout = F`` keeps a trailing contiguous
+block of ``round(F * frames)`` frames out of adaptation, for measurement only; ``holdout = 0`` adapts on every
+frame (what ``infer --adapt`` does).
 
 Declaration (``Stage``): name ``adapt``; deps: the ingest entry's key and the base checkpoint's sha256; params:
 ``AdaptConfig`` (steps, lr, loss preset, batch size, seed, holdout, evaluation cadence) and the resolved precision.
@@ -24,11 +26,12 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from torch.utils.data import DataLoader, Dataset, RandomSampler
+from torch.utils.data import RandomSampler
 
 from pipeline.checkpoint import load_checkpoint, load_model, save_checkpoint, set_rng_state
 from pipeline.errors import SiamdepthError
 from pipeline.io import cache
+from pipeline.io.threads import Prefetched
 from pipeline.precision import pick_device, pick_precision
 
 STAGE = "adapt"
@@ -38,6 +41,8 @@ OUTS = ("config.json", "metrics.csv", "loss.png", "best.pt", "last.pt")
 METRIC_FIELDS = ("step", "loss", "l_l", "l_r", "l_c", "smooth", "lr", "seconds", "adapted_ssim", "adapted_epe_px",
                  "heldout_ssim", "heldout_epe_px")
 MAX_HOLDOUT = 0.5
+#: batches read ahead of the optimiser by a background thread (bounded: ~0.9 MB each at 192x96, batch 8).
+PREFETCH_BATCHES = 4
 
 
 @dataclass(frozen=True)
@@ -69,6 +74,12 @@ class AdaptConfig:
                                  f"got {self.holdout}", where)
         return self
 
+    def loss_config(self):
+        """The ``models.losses.LossConfig`` of the ``loss`` preset."""
+        from models.losses import LossConfig
+
+        return getattr(LossConfig, self.loss)()
+
 
 def split_frames(n: int, holdout: float) -> tuple[np.ndarray, np.ndarray]:
     """``(adapt_rows, held_rows)`` of a recording of ``n`` frames: the held-out block is the trailing
@@ -85,29 +96,36 @@ def spaced(rows: np.ndarray, k: int) -> np.ndarray:
     return rows[np.unique(np.linspace(0, len(rows) - 1, k).round().astype(np.int64))]
 
 
-class FramePairs(Dataset):
-    """``(row, left, right)`` of an ingest memmap ``(F, 2, H, W, 3)`` uint8, restricted to ``rows``: left and
-    right as (3, H, W) uint8 tensors (the training loader's format)."""
+def batch_rows(rows: np.ndarray, cfg: AdaptConfig, chunk: int) -> np.ndarray:
+    """The recording rows of chunk ``chunk``'s ``eval_every`` batches, (eval_every, batch_size) int64, drawn with
+    replacement from ``rows`` by ``RandomSampler``; a function of ``(seed, chunk)`` only, so a resumed run draws
+    what an uninterrupted one would."""
+    g = torch.Generator().manual_seed(cfg.seed * 1_000_003 + chunk)
+    n = cfg.eval_every * cfg.batch_size
+    picks = np.fromiter(RandomSampler(range(len(rows)), replacement=True, num_samples=n, generator=g), np.int64, n)
+    return np.asarray(rows, np.int64)[picks].reshape(cfg.eval_every, cfg.batch_size)
 
-    def __init__(self, frames: np.ndarray, rows: np.ndarray):
-        self.frames, self.rows = frames, np.asarray(rows, np.int64)
+
+class FrameBatches:
+    """The batches ``(rows, left, right)`` of an ingest memmap ``frames`` (F, 2, H, W, 3) uint8 at the row numbers
+    ``batches`` (N, B): ``rows`` an int64 tensor (B,), left and right contiguous (B, 3, H, W) uint8 tensors (the
+    training loader's format). Read by numpy alone (one copy out of the memmap), so that a prefetch thread
+    reading them takes no share of torch's OpenMP threads."""
+
+    def __init__(self, frames: np.ndarray, batches: np.ndarray):
+        self.frames, self.batches = frames, np.asarray(batches, np.int64)
 
     def __len__(self) -> int:
-        return len(self.rows)
+        return len(self.batches)
 
-    def __getitem__(self, i: int):
-        r = int(self.rows[i])
-        pair = torch.from_numpy(np.array(self.frames[r])).permute(0, 3, 1, 2)  # (2, 3, H, W), a writable copy
-        return r, pair[0], pair[1]
-
-
-def make_loader(frames: np.ndarray, rows: np.ndarray, cfg: AdaptConfig, chunk: int) -> DataLoader:
-    """``eval_every`` batches of ``batch_size`` pairs drawn with replacement from ``rows``; the draw of chunk
-    ``chunk`` depends only on ``(seed, chunk)``, so a resumed run draws what an uninterrupted one would."""
-    g = torch.Generator().manual_seed(cfg.seed * 1_000_003 + chunk)
-    ds = FramePairs(frames, rows)
-    sampler = RandomSampler(ds, replacement=True, num_samples=cfg.eval_every * cfg.batch_size, generator=g)
-    return DataLoader(ds, batch_size=cfg.batch_size, sampler=sampler, drop_last=True)
+    def __iter__(self):
+        _, _, h, w, c = self.frames.shape
+        for rows in self.batches:
+            pair = np.empty((2, len(rows), c, h, w), np.uint8)
+            for j, r in enumerate(rows):
+                pair[:, j] = self.frames[r].transpose(0, 3, 1, 2)
+            both = torch.from_numpy(pair)
+            yield torch.from_numpy(rows.copy()), both[0], both[1]
 
 
 @torch.no_grad()
@@ -244,13 +262,12 @@ def _resume_state(work: Path, model, optimizer) -> tuple[int, list[dict]]:
 def run_adaptation(inp: AdaptInput, cfg: AdaptConfig, work: Path, manifest: dict, *, progress: bool = True,
                    log: Callable[[str], None] = print) -> None:
     """The stage's work: adapt, measuring every ``eval_every`` steps, checkpointing into ``work``."""
-    from models.losses import LossConfig
     from pipeline.config import AugmentConfig
     from pipeline.stages.train import train_one_epoch
 
     lm = load_model(inp.checkpoint, inp.device)
     model, arch = lm.model, lm.arch
-    loss_cfg = getattr(LossConfig, cfg.loss)()
+    loss_cfg = cfg.loss_config()
     optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     adapt_rows, held_rows = split_frames(len(inp.frames), cfg.holdout)
     if len(adapt_rows) < cfg.batch_size:
@@ -284,10 +301,11 @@ def run_adaptation(inp: AdaptInput, cfg: AdaptConfig, work: Path, manifest: dict
     n_chunks = -(-cfg.steps // cfg.eval_every)
     for chunk in range(done // cfg.eval_every, n_chunks):
         steps = min(cfg.eval_every, cfg.steps - chunk * cfg.eval_every)
-        loader = make_loader(inp.frames, adapt_rows, cfg, chunk)
-        stats = train_one_epoch(model, loader, optimizer, loss_cfg, inp.device, epoch=chunk, arch=arch,
-                                augment_cfg=no_aug, seed=cfg.seed, amp=amp, max_steps=steps, progress=progress,
-                                desc=f"adapt {inp.name} {chunk * cfg.eval_every + steps}/{cfg.steps}")
+        reader = FrameBatches(inp.frames, batch_rows(adapt_rows, cfg, chunk)[:steps])
+        with Prefetched(reader, PREFETCH_BATCHES, "siamdepth-adapt-batches") as batches:
+            stats = train_one_epoch(model, batches, optimizer, loss_cfg, inp.device, epoch=chunk, arch=arch,
+                                    augment_cfg=no_aug, seed=cfg.seed, amp=amp, max_steps=steps, progress=progress,
+                                    desc=f"adapt {inp.name} {chunk * cfg.eval_every + steps}/{cfg.steps}")
         done = chunk * cfg.eval_every + steps
         rows.append(measure_row(done, stats))
         best = max(rows, key=lambda r: -1.0 if r["adapted_ssim"] is None else r["adapted_ssim"])
