@@ -38,7 +38,7 @@ ADAPT_OPT = $(if $(ADAPT),--adapt $(if $(ADAPT_STEPS),--adapt-steps $(ADAPT_STEP
 ENGINE ?=
 ENGINE_OPT = $(if $(ENGINE),--engine $(ENGINE))
 
-.PHONY: setup synth dataset train infer eval demo calibrate test test-fast lint bench clean
+.PHONY: setup synth dataset train infer eval eval-seeds demo calibrate test test-fast lint bench clean
 SPLIT ?=
 
 setup: $(STAMP)
@@ -77,6 +77,12 @@ infer: $(STAMP)
 
 eval: $(STAMP)
 	$(SD) eval $(MANIFEST_OPT) --split test $(foreach c,$(CHECKPOINT),--checkpoint $(c)) $(ADAPT_OPT)
+
+# Table 2 over training seeds: one run per seed of CONFIG and its Basic twin (trained or reused on the dataset
+# `make dataset` builds with PAIRS), each evaluated; mean and std per method and test recording
+SEEDS ?= 0,1,2
+eval-seeds: $(STAMP) $(NEEDS_SYNTH)
+	$(SD) eval $(MANIFEST_OPT) --split test --seeds $(SEEDS) --config $(CONFIG) --pairs $(PAIRS) $(ADAPT_OPT)
 
 # a stereo calibration from a checkerboard recording: VIDEO (+ LAYOUT, RIGHT) or LEFT + RIGHT image folders/globs;
 # writes CALIB (default calib.yaml) with calibration_report.json and calibration_preview.png beside it

@@ -473,14 +473,19 @@ def adapt(video, right, layout, calib_path, rectified, manifest_path, split, che
               help="Pairs per network batch (speed is measured with it).")
 @click.option("--out", "out_dir", type=click.Path(file_okay=False, path_type=Path), default=None,
               help="Output folder (replaced atomically; never one holding other files) [default: outputs/eval "
-                   "for the default manifest, outputs/eval-<manifest stem> for any other].")
+                   "for the default manifest, outputs/eval-<manifest stem> for any other; --seeds: that + -seeds].")
 @click.option("--adapt", "adapt_flag", is_flag=True,
               help="Add per network a '+adapt' row (each test recording adapted to itself, `siamdepth adapt`) and "
                    "a '+adapt (held-out block)' row (adapted without its last quarter, measured on it).")
 @click.option("--adapt-steps", type=int, default=None, help="Adaptation steps with --adapt [default: adapt's].")
+@click.option("--seeds", metavar="S,S,...", help="Train or reuse a run per seed (0,1,2) and --config: mean, std over seeds.")
+@click.option("--config", "configs", multiple=True, help="With --seeds: a training config (repeatable; a Siamese "
+              "one brings its Basic twin) [default: cpu-default, cpu-default-basic].")
+@click.option("--pairs", type=click.IntRange(min=1), help="With --seeds: the dataset's pairs [default: 4000].")
 def eval_cmd(manifest_path: Path | None, split: str, checkpoints: tuple[Path, ...], methods: str,
              max_frames: int | None, stride: int, size: tuple[int, int] | None, device: str | None,
-             batch_size: int, out_dir: Path | None, adapt_flag: bool, adapt_steps: int | None) -> None:
+             batch_size: int, out_dir: Path | None, adapt_flag: bool, adapt_steps: int | None,
+             seeds: str | None, configs: tuple[str, ...], pairs: int | None) -> None:
     """The paper's Table 2 on held-out recordings: networks vs ELAS / SGBM / BM.
 
     \b
@@ -492,14 +497,20 @@ def eval_cmd(manifest_path: Path | None, split: str, checkpoints: tuple[Path, ..
     Example:
       siamdepth eval --checkpoint basic/best.pt --checkpoint siamese/best.pt
     """
+    if seeds is not None:
+        passive_omp()  # before torch is imported: --seeds trains
     from pipeline.io.manifest import DEFAULT_MANIFEST
-    from pipeline.stages import eval_methods, evaluate
+    from pipeline.stages import eval_methods, eval_seeds, evaluate
 
-    report = evaluate.run_eval(manifest_path or DEFAULT_MANIFEST, split=split, checkpoints=list(checkpoints),
-                               methods=eval_methods.parse_methods(methods), max_frames=max_frames, stride=stride,
-                               size=size, out_dir=out_dir, device=device, batch_size=batch_size,
-                               adapt_cfg=adapt_config(adapt_steps) if adapt_flag else None,
-                               log=lambda s: click.echo(s, err=True))
+    kw = dict(split=split, methods=eval_methods.parse_methods(methods), max_frames=max_frames, stride=stride,
+              size=size, out_dir=out_dir, device=device, batch_size=batch_size, log=lambda s: click.echo(s, err=True),
+              adapt_cfg=adapt_config(adapt_steps) if adapt_flag else None)
+    if seeds is not None:
+        report = eval_seeds.run_cli(manifest_path, seeds, configs, pairs, checkpoints, **kw)
+    elif configs or pairs:
+        raise SiamdepthError("--config and --pairs go with --seeds (the runs it trains)")
+    else:
+        report = evaluate.run_eval(manifest_path or DEFAULT_MANIFEST, checkpoints=list(checkpoints), **kw)
     click.echo(report.markdown)
     click.echo(str(report.out_dir))
 

@@ -138,6 +138,28 @@ def plot_ssim_over_time(path: str | Path, time_s: Sequence[float], series: Mappi
     return path
 
 
+def plot_over_seeds(path: str | Path, panels: Mapping[str, Mapping[str, Sequence[float]]],
+                    title: str = "Figures over training seeds") -> Path:
+    """One panel per measure (``panels[ylabel]``), one box per method (``panels[ylabel][label]``: its values,
+    one per training seed) with every value drawn as a dot beside it: with three seeds the box alone hides
+    them. A deterministic method has one value (a line). Writes a PNG atomically (``save_figure``)."""
+    fig = _figure(sum(1.4 + 0.7 * len(series) for series in panels.values()) or 4.0, 4.6)
+    axes = fig.subplots(1, max(len(panels), 1), squeeze=False)[0]
+    for ax, (ylabel, series) in zip(axes, panels.items(), strict=False):
+        names = list(series)
+        data = [np.asarray(series[n], dtype=np.float64) for n in names]
+        ax.boxplot(data, widths=0.5)
+        for i, v in enumerate(data, start=1):
+            ax.plot(np.full(v.shape, i + 0.32), v, ".", color="C0", ms=6)
+        ax.set_xticks(range(1, len(names) + 1), names, rotation=30, ha="right", fontsize=8)
+        ax.set_ylabel(ylabel)
+        ax.grid(axis="y", alpha=0.3)
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    save_figure(fig, path, dpi=110)
+    return Path(path)
+
+
 def save_preview_grid(path: str | Path, rows: Sequence[Sequence[np.ndarray]], col_titles: Sequence[str],
                       row_titles: Sequence[str] | None = None, title: str | None = None,
                       colorbar: tuple[float, float, str] | None = None, cmap: str = DEFAULT_CMAP,
@@ -183,5 +205,5 @@ def save_preview_grid(path: str | Path, rows: Sequence[Sequence[np.ndarray]], co
 
 
 __all__ = ["colormap_lut", "colorize_disparity", "auto_disparity_range", "side_by_side", "ssim_figure",
-           "plot_ssim_over_time",
+           "plot_ssim_over_time", "plot_over_seeds",
            "save_preview_grid", "DEFAULT_CMAP"]

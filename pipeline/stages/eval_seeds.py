@@ -1,0 +1,331 @@
+"""``siamdepth eval --seeds 0,1,2``: Table 2 over training seeds, per test recording.
+
+One seed's Table 2 cannot say whether Siamese beats Basic when seeds spread as wide as the gap between them;
+this reports every network's figures as mean and std over seeds. ``run_seeds(...) -> SeedsReport``:
+
+1. the dataset ``siamdepth dataset`` builds (or reuses) for the manifest at the configs' size
+   (``sample.build_dataset``, its default sampling seed: one dataset for every seed);
+2. per seed and configuration one run, trained or reused: the train stage's entry point ``train.main`` with
+   ``seed`` overridden (its cache key includes the seed; seed 0 of the default configs is the demo's run);
+3. per seed one ``evaluate.run_eval`` of that seed's networks (``--methods nets``, ``--adapt`` adding its rows),
+   the code path of ``siamdepth eval --checkpoint``, and once the classical matchers at the networks' size
+   (deterministic: one run is their figure). Every eval is the eval stage's cache entry, so a rerun with the
+   same seeds trains nothing and measures nothing.
+
+Configurations: ``DEFAULT_CONFIGS`` (the demo's Siamese and Basic presets) or the given ones; a Siamese config
+brings its Basic counterpart (the same config with ``model.arch = "basic"``) unless one with the same cache
+key is listed. All must share one training size (one evaluation size).
+
+Per test recording, from each eval's ``frames_<method>.csv``: ``mean_ssim`` is the mean of the recording's
+per-image SSIMs of both views (Table 2's pooling, restricted to it); ``epe_px`` and ``bad1_pct`` are
+pixel-pooled over its frames, each frame weighted by its number of valid ground-truth pixels (the eval stage's
+``metrics.GTAccumulator``), so that on a test split of one recording a seed's row is its Table 2 row. Over
+seeds: the mean and the sample standard deviation (``ddof=1``; empty for one seed); the matchers' std is 0.
+
+Files in ``out`` (``default_out``: ``outputs/eval-seeds`` for the default manifest, ``outputs/eval-<stem>-seeds``
+for any other; the single-run ``outputs/eval`` is left alone)::
+
+    table2_seeds.csv     per method and recording: SEEDS_COLUMNS
+    table2_per_seed.csv  per method, seed and recording: PER_SEED_COLUMNS
+    table2_seeds.md      the printed table
+    table2_seeds.png     per-seed mean SSIM and EPE as boxes over seeds (``plots.plot_over_seeds``)
+    seed<k>/, matchers/  each eval's own export (table2.md, frames_<method>.csv, qualitative.png, ...)
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+import re
+import shutil
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from pipeline import config as config_mod
+from pipeline import plots
+from pipeline.config import TrainConfig
+from pipeline.errors import SiamdepthError
+from pipeline.io import cache
+from pipeline.stages import eval_methods, eval_report, evaluate, sample, train
+
+DEFAULT_CONFIGS = ("cpu-default", "cpu-default-basic")  # the demo's networks, Table 2's order
+SEEDS_CSV, PER_SEED_CSV, SEEDS_MD, SEEDS_PNG = ("table2_seeds.csv", "table2_per_seed.csv", "table2_seeds.md",
+                                                "table2_seeds.png")
+SEEDS_COLUMNS = ("method", "recording", "seeds", "mean_ssim_mean", "mean_ssim_std", "epe_px_mean", "epe_px_std",
+                 "bad1_pct_mean")
+PER_SEED_COLUMNS = ("method", "recording", "seed", "config", "mean_ssim", "epe_px", "bad1_pct", "frames",
+                    "checkpoint")
+MATCHERS_DIR = "matchers"
+NO_SEED = "-"  # the seed cell of a deterministic matcher
+WHAT = "a siamdepth eval --seeds output"
+
+Log = Callable[[str], None]
+
+
+def parse_seeds(text: str) -> list[int]:
+    """``"0,1,2"`` -> ``[0, 1, 2]``: a comma list of distinct non-negative integers, else ``SiamdepthError``."""
+    parts = [p.strip() for p in str(text).split(",")]
+    if not all(re.fullmatch(r"\d+", p) for p in parts):
+        raise SiamdepthError(f"--seeds {text!r}: expected a comma list of non-negative integers, e.g. 0,1,2")
+    seeds = [int(p) for p in parts]
+    repeated = sorted({s for s in seeds if seeds.count(s) > 1})
+    if repeated:
+        raise SiamdepthError(f"--seeds {text!r}: seed {repeated[0]} is given more than once")
+    return seeds
+
+
+def default_out(manifest_path: str | Path) -> Path:
+    """Beside the single-run eval folder: ``outputs/eval-seeds``, ``outputs/eval-<manifest stem>-seeds``."""
+    single = evaluate.default_out(manifest_path)
+    return single.with_name(f"{single.name}-seeds")
+
+
+def _owned(p: Path) -> bool:
+    if p.is_symlink():
+        return False
+    if p.is_dir():
+        return p.name == MATCHERS_DIR or bool(re.fullmatch(r"seed\d+", p.name))
+    return p.is_file() and p.name in (SEEDS_CSV, PER_SEED_CSV, SEEDS_MD, SEEDS_PNG)
+
+
+def _identity(cfg: TrainConfig) -> dict:
+    """What makes two configs one run once the seed is set: the cache key's fields but the seed."""
+    return {**cfg.key_params(), "seed": None}
+
+
+def resolve_configs(names: Sequence[str]) -> list[TrainConfig]:
+    """The configs of ``names`` (presets or JSON files), each Siamese one followed by its Basic counterpart
+    unless a config with the same cache key is listed; all must share one training size."""
+    given = [config_mod.load_config(n) for n in names]
+    listed = [_identity(c) for c in given]
+    out: list[TrainConfig] = []
+    for cfg in given:
+        if _identity(cfg) in map(_identity, out):
+            continue
+        out.append(cfg)
+        twin = dataclasses.replace(cfg, name=f"{cfg.name}-basic", model=dataclasses.replace(cfg.model, arch="basic"))
+        if cfg.model.arch == "siamese" and _identity(twin) not in listed:
+            out.append(twin)
+    sizes = sorted({tuple(c.size) for c in out})
+    if len(sizes) > 1:
+        raise SiamdepthError("the configs train at different sizes (" + ", ".join(f"{w}x{h}" for w, h in sizes) +
+                             "); compare them in separate --seeds runs")
+    return out
+
+
+@dataclass
+class SeedsReport:
+    """A finished ``run_seeds``: the output folder, both tables' rows (floats) and the printed markdown."""
+
+    out_dir: Path
+    rows: list[dict]
+    per_seed: list[dict]
+    markdown: str
+    runs: dict[int, list[Path]]  # seed -> run folders, in config order
+
+
+def train_seeds(manifest_path: Path, configs: list[TrainConfig], seeds: list[int], pairs: int, *,
+                missing_hint: str | None, progress: bool, log: Log) -> dict[int, list[Path]]:
+    """The dataset (built or reused), then one run per seed and config (trained or reused)."""
+    dataset = sample.build_dataset(manifest_path, pairs=pairs, size=tuple(configs[0].size), progress=progress,
+                                   log=log, missing_hint=missing_hint)
+    log(f"dataset: {dataset}")
+    runs: dict[int, list[Path]] = {s: [] for s in seeds}
+    with tqdm(total=len(seeds) * len(configs), desc="eval --seeds: runs", unit="run", disable=not progress) as bar:
+        for seed in seeds:
+            for cfg in configs:
+                bar.set_postfix_str(f"{cfg.name} seed {seed}")
+                runs[seed].append(train.main(dataclasses.replace(cfg, seed=seed), dataset, resume=True,
+                                             progress=progress))
+                bar.update(1)
+    return runs
+
+
+def _cell(v) -> float:
+    return float(v) if v not in (None, "") else math.nan
+
+
+def valid_counts(rec: evaluate.TestRecording) -> dict[int, int] | None:
+    """Frame number (the frames CSV's ``frame``) -> valid left-view GT pixels, for ``rec``'s evaluated frames."""
+    if rec.gt_left is None:
+        return None
+    numbers = rec.numbers if rec.numbers is not None else np.arange(len(rec.frames))
+    return {int(numbers[i]): int(np.isfinite(rec.gt_left[i]).sum()) for i in rec.indices}
+
+
+def recording_figures(frames: list[dict], counts: dict[int, int] | None) -> dict:
+    """mean_ssim, epe_px, bad1_pct of one method on one recording from its per-frame rows (module doc)."""
+    ssim = [float(f[k]) for f in frames for k in ("ssim_left", "ssim_right")]
+    out = {"mean_ssim": float(np.mean(ssim)), "epe_px": math.nan, "bad1_pct": math.nan, "frames": len(frames)}
+    if counts is None:
+        return out
+    w = np.array([counts[int(f["frame"])] for f in frames], np.float64)
+    ok = w > 0
+    if ok.any():
+        for k in ("epe_px", "bad1_pct"):
+            v = np.array([_cell(f[k]) for f in frames])
+            out[k] = float((v[ok] * w[ok]).sum() / w[ok].sum())
+    return out
+
+
+def recording_rows(report: evaluate.EvalReport, test_set: list[evaluate.TestRecording]) -> list[dict]:
+    """One row per measured method of ``report`` and test recording (``recording_figures``)."""
+    counts = {r.id: valid_counts(r) for r in test_set}
+    rows = []
+    for row in report.rows:
+        if row["source"] != "measured":
+            continue
+        frames = eval_report.read_csv(report.folder / eval_report.frames_csv_name(row["method"]))
+        for rec in test_set:
+            mine = [f for f in frames if f["recording"] == rec.id]
+            if mine:
+                rows.append({"method": row["method"], "recording": rec.id,
+                             **recording_figures(mine, counts[rec.id])})
+    return rows
+
+
+def _mean_std(values: list[float], seeded: bool) -> tuple[float, float]:
+    """Over seeds: mean and sample std (NaN for one seed); a matcher's one value with std 0."""
+    v = np.asarray(values, np.float64)
+    if not seeded:
+        return float(v[0]), 0.0
+    return float(v.mean()), (float(v.std(ddof=1)) if len(v) > 1 else math.nan)
+
+
+def summarise(per_seed: list[dict]) -> list[dict]:
+    """``per_seed`` rows grouped by (method, recording), in order: mean and std over their seeds."""
+    groups: dict[tuple[str, str], list[dict]] = {}
+    for r in per_seed:
+        groups.setdefault((r["method"], r["recording"]), []).append(r)
+    out = []
+    for (method, recording), rows in groups.items():
+        seeded = rows[0]["seed"] != NO_SEED
+        (ms, ss), (me, se), (mb, _) = (_mean_std([r[k] for r in rows], seeded)
+                                       for k in ("mean_ssim", "epe_px", "bad1_pct"))
+        out.append({"method": method, "recording": recording,
+                    "seeds": ",".join(str(r["seed"]) for r in rows) if seeded else NO_SEED,
+                    "mean_ssim_mean": ms, "mean_ssim_std": ss, "epe_px_mean": me, "epe_px_std": se,
+                    "bad1_pct_mean": mb})
+    return out
+
+
+def _num(v: float, digits: int) -> str:
+    return f"{v:.{digits}f}" if isinstance(v, float) and math.isfinite(v) else ""
+
+
+def _pm(mean: float, std: float, digits: int, seeded: bool) -> str:
+    m = _num(mean, digits)
+    return f"{m} ± {_num(std, digits)}" if m and seeded and math.isfinite(std) else m
+
+
+def format_markdown(rows: list[dict], seeds: list[int], configs: list[TrainConfig], split: str) -> str:
+    """The seeds table as markdown, with a header saying what it is."""
+    lines = [f"# Table 2 over training seeds {', '.join(map(str, seeds))} ({split} split, per recording)", "",
+             f"Configs: {', '.join(c.name for c in configs)}. Networks: mean ± sample std over seeds of each "
+             "seed's figure; matchers are deterministic (one run). Mean SSIM: both views pooled; EPE (px) and "
+             "bad-1 (%): left view, pixel-pooled, at the training resolution.", "",
+             "| Method | Recording | Seeds | Mean SSIM | EPE (px) | bad-1 % |", "|---|---|---|---|---|---|"]
+    for r in rows:
+        seeded = r["seeds"] != NO_SEED
+        lines.append(f"| {r['method']} | {r['recording']} | {r['seeds']} | "
+                     f"{_pm(r['mean_ssim_mean'], r['mean_ssim_std'], 3, seeded)} | "
+                     f"{_pm(r['epe_px_mean'], r['epe_px_std'], 2, seeded)} | {_num(r['bad1_pct_mean'], 1)} |")
+    return "\n".join(lines) + "\n"
+
+
+def _csv_rows(rows: list[dict]) -> list[dict]:
+    return [{k: (f"{v:.6g}" if math.isfinite(v) else "") if isinstance(v, float) else v for k, v in r.items()}
+            for r in rows]
+
+
+def write_outputs(out: Path, rows: list[dict], per_seed: list[dict], markdown: str) -> None:
+    """The four files of the module docstring, each written atomically, the seeds table last."""
+    out.mkdir(parents=True, exist_ok=True)
+    cache.write_csv_atomic(out / PER_SEED_CSV, _csv_rows(per_seed), PER_SEED_COLUMNS)
+    tmp = out / f".{SEEDS_MD}.tmp"
+    tmp.write_text(markdown)
+    tmp.replace(out / SEEDS_MD)
+    panels: dict[str, dict[str, list[float]]] = {"mean SSIM": {}, "EPE (px)": {}}
+    several = len({r["recording"] for r in per_seed}) > 1
+    for r in per_seed:
+        label = f"{r['method']}\n{r['recording']}" if several else r["method"]
+        panels["mean SSIM"].setdefault(label, []).append(r["mean_ssim"])
+        if math.isfinite(r["epe_px"]):
+            panels["EPE (px)"].setdefault(label, []).append(r["epe_px"])
+    plots.plot_over_seeds(out / SEEDS_PNG, {k: v for k, v in panels.items() if v},
+                          title="Table 2 figures over training seeds (one dot per seed)")
+    cache.write_csv_atomic(out / SEEDS_CSV, _csv_rows(rows), SEEDS_COLUMNS)
+
+
+def network_of(method: str, names: list[str]) -> int:
+    """The index in ``names`` (the networks' Table 2 names) of the network a row ``method`` measures: the name
+    itself or an adapted row of it (``<name>+adapt``, ``<name>+adapt (held-out block)``)."""
+    return next(i for i, n in enumerate(names) if method == n or method.startswith(n + "+"))
+
+
+def run_seeds(manifest_path: str | Path, seeds: list[int], configs: Sequence[str] = DEFAULT_CONFIGS, *,
+              pairs: int = sample.DEFAULT_PAIRS, matchers: Sequence[str] = ("ELAS", "SGBM", "BM"),
+              split: str = "test", max_frames: int | None = None, stride: int = 1, device=None,
+              batch_size: int = evaluate.NET_BATCH, adapt_cfg=None, size: tuple[int, int] | None = None,
+              out_dir: str | Path | None = None, missing_hint: str | None = None, progress: bool = True,
+              log: Log | None = None) -> SeedsReport:
+    """Train or reuse one run per seed and config, evaluate each seed's runs and the matchers, write the
+    tables (module doc). ``matchers``: the classical methods to score once ([] for none); ``size``: None or
+    the configs' training size."""
+    log = log or (lambda s: None)
+    manifest_path = Path(manifest_path)
+    out = Path(out_dir) if out_dir is not None else default_out(manifest_path)
+    cache.check_replaceable(out, _owned, WHAT)  # fail before the work, not after
+    cfgs = resolve_configs(configs)
+    if size is not None and tuple(size) != tuple(cfgs[0].size):
+        raise SiamdepthError(f"--size {size[0]}x{size[1]} differs from the configs' training size "
+                             f"{cfgs[0].size[0]}x{cfgs[0].size[1]}")
+    runs = train_seeds(manifest_path, cfgs, seeds, pairs, missing_hint=missing_hint, progress=progress, log=log)
+    size = tuple(cfgs[0].size)
+    common = dict(split=split, max_frames=max_frames, stride=stride, device=device, batch_size=batch_size,
+                  progress=progress, log=log)
+    names = eval_methods.unique_names([eval_methods.network_name(c.to_dict()) for c in cfgs])
+    test_set = evaluate.load_test_set(manifest_path, split, size, stride, max_frames, progress=False)
+    per_seed: list[dict] = []
+    if matchers:
+        rep = evaluate.run_eval(manifest_path, methods=list(matchers), size=size, out_dir=out / MATCHERS_DIR,
+                                **common)
+        per_seed += [{**r, "seed": NO_SEED, "config": "", "checkpoint": ""} for r in recording_rows(rep, test_set)]
+    for seed in seeds:
+        log(f"== eval seed {seed}: {', '.join(str(r) for r in runs[seed])}")
+        ckpts = [r / "best.pt" for r in runs[seed]]
+        rep = evaluate.run_eval(manifest_path, checkpoints=ckpts, methods=["nets"], adapt_cfg=adapt_cfg,
+                                out_dir=out / f"seed{seed}", **common)
+        for r in recording_rows(rep, test_set):
+            i = network_of(r["method"], names)
+            per_seed.append({**r, "seed": seed, "config": cfgs[i].name, "checkpoint": str(ckpts[i])})
+    for stale in (p for p in out.glob("seed*") if _owned(p) and p.is_dir() and int(p.name[4:]) not in seeds):
+        shutil.rmtree(stale)
+    rows = summarise(per_seed)  # matchers first, as in Table 2
+    md = format_markdown(rows, seeds, cfgs, split)
+    write_outputs(out, rows, per_seed, md)
+    return SeedsReport(out, rows, per_seed, md, runs)
+
+
+def run_cli(manifest_path: Path | None, seeds: str, configs: Sequence[str], pairs: int | None,
+            checkpoints: Sequence[Path], *, methods: list[str], **kw) -> SeedsReport:
+    """``siamdepth eval --seeds``: its options checked (a bad one is one ``SiamdepthError`` line before any
+    work), then ``run_seeds`` on the default manifest unless one is given; ``kw``: ``run_seeds``'s settings."""
+    from pipeline.io.manifest import DEFAULT_MANIFEST
+
+    seed_list = parse_seeds(seeds)
+    if checkpoints:
+        raise SiamdepthError("--seeds trains the runs it evaluates; leave out --checkpoint")
+    if "nets" not in methods:
+        raise SiamdepthError("--seeds scores trained networks: --methods must include nets")
+    hint = None if manifest_path else "run `make synth` first to generate the synthetic recordings"
+    return run_seeds(manifest_path or DEFAULT_MANIFEST, seed_list, configs or DEFAULT_CONFIGS,
+                     pairs=pairs or sample.DEFAULT_PAIRS, matchers=[m for m in methods if m != "nets"],
+                     missing_hint=hint, **kw)
+
+
+__all__ = ["run_cli", "network_of", "run_seeds", "parse_seeds", "resolve_configs", "default_out", "summarise", "recording_rows",
+           "recording_figures", "SeedsReport", "DEFAULT_CONFIGS", "SEEDS_COLUMNS", "PER_SEED_COLUMNS"]
