@@ -57,10 +57,11 @@ def cli(ctx: click.Context, cache_dir: Path | None, debug: bool) -> None:
               help="Folder to write the recordings and their manifest (synthetic.toml) into "
                    "[default with --default: data/synthetic, where data_manifests/synthetic.toml points].")
 @click.option("--default", "use_default", is_flag=True,
-              help="The default set: 8 training + 1 test + 1 validation recording, 300 frames at 25 fps, 384x192 "
-                   "per view, seed 0 (what `make synth` writes into data/synthetic).")
+              help="The default set (version 3): 8 training recordings, 2 test (synth08 clean, synth10 with "
+                   "the in-vivo phenomena at strength) and 3 validation recordings (synth09, 11, 12), 300 frames "
+                   "at 25 fps, 384x192 per view, seed 0 (what `make synth` writes into data/synthetic).")
 @click.option("--recordings", type=click.IntRange(1, 100), default=None,
-              help="Number of recordings (default 10; the test recording comes after the training ones, the "
+              help="Number of recordings (default 13; the test recording comes after the training ones, the "
                    "validation recordings last).")
 @click.option("--val-recordings", "val", type=click.IntRange(0, 98), default=None,
               help="How many of them are validation recordings (default 1 where there are at least 3 "
@@ -75,9 +76,12 @@ def synth(out: Path | None, use_default: bool, recordings: int | None, frames: i
     """Write synthetic stereo surgical recordings with ground-truth disparity.
 
     Each recording gets raw (distorted, unrectified) H.264 video, calib.yaml (OpenCV M1 D1 M2 D2 R T),
-    gt_disparity.npz (rectified disparity x256 as uint16, 0 = invalid, with occlusion masks) and
-    scene.json. OUT/synthetic.toml lists them. Each recording is rendered once into the cache
-    (<cache>/synth/<key>/) and OUT holds hardlinks to it; a complete set with the same settings is left
+    gt_disparity.npz (rectified disparity x64 as uint16, 0 = invalid, with occlusion masks; the file's
+    'scale' holds the 64) and scene.json. Training and validation recordings have in-vivo phenomena at
+    moderate, varied strength (smoke, motion blur, defocus, low texture, near-lens instruments, flare,
+    H.264 compression; docs/synthetic.md); a custom set's test recording is clean. OUT/synthetic.toml
+    lists them. Each recording is rendered once into the cache (<cache>/synth/<key>/) and OUT holds
+    hardlinks to it; a complete set with the same settings is left
     as it is, and a changed setting renders only the recordings it changes.
     """
     from pipeline import synth as synth_stage

@@ -90,14 +90,14 @@ def test_gt_file_matches_renderer(tiny_set):
     scene = _scene(TINY, 1)
     with np.load(tiny_set / "synth01" / "gt_disparity.npz") as z:
         assert set(z.files) == {"left", "right", "occ_left", "occ_right", "scale"}
-        assert int(z["scale"]) == synth.GT_SCALE == 256
+        assert int(z["scale"]) == synth.GT_SCALE == 64
         w, h = TINY.size
         for k in ("left", "right"):
             assert z[k].dtype == np.uint16 and z[k].shape == (TINY.frames, h, w)
             assert z[k].min() > 0  # every pixel is valid
         assert z["occ_left"].dtype == bool and z["occ_left"].shape == (TINY.frames, h, w)
         r = synth.render_ideal_pair(scene, 2)
-        np.testing.assert_array_equal(z["left"][2], np.round(r["disp_left"] * 256).astype(np.uint16))
+        np.testing.assert_array_equal(z["left"][2], np.round(r["disp_left"] * synth.GT_SCALE).astype(np.uint16))
         np.testing.assert_array_equal(z["occ_right"][2], r["occ_right"])
 
 
@@ -126,14 +126,14 @@ def test_written_calibration_and_depth_range(tiny_set):
         lo, hi = info["depth_range_mm"]
         assert synth.DEPTH_RANGE_MM[0] <= lo < hi <= synth.DEPTH_RANGE_MM[1]
         with np.load(folder / "gt_disparity.npz") as z:
-            depth = rect.focal_px * rect.baseline_mm / (z["left"] / 256.0)
-        assert 40 <= depth.min() and depth.max() <= 200
+            depth = rect.focal_px * rect.baseline_mm / (z["left"] / float(z["scale"]))
+        assert synth.DEPTH_RANGE_MM[0] <= depth.min() and depth.max() <= synth.DEPTH_RANGE_MM[1]
 
 
 def test_raw_video_is_not_rectified(tmp_path):
     """Rectifying the written (distorted, rotated) video with its calibration gives the ideal rectified
-    render back; the raw frames themselves do not match it."""
-    cfg = synth.SynthConfig(recordings=2, frames=3, size=(160, 80), seed=11)
+    render back; the raw frames themselves do not match it (phenomena off: the geometry of the file alone)."""
+    cfg = synth.SynthConfig(recordings=2, frames=3, size=(160, 80), seed=11, levels=("off", "off"))
     spec = synth.recording_specs(cfg)[0]
     assert spec.layout == "side-by-side"
     synth.write_recording(cfg, spec, tmp_path, noise=False, vignette=False)
@@ -263,9 +263,9 @@ def test_committed_manifest_is_the_generators_default():
     committed = REPO / "data_manifests" / "synthetic.toml"
     assert committed.read_text() == synth.default_manifest_text()
     recs = manifest.load_manifest(committed)
-    assert [r.id for r in recs] == [f"synth{i:02d}" for i in range(10)]
-    # synth00-07 train, synth08 the held-out test recording, synth09 the validation recording
-    assert [r.split for r in recs] == ["train"] * 8 + ["test", "val"]
+    assert [r.id for r in recs] == [f"synth{i:02d}" for i in range(13)]
+    # synth00-07 train, synth08 the clean test recording, synth10 the hard one, synth09, 11, 12 validation
+    assert [r.split for r in recs] == ["train"] * 8 + ["test", "val", "test", "val", "val"]
     assert {r.layout for r in recs} == {"side-by-side", "top-bottom", "separate"}
     assert recs[0].video == (REPO / "data/synthetic/synth00/stereo.mp4").resolve()
     specs = synth.recording_specs(synth.DEFAULT)

@@ -10,6 +10,15 @@ What a recording is
     of the tissue; surfaces are composited by nearest depth. Sensor noise and vignetting are applied to the
     raw images.
 
+In-vivo phenomena (version 3; ``phenomena``, ``effects``, ``docs/synthetic.md``)
+    Per recording a level (``off`` / ``moderate`` / ``strong``) and strengths drawn from ``(seed, index)``:
+    drifting smoke with its own parallax, motion blur (camera tremor and pans, instrument motion), defocus
+    away from a focal depth, low-texture regions (pale fat, fascia, a flat wet blood pool), an instrument
+    near the lens (up to 20 % of the width in disparity), saturating view-dependent specular flare, H.264
+    at a lower quality. Geometry and albedo phenomena are part of the ray-cast scene; the image-space ones
+    (haze, blur, glare) are applied after it (``render.observe``), so the ground truth is the sharp,
+    haze-free frame's.
+
 Geometry (how the ground truth is exact)
     A stereo calibration ``K1 D1 K2 D2 R T`` is drawn per recording (lens distortion, a small relative
     rotation, baseline 4-6 mm, right camera at +x, so ``T[0] < 0``), and the pipeline's own rectification
@@ -22,8 +31,8 @@ Geometry (how the ground truth is exact)
     produces.
 
 Ground truth (``gt_disparity.npz``, one per recording)
-    ``left``, ``right``: uint16 ``(F, H, W)`` = round(disparity_px * 256); 0 = invalid (not used: every
-    pixel hits a surface); ``scale`` = 256. Disparity is positive, ``d = f * B / Z`` in rectified pixels at
+    ``left``, ``right``: uint16 ``(F, H, W)`` = round(disparity_px * 64); 0 = invalid (not used: every
+    pixel hits a surface); ``scale`` = 64 (``GT_SCALE``). Disparity is positive, ``d = f * B / Z`` in rectified pixels at
     the full per-view size: a left pixel ``(x, y)`` is seen in the right view at ``(x - d, y)``; a right
     pixel ``(x, y)`` in the left view at ``(x + d, y)``. ``occ_left`` / ``occ_right``: bool ``(F, H, W)``,
     True where the point is not visible in the other rectified view (hidden behind a nearer surface, or
@@ -35,9 +44,10 @@ Determinism
     files (on the same machine and library versions).
 
 Modules
-    ``params`` (the set, its recordings, their random parameters), ``scene`` (what a recording's frames
-    share), ``render`` (one frame: ray casting, shading, ground truth), ``write`` (files, and the set as
-    stage entries exported into the set folder).
+    ``params`` (the set, its recordings, their random parameters), ``phenomena`` (their in-vivo phenomena),
+    ``scene`` (what a recording's frames share), ``instrument`` (the shafts), ``render`` (one frame: ray
+    casting, shading, phenomena, ground truth), ``effects`` (the image-space phenomena as pure functions),
+    ``write`` (files, and the set as stage entries exported into the set folder).
 """
 from pipeline.synth.params import (
     DEFAULT,
@@ -45,6 +55,9 @@ from pipeline.synth.params import (
     DEPTH_RANGE_MM,
     FPS,
     GT_SCALE,
+    LEVELS,
+    SPLITS,
+    TISSUE_DEPTH_MM,
     VERSION,
     RecordingSpec,
     SceneParams,
@@ -53,7 +66,7 @@ from pipeline.synth.params import (
     manifest_text,
     recording_specs,
 )
-from pipeline.synth.render import draw_scene_params, render_ideal_pair
+from pipeline.synth.render import draw_scene_params, render_ideal_pair, render_observed_pair
 from pipeline.synth.scene import Scene, build_scene, rig_pose
 from pipeline.synth.write import (
     DONE_NAME,
@@ -67,8 +80,8 @@ from pipeline.synth.write import (
     write_recording,
 )
 
-__all__ = ["DEFAULT", "DEFAULT_OUT", "DEPTH_RANGE_MM", "DONE_NAME", "FPS", "GT_SCALE", "MANIFEST_NAME", "STAGE",
-           "VERSION", "RecordingSpec", "Scene", "SceneParams", "SynthConfig", "build_scene", "default_jobs",
-           "default_manifest_text", "draw_scene_params", "generate", "is_complete", "manifest_text",
-           "recording_specs", "recording_stage", "render_ideal_pair", "render_recording", "rig_pose",
-           "write_recording"]
+__all__ = ["DEFAULT", "DEFAULT_OUT", "DEPTH_RANGE_MM", "DONE_NAME", "FPS", "GT_SCALE", "LEVELS", "MANIFEST_NAME",
+           "SPLITS", "STAGE", "TISSUE_DEPTH_MM", "VERSION", "RecordingSpec", "Scene", "SceneParams", "SynthConfig",
+           "build_scene", "default_jobs", "default_manifest_text", "draw_scene_params", "generate", "is_complete",
+           "manifest_text", "recording_specs", "recording_stage", "render_ideal_pair", "render_observed_pair",
+           "render_recording", "rig_pose", "write_recording"]

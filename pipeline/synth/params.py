@@ -14,19 +14,26 @@ import numpy as np
 
 from pipeline.io import manifest
 
-VERSION = 2  # of the rendered recordings: bumped when the same settings would give other files
-GT_SCALE = 256
+VERSION = 3  # of the rendered recordings: bumped when the same settings would give other files
+GT_SCALE = 64  # stored disparity = round(px * 64): steps of 1/64 px (see docs/synthetic.md)
 FPS = 25.0
 DEFAULT_OUT = Path("data/synthetic")
-DEPTH_RANGE_MM = (40.0, 200.0)  # every rectified pixel of every frame lies in this range
+DEPTH_RANGE_MM = (15.0, 200.0)  # every rectified pixel of every frame lies in this range
+TISSUE_DEPTH_MM = (40.0, 200.0)  # the tissue and the far instrument lie in this range; a near-lens one nearer
+SPLITS = ("train", "val", "test")
+LEVELS = ("off", "moderate", "strong")  # in-vivo phenomena of a recording (see phenomena.py)
 _LAYOUT_CYCLE = ("side-by-side", "top-bottom", "separate")
 
 
 @dataclass(frozen=True)
 class SynthConfig:
-    """A synthetic set: ``recordings`` in all, of which the last ``val`` are validation recordings (model
-    selection on unseen scenes) and the one before them is the held-out test recording (when there are 2
-    or more); ``frames`` per recording at ``fps``, ``size = (width, height)`` of one view, ``seed``."""
+    """A synthetic set: ``recordings`` in all, ``frames`` per recording at ``fps``, ``size = (width, height)`` of
+    one view, ``seed``.
+
+    Splits: ``splits`` (one of ``SPLITS`` per recording) when given (``val`` is then unused); otherwise the
+    last ``val`` recordings are validation recordings (model selection on unseen scenes) and the one before
+    them is the held-out test recording (when there are 2 or more). Phenomena: ``levels`` (one of ``LEVELS`` per recording) when given;
+    otherwise test recordings are ``off`` (clean) and the others ``moderate``."""
 
     recordings: int = 9
     frames: int = 300
@@ -34,6 +41,8 @@ class SynthConfig:
     seed: int = 0
     fps: float = FPS
     val: int = 0
+    splits: tuple[str, ...] | None = None
+    levels: tuple[str, ...] | None = None
 
     def __post_init__(self):
         w, h = self.size
@@ -44,10 +53,20 @@ class SynthConfig:
                              f"(one train, one test), got {self.recordings}")
         if w < 32 or h < 16 or w % 2 or h % 2:
             raise ValueError(f"size must be even and at least 32x16, got {w}x{h}")
+        for name, values, allowed in (("splits", self.splits, SPLITS), ("levels", self.levels, LEVELS)):
+            if values is None:
+                continue
+            if len(values) != self.recordings or not set(values) <= set(allowed):
+                raise ValueError(f"{name} must give one of {', '.join(allowed)} for each of the "
+                                 f"{self.recordings} recordings, got {values}")
 
 
-# synth00-07 train, synth08 test, synth09 validation
-DEFAULT = SynthConfig(recordings=10, val=1)
+# synth00-07 train (moderate phenomena), synth08 the clean test recording, synth09, 11, 12 validation
+# (moderate), synth10 the hard test recording (phenomena at strength). Its ``val`` (unused beside ``splits``)
+# is what sets of other sizes take by default (``siamdepth synth --recordings N``).
+DEFAULT = SynthConfig(recordings=13, val=1,
+                      splits=("train",) * 8 + ("test", "val", "test", "val", "val"),
+                      levels=("moderate",) * 8 + ("off", "moderate", "strong", "moderate", "moderate"))
 
 
 @dataclass(frozen=True)
@@ -57,6 +76,7 @@ class RecordingSpec:
     layout: str
     split: str
     instrument: bool
+    phenomena: str = "off"  # one of LEVELS
 
     @property
     def videos(self) -> list[str]:
@@ -73,32 +93,43 @@ class RecordingSpec:
         return entry
 
 
-def recording_specs(cfg: SynthConfig) -> list[RecordingSpec]:
-    """Ids ``synth00``...; layouts cycle side-by-side / top-bottom / separate; the last ``cfg.val``
-    recordings are validation recordings and the one before them (when there are 2 or more) is the
-    side-by-side test recording; test, validation and every 4th recording have an instrument."""
-    specs = []
+def _default_splits(cfg: SynthConfig) -> list[str]:
     test_at = cfg.recordings - 1 - cfg.val if cfg.recordings >= 2 else None
-    for i in range(cfg.recordings):
-        test = i == test_at
-        split = "test" if test else "val" if test_at is not None and i > test_at else "train"
-        layout = "side-by-side" if test else _LAYOUT_CYCLE[i % 3]
-        specs.append(RecordingSpec(f"synth{i:02d}", i, layout, split, split != "train" or i % 4 == 3))
-    return specs
+    return ["test" if i == test_at else "val" if test_at is not None and i > test_at else "train"
+            for i in range(cfg.recordings)]
+
+
+def recording_specs(cfg: SynthConfig) -> list[RecordingSpec]:
+    """Ids ``synth00``...; splits and phenomena levels as ``SynthConfig`` says; layouts cycle side-by-side /
+    top-bottom / separate, test recordings are side-by-side; test, validation and every 4th recording have an
+    instrument."""
+    splits = list(cfg.splits) if cfg.splits is not None else _default_splits(cfg)
+    levels = list(cfg.levels) if cfg.levels is not None else ["off" if s == "test" else "moderate" for s in splits]
+    return [RecordingSpec(f"synth{i:02d}", i, "side-by-side" if split == "test" else _LAYOUT_CYCLE[i % 3], split,
+                          split != "train" or i % 4 == 3, level)
+            for i, (split, level) in enumerate(zip(splits, levels, strict=True))]
 
 
 def _split_counts(cfg: SynthConfig) -> str:
-    n = {k: sum(sp.split == k for sp in recording_specs(cfg)) for k in ("train", "test", "val")}
-    return f" ({', '.join(f'{v} {k}' for k, v in n.items() if v)})"
+    specs = recording_specs(cfg)
+    n = {k: sum(sp.split == k for sp in specs) for k in ("train", "test", "val")}
+    lv = {k: [sp.id for sp in specs if sp.phenomena == k] for k in LEVELS}
+    phen = "; phenomena " + ", ".join(f"{k}: {_id_list(v)}" for k, v in lv.items() if v)
+    return f" ({', '.join(f'{v} {k}' for k, v in n.items() if v)}{phen})"
+
+
+def _id_list(ids: list[str]) -> str:
+    return ids[0] if len(ids) == 1 else f"{len(ids)} recordings" if len(ids) > 3 else " ".join(ids)
 
 
 def _manifest_header(cfg: SynthConfig) -> str:
     w, h = cfg.size
     return (f"Synthetic stereo surgical recordings written by `siamdepth synth` (pipeline/synth, version "
-            f"{VERSION}):\n{cfg.recordings} recordings{_split_counts(cfg)} x {cfg.frames} frames at {cfg.fps:g} fps, "
+            f"{VERSION}):\n{cfg.recordings} recordings{_split_counts(cfg)}\nx {cfg.frames} frames at {cfg.fps:g} fps, "
             f"{w}x{h} per view, "
             f"seed {cfg.seed}. Videos are raw (distorted,\nunrectified); ground truth is rectified disparity x "
-            f"{GT_SCALE} (uint16, 0 = invalid) with occlusion masks.")
+            f"{GT_SCALE} (uint16, 0 = invalid) with occlusion masks.\nPhenomena (smoke, blur, low texture, "
+            f"near-lens instruments, flare, compression): docs/synthetic.md.")
 
 
 def manifest_text(cfg: SynthConfig, prefix: str = "") -> str:
@@ -134,6 +165,7 @@ class SceneParams:
     light: dict
     sensor: dict
     instrument: dict | None = None
+    phenomena: dict | None = None  # in-vivo phenomena and their strengths (phenomena.draw_phenomena); None = off
 
 
 def _rng(seed: int, index: int, stream: int, *more: int) -> np.random.Generator:

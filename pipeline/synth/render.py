@@ -1,17 +1,31 @@
-"""Rendering a frame: ray casting the tissue and the instrument, shading, tone curve, ground truth.
+"""Rendering a frame: ray casting the tissue and the instruments, shading, phenomena, tone curve, ground truth.
 
-Both views are cast in the rectified frame (``Scene``); ``_raw_from_canvas`` resamples the canvas into the
-raw (distorted, unrectified) views with sensor noise and vignetting; ``_gt`` turns the canvas depth into the
-rectified ground-truth disparities and occlusion masks. ``draw_scene_params`` redraws a recording's random
-parameters until a cheap depth probe over the sequence stays inside ``DEPTH_RANGE_MM``.
+Both views are cast in the rectified frame (``Scene``); ``observe`` applies the image-space phenomena (haze,
+defocus, motion blur, glare) on that canvas; ``_raw_from_canvas`` resamples it into the raw (distorted,
+unrectified) views with sensor noise and vignetting; ``_gt`` turns the canvas depth into the rectified
+ground-truth disparities and occlusion masks (of the sharp, haze-free frame). ``draw_scene_params`` redraws a
+recording's random parameters until a cheap depth probe over the sequence stays inside ``TISSUE_DEPTH_MM``.
 """
 from __future__ import annotations
+
+import dataclasses
 
 import cv2
 import numpy as np
 
-from pipeline.synth.params import DEPTH_RANGE_MM, RecordingSpec, SceneParams, SynthConfig, _draw_once, _rng
-from pipeline.synth.scene import _DEFORM_COARSE, Scene, _deform_coeffs, _sum_sines, build_scene, rig_pose
+from pipeline.io import calib
+from pipeline.synth import effects
+from pipeline.synth.instrument import _cast_instrument, _instrument_pose, _instruments
+from pipeline.synth.params import TISSUE_DEPTH_MM, RecordingSpec, SceneParams, SynthConfig, _draw_once, _rng
+from pipeline.synth.phenomena import draw_phenomena
+from pipeline.synth.scene import (
+    _DEFORM_COARSE,
+    Scene,
+    _calibration,
+    _deform_coeffs,
+    build_scene,
+    rig_pose,
+)
 
 _MARCH_STEPS = 12  # ray-march samples over the frame's height range, then regula falsi
 _REFINE_STEPS = 3
@@ -157,59 +171,6 @@ def _cast_tissue(scene: Scene, t: float, Rw: np.ndarray, C: np.ndarray, dx, dy):
     return depth.astype(np.float32), gx, gy, _gradient_at(scene, d, win, gx, gy)
 
 
-def _instrument_pose(p: SceneParams, t: float) -> tuple[np.ndarray, np.ndarray]:
-    """Tip position (rig frame, mm) and unit axis direction pointing from the tip back along the shaft."""
-    ins = p.instrument
-
-    def s(d):
-        return _sum_sines(d, t)
-
-    tip = np.array(ins["tip"]) + np.array([s(m) for m in ins["move"]])
-    phi, el = ins["phi"] + s(ins["swing"]), ins["elev"]
-    u = np.array([np.cos(phi) * np.cos(el), np.sin(phi) * np.cos(el), -np.sin(el)])
-    return tip, u
-
-
-def _cast_instrument(p: SceneParams, t: float, baseline: float, dx, dy):
-    """Closed-form intersection of the rays with the shaft: an infinite cylinder of radius ``r`` behind the
-    tip (axial coordinate >= 0) plus a sphere of radius ``r`` at the tip (the rounded end).
-
-    Rays as in ``_cast_tissue`` (rig frame, direction ``(dx, dy, 1)``, so the ray parameter is the depth).
-    Returns depth (2, ...) (inf where missed), the rig-frame normal as 3 arrays (2, ...) and the axial
-    coordinate along the shaft in mm (2, ...) (-1 on the tip sphere).
-    """
-    tip, u = _instrument_pose(p, t)
-    r = float(p.instrument["radius"])
-    du = dx * np.float32(u[0]) + dy * np.float32(u[1]) + np.float32(u[2])
-    dd = dx * dx + dy * dy + 1
-    a2 = 2 * np.maximum(dd - du * du, 1e-12)
-    depth, normal, axial = [], [[], [], []], []
-    for ov in (0.0, baseline):
-        w = np.array([ov, 0.0, 0.0]) - tip
-        wu = float(w @ u)
-        wp = (w - wu * u).astype(np.float32)
-        b = 2 * (dx * wp[0] + dy * wp[1] + wp[2])
-        disc = b * b - 2 * a2 * np.float32(wp @ wp - r * r)
-        s_cyl = (-b - np.sqrt(np.maximum(disc, 0))) / a2
-        t_ax = wu + s_cyl * du
-        s_cyl[(disc < 0) | (t_ax < 0) | (s_cyl <= 0)] = np.inf
-        w32 = w.astype(np.float32)
-        bs = 2 * (dx * w32[0] + dy * w32[1] + w32[2])
-        disc_s = bs * bs - 4 * dd * np.float32(w @ w - r * r)
-        s_sph = (-bs - np.sqrt(np.maximum(disc_s, 0))) / (2 * dd)
-        s_sph[(disc_s < 0) | (s_sph <= 0)] = np.inf
-        use_cyl = s_cyl <= s_sph
-        s = np.minimum(s_cyl, s_sph)
-        sf = np.where(np.isfinite(s), s, 0)
-        t_hit = np.where(use_cyl, wu + sf * du, 0)
-        for i, Pi in enumerate((ov + sf * dx, sf * dy, sf)):
-            normal[i].append((Pi - np.float32(tip[i]) - t_hit * np.float32(u[i])) / r)
-        depth.append(s)
-        axial.append(np.where(use_cyl, t_hit, -1))
-    return (np.stack(depth).astype(np.float32), [np.stack(c).astype(np.float32) for c in normal],
-            np.stack(axial).astype(np.float32))
-
-
 def _shade(scene: Scene, P, n, albedo, ks, shininess, specular: bool) -> np.ndarray:
     """Linear radiance (2, ..., 3) of surface points ``P`` with normals ``n`` (rig frame, each 3 arrays of
     shape (2, ...)): one light at the tip (B/2, 0, 0) with inverse-square and spot (cos^m off the optical
@@ -246,8 +207,9 @@ def _shade(scene: Scene, P, n, albedo, ks, shininess, specular: bool) -> np.ndar
 def _render_canvas(scene: Scene, t: float, specular: bool = True, dx=None, dy=None):
     """Both views at time ``t`` on the canvas (or on the given rig rays ``dx, dy``).
 
-    Returns linear RGB (2, Hc, Wc, 3), depth (2, Hc, Wc) in mm along the rectified optical axis, and the
-    instrument mask (2, Hc, Wc) (None without an instrument).
+    Returns linear RGB (2, Hc, Wc, 3), depth (2, Hc, Wc) in mm along the rectified optical axis, and what
+    each pixel sees (2, Hc, Wc) int8: 0 tissue, k the k-th of ``_instruments`` (None without an instrument).
+    With phenomena, specular highlights are ``flare.specular_gain`` stronger (they saturate).
     """
     dx = scene.dx if dx is None else dx
     dy = scene.dy if dy is None else dy
@@ -262,12 +224,12 @@ def _render_canvas(scene: Scene, t: float, specular: bool = True, dx=None, dy=No
     tex = _remap(scene.texture, gx * ratio, gy * ratio)
     albedo, ks = tex[..., :3], tex[..., 3]
     shininess = np.float32(p.light["shininess"])
-    front = None
-    if p.instrument is not None:
-        ins = p.instrument
-        d_ins, n_ins, axial = _cast_instrument(p, t, scene.baseline, dx, dy)
+    obj = np.zeros(depth.shape, np.int8) if _instruments(p) else None
+    for k, ins in enumerate(_instruments(p), 1):
+        d_ins, n_ins, axial = _cast_instrument(ins, t, scene.baseline, dx, dy)
         front = d_ins < depth
         if front.any():
+            obj[front] = k
             np.copyto(depth, d_ins, where=front)
             for i in range(3):
                 np.copyto(n[i], n_ins[i], where=front)
@@ -277,10 +239,75 @@ def _render_canvas(scene: Scene, t: float, specular: bool = True, dx=None, dy=No
             albedo = np.where(front[..., None], grey[..., None].astype(np.float32) * tint, albedo)
             ks = np.where(front, np.where(band, 0.3, 1.0) * np.float32(ins["ks"]), ks).astype(np.float32)
             shininess = np.where(front, np.float32(ins["shininess"]), shininess)
+    if p.phenomena is not None:
+        ks = ks * np.float32(p.phenomena["flare"]["specular_gain"])
     ov = np.array([0.0, scene.baseline], np.float32).reshape(2, *([1] * dx.ndim))
     P = (ov + depth * dx, depth * dy, depth)
     rgb = _shade(scene, P, n, albedo, ks, shininess, specular)
-    return rgb.astype(np.float32, copy=False), depth, front
+    return rgb.astype(np.float32, copy=False), depth, obj
+
+
+def observe(scene: Scene, t: float, rgb: np.ndarray, depth: np.ndarray, obj: np.ndarray | None) -> np.ndarray:
+    """The image-space phenomena on the canvas ``rgb (2, Hc, Wc, 3)`` (linear) at time ``t``, in the order the
+    light meets them: haze (the smoke layer in front of the tissue), then the optics over the exposure:
+    defocus, motion blur, the glare halo of the highlights. ``rgb`` itself without phenomena."""
+    ph = scene.params.phenomena
+    if ph is None:
+        return rgb
+    vel = _image_motion(scene, t, depth, obj, ph["motion"]["exposure"] / scene.params.fps)
+    hz, df, fl = ph["haze"], ph["defocus"], ph["flare"]
+    out = np.empty_like(rgb)
+    for v in range(2):
+        img = rgb[v]
+        if scene.smoke is not None:
+            img = effects.haze(img, _smoke_density(scene, t, v), hz["strength"], hz["colour"])
+        img = effects.defocus(img, effects.blur_circle(depth[v], df["aperture_mm"], df["focus_mm"], scene.f))
+        img = effects.motion_blur(img, vel[0, v], vel[1, v])
+        out[v] = effects.flare(img, fl["halo"], fl["halo_px"])
+    return out
+
+
+def _smoke_density(scene: Scene, t: float, view: int) -> np.ndarray:
+    """Haze density on view ``view``'s canvas at ``t``: the drifting pattern; the right view sees the layer
+    ``f B / depth`` px to the left (its parallax), so the two views' smoke differs."""
+    hz = scene.params.phenomena["haze"]
+    shift = view * scene.f * scene.baseline / hz["depth_mm"]
+    offsets = [(scene.x0 - vx * t + shift, scene.y0 - vy * t) for vx, vy in hz["drift_px_s"]]
+    return effects.smoke_density(scene.smoke, offsets, scene.smoke_threshold, scene.dx.shape)
+
+
+def _image_motion(scene: Scene, t: float, depth: np.ndarray, obj: np.ndarray | None, exposure: float) -> np.ndarray:
+    """Canvas px each pixel's scene point moves while the shutter is open (``t -/+ exposure / 2``), ``(2 [x, y],
+    2 [view], Hc, Wc)``: tissue points move with the rig (its deformation is slow and left out), instrument
+    points with their instrument."""
+    p = scene.params
+    dx, dy = scene.dx, scene.dy
+    ov = np.array([0.0, scene.baseline], np.float32).reshape(2, 1, 1)
+    P = np.stack([ov + depth * dx, depth * dy, depth])  # (3, 2, Hc, Wc) rig frame
+    ends = []
+    for te in (t - exposure / 2, t + exposure / 2):
+        Rw, C = rig_pose(p, t)
+        Rw2, C2 = rig_pose(p, te)
+        M = (Rw2.T @ Rw).astype(np.float32)  # rig(t) -> rig(te) for points fixed in the world
+        c = (Rw2.T @ (C - C2)).astype(np.float32)
+        Q = np.stack([M[i, 0] * P[0] + M[i, 1] * P[1] + M[i, 2] * P[2] + c[i] for i in range(3)])
+        for k, ins in enumerate(_instruments(p), 1):
+            sel = obj == k
+            if sel.any():
+                tip, u = _instrument_pose(ins, t)
+                tip2, u2 = _instrument_pose(ins, te)
+                Rm = _rotation_between(u, u2).astype(np.float32)
+                Q[:, sel] = Rm @ (P[:, sel] - tip.astype(np.float32)[:, None]) + tip2.astype(np.float32)[:, None]
+        ends.append(np.stack([scene.f * (Q[0] - ov) / Q[2], scene.f * Q[1] / Q[2]]))
+    return (ends[1] - ends[0]).astype(np.float32)
+
+
+def _rotation_between(u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """The smallest rotation taking unit vector ``u`` to unit vector ``v`` (Rodrigues)."""
+    k = np.cross(u, v)
+    c = float(u @ v)
+    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + K + K @ K / (1 + c)
 
 
 _LUT_MAX = 4.0  # linear radiance range of the tone curve's lookup table
@@ -332,6 +359,15 @@ def render_ideal_pair(scene: Scene, frame: int, specular: bool = True) -> dict:
     return _ideal_from_canvas(scene, rgb, depth)
 
 
+def render_observed_pair(scene: Scene, frame: int) -> dict:
+    """The rectified pair as the camera records it before the sensor (noise, vignetting) and the encoder:
+    ``render_ideal_pair`` with the image-space phenomena (flare halo, haze, defocus, motion blur) applied.
+    Same keys; the ground truth is the ideal pair's (the sharp, haze-free frame's)."""
+    t = frame / scene.params.fps
+    rgb, depth, obj = _render_canvas(scene, t)
+    return _ideal_from_canvas(scene, observe(scene, t, rgb, depth, obj), depth)
+
+
 def _ideal_from_canvas(scene: Scene, rgb: np.ndarray, depth: np.ndarray) -> dict:
     img = _to_srgb8(_crop(scene, rgb))
     gt = _gt(scene, depth)
@@ -368,22 +404,30 @@ def _probe_depth(scene: Scene, step: int = 8, n_frames: int = 9) -> tuple[float,
     for t in np.linspace(0, (p.frames - 1) / p.fps, n_frames):
         Rw, C = rig_pose(p, t)
         depth = _cast_tissue(scene, t, Rw, C, dx, dy)[0]
-        if p.instrument is not None:
-            depth = np.minimum(depth, _cast_instrument(p, t, scene.baseline, dx, dy)[0])
+        if p.instrument is not None:  # the near-lens one is placed by its disparity (phenomena.py)
+            depth = np.minimum(depth, _cast_instrument(p.instrument, t, scene.baseline, dx, dy)[0])
         zmin, zmax = min(zmin, float(depth.min())), max(zmax, float(depth.max()))
     return zmin, zmax
 
 
 def draw_scene_params(cfg: SynthConfig, spec: RecordingSpec, max_tries: int = 200) -> SceneParams:
     """Draw a recording's parameters; redraw (same random stream) until a cheap low-resolution depth probe
-    over the sequence stays inside 42-195 mm, so the rendered depth lies in ``DEPTH_RANGE_MM``."""
+    over the sequence stays inside 42-195 mm, so the rendered tissue depth lies in ``TISSUE_DEPTH_MM``.
+    The phenomena (``spec.phenomena``) come from a stream of their own, so a recording without them is the
+    same scene whatever the phenomena of the others."""
     rng = _rng(cfg.seed, spec.index, 0)
-    for _ in range(max_tries):
+    for attempt in range(max_tries):
         p = _draw_once(rng, cfg, spec)
+        if spec.phenomena != "off":
+            rect = calib.compute_rectification(_calibration(p), tuple(cfg.size), alpha=0.0)
+            f, baseline = float(rect.P1[0, 0]), float(-rect.P2[0, 3] / rect.P2[0, 0])
+            phen = draw_phenomena(_rng(cfg.seed, spec.index, 3, attempt), spec.phenomena, p.path["z0"],
+                                  cfg.frames / cfg.fps, f / cfg.size[0], baseline, cfg.size[0])
+            p = dataclasses.replace(p, phenomena=phen)
         scene = build_scene(p, texture=False)
         if scene is None:  # distortion not invertible over the image: redraw
             continue
         zmin, zmax = _probe_depth(scene)
-        if zmin >= DEPTH_RANGE_MM[0] + 2 and zmax <= DEPTH_RANGE_MM[1] - 5:
+        if zmin >= TISSUE_DEPTH_MM[0] + 2 and zmax <= TISSUE_DEPTH_MM[1] - 5:
             return p
-    raise RuntimeError(f"could not draw a scene inside {DEPTH_RANGE_MM} mm for {spec.id}")
+    raise RuntimeError(f"could not draw a scene inside {TISSUE_DEPTH_MM} mm for {spec.id}")

@@ -13,7 +13,8 @@ import numpy as np
 
 from pipeline.io import calib
 from pipeline.io.calib import StereoCalibration
-from pipeline.synth.params import DEPTH_RANGE_MM, SceneParams, _rodrigues
+from pipeline.synth import effects
+from pipeline.synth.params import TISSUE_DEPTH_MM, SceneParams, _rodrigues
 
 _DEFORM_COARSE = 4  # deformation fields live on a grid this many times coarser
 
@@ -41,6 +42,8 @@ class Scene:
     deform: np.ndarray  # (4, Ny/q, Nx/q, 3): coarse deformation fields (value, d/dX, d/dY), see _deform_coeffs
     hb: float = 0.0  # bound of |h| (mm)
     texture: np.ndarray | None = field(default=None, repr=False)  # (Nty, Ntx, 4): linear RGB albedo, ks
+    smoke: np.ndarray | None = field(default=None, repr=False)  # (2, N, N) drifting noise tiles of the haze
+    smoke_threshold: float = 0.0  # density = soft threshold of their mean at this value (sets the coverage)
 
     @property
     def size(self) -> tuple[int, int]:
@@ -93,6 +96,15 @@ def rig_pose(p: SceneParams, t: float) -> tuple[np.ndarray, np.ndarray]:
     pa = p.path
     C = np.array([s(pa["pos"][0]), s(pa["pos"][1]), s(pa["pos"][2]) - pa["z0"]])
     tilt = [pa["tilt"][0] + s(pa["rot"][0]), pa["tilt"][1] + s(pa["rot"][1])]
+    if p.phenomena is not None:  # hand tremor and quick there-and-back pans (motion blur)
+        mo = p.phenomena["motion"]
+        shake = s(mo["tremor"])
+        tilt = [tilt[0] + shake, tilt[1] + 0.7 * shake]
+        for pan in mo["pans"]:
+            u = (t - pan["t0"]) / pan["dur"]
+            if 0 < u < 1:
+                bump = np.sin(np.pi * u) ** 2
+                tilt = [tilt[0] + pan["angle"][0] * bump, tilt[1] + pan["angle"][1] * bump]
     roll = pa["roll"] + s(pa["rot"][2])
     cr, sr = np.cos(roll), np.sin(roll)
     Rz = np.array([[cr, -sr, 0], [sr, cr, 0], [0, 0, 1.0]])
@@ -187,7 +199,7 @@ def build_scene(p: SceneParams, texture: bool = True) -> Scene | None:
     if fp is None:
         return None
     lo, hi = fp
-    z_near = max(DEPTH_RANGE_MM[0], 0.75 * p.path["z0"] - hb)
+    z_near = max(TISSUE_DEPTH_MM[0], 0.75 * p.path["z0"] - hb)
     res_tex = max(0.8 * z_near / f, float((hi - lo).max()) / 2048)
     res_geo = 2 * res_tex
     q = _DEFORM_COARSE  # the fine grid is a whole number of coarse deformation cells
@@ -198,8 +210,48 @@ def build_scene(p: SceneParams, texture: bool = True) -> Scene | None:
                   (float(lo[0]), float(lo[1])), res_geo, res_tex, h0, g0, deform, hb)
     if texture:
         nty, ntx = int(np.ceil(ny * res_geo / res_tex)) + 1, int(np.ceil(nx * res_geo / res_tex)) + 1
-        scene.texture = _texture(p, (nty, ntx), res_tex)
+        scene.texture = _texture(p, (nty, ntx), res_tex, scene.grid_origin)
+        if p.phenomena is not None and p.phenomena["haze"] is not None:
+            scene.smoke, scene.smoke_threshold = _smoke_tiles(p.phenomena["haze"], w)
     return scene
+
+
+def _smoke_tiles(hz: dict, width: int) -> tuple[np.ndarray, float]:
+    """Two tiling noise fields for the haze and the threshold that leaves ``coverage`` of the image under smoke
+    (the quantile of their mean at zero drift)."""
+    rng = np.random.default_rng(hz["seed"])
+    size = 64 * int(np.ceil(max(4.0, 4 * hz["cell_px"] / 64)))  # several features per tile
+    tiles = np.stack([effects.periodic_noise(rng, size, hz["cell_px"]) for _ in range(2)])
+    mean = tiles.sum(0) / np.sqrt(2)
+    return tiles, float(np.quantile(mean, 1 - hz["coverage"])) - effects.SMOKE_RAMP / 2  # the ramp centred
+
+
+def _view_centre(p: SceneParams) -> tuple[float, float]:
+    """World (X, Y) where the rig's mean optical axis meets the tissue plane Z = 0."""
+    return -p.path["z0"] * np.tan(p.path["tilt"][1]), p.path["z0"] * np.tan(p.path["tilt"][0])
+
+
+def _pool_mask(p: SceneParams, X: np.ndarray, Y: np.ndarray) -> np.ndarray | None:
+    """Soft mask ``(ny, nx)`` in [0, 1] of the blood pool on the grid of world ``X (1, nx)``, ``Y (ny, 1)``
+    (a blob of wobbly outline, 1 mm soft edge), or None without one."""
+    pool = p.phenomena["texture"]["pool"] if p.phenomena is not None else None
+    if pool is None:
+        return None
+    xc, yc = _view_centre(p)
+    wob = pool["wobble"]
+    reach = pool["radius_mm"] * (1 + sum(abs(a) for a in wob["amp"])) + 1.0
+    cx, cy = xc + pool["centre"][0] * p.path["z0"], yc + pool["centre"][1] * p.path["z0"]
+    X, Y = X.ravel(), Y.ravel()
+    cols = np.flatnonzero(np.abs(X - cx) <= reach)  # work only on the pool's bounding box
+    rows = np.flatnonzero(np.abs(Y - cy) <= reach)
+    mask = np.zeros((Y.size, X.size), np.float32)
+    if cols.size and rows.size:
+        u, v = X[cols][None, :] - cx, Y[rows][:, None] - cy
+        ang = np.arctan2(v, u)
+        radius = pool["radius_mm"] * (1 + sum(a * np.cos(f * ang + ph) for a, f, ph in
+                                              zip(wob["amp"], wob["freq"], wob["phase"], strict=True)))
+        mask[np.ix_(rows, cols)] = np.clip((radius - np.sqrt(u * u + v * v)) / 1.0 + 0.5, 0, 1)
+    return mask
 
 
 def _geometry(p: SceneParams, shape, origin, res: float, hb: float):
@@ -213,7 +265,7 @@ def _geometry(p: SceneParams, shape, origin, res: float, hb: float):
         + 0.1 * _smooth_noise(rng, shape, 5 / res)
     h0 = s["relief"] * np.clip(relief / relief.std(), -4, 4)
     # folds are placed relative to the centre of what the camera sees
-    Xc, Yc = -p.path["z0"] * np.tan(p.path["tilt"][1]), p.path["z0"] * np.tan(p.path["tilt"][0])
+    Xc, Yc = _view_centre(p)
     span = p.path["z0"]
     for fd in s["folds"]:
         ca, sa = np.cos(fd["angle"]), np.sin(fd["angle"])
@@ -227,6 +279,11 @@ def _geometry(p: SceneParams, shape, origin, res: float, hb: float):
             prof = np.exp(-((d / fd["width"]) ** 2)) * (1 if fd["kind"] == "ridge" else -1)
         h0 = h0 + fd["height"] * prof * win
     h0 = np.clip(h0, -hb, hb).astype(np.float32)
+    pool = _pool_mask(p, X, Y)
+    if pool is not None:  # a liquid surface: flat at the level of the ground it fills
+        inside = pool > 0.5
+        level = float(np.quantile(h0[inside], 0.6)) if inside.any() else 0.0
+        h0 = (h0 * (1 - pool) + level * pool).astype(np.float32)
     # deformation fields on the coarse grid: coarse cell j is centred on fine cell (j + 0.5) q - 0.5, so that
     # cv2.resize by q (linear) puts the values back on the fine grid
     q = _DEFORM_COARSE
@@ -247,8 +304,9 @@ def _geometry(p: SceneParams, shape, origin, res: float, hb: float):
     return h0, _grad(h0, res), deform
 
 
-def _texture(p: SceneParams, shape, res: float) -> np.ndarray:
-    """World albedo (linear RGB) and specular strength, ``(ny, nx, 4)`` float32."""
+def _texture(p: SceneParams, shape, res: float, origin) -> np.ndarray:
+    """World albedo (linear RGB) and specular strength, ``(ny, nx, 4)`` float32; cell (0, 0) at world
+    ``origin``. With phenomena: pale fat, fascia and a blood pool (``_low_texture``)."""
     tx = p.texture
     rng = np.random.default_rng(tx["seed"])
     ny, nx = shape
@@ -271,10 +329,41 @@ def _texture(p: SceneParams, shape, res: float) -> np.ndarray:
     capil = np.clip(1 - np.abs(_smooth_noise(rng, shape, 4 / res)) / 0.12, 0, 1)
     capil *= 0.35 * np.clip(_smooth_noise(rng, shape, 15 / res) + 0.3, 0, 1)
     vmask = np.maximum(vmask, capil) * (1 - 0.7 * fat)
+    low = _low_texture(p, shape, res, origin, fat) if p.phenomena is not None else None
+    if low is not None:  # pale fascia hides the vessels under it
+        vmask = vmask * (1 - 0.85 * low["fascia"])
     col = col * (1 - vmask[..., None]) + np.array(tx["vessel"], np.float32) * vmask[..., None]
     wet = np.clip(0.5 + 0.6 * _smooth_noise(rng, shape, 12 / res), 0.05, 1.2)  # wet (shiny) and dry zones
     ks = p.light["ks"] * wet * (1 + 0.3 * fat)
+    if low is not None:
+        for m, c in ((low["fat"], low["fat_col"]), (low["fascia"], low["fascia_col"]), (low["pool"], low["pool_col"])):
+            col = col * (1 - m[..., None]) + c * m[..., None]
+        ks = ks * (1 + (low["sheen"] - 1) * low["pool"])
     return np.ascontiguousarray(np.concatenate([np.clip(col, 0, 1), ks[..., None]], -1), dtype=np.float32)
+
+
+def _low_texture(p: SceneParams, shape, res: float, origin, fat: np.ndarray) -> dict:
+    """Low-texture regions (masks in [0, 1] and their nearly uniform colours, ``(ny, nx, 3)``): pale fat (the
+    fat patches paler, their lobules faint), fascia (thin whitish sheets covering ``fascia`` of the area, a fifth of the tissue's contrast showing through) and a
+    blood pool (dark red, flat, wet: specular gain ``sheen``)."""
+    lt = p.phenomena["texture"]
+    rng = np.random.default_rng(lt["seed"])
+    faint = 1 + 0.015 * _smooth_noise(rng, shape, 3 / res)[..., None]  # what texture is left: very little
+    fat_col = np.array([0.86, 0.72, 0.45], np.float32) * faint
+    fascia_col = np.array([0.7, 0.5, 0.45], np.float32) * faint
+    fascia = np.zeros(shape, np.float32)
+    if lt["fascia"] > 0:
+        n = _smooth_noise(rng, shape, 18 / res)
+        thr = float(np.quantile(n[::4, ::4], 1 - lt["fascia"]))
+        fascia = 0.8 * np.clip((n - thr) / 0.3 + 0.5, 0, 1).astype(np.float32)  # thin: a fifth shows through
+    ny, nx = shape
+    X = (origin[0] + res * np.arange(nx, dtype=np.float32))[None, :]
+    Y = (origin[1] + res * np.arange(ny, dtype=np.float32))[:, None]
+    pool = _pool_mask(p, X, Y)
+    pool_col = np.array([0.24, 0.018, 0.02], np.float32) * faint
+    sheen = lt["pool"]["sheen"] if lt["pool"] is not None else 1.0
+    return {"fat": np.float32(lt["fat_pale"]) * fat, "fat_col": fat_col, "fascia": fascia, "fascia_col": fascia_col,
+            "pool": np.zeros(shape, np.float32) if pool is None else pool, "pool_col": pool_col, "sheen": sheen}
 
 
 def _vessel_mask(rng: np.random.Generator, shape, res: float, density: float) -> np.ndarray:

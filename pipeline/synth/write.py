@@ -39,7 +39,7 @@ from pipeline.synth.params import (
     manifest_text,
     recording_specs,
 )
-from pipeline.synth.render import _crop, _gt, _raw_from_canvas, _render_canvas, draw_scene_params
+from pipeline.synth.render import _crop, _gt, _raw_from_canvas, _render_canvas, draw_scene_params, observe
 from pipeline.synth.scene import build_scene
 
 STAGE = "synth"
@@ -59,15 +59,20 @@ def recording_stage(cfg: SynthConfig, spec: RecordingSpec) -> cache.Stage:
     return cache.Stage(STAGE, VERSION, params, {}, tuple(recording_files(spec)))
 
 
+_CRF = 18  # H.264 quality of recordings without phenomena (nearly lossless)
+
+
 def _save_npz(path: Path, arrays: dict) -> None:
-    """``np.savez_compressed`` layout with fixed zip timestamps (byte-identical for identical arrays)."""
+    """``np.savez_compressed`` layout with fixed zip timestamps (byte-identical for identical arrays); deflate
+    level 6: on the disparity maps about a fifth smaller than level 3 for twice its CPU time (about 1 s more
+    per 300-frame recording; figures in docs/synthetic.md)."""
     with zipfile.ZipFile(path, "w", compression=zipfile.ZIP_DEFLATED) as zf:
         for name, arr in arrays.items():
             info = zipfile.ZipInfo(name + ".npy", date_time=(1980, 1, 1, 0, 0, 0))
             info.compress_type = zipfile.ZIP_DEFLATED
             buf = io.BytesIO()
             np.lib.format.write_array(buf, np.asanyarray(arr), allow_pickle=False)
-            zf.writestr(info, buf.getvalue(), compresslevel=3)
+            zf.writestr(info, buf.getvalue(), compresslevel=6)
 
 
 def write_recording(cfg: SynthConfig, spec: RecordingSpec, folder: Path, on_frame=None, noise: bool = True,
@@ -79,13 +84,15 @@ def write_recording(cfg: SynthConfig, spec: RecordingSpec, folder: Path, on_fram
     scene = build_scene(params)
     w, h = cfg.size
     calib.write_calibration_yaml(folder / "calib.yaml", scene.calib)
-    writers = [VideoWriter(folder / v, cfg.fps, crf=18, threads=1) for v in spec.videos]
+    crf = params.phenomena["h264"]["crf"] if params.phenomena is not None else _CRF
+    writers = [VideoWriter(folder / v, cfg.fps, crf=crf, threads=1) for v in spec.videos]
     gt = {k: np.zeros((cfg.frames, h, w), np.uint16 if k in ("left", "right") else bool)
           for k in ("left", "right", "occ_left", "occ_right")}
     zmin, zmax, dmin, dmax, occ_frac, ins_frac = np.inf, -np.inf, np.inf, -np.inf, 0.0, 0.0
     try:
         for i in range(cfg.frames):
-            rgb, depth, front = _render_canvas(scene, i / cfg.fps)
+            rgb, depth, obj = _render_canvas(scene, i / cfg.fps)
+            rgb = observe(scene, i / cfg.fps, rgb, depth, obj)
             left, right = _raw_from_canvas(scene, rgb, i, noise=noise, vignette=vignette)
             if spec.layout == "side-by-side":
                 writers[0].write(np.concatenate([left, right], 1))
@@ -101,8 +108,8 @@ def write_recording(cfg: SynthConfig, spec: RecordingSpec, folder: Path, on_fram
             zmin, zmax = min(zmin, float(g["depth"].min())), max(zmax, float(g["depth"].max()))
             dmin, dmax = min(dmin, float(g["disp"].min())), max(dmax, float(g["disp"].max()))
             occ_frac += float(g["occ"][0].mean()) / cfg.frames
-            if front is not None:
-                ins_frac += float(_crop(scene, front)[0].mean()) / cfg.frames
+            if obj is not None:
+                ins_frac += float((_crop(scene, obj)[0] > 0).mean()) / cfg.frames
             if on_frame is not None:
                 on_frame(1)
     finally:
@@ -114,7 +121,8 @@ def write_recording(cfg: SynthConfig, spec: RecordingSpec, folder: Path, on_fram
         "layout": spec.layout, "files": spec.videos + ["calib.yaml", "gt_disparity.npz"],
         "frames": cfg.frames, "fps": cfg.fps, "view_size": list(cfg.size),
         "rectified": {"focal_px": scene.f, "baseline_mm": scene.baseline, "cx": scene.cx, "cy": scene.cy},
-        "depth_range_mm": [zmin, zmax], "disparity_range_px": [dmin, dmax],
+        "depth_range_mm": [zmin, zmax], "disparity_range_px": [dmin, dmax], "max_disparity_frac": dmax / w,
+        "phenomena": spec.phenomena, "h264": {"crf": crf, "kbit_s": _kbit_s(folder, spec, cfg)},
         "occluded_fraction_left": occ_frac, "instrument_fraction_left": ins_frac,
         "gt": {"file": "gt_disparity.npz", "scale": GT_SCALE, "invalid": 0,
                "convention": "left (x,y) seen in right at (x-d,y); right (x,y) seen in left at (x+d,y)"},
@@ -122,6 +130,11 @@ def write_recording(cfg: SynthConfig, spec: RecordingSpec, folder: Path, on_fram
     }
     (folder / "scene.json").write_text(json.dumps(info, indent=1, sort_keys=True) + "\n")
     return info
+
+
+def _kbit_s(folder: Path, spec: RecordingSpec, cfg: SynthConfig) -> float:
+    """The video's mean bitrate (both views, kbit/s)."""
+    return round(sum((folder / v).stat().st_size for v in spec.videos) * 8 / 1000 / (cfg.frames / cfg.fps), 1)
 
 
 def render_recording(cfg: SynthConfig, spec: RecordingSpec, on_frame=None) -> cache.StageResult:
