@@ -33,14 +33,18 @@ def periodic_noise(rng: np.random.Generator, size: int, cell: float) -> np.ndarr
     return ((n - n.mean()) / (n.std() + 1e-12)).astype(np.float32)
 
 
-def smoke_density(tiles: np.ndarray, offsets, threshold: float, shape: tuple[int, int]) -> np.ndarray:
+def smoke_density(tiles: np.ndarray, offsets, threshold: float, shape: tuple[int, int], sub: int = 4) -> np.ndarray:
     """Smoke density ``(H, W)`` in [0, 1]: the mean of the drifting noise ``tiles (2, N, N)`` sampled at
-    pixel ``+ offsets[i]`` (px, wrapped), soft-thresholded at ``threshold`` (a higher one: less smoke)."""
+    pixel ``+ offsets[i]`` (px, wrapped), soft-thresholded at ``threshold`` (a higher one: less smoke).
+    Computed on a grid ``sub`` times coarser and resized (the smoke is smooth: 16x fewer samples)."""
     h, w = shape
-    xs, ys = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
-    n = sum(cv2.remap(t, xs + np.float32(o[0]), ys + np.float32(o[1]), cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP)
+    hs, ws = -(-h // sub), -(-w // sub)
+    sx, sy = w / ws, h / hs  # coarse pixel j covers canvas (j + 0.5) s - 0.5, as cv2.resize maps it back
+    n = sum(cv2.warpAffine(t, np.float32([[sx, 0, 0.5 * sx - 0.5 + o[0]], [0, sy, 0.5 * sy - 0.5 + o[1]]]),
+                           (ws, hs), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_WRAP)
             for t, o in zip(tiles, offsets, strict=True)) / np.sqrt(len(tiles))
-    return np.clip((n - np.float32(threshold)) / np.float32(SMOKE_RAMP), 0, 1)
+    coarse = np.clip((n - np.float32(threshold)) / np.float32(SMOKE_RAMP), 0, 1)
+    return cv2.resize(coarse, (w, h), interpolation=cv2.INTER_LINEAR)
 
 
 def blur_circle(depth: np.ndarray, aperture_mm: float, focus_mm: float, focal_px: float) -> np.ndarray:
@@ -96,11 +100,12 @@ def flare(rgb: np.ndarray, halo: float, halo_px: float, threshold: float = 1.0) 
     """Veiling glare around highlights: the radiance above ``threshold`` (linear; the tone curve saturates
     from about 1.7), blurred ``halo_px`` wide and scaled by ``halo``, added in white. Computed at a quarter
     of the resolution (the halo is smooth)."""
-    excess = np.maximum(rgb.mean(-1) - np.float32(threshold), 0)
-    if not excess.any() or halo <= 0:
+    h, w = rgb.shape[:2]
+    lum = cv2.transform(rgb, np.full((1, 3), 1 / 3, np.float32))  # (H, W) mean of the channels
+    excess = cv2.max(cv2.subtract(lum, float(threshold)), 0.0)
+    if halo <= 0 or not excess.any():
         return rgb
-    h, w = excess.shape
-    small = cv2.resize(excess, (max(1, w // 4), max(1, h // 4)), interpolation=cv2.INTER_AREA)
+    small = cv2.resize(excess, (max(1, w // 4), max(1, h // 4)), interpolation=cv2.INTER_AREA)  # keeps the energy
     glow = cv2.GaussianBlur(small, (0, 0), max(halo_px / 4, 0.5), borderType=cv2.BORDER_REPLICATE)
     glow = cv2.resize(glow, (w, h), interpolation=cv2.INTER_LINEAR)
     return rgb + (np.float32(halo) * glow)[..., None]

@@ -254,7 +254,7 @@ def observe(scene: Scene, t: float, rgb: np.ndarray, depth: np.ndarray, obj: np.
     ph = scene.params.phenomena
     if ph is None:
         return rgb
-    vel = _image_motion(scene, t, depth, obj, ph["motion"]["exposure"] / scene.params.fps)
+    vel = _motion_field(scene, t, depth, obj, ph["motion"]["exposure"] / scene.params.fps)
     hz, df, fl = ph["haze"], ph["defocus"], ph["flare"]
     out = np.empty_like(rgb)
     for v in range(2):
@@ -276,12 +276,23 @@ def _smoke_density(scene: Scene, t: float, view: int) -> np.ndarray:
     return effects.smoke_density(scene.smoke, offsets, scene.smoke_threshold, scene.dx.shape)
 
 
-def _image_motion(scene: Scene, t: float, depth: np.ndarray, obj: np.ndarray | None, exposure: float) -> np.ndarray:
+def _motion_field(scene: Scene, t: float, depth: np.ndarray, obj: np.ndarray | None, exposure: float) -> np.ndarray:
+    """``_image_motion`` on every 2nd canvas pixel, resized back to the canvas (the motion is smooth; 4x less
+    work). ``(2, 2, Hc, Wc)``."""
+    sub = (slice(None), slice(None, None, 2), slice(None, None, 2))
+    v = _image_motion(scene, t, depth[sub], None if obj is None else obj[sub], exposure, step=2)
+    hc, wc = depth.shape[1:]
+    return np.stack([[cv2.resize(v[i, k], (wc, hc), interpolation=cv2.INTER_LINEAR) for k in range(2)]
+                     for i in range(2)])
+
+
+def _image_motion(scene: Scene, t: float, depth: np.ndarray, obj: np.ndarray | None, exposure: float,
+                  step: int = 1) -> np.ndarray:
     """Canvas px each pixel's scene point moves while the shutter is open (``t -/+ exposure / 2``), ``(2 [x, y],
-    2 [view], Hc, Wc)``: tissue points move with the rig (its deformation is slow and left out), instrument
-    points with their instrument."""
+    2 [view], ...)`` on every ``step``-th canvas pixel (``depth``, ``obj`` on that grid): tissue points move with
+    the rig (its deformation is slow and left out), instrument points with their instrument."""
     p = scene.params
-    dx, dy = scene.dx, scene.dy
+    dx, dy = scene.dx[::step, ::step], scene.dy[::step, ::step]
     ov = np.array([0.0, scene.baseline], np.float32).reshape(2, 1, 1)
     P = np.stack([ov + depth * dx, depth * dy, depth])  # (3, 2, Hc, Wc) rig frame
     ends = []
