@@ -97,9 +97,9 @@ def synth(out: Path | None, use_default: bool, recordings: int | None, frames: i
         out = synth_stage.DEFAULT_OUT
     try:
         n = recordings or d.recordings
-        cfg = synth_stage.SynthConfig(recordings=n, frames=frames or d.frames, size=size or d.size,
-                                      seed=d.seed if seed is None else seed,
-                                      val=(d.val if n >= d.val + 2 else 0) if val is None else val)
+        cfg = d if use_default else synth_stage.SynthConfig(  # the default's explicit splits and levels
+            recordings=n, frames=frames or d.frames, size=size or d.size, seed=d.seed if seed is None else seed,
+            val=(d.val if n >= d.val + 2 else 0) if val is None else val)
     except ValueError as e:
         hint = "'--val-recordings'" if "validation" in str(e) else "'--size'"
         raise click.BadParameter(str(e), param_hint=hint) from None

@@ -322,6 +322,17 @@ def test_cli_synth(run_cli, tmp_path):
     assert res.exit_code != 0 and "at least 4 recordings" in res.output and not (tmp_path / "bad").exists()
 
 
+def test_cli_synth_default_is_the_default_set(run_cli, tmp_path, monkeypatch):
+    """``--default`` renders ``synth.DEFAULT`` itself (its explicit splits and phenomena levels)."""
+    got = []
+    monkeypatch.setattr(synth, "generate", lambda cfg, out, **kw: got.append(cfg) or (Path(out) / "m.toml", True))
+    res = run_cli("synth", "--default", "--out", str(tmp_path / "set"))
+    assert res.exit_code == 0, res.output
+    assert got == [synth.DEFAULT]
+    specs = synth.recording_specs(got[0])
+    assert (specs[8].split, specs[8].phenomena, specs[10].split, specs[10].phenomena) == ("test", "off", "test", "strong")
+
+
 @pytest.mark.parametrize("args, code, text", [
     (("--default", "--seed", "2"), 1, "--default fixes all settings"),
     (("--size", "65x32"), 1, "even"),
