@@ -289,9 +289,9 @@ def test_cli_argument_checks(args, message, run_cli):
 
 
 def test_cli_distortion_choices_are_the_stages():
-    from pipeline import cli
+    from pipeline import cli_calibrate
 
-    assert cli._DISTORTION_MODELS == tuple(calibrate.DISTORTION_MODELS)
+    assert cli_calibrate._DISTORTION_MODELS == tuple(calibrate.DISTORTION_MODELS)
 
 
 # ----------------------------------------------------------------------------------------------
