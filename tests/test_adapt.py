@@ -348,3 +348,16 @@ def test_eval_adapt_adds_the_adapted_and_held_out_rows(rec, base_ckpt, tmp_path)
     again = evaluate.run_eval(manifest, "test", [base_ckpt], methods=["nets"], out_dir=tmp_path / "eval",
                               adapt_cfg=cfg, progress=False)
     assert again.reused and again.rows == report.rows
+
+
+def test_bench_times_the_chunk_after_the_warm_up(tmp_path):
+    from pipeline.bench import adapt as bench_adapt
+
+    cfg = bench_adapt.adapt_cfg(20)
+    assert (cfg.steps, cfg.eval_every) == (40, 20)
+    adapt.write_metrics(tmp_path / "metrics.csv", [{"step": 0}, {"step": 20, "seconds": 9.0},
+                                                   {"step": 40, "seconds": 4.0}])
+    assert bench_adapt.loop_steps_per_s(tmp_path) == 5.0  # 20 steps in 4 s; the 9-s warm-up chunk not counted
+    adapt.write_metrics(tmp_path / "metrics.csv", [{"step": 0}])
+    with pytest.raises(ValueError, match="no timed chunk"):
+        bench_adapt.loop_steps_per_s(tmp_path)

@@ -41,19 +41,21 @@ OUTS = ("config.json", "metrics.csv", "loss.png", "best.pt", "last.pt")
 METRIC_FIELDS = ("step", "loss", "l_l", "l_r", "l_c", "smooth", "lr", "seconds", "adapted_ssim", "adapted_epe_px",
                  "heldout_ssim", "heldout_epe_px")
 MAX_HOLDOUT = 0.5
-#: batches read ahead of the optimiser by a background thread (bounded: ~0.9 MB each at 192x96, batch 8).
+#: batches read ahead of the optimiser by a background thread (bounded: ~0.44 MB each at 192x96, batch 4).
 PREFETCH_BATCHES = 4
 
 
 @dataclass(frozen=True)
 class AdaptConfig:
     """Settings of one adaptation. ``eval_frames``: evenly spaced frames of each block measured every
-    ``eval_every`` steps (bounded work whatever the recording's length)."""
+    ``eval_every`` steps (bounded work whatever the recording's length). The defaults were chosen on the
+    validation recording synth09 (docs/experiments.md): batch 4 adapts as far per step as batch 8 at about
+    half the time per step."""
 
     steps: int = 400
     lr: float = 1e-3
     loss: str = "plus"
-    batch_size: int = 8
+    batch_size: int = 4
     seed: int = 0
     precision: str = "auto"
     holdout: float = 0.0
