@@ -339,7 +339,7 @@ def infer(video, right, layout, calib_path, rectified, checkpoint, out_dir, over
 @click.option("--holdout", type=float, default=None,
               help="Keep the trailing fraction F in (0, 0.5] of the frames out of adaptation, for measurement "
                    "only [default: 0, adapt on every frame].")
-@click.option("--batch-size", type=int, default=None, help="Pairs per step [default: 8].")
+@click.option("--batch-size", type=int, default=None, help="Pairs per step [default: 4].")
 @click.option("--seed", type=int, default=None, help="Seed of the frame draw [default: 0].")
 @click.option("--precision", type=click.Choice(["auto", "bf16", "fp32"]), default=None,
               help="Network precision [default: auto].")
