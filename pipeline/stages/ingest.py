@@ -371,7 +371,7 @@ def _check_gt(path: Path, view_size: tuple[int, int], need: int) -> dict:
                 raise SiamdepthError(f"ground-truth array '{k}' has {shape[0]} frames, the recording "
                                      f"needs {need}", path)
             if k in ("left", "right") and dtype != np.uint16:
-                raise SiamdepthError(f"ground-truth array '{k}' is {dtype}, expected uint16 (disparity x its "scale")",
+                raise SiamdepthError(f"ground-truth array '{k}' is {dtype}, expected uint16 (disparity x its 'scale')",
                                      path)
             shapes[k] = (shape, dtype)
         scale = GT_SCALE
