@@ -1,12 +1,15 @@
 """``siamdepth bench ...``: the benchmark commands (thin: each calls its ``pipeline.bench`` module)."""
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import click
 
 from pipeline.cli_options import SIZE, passive_omp
+
+#: every bench command's ``--json FILE``
+JSON_OPTION = click.option("--json", "json_path", type=click.Path(dir_okay=False, path_type=Path), default=None,
+                           help="Also write the figures to this JSON file.")
 
 
 @click.group()
@@ -20,8 +23,7 @@ def bench() -> None:
 @click.option("--size", type=SIZE, default="192x96", show_default=True, help="Ingest output size WxH.")
 @click.option("--clip-size", type=SIZE, default="1280x512", show_default=True,
               help="Side-by-side frame size of the generated clip.")
-@click.option("--json", "json_path", type=click.Path(dir_okay=False, path_type=Path), default=None,
-              help="Also write the figures to this JSON file.")
+@JSON_OPTION
 def bench_ingest_cmd(frames: int, size: tuple[int, int], clip_size: tuple[int, int],
                      json_path: Path | None) -> None:
     """Bare PyAV decode vs ingest frames/s, and peak memory for a clip and a 4x longer one."""
@@ -34,8 +36,7 @@ def bench_ingest_cmd(frames: int, size: tuple[int, int], clip_size: tuple[int, i
 @bench.command("adapt")
 @click.option("--frames", type=click.IntRange(min=16), default=120, show_default=True,
               help="Frames of the short clip (the long one has 4x as many).")
-@click.option("--json", "json_path", type=click.Path(dir_okay=False, path_type=Path), default=None,
-              help="Also write the figures to this JSON file.")
+@JSON_OPTION
 def bench_adapt_cmd(frames: int, json_path: Path | None) -> None:
     """Adapt loop steps/s vs model-only fwd+bwd (ratio), peak memory for a clip and a 4x longer one."""
     passive_omp()
@@ -55,12 +56,11 @@ def bench_adapt_cmd(frames: int, json_path: Path | None) -> None:
               help="Steps per trial at width 1.0.")
 @click.option("--trials", type=click.IntRange(min=1), default=2, show_default=True,
               help="Alternating trials of each measurement (the best is kept).")
-@click.option("--json", "json_path", type=click.Path(dir_okay=False, path_type=Path), default=None,
-              help="Also write the figures to this JSON file.")
+@JSON_OPTION
 def bench_train_cmd(config_name, dataset_dir, steps, wide_steps, trials, json_path) -> None:
     """Model-only step vs the real training loop, pairs/s and their ratio (target >= 0.9)."""
 
-    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # as `siamdepth train` (see there)
+    passive_omp()  # as `siamdepth train`
 
     from pipeline.bench import train as bench_train
 
@@ -71,8 +71,7 @@ def bench_train_cmd(config_name, dataset_dir, steps, wide_steps, trials, json_pa
 @bench.command("bulk")
 @click.option("--frames", type=click.IntRange(min=16), default=100, show_default=True,
               help="Frames of each of the 4 generated recordings.")
-@click.option("--json", "json_path", type=click.Path(dir_okay=False, path_type=Path), default=None,
-              help="Also write the figures to this JSON file.")
+@JSON_OPTION
 def bench_bulk_cmd(frames: int, json_path: Path | None) -> None:
     """infer of 4 recordings with the local and the Ray engine: both wall times and their ratio (Ray's overhead)."""
     passive_omp()
