@@ -58,7 +58,7 @@ def cli(ctx: click.Context, cache_dir: Path | None, debug: bool) -> None:
               help="Folder to write the recordings and their manifest (synthetic.toml) into "
                    "[default with --default: data/synthetic, where data_manifests/synthetic.toml points].")
 @click.option("--default", "use_default", is_flag=True,
-              help="The default set (version 3): 8 training recordings, 2 test (synth08 clean, synth10 with "
+              help="The default set (version 4): 8 training recordings, 2 test (synth08 clean, synth10 with "
                    "the in-vivo phenomena at strength) and 3 validation recordings (synth09, 11, 12), 300 frames "
                    "at 25 fps, 384x192 per view, seed 0 (what `make synth` writes into data/synthetic).")
 @click.option("--recordings", type=click.IntRange(1, 100), default=None,

@@ -1,4 +1,4 @@
-"""Synthetic set version 3's in-vivo phenomena: each acts as stated (haze, motion blur, defocus, low texture,
+"""Synthetic set version 3 and 4's in-vivo phenomena: each acts as stated (haze, motion blur, defocus, low texture,
 near-lens instrument, flare, compression), and the ground truth stays exact with every one of them on."""
 from __future__ import annotations
 
@@ -97,6 +97,27 @@ def test_smoke_drifts_and_differs_between_views(strong_scene):
     later = render._smoke_density(strong_scene, 1.0, 0)
     assert np.abs(later - d0).mean() > 0.02  # it drifts
 
+
+
+def test_strong_haze_leaves_the_tissue_the_photometric_optimum():
+    """The hard test recording's dense haze (strength 0.6 over 70 %) costs a matcher some accuracy but is no
+    surface of its own: SGBM still finds the tissue the GT holds (here about 2.2 px against 1.5 without the
+    smoke; the smoke's own parallax is some 13 px more than the tissue's). Version 3's fine-grained layer at
+    0.4 z0 was one: SGBM followed it, 15-24 px off the GT where it was 1 px with the smoke removed."""
+    from pipeline import baselines
+    spec = synth.recording_specs(synth.DEFAULT)[10]
+    sc = synth.build_scene(synth.draw_scene_params(synth.DEFAULT, spec))
+    w, h = synth.DEFAULT.size
+    sgbm = baselines.SGBM(baselines.default_num_disparities(w), (w, h))
+
+    def epe() -> float:
+        obs = render.render_observed_pair(sc, 120)
+        ok = ~obs["occ_left"]
+        return float(np.abs(sgbm(obs["left"], obs["right"])[0] - obs["disp_left"])[ok].mean())
+
+    hazy = epe()
+    sc.smoke = None
+    assert hazy < epe() + 1.5
 
 # --- motion blur -------------------------------------------------------------------------------------
 def _grad_energy(img: np.ndarray) -> tuple[float, float]:

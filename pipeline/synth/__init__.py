@@ -10,7 +10,7 @@ What a recording is
     of the tissue; surfaces are composited by nearest depth. Sensor noise and vignetting are applied to the
     raw images.
 
-In-vivo phenomena (version 3; ``phenomena``, ``effects``, ``docs/synthetic.md``)
+In-vivo phenomena (version 3, strong haze diffuse since version 4; ``phenomena``, ``effects``, ``docs/synthetic.md``)
     Per recording a level (``off`` / ``moderate`` / ``strong``) and strengths drawn from ``(seed, index)``:
     drifting smoke with its own parallax, motion blur (camera tremor and pans, instrument motion), defocus
     away from a focal depth, low-texture regions (pale fat, fascia, a flat wet blood pool), an instrument

@@ -55,9 +55,9 @@ def draw_phenomena(rng: np.random.Generator, level: str, z0: float, duration: fl
         speed = rng.uniform(4, 20, 2) * s
         grey = rng.uniform(0.3, 0.5)
         haze = {"strength": pick(0.15, 0.4, 0.6), "coverage": pick(0.2, 0.5, 0.7),
-                "colour": (grey * np.array([1.0, 0.96, 0.92])).tolist(), "depth_mm": z0 * rng.uniform(0.4, 0.7),
+                "colour": (grey * np.array([1.0, 0.96, 0.92])).tolist(), "depth_mm": z0 * pick(0.4, 0.7, 0.7),
                 "drift_px_s": [[float(v * np.cos(a)), float(v * np.sin(a))] for v, a in zip(speed, ang, strict=True)],
-                "cell_px": rng.uniform(25, 50) * s, "seed": int(rng.integers(2**31))}
+                "cell_px": pick(25, 50, 120) * s, "seed": int(rng.integers(2**31))}  # strong: diffuse haze
     pans = []
     if on("pans"):
         for _ in range(3 if strong else int(rng.integers(1, 3))):
