@@ -2,9 +2,9 @@
 
 synth (data/synthetic) -> dataset (ingest + shards) -> train Basic then Siamese (``cpu-default-basic``,
 ``cpu-default``) -> infer on the held-out recordings with the Siamese run's ``best.pt``, named explicitly ->
-eval (Table 2: the matchers, Siamese and Basic, and each network adapted to the test recording by the
-self-supervised loss: ``+adapt`` on all its frames, ``+adapt (held-out block)`` measured on its last quarter,
-never adapted on). Every stage is cached, so a second run only prints the
+eval (Table 2: the matchers, Siamese and Basic, and the Siamese network adapted to each test recording by
+the self-supervised loss: ``+adapt`` on all its frames, ``+adapt (held-out block)`` measured on its last
+quarter, never adapted on; ``siamdepth eval --adapt`` adapts every network). Every stage is cached, so a second run only prints the
 results. Nothing here knows a path of its own: each stage's public function returns its output folder and
 this module hands it to the next one.
 """
@@ -26,7 +26,7 @@ DEFAULT_PAIRS = 4000  # the synthetic set has ~2,400 training frames; more pairs
 BASIC, SIAMESE = "cpu-default-basic", "cpu-default"
 TRAIN_CONFIGS = (BASIC, SIAMESE)  # training order
 EVAL_CONFIGS = (SIAMESE, BASIC)  # Table 2's network rows, in this order
-ADAPT = AdaptConfig()  # each network adapted to each test recording (the +adapt rows)
+ADAPT = AdaptConfig()  # the Siamese network adapted to each test recording (the +adapt rows)
 
 Log = Callable[[str], None]
 
@@ -79,5 +79,5 @@ def run(pairs: int = DEFAULT_PAIRS, seed: int = 0, log: Log = print) -> DemoResu
 
     log("== 5/5 eval: Table 2 on the held-out recordings")
     report = evaluate.run_eval(DEFAULT_MANIFEST, "test", [runs[n] / "best.pt" for n in EVAL_CONFIGS], log=log,
-                               adapt_cfg=ADAPT)
+                               adapt_cfg=ADAPT, adapt_checkpoints=[runs[SIAMESE] / "best.pt"])
     return DemoResult(dataset, runs, infer_outs, report.out_dir, report.markdown, time.time() - t0)

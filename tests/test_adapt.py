@@ -350,6 +350,15 @@ def test_eval_adapt_adds_the_adapted_and_held_out_rows(rec, base_ckpt, tmp_path)
     assert again.reused and again.rows == report.rows
 
 
+
+def test_eval_adapts_only_networks_it_evaluates(base_ckpt, tmp_path):
+    from pipeline.stages import evaluate
+
+    with pytest.raises(SiamdepthError, match="other.pt.*not among the evaluated checkpoints"):
+        evaluate.run_eval(tmp_path / "m.toml", "test", [base_ckpt], methods=["nets"], out_dir=tmp_path / "eval",
+                          adapt_cfg=CFG, adapt_checkpoints=[tmp_path / "other.pt"], progress=False)
+    assert not (tmp_path / "eval").exists()
+
 def test_bench_times_the_chunk_after_the_warm_up(tmp_path):
     from pipeline.bench import adapt as bench_adapt
 

@@ -372,7 +372,7 @@ def test_demo_trains_basic_then_siamese_infers_with_siamese_and_prints_table2(tm
     measured = [x["method"] for x in rows if x["source"] == "measured"]
     nets = [m.split("-")[0] + m[len(m.split("+")[0]):] for m in measured if m.split("-")[0] in ("Siamese", "Basic")]
     assert nets == ["Siamese", "Siamese+adapt", "Siamese+adapt (held-out block)",  # after the matchers
-                    "Basic", "Basic+adapt", "Basic+adapt (held-out block)"]
+                    "Basic"]  # the demo adapts the Siamese network only
     printed = [ln.split("|")[1].strip(" *") for ln in r.stdout.splitlines() if ln.startswith("| ")]
     assert set(measured) <= set(printed)  # Table 2 printed, the networks' own rows included
     (row,) = [x for x in rows if x["source"] == "measured" and x["method"].startswith("Siamese")

@@ -290,8 +290,14 @@ def holds_export(out: Path, entry: Path) -> bool:
 
 def prepare(manifest_path: Path, *, split: str, checkpoints: list[Path], methods: list[str],
             max_frames: int | None, stride: int, size: tuple[int, int] | None, device, batch_size: int,
-            n_qualitative: int, progress: bool, log: Log, adapt_cfg=None) -> EvalSetup:
-    """Load the networks, resolve size, device and precision, ingest the test set, build the matchers."""
+            n_qualitative: int, progress: bool, log: Log, adapt_cfg=None,
+            adapt_checkpoints: list[Path] | None = None) -> EvalSetup:
+    """Load the networks, resolve size, device and precision, ingest the test set, build the matchers.
+    ``adapt_cfg`` adds the adapted rows of each network in ``adapt_checkpoints`` (default: every one)."""
+    adapt_these = checkpoints if adapt_checkpoints is None else [Path(c) for c in adapt_checkpoints]
+    if adapt_cfg is not None and not set(adapt_these) <= set(checkpoints):
+        raise SiamdepthError(f"adapt_checkpoints {sorted(map(str, set(adapt_these) - set(checkpoints)))} are not "
+                             "among the evaluated checkpoints")
     dev = pick_device(device)
     precision = pick_precision(dev, "auto")
     if "nets" in methods and not checkpoints:
@@ -304,18 +310,21 @@ def prepare(manifest_path: Path, *, split: str, checkpoints: list[Path], methods
         raise SiamdepthError(f"the networks need sides divisible by 32, got {eval_size[0]}x{eval_size[1]}")
     test_set = load_test_set(manifest_path, split, eval_size, stride, max_frames, progress, log)
     qual = eval_report.qualitative_frames(sum(len(r.indices) for r in test_set), n_qualitative)
+    adapted = [net for c, net in zip(checkpoints, nets, strict=True) if c in adapt_these] if nets else []
     runnable, unavailable = [], []
     for m in methods:
         if m == "nets":
             for net in nets:
-                runnable += [net, *adapted_methods(net, test_set, adapt_cfg, dev, progress, log)]
+                runnable += [net, *adapted_methods(net, test_set, adapt_cfg if net in adapted else None, dev,
+                                                   progress, log)]
             continue
         try:
             runnable.append(eval_methods.MatcherMethod(baselines.make_matcher(m, eval_size)))
         except baselines.BaselineUnavailable as e:
             log(f"note: {m}: not available ({e})")
             unavailable.append((m, str(e)))
-    adapt = None if adapt_cfg is None else {**dataclasses.asdict(adapt_cfg), "heldout_row": HELDOUT}
+    adapt = None if adapt_cfg is None else {**dataclasses.asdict(adapt_cfg), "heldout_row": HELDOUT,
+                                            "networks": [n.loaded.sha256 for n in adapted]}
     return EvalSetup(manifest_path, split, methods, runnable, unavailable, nets, eval_size, test_set, stride,
                      max_frames, qual, dev, precision, batch_size, adapt)
 
@@ -371,9 +380,10 @@ def run_eval(manifest_path: str | Path, split: str = "test", checkpoints: list[s
              size: tuple[int, int] | None = None, out_dir: str | Path | None = None,
              device: str | torch.device | None = None, batch_size: int = NET_BATCH,
              n_qualitative: int = eval_report.QUALITATIVE_FRAMES, progress: bool = True, log: Log | None = None,
-             adapt_cfg=None) -> EvalReport:
+             adapt_cfg=None, adapt_checkpoints: list[str | Path] | None = None) -> EvalReport:
     """Evaluate every method on the same held-out frames (cached stage) and export the Table 2 folder to
-    ``out_dir`` (default ``default_out(manifest_path)``); see the module docstring."""
+    ``out_dir`` (default ``default_out(manifest_path)``); see the module docstring. With ``adapt_cfg``, the
+    networks of ``adapt_checkpoints`` (default: all) also get their adapted rows."""
     log = log or (lambda s: None)
     manifest_path = Path(manifest_path)
     out = Path(out_dir) if out_dir is not None else default_out(manifest_path)
@@ -381,7 +391,8 @@ def run_eval(manifest_path: str | Path, split: str = "test", checkpoints: list[s
     cache.check_replaceable(out, _owned, WHAT)  # fail before the work, not after
     setup = prepare(manifest_path, split=split, checkpoints=[Path(c) for c in checkpoints], methods=methods,
                     max_frames=max_frames, stride=stride, size=size, device=device, batch_size=batch_size,
-                    n_qualitative=n_qualitative, progress=progress, log=log, adapt_cfg=adapt_cfg)
+                    n_qualitative=n_qualitative, progress=progress, log=log, adapt_cfg=adapt_cfg,
+                    adapt_checkpoints=None if adapt_checkpoints is None else [Path(c) for c in adapt_checkpoints])
     stage = setup.stage()
     results: list[MethodResult] = []
 
