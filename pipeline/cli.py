@@ -334,6 +334,8 @@ def infer(video, right, layout, calib_path, rectified, checkpoint, out_dir, over
               help="Base network [default: the latest Siamese training run].")
 @click.option("--steps", type=int, default=None, help="Optimiser steps [default: 400].")
 @click.option("--lr", type=float, default=None, help="Adam learning rate [default: 1e-3].")
+@click.option("--lr-schedule", "schedule", type=click.Choice(["constant", "cosine"]), default=None,
+              help="constant, or a half cosine from --lr to 0 over the steps [default: constant].")
 @click.option("--loss", type=click.Choice(["plus", "paper"]), default=None,
               help="Loss preset [default: plus = SSIM + L1, edge-aware smoothness, 4 scales].")
 @click.option("--holdout", type=float, default=None,
@@ -345,8 +347,8 @@ def infer(video, right, layout, calib_path, rectified, checkpoint, out_dir, over
               help="Network precision [default: auto].")
 @click.option("--device", default=None, help="torch device [default: cuda if available, else cpu].")
 @engine_options
-def adapt(video, right, layout, calib_path, rectified, manifest_path, split, checkpoint, steps, lr, loss, holdout,
-          batch_size, seed, precision, device, engine):
+def adapt(video, right, layout, calib_path, rectified, manifest_path, split, checkpoint, steps, lr, schedule, loss,
+          holdout, batch_size, seed, precision, device, engine):
     """Fine-tune a trained network on one recording by the paper's self-supervised loss (no labels).
 
     \b
@@ -358,8 +360,8 @@ def adapt(video, right, layout, calib_path, rectified, manifest_path, split, che
     last.pt) and prints it as the last line; `siamdepth infer VIDEO --adapt` adapts, then infers.
     Identical reruns reuse it; a killed run resumes.
     """
-    cfg = adapt_config(steps, lr=lr, loss=loss, holdout=holdout, batch_size=batch_size, seed=seed,
-                        precision=precision)
+    cfg = adapt_config(steps, lr=lr, schedule=schedule, loss=loss, holdout=holdout, batch_size=batch_size,
+                       seed=seed, precision=precision)
     if video is None and (manifest_path is None or any(x is not None for x in (right, layout, calib_path))
                           or rectified):
         raise SiamdepthError("give a VIDEO (file or recording id), or --manifest FILE alone to adapt to every "

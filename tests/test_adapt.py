@@ -370,3 +370,17 @@ def test_bench_times_the_chunk_after_the_warm_up(tmp_path):
     adapt.write_metrics(tmp_path / "metrics.csv", [{"step": 0}])
     with pytest.raises(ValueError, match="no timed chunk"):
         bench_adapt.loop_steps_per_s(tmp_path)
+
+
+def test_cosine_schedule_rates_per_chunk_and_bad_schedule():
+    cfg = adapt.AdaptConfig(steps=400, lr=1e-3, eval_every=100, schedule="cosine")
+    # chunk middles 50, 150, 250, 350 of 400 steps: lr (1 + cos(pi m / 400)) / 2
+    expect = [1e-3 * (1 + np.cos(np.pi * m / 400)) / 2 for m in (50, 150, 250, 350)]
+    assert [adapt.lr_at_chunk(cfg, c) for c in range(4)] == pytest.approx(expect, rel=1e-12)
+    assert adapt.lr_at_chunk(cfg, 0) == pytest.approx(0.9619e-3, abs=1e-7) and adapt.lr_at_chunk(cfg, 3) < 0.04e-3
+    assert adapt.lr_at_chunk(replace(cfg, schedule="constant"), 3) == 1e-3
+    # a last, shorter chunk (steps 300-350) takes the rate at its own middle, 325 of 350
+    short = replace(cfg, steps=350)
+    assert adapt.lr_at_chunk(short, 3) == pytest.approx(1e-3 * (1 + np.cos(np.pi * 325 / 350)) / 2, rel=1e-12)
+    with pytest.raises(SiamdepthError, match="unknown lr schedule 'step'"):
+        replace(cfg, schedule="step").validate()

@@ -20,6 +20,7 @@ autocast, tqdm), one call per ``eval_every`` steps; the measurements are ``model
 from __future__ import annotations
 
 import json
+import math
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -54,6 +55,7 @@ class AdaptConfig:
 
     steps: int = 400
     lr: float = 1e-3
+    schedule: str = "constant"  # or "cosine": lr_at_chunk
     loss: str = "plus"
     batch_size: int = 4
     seed: int = 0
@@ -67,6 +69,8 @@ class AdaptConfig:
             raise SiamdepthError(f"--steps must be at least 1, got {self.steps}", where)
         if not self.lr > 0:
             raise SiamdepthError(f"--lr must be positive, got {self.lr}", where)
+        if self.schedule not in SCHEDULES:
+            raise SiamdepthError(f"unknown lr schedule '{self.schedule}' (one of {', '.join(SCHEDULES)})", where)
         if self.loss not in LOSS_PRESETS:
             raise SiamdepthError(f"unknown loss preset '{self.loss}' (one of {', '.join(LOSS_PRESETS)})", where)
         if self.batch_size < 1 or self.eval_every < 1 or self.eval_frames < 1:
@@ -81,6 +85,20 @@ class AdaptConfig:
         from models.losses import LossConfig
 
         return getattr(LossConfig, self.loss)()
+
+
+SCHEDULES = ("constant", "cosine")
+
+
+def lr_at_chunk(cfg: AdaptConfig, chunk: int) -> float:
+    """The learning rate of chunk ``chunk`` (steps ``chunk * eval_every`` on): ``lr`` throughout (``constant``),
+    or ``lr`` times a half cosine from 1 to 0 over the run, taken at the chunk's middle step (of a shorter last
+    chunk too) and held for the chunk (``cosine``). A function of the chunk alone, so a resumed run picks the same rates up."""
+    if cfg.schedule == "constant":
+        return cfg.lr
+    start = chunk * cfg.eval_every
+    mid = start + min(cfg.eval_every, cfg.steps - start) / 2
+    return cfg.lr * 0.5 * (1 + math.cos(math.pi * mid / cfg.steps))
 
 
 def split_frames(n: int, holdout: float) -> tuple[np.ndarray, np.ndarray]:
@@ -303,6 +321,8 @@ def run_adaptation(inp: AdaptInput, cfg: AdaptConfig, work: Path, manifest: dict
     n_chunks = -(-cfg.steps // cfg.eval_every)
     for chunk in range(done // cfg.eval_every, n_chunks):
         steps = min(cfg.eval_every, cfg.steps - chunk * cfg.eval_every)
+        for group in optimizer.param_groups:
+            group["lr"] = lr_at_chunk(cfg, chunk)
         reader = FrameBatches(inp.frames, batch_rows(adapt_rows, cfg, chunk)[:steps])
         with Prefetched(reader, PREFETCH_BATCHES, "siamdepth-adapt-batches") as batches:
             stats = train_one_epoch(model, batches, optimizer, loss_cfg, inp.device, epoch=chunk, arch=arch,
