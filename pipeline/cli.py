@@ -68,11 +68,13 @@ def cli(ctx: click.Context, cache_dir: Path | None, debug: bool) -> None:
               help="How many of them are validation recordings (default 1 where there are at least 3 "
                    "recordings, else 0; --recordings 3 then gives 1 train, 1 test, 1 validation).")
 @click.option("--frames", type=click.IntRange(1, 100000), default=None, help="Frames per recording (default 300).")
+@click.option("--train-frames", type=click.IntRange(1, 100000), default=None,
+              help="Frames per training recording (default: --frames): more, shorter training scenes.")
 @click.option("--size", type=SIZE, default=None, help="Size of one view, WxH, even (default 384x192).")
 @click.option("--seed", type=int, default=None, help="Random seed (default 0); same seed, same files.")
 @click.option("--jobs", type=click.IntRange(1, 64), default=None,
               help="Recordings rendered in parallel processes (default: one per CPU core, at most 8).")
-def synth(out: Path | None, use_default: bool, recordings: int | None, frames: int | None,
+def synth(out: Path | None, use_default: bool, recordings: int | None, frames: int | None, train_frames: int | None,
           size: tuple[int, int] | None, seed: int | None, val: int | None, jobs: int | None) -> None:
     """Write synthetic stereo surgical recordings with ground-truth disparity.
 
@@ -87,8 +89,8 @@ def synth(out: Path | None, use_default: bool, recordings: int | None, frames: i
     """
     from pipeline import synth as synth_stage
 
-    given = {k: v for k, v in (("--recordings", recordings), ("--frames", frames), ("--size", size),
-                               ("--seed", seed), ("--val-recordings", val)) if v is not None}
+    given = {k: v for k, v in (("--recordings", recordings), ("--frames", frames), ("--train-frames", train_frames),
+                               ("--size", size), ("--seed", seed), ("--val-recordings", val)) if v is not None}
     if use_default and given:
         raise click.UsageError(f"--default fixes all settings; drop {', '.join(given)}")
     d = synth_stage.DEFAULT
@@ -100,7 +102,7 @@ def synth(out: Path | None, use_default: bool, recordings: int | None, frames: i
         n = recordings or d.recordings
         cfg = d if use_default else synth_stage.SynthConfig(  # the default's explicit splits and levels
             recordings=n, frames=frames or d.frames, size=size or d.size, seed=d.seed if seed is None else seed,
-            val=(d.val if n >= d.val + 2 else 0) if val is None else val)
+            val=(d.val if n >= d.val + 2 else 0) if val is None else val, train_frames=train_frames)
     except ValueError as e:
         hint = "'--val-recordings'" if "validation" in str(e) else "'--size'"
         raise click.BadParameter(str(e), param_hint=hint) from None

@@ -2,6 +2,7 @@
 into the set folder: reuse, killed runs, changed settings, hardlinks), manifest, CLI."""
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 from pathlib import Path
@@ -248,6 +249,30 @@ def test_changed_setting_renders_only_what_depends_on_it(tmp_path, monkeypatch, 
     assert made and not rendered and synth.is_complete(TINY, out)
     assert len(_entries(isolated_cache)[0]) == 4
 
+
+
+def test_train_frames_shortens_only_the_training_recordings(tmp_path, monkeypatch, isolated_cache):
+    """``train_frames`` renders the training recordings shorter and leaves the test recording (its files and
+    cache key) as it was; unset, the keys are those of ``frames`` alone (the default set keeps its keys)."""
+    out = tmp_path / "set"
+    synth.generate(TINY, out, progress=False)
+    real, rendered = synth.write.write_recording, []
+    monkeypatch.setattr(synth.write, "write_recording",
+                        lambda cfg, spec, folder, **kw: rendered.append(spec.id) or real(cfg, spec, folder, **kw))
+    short = dataclasses.replace(TINY, train_frames=2)
+    train, test = synth.recording_specs(short)
+    assert synth.write.recording_stage(short, test).key == synth.write.recording_stage(TINY, test).key
+    assert synth.write.recording_stage(short, train).key != synth.write.recording_stage(TINY, train).key
+    _, made = synth.generate(short, out, progress=False)
+    assert made and rendered == ["synth00"]
+    frames = {r.id: sum(1 for _ in video.iter_frames(r.video)) for r in manifest.load_manifest(out / "synthetic.toml")}
+    assert frames == {"synth00": 2, "synth01": 3}
+    assert json.loads((out / "synth00" / "scene.json").read_text())["frames"] == 2
+    with np.load(out / "synth00" / "gt_disparity.npz") as gt:
+        assert gt["left"].shape[0] == 2
+    assert "3 frames (2 per training recording)" in (out / "synthetic.toml").read_text()
+    with pytest.raises(ValueError, match="train_frames must be >= 1"):
+        dataclasses.replace(TINY, train_frames=0)
 
 def test_recording_folder_holding_a_users_file_is_refused(tmp_path, isolated_cache):
     out = tmp_path / "set"

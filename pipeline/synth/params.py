@@ -33,7 +33,9 @@ class SynthConfig:
     Splits: ``splits`` (one of ``SPLITS`` per recording) when given (``val`` is then unused); otherwise the
     last ``val`` recordings are validation recordings (model selection on unseen scenes) and the one before
     them is the held-out test recording (when there are 2 or more). Phenomena: ``levels`` (one of ``LEVELS`` per recording) when given;
-    otherwise test recordings are ``off`` (clean) and the others ``moderate``."""
+    otherwise test recordings are ``off`` (clean) and the others ``moderate``. ``train_frames``: frames of each
+    training recording when given (more, shorter training scenes for the same rendering time), else
+    ``frames`` like the others (``frames_of``)."""
 
     recordings: int = 9
     frames: int = 300
@@ -43,11 +45,14 @@ class SynthConfig:
     val: int = 0
     splits: tuple[str, ...] | None = None
     levels: tuple[str, ...] | None = None
+    train_frames: int | None = None
 
     def __post_init__(self):
         w, h = self.size
         if self.recordings < 1 or self.frames < 1:
             raise ValueError(f"recordings and frames must be >= 1, got {self.recordings}, {self.frames}")
+        if self.train_frames is not None and self.train_frames < 1:
+            raise ValueError(f"train_frames must be >= 1, got {self.train_frames}")
         if self.val < 0 or (self.val and self.recordings < self.val + 2):
             raise ValueError(f"{self.val} validation recordings need at least {self.val + 2} recordings "
                              f"(one train, one test), got {self.recordings}")
@@ -93,6 +98,11 @@ class RecordingSpec:
         return entry
 
 
+def frames_of(cfg: SynthConfig, spec: RecordingSpec) -> int:
+    """Frames of recording ``spec``: ``cfg.train_frames`` for a training recording when set, else ``cfg.frames``."""
+    return cfg.train_frames if cfg.train_frames is not None and spec.split == "train" else cfg.frames
+
+
 def _default_splits(cfg: SynthConfig) -> list[str]:
     test_at = cfg.recordings - 1 - cfg.val if cfg.recordings >= 2 else None
     return ["test" if i == test_at else "val" if test_at is not None and i > test_at else "train"
@@ -122,10 +132,16 @@ def _id_list(ids: list[str]) -> str:
     return ids[0] if len(ids) == 1 else f"{len(ids)} recordings" if len(ids) > 3 else " ".join(ids)
 
 
+def _frames_text(cfg: SynthConfig) -> str:
+    if cfg.train_frames is None or cfg.train_frames == cfg.frames:
+        return f"{cfg.frames} frames"
+    return f"{cfg.frames} frames ({cfg.train_frames} per training recording)"
+
+
 def _manifest_header(cfg: SynthConfig) -> str:
     w, h = cfg.size
     return (f"Synthetic stereo surgical recordings written by `siamdepth synth` (pipeline/synth, version "
-            f"{VERSION}):\n{cfg.recordings} recordings{_split_counts(cfg)}\nx {cfg.frames} frames at {cfg.fps:g} fps, "
+            f"{VERSION}):\n{cfg.recordings} recordings{_split_counts(cfg)}\nx {_frames_text(cfg)} at {cfg.fps:g} fps, "
             f"{w}x{h} per view, "
             f"seed {cfg.seed}. Videos are raw (distorted,\nunrectified); ground truth is rectified disparity x "
             f"{GT_SCALE} (uint16, 0 = invalid) with occlusion masks.\nPhenomena (smoke, blur, low texture, "
@@ -252,5 +268,5 @@ def _draw_once(rng: np.random.Generator, cfg: SynthConfig, spec: RecordingSpec) 
             "grey": rng.uniform(0.18, 0.3), "ks": rng.uniform(0.8, 1.3), "shininess": rng.uniform(30, 80),
             "band": rng.uniform(15, 30),
         }
-    return SceneParams(cfg.seed, spec.index, tuple(cfg.size), float(cfg.fps), cfg.frames,
+    return SceneParams(cfg.seed, spec.index, tuple(cfg.size), float(cfg.fps), frames_of(cfg, spec),
                        _draw_camera(rng, cfg.size), path, surface, texture, light, sensor, instrument)

@@ -16,7 +16,15 @@ import numpy as np
 from pipeline.io import calib
 from pipeline.synth import effects
 from pipeline.synth.instrument import _cast_instrument, _instrument_pose, _instruments
-from pipeline.synth.params import TISSUE_DEPTH_MM, RecordingSpec, SceneParams, SynthConfig, _draw_once, _rng
+from pipeline.synth.params import (
+    TISSUE_DEPTH_MM,
+    RecordingSpec,
+    SceneParams,
+    SynthConfig,
+    _draw_once,
+    _rng,
+    frames_of,
+)
 from pipeline.synth.phenomena import draw_phenomena
 from pipeline.synth.scene import (
     _DEFORM_COARSE,
@@ -433,7 +441,7 @@ def draw_scene_params(cfg: SynthConfig, spec: RecordingSpec, max_tries: int = 20
             rect = calib.compute_rectification(_calibration(p), tuple(cfg.size), alpha=0.0)
             f, baseline = float(rect.P1[0, 0]), float(-rect.P2[0, 3] / rect.P2[0, 0])
             phen = draw_phenomena(_rng(cfg.seed, spec.index, 3, attempt), spec.phenomena, p.path["z0"],
-                                  cfg.frames / cfg.fps, f / cfg.size[0], baseline, cfg.size[0])
+                                  frames_of(cfg, spec) / cfg.fps, f / cfg.size[0], baseline, cfg.size[0])
             p = dataclasses.replace(p, phenomena=phen)
         scene = build_scene(p, texture=False)
         if scene is None:  # distortion not invertible over the image: redraw

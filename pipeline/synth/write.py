@@ -36,6 +36,7 @@ from pipeline.synth.params import (
     VERSION,
     RecordingSpec,
     SynthConfig,
+    frames_of,
     manifest_text,
     recording_specs,
 )
@@ -55,7 +56,8 @@ def recording_files(spec: RecordingSpec) -> list[str]:
 def recording_stage(cfg: SynthConfig, spec: RecordingSpec) -> cache.Stage:
     """The cache entry of one recording: its files depend on the set's seed, frames, size and fps and on the
     recording's spec (id, index, layout, split, instrument), and read nothing."""
-    params = {"seed": cfg.seed, "frames": cfg.frames, "size": list(cfg.size), "fps": cfg.fps, "spec": asdict(spec)}
+    params = {"seed": cfg.seed, "frames": frames_of(cfg, spec), "size": list(cfg.size), "fps": cfg.fps,
+              "spec": asdict(spec)}
     return cache.Stage(STAGE, VERSION, params, {}, tuple(recording_files(spec)))
 
 
@@ -83,14 +85,15 @@ def write_recording(cfg: SynthConfig, spec: RecordingSpec, folder: Path, on_fram
     params = draw_scene_params(cfg, spec)
     scene = build_scene(params)
     w, h = cfg.size
+    n = params.frames  # frames_of(cfg, spec)
     calib.write_calibration_yaml(folder / "calib.yaml", scene.calib)
     crf = params.phenomena["h264"]["crf"] if params.phenomena is not None else _CRF
     writers = [VideoWriter(folder / v, cfg.fps, crf=crf, threads=1) for v in spec.videos]
-    gt = {k: np.zeros((cfg.frames, h, w), np.uint16 if k in ("left", "right") else bool)
+    gt = {k: np.zeros((n, h, w), np.uint16 if k in ("left", "right") else bool)
           for k in ("left", "right", "occ_left", "occ_right")}
     zmin, zmax, dmin, dmax, occ_frac, ins_frac = np.inf, -np.inf, np.inf, -np.inf, 0.0, 0.0
     try:
-        for i in range(cfg.frames):
+        for i in range(n):
             rgb, depth, obj = _render_canvas(scene, i / cfg.fps)
             rgb = observe(scene, i / cfg.fps, rgb, depth, obj)
             left, right = _raw_from_canvas(scene, rgb, i, noise=noise, vignette=vignette)
@@ -107,9 +110,9 @@ def write_recording(cfg: SynthConfig, spec: RecordingSpec, folder: Path, on_fram
             gt["occ_left"][i], gt["occ_right"][i] = g["occ"]
             zmin, zmax = min(zmin, float(g["depth"].min())), max(zmax, float(g["depth"].max()))
             dmin, dmax = min(dmin, float(g["disp"].min())), max(dmax, float(g["disp"].max()))
-            occ_frac += float(g["occ"][0].mean()) / cfg.frames
+            occ_frac += float(g["occ"][0].mean()) / n
             if obj is not None:
-                ins_frac += float((_crop(scene, obj)[0] > 0).mean()) / cfg.frames
+                ins_frac += float((_crop(scene, obj)[0] > 0).mean()) / n
             if on_frame is not None:
                 on_frame(1)
     finally:
@@ -119,7 +122,7 @@ def write_recording(cfg: SynthConfig, spec: RecordingSpec, folder: Path, on_fram
     info = {
         "key": recording_stage(cfg, spec).key, "version": VERSION, "id": spec.id, "split": spec.split,
         "layout": spec.layout, "files": spec.videos + ["calib.yaml", "gt_disparity.npz"],
-        "frames": cfg.frames, "fps": cfg.fps, "view_size": list(cfg.size),
+        "frames": n, "fps": cfg.fps, "view_size": list(cfg.size),
         "rectified": {"focal_px": scene.f, "baseline_mm": scene.baseline, "cx": scene.cx, "cy": scene.cy},
         "depth_range_mm": [zmin, zmax], "disparity_range_px": [dmin, dmax], "max_disparity_frac": dmax / w,
         "phenomena": spec.phenomena, "h264": {"crf": crf, "kbit_s": _kbit_s(folder, spec, cfg)},
@@ -134,7 +137,8 @@ def write_recording(cfg: SynthConfig, spec: RecordingSpec, folder: Path, on_fram
 
 def _kbit_s(folder: Path, spec: RecordingSpec, cfg: SynthConfig) -> float:
     """The video's mean bitrate (both views, kbit/s)."""
-    return round(sum((folder / v).stat().st_size for v in spec.videos) * 8 / 1000 / (cfg.frames / cfg.fps), 1)
+    return round(sum((folder / v).stat().st_size for v in spec.videos) * 8 / 1000 / (frames_of(cfg, spec) / cfg.fps),
+                 1)
 
 
 def render_recording(cfg: SynthConfig, spec: RecordingSpec, on_frame=None) -> cache.StageResult:
@@ -215,7 +219,7 @@ def generate(cfg: SynthConfig, out: str | Path, progress: bool = True, jobs: int
         for spec in specs:
             if spec not in todo:
                 _export(cfg, spec, out)
-        bar = tqdm(total=len(todo) * cfg.frames, desc=f"synth {len(todo)} recordings", unit="frame",
+        bar = tqdm(total=sum(frames_of(cfg, s) for s in todo), desc=f"synth {len(todo)} recordings", unit="frame",
                    disable=not progress or not todo, smoothing=0.05)
         try:
             if jobs <= 1 or len(todo) <= 1:
