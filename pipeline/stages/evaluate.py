@@ -294,9 +294,9 @@ def prepare(manifest_path: Path, *, split: str, checkpoints: list[Path], methods
             adapt_checkpoints: list[Path] | None = None) -> EvalSetup:
     """Load the networks, resolve size, device and precision, ingest the test set, build the matchers.
     ``adapt_cfg`` adds the adapted rows of each network in ``adapt_checkpoints`` (default: every one)."""
-    adapt_these = checkpoints if adapt_checkpoints is None else [Path(c) for c in adapt_checkpoints]
-    if adapt_cfg is not None and not set(adapt_these) <= set(checkpoints):
-        raise SiamdepthError(f"adapt_checkpoints {sorted(map(str, set(adapt_these) - set(checkpoints)))} are not "
+    adapt_these = set(checkpoints if adapt_checkpoints is None else adapt_checkpoints)
+    if adapt_cfg is not None and not adapt_these <= set(checkpoints):
+        raise SiamdepthError(f"adapt_checkpoints {sorted(map(str, adapt_these - set(checkpoints)))} are not "
                              "among the evaluated checkpoints")
     dev = pick_device(device)
     precision = pick_precision(dev, "auto")

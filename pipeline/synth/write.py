@@ -85,7 +85,7 @@ def write_recording(cfg: SynthConfig, spec: RecordingSpec, folder: Path, on_fram
     params = draw_scene_params(cfg, spec)
     scene = build_scene(params)
     w, h = cfg.size
-    n = params.frames  # frames_of(cfg, spec)
+    n = params.frames  # frames_of(cfg, spec): this recording's length
     calib.write_calibration_yaml(folder / "calib.yaml", scene.calib)
     crf = params.phenomena["h264"]["crf"] if params.phenomena is not None else _CRF
     writers = [VideoWriter(folder / v, cfg.fps, crf=crf, threads=1) for v in spec.videos]
@@ -125,7 +125,7 @@ def write_recording(cfg: SynthConfig, spec: RecordingSpec, folder: Path, on_fram
         "frames": n, "fps": cfg.fps, "view_size": list(cfg.size),
         "rectified": {"focal_px": scene.f, "baseline_mm": scene.baseline, "cx": scene.cx, "cy": scene.cy},
         "depth_range_mm": [zmin, zmax], "disparity_range_px": [dmin, dmax], "max_disparity_frac": dmax / w,
-        "phenomena": spec.phenomena, "h264": {"crf": crf, "kbit_s": _kbit_s(folder, spec, cfg)},
+        "phenomena": spec.phenomena, "h264": {"crf": crf, "kbit_s": _kbit_s(folder, spec, n / cfg.fps)},
         "occluded_fraction_left": occ_frac, "instrument_fraction_left": ins_frac,
         "gt": {"file": "gt_disparity.npz", "scale": GT_SCALE, "invalid": 0,
                "convention": "left (x,y) seen in right at (x-d,y); right (x,y) seen in left at (x+d,y)"},
@@ -135,10 +135,9 @@ def write_recording(cfg: SynthConfig, spec: RecordingSpec, folder: Path, on_fram
     return info
 
 
-def _kbit_s(folder: Path, spec: RecordingSpec, cfg: SynthConfig) -> float:
-    """The video's mean bitrate (both views, kbit/s)."""
-    return round(sum((folder / v).stat().st_size for v in spec.videos) * 8 / 1000 / (frames_of(cfg, spec) / cfg.fps),
-                 1)
+def _kbit_s(folder: Path, spec: RecordingSpec, seconds: float) -> float:
+    """The video's mean bitrate over its ``seconds`` (both views, kbit/s)."""
+    return round(sum((folder / v).stat().st_size for v in spec.videos) * 8 / 1000 / seconds, 1)
 
 
 def render_recording(cfg: SynthConfig, spec: RecordingSpec, on_frame=None) -> cache.StageResult:
