@@ -21,7 +21,6 @@ from pipeline.cli_options import (
     adapt_config,
     engine_options,
     input_options,
-    passive_omp,
 )
 from pipeline.errors import SiamdepthError
 
@@ -235,7 +234,6 @@ def train(dataset_dir, config_name, arch, preset, width, epochs, batch_size, lr,
     """
     import os
 
-    passive_omp()  # idle OpenMP workers sleep instead of spinning: other processes share the cores
     from pipeline.config import load_config, parse_sets
     from pipeline.stages import train as train_stage
 
@@ -314,7 +312,6 @@ def infer(video, right, layout, calib_path, rectified, checkpoint, out_dir, over
     if video is None and (any(x is not None for x in (right, layout, calib_path)) or rectified):
         raise SiamdepthError("--right/--layout/--calib/--rectified describe one VIDEO; a manifest gives them "
                              "per recording", manifest_path)
-    passive_omp()
     from pipeline.stages import infer as infer_stage
 
     infer_stage.main(video, right=right, layout=layout, calib=calib_path, rectified=rectified,
@@ -370,7 +367,6 @@ def adapt(video, right, layout, calib_path, rectified, manifest_path, split, che
                              "recording of it")
     if video is not None and split is not None:
         raise SiamdepthError("--split applies to whole-manifest runs (no VIDEO)")
-    passive_omp()
     from pipeline.stages import adapt as adapt_stage
     from pipeline.stages import bulk
     from pipeline.stages import infer as infer_stage
@@ -437,8 +433,6 @@ def eval_cmd(manifest_path: Path | None, split: str, checkpoints: tuple[Path, ..
     Example:
       siamdepth eval --checkpoint basic/best.pt --checkpoint siamese/best.pt
     """
-    if seeds is not None:
-        passive_omp()  # before torch is imported: --seeds trains
     from pipeline.io.manifest import DEFAULT_MANIFEST
     from pipeline.stages import eval_methods, eval_seeds, evaluate
 
@@ -466,7 +460,6 @@ def demo(pairs: int | None) -> None:
     held-out recording with the Siamese best.pt -> eval (Table 2, printed). Every stage is cached: a
     second run only prints the results.
     """
-    passive_omp()
     from pipeline import demo as demo_stage
 
     res = demo_stage.run(pairs=pairs or demo_stage.DEFAULT_PAIRS, log=lambda s: click.echo(s, err=True))

@@ -96,15 +96,6 @@ def input_options(command):
     return command
 
 
-def passive_omp() -> None:
-    """Idle OpenMP workers sleep instead of spinning (set before torch is imported; a user's value wins): the
-    model loop shares the cores with the decode and encode threads, which spinning workers starve (measured
-    on 2 shared cores: infer end to end 6x faster)."""
-    import os
-
-    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
-
-
 def adapt_config(steps: int | None = None, **kw):
     """The ``AdaptConfig`` of the command's options (None: the stage's default)."""
     from dataclasses import replace

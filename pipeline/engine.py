@@ -131,7 +131,7 @@ class RayEngine:
         """Initialise Ray (True) unless this process already has (False)."""
         if ray.is_initialized():
             return False
-        # the driver's OpenMP policy (pipeline.cli sets it before torch is imported) holds in the workers too
+        # a user's OpenMP wait policy holds in the workers too
         env = {k: os.environ[k] for k in ("OMP_WAIT_POLICY",) if k in os.environ}
         kw = dict(logging_level=logging.WARNING, runtime_env={"env_vars": env} if env else None)
         if self.address is None:

@@ -5,7 +5,7 @@ from pathlib import Path
 
 import click
 
-from pipeline.cli_options import SIZE, passive_omp
+from pipeline.cli_options import SIZE
 
 #: every bench command's ``--json FILE``
 JSON_OPTION = click.option("--json", "json_path", type=click.Path(dir_okay=False, path_type=Path), default=None,
@@ -39,7 +39,6 @@ def bench_ingest_cmd(frames: int, size: tuple[int, int], clip_size: tuple[int, i
 @JSON_OPTION
 def bench_adapt_cmd(frames: int, json_path: Path | None) -> None:
     """Adapt loop steps/s vs model-only fwd+bwd (ratio), peak memory for a clip and a 4x longer one."""
-    passive_omp()
     from pipeline.bench import adapt as bench_adapt
 
     bench_adapt.main(frames=frames, json_path=json_path)
@@ -60,8 +59,6 @@ def bench_adapt_cmd(frames: int, json_path: Path | None) -> None:
 def bench_train_cmd(config_name, dataset_dir, steps, wide_steps, trials, json_path) -> None:
     """Model-only step vs the real training loop, pairs/s and their ratio (target >= 0.9)."""
 
-    passive_omp()  # as `siamdepth train`
-
     from pipeline.bench import train as bench_train
 
     bench_train.main(config=config_name, dataset_dir=dataset_dir, steps=steps, wide_steps=wide_steps,
@@ -74,7 +71,6 @@ def bench_train_cmd(config_name, dataset_dir, steps, wide_steps, trials, json_pa
 @JSON_OPTION
 def bench_bulk_cmd(frames: int, json_path: Path | None) -> None:
     """infer of 4 recordings with the local and the Ray engine: both wall times and their ratio (Ray's overhead)."""
-    passive_omp()
     from pipeline.bench import bulk as bench_bulk
 
     bench_bulk.main(frames=frames, json_path=json_path)
@@ -91,8 +87,6 @@ def bench_bulk_cmd(frames: int, json_path: Path | None) -> None:
               help="Also write the figures to this JSON file (one object per model).")
 def bench_infer_cmd(frames: int, batch_size: int, clip_size: tuple[int, int], json_path: Path | None) -> None:
     """Per-stage and end-to-end ms/frame of infer, network-only fps, peak memory (cpu-default and width 1.0)."""
-    passive_omp()
-
     from pipeline.bench import infer as bench_infer
 
     bench_infer.main(frames=frames, batch_size=batch_size, clip_size=clip_size, json_path=json_path)

@@ -29,8 +29,8 @@ short and long clip. ``network_fps``: the network alone, timed in each child rig
 many frames as the short clip (a window as long as the end-to-end run's), the best of the two children: best
 against best over windows of like length, so that a shared machine's quiet moments favour neither side.
 ``network_fps_best_short`` and ``ratio_vs_network_best_short`` keep the stricter reference (the best 4-batch
-stretch of the children). OpenMP workers sleep when idle (``OMP_WAIT_POLICY=PASSIVE``, set by the CLI as for
-``infer``), since the pipeline's decode/encode threads share the cores with them. Target for width 1.0:
+stretch of the children). OpenMP runs with the environment's wait policy (libgomp's default unless
+``OMP_WAIT_POLICY`` is set), as ``infer`` does. Target for width 1.0:
 ``end_to_end_fps >= 0.85 x network_fps`` (``ratio_vs_network``). Peak memory: ``VmHWM`` of each subprocess
 (reset after the model is loaded and warmed up, so that it covers the streaming), short vs 4x long clip within
 10 %.
