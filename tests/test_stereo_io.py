@@ -251,7 +251,7 @@ def test_frames_folders_bad_counts_sizes_and_images(tmp_path):
     pairs = views(4, seed=9)
     ld, rd = write_folders(tmp_path / "a", pairs)
     (rd / "0003.png").unlink()
-    with pytest.raises(SiamdepthError, match="4 images but right folder .* has 3"):
+    with pytest.raises(SiamdepthError, match="4 left images but 3 right images"):
         open_source(ld, "frames", right=rd)
     ld, rd = write_folders(tmp_path / "b", pairs)
     cv2.imwrite(str(rd / "0002.png"), np.zeros((H, W + 2, 3), np.uint8))

@@ -197,8 +197,39 @@ def _first_readable(lf: list[Path], rf: list[Path]) -> tuple[int, np.ndarray, np
     raise first_error
 
 
+def check_image_pairs(lf: list[Path], rf: list[Path], left, right) -> tuple[int, int]:
+    """Left and right images paired by sorted name (``left`` / ``right``: how the user named the two lists):
+    as many on each side, and the first pair that reads of one size, which is returned as ``(w, h)``."""
+    if len(lf) != len(rf):
+        raise SiamdepthError(f"{len(lf)} left images but {len(rf)} right images ({right}); left and right "
+                             "images are paired by sorted name", left)
+    k, l0, r0 = _first_readable(lf, rf)
+    if l0.shape != r0.shape:
+        raise SiamdepthError(f"left image is {l0.shape[1]}x{l0.shape[0]} but right image {rf[k]} is "
+                             f"{r0.shape[1]}x{r0.shape[0]}", lf[k])
+    return l0.shape[1], l0.shape[0]
+
+
 # ----------------------------------------------------------------------------------------------
 # the source
+
+
+def _checked_args(video: Path, layout: str, right, frame_range) -> tuple[int, int] | None:
+    """The layout names a known one and has a right view exactly where it needs one; ``frame_range`` is
+    ``[start, stop)`` with ``0 <= start < stop`` (returned as ints). Else one clear error naming the file."""
+    if layout not in LAYOUTS:
+        raise SiamdepthError(f"unknown layout '{layout}' (one of {', '.join(LAYOUTS)})", video)
+    needs_right = layout in ("separate", "frames")
+    if needs_right and right is None:
+        raise SiamdepthError(f"layout '{layout}' needs a right view (--right / key 'right')", video)
+    if not needs_right and right is not None:
+        raise SiamdepthError(f"a right file is only for layouts 'separate' and 'frames', not '{layout}'", right)
+    if frame_range is None:
+        return None
+    start, stop = int(frame_range[0]), int(frame_range[1])
+    if not 0 <= start < stop:
+        raise SiamdepthError(f"frame_range {list(frame_range)} must be [start, stop) with 0 <= start < stop", video)
+    return start, stop
 
 
 class StereoSource:
@@ -214,58 +245,14 @@ class StereoSource:
     def __init__(self, video: str | Path, layout: str, right: str | Path | None = None,
                  frame_range: tuple[int, int] | None = None, threads: int = 0):
         video = Path(video)
-        if layout not in LAYOUTS:
-            raise SiamdepthError(f"unknown layout '{layout}' (one of {', '.join(LAYOUTS)})", video)
-        needs_right = layout in ("separate", "frames")
-        if needs_right and right is None:
-            raise SiamdepthError(f"layout '{layout}' needs a right view (--right / key 'right')", video)
-        if not needs_right and right is not None:
-            raise SiamdepthError(f"a right file is only for layouts 'separate' and 'frames', not '{layout}'",
-                                 right)
-        if frame_range is not None:
-            start, stop = int(frame_range[0]), int(frame_range[1])
-            if not 0 <= start < stop:
-                raise SiamdepthError(f"frame_range {list(frame_range)} must be [start, stop) with "
-                                     "0 <= start < stop", video)
-            frame_range = (start, stop)
+        frame_range = _checked_args(video, layout, right, frame_range)
         self.layout, self.frame_range, self.threads = layout, frame_range, threads
         self.paths = (video,) if right is None else (video, Path(right))
         self._videos: list[_VideoFile] = []
         self._images: tuple[list[Path], list[Path]] | None = None
         self._gen = None
         self.damage: Damage | None = None  # set by each complete pass (module doc)
-
-        if layout == "frames":
-            lf, rf = list_images(video), list_images(Path(right))
-            if len(lf) != len(rf):
-                raise SiamdepthError(f"left folder has {len(lf)} images but right folder {right} has {len(rf)}",
-                                     video)
-            k, l0, r0 = _first_readable(lf, rf)
-            if l0.shape != r0.shape:
-                raise SiamdepthError(f"left images are {l0.shape[1]}x{l0.shape[0]} but right images "
-                                     f"({rf[k]}) are {r0.shape[1]}x{r0.shape[0]}", lf[k])
-            self._images = (lf, rf)
-            self.view_size = (l0.shape[1], l0.shape[0])
-            self.fps = FRAMES_FPS
-            total, exact = len(lf), True
-        else:
-            self._videos = [_VideoFile(p, threads) for p in self.paths]
-            v0 = self._videos[0]
-            if layout == "separate":
-                v1 = self._videos[1]
-                if (v0.width, v0.height) != (v1.width, v1.height):
-                    raise SiamdepthError(f"left video is {v0.width}x{v0.height} but right video {v1.path} is "
-                                         f"{v1.width}x{v1.height}", v0.path)
-                if v0.frames and v1.frames and abs(v0.frames - v1.frames) > TRUNCATION_TOLERANCE:
-                    raise SiamdepthError(f"left video has {v0.frames} frames but right video {v1.path} has "
-                                         f"{v1.frames}: separate views must have the same length", v0.path)
-                self.view_size = (v0.width, v0.height)
-            else:
-                _check_split(v0, layout)
-                self.view_size = view_size_of((v0.width, v0.height), layout)
-            self.fps = v0.fps
-            total = min(v.frames for v in self._videos)
-            exact = all(v.exact for v in self._videos)
+        total, exact = self._open_frames() if layout == "frames" else self._open_videos()
         self.total_frames = total  # frames in the whole recording (estimate unless exact)
         if frame_range is not None:
             start, stop = frame_range
@@ -276,6 +263,34 @@ class StereoSource:
         else:
             self.num_frames = total
         self._identity: dict | None = None
+
+    def _open_frames(self) -> tuple[int, bool]:
+        """Two image folders: their lists, view size and fps; ``(frames, exact)``."""
+        video, right = self.paths
+        lf, rf = list_images(video), list_images(right)
+        self.view_size = check_image_pairs(lf, rf, video, right)
+        self._images = (lf, rf)
+        self.fps = FRAMES_FPS
+        return len(lf), True
+
+    def _open_videos(self) -> tuple[int, bool]:
+        """One or two video files: opened, checked against the layout; view size, fps; ``(frames, exact)``."""
+        self._videos = [_VideoFile(p, self.threads) for p in self.paths]
+        v0 = self._videos[0]
+        if self.layout == "separate":
+            v1 = self._videos[1]
+            if (v0.width, v0.height) != (v1.width, v1.height):
+                raise SiamdepthError(f"left video is {v0.width}x{v0.height} but right video {v1.path} is "
+                                     f"{v1.width}x{v1.height}", v0.path)
+            if v0.frames and v1.frames and abs(v0.frames - v1.frames) > TRUNCATION_TOLERANCE:
+                raise SiamdepthError(f"left video has {v0.frames} frames but right video {v1.path} has "
+                                     f"{v1.frames}: separate views must have the same length", v0.path)
+            self.view_size = (v0.width, v0.height)
+        else:
+            _check_split(v0, self.layout)
+            self.view_size = view_size_of((v0.width, v0.height), self.layout)
+        self.fps = v0.fps
+        return min(v.frames for v in self._videos), all(v.exact for v in self._videos)
 
     # -- identity ------------------------------------------------------------------------------
     @property

@@ -41,7 +41,7 @@ from pipeline.errors import SiamdepthError
 from pipeline.io import cache
 from pipeline.io import calib as calib_io
 from pipeline.io.checkerboard import Board, align_order, detect, edge_width, pose_descriptor, select_views
-from pipeline.io.stereo_io import IMAGE_EXTS, list_images, open_source, read_image
+from pipeline.io.stereo_io import IMAGE_EXTS, check_image_pairs, list_images, open_source, read_image
 
 NAME, VERSION = "calibrate", 1
 CALIB_FILE, REPORT_FILE, PREVIEW_FILE = "calib.yaml", "calibration_report.json", "calibration_preview.png"
@@ -106,14 +106,7 @@ class ImagePairs:
     def __init__(self, left: str | Path, right: str | Path):
         self.left, self.right = image_list(left), image_list(right)
         self.paths = (Path(left), Path(right))
-        if len(self.left) != len(self.right):
-            raise SiamdepthError(f"{len(self.left)} left images but {len(self.right)} right images ({right}); "
-                                 "left and right images are paired by sorted name", left)
-        l0, r0 = read_image(self.left[0]), read_image(self.right[0])
-        if l0.shape != r0.shape:
-            raise SiamdepthError(f"left image is {l0.shape[1]}x{l0.shape[0]} but right image {self.right[0]} is "
-                                 f"{r0.shape[1]}x{r0.shape[0]}", self.left[0])
-        self.view_size = (l0.shape[1], l0.shape[0])
+        self.view_size = check_image_pairs(self.left, self.right, left, right)
         self.num_frames = len(self.left)
 
     @property

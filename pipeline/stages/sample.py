@@ -208,6 +208,38 @@ def build_dataset(manifest_path: str | Path, pairs: int = DEFAULT_PAIRS, size=in
     for r in recs:
         check_files(r, missing_hint)
 
+    ingested = _ingest_all(recs, size, engine, progress, log, max_damaged)
+    val_recs = [r for r in recs if r.split == "val"]
+    lengths = [ingested[r.id][1]["frames"] for r in train_recs]
+    val_lengths = [ingested[r.id][1]["frames"] for r in val_recs]
+    n_val = _resolve_val_pairs(pairs, val_pairs, lengths, val_lengths, manifest_path)
+    _warn_repetition(pairs, n_val, sum(lengths) - (0 if val_recs else n_val), size, manifest_path)
+    stage = declare(recs, ingested, pairs, size, seed, n_val)
+
+    def work(folder: Path, manifest: dict) -> None:
+        manifest.update(_dataset_record(manifest_path, recs, ingested, stage, pairs, size, n_val))
+        if val_recs:
+            train, _ = plan_samples(lengths, pairs, 0, seed)
+            val = plan_val_recordings(val_lengths, n_val)
+        else:
+            train, val = plan_samples(lengths, pairs, n_val, seed)
+        frames = [ingest.open_frames(ingested[r.id][0]) for r in train_recs]
+        val_frames = [ingest.open_frames(ingested[r.id][0]) for r in val_recs] if val_recs else frames
+        _write_pairs(folder, train, val, frames, val_frames, [r.id for r in train_recs],
+                     [r.id for r in (val_recs or train_recs)],
+                     {r: ingest.frame_numbers(d) for r, (d, _) in ingested.items()}, size, progress)
+
+    result = cache.run_stage(stage, work, latest="latest")
+    if log:
+        src = f"{len(val_recs)} validation recording(s)" if val_recs else "held-out training frames"
+        log(f"dataset: reused {result.folder}" if result.reused else
+            f"dataset: wrote {pairs} train + {n_val} val pairs (from {src}) to {result.folder}")
+    return result.folder
+
+
+def _ingest_all(recs: list[Recording], size, engine, progress: bool, log, max_damaged: float) -> dict:
+    """Every recording ingested at ``size`` through ``engine`` (default local; the first failure stops):
+    id -> (ingest folder, its manifest)."""
     from pipeline.engine import LocalEngine
 
     engine = engine or LocalEngine()
@@ -217,44 +249,24 @@ def build_dataset(manifest_path: str | Path, pairs: int = DEFAULT_PAIRS, size=in
                                                                   log=log, max_damaged=max_damaged))
 
     rows = engine.run(recs, ingest_one, log or (lambda m: None), stop_on_failure=True)
-    ingested = {row.name: (row.out, ingest.read_ingest(row.out)) for row in rows}
-    val_recs = [r for r in recs if r.split == "val"]
-    lengths = [ingested[r.id][1]["frames"] for r in train_recs]
-    val_lengths = [ingested[r.id][1]["frames"] for r in val_recs]
-    n_val = _resolve_val_pairs(pairs, val_pairs, lengths, val_lengths, manifest_path)
-    _warn_repetition(pairs, n_val, sum(lengths) - (0 if val_recs else n_val), size, manifest_path)
-    val_from = val_recs or train_recs
-    stage = declare(recs, ingested, pairs, size, seed, n_val)
+    return {row.name: (row.out, ingest.read_ingest(row.out)) for row in rows}
 
-    def work(folder: Path, manifest: dict) -> None:
-        def rec_entry(r: Recording) -> dict:
-            d, m = ingested[r.id]
-            return {"id": r.id, "ingest_dir": str(d.resolve()), "ingest_key": d.name, "frames": m["frames"],
-                    "frame_start": m["frame_start"], "has_gt": m["has_gt"]}
 
-        manifest.update({"manifest_path": str(manifest_path.resolve()), "size": list(size), "pairs": pairs,
-                         "shards": [o for o in stage.outs if o.startswith("train-")], "shard_size": SHARD_SIZE, "val_shard": "val.npy",
-                         "val_pairs": n_val, "index": "index.csv",
-                         "val_source": "recordings" if val_recs else "frames",
-                         "train_recordings": [rec_entry(r) for r in train_recs],
-                         "val_recordings": [rec_entry(r) for r in val_recs],
-                         "test_recordings": [rec_entry(r) for r in recs if r.split == "test"]})
-        if val_recs:
-            train, _ = plan_samples(lengths, pairs, 0, seed)
-            val = plan_val_recordings(val_lengths, n_val)
-        else:
-            train, val = plan_samples(lengths, pairs, n_val, seed)
-        frames = [ingest.open_frames(ingested[r.id][0]) for r in train_recs]
-        val_frames = [ingest.open_frames(ingested[r.id][0]) for r in val_recs] if val_recs else frames
-        _write_pairs(folder, train, val, frames, val_frames, [r.id for r in train_recs], [r.id for r in val_from],
-                     {r: ingest.frame_numbers(d) for r, (d, _) in ingested.items()}, size, progress)
+def _dataset_record(manifest_path: Path, recs: list[Recording], ingested: dict, stage: cache.Stage, pairs: int,
+                    size: tuple[int, int], n_val: int) -> dict:
+    """What a dataset's manifest says about it: its source manifest, size, shards and recordings."""
+    def rec_entry(r: Recording) -> dict:
+        d, m = ingested[r.id]
+        return {"id": r.id, "ingest_dir": str(d.resolve()), "ingest_key": d.name, "frames": m["frames"],
+                "frame_start": m["frame_start"], "has_gt": m["has_gt"]}
 
-    result = cache.run_stage(stage, work, latest="latest")
-    if log:
-        src = f"{len(val_recs)} validation recording(s)" if val_recs else "held-out training frames"
-        log(f"dataset: reused {result.folder}" if result.reused else
-            f"dataset: wrote {pairs} train + {n_val} val pairs (from {src}) to {result.folder}")
-    return result.folder
+    by_split = {split: [rec_entry(r) for r in recs if r.split == split] for split in ("train", "val", "test")}
+    return {"manifest_path": str(manifest_path.resolve()), "size": list(size), "pairs": pairs,
+            "shards": [o for o in stage.outs if o.startswith("train-")], "shard_size": SHARD_SIZE,
+            "val_shard": "val.npy", "val_pairs": n_val, "index": "index.csv",
+            "val_source": "recordings" if by_split["val"] else "frames",
+            "train_recordings": by_split["train"], "val_recordings": by_split["val"],
+            "test_recordings": by_split["test"]}
 
 
 def declare(recs: list[Recording], ingested: dict, pairs: int, size: tuple[int, int], seed: int,
