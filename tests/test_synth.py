@@ -250,7 +250,6 @@ def test_changed_setting_renders_only_what_depends_on_it(tmp_path, monkeypatch, 
     assert len(_entries(isolated_cache)[0]) == 4
 
 
-
 def test_train_frames_shortens_only_the_training_recordings(tmp_path, monkeypatch, isolated_cache):
     """``train_frames`` renders the training recordings shorter and leaves the test recording (its files and
     cache key) as it was; unset, the keys are those of ``frames`` alone (the default set keeps its keys)."""
@@ -273,6 +272,7 @@ def test_train_frames_shortens_only_the_training_recordings(tmp_path, monkeypatc
     assert "3 frames (2 per training recording)" in (out / "synthetic.toml").read_text()
     with pytest.raises(ValueError, match="train_frames must be >= 1"):
         dataclasses.replace(TINY, train_frames=0)
+
 
 def test_recording_folder_holding_a_users_file_is_refused(tmp_path, isolated_cache):
     out = tmp_path / "set"

@@ -58,7 +58,6 @@ def bench_adapt_cmd(frames: int, json_path: Path | None) -> None:
 @JSON_OPTION
 def bench_train_cmd(config_name, dataset_dir, steps, wide_steps, trials, json_path) -> None:
     """Model-only step vs the real training loop, pairs/s and their ratio (target >= 0.9)."""
-
     from pipeline.bench import train as bench_train
 
     bench_train.main(config=config_name, dataset_dir=dataset_dir, steps=steps, wide_steps=wide_steps,

@@ -22,8 +22,8 @@ manifest (this shard's share: ``--shard K/N`` or RANK/WORLD_SIZE; ``bulk``).
 Speed: device auto (CUDA, ``cuda:$LOCAL_RANK`` under torchrun, else CPU); precision auto = bf16 autocast for the
 network where the hardware has bf16 (``pipeline.precision``); batches of 8. On a CPU the decoder runs
 single-threaded (the cores are the network's). OpenMP keeps its default wait policy (a short spin, then
-sleep): on 2 cores it is as fast end to end as ``OMP_WAIT_POLICY=PASSIVE`` beside the decode and encode threads
-(docs/experiments.md); a user who shares the cores with other work can still set PASSIVE.
+sleep): on 2 quiet cores it is faster end to end than ``OMP_WAIT_POLICY=PASSIVE`` beside the decode and encode
+threads (docs/experiments.md); a user who shares the cores with other work can still set PASSIVE.
 """
 from __future__ import annotations
 
