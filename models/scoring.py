@@ -10,15 +10,23 @@ of frames gives one mean SSIM everywhere. The precision rule, stated once:
 Which precision a device gets is decided by ``pipeline.precision.pick_precision`` (``"auto"``: bf16 where the
 hardware has it natively). Reconstructions follow ``models.warp``'s convention: ``I_l* = I_r(x - D_l)``,
 ``I_r* = I_l(x + D_r)``; border sampling keeps them within the inputs' range, so no clamp is needed.
+
+``fill=True`` post-processes both maps as the matchers' are (``models.occlusion.fill_occlusions``: left-right
+check, occluded pixels given the background's disparity). ``infer`` and ``eval`` do it by default
+(``FILL_OCCLUSIONS``; ``--no-fill-occlusions`` for the raw maps); training's per-epoch evaluation and the adapt
+stage's ``metrics.csv`` score the raw network, which is what their model selection is about.
 """
 from __future__ import annotations
 
 import torch
 
+from models.occlusion import fill_occlusions
 from models.ssim import ssim
 from models.warp import reconstruct_left, reconstruct_right
 
 PRECISIONS = ("bf16", "fp32")
+#: infer's and eval's default for the networks' maps (module docstring).
+FILL_OCCLUSIONS = True
 
 
 def _check_pair(left: torch.Tensor, right: torch.Tensor) -> None:
@@ -34,13 +42,14 @@ def autocast(device: torch.device, precision: str):
     return torch.autocast(device_type=device.type, dtype=torch.bfloat16, enabled=precision == "bf16")
 
 
-def predict_disparity(model: torch.nn.Module, left: torch.Tensor, right: torch.Tensor, precision: str = "fp32"
-                      ) -> tuple[torch.Tensor, torch.Tensor]:
+def predict_disparity(model: torch.nn.Module, left: torch.Tensor, right: torch.Tensor, precision: str = "fp32",
+                      fill: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
     """Both disparity maps of an eval-mode network (``model.predict``).
 
     Args:
         left, right: (B, 3, H, W) float in [0, 1], rectified, on the model's device.
         precision: "bf16" | "fp32" (module doc).
+        fill: left-right check and background fill of both maps (``postprocess``).
     Returns:
         ``D_l, D_r``: (B, 1, H, W) contiguous, positive pixels; float32 (float64 for a float64 model).
     """
@@ -49,7 +58,16 @@ def predict_disparity(model: torch.nn.Module, left: torch.Tensor, right: torch.T
         out = model.predict(left.contiguous(memory_format=torch.channels_last),
                             right.contiguous(memory_format=torch.channels_last))
     dtype = torch.float64 if left.dtype == torch.float64 else torch.float32
-    return out.disp_left.to(dtype).contiguous(), out.disp_right.to(dtype).contiguous()
+    return postprocess(out.disp_left.to(dtype).contiguous(), out.disp_right.to(dtype).contiguous(), fill)
+
+
+def postprocess(disp_left: torch.Tensor, disp_right: torch.Tensor, fill: bool) -> tuple[torch.Tensor, torch.Tensor]:
+    """The maps as they are (``fill=False``) or left-right checked and background filled
+    (``models.occlusion.fill_occlusions``, autocast off). (B, 1, H, W) each."""
+    if not fill:
+        return disp_left, disp_right
+    with torch.autocast(device_type=disp_left.device.type, enabled=False):
+        return fill_occlusions(disp_left, disp_right)
 
 
 def reconstruct(left: torch.Tensor, right: torch.Tensor, disp_left: torch.Tensor, disp_right: torch.Tensor
@@ -77,13 +95,13 @@ def reconstruction_ssim(left: torch.Tensor, right: torch.Tensor, disp_left: torc
     return ssim(left.to(rec_l.dtype), rec_l), ssim(right.to(rec_r.dtype), rec_r)
 
 
-def score_network(model: torch.nn.Module, left: torch.Tensor, right: torch.Tensor, precision: str = "fp32"
-                  ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+def score_network(model: torch.nn.Module, left: torch.Tensor, right: torch.Tensor, precision: str = "fp32",
+                  fill: bool = False) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """``predict_disparity`` then ``reconstruction_ssim``: ``(D_l, D_r, ssim_left, ssim_right)``, shapes
     (B, 1, H, W), (B, 1, H, W), (B,), (B,)."""
-    d_l, d_r = predict_disparity(model, left, right, precision)
+    d_l, d_r = predict_disparity(model, left, right, precision, fill)
     s_l, s_r = reconstruction_ssim(left, right, d_l, d_r)
     return d_l, d_r, s_l, s_r
 
 
-__all__ = ["PRECISIONS", "autocast", "predict_disparity", "reconstruct", "reconstruction_ssim", "score_network"]
+__all__ = ["PRECISIONS", "FILL_OCCLUSIONS", "autocast", "predict_disparity", "postprocess", "reconstruct", "reconstruction_ssim", "score_network"]

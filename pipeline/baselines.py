@@ -36,9 +36,12 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
+import torch
+
+from models import occlusion
 
 MAX_DISP_FRACTION = 0.3  # the networks' default bound (models.stereo.StereoNetConfig.max_disp)
-LR_TOLERANCE = 1.0  # px
+LR_TOLERANCE = occlusion.LR_TOLERANCE  # px
 CLASSICAL = ("ELAS", "SGBM", "BM")
 
 
@@ -75,46 +78,24 @@ def _check_pair(left: np.ndarray, right: np.ndarray) -> None:
 
 def lr_consistency(disp_left: np.ndarray, disp_right: np.ndarray, valid_left: np.ndarray,
                    valid_right: np.ndarray, tol: float = LR_TOLERANCE) -> tuple[np.ndarray, np.ndarray]:
-    """Keep the pixels whose disparity agrees with the other view's: a left pixel x with ``D_l`` lands on the
+    """``models.occlusion.lr_check`` on (H, W) numpy maps (in float64): a left pixel x with ``D_l`` lands on the
     right pixel ``round(x - D_l)``, which must be valid, in view, and have ``|D_r - D_l| <= tol``; likewise a
     right pixel x lands on the left pixel ``round(x + D_r)``. Returns the new (valid_left, valid_right)."""
-    h, w = disp_left.shape
-    xs = np.arange(w)[None, :]
-    rows = np.arange(h)[:, None]
-
-    def check(d_src, v_src, d_dst, v_dst, sign):
-        x = np.rint(xs + sign * np.nan_to_num(d_src, nan=0.0)).astype(np.int64)
-        inside = (x >= 0) & (x < w)
-        xc = np.clip(x, 0, w - 1)
-        ok = v_src & inside & v_dst[rows, xc] & (np.abs(d_dst[rows, xc] - d_src) <= tol)
-        return ok
-
-    return (check(disp_left, valid_left, disp_right, valid_right, -1),
-            check(disp_right, valid_right, disp_left, valid_left, +1))
-
-
-def _fill_rows(disp: np.ndarray, valid: np.ndarray) -> np.ndarray:
-    """Along each row: invalid -> min(nearest valid on the left, nearest valid on the right); inf if none."""
-    h, w = disp.shape
-    cols = np.broadcast_to(np.arange(w), (h, w))
-    left_idx = np.maximum.accumulate(np.where(valid, cols, -1), axis=1)
-    right_idx = np.minimum.accumulate(np.where(valid, cols, w)[:, ::-1], axis=1)[:, ::-1]
-    left_val = np.where(left_idx >= 0, np.take_along_axis(disp, np.clip(left_idx, 0, w - 1), 1), np.inf)
-    right_val = np.where(right_idx < w, np.take_along_axis(disp, np.clip(right_idx, 0, w - 1), 1), np.inf)
-    return np.where(valid, disp, np.minimum(left_val, right_val))
+    v_l, v_r = occlusion.lr_check(_f64(disp_left), _f64(disp_right), torch.from_numpy(np.asarray(valid_left, bool)),
+                                  torch.from_numpy(np.asarray(valid_right, bool)), tol)
+    return v_l.numpy(), v_r.numpy()
 
 
 def fill_invalid(disp: np.ndarray, valid: np.ndarray) -> np.ndarray:
-    """Fill every invalid pixel (see the module docstring): background side along the row, then along the
-    column for rows without a valid pixel, then 0. ``disp, valid: (H, W)`` -> float32 (H, W), all finite."""
-    d = np.asarray(disp, np.float64)
-    v = np.asarray(valid, bool) & np.isfinite(d)
-    out = _fill_rows(np.where(v, d, 0.0), v)
-    done = np.isfinite(out)
-    if not done.all():
-        out = _fill_rows(np.where(done, out, 0.0).T, done.T).T
-        out[~np.isfinite(out)] = 0.0
-    return out.astype(np.float32)
+    """Fill every invalid pixel (see the module docstring; ``models.occlusion.fill_background``): background side
+    along the row, then along the column for rows without a valid pixel, then 0.
+    ``disp, valid: (H, W)`` -> float32 (H, W), all finite."""
+    out = occlusion.fill_background(_f64(disp), torch.from_numpy(np.asarray(valid, bool)))
+    return out.numpy().astype(np.float32)
+
+
+def _f64(a: np.ndarray) -> torch.Tensor:
+    return torch.from_numpy(np.array(a, np.float64))
 
 
 # ----------------------------------------------------------------------------------------------

@@ -82,6 +82,12 @@ MAX_DAMAGED = click.option(
          "above it the recording is refused.")
 
 
+FILL_OCCLUSIONS = click.option(
+    "--fill-occlusions/--no-fill-occlusions", "fill_occlusions", default=True, show_default=True,
+    help="Left-right check the network's two maps and give the pixels one view cannot see (occlusions) the "
+         "background's disparity, as the classical matchers' maps are; --no-fill-occlusions: the raw maps.")
+
+
 def input_options(command):
     """``--right``, ``--layout``, ``--calib``, ``--rectified``: how one VIDEO is read (infer, adapt)."""
     for option in reversed((

@@ -379,3 +379,43 @@ def test_demo_trains_basic_then_siamese_infers_with_siamese_and_prints_table2(tm
               and "adapt" not in x["method"]]
     assert float(row["mean_ssim"]) == pytest.approx(summary["table2"]["mean_ssim"], abs=1e-4)
     assert f"evaluation:      {evaluate.DEFAULT_OUT}" in r.stdout
+
+
+def test_networks_maps_are_filled_by_default(tmp_path):
+    """eval fills the networks' occlusions (``scoring.FILL_OCCLUSIONS``) and ``fill=False`` scores the raw maps:
+    each equals ``scoring.score_network`` with that setting, and they are different stage entries."""
+    from models.stereo import StereoNet, StereoNetConfig
+
+    manifest = make_recording(tmp_path / "rec", n=3, gt=False)
+    dev = torch.device("cpu")
+    (rec,) = evaluate.load_test_set(manifest, "test", (W, H), progress=False)
+    pair = np.asarray(rec.frames[rec.indices])
+    left, right = eval_methods.to_tensor(pair[:, 0], dev), eval_methods.to_tensor(pair[:, 1], dev)
+    torch.manual_seed(0)
+    cfg = StereoNetConfig(arch="siamese", width=0.125)
+    net = StereoNet(cfg)
+    for m in net.modules():
+        if isinstance(m, torch.nn.BatchNorm2d):
+            m.momentum = None  # BatchNorm statistics of these frames: activations keep their scale
+    with torch.no_grad():
+        net.train()(left, right)
+        net.autoencoder.conv0.weight.normal_(0, 0.3)  # a map that varies, so some pixels disagree
+        net.autoencoder.conv0.bias.zero_()
+    config = {"name": "tiny", "model": dataclasses.asdict(cfg), "loss": {"preset": "paper"}, "size": [W, H]}
+    ck = save_checkpoint(tmp_path / "v.pt", model=net.eval(), epoch=1, config=config)
+    lm = load_model(ck, dev)
+    folders = set()
+    for fill, out in ((True, "filled"), (False, "raw")):
+        kw = {} if fill else {"fill": False}
+        rep = evaluate.run_eval(manifest, checkpoints=[ck], methods=["nets"], out_dir=tmp_path / out, device="cpu",
+                                batch_size=2, progress=False, **kw)
+        folders.add(rep.folder)
+        _, _, s_l, _ = scoring.score_network(lm.model, left, right, pick_precision(dev, "auto"), fill)
+        frames = read_csv(tmp_path / out / "frames_Siamese-w0.125.csv")
+        np.testing.assert_allclose([float(f["ssim_left"]) for f in frames], s_l.double().numpy(), atol=1e-5)
+        meta = json.loads((tmp_path / out / "eval.json").read_text())
+        assert meta["fill_occlusions"] is fill
+        assert meta["methods"]["Siamese-w0.125"]["settings"]["fill_occlusions"] is fill
+    assert len(folders) == 2
+    raw, filled = (read_csv(tmp_path / o / "frames_Siamese-w0.125.csv") for o in ("raw", "filled"))
+    assert any(abs(float(a["ssim_left"]) - float(b["ssim_left"])) > 1e-4 for a, b in zip(raw, filled, strict=True))

@@ -246,13 +246,15 @@ def test_bf16_matches_fp32_within_tolerance():
 # one recording, end to end
 
 
-def independent_reference(data, frame: int) -> dict:
+def independent_reference(data, frame: int, fill: bool = True) -> dict:
     """SSIM of frame ``frame`` recomputed without pipeline.stages.infer: decode, split, OpenCV rectify, resize,
-    the network in fp32, models.warp, models.ssim and skimage."""
+    the network in fp32, (``fill``: the matchers' left-right check and background fill, numpy, per map),
+    models.warp, models.ssim and skimage."""
     from skimage.metrics import structural_similarity
 
     from models.ssim import ssim
     from models.warp import reconstruct_left, reconstruct_right
+    from pipeline.baselines import fill_invalid, lr_consistency
     from pipeline.checkpoint import load_model
 
     raw = list(iter_frames(data["clip"]))[frame]
@@ -264,16 +266,21 @@ def independent_reference(data, frame: int) -> dict:
     tl, tr = (torch.from_numpy(x).permute(2, 0, 1)[None].float() / 255 for x in (left, right))
     with torch.no_grad():
         out = model.predict(tl, tr)
-    rec_l = reconstruct_left(tr, out.disp_left)
-    rec_r = reconstruct_right(tl, out.disp_right)
+    d_l, d_r = out.disp_left, out.disp_right
+    if fill:
+        a, b = d_l[0, 0].numpy(), d_r[0, 0].numpy()
+        v_l, v_r = lr_consistency(a, b, np.ones_like(a, bool), np.ones_like(b, bool))
+        d_l, d_r = (torch.from_numpy(fill_invalid(d, v))[None, None] for d, v in ((a, v_l), (b, v_r)))
+    rec_l = reconstruct_left(tr, d_l)
+    rec_r = reconstruct_right(tl, d_r)
     sk = structural_similarity(tl[0].numpy().astype(np.float64), rec_l[0].numpy().astype(np.float64),
                                gaussian_weights=True, sigma=1.5, use_sample_covariance=False, data_range=1,
                                channel_axis=0)
     return {"ssim_left": float(ssim(tl, rec_l)), "ssim_right": float(ssim(tr, rec_r)), "skimage_left": sk,
-            "disp_mean_px": float(out.disp_left.mean()) * VIEW_W / NET[0]}
+            "disp_mean_px": float(d_l.mean()) * VIEW_W / NET[0]}
 
 
-def scoring_core_pooled(data) -> float:
+def scoring_core_pooled(data, fill: bool = True) -> float:
     """The recording's mean SSIM as eval computes it: ``models.scoring.score_network`` (fp32) over every frame
     in one batch, pooled by ``metrics.pooled_ssim``."""
     from models.scoring import score_network
@@ -287,7 +294,7 @@ def scoring_core_pooled(data) -> float:
         frames = np.concatenate(list(infer_stream.decode_batches(src, rect, NET, batch_size=8)))
     left, right = infer_stream.frames_to_tensors(torch.from_numpy(frames))
     with torch.inference_mode():
-        _, _, s_l, s_r = score_network(load_model(data["ckpt"]).model, left, right, "fp32")
+        _, _, s_l, s_r = score_network(load_model(data["ckpt"]).model, left, right, "fp32", fill)
     return pooled_ssim(s_l.numpy(), s_r.numpy())[0]
 
 
@@ -736,3 +743,19 @@ def test_bench_infer_figures_are_consistent(tmp_path):
     # the stricter reference is the best of shorter stretches: never slower than the window reference
     assert r["network_fps_best_short"] >= r["network_fps"] * 0.999
     assert "end-to-end fps / network fps" in bench_infer.format_table([r])
+
+
+def test_infer_no_fill_gives_the_raw_maps(data, tmp_path, run_cli):
+    """--no-fill-occlusions: the network's maps as they are (another cache key); the default fills them."""
+    raw, filled = tmp_path / "raw", tmp_path / "filled"
+    assert run_cli(*infer_args(data, raw, "--no-fill-occlusions")).exit_code == 0
+    assert run_cli(*infer_args(data, filled)).exit_code == 0
+    s_raw, s_fill = (json.loads((o / "summary.json").read_text()) for o in (raw, filled))
+    assert s_raw["params"]["fill_occlusions"] is False and s_fill["params"]["fill_occlusions"] is True
+    assert s_raw["key"] != s_fill["key"]
+    rows = read_csv(raw / "ssim.csv")
+    ref = independent_reference(data, 11, fill=False)
+    assert float(rows[11]["ssim_left"]) == pytest.approx(ref["ssim_left"], abs=1e-4)
+    assert float(rows[11]["ssim_right"]) == pytest.approx(ref["ssim_right"], abs=1e-4)
+    assert s_raw["table2"]["mean_ssim"] == pytest.approx(scoring_core_pooled(data, fill=False), abs=1e-5)
+    assert abs(s_raw["table2"]["mean_ssim"] - s_fill["table2"]["mean_ssim"]) > 1e-3  # the fill did something

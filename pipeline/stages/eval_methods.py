@@ -3,8 +3,9 @@
 ``method.predict(left, right)`` takes (B, H, W, 3) uint8 rectified views and returns ``(D_l, D_r, valid_l,
 valid_r)``: disparities (B, H, W) float32 in pixels, positive, filled (every pixel can be reconstructed), and the
 masks of the pixels the method estimated itself before filling (None for a dense network). Networks run through
-``models.scoring.predict_disparity`` under the precision ``pipeline.precision.pick_precision`` resolves;
-matchers are ``pipeline.baselines``. ``method.settings()`` is what eval.json records about it.
+``models.scoring.predict_disparity`` under the precision ``pipeline.precision.pick_precision`` resolves, their
+maps left-right checked and background filled like the matchers' unless ``fill`` is off
+(``models.scoring.FILL_OCCLUSIONS``); matchers are ``pipeline.baselines``. ``method.settings()`` is what eval.json records about it.
 """
 from __future__ import annotations
 
@@ -56,12 +57,13 @@ def to_tensor(images: np.ndarray, device: torch.device) -> torch.Tensor:
 
 class NetMethod:
     """A trained StereoNet as a method: ``predict(left, right)`` on uint8 batches ``(B, H, W, 3)``, through
-    ``models.scoring.predict_disparity`` under ``precision``."""
+    ``models.scoring.predict_disparity`` under ``precision``; ``fill``: occlusions filled (module doc)."""
 
     dense = True
 
-    def __init__(self, name: str, loaded: LoadedModel, device: torch.device, precision: str):
-        self.name, self.loaded, self.device, self.precision = name, loaded, device, precision
+    def __init__(self, name: str, loaded: LoadedModel, device: torch.device, precision: str,
+                 fill: bool = scoring.FILL_OCCLUSIONS):
+        self.name, self.loaded, self.device, self.precision, self.fill = name, loaded, device, precision, fill
 
     @property
     def config(self) -> dict:
@@ -73,14 +75,14 @@ class NetMethod:
 
     def predict(self, left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, np.ndarray, None, None]:
         d_l, d_r = scoring.predict_disparity(self.loaded.model, to_tensor(left, self.device),
-                                             to_tensor(right, self.device), self.precision)
+                                             to_tensor(right, self.device), self.precision, self.fill)
         return d_l[:, 0].cpu().numpy(), d_r[:, 0].cpu().numpy(), None, None
 
     def settings(self) -> dict:
         c = self.config
         return {"checkpoint": str(self.checkpoint), "sha256": self.loaded.sha256, "model": c.get("model"),
                 "loss_preset": (c.get("loss") or {}).get("preset"), "size": c.get("size"),
-                "epoch": self.loaded.epoch, "precision": self.precision}
+                "epoch": self.loaded.epoch, "precision": self.precision, "fill_occlusions": self.fill}
 
 
 class MatcherMethod:
@@ -126,11 +128,12 @@ class AdaptedNetMethod:
                 "adapted_from": self.current.config.get("adapted_from"), "held_from": self.held_from}
 
 
-def load_networks(checkpoints: list[Path], device: torch.device, precision: str = "fp32") -> list[NetMethod]:
+def load_networks(checkpoints: list[Path], device: torch.device, precision: str = "fp32",
+                  fill: bool = scoring.FILL_OCCLUSIONS) -> list[NetMethod]:
     """Each checkpoint through ``checkpoint.load_model``, named by ``network_name`` (made unique)."""
     loaded = [load_model(p, device) for p in checkpoints]
     names = unique_names([network_name(lm.config) for lm in loaded])
-    return [NetMethod(n, lm, device, precision) for n, lm in zip(names, loaded, strict=True)]
+    return [NetMethod(n, lm, device, precision, fill) for n, lm in zip(names, loaded, strict=True)]
 
 
 def resolve_size(nets: list[NetMethod], size: tuple[int, int] | None) -> tuple[int, int]:

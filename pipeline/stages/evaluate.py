@@ -11,15 +11,16 @@ frames_<method>.csv, ssim_box.png, qualitative.png, and eval.json (settings, mat
 frame selection).
 
 The stage's key hashes the methods, the evaluation settings (split, size, stride, max_frames, qualitative
-frames), the networks' resolved precision and the device type (params), and the test recordings' ingest
+frames), the networks' resolved precision, whether their maps are filled, and the device type (params), and the test recordings' ingest
 keys and the checkpoints' sha256 (deps). The network batch size is not in it: it changes the speed
 measured, not the result. A rerun with the same key reuses the entry and measures nothing.
 
 Measures: every method's disparities go through ``models.scoring.reconstruction_ssim`` (the one warp and
 SSIM: I_l vs I_l* = I_r(x - D_l), I_r vs I_r* = I_l(x + D_r)); the networks' disparities come from
 ``models.scoring.predict_disparity`` under ``pipeline.precision.pick_precision(device, "auto")``, the rule
-train and infer use, so Table 2's mean SSIM of a checkpoint equals infer's ``summary.json`` on the same
-frames. Table 2 pools all per-image SSIMs of both views (``metrics.pooled_ssim``, the paper: "SSIs are
+train and infer use, left-right checked and background filled as the matchers' are (``fill``, infer's default
+too; ``fill=False`` gives the raw maps, which training's per-epoch evaluation scores), so Table 2's mean SSIM
+of a checkpoint equals infer's ``summary.json`` on the same frames. Table 2 pools all per-image SSIMs of both views (``metrics.pooled_ssim``, the paper: "SSIs are
 calculated between every pair of I_l and I_l*, and I_r and I_r*"). Ground-truth metrics are on the left
 view, pixel-pooled over the frames that have GT, in pixels of the evaluation resolution. Speed: frames/s of
 producing both disparity maps (networks: batches of ``batch_size`` pairs, transfers included, after one
@@ -50,7 +51,7 @@ from pipeline.stages.eval_methods import NetMethod, to_tensor
 from pipeline.stages.eval_report import MethodResult
 
 STAGE = "eval"
-VERSION = 3
+VERSION = 4  # 4: the networks' maps are left-right checked and filled by default
 DEFAULT_OUT = Path("outputs/eval")
 NET_BATCH = 8
 EVAL_JSON = "eval.json"
@@ -248,13 +249,15 @@ class EvalSetup:
     precision: str
     batch_size: int
     adapt: dict | None = None  # AdaptConfig as a dict (and the held-out fraction) when --adapt
+    fill: bool = scoring.FILL_OCCLUSIONS  # the networks' maps left-right checked and filled
 
     def stage(self) -> cache.Stage:
         params = {"manifest": str(self.manifest), "split": self.split, "methods": self.methods,
                   "unavailable": [m for m, _ in self.unavailable], "size": list(self.size),
                   "recordings": [r.id for r in self.test_set], "stride": self.stride,
                   "max_frames": self.max_frames, "qualitative": list(self.qualitative),
-                  "precision": self.precision, "device": self.device.type, "adapt": self.adapt}
+                  "precision": self.precision, "device": self.device.type, "adapt": self.adapt,
+                  "fill_occlusions": self.fill}
         deps = {"ingest": [r.folder.name for r in self.test_set],  # keys: videos, calibration, ingest params
                 "checkpoints": [n.loaded.sha256 for n in self.nets]}  # adapted weights follow from these
         return cache.Stage(STAGE, VERSION, params, deps, OUTS)
@@ -291,9 +294,10 @@ def holds_export(out: Path, entry: Path) -> bool:
 def prepare(manifest_path: Path, *, split: str, checkpoints: list[Path], methods: list[str],
             max_frames: int | None, stride: int, size: tuple[int, int] | None, device, batch_size: int,
             n_qualitative: int, progress: bool, log: Log, adapt_cfg=None,
-            adapt_checkpoints: list[Path] | None = None) -> EvalSetup:
+            adapt_checkpoints: list[Path] | None = None, fill: bool = scoring.FILL_OCCLUSIONS) -> EvalSetup:
     """Load the networks, resolve size, device and precision, ingest the test set, build the matchers.
-    ``adapt_cfg`` adds the adapted rows of each network in ``adapt_checkpoints`` (default: every one)."""
+    ``adapt_cfg`` adds the adapted rows of each network in ``adapt_checkpoints`` (default: every one);
+    ``fill``: the networks' maps left-right checked and background filled (``models.scoring``)."""
     adapt_these = set(checkpoints if adapt_checkpoints is None else adapt_checkpoints)
     if adapt_cfg is not None and not adapt_these <= set(checkpoints):
         raise SiamdepthError(f"adapt_checkpoints {sorted(map(str, adapt_these - set(checkpoints)))} are not "
@@ -304,7 +308,7 @@ def prepare(manifest_path: Path, *, split: str, checkpoints: list[Path], methods
         if methods != list(eval_methods.DEFAULT_METHODS):
             raise SiamdepthError("--methods asks for 'nets' but no --checkpoint was given")
         log("note: no --checkpoint given, evaluating the classical matchers only")
-    nets = eval_methods.load_networks(checkpoints, dev, precision) if "nets" in methods else []
+    nets = eval_methods.load_networks(checkpoints, dev, precision, fill) if "nets" in methods else []
     eval_size = eval_methods.resolve_size(nets, size)
     if nets and (eval_size[0] % 32 or eval_size[1] % 32):
         raise SiamdepthError(f"the networks need sides divisible by 32, got {eval_size[0]}x{eval_size[1]}")
@@ -326,7 +330,7 @@ def prepare(manifest_path: Path, *, split: str, checkpoints: list[Path], methods
     adapt = None if adapt_cfg is None else {**dataclasses.asdict(adapt_cfg), "heldout_row": HELDOUT,
                                             "networks": [n.loaded.sha256 for n in adapted]}
     return EvalSetup(manifest_path, split, methods, runnable, unavailable, nets, eval_size, test_set, stride,
-                     max_frames, qual, dev, precision, batch_size, adapt)
+                     max_frames, qual, dev, precision, batch_size, adapt, fill)
 
 
 HELDOUT = 0.25  # the (held-out block) row: the network adapted on all but the last quarter, measured on it
@@ -345,7 +349,7 @@ def adapted_methods(net: NetMethod, test_set: list[TestRecording], adapt_cfg, de
         cfg = dataclasses.replace(adapt_cfg, holdout=holdout)
         per = {r.id: eval_methods.NetMethod(net.name, adapt.adapted_model(r.recording, net.loaded, cfg, device,
                                                                           progress=progress, log=log),
-                                            device, net.precision) for r in test_set}
+                                            device, net.precision, net.fill) for r in test_set}
         held = None if holdout == 0 else {r.id: len(adapt.split_frames(len(r.frames), holdout)[0])
                                           for r in test_set}
         rows.append(eval_methods.AdaptedNetMethod(net.name + suffix, per, held))
@@ -364,7 +368,8 @@ def write_eval(setup: EvalSetup, folder: Path, key: str, progress: bool) -> list
             "frames": sum(len(r.indices) for r in ts),
             "gt_frames": sum(len(r.indices) for r in ts if r.gt_left is not None), "recordings": [r.id for r in ts],
             "device": _device_desc(setup.device), "precision": setup.precision, "batch_size": setup.batch_size,
-            "stride": setup.stride, "max_frames": setup.max_frames, "best": sorted(best)}
+            "stride": setup.stride, "max_frames": setup.max_frames, "best": sorted(best),
+            "fill_occlusions": setup.fill}
     eval_report.write_report(folder, results, rows, meta, ts, setup.qualitative)
     summary = {**meta, "version": VERSION, "key": key, "created": time.strftime("%Y-%m-%dT%H:%M:%S"),
                "methods": {r.name: {"settings": r.settings, "seconds": r.seconds, "fps": r.fps,
@@ -380,10 +385,12 @@ def run_eval(manifest_path: str | Path, split: str = "test", checkpoints: list[s
              size: tuple[int, int] | None = None, out_dir: str | Path | None = None,
              device: str | torch.device | None = None, batch_size: int = NET_BATCH,
              n_qualitative: int = eval_report.QUALITATIVE_FRAMES, progress: bool = True, log: Log | None = None,
-             adapt_cfg=None, adapt_checkpoints: list[str | Path] | None = None) -> EvalReport:
+             adapt_cfg=None, adapt_checkpoints: list[str | Path] | None = None,
+             fill: bool = scoring.FILL_OCCLUSIONS) -> EvalReport:
     """Evaluate every method on the same held-out frames (cached stage) and export the Table 2 folder to
     ``out_dir`` (default ``default_out(manifest_path)``); see the module docstring. With ``adapt_cfg``, the
-    networks of ``adapt_checkpoints`` (default: all) also get their adapted rows."""
+    networks of ``adapt_checkpoints`` (default: all) also get their adapted rows; ``fill=False``: the networks'
+    raw maps (default: left-right checked and background filled, as the matchers' are)."""
     log = log or (lambda s: None)
     manifest_path = Path(manifest_path)
     out = Path(out_dir) if out_dir is not None else default_out(manifest_path)
@@ -392,7 +399,8 @@ def run_eval(manifest_path: str | Path, split: str = "test", checkpoints: list[s
     setup = prepare(manifest_path, split=split, checkpoints=[Path(c) for c in checkpoints], methods=methods,
                     max_frames=max_frames, stride=stride, size=size, device=device, batch_size=batch_size,
                     n_qualitative=n_qualitative, progress=progress, log=log, adapt_cfg=adapt_cfg,
-                    adapt_checkpoints=None if adapt_checkpoints is None else [Path(c) for c in adapt_checkpoints])
+                    adapt_checkpoints=None if adapt_checkpoints is None else [Path(c) for c in adapt_checkpoints],
+                    fill=fill)
     stage = setup.stage()
     results: list[MethodResult] = []
 

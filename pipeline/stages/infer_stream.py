@@ -4,7 +4,8 @@ Pipeline (streamed, memory bounded whatever the recording's length)::
 
     decode -> split -> rectify -> resize   (decode thread, bounded queue of batches)
       -> network forward, both views       (main thread: ``models.scoring.predict_disparity``)
-      -> I_l* = I_r(x - D_l), I_r* = I_l(x + D_r) and their SSIM (``models.scoring.reconstruction_ssim``),
+      -> left-right check + background fill of both maps (``models.scoring.postprocess``, unless off),
+         I_l* = I_r(x - D_l), I_r* = I_l(x + D_r) and their SSIM (``models.scoring.reconstruction_ssim``),
          per-frame disparity statistics, then colour map + H.264 + CSV rows   (encode thread, bounded queue)
 
 The network runs under the precision ``pipeline.precision.pick_precision`` resolves; warps and SSIM run in
@@ -117,7 +118,7 @@ def score_batch(left: torch.Tensor, right: torch.Tensor, d_l: torch.Tensor, d_r:
 
 
 def infer_batch(model: torch.nn.Module, left: torch.Tensor, right: torch.Tensor, *, precision: str = "fp32",
-                disp_scale: float = 1.0, focal_baseline: float | None = None) -> BatchResult:
+                disp_scale: float = 1.0, focal_baseline: float | None = None, fill: bool = False) -> BatchResult:
     """Network forward on both views -> reconstructions -> per-frame SSIM and disparity statistics.
 
     Args:
@@ -126,11 +127,12 @@ def infer_batch(model: torch.nn.Module, left: torch.Tensor, right: torch.Tensor,
         precision: "bf16" | "fp32" for the network (``models.scoring``); warp and SSIM run in float32.
         disp_scale: network pixels -> rectified-input pixels (``in_w / net_w``).
         focal_baseline: ``focal_px * baseline_mm`` of the rectified INPUT resolution, for depth (mm).
+        fill: left-right check and background fill of both maps (``models.scoring.postprocess``).
     Returns:
         ``BatchResult`` with ``recon_left``; ``stats`` holds ``ssim_left, ssim_right, ssim_mean, disp_mean_px,
         disp_p5_px, disp_p95_px, lr_consistency_px`` (+ ``depth_median_mm`` when ``focal_baseline`` is given).
     """
-    d_l, d_r = scoring.predict_disparity(model, left, right, precision)
+    d_l, d_r = scoring.predict_disparity(model, left, right, precision, fill)
     return score_batch(left, right, d_l, d_r, disp_scale=disp_scale, focal_baseline=focal_baseline,
                        with_recon=True)
 
@@ -214,6 +216,7 @@ class StreamSettings:
     precision: str
     save_raw: bool = False
     focal_baseline: float | None = None
+    fill_occlusions: bool = scoring.FILL_OCCLUSIONS
 
 
 def preview_frames(total: int) -> list[int]:
@@ -245,6 +248,7 @@ def stream(source, rect, lm, folder: Path, st: StreamSettings, *, progress: bool
         left, right, d_l, d_r, frames, first, numbers, with_recon = job
         t0 = time.perf_counter()
         with torch.inference_mode():
+            d_l, d_r = scoring.postprocess(d_l, d_r, st.fill_occlusions)
             res = score_batch(left, right, d_l, d_r, disp_scale=disp_scale, focal_baseline=st.focal_baseline,
                               with_recon=with_recon)
             item = to_item(res, frames, first, numbers)
