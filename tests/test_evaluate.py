@@ -413,6 +413,8 @@ def test_networks_maps_are_filled_by_default(tmp_path):
         _, _, s_l, _ = scoring.score_network(lm.model, left, right, pick_precision(dev, "auto"), fill)
         frames = read_csv(tmp_path / out / "frames_Siamese-w0.125.csv")
         np.testing.assert_allclose([float(f["ssim_left"]) for f in frames], s_l.double().numpy(), atol=1e-5)
+        (row,) = [r for r in rep.rows if r["method"] == "Siamese-w0.125"]
+        assert (float(row["density_pct"]) < 100) is fill  # density: the pixels that passed the check
         meta = json.loads((tmp_path / out / "eval.json").read_text())
         assert meta["fill_occlusions"] is fill
         assert meta["methods"]["Siamese-w0.125"]["settings"]["fill_occlusions"] is fill

@@ -15,8 +15,8 @@ clip's run:
   thread;
 * ``network``: uint8 batch -> float tensors + ``models.scoring.predict_disparity`` (both views, the device's
   precision), main thread (on CUDA the device is synchronised before the time is read);
-* ``warp_ssim``: ``models.scoring.reconstruction_ssim`` + the disparity statistics + the copy to the CPU,
-  encode thread;
+* ``warp_ssim``: the left-right check and occlusion fill (``models.scoring.postprocess``, infer's default) +
+  ``models.scoring.reconstruction_ssim`` + the disparity statistics + the copy to the CPU, encode thread;
 * ``encode_csv``: ``OutputWriter.write`` (colour map, H.264 of left | disparity, CSV rows) + close, encode thread.
 
 The threads overlap and share the cores, so a stage's time includes the waits for a core the others hold, and

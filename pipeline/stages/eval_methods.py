@@ -2,7 +2,8 @@
 
 ``method.predict(left, right)`` takes (B, H, W, 3) uint8 rectified views and returns ``(D_l, D_r, valid_l,
 valid_r)``: disparities (B, H, W) float32 in pixels, positive, filled (every pixel can be reconstructed), and the
-masks of the pixels the method estimated itself before filling (None for a dense network). Networks run through
+masks of the pixels the method estimated itself before filling (a network with ``fill``: those that passed the
+left-right check; None for a network's raw maps). Networks run through
 ``models.scoring.predict_disparity`` under the precision ``pipeline.precision.pick_precision`` resolves, their
 maps left-right checked and background filled like the matchers' unless ``fill`` is off
 (``models.scoring.FILL_OCCLUSIONS``); matchers are ``pipeline.baselines``. ``method.settings()`` is what eval.json records about it.
@@ -14,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from models import scoring
+from models import occlusion, scoring
 from pipeline import baselines
 from pipeline.checkpoint import LoadedModel, load_model
 from pipeline.errors import SiamdepthError
@@ -59,8 +60,6 @@ class NetMethod:
     """A trained StereoNet as a method: ``predict(left, right)`` on uint8 batches ``(B, H, W, 3)``, through
     ``models.scoring.predict_disparity`` under ``precision``; ``fill``: occlusions filled (module doc)."""
 
-    dense = True
-
     def __init__(self, name: str, loaded: LoadedModel, device: torch.device, precision: str,
                  fill: bool = scoring.FILL_OCCLUSIONS):
         self.name, self.loaded, self.device, self.precision, self.fill = name, loaded, device, precision, fill
@@ -73,10 +72,13 @@ class NetMethod:
     def checkpoint(self) -> Path:
         return self.loaded.path
 
-    def predict(self, left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, np.ndarray, None, None]:
+    def predict(self, left: np.ndarray, right: np.ndarray):
+        """Both maps; with ``fill`` also the pixels that passed the left-right check (what density counts)."""
         d_l, d_r = scoring.predict_disparity(self.loaded.model, to_tensor(left, self.device),
-                                             to_tensor(right, self.device), self.precision, self.fill)
-        return d_l[:, 0].cpu().numpy(), d_r[:, 0].cpu().numpy(), None, None
+                                             to_tensor(right, self.device), self.precision)
+        masks = [m[:, 0].cpu().numpy() for m in occlusion.lr_check(d_l, d_r)] if self.fill else [None, None]
+        d_l, d_r = scoring.postprocess(d_l, d_r, self.fill)
+        return d_l[:, 0].cpu().numpy(), d_r[:, 0].cpu().numpy(), *masks
 
     def settings(self) -> dict:
         c = self.config
@@ -87,8 +89,6 @@ class NetMethod:
 
 class MatcherMethod:
     """A classical matcher (``pipeline.baselines``) as a method, frame by frame."""
-
-    dense = False
 
     def __init__(self, matcher: baselines.Matcher):
         self.matcher, self.name = matcher, matcher.name
@@ -106,8 +106,6 @@ class AdaptedNetMethod:
     """A network adapted to each test recording by itself (``siamdepth adapt``): one ``NetMethod`` per recording
     id. ``held_from``: recording id -> first frame of the trailing block kept out of adaptation; then only those
     frames are measured (the ``(held-out block)`` row)."""
-
-    dense = True
 
     def __init__(self, name: str, per_recording: dict[str, NetMethod], held_from: dict[str, int] | None = None):
         self.name, self.per_recording, self.held_from = name, per_recording, held_from

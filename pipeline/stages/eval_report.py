@@ -152,7 +152,8 @@ def format_markdown(rows: list[dict], meta: dict) -> str:
              "the map's shape without its global scale (an unseen scene's scale is a guess for a network that sees "
              "one image; a matcher measures it).",
              "- density: % of valid-GT pixels (all pixels without GT) that the method estimated itself, before "
-             "its invalid pixels were filled (classical matchers: LR check, then the background-side row fill).",
+             "its invalid pixels were filled (LR check, then the background-side row fill; the networks' raw maps "
+             "are dense).",
              "- frames/s: both disparity maps per frame, measured in this run on this machine"
              f" (networks in batches of {meta['batch_size']}).",
              "- Rows with source `paper (their in-vivo data)` are the figures of Ye et al.'s Table 2, on their "
