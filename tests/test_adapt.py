@@ -384,3 +384,22 @@ def test_cosine_schedule_rates_per_chunk_and_bad_schedule():
     assert adapt.lr_at_chunk(short, 3) == pytest.approx(1e-3 * (1 + np.cos(np.pi * 325 / 350)) / 2, rel=1e-12)
     with pytest.raises(SiamdepthError, match="unknown lr schedule 'step'"):
         replace(cfg, schedule="step").validate()
+
+
+def test_side_by_side_adaptations_write_what_one_by_one_does(rec, base_ckpt, tmp_path):
+    """``adapt_in_parallel`` runs the pending adaptations in spawned one-thread workers: the entries are those
+    ``adapt_recording`` writes in this process with one thread (the same weights), and cached ones are not redone."""
+    jobs = [(rec, replace(CFG, steps=20)), (rec, replace(CFG, steps=20, holdout=0.25))]
+    quiet = {"progress": False, "log": lambda s: None}
+    cache.set_cache_root(tmp_path / "side-by-side")
+    assert adapt.adapt_in_parallel(jobs, base_ckpt, "cpu", workers=2, **quiet) == 2
+    par = [adapt.adapt_recording(r, base_ckpt, c, device="cpu", **quiet) for r, c in jobs]
+    assert all(p.reused for p in par)
+    assert adapt.adapt_in_parallel(jobs, base_ckpt, "cpu", workers=2, **quiet) == 0  # all cached
+    cache.set_cache_root(tmp_path / "one-by-one")
+    assert adapt.adapt_in_parallel(jobs[:1], base_ckpt, "cpu", workers=2, **quiet) == 0  # one job: not here
+    seq = [adapt.adapt_recording(r, base_ckpt, c, device="cpu", **quiet) for r, c in jobs]  # one thread (fixture)
+    for a, b in zip(par, seq, strict=True):
+        assert a.folder.name == b.folder.name
+        wa, wb = (load_checkpoint(x.folder / "best.pt")["model"] for x in (a, b))
+        assert wa.keys() == wb.keys() and all(torch.equal(wa[k], wb[k]) for k in wa)

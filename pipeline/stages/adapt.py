@@ -343,10 +343,9 @@ def run_adaptation(inp: AdaptInput, cfg: AdaptConfig, work: Path, manifest: dict
                     steps=done, best_step=best["step"], first=rows[0], final=rows[-1], best=best)
 
 
-def adapt_recording(rec, checkpoint: str | Path, cfg: AdaptConfig = AdaptConfig(), *, device=None,
-                    progress: bool = True, log: Callable[[str], None] = print) -> cache.StageResult:
-    """Adapt ``checkpoint`` to the manifest ``Recording`` ``rec`` (ingested at the checkpoint's training size
-    first, cached). Returns the stage result; ``result.folder / "best.pt"`` is the adapted network."""
+def _prepare(rec, checkpoint: str | Path, cfg: AdaptConfig, device, progress: bool, log: Callable[[str], None]
+             ) -> tuple[cache.Stage, AdaptInput]:
+    """The stage declaration and inputs of adapting ``checkpoint`` to ``rec`` (ingested first, cached)."""
     from pipeline.stages import ingest
 
     cfg.validate(rec.video)
@@ -359,7 +358,14 @@ def adapt_recording(rec, checkpoint: str | Path, cfg: AdaptConfig = AdaptConfig(
     frames = ingest.open_frames(folder)
     gt = open_gt_left(folder / "gt.npz") if (folder / "gt.npz").is_file() else None
     stage = adapt_stage(folder.name, cache.file_identity(checkpoint)["sha256"], cfg, prec)
-    inp = AdaptInput(frames, gt, checkpoint, dev, prec, rec.id)
+    return stage, AdaptInput(frames, gt, checkpoint, dev, prec, rec.id)
+
+
+def adapt_recording(rec, checkpoint: str | Path, cfg: AdaptConfig = AdaptConfig(), *, device=None,
+                    progress: bool = True, log: Callable[[str], None] = print) -> cache.StageResult:
+    """Adapt ``checkpoint`` to the manifest ``Recording`` ``rec`` (ingested at the checkpoint's training size
+    first, cached). Returns the stage result; ``result.folder / "best.pt"`` is the adapted network."""
+    stage, inp = _prepare(rec, checkpoint, cfg, device, progress, log)
     res = cache.run_stage(stage, lambda work, m: run_adaptation(inp, cfg, work, m, progress=progress, log=log),
                           resume=True)
     m = res.manifest
@@ -368,6 +374,54 @@ def adapt_recording(rec, checkpoint: str | Path, cfg: AdaptConfig = AdaptConfig(
         + (f", held-out {_fmt(m['first'].get('heldout_ssim'))} -> {_fmt(m['best'].get('heldout_ssim'))}"
            if m["best"].get("heldout_ssim") is not None else "") + ")")
     return res
+
+
+def _adapt_in_worker(rec, checkpoint: str, cfg: AdaptConfig, threads: int, root: str) -> None:
+    """One adaptation in a spawned process: ``threads`` torch threads, the parent's cache root, no output."""
+    torch.set_num_threads(threads)
+    cache.set_cache_root(root)  # a spawned process does not inherit --cache-dir
+    adapt_recording(rec, checkpoint, cfg, device="cpu", progress=False, log=lambda s: None)
+
+
+def adapt_in_parallel(jobs: list[tuple[object, AdaptConfig]], checkpoint: str | Path, device=None, *,
+                      workers: int | None = None, progress: bool = True, log: Callable[[str], None] = print
+                      ) -> int:
+    """Run the adaptations of ``jobs`` (``(recording, AdaptConfig)`` pairs, one base ``checkpoint``) that the cache
+    does not hold yet, ``workers`` at a time in spawned processes of ``cores // workers`` torch threads each
+    (default: one per core, at most one per job). On a 2-core CPU two one-thread adaptations side by side do
+    about 1.5x the steps per second of one two-thread adaptation (docs/experiments.md); a network adapted with
+    another thread count differs in its last bits, so the figures of such an entry are those of its thread count.
+    Only on a CPU and with more than one pending job; otherwise nothing runs here (``adapt_recording`` then adapts
+    one after another). Returns the number adapted here."""
+    import multiprocessing as mp
+    import os
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+
+    from tqdm import tqdm
+
+    if pick_device(device).type != "cpu":
+        return 0
+    pending = [(rec, cfg) for rec, cfg in jobs
+               if not cache.is_done(_prepare(rec, checkpoint, cfg, device, progress, log)[0].folder)]
+    cores = os.cpu_count() or 1
+    n = min(len(pending), workers or cores)
+    if n < 2:
+        return 0
+    threads = max(1, cores // n)
+    log(f"adapt: {len(pending)} adaptations, {n} at a time ({threads} thread{'s' * (threads > 1)} each)")
+    root = str(cache.cache_root())
+    with ProcessPoolExecutor(n, mp_context=mp.get_context("spawn")) as pool, \
+            tqdm(total=len(pending), desc="adapt", unit="recording", disable=not progress, leave=False) as bar:
+        futures = [pool.submit(_adapt_in_worker, rec, str(checkpoint), cfg, threads, root) for rec, cfg in pending]
+        try:
+            for fut in as_completed(futures):
+                fut.result()  # re-raises a worker's error
+                bar.update(1)
+        except BaseException:
+            for fut in futures:
+                fut.cancel()
+            raise
+    return len(pending)
 
 
 def adapted_model(rec, base, cfg: AdaptConfig, device: torch.device, *, progress: bool = True,
@@ -407,4 +461,4 @@ def read_config(folder: Path) -> dict:
     return json.loads((Path(folder) / "config.json").read_text())
 
 
-__all__ = ["AdaptConfig", "adapt_recording", "adapt_manifest", "adapted_model", "adapt_stage", "split_frames", "measure", "run_adaptation"]
+__all__ = ["AdaptConfig", "adapt_recording", "adapt_in_parallel", "adapt_manifest", "adapted_model", "adapt_stage", "split_frames", "measure", "run_adaptation"]

@@ -339,13 +339,17 @@ HELDOUT = 0.25  # the (held-out block) row: the network adapted on all but the l
 def adapted_methods(net: NetMethod, test_set: list[TestRecording], adapt_cfg, device: torch.device,
                     progress: bool, log: Log) -> list:
     """``<net>+adapt`` (each recording adapted to itself on all its frames) and ``<net>+adapt (held-out block)``
-    (adapted with the trailing ``HELDOUT`` kept out, measured on that block only); [] without ``adapt_cfg``."""
+    (adapted with the trailing ``HELDOUT`` kept out, measured on that block only); [] without ``adapt_cfg``. On a
+    CPU the missing adaptations run side by side first (``adapt.adapt_in_parallel``)."""
     from pipeline.stages import adapt
 
     if adapt_cfg is None:
         return []
+    variants = ((0.0, "+adapt"), (HELDOUT, "+adapt (held-out block)"))
+    adapt.adapt_in_parallel([(r.recording, dataclasses.replace(adapt_cfg, holdout=h)) for h, _ in variants
+                             for r in test_set], net.loaded.path, device, progress=progress, log=log)
     rows = []
-    for holdout, suffix in ((0.0, "+adapt"), (HELDOUT, "+adapt (held-out block)")):
+    for holdout, suffix in variants:
         cfg = dataclasses.replace(adapt_cfg, holdout=holdout)
         per = {r.id: eval_methods.NetMethod(net.name, adapt.adapted_model(r.recording, net.loaded, cfg, device,
                                                                           progress=progress, log=log),
