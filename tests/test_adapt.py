@@ -9,6 +9,7 @@ from __future__ import annotations
 import contextlib
 import csv
 import json
+import os
 import threading
 import time
 from dataclasses import asdict, replace
@@ -238,7 +239,9 @@ def test_key_changes_with_checkpoint_steps_and_holdout():
                 adapt.adapt_stage("ing2", "sha", CFG, "fp32").key,
                 adapt.adapt_stage("ing", "sha", replace(CFG, steps=31), "fp32").key,
                 adapt.adapt_stage("ing", "sha", replace(CFG, holdout=0.1), "fp32").key,
-                adapt.adapt_stage("ing", "sha", CFG, "bf16").key}) == 6
+                adapt.adapt_stage("ing", "sha", CFG, "bf16").key,
+                adapt.adapt_stage("ing", "sha", CFG, "fp32", threads=1).key,
+                adapt.adapt_stage("ing", "sha", CFG, "fp32", threads=2).key}) == 8
 
 
 @pytest.mark.slow  # end to end: ingest, adapt (and infer / eval)
@@ -387,9 +390,13 @@ def test_cosine_schedule_rates_per_chunk_and_bad_schedule():
 
 
 def test_side_by_side_adaptations_write_what_one_by_one_does(rec, base_ckpt, tmp_path):
-    """``adapt_in_parallel`` runs the pending adaptations in spawned one-thread workers: the entries are those
-    ``adapt_recording`` writes in this process with one thread (the same weights), and cached ones are not redone."""
-    jobs = [(rec, replace(CFG, steps=20)), (rec, replace(CFG, steps=20, holdout=0.25))]
+    """``adapt_in_parallel`` runs the pending adaptations in spawned workers with the thread count
+    ``side_by_side`` gives them: the entries are those ``adapt_recording`` writes in this process with the same
+    configs (the same keys and weights), and cached ones are not redone."""
+    cfg = adapt.side_by_side(replace(CFG, steps=20), 2, "cpu", workers=2)
+    assert cfg.threads == max(1, (os.cpu_count() or 1) // 2)
+    assert adapt.side_by_side(CFG, 1, "cpu") == CFG  # one job: nothing side by side
+    jobs = [(rec, cfg), (rec, replace(cfg, holdout=0.25))]
     quiet = {"progress": False, "log": lambda s: None}
     cache.set_cache_root(tmp_path / "side-by-side")
     assert adapt.adapt_in_parallel(jobs, base_ckpt, "cpu", workers=2, **quiet) == 2
@@ -398,7 +405,10 @@ def test_side_by_side_adaptations_write_what_one_by_one_does(rec, base_ckpt, tmp
     assert adapt.adapt_in_parallel(jobs, base_ckpt, "cpu", workers=2, **quiet) == 0  # all cached
     cache.set_cache_root(tmp_path / "one-by-one")
     assert adapt.adapt_in_parallel(jobs[:1], base_ckpt, "cpu", workers=2, **quiet) == 0  # one job: not here
-    seq = [adapt.adapt_recording(r, base_ckpt, c, device="cpu", **quiet) for r, c in jobs]  # one thread (fixture)
+    torch.set_num_threads(2)  # the config's thread count applies while adapting, then this one is back
+    seq = [adapt.adapt_recording(r, base_ckpt, c, device="cpu", **quiet) for r, c in jobs]
+    assert torch.get_num_threads() == 2
+    assert all(adapt.read_config(x.folder)["adapt"]["threads"] == cfg.threads for x in seq)
     for a, b in zip(par, seq, strict=True):
         assert a.folder.name == b.folder.name
         wa, wb = (load_checkpoint(x.folder / "best.pt")["model"] for x in (a, b))

@@ -8,7 +8,8 @@ block of ``round(F * frames)`` frames out of adaptation, for measurement only; `
 frame (what ``infer --adapt`` does).
 
 Declaration (``Stage``): name ``adapt``; deps: the ingest entry's key and the base checkpoint's sha256; params:
-``AdaptConfig`` (steps, lr, loss preset, batch size, seed, holdout, evaluation cadence) and the resolved precision.
+``AdaptConfig`` (steps, lr, loss preset, batch size, seed, holdout, evaluation cadence), the resolved precision and,
+on a CPU, the thread count (``resolved_threads``: the weights depend on it).
 Outs: ``config.json`` (the settings and the base checkpoint), ``metrics.csv`` (every ``eval_every`` steps: loss
 terms, and SSIM -- with ground truth also EPE -- on the adapted frames and on the held-out block), ``loss.png``,
 ``best.pt`` (highest SSIM on the adapted frames: a self-supervised criterion, the held-out block never chooses)
@@ -22,7 +23,7 @@ from __future__ import annotations
 import json
 import math
 from collections.abc import Callable
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -36,7 +37,7 @@ from pipeline.io.threads import Prefetched
 from pipeline.precision import pick_device, pick_precision
 
 STAGE = "adapt"
-VERSION = 1
+VERSION = 2  # 2: the CPU thread count in the key (params.threads)
 LOSS_PRESETS = ("plus", "paper")
 OUTS = ("config.json", "metrics.csv", "loss.png", "best.pt", "last.pt")
 METRIC_FIELDS = ("step", "loss", "l_l", "l_r", "l_c", "smooth", "lr", "seconds", "adapted_ssim", "adapted_epe_px",
@@ -51,7 +52,9 @@ class AdaptConfig:
     """Settings of one adaptation. ``eval_frames``: evenly spaced frames of each block measured every
     ``eval_every`` steps (bounded work whatever the recording's length). The defaults were chosen on the
     validation recording synth09 (docs/experiments.md): batch 4 adapts as far per step as batch 8 at about
-    half the time per step."""
+    half the time per step. ``threads``: torch's CPU threads while adapting (None: as many as torch uses); the
+    adapted weights depend on it in their last bits, which compound over the steps, so the key holds the count
+    resolved (``resolved_threads``)."""
 
     steps: int = 400
     lr: float = 1e-3
@@ -63,6 +66,7 @@ class AdaptConfig:
     holdout: float = 0.0
     eval_every: int = 50
     eval_frames: int = 32
+    threads: int | None = None
 
     def validate(self, where: str | Path | None = None) -> AdaptConfig:
         if self.steps < 1:
@@ -75,6 +79,8 @@ class AdaptConfig:
             raise SiamdepthError(f"unknown loss preset '{self.loss}' (one of {', '.join(LOSS_PRESETS)})", where)
         if self.batch_size < 1 or self.eval_every < 1 or self.eval_frames < 1:
             raise SiamdepthError("batch size, eval_every and eval_frames must be at least 1", where)
+        if self.threads is not None and self.threads < 1:
+            raise SiamdepthError(f"threads must be at least 1, got {self.threads}", where)
         if self.holdout != 0 and not 0 < self.holdout <= MAX_HOLDOUT:
             raise SiamdepthError(f"--holdout must be in (0, {MAX_HOLDOUT}] (or 0: adapt on every frame), "
                                  f"got {self.holdout}", where)
@@ -201,10 +207,18 @@ def open_gt_left(path: Path) -> np.ndarray:
     return np.memmap(path, dtype=dtype, mode="r", offset=offset, shape=shape, order="F" if fortran else "C")
 
 
-def adapt_stage(ingest_key: str, checkpoint_sha256: str, cfg: AdaptConfig, precision: str) -> cache.Stage:
+def resolved_threads(cfg: AdaptConfig, device: torch.device) -> int | None:
+    """The CPU threads an adaptation on ``device`` runs with (None on a GPU, where the count does not matter)."""
+    if device.type != "cpu":
+        return None
+    return cfg.threads or torch.get_num_threads()
+
+
+def adapt_stage(ingest_key: str, checkpoint_sha256: str, cfg: AdaptConfig, precision: str,
+                threads: int | None = None) -> cache.Stage:
     """The stage declaration of adapting the checkpoint ``checkpoint_sha256`` to the ingest entry ``ingest_key``
-    (``precision``: the resolved "bf16" | "fp32")."""
-    params = {**asdict(cfg), "precision": precision}
+    (``precision``: the resolved "bf16" | "fp32"; ``threads``: ``resolved_threads``)."""
+    params = {**asdict(cfg), "precision": precision, "threads": threads}
     deps = {"ingest": ingest_key, "checkpoint": checkpoint_sha256}
     return cache.Stage(STAGE, VERSION, params, deps, OUTS)
 
@@ -296,6 +310,7 @@ def run_adaptation(inp: AdaptInput, cfg: AdaptConfig, work: Path, manifest: dict
     probe = {"adapted": spaced(adapt_rows, cfg.eval_frames), "heldout": spaced(held_rows, cfg.eval_frames)}
     config = {"base_checkpoint": str(inp.checkpoint), "base_sha256": lm.sha256, "base_config": lm.config,
               "adapt": asdict(cfg), "precision": inp.precision, "recording": inp.name,
+              "threads": resolved_threads(cfg, inp.device),
               "adapted_frames": [int(adapt_rows[0]), int(adapt_rows[-1]) + 1],
               "heldout_frames": [int(held_rows[0]), int(held_rows[-1]) + 1] if len(held_rows) else None}
     cache.write_json_atomic(work / "config.json", config)
@@ -357,7 +372,8 @@ def _prepare(rec, checkpoint: str | Path, cfg: AdaptConfig, device, progress: bo
     folder = ingest.ingest_recording(rec, size, progress=progress, log=log)
     frames = ingest.open_frames(folder)
     gt = open_gt_left(folder / "gt.npz") if (folder / "gt.npz").is_file() else None
-    stage = adapt_stage(folder.name, cache.file_identity(checkpoint)["sha256"], cfg, prec)
+    stage = adapt_stage(folder.name, cache.file_identity(checkpoint)["sha256"], cfg, prec,
+                        resolved_threads(cfg, dev))
     return stage, AdaptInput(frames, gt, checkpoint, dev, prec, rec.id)
 
 
@@ -366,8 +382,9 @@ def adapt_recording(rec, checkpoint: str | Path, cfg: AdaptConfig = AdaptConfig(
     """Adapt ``checkpoint`` to the manifest ``Recording`` ``rec`` (ingested at the checkpoint's training size
     first, cached). Returns the stage result; ``result.folder / "best.pt"`` is the adapted network."""
     stage, inp = _prepare(rec, checkpoint, cfg, device, progress, log)
-    res = cache.run_stage(stage, lambda work, m: run_adaptation(inp, cfg, work, m, progress=progress, log=log),
-                          resume=True)
+    with _torch_threads(resolved_threads(cfg, inp.device)):
+        res = cache.run_stage(stage, lambda work, m: run_adaptation(inp, cfg, work, m, progress=progress, log=log),
+                              resume=True)
     m = res.manifest
     log(f"adapt {rec.id}: {'reused' if res.reused else 'adapted'} {res.folder} "
         f"(SSIM {_fmt(m['first'].get('adapted_ssim'))} -> {_fmt(m['best'].get('adapted_ssim'))} on the adapted frames"
@@ -376,9 +393,35 @@ def adapt_recording(rec, checkpoint: str | Path, cfg: AdaptConfig = AdaptConfig(
     return res
 
 
-def _adapt_in_worker(rec, checkpoint: str, cfg: AdaptConfig, threads: int, root: str) -> None:
-    """One adaptation in a spawned process: ``threads`` torch threads, the parent's cache root, no output."""
-    torch.set_num_threads(threads)
+class _torch_threads:
+    """``with _torch_threads(n):`` torch's intra-op threads set to ``n`` (None: left alone), restored after."""
+
+    def __init__(self, n: int | None):
+        self.n, self.before = n, torch.get_num_threads()
+
+    def __enter__(self):
+        if self.n is not None and self.n != self.before:
+            torch.set_num_threads(self.n)
+
+    def __exit__(self, *exc):
+        if torch.get_num_threads() != self.before:
+            torch.set_num_threads(self.before)
+
+
+def side_by_side(cfg: AdaptConfig, n_jobs: int, device=None, workers: int | None = None) -> AdaptConfig:
+    """``cfg`` for ``n_jobs`` adaptations run side by side (``adapt_in_parallel``): on a CPU with room for two or
+    more at a time, ``threads`` = the cores shared among them; else ``cfg`` unchanged."""
+    import os
+
+    cores = os.cpu_count() or 1
+    n = min(n_jobs, workers or cores)
+    if pick_device(device).type != "cpu" or n < 2 or cfg.threads is not None:
+        return cfg
+    return replace(cfg, threads=max(1, cores // n))
+
+
+def _adapt_in_worker(rec, checkpoint: str, cfg: AdaptConfig, root: str) -> None:
+    """One adaptation in a spawned process: the parent's cache root, no output."""
     cache.set_cache_root(root)  # a spawned process does not inherit --cache-dir
     adapt_recording(rec, checkpoint, cfg, device="cpu", progress=False, log=lambda s: None)
 
@@ -386,13 +429,12 @@ def _adapt_in_worker(rec, checkpoint: str, cfg: AdaptConfig, threads: int, root:
 def adapt_in_parallel(jobs: list[tuple[object, AdaptConfig]], checkpoint: str | Path, device=None, *,
                       workers: int | None = None, progress: bool = True, log: Callable[[str], None] = print
                       ) -> int:
-    """Run the adaptations of ``jobs`` (``(recording, AdaptConfig)`` pairs, one base ``checkpoint``) that the cache
-    does not hold yet, ``workers`` at a time in spawned processes of ``cores // workers`` torch threads each
-    (default: one per core, at most one per job). On a 2-core CPU two one-thread adaptations side by side do
-    about 1.5x the steps per second of one two-thread adaptation (docs/experiments.md); a network adapted with
-    another thread count differs in its last bits, so the figures of such an entry are those of its thread count.
-    Only on a CPU and with more than one pending job; otherwise nothing runs here (``adapt_recording`` then adapts
-    one after another). Returns the number adapted here."""
+    """Run the adaptations of ``jobs`` (``(recording, AdaptConfig)`` pairs, one base ``checkpoint``; configs from
+    ``side_by_side``) that the cache does not hold yet, ``workers`` at a time (default: one per core, at most one
+    per job) in spawned processes. On a 2-core CPU two one-thread adaptations side by side do about 1.5x the
+    steps per second of one two-thread adaptation (docs/experiments.md). Only on a CPU and with more than one
+    pending job; otherwise nothing runs here (``adapt_recording`` then adapts one after another, with the same
+    configs, so the same keys). Returns the number adapted here."""
     import multiprocessing as mp
     import os
     from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -403,16 +445,14 @@ def adapt_in_parallel(jobs: list[tuple[object, AdaptConfig]], checkpoint: str | 
         return 0
     pending = [(rec, cfg) for rec, cfg in jobs
                if not cache.is_done(_prepare(rec, checkpoint, cfg, device, progress, log)[0].folder)]
-    cores = os.cpu_count() or 1
-    n = min(len(pending), workers or cores)
+    n = min(len(pending), workers or os.cpu_count() or 1)
     if n < 2:
         return 0
-    threads = max(1, cores // n)
-    log(f"adapt: {len(pending)} adaptations, {n} at a time ({threads} thread{'s' * (threads > 1)} each)")
+    log(f"adapt: {len(pending)} adaptations, {n} at a time")
     root = str(cache.cache_root())
     with ProcessPoolExecutor(n, mp_context=mp.get_context("spawn")) as pool, \
             tqdm(total=len(pending), desc="adapt", unit="recording", disable=not progress, leave=False) as bar:
-        futures = [pool.submit(_adapt_in_worker, rec, str(checkpoint), cfg, threads, root) for rec, cfg in pending]
+        futures = [pool.submit(_adapt_in_worker, rec, str(checkpoint), cfg, root) for rec, cfg in pending]
         try:
             for fut in as_completed(futures):
                 fut.result()  # re-raises a worker's error
@@ -461,4 +501,4 @@ def read_config(folder: Path) -> dict:
     return json.loads((Path(folder) / "config.json").read_text())
 
 
-__all__ = ["AdaptConfig", "adapt_recording", "adapt_in_parallel", "adapt_manifest", "adapted_model", "adapt_stage", "split_frames", "measure", "run_adaptation"]
+__all__ = ["AdaptConfig", "adapt_recording", "adapt_in_parallel", "side_by_side", "resolved_threads", "adapt_manifest", "adapted_model", "adapt_stage", "split_frames", "measure", "run_adaptation"]

@@ -315,6 +315,10 @@ def prepare(manifest_path: Path, *, split: str, checkpoints: list[Path], methods
     test_set = load_test_set(manifest_path, split, eval_size, stride, max_frames, progress, log)
     qual = eval_report.qualitative_frames(sum(len(r.indices) for r in test_set), n_qualitative)
     adapted = [net for c, net in zip(checkpoints, nets, strict=True) if c in adapt_these] if nets else []
+    if adapt_cfg is not None:  # the threads of adaptations run side by side (what their keys hold)
+        from pipeline.stages.adapt import side_by_side
+
+        adapt_cfg = side_by_side(adapt_cfg, len(ADAPT_VARIANTS) * len(test_set), dev)
     runnable, unavailable = [], []
     for m in methods:
         if m == "nets":
@@ -327,13 +331,19 @@ def prepare(manifest_path: Path, *, split: str, checkpoints: list[Path], methods
         except baselines.BaselineUnavailable as e:
             log(f"note: {m}: not available ({e})")
             unavailable.append((m, str(e)))
-    adapt = None if adapt_cfg is None else {**dataclasses.asdict(adapt_cfg), "heldout_row": HELDOUT,
-                                            "networks": [n.loaded.sha256 for n in adapted]}
+    if adapt_cfg is not None:
+        from pipeline.stages.adapt import resolved_threads
+
+        adapt = {**dataclasses.asdict(adapt_cfg), "threads": resolved_threads(adapt_cfg, dev), "heldout_row": HELDOUT,
+                 "networks": [n.loaded.sha256 for n in adapted]}
+    else:
+        adapt = None
     return EvalSetup(manifest_path, split, methods, runnable, unavailable, nets, eval_size, test_set, stride,
                      max_frames, qual, dev, precision, batch_size, adapt, fill)
 
 
 HELDOUT = 0.25  # the (held-out block) row: the network adapted on all but the last quarter, measured on it
+ADAPT_VARIANTS = ((0.0, "+adapt"), (HELDOUT, "+adapt (held-out block)"))  # (holdout, row suffix)
 
 
 def adapted_methods(net: NetMethod, test_set: list[TestRecording], adapt_cfg, device: torch.device,
@@ -345,11 +355,10 @@ def adapted_methods(net: NetMethod, test_set: list[TestRecording], adapt_cfg, de
 
     if adapt_cfg is None:
         return []
-    variants = ((0.0, "+adapt"), (HELDOUT, "+adapt (held-out block)"))
-    adapt.adapt_in_parallel([(r.recording, dataclasses.replace(adapt_cfg, holdout=h)) for h, _ in variants
+    adapt.adapt_in_parallel([(r.recording, dataclasses.replace(adapt_cfg, holdout=h)) for h, _ in ADAPT_VARIANTS
                              for r in test_set], net.loaded.path, device, progress=progress, log=log)
     rows = []
-    for holdout, suffix in variants:
+    for holdout, suffix in ADAPT_VARIANTS:
         cfg = dataclasses.replace(adapt_cfg, holdout=holdout)
         per = {r.id: eval_methods.NetMethod(net.name, adapt.adapted_model(r.recording, net.loaded, cfg, device,
                                                                           progress=progress, log=log),
