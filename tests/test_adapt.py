@@ -399,12 +399,12 @@ def test_side_by_side_adaptations_write_what_one_by_one_does(rec, base_ckpt, tmp
     jobs = [(rec, cfg), (rec, replace(cfg, holdout=0.25))]
     quiet = {"progress": False, "log": lambda s: None}
     cache.set_cache_root(tmp_path / "side-by-side")
-    assert adapt.adapt_in_parallel(jobs, base_ckpt, "cpu", workers=2, **quiet) == 2
+    here = adapt.adapt_in_parallel(jobs, base_ckpt, "cpu", workers=2, **quiet)
     par = [adapt.adapt_recording(r, base_ckpt, c, device="cpu", **quiet) for r, c in jobs]
-    assert all(p.reused for p in par)
-    assert adapt.adapt_in_parallel(jobs, base_ckpt, "cpu", workers=2, **quiet) == 0  # all cached
+    assert all(p.reused for p in par) and here == {p.folder for p in par}
+    assert adapt.adapt_in_parallel(jobs, base_ckpt, "cpu", workers=2, **quiet) == set()  # all cached
     cache.set_cache_root(tmp_path / "one-by-one")
-    assert adapt.adapt_in_parallel(jobs[:1], base_ckpt, "cpu", workers=2, **quiet) == 0  # one job: not here
+    assert adapt.adapt_in_parallel(jobs[:1], base_ckpt, "cpu", workers=2, **quiet) == set()  # one job: not here
     torch.set_num_threads(2)  # the config's thread count applies while adapting, then this one is back
     seq = [adapt.adapt_recording(r, base_ckpt, c, device="cpu", **quiet) for r, c in jobs]
     assert torch.get_num_threads() == 2

@@ -218,3 +218,22 @@ def test_dataset_ingests_on_ray_as_on_the_local_engine(data, tmp_path, run_cli, 
     r = run_cli("--cache-dir", str(tmp_path / "ray"), *args, "--engine", "ray")
     assert r.exit_code == 1 and r.output.rstrip().splitlines()[-1].startswith("error: ")
     assert "bad.mp4: not a readable video" in r.output.rstrip().splitlines()[-1]
+
+
+def test_adapt_a_whole_manifest_locally_side_by_side(data, tmp_path, run_cli):
+    """The local engine adapts a manifest's recordings side by side (one process per core, the cores' threads
+    shared): a broken recording is still a failed row, the others are 'done' and carry the shared thread count
+    in their keys; a rerun reuses them."""
+    from pipeline.stages import adapt
+
+    m = write_manifest(tmp_path / "m.toml", data["videos"])
+    args = ["adapt", "--manifest", str(m), "--checkpoint", str(data["ckpt"]), "--steps", "2", "--batch-size", "2",
+            "--precision", "fp32"]
+    r = run_cli(*args)
+    assert r.exit_code == 1 and "1 of 3 recordings failed" in r.output, r.output
+    assert table(r.stdout) == {"good1": "done", "broken": "failed", "good2": "done"}, r.output
+    done = [p for p in (cache.cache_root() / "adapt").iterdir() if cache.is_done(p)]
+    threads = max(1, (os.cpu_count() or 1) // 2)
+    assert len(done) == 2 and {adapt.read_config(p)["threads"] for p in done} == {threads}
+    again = run_cli(*args)
+    assert table(again.stdout) == {"good1": "reused", "broken": "failed", "good2": "reused"}, again.output

@@ -420,6 +420,20 @@ def side_by_side(cfg: AdaptConfig, n_jobs: int, device=None, workers: int | None
     return replace(cfg, threads=max(1, cores // n))
 
 
+def side_by_side_for(recs: list, checkpoint: str | Path, cfg: AdaptConfig, device=None) -> AdaptConfig:
+    """``side_by_side`` for the recordings of ``recs`` that can be adapted at all (those whose input and
+    checkpoint open; the others fail later, in the bulk table), so that a broken recording does not change the
+    others' thread count, and with it their keys."""
+    ok = 0
+    for rec in recs:
+        try:
+            _prepare(rec, checkpoint, cfg, device, False, lambda m: None)
+            ok += 1
+        except SiamdepthError:
+            pass
+    return side_by_side(cfg, ok, device)
+
+
 def _adapt_in_worker(rec, checkpoint: str, cfg: AdaptConfig, root: str) -> None:
     """One adaptation in a spawned process: the parent's cache root, no output."""
     cache.set_cache_root(root)  # a spawned process does not inherit --cache-dir
@@ -427,14 +441,15 @@ def _adapt_in_worker(rec, checkpoint: str, cfg: AdaptConfig, root: str) -> None:
 
 
 def adapt_in_parallel(jobs: list[tuple[object, AdaptConfig]], checkpoint: str | Path, device=None, *,
-                      workers: int | None = None, progress: bool = True, log: Callable[[str], None] = print
-                      ) -> int:
+                      workers: int | None = None, keep_going: bool = False, progress: bool = True,
+                      log: Callable[[str], None] = print) -> set[Path]:
     """Run the adaptations of ``jobs`` (``(recording, AdaptConfig)`` pairs, one base ``checkpoint``; configs from
     ``side_by_side``) that the cache does not hold yet, ``workers`` at a time (default: one per core, at most one
     per job) in spawned processes. On a 2-core CPU two one-thread adaptations side by side do about 1.5x the
     steps per second of one two-thread adaptation (docs/experiments.md). Only on a CPU and with more than one
     pending job; otherwise nothing runs here (``adapt_recording`` then adapts one after another, with the same
-    configs, so the same keys). Returns the number adapted here."""
+    configs, so the same keys). ``keep_going``: a job that fails is left to that sequential pass, which reports
+    it (bulk runs), instead of raising. Returns the cache folders adapted here."""
     import multiprocessing as mp
     import os
     from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -442,26 +457,37 @@ def adapt_in_parallel(jobs: list[tuple[object, AdaptConfig]], checkpoint: str | 
     from tqdm import tqdm
 
     if pick_device(device).type != "cpu":
-        return 0
-    pending = [(rec, cfg) for rec, cfg in jobs
-               if not cache.is_done(_prepare(rec, checkpoint, cfg, device, progress, log)[0].folder)]
+        return set()
+    pending = []
+    for rec, cfg in jobs:
+        try:
+            folder = _prepare(rec, checkpoint, cfg, device, progress, lambda m: None)[0].folder
+            if not cache.is_done(folder):
+                pending.append((rec, cfg, folder))
+        except SiamdepthError:
+            if not keep_going:
+                raise
     n = min(len(pending), workers or os.cpu_count() or 1)
     if n < 2:
-        return 0
+        return set()
     log(f"adapt: {len(pending)} adaptations, {n} at a time")
     root = str(cache.cache_root())
     with ProcessPoolExecutor(n, mp_context=mp.get_context("spawn")) as pool, \
             tqdm(total=len(pending), desc="adapt", unit="recording", disable=not progress, leave=False) as bar:
-        futures = [pool.submit(_adapt_in_worker, rec, str(checkpoint), cfg, root) for rec, cfg in pending]
+        futures = {pool.submit(_adapt_in_worker, rec, str(checkpoint), cfg, root): folder
+                   for rec, cfg, folder in pending}
+        done: set[Path] = set()
         try:
             for fut in as_completed(futures):
-                fut.result()  # re-raises a worker's error
+                if fut.exception() is None or not keep_going:
+                    fut.result()  # re-raises a worker's error
+                    done.add(futures[fut])
                 bar.update(1)
         except BaseException:
             for fut in futures:
                 fut.cancel()
             raise
-    return len(pending)
+    return done
 
 
 def adapted_model(rec, base, cfg: AdaptConfig, device: torch.device, *, progress: bool = True,
@@ -484,10 +510,15 @@ def adapt_manifest(manifest_path: str | Path, checkpoint: str | Path, cfg: Adapt
 
     engine = engine or LocalEngine()
     recs = bulk.manifest_recordings(manifest_path, split)
+    if isinstance(engine, LocalEngine):  # this machine's cores: adaptations side by side first
+        cfg = side_by_side_for(recs, checkpoint, cfg, device)
+        here = adapt_in_parallel([(r, cfg) for r in recs], checkpoint, device, keep_going=True, log=log)
+    else:
+        here = set()
 
     def run_one(rec) -> bulk.BulkRow:
         res = adapt_recording(rec, checkpoint, cfg, device=device, progress=engine.inner_progress, log=log)
-        return bulk.BulkRow(rec.id, "reused" if res.reused else "done", res.folder,
+        return bulk.BulkRow(rec.id, "reused" if res.reused and res.folder not in here else "done", res.folder,
                             ssim=res.manifest["best"].get("adapted_ssim"))
 
     return engine.run(recs, run_one, log)
@@ -501,4 +532,4 @@ def read_config(folder: Path) -> dict:
     return json.loads((Path(folder) / "config.json").read_text())
 
 
-__all__ = ["AdaptConfig", "adapt_recording", "adapt_in_parallel", "side_by_side", "resolved_threads", "adapt_manifest", "adapted_model", "adapt_stage", "split_frames", "measure", "run_adaptation"]
+__all__ = ["AdaptConfig", "adapt_recording", "adapt_in_parallel", "side_by_side", "side_by_side_for", "resolved_threads", "adapt_manifest", "adapted_model", "adapt_stage", "split_frames", "measure", "run_adaptation"]
