@@ -237,3 +237,19 @@ def test_adapt_a_whole_manifest_locally_side_by_side(data, tmp_path, run_cli):
     assert len(done) == 2 and {adapt.read_config(p)["threads"] for p in done} == {threads}
     again = run_cli(*args)
     assert table(again.stdout) == {"good1": "reused", "broken": "failed", "good2": "reused"}, again.output
+
+
+def test_infer_a_whole_manifest_with_adapt_locally(data, tmp_path, run_cli):
+    """``infer --manifest --adapt`` on the local engine: the recordings are adapted side by side first, each
+    one's summary names its adapted weights (with the shared thread count) and the base; a broken recording is
+    a failed row."""
+    import json
+
+    r = run_cli(*infer_args(data, tmp_path / "o", "--adapt", "--adapt-steps", "2", "--batch-size", "2"))
+    assert r.exit_code == 1 and table(r.stdout) == {"good1": "done", "broken": "failed", "good2": "done"}, r.output
+    threads = max(1, (os.cpu_count() or 1) // 2)
+    for rec in ("good1", "good2"):
+        s = json.loads((tmp_path / "o" / rec / "summary.json").read_text())
+        base = s["adapted_from"]
+        assert base["sha256"] == load_model(data["ckpt"]).sha256 and base["recording"] == rec
+        assert base["adapt"]["steps"] == 2 and base["adapt"]["threads"] == threads
