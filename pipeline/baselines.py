@@ -81,8 +81,7 @@ def lr_consistency(disp_left: np.ndarray, disp_right: np.ndarray, valid_left: np
     """``models.occlusion.lr_check`` on (H, W) numpy maps (in float64): a left pixel x with ``D_l`` lands on the
     right pixel ``round(x - D_l)``, which must be valid, in view, and have ``|D_r - D_l| <= tol``; likewise a
     right pixel x lands on the left pixel ``round(x + D_r)``. Returns the new (valid_left, valid_right)."""
-    v_l, v_r = occlusion.lr_check(_f64(disp_left), _f64(disp_right), torch.from_numpy(np.asarray(valid_left, bool)),
-                                  torch.from_numpy(np.asarray(valid_right, bool)), tol)
+    v_l, v_r = occlusion.lr_check(_f64(disp_left), _f64(disp_right), _bool(valid_left), _bool(valid_right), tol)
     return v_l.numpy(), v_r.numpy()
 
 
@@ -90,12 +89,16 @@ def fill_invalid(disp: np.ndarray, valid: np.ndarray) -> np.ndarray:
     """Fill every invalid pixel (see the module docstring; ``models.occlusion.fill_background``): background side
     along the row, then along the column for rows without a valid pixel, then 0.
     ``disp, valid: (H, W)`` -> float32 (H, W), all finite."""
-    out = occlusion.fill_background(_f64(disp), torch.from_numpy(np.asarray(valid, bool)))
+    out = occlusion.fill_background(_f64(disp), _bool(valid))
     return out.numpy().astype(np.float32)
 
 
 def _f64(a: np.ndarray) -> torch.Tensor:
     return torch.from_numpy(np.array(a, np.float64))
+
+
+def _bool(a: np.ndarray) -> torch.Tensor:
+    return torch.from_numpy(np.ascontiguousarray(a, bool))
 
 
 # ----------------------------------------------------------------------------------------------

@@ -9,7 +9,6 @@ from __future__ import annotations
 import contextlib
 import csv
 import json
-import os
 import threading
 import time
 from dataclasses import asdict, replace
@@ -390,12 +389,10 @@ def test_cosine_schedule_rates_per_chunk_and_bad_schedule():
 
 
 def test_side_by_side_adaptations_write_what_one_by_one_does(rec, base_ckpt, tmp_path):
-    """``adapt_in_parallel`` runs the pending adaptations in spawned workers with the thread count
-    ``side_by_side`` gives them: the entries are those ``adapt_recording`` writes in this process with the same
-    configs (the same keys and weights), and cached ones are not redone."""
-    cfg = adapt.side_by_side(replace(CFG, steps=20), 2, "cpu", workers=2)
-    assert cfg.threads == max(1, (os.cpu_count() or 1) // 2)
-    assert adapt.side_by_side(CFG, 1, "cpu") == CFG  # one job: nothing side by side
+    """``adapt_in_parallel`` runs the pending adaptations in spawned workers: the entries are those
+    ``adapt_recording`` writes in this process (the same keys and weights: the thread count is the config's,
+    ``CPU_THREADS`` by default, whatever the process's), and cached ones are not redone."""
+    cfg = replace(CFG, steps=20)
     jobs = [(rec, cfg), (rec, replace(cfg, holdout=0.25))]
     quiet = {"progress": False, "log": lambda s: None}
     cache.set_cache_root(tmp_path / "side-by-side")
@@ -408,8 +405,17 @@ def test_side_by_side_adaptations_write_what_one_by_one_does(rec, base_ckpt, tmp
     torch.set_num_threads(2)  # the config's thread count applies while adapting, then this one is back
     seq = [adapt.adapt_recording(r, base_ckpt, c, device="cpu", **quiet) for r, c in jobs]
     assert torch.get_num_threads() == 2
-    assert all(adapt.read_config(x.folder)["adapt"]["threads"] == cfg.threads for x in seq)
+    assert all(adapt.read_config(x.folder)["threads"] == adapt.CPU_THREADS for x in seq)
     for a, b in zip(par, seq, strict=True):
         assert a.folder.name == b.folder.name
         wa, wb = (load_checkpoint(x.folder / "best.pt")["model"] for x in (a, b))
         assert wa.keys() == wb.keys() and all(torch.equal(wa[k], wb[k]) for k in wa)
+
+
+def test_a_failing_side_by_side_job_raises_or_is_left_to_the_sequential_pass(rec, base_ckpt, tmp_path):
+    bad = replace(rec, id="missing", video=tmp_path / "nope.mkv")
+    jobs = [(rec, replace(CFG, steps=10)), (bad, replace(CFG, steps=10))]
+    with pytest.raises(SiamdepthError):
+        adapt.adapt_in_parallel(jobs, base_ckpt, "cpu", workers=2, progress=False, log=lambda s: None)
+    assert adapt.adapt_in_parallel(jobs, base_ckpt, "cpu", workers=2, keep_going=True, progress=False,
+                                   log=lambda s: None) == set()  # one job left: nothing side by side

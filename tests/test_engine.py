@@ -221,9 +221,9 @@ def test_dataset_ingests_on_ray_as_on_the_local_engine(data, tmp_path, run_cli, 
 
 
 def test_adapt_a_whole_manifest_locally_side_by_side(data, tmp_path, run_cli):
-    """The local engine adapts a manifest's recordings side by side (one process per core, the cores' threads
-    shared): a broken recording is still a failed row, the others are 'done' and carry the shared thread count
-    in their keys; a rerun reuses them."""
+    """The local engine adapts a manifest's recordings side by side (one process per core at ``CPU_THREADS``):
+    a broken recording is still a failed row, the others are 'done' with the thread count in their keys; a rerun
+    reuses them."""
     from pipeline.stages import adapt
 
     m = write_manifest(tmp_path / "m.toml", data["videos"])
@@ -233,8 +233,7 @@ def test_adapt_a_whole_manifest_locally_side_by_side(data, tmp_path, run_cli):
     assert r.exit_code == 1 and "1 of 3 recordings failed" in r.output, r.output
     assert table(r.stdout) == {"good1": "done", "broken": "failed", "good2": "done"}, r.output
     done = [p for p in (cache.cache_root() / "adapt").iterdir() if cache.is_done(p)]
-    threads = max(1, (os.cpu_count() or 1) // 2)
-    assert len(done) == 2 and {adapt.read_config(p)["threads"] for p in done} == {threads}
+    assert len(done) == 2 and {adapt.read_config(p)["threads"] for p in done} == {adapt.CPU_THREADS}
     again = run_cli(*args)
     assert table(again.stdout) == {"good1": "reused", "broken": "failed", "good2": "reused"}, again.output
 
@@ -247,9 +246,11 @@ def test_infer_a_whole_manifest_with_adapt_locally(data, tmp_path, run_cli):
 
     r = run_cli(*infer_args(data, tmp_path / "o", "--adapt", "--adapt-steps", "2", "--batch-size", "2"))
     assert r.exit_code == 1 and table(r.stdout) == {"good1": "done", "broken": "failed", "good2": "done"}, r.output
-    threads = max(1, (os.cpu_count() or 1) // 2)
+    from pipeline.stages.adapt import CPU_THREADS
+
     for rec in ("good1", "good2"):
         s = json.loads((tmp_path / "o" / rec / "summary.json").read_text())
         base = s["adapted_from"]
         assert base["sha256"] == load_model(data["ckpt"]).sha256 and base["recording"] == rec
-        assert base["adapt"]["steps"] == 2 and base["adapt"]["threads"] == threads
+        assert base["adapt"]["steps"] == 2
+        assert json.loads((Path(s["checkpoint"]["path"]).parent / "config.json").read_text())["threads"] == CPU_THREADS

@@ -23,7 +23,7 @@ from __future__ import annotations
 import json
 import math
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
@@ -52,7 +52,7 @@ class AdaptConfig:
     """Settings of one adaptation. ``eval_frames``: evenly spaced frames of each block measured every
     ``eval_every`` steps (bounded work whatever the recording's length). The defaults were chosen on the
     validation recording synth09 (docs/experiments.md): batch 4 adapts as far per step as batch 8 at about
-    half the time per step. ``threads``: torch's CPU threads while adapting (None: as many as torch uses); the
+    half the time per step. ``threads``: torch's CPU threads while adapting (None: ``CPU_THREADS``); the
     adapted weights depend on it in their last bits, which compound over the steps, so the key holds the count
     resolved (``resolved_threads``)."""
 
@@ -207,11 +207,19 @@ def open_gt_left(path: Path) -> np.ndarray:
     return np.memmap(path, dtype=dtype, mode="r", offset=offset, shape=shape, order="F" if fortran else "C")
 
 
+#: torch's CPU threads of an adaptation unless ``AdaptConfig.threads`` says otherwise. The small network at batch
+#: 4 does not fill two cores (two one-thread adaptations side by side: 1.54x the steps per second of one
+#: two-thread run, docs/experiments.md), and the weights depend on the thread count in their last bits, which
+#: compound over the steps: one fixed count makes an adaptation the same on every machine and in every command
+#: (``adapt``, ``infer --adapt``, ``eval --adapt``, bulk), which then share their cache entries.
+CPU_THREADS = 1
+
+
 def resolved_threads(cfg: AdaptConfig, device: torch.device) -> int | None:
     """The CPU threads an adaptation on ``device`` runs with (None on a GPU, where the count does not matter)."""
     if device.type != "cpu":
         return None
-    return cfg.threads or torch.get_num_threads()
+    return cfg.threads or CPU_THREADS
 
 
 def adapt_stage(ingest_key: str, checkpoint_sha256: str, cfg: AdaptConfig, precision: str,
@@ -408,32 +416,6 @@ class _torch_threads:
             torch.set_num_threads(self.before)
 
 
-def side_by_side(cfg: AdaptConfig, n_jobs: int, device=None, workers: int | None = None) -> AdaptConfig:
-    """``cfg`` for ``n_jobs`` adaptations run side by side (``adapt_in_parallel``): on a CPU with room for two or
-    more at a time, ``threads`` = the cores shared among them; else ``cfg`` unchanged."""
-    import os
-
-    cores = os.cpu_count() or 1
-    n = min(n_jobs, workers or cores)
-    if pick_device(device).type != "cpu" or n < 2 or cfg.threads is not None:
-        return cfg
-    return replace(cfg, threads=max(1, cores // n))
-
-
-def side_by_side_for(recs: list, checkpoint: str | Path, cfg: AdaptConfig, device=None) -> AdaptConfig:
-    """``side_by_side`` for the recordings of ``recs`` that can be adapted at all (those whose input and
-    checkpoint open; the others fail later, in the bulk table), so that a broken recording does not change the
-    others' thread count, and with it their keys."""
-    ok = 0
-    for rec in recs:
-        try:
-            _prepare(rec, checkpoint, cfg, device, False, lambda m: None)
-            ok += 1
-        except SiamdepthError:
-            pass
-    return side_by_side(cfg, ok, device)
-
-
 def _adapt_in_worker(rec, checkpoint: str, cfg: AdaptConfig, root: str) -> None:
     """One adaptation in a spawned process: the parent's cache root, no output."""
     cache.set_cache_root(root)  # a spawned process does not inherit --cache-dir
@@ -443,50 +425,58 @@ def _adapt_in_worker(rec, checkpoint: str, cfg: AdaptConfig, root: str) -> None:
 def adapt_in_parallel(jobs: list[tuple[object, AdaptConfig]], checkpoint: str | Path, device=None, *,
                       workers: int | None = None, keep_going: bool = False, progress: bool = True,
                       log: Callable[[str], None] = print) -> set[Path]:
-    """Run the adaptations of ``jobs`` (``(recording, AdaptConfig)`` pairs, one base ``checkpoint``; configs from
-    ``side_by_side``) that the cache does not hold yet, ``workers`` at a time (default: one per core, at most one
-    per job) in spawned processes. On a 2-core CPU two one-thread adaptations side by side do about 1.5x the
-    steps per second of one two-thread adaptation (docs/experiments.md). Only on a CPU and with more than one
-    pending job; otherwise nothing runs here (``adapt_recording`` then adapts one after another, with the same
-    configs, so the same keys). ``keep_going``: a job that fails is left to that sequential pass, which reports
-    it (bulk runs), instead of raising. Returns the cache folders adapted here."""
+    """Run the adaptations of ``jobs`` (``(recording, AdaptConfig)`` pairs, one base ``checkpoint``) that the cache
+    does not hold yet side by side in spawned processes, ``workers`` at a time (default: as many as the cores
+    hold at ``CPU_THREADS`` each, at most one per job). Each runs exactly what ``adapt_recording`` runs here, with
+    the same key (the thread count is the config's, not the process's). Only on a CPU and with more than one
+    pending job; otherwise nothing runs here (``adapt_recording`` then adapts one after another). ``keep_going``
+    (bulk runs): a job that fails is logged and left to that sequential pass, which reports it, instead of
+    raising. Returns the cache folders adapted here."""
     import multiprocessing as mp
     import os
     from concurrent.futures import ProcessPoolExecutor, as_completed
 
     from tqdm import tqdm
 
-    if pick_device(device).type != "cpu":
+    dev = pick_device(device)
+    if dev.type != "cpu":
         return set()
     pending = []
     for rec, cfg in jobs:
         try:
-            folder = _prepare(rec, checkpoint, cfg, device, progress, lambda m: None)[0].folder
-            if not cache.is_done(folder):
-                pending.append((rec, cfg, folder))
-        except SiamdepthError:
+            folder = _prepare(rec, checkpoint, cfg, dev, progress, lambda m: None)[0].folder
+        except Exception:  # noqa: BLE001 -- the sequential pass reports it (its own error, its own row)
             if not keep_going:
                 raise
-    n = min(len(pending), workers or os.cpu_count() or 1)
+            continue
+        if not cache.is_done(folder):
+            pending.append((rec, cfg, folder))
+    threads = max(resolved_threads(cfg, dev) for _, cfg, _ in pending) if pending else 1
+    n = min(len(pending), workers or max(1, (os.cpu_count() or 1) // threads))
     if n < 2:
         return set()
     log(f"adapt: {len(pending)} adaptations, {n} at a time")
     root = str(cache.cache_root())
-    with ProcessPoolExecutor(n, mp_context=mp.get_context("spawn")) as pool, \
-            tqdm(total=len(pending), desc="adapt", unit="recording", disable=not progress, leave=False) as bar:
-        futures = {pool.submit(_adapt_in_worker, rec, str(checkpoint), cfg, root): folder
-                   for rec, cfg, folder in pending}
-        done: set[Path] = set()
-        try:
+    done: set[Path] = set()
+    pool = ProcessPoolExecutor(n, mp_context=mp.get_context("spawn"))
+    try:
+        with tqdm(total=len(pending), desc="adapt", unit="recording", disable=not progress, leave=False) as bar:
+            futures = {pool.submit(_adapt_in_worker, rec, str(checkpoint), cfg, root): (rec, folder)
+                       for rec, cfg, folder in pending}
             for fut in as_completed(futures):
-                if fut.exception() is None or not keep_going:
-                    fut.result()  # re-raises a worker's error
-                    done.add(futures[fut])
+                rec, folder = futures[fut]
+                err = fut.exception()
+                if err is not None and not keep_going:
+                    raise err
+                if err is None:
+                    done.add(folder)
+                else:
+                    log(f"adapt {getattr(rec, 'id', rec)}: failed side by side ({err}); tried again alone")
                 bar.update(1)
-        except BaseException:
-            for fut in futures:
-                fut.cancel()
-            raise
+    except BaseException:
+        pool.shutdown(wait=False, cancel_futures=True)  # the queued ones never start; the error now
+        raise
+    pool.shutdown(wait=True)
     return done
 
 
@@ -511,7 +501,6 @@ def adapt_manifest(manifest_path: str | Path, checkpoint: str | Path, cfg: Adapt
     engine = engine or LocalEngine()
     recs = bulk.manifest_recordings(manifest_path, split)
     if isinstance(engine, LocalEngine):  # this machine's cores: adaptations side by side first
-        cfg = side_by_side_for(recs, checkpoint, cfg, device)
         here = adapt_in_parallel([(r, cfg) for r in recs], checkpoint, device, keep_going=True, log=log)
     else:
         here = set()
@@ -532,4 +521,4 @@ def read_config(folder: Path) -> dict:
     return json.loads((Path(folder) / "config.json").read_text())
 
 
-__all__ = ["AdaptConfig", "adapt_recording", "adapt_in_parallel", "side_by_side", "side_by_side_for", "resolved_threads", "adapt_manifest", "adapted_model", "adapt_stage", "split_frames", "measure", "run_adaptation"]
+__all__ = ["AdaptConfig", "adapt_recording", "adapt_in_parallel", "resolved_threads", "CPU_THREADS", "adapt_manifest", "adapted_model", "adapt_stage", "split_frames", "measure", "run_adaptation"]

@@ -76,9 +76,12 @@ class NetMethod:
         """Both maps; with ``fill`` also the pixels that passed the left-right check (what density counts)."""
         d_l, d_r = scoring.predict_disparity(self.loaded.model, to_tensor(left, self.device),
                                              to_tensor(right, self.device), self.precision)
-        masks = [m[:, 0].cpu().numpy() for m in occlusion.lr_check(d_l, d_r)] if self.fill else [None, None]
-        d_l, d_r = scoring.postprocess(d_l, d_r, self.fill)
-        return d_l[:, 0].cpu().numpy(), d_r[:, 0].cpu().numpy(), *masks
+        if not self.fill:
+            return d_l[:, 0].cpu().numpy(), d_r[:, 0].cpu().numpy(), None, None
+        v_l, v_r = occlusion.lr_check(d_l, d_r)  # = scoring.postprocess(fill=True), keeping the masks
+        d_l, d_r = occlusion.fill_background(d_l, v_l), occlusion.fill_background(d_r, v_r)
+        return (d_l[:, 0].cpu().numpy(), d_r[:, 0].cpu().numpy(), v_l[:, 0].cpu().numpy(),
+                v_r[:, 0].cpu().numpy())
 
     def settings(self) -> dict:
         c = self.config

@@ -315,10 +315,6 @@ def prepare(manifest_path: Path, *, split: str, checkpoints: list[Path], methods
     test_set = load_test_set(manifest_path, split, eval_size, stride, max_frames, progress, log)
     qual = eval_report.qualitative_frames(sum(len(r.indices) for r in test_set), n_qualitative)
     adapted = [net for c, net in zip(checkpoints, nets, strict=True) if c in adapt_these] if nets else []
-    if adapt_cfg is not None:  # the threads of adaptations run side by side (what their keys hold)
-        from pipeline.stages.adapt import side_by_side
-
-        adapt_cfg = side_by_side(adapt_cfg, len(ADAPT_VARIANTS) * len(test_set), dev)
     runnable, unavailable = [], []
     for m in methods:
         if m == "nets":

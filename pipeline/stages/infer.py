@@ -43,7 +43,7 @@ from pipeline.io import cache, infer_outputs
 from pipeline.io.manifest import DEFAULT_MANIFEST, Recording, check_files, load_manifest
 from pipeline.precision import pick_device, pick_precision
 from pipeline.stages import bulk, infer_stream
-from pipeline.stages.adapt import adapt_in_parallel, adapted_model, side_by_side_for
+from pipeline.stages.adapt import adapt_in_parallel, adapted_model
 
 STAGE = "infer"
 VERSION = 4  # 4: the maps are left-right checked and filled by default (fill_occlusions in params)
@@ -303,8 +303,7 @@ def infer_manifest(manifest_path: str | Path, lm: LoadedModel, *, split: str | N
     if shard[1] > 1:
         log(f"shard {shard[0]}/{shard[1]}: {len(mine)} of {len(recs)} recordings")
     root = DEFAULT_OUT_ROOT if out_root is None else Path(out_root)
-    if adapt_cfg is not None and isinstance(engine, LocalEngine) and lm.path is not None:
-        adapt_cfg = side_by_side_for(mine, lm.path, adapt_cfg, kw.get("device"))  # this machine's cores
+    if adapt_cfg is not None and isinstance(engine, LocalEngine) and lm.path is not None:  # side by side first
         adapt_in_parallel([(r, adapt_cfg) for r in mine], lm.path, kw.get("device"), keep_going=True,
                           progress=kw["progress"], log=log)
 
