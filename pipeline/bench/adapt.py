@@ -8,8 +8,8 @@ motion, with a calibration) and a base network of the ``cpu-default`` architectu
   chunk of ``STEPS`` steps, the first being the warm-up (kernel and allocator set-up of a fresh process), as
   model-only's; the measurements between chunks are not the loop's;
 * ``model_only_steps_per_s``: forward + loss + backward + Adam on random tensors already on the device
-  (``bench.train.model_only`` with the same batch, size, loss and precision; best of two trials after a
-  warm-up);
+  (``bench.train.model_only`` with the same batch, size, loss, precision and CPU thread count as the stage,
+  ``adapt.resolved_threads``; best of two trials after a warm-up);
 * ``ratio`` = adapt / model-only (target >= 0.9);
 * ``peak_rss_mb_short`` / ``peak_rss_mb_long``: peak resident memory of an adapt subprocess on a clip and on one
   4x longer (``VmHWM`` after the imports, as ``bench ingest`` measures it). Target: within 10 %.
@@ -30,6 +30,8 @@ from pipeline.bench.clips import demo_calibration, write_clip
 from pipeline.bench.procmem import peak_mb, reset_peak, vm_mb
 from pipeline.io import cache
 from pipeline.io.calib import write_calibration_yaml
+from pipeline.precision import pick_device
+from pipeline.stages import adapt
 
 STEPS = 20
 
@@ -96,10 +98,12 @@ def run_bench(frames: int = 120, config: str = "cpu-default", clip_size: tuple[i
         calib = tmp / "calib.yaml"
         write_calibration_yaml(calib, demo_calibration((clip_size[0] // 2, clip_size[1])))
         ckpt, train_cfg = _base_checkpoint(tmp / "base.pt", config)
+        threads = adapt.resolved_threads(adapt_cfg(), pick_device(None))  # what the adapt stage runs with
         log(f"bench adapt: {frames} and {4 * frames} frames, {STEPS} warm-up + {STEPS} timed steps each, "
-            f"{torch.get_num_threads()} threads")
+            f"{threads or torch.get_num_threads()} threads")
         res = {k: run_child(v, calib, ckpt, tmp / f"cache-{k}") for k, v in (("short", short), ("long", long))}
-        mo = model_only_steps_per_s(train_cfg, adapt_cfg(), STEPS)
+        with adapt._torch_threads(threads):  # model-only at the adaptation's thread count
+            mo = model_only_steps_per_s(train_cfg, adapt_cfg(), STEPS)
     loop = max(r["steps_per_s"] for r in res.values())
     ps, pl = res["short"]["peak_rss_mb"], res["long"]["peak_rss_mb"]
     return {"config": config, "steps": STEPS, "frames_short": frames, "frames_long": 4 * frames,
@@ -131,8 +135,6 @@ def main(frames: int = 120, json_path: Path | None = None) -> dict:
 def _child(argv: list[str]) -> None:
     """``python -m pipeline.bench.adapt --child VIDEO CALIB CKPT CACHE``: ingest and adapt (both streaming from
     disk), print the peak RSS and the loop's steps/s."""
-    from pipeline.stages import adapt
-
     video, calib, ckpt, cache_dir = argv
     cache.set_cache_root(cache_dir)
     rec = _recording(Path(video), Path(calib))
