@@ -101,13 +101,22 @@ def fill_background(disp: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
     return out.contiguous()
 
 
+def check_and_fill(disp_left: torch.Tensor, disp_right: torch.Tensor, tol: float = LR_TOLERANCE
+                   ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``lr_check`` then ``fill_background`` of both maps, keeping the check's masks.
+
+    disp_left, disp_right: (..., H, W) float pixels -> ``(filled_left, filled_right, valid_left, valid_right)``,
+    the maps' shapes (masks bool)."""
+    v_l, v_r = lr_check(disp_left, disp_right, tol=tol)
+    return fill_background(disp_left, v_l), fill_background(disp_right, v_r), v_l, v_r
+
+
 def fill_occlusions(disp_left: torch.Tensor, disp_right: torch.Tensor, tol: float = LR_TOLERANCE
                     ) -> tuple[torch.Tensor, torch.Tensor]:
     """``lr_check`` then ``fill_background`` of both maps: a dense network's post-processing.
 
     disp_left, disp_right: (B, 1, H, W) (or any (..., H, W)) float pixels -> the filled maps, same shapes."""
-    v_l, v_r = lr_check(disp_left, disp_right, tol=tol)
-    return fill_background(disp_left, v_l), fill_background(disp_right, v_r)
+    return check_and_fill(disp_left, disp_right, tol)[:2]
 
 
-__all__ = ["LR_TOLERANCE", "lr_check", "fill_background", "fill_occlusions"]
+__all__ = ["LR_TOLERANCE", "lr_check", "fill_background", "check_and_fill", "fill_occlusions"]

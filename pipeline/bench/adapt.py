@@ -102,7 +102,7 @@ def run_bench(frames: int = 120, config: str = "cpu-default", clip_size: tuple[i
         log(f"bench adapt: {frames} and {4 * frames} frames, {STEPS} warm-up + {STEPS} timed steps each, "
             f"{threads or torch.get_num_threads()} threads")
         res = {k: run_child(v, calib, ckpt, tmp / f"cache-{k}") for k, v in (("short", short), ("long", long))}
-        with adapt._torch_threads(threads):  # model-only at the adaptation's thread count
+        with adapt.torch_threads(threads):  # model-only at the adaptation's thread count
             mo = model_only_steps_per_s(train_cfg, adapt_cfg(), STEPS)
     loop = max(r["steps_per_s"] for r in res.values())
     ps, pl = res["short"]["peak_rss_mb"], res["long"]["peak_rss_mb"]

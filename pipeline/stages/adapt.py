@@ -20,6 +20,7 @@ autocast, tqdm), one call per ``eval_every`` steps; the measurements are ``model
 """
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 from collections.abc import Callable
@@ -366,23 +367,39 @@ def run_adaptation(inp: AdaptInput, cfg: AdaptConfig, work: Path, manifest: dict
                     steps=done, best_step=best["step"], first=rows[0], final=rows[-1], best=best)
 
 
-def _prepare(rec, checkpoint: str | Path, cfg: AdaptConfig, device, progress: bool, log: Callable[[str], None]
-             ) -> tuple[cache.Stage, AdaptInput]:
-    """The stage declaration and inputs of adapting ``checkpoint`` to ``rec`` (ingested first, cached)."""
+def _base(checkpoint: str | Path) -> tuple[Path, tuple[int, int], str]:
+    """The base checkpoint's path, training size and sha256 (refuses non-checkpoints and pickle payloads)."""
+    from pipeline.stages import ingest
+
+    checkpoint = Path(checkpoint)
+    ck = load_checkpoint(checkpoint)
+    size = tuple(int(v) for v in ck["config"].get("size") or ingest.DEFAULT_SIZE)
+    return checkpoint, size, cache.file_identity(checkpoint)["sha256"]
+
+
+def _declare(rec, base: tuple[Path, tuple[int, int], str], cfg: AdaptConfig, dev: torch.device, progress: bool,
+             log: Callable[[str], None]) -> tuple[cache.Stage, Path, str]:
+    """The stage declaration of adapting ``base`` (``_base``) to ``rec`` (ingested first, cached), the ingest
+    folder and the resolved precision."""
     from pipeline.stages import ingest
 
     cfg.validate(rec.video)
-    checkpoint = Path(checkpoint)
-    ck = load_checkpoint(checkpoint)  # refuses non-checkpoints and pickle payloads before any work
-    size = tuple(int(v) for v in ck["config"].get("size") or ingest.DEFAULT_SIZE)
-    dev = pick_device(device)
     prec = pick_precision(dev, cfg.precision)
-    folder = ingest.ingest_recording(rec, size, progress=progress, log=log)
-    frames = ingest.open_frames(folder)
+    folder = ingest.ingest_recording(rec, base[1], progress=progress, log=log)
+    return adapt_stage(folder.name, base[2], cfg, prec, resolved_threads(cfg, dev)), folder, prec
+
+
+def _prepare(rec, checkpoint: str | Path, cfg: AdaptConfig, device, progress: bool, log: Callable[[str], None]
+             ) -> tuple[cache.Stage, AdaptInput]:
+    """The stage declaration and inputs of adapting ``checkpoint`` to ``rec``."""
+    from pipeline.stages import ingest
+
+    cfg.validate(rec.video)
+    base = _base(checkpoint)  # before any work
+    dev = pick_device(device)
+    stage, folder, prec = _declare(rec, base, cfg, dev, progress, log)
     gt = open_gt_left(folder / "gt.npz") if (folder / "gt.npz").is_file() else None
-    stage = adapt_stage(folder.name, cache.file_identity(checkpoint)["sha256"], cfg, prec,
-                        resolved_threads(cfg, dev))
-    return stage, AdaptInput(frames, gt, checkpoint, dev, prec, rec.id)
+    return stage, AdaptInput(ingest.open_frames(folder), gt, base[0], dev, prec, rec.id)
 
 
 def adapt_recording(rec, checkpoint: str | Path, cfg: AdaptConfig = AdaptConfig(), *, device=None,
@@ -390,7 +407,7 @@ def adapt_recording(rec, checkpoint: str | Path, cfg: AdaptConfig = AdaptConfig(
     """Adapt ``checkpoint`` to the manifest ``Recording`` ``rec`` (ingested at the checkpoint's training size
     first, cached). Returns the stage result; ``result.folder / "best.pt"`` is the adapted network."""
     stage, inp = _prepare(rec, checkpoint, cfg, device, progress, log)
-    with _torch_threads(resolved_threads(cfg, inp.device)):
+    with torch_threads(resolved_threads(cfg, inp.device)):
         res = cache.run_stage(stage, lambda work, m: run_adaptation(inp, cfg, work, m, progress=progress, log=log),
                               resume=True)
     m = res.manifest
@@ -401,19 +418,16 @@ def adapt_recording(rec, checkpoint: str | Path, cfg: AdaptConfig = AdaptConfig(
     return res
 
 
-class _torch_threads:
-    """``with _torch_threads(n):`` torch's intra-op threads set to ``n`` (None: left alone), restored after."""
-
-    def __init__(self, n: int | None):
-        self.n, self.before = n, torch.get_num_threads()
-
-    def __enter__(self):
-        if self.n is not None and self.n != self.before:
-            torch.set_num_threads(self.n)
-
-    def __exit__(self, *exc):
-        if torch.get_num_threads() != self.before:
-            torch.set_num_threads(self.before)
+@contextlib.contextmanager
+def torch_threads(n: int | None):
+    """``with torch_threads(n):`` torch's intra-op threads set to ``n`` (None: left alone), restored after."""
+    before = torch.get_num_threads()
+    if n is not None:
+        torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
 
 
 def _adapt_in_worker(rec, checkpoint: str, cfg: AdaptConfig, root: str) -> None:
@@ -442,9 +456,15 @@ def adapt_in_parallel(jobs: list[tuple[object, AdaptConfig]], checkpoint: str | 
     if dev.type != "cpu":
         return set()
     pending = []
+    try:
+        base = _base(checkpoint)  # read once for every job
+    except Exception:  # noqa: BLE001 -- the sequential pass reports it
+        if not keep_going:
+            raise
+        return set()
     for rec, cfg in jobs:
         try:
-            folder = _prepare(rec, checkpoint, cfg, dev, progress, lambda m: None)[0].folder
+            folder = _declare(rec, base, cfg, dev, progress, lambda m: None)[0].folder
         except Exception:  # noqa: BLE001 -- the sequential pass reports it (its own error, its own row)
             if not keep_going:
                 raise
@@ -480,6 +500,19 @@ def adapt_in_parallel(jobs: list[tuple[object, AdaptConfig]], checkpoint: str | 
     return done
 
 
+def side_by_side_first(engine, recs: list, checkpoint: str | Path, cfg: AdaptConfig, device=None, *,
+                       progress: bool = True, log: Callable[[str], None] = print) -> set[Path]:
+    """Before a bulk run on the local engine (this machine's cores), ``adapt_in_parallel`` of every recording
+    (failures left to the bulk table); nothing for another engine, whose tasks spread the work themselves.
+    Returns the cache folders adapted here."""
+    from pipeline.engine import LocalEngine
+
+    if not isinstance(engine, LocalEngine):
+        return set()
+    return adapt_in_parallel([(r, cfg) for r in recs], checkpoint, device, keep_going=True, progress=progress,
+                             log=log)
+
+
 def adapted_model(rec, base, cfg: AdaptConfig, device: torch.device, *, progress: bool = True,
                   log: Callable[[str], None] = print):
     """``base`` (a ``LoadedModel`` of a checkpoint file) adapted to ``rec``: the adapted ``best.pt`` loaded
@@ -500,10 +533,7 @@ def adapt_manifest(manifest_path: str | Path, checkpoint: str | Path, cfg: Adapt
 
     engine = engine or LocalEngine()
     recs = bulk.manifest_recordings(manifest_path, split)
-    if isinstance(engine, LocalEngine):  # this machine's cores: adaptations side by side first
-        here = adapt_in_parallel([(r, cfg) for r in recs], checkpoint, device, keep_going=True, log=log)
-    else:
-        here = set()
+    here = side_by_side_first(engine, recs, checkpoint, cfg, device, log=log)
 
     def run_one(rec) -> bulk.BulkRow:
         res = adapt_recording(rec, checkpoint, cfg, device=device, progress=engine.inner_progress, log=log)
@@ -521,4 +551,4 @@ def read_config(folder: Path) -> dict:
     return json.loads((Path(folder) / "config.json").read_text())
 
 
-__all__ = ["AdaptConfig", "adapt_recording", "adapt_in_parallel", "resolved_threads", "CPU_THREADS", "adapt_manifest", "adapted_model", "adapt_stage", "split_frames", "measure", "run_adaptation"]
+__all__ = ["AdaptConfig", "adapt_recording", "adapt_in_parallel", "side_by_side_first", "resolved_threads", "torch_threads", "CPU_THREADS", "adapt_manifest", "adapted_model", "adapt_stage", "split_frames", "measure", "run_adaptation"]

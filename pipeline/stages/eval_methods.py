@@ -78,8 +78,7 @@ class NetMethod:
                                              to_tensor(right, self.device), self.precision)
         if not self.fill:
             return d_l[:, 0].cpu().numpy(), d_r[:, 0].cpu().numpy(), None, None
-        v_l, v_r = occlusion.lr_check(d_l, d_r)  # = scoring.postprocess(fill=True), keeping the masks
-        d_l, d_r = occlusion.fill_background(d_l, v_l), occlusion.fill_background(d_r, v_r)
+        d_l, d_r, v_l, v_r = occlusion.check_and_fill(d_l, d_r)  # = scoring.postprocess(fill=True), with masks
         return (d_l[:, 0].cpu().numpy(), d_r[:, 0].cpu().numpy(), v_l[:, 0].cpu().numpy(),
                 v_r[:, 0].cpu().numpy())
 

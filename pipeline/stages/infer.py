@@ -43,7 +43,7 @@ from pipeline.io import cache, infer_outputs
 from pipeline.io.manifest import DEFAULT_MANIFEST, Recording, check_files, load_manifest
 from pipeline.precision import pick_device, pick_precision
 from pipeline.stages import bulk, infer_stream
-from pipeline.stages.adapt import adapt_in_parallel, adapted_model
+from pipeline.stages.adapt import adapted_model, side_by_side_first
 
 STAGE = "infer"
 VERSION = 4  # 4: the maps are left-right checked and filled by default (fill_occlusions in params)
@@ -303,9 +303,8 @@ def infer_manifest(manifest_path: str | Path, lm: LoadedModel, *, split: str | N
     if shard[1] > 1:
         log(f"shard {shard[0]}/{shard[1]}: {len(mine)} of {len(recs)} recordings")
     root = DEFAULT_OUT_ROOT if out_root is None else Path(out_root)
-    if adapt_cfg is not None and isinstance(engine, LocalEngine) and lm.path is not None:  # side by side first
-        adapt_in_parallel([(r, adapt_cfg) for r in mine], lm.path, kw.get("device"), keep_going=True,
-                          progress=kw["progress"], log=log)
+    if adapt_cfg is not None and lm.path is not None:
+        side_by_side_first(engine, mine, lm.path, adapt_cfg, kw.get("device"), progress=kw["progress"], log=log)
 
     def run_one(rec) -> bulk.BulkRow:
         use = lm if adapt_cfg is None else adapted_model(rec, lm, adapt_cfg, kw.get("device"), log=log,
