@@ -15,12 +15,17 @@ hardware has it natively). Reconstructions follow ``models.warp``'s convention: 
 check, occluded pixels given the background's disparity). ``infer`` and ``eval`` do it by default
 (``FILL_OCCLUSIONS``; ``--no-fill-occlusions`` for the raw maps); training's per-epoch evaluation and the adapt
 stage's ``metrics.csv`` score the raw network, which is what their model selection is about.
+
+``refine=True`` first moves both maps to the photometric optimum next to them (``models.refine``: OpenCV's
+variational refinement on the pair itself, on the CPU), then fills; infer and eval do it by default too
+(``REFINE``; ``--no-refine`` for the network's own maps).
 """
 from __future__ import annotations
 
 import torch
 
 from models.occlusion import fill_occlusions
+from models.refine import REFINE, refine_maps
 from models.ssim import ssim
 from models.warp import reconstruct_left, reconstruct_right
 
@@ -43,13 +48,14 @@ def autocast(device: torch.device, precision: str):
 
 
 def predict_disparity(model: torch.nn.Module, left: torch.Tensor, right: torch.Tensor, precision: str = "fp32",
-                      fill: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
+                      fill: bool = False, refine: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
     """Both disparity maps of an eval-mode network (``model.predict``).
 
     Args:
         left, right: (B, 3, H, W) float in [0, 1], rectified, on the model's device.
         precision: "bf16" | "fp32" (module doc).
         fill: left-right check and background fill of both maps (``postprocess``).
+        refine: both maps refined on the pair first (``postprocess``).
     Returns:
         ``D_l, D_r``: (B, 1, H, W) contiguous, positive pixels; float32 (float64 for a float64 model).
     """
@@ -58,12 +64,17 @@ def predict_disparity(model: torch.nn.Module, left: torch.Tensor, right: torch.T
         out = model.predict(left.contiguous(memory_format=torch.channels_last),
                             right.contiguous(memory_format=torch.channels_last))
     dtype = torch.float64 if left.dtype == torch.float64 else torch.float32
-    return postprocess(out.disp_left.to(dtype).contiguous(), out.disp_right.to(dtype).contiguous(), fill)
+    return postprocess(out.disp_left.to(dtype).contiguous(), out.disp_right.to(dtype).contiguous(), fill,
+                       (left, right) if refine else None)
 
 
-def postprocess(disp_left: torch.Tensor, disp_right: torch.Tensor, fill: bool) -> tuple[torch.Tensor, torch.Tensor]:
-    """The maps as they are (``fill=False``) or left-right checked and background filled
-    (``models.occlusion.fill_occlusions``, autocast off). (B, 1, H, W) each."""
+def postprocess(disp_left: torch.Tensor, disp_right: torch.Tensor, fill: bool,
+                images: tuple[torch.Tensor, torch.Tensor] | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """The maps as they are, or post-processed (autocast off): with ``images = (left, right)`` ((B, 3, H, W)
+    float in [0, 1]) first refined on them (``models.refine.refine_maps``), then with ``fill`` left-right
+    checked and background filled (``models.occlusion.fill_occlusions``). (B, 1, H, W) each."""
+    if images is not None:
+        disp_left, disp_right = refine_maps(images[0], images[1], disp_left, disp_right)
     if not fill:
         return disp_left, disp_right
     with torch.autocast(device_type=disp_left.device.type, enabled=False):
@@ -96,12 +107,13 @@ def reconstruction_ssim(left: torch.Tensor, right: torch.Tensor, disp_left: torc
 
 
 def score_network(model: torch.nn.Module, left: torch.Tensor, right: torch.Tensor, precision: str = "fp32",
-                  fill: bool = False) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+                  fill: bool = False, refine: bool = False
+                  ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """``predict_disparity`` then ``reconstruction_ssim``: ``(D_l, D_r, ssim_left, ssim_right)``, shapes
     (B, 1, H, W), (B, 1, H, W), (B,), (B,)."""
-    d_l, d_r = predict_disparity(model, left, right, precision, fill)
+    d_l, d_r = predict_disparity(model, left, right, precision, fill, refine)
     s_l, s_r = reconstruction_ssim(left, right, d_l, d_r)
     return d_l, d_r, s_l, s_r
 
 
-__all__ = ["PRECISIONS", "FILL_OCCLUSIONS", "autocast", "predict_disparity", "postprocess", "reconstruct", "reconstruction_ssim", "score_network"]
+__all__ = ["PRECISIONS", "FILL_OCCLUSIONS", "REFINE", "autocast", "predict_disparity", "postprocess", "reconstruct", "reconstruction_ssim", "score_network"]

@@ -17,6 +17,7 @@ from pipeline.cli_options import (
     FILL_OCCLUSIONS,
     LAYOUTS,
     MAX_DAMAGED,
+    REFINE,
     SIZE,
     SIZE_OR_AUTO,
     adapt_config,
@@ -289,11 +290,12 @@ def train(dataset_dir, config_name, arch, preset, width, epochs, batch_size, lr,
                    "cached), then infer with the adapted weights.")
 @click.option("--adapt-steps", type=int, default=None, help="Adaptation steps with --adapt [default: adapt's].")
 @FILL_OCCLUSIONS
+@REFINE
 @MAX_DAMAGED
 @engine_options
 def infer(video, right, layout, calib_path, rectified, checkpoint, out_dir, overwrite, batch_size, save_raw, size,
-          manifest_path, split, shard, precision, device, adapt_flag, adapt_steps, fill_occlusions, max_damaged,
-          engine):
+          manifest_path, split, shard, precision, device, adapt_flag, adapt_steps, fill_occlusions, refine,
+          max_damaged, engine):
     """Disparity video, per-frame SSIM CSV and summary of a stereo recording (or of a whole manifest).
 
     \b
@@ -322,7 +324,7 @@ def infer(video, right, layout, calib_path, rectified, checkpoint, out_dir, over
                      manifest_path=manifest_path, split=split, shard=shard, precision=precision, device=device,
                      adapt_cfg=adapt_config(adapt_steps, precision=precision) if adapt_flag else None,
                      overwrite=overwrite, engine=engine, max_damaged=max_damaged, fill_occlusions=fill_occlusions,
-                     log=click.echo)
+                     refine=refine, log=click.echo)
 
 
 @cli.command()
@@ -423,10 +425,12 @@ def adapt(video, right, layout, calib_path, rectified, manifest_path, split, che
               "one brings its Basic twin) [default: cpu-default, cpu-default-basic].")
 @click.option("--pairs", type=click.IntRange(min=1), help="With --seeds: the dataset's pairs [default: 4000].")
 @FILL_OCCLUSIONS
+@REFINE
 def eval_cmd(manifest_path: Path | None, split: str, checkpoints: tuple[Path, ...], methods: str,
              max_frames: int | None, stride: int, size: tuple[int, int] | None, device: str | None,
              batch_size: int, out_dir: Path | None, adapt_flag: bool, adapt_steps: int | None,
-             seeds: str | None, configs: tuple[str, ...], pairs: int | None, fill_occlusions: bool) -> None:
+             seeds: str | None, configs: tuple[str, ...], pairs: int | None, fill_occlusions: bool,
+             refine: bool) -> None:
     """The paper's Table 2 on held-out recordings: networks vs ELAS / SGBM / BM.
 
     \b
@@ -443,7 +447,8 @@ def eval_cmd(manifest_path: Path | None, split: str, checkpoints: tuple[Path, ..
 
     kw = dict(split=split, methods=eval_methods.parse_methods(methods), max_frames=max_frames, stride=stride,
               size=size, out_dir=out_dir, device=device, batch_size=batch_size, log=lambda s: click.echo(s, err=True),
-              adapt_cfg=adapt_config(adapt_steps) if adapt_flag else None, fill=fill_occlusions)
+              adapt_cfg=adapt_config(adapt_steps) if adapt_flag else None, fill=fill_occlusions,
+              refine=refine)
     if seeds is not None:
         report = eval_seeds.run_cli(manifest_path, seeds, configs, pairs, checkpoints, **kw)
     elif configs or pairs:

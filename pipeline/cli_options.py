@@ -88,6 +88,12 @@ FILL_OCCLUSIONS = click.option(
          "background's disparity, as the classical matchers' maps are; --no-fill-occlusions: the raw maps.")
 
 
+REFINE = click.option(
+    "--refine/--no-refine", "refine", default=True, show_default=True,
+    help="Refine the network's two maps on the image pair itself (OpenCV's variational refinement, started "
+         "from the network's map) before the occlusion fill; --no-refine: the network's own maps.")
+
+
 def input_options(command):
     """``--right``, ``--layout``, ``--calib``, ``--rectified``: how one VIDEO is read (infer, adapt)."""
     for option in reversed((

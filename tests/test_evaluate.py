@@ -286,7 +286,8 @@ def test_scores_come_from_models_scoring(tmp_path):
     pair = np.asarray(rec.frames[rec.indices])
     left, right = eval_methods.to_tensor(pair[:, 0], dev), eval_methods.to_tensor(pair[:, 1], dev)
     lm = load_model(ck, dev)
-    _, _, s_l, s_r = scoring.score_network(lm.model, left, right, pick_precision(dev, "auto"))
+    _, _, s_l, s_r = scoring.score_network(lm.model, left, right, pick_precision(dev, "auto"),
+                                           scoring.FILL_OCCLUSIONS, scoring.REFINE)  # eval's defaults
     sgbm = baselines.make_matcher("SGBM", (W, H))
     maps = [sgbm.compute(a, b) for a, b in zip(pair[:, 0], pair[:, 1], strict=True)]
     d_l = torch.from_numpy(np.stack([m.disp_left for m in maps]))[:, None]
@@ -381,9 +382,10 @@ def test_demo_trains_basic_then_siamese_infers_with_siamese_and_prints_table2(tm
     assert f"evaluation:      {evaluate.DEFAULT_OUT}" in r.stdout
 
 
-def test_networks_maps_are_filled_by_default(tmp_path):
-    """eval fills the networks' occlusions (``scoring.FILL_OCCLUSIONS``) and ``fill=False`` scores the raw maps:
-    each equals ``scoring.score_network`` with that setting, and they are different stage entries."""
+def test_networks_maps_are_refined_and_filled_by_default(tmp_path):
+    """eval refines the networks' maps and fills their occlusions (``scoring.REFINE``,
+    ``scoring.FILL_OCCLUSIONS``); ``fill=False`` / ``refine=False`` leave that step out: each equals
+    ``scoring.score_network`` with those settings, and they are different stage entries."""
     from models.stereo import StereoNet, StereoNetConfig
 
     manifest = make_recording(tmp_path / "rec", n=3, gt=False)
@@ -405,12 +407,13 @@ def test_networks_maps_are_filled_by_default(tmp_path):
     ck = save_checkpoint(tmp_path / "v.pt", model=net.eval(), epoch=1, config=config)
     lm = load_model(ck, dev)
     folders = set()
-    for fill, out in ((True, "filled"), (False, "raw")):
-        kw = {} if fill else {"fill": False}
+    for fill, ref, out in ((True, True, "both"), (False, True, "refined"), (True, False, "filled"),
+                           (False, False, "raw")):
+        kw = ({} if fill else {"fill": False}) | ({} if ref else {"refine": False})
         rep = evaluate.run_eval(manifest, checkpoints=[ck], methods=["nets"], out_dir=tmp_path / out, device="cpu",
                                 batch_size=2, progress=False, **kw)
         folders.add(rep.folder)
-        _, _, s_l, _ = scoring.score_network(lm.model, left, right, pick_precision(dev, "auto"), fill)
+        _, _, s_l, _ = scoring.score_network(lm.model, left, right, pick_precision(dev, "auto"), fill, ref)
         frames = read_csv(tmp_path / out / "frames_Siamese-w0.125.csv")
         np.testing.assert_allclose([float(f["ssim_left"]) for f in frames], s_l.double().numpy(), atol=1e-5)
         (row,) = [r for r in rep.rows if r["method"] == "Siamese-w0.125"]
@@ -418,6 +421,8 @@ def test_networks_maps_are_filled_by_default(tmp_path):
         meta = json.loads((tmp_path / out / "eval.json").read_text())
         assert meta["fill_occlusions"] is fill
         assert meta["methods"]["Siamese-w0.125"]["settings"]["fill_occlusions"] is fill
-    assert len(folders) == 2
-    raw, filled = (read_csv(tmp_path / o / "frames_Siamese-w0.125.csv") for o in ("raw", "filled"))
-    assert any(abs(float(a["ssim_left"]) - float(b["ssim_left"])) > 1e-4 for a, b in zip(raw, filled, strict=True))
+        assert meta["refine"] is ref and meta["methods"]["Siamese-w0.125"]["settings"]["refine"] is ref
+    assert len(folders) == 4
+    raw, filled, refined = (read_csv(tmp_path / o / "frames_Siamese-w0.125.csv") for o in ("raw", "filled", "refined"))
+    for other in (filled, refined):  # each step did something
+        assert any(abs(float(a["ssim_left"]) - float(b["ssim_left"])) > 1e-4 for a, b in zip(raw, other, strict=True))

@@ -246,10 +246,11 @@ def test_bf16_matches_fp32_within_tolerance():
 # one recording, end to end
 
 
-def independent_reference(data, frame: int, fill: bool = True) -> dict:
+def independent_reference(data, frame: int, fill: bool = True, refine: bool = True) -> dict:
     """SSIM of frame ``frame`` recomputed without pipeline.stages.infer: decode, split, OpenCV rectify, resize,
-    the network in fp32, (``fill``: the matchers' left-right check and background fill, numpy, per map),
-    models.warp, models.ssim and skimage."""
+    the network in fp32, (``refine``: OpenCV's variational refinement of each map, called here directly;
+    ``fill``: the matchers' left-right check and background fill, numpy, per map), models.warp, models.ssim
+    and skimage."""
     from skimage.metrics import structural_similarity
 
     from models.ssim import ssim
@@ -267,6 +268,20 @@ def independent_reference(data, frame: int, fill: bool = True) -> dict:
     with torch.no_grad():
         out = model.predict(tl, tr)
     d_l, d_r = out.disp_left, out.disp_right
+    if refine:
+        from models.refine import FIXED_POINT_ITERATIONS, WARPS
+
+        gl, gr = (cv2.cvtColor(x, cv2.COLOR_RGB2GRAY) for x in (left, right))
+        vr = cv2.VariationalRefinement_create()
+        vr.setFixedPointIterations(FIXED_POINT_ITERATIONS)
+        maps = []
+        for src, dst, d, sign in ((gl, gr, d_l, -1.0), (gr, gl, d_r, 1.0)):
+            u = (sign * d[0, 0].numpy()).astype(np.float32)
+            v = np.zeros_like(u)
+            for _ in range(WARPS):
+                vr.calcUV(src, dst, u, v)
+            maps.append(torch.from_numpy(np.maximum(sign * u, 0))[None, None])
+        d_l, d_r = maps
     if fill:
         a, b = d_l[0, 0].numpy(), d_r[0, 0].numpy()
         v_l, v_r = lr_consistency(a, b, np.ones_like(a, bool), np.ones_like(b, bool))
@@ -280,7 +295,7 @@ def independent_reference(data, frame: int, fill: bool = True) -> dict:
             "disp_mean_px": float(d_l.mean()) * VIEW_W / NET[0]}
 
 
-def scoring_core_pooled(data, fill: bool = True) -> float:
+def scoring_core_pooled(data, fill: bool = True, refine: bool = True) -> float:
     """The recording's mean SSIM as eval computes it: ``models.scoring.score_network`` (fp32) over every frame
     in one batch, pooled by ``metrics.pooled_ssim``."""
     from models.scoring import score_network
@@ -294,7 +309,7 @@ def scoring_core_pooled(data, fill: bool = True) -> float:
         frames = np.concatenate(list(infer_stream.decode_batches(src, rect, NET, batch_size=8)))
     left, right = infer_stream.frames_to_tensors(torch.from_numpy(frames))
     with torch.inference_mode():
-        _, _, s_l, s_r = score_network(load_model(data["ckpt"]).model, left, right, "fp32", fill)
+        _, _, s_l, s_r = score_network(load_model(data["ckpt"]).model, left, right, "fp32", fill, refine)
     return pooled_ssim(s_l.numpy(), s_r.numpy())[0]
 
 
@@ -349,21 +364,24 @@ def test_infer_outputs(data, tmp_path, run_cli):
     np.testing.assert_allclose(depth[3], fb / (d[3] * scale), rtol=2e-3)
 
 
-def test_known_disparity_end_to_end(data, tmp_path):
+@pytest.mark.parametrize("refine", [False, True])
+def test_known_disparity_end_to_end(data, tmp_path, refine):
     """Replace the network by a stub returning the true disparity: SSIM is high and the CSV gives the true
-    disparity in INPUT pixels (stub: 4 network px, input 2x the network width -> 8 px) and its depth."""
+    disparity in INPUT pixels (stub: 4 network px, input 2x the network width -> 8 px) and its depth; the
+    refinement (default) keeps the true map where it is (within 0.01 px)."""
     lm = LoadedModel(ShiftStub(TRUE_D * NET[0] / VIEW_W),
                            {"model": {"arch": "stub", "max_disp": 0.3}, "size": list(NET)}, None, "stub")
     inp = Recording(id="clip", layout="side-by-side", video=data["clip"], calibration=data["calib"])
-    r = infer.infer_recording(inp, lm, out=tmp_path / "stub", progress=False)
+    r = infer.infer_recording(inp, lm, out=tmp_path / "stub", progress=False, refine=refine)
     rows = read_csv(r.out / "ssim.csv")
     assert len(rows) == FRAMES
     rect = C.compute_rectification(C.read_calibration(data["calib"]), (VIEW_W, VIEW_H), alpha=0.0)
+    tol = 1e-2 if refine else 1e-5
     for row in rows:
         assert float(row["ssim_left"]) > 0.9 and float(row["ssim_right"]) > 0.9
-        assert float(row["disp_mean_px"]) == pytest.approx(TRUE_D, abs=1e-5)
-        assert float(row["lr_consistency_px"]) == pytest.approx(0, abs=1e-6)
-        assert float(row["depth_median_mm"]) == pytest.approx(rect.focal_px * BASELINE / TRUE_D, rel=1e-5)
+        assert float(row["disp_mean_px"]) == pytest.approx(TRUE_D, abs=tol)
+        assert float(row["lr_consistency_px"]) == pytest.approx(0, abs=tol)
+        assert float(row["depth_median_mm"]) == pytest.approx(rect.focal_px * BASELINE / TRUE_D, rel=tol)
 
 
 def test_stage_clock_times_the_real_loop(data, tmp_path):
@@ -745,17 +763,23 @@ def test_bench_infer_figures_are_consistent(tmp_path):
     assert "end-to-end fps / network fps" in bench_infer.format_table([r])
 
 
-def test_infer_no_fill_gives_the_raw_maps(data, tmp_path, run_cli):
-    """--no-fill-occlusions: the network's maps as they are (another cache key); the default fills them."""
-    raw, filled = tmp_path / "raw", tmp_path / "filled"
-    assert run_cli(*infer_args(data, raw, "--no-fill-occlusions")).exit_code == 0
-    assert run_cli(*infer_args(data, filled)).exit_code == 0
-    s_raw, s_fill = (json.loads((o / "summary.json").read_text()) for o in (raw, filled))
-    assert s_raw["params"]["fill_occlusions"] is False and s_fill["params"]["fill_occlusions"] is True
-    assert s_raw["key"] != s_fill["key"]
-    rows = read_csv(raw / "ssim.csv")
-    ref = independent_reference(data, 11, fill=False)
-    assert float(rows[11]["ssim_left"]) == pytest.approx(ref["ssim_left"], abs=1e-4)
-    assert float(rows[11]["ssim_right"]) == pytest.approx(ref["ssim_right"], abs=1e-4)
-    assert s_raw["table2"]["mean_ssim"] == pytest.approx(scoring_core_pooled(data, fill=False), abs=1e-5)
-    assert abs(s_raw["table2"]["mean_ssim"] - s_fill["table2"]["mean_ssim"]) > 1e-3  # the fill did something
+def test_infer_no_fill_no_refine_give_the_raw_maps(data, tmp_path, run_cli):
+    """--no-fill-occlusions / --no-refine: the network's maps without that step (other cache keys); each equals
+    the independent recomputation with the same steps. The default refines and fills."""
+    outs = {(fill, ref): tmp_path / f"f{int(fill)}r{int(ref)}" for fill, ref in ((False, False), (True, False),
+                                                                                (False, True), (True, True))}
+    summaries = {}
+    for (fill, ref), out in outs.items():
+        extra = ([] if fill else ["--no-fill-occlusions"]) + ([] if ref else ["--no-refine"])
+        assert run_cli(*infer_args(data, out, *extra)).exit_code == 0
+        s = summaries[fill, ref] = json.loads((out / "summary.json").read_text())
+        assert s["params"]["fill_occlusions"] is fill and bool(s["params"]["refine"]) is ref
+        rows = read_csv(out / "ssim.csv")
+        want = independent_reference(data, 11, fill=fill, refine=ref)
+        assert float(rows[11]["ssim_left"]) == pytest.approx(want["ssim_left"], abs=1e-4)
+        assert float(rows[11]["ssim_right"]) == pytest.approx(want["ssim_right"], abs=1e-4)
+        assert s["table2"]["mean_ssim"] == pytest.approx(scoring_core_pooled(data, fill, ref), abs=1e-5)
+    assert len({s["key"] for s in summaries.values()}) == 4
+    raw = summaries[False, False]["table2"]["mean_ssim"]
+    assert abs(raw - summaries[True, False]["table2"]["mean_ssim"]) > 1e-3  # the fill did something
+    assert abs(raw - summaries[False, True]["table2"]["mean_ssim"]) > 1e-3  # so did the refinement

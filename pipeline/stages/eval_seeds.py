@@ -272,7 +272,8 @@ def run_seeds(manifest_path: str | Path, seeds: list[int], configs: Sequence[str
               split: str = "test", max_frames: int | None = None, stride: int = 1, device=None,
               batch_size: int = evaluate.NET_BATCH, adapt_cfg=None, size: tuple[int, int] | None = None,
               out_dir: str | Path | None = None, missing_hint: str | None = None, progress: bool = True,
-              fill: bool = scoring.FILL_OCCLUSIONS, log: Log | None = None) -> SeedsReport:
+              fill: bool = scoring.FILL_OCCLUSIONS, refine: bool = scoring.REFINE,
+              log: Log | None = None) -> SeedsReport:
     """Train or reuse one run per seed and config, evaluate each seed's runs and the matchers, write the
     tables (module doc). ``matchers``: the classical methods to score once ([] for none); ``size``: None or
     the configs' training size."""
@@ -287,7 +288,7 @@ def run_seeds(manifest_path: str | Path, seeds: list[int], configs: Sequence[str
     runs = train_seeds(manifest_path, cfgs, seeds, pairs, missing_hint=missing_hint, progress=progress, log=log)
     size = tuple(cfgs[0].size)
     common = dict(split=split, max_frames=max_frames, stride=stride, device=device, batch_size=batch_size,
-                  progress=progress, log=log)  # the matchers' eval does not depend on ``fill``
+                  progress=progress, log=log)  # the matchers' eval does not depend on ``fill``, ``refine``
     names = eval_methods.unique_names([eval_methods.network_name(c.to_dict()) for c in cfgs])
     test_set = evaluate.load_test_set(manifest_path, split, size, stride, max_frames, progress=False)
     per_seed: list[dict] = []
@@ -299,7 +300,8 @@ def run_seeds(manifest_path: str | Path, seeds: list[int], configs: Sequence[str
         log(f"== eval seed {seed}: {', '.join(str(r) for r in runs[seed])}")
         ckpts = [r / "best.pt" for r in runs[seed]]
         rep = evaluate.run_eval(manifest_path, checkpoints=ckpts, methods=["nets"], adapt_cfg=adapt_cfg,
-                                out_dir=out / f"seed{seed}", fill=fill, **common)
+                                out_dir=out / f"seed{seed}", fill=fill, refine=refine,
+                                **common)
         for r in recording_rows(rep, test_set):
             i = network_of(r["method"], names)
             per_seed.append({**r, "seed": seed, "config": cfgs[i].name, "checkpoint": str(ckpts[i])})

@@ -41,6 +41,7 @@ import torch
 from tqdm import tqdm
 
 from models import scoring
+from models.refine import settings as refine_settings
 from pipeline import baselines, metrics
 from pipeline.errors import SiamdepthError
 from pipeline.io import cache
@@ -51,7 +52,7 @@ from pipeline.stages.eval_methods import NetMethod, to_tensor
 from pipeline.stages.eval_report import MethodResult
 
 STAGE = "eval"
-VERSION = 4  # 4: the networks' maps are left-right checked and filled by default
+VERSION = 5  # 4: the networks' maps are left-right checked and filled by default; 5: and refined first
 DEFAULT_OUT = Path("outputs/eval")
 NET_BATCH = 8
 EVAL_JSON = "eval.json"
@@ -250,6 +251,7 @@ class EvalSetup:
     batch_size: int
     adapt: dict | None = None  # AdaptConfig as a dict (and the held-out fraction) when --adapt
     fill: bool = scoring.FILL_OCCLUSIONS  # the networks' maps left-right checked and filled
+    refine: bool = scoring.REFINE  # the networks' maps refined on the pair first (models.refine)
 
     def stage(self) -> cache.Stage:
         params = {"manifest": str(self.manifest), "split": self.split, "methods": self.methods,
@@ -257,7 +259,7 @@ class EvalSetup:
                   "recordings": [r.id for r in self.test_set], "stride": self.stride,
                   "max_frames": self.max_frames, "qualitative": list(self.qualitative),
                   "precision": self.precision, "device": self.device.type, "adapt": self.adapt,
-                  "fill_occlusions": self.fill}
+                  "fill_occlusions": self.fill, "refine": refine_settings() if self.refine else False}
         deps = {"ingest": [r.folder.name for r in self.test_set],  # keys: videos, calibration, ingest params
                 "checkpoints": [n.loaded.sha256 for n in self.nets]}  # adapted weights follow from these
         return cache.Stage(STAGE, VERSION, params, deps, OUTS)
@@ -294,10 +296,12 @@ def holds_export(out: Path, entry: Path) -> bool:
 def prepare(manifest_path: Path, *, split: str, checkpoints: list[Path], methods: list[str],
             max_frames: int | None, stride: int, size: tuple[int, int] | None, device, batch_size: int,
             n_qualitative: int, progress: bool, log: Log, adapt_cfg=None,
-            adapt_checkpoints: list[Path] | None = None, fill: bool = scoring.FILL_OCCLUSIONS) -> EvalSetup:
+            adapt_checkpoints: list[Path] | None = None, fill: bool = scoring.FILL_OCCLUSIONS,
+            refine: bool = scoring.REFINE) -> EvalSetup:
     """Load the networks, resolve size, device and precision, ingest the test set, build the matchers.
     ``adapt_cfg`` adds the adapted rows of each network in ``adapt_checkpoints`` (default: every one);
-    ``fill``: the networks' maps left-right checked and background filled (``models.scoring``)."""
+    ``fill``: the networks' maps left-right checked and background filled, ``refine``: refined on the pair first
+    (``models.scoring``)."""
     adapt_these = set(checkpoints if adapt_checkpoints is None else adapt_checkpoints)
     if adapt_cfg is not None and not adapt_these <= set(checkpoints):
         raise SiamdepthError(f"adapt_checkpoints {sorted(map(str, adapt_these - set(checkpoints)))} are not "
@@ -308,7 +312,7 @@ def prepare(manifest_path: Path, *, split: str, checkpoints: list[Path], methods
         if methods != list(eval_methods.DEFAULT_METHODS):
             raise SiamdepthError("--methods asks for 'nets' but no --checkpoint was given")
         log("note: no --checkpoint given, evaluating the classical matchers only")
-    nets = eval_methods.load_networks(checkpoints, dev, precision, fill) if "nets" in methods else []
+    nets = eval_methods.load_networks(checkpoints, dev, precision, fill, refine) if "nets" in methods else []
     eval_size = eval_methods.resolve_size(nets, size)
     if nets and (eval_size[0] % 32 or eval_size[1] % 32):
         raise SiamdepthError(f"the networks need sides divisible by 32, got {eval_size[0]}x{eval_size[1]}")
@@ -335,7 +339,7 @@ def prepare(manifest_path: Path, *, split: str, checkpoints: list[Path], methods
     else:
         adapt = None
     return EvalSetup(manifest_path, split, methods, runnable, unavailable, nets, eval_size, test_set, stride,
-                     max_frames, qual, dev, precision, batch_size, adapt, fill)
+                     max_frames, qual, dev, precision, batch_size, adapt, fill, refine)
 
 
 HELDOUT = 0.25  # the (held-out block) row: the network adapted on all but the last quarter, measured on it
@@ -358,7 +362,7 @@ def adapted_methods(net: NetMethod, test_set: list[TestRecording], adapt_cfg, de
         cfg = dataclasses.replace(adapt_cfg, holdout=holdout)
         per = {r.id: eval_methods.NetMethod(net.name, adapt.adapted_model(r.recording, net.loaded, cfg, device,
                                                                           progress=progress, log=log),
-                                            device, net.precision, net.fill) for r in test_set}
+                                            device, net.precision, net.fill, net.refine) for r in test_set}
         held = None if holdout == 0 else {r.id: len(adapt.split_frames(len(r.frames), holdout)[0])
                                           for r in test_set}
         rows.append(eval_methods.AdaptedNetMethod(net.name + suffix, per, held))
@@ -378,7 +382,7 @@ def write_eval(setup: EvalSetup, folder: Path, key: str, progress: bool) -> list
             "gt_frames": sum(len(r.indices) for r in ts if r.gt_left is not None), "recordings": [r.id for r in ts],
             "device": _device_desc(setup.device), "precision": setup.precision, "batch_size": setup.batch_size,
             "stride": setup.stride, "max_frames": setup.max_frames, "best": sorted(best),
-            "fill_occlusions": setup.fill}
+            "fill_occlusions": setup.fill, "refine": setup.refine}
     eval_report.write_report(folder, results, rows, meta, ts, setup.qualitative)
     summary = {**meta, "version": VERSION, "key": key, "created": time.strftime("%Y-%m-%dT%H:%M:%S"),
                "methods": {r.name: {"settings": r.settings, "seconds": r.seconds, "fps": r.fps,
@@ -395,11 +399,12 @@ def run_eval(manifest_path: str | Path, split: str = "test", checkpoints: list[s
              device: str | torch.device | None = None, batch_size: int = NET_BATCH,
              n_qualitative: int = eval_report.QUALITATIVE_FRAMES, progress: bool = True, log: Log | None = None,
              adapt_cfg=None, adapt_checkpoints: list[str | Path] | None = None,
-             fill: bool = scoring.FILL_OCCLUSIONS) -> EvalReport:
+             fill: bool = scoring.FILL_OCCLUSIONS, refine: bool = scoring.REFINE) -> EvalReport:
     """Evaluate every method on the same held-out frames (cached stage) and export the Table 2 folder to
     ``out_dir`` (default ``default_out(manifest_path)``); see the module docstring. With ``adapt_cfg``, the
-    networks of ``adapt_checkpoints`` (default: all) also get their adapted rows; ``fill=False``: the networks'
-    raw maps (default: left-right checked and background filled, as the matchers' are)."""
+    networks of ``adapt_checkpoints`` (default: all) also get their adapted rows; ``fill=False`` and
+    ``refine=False``: the networks' raw maps (default: refined on the pair, then left-right checked and
+    background filled, as the matchers' are)."""
     log = log or (lambda s: None)
     manifest_path = Path(manifest_path)
     out = Path(out_dir) if out_dir is not None else default_out(manifest_path)
@@ -409,7 +414,7 @@ def run_eval(manifest_path: str | Path, split: str = "test", checkpoints: list[s
                     max_frames=max_frames, stride=stride, size=size, device=device, batch_size=batch_size,
                     n_qualitative=n_qualitative, progress=progress, log=log, adapt_cfg=adapt_cfg,
                     adapt_checkpoints=None if adapt_checkpoints is None else [Path(c) for c in adapt_checkpoints],
-                    fill=fill)
+                    fill=fill, refine=refine)
     stage = setup.stage()
     results: list[MethodResult] = []
 

@@ -3,8 +3,9 @@
 One recording is one stage run (``pipeline.io.cache.run_stage``): its declaration (``declare``) holds
 
 - params: the recording's name (it titles the plots and the summary), the network size, the resolved precision
-  (bf16 / fp32 change the numbers slightly), the device type, ``save_raw``, ``fill_occlusions`` (the maps
-  left-right checked and background filled as the matchers' are, ``models.scoring``; default on);
+  (bf16 / fp32 change the numbers slightly), the device type, ``save_raw``, ``refine`` (the maps refined on
+  the pair, ``models.refine``) and ``fill_occlusions`` (then left-right checked and background filled as the
+  matchers' are, ``models.scoring``; both default on);
 - deps: the recording's raw-input identity (file hashes, layout, frame range), the calibration file's identity
   (or ``rectified``) and the checkpoint's sha256;
 
@@ -37,6 +38,7 @@ from pathlib import Path
 import torch
 
 from models import scoring
+from models.refine import settings as refine_settings
 from pipeline.checkpoint import LoadedModel, load_model
 from pipeline.errors import SiamdepthError, warn
 from pipeline.io import cache, infer_outputs
@@ -46,7 +48,7 @@ from pipeline.stages import bulk, infer_stream
 from pipeline.stages.adapt import adapted_model, side_by_side_first
 
 STAGE = "infer"
-VERSION = 4  # 4: the maps are left-right checked and filled by default (fill_occlusions in params)
+VERSION = 5  # 4: the maps are left-right checked and filled by default (fill_occlusions); 5: refined first
 DEFAULT_BATCH = 8
 DEFAULT_OUT_ROOT = Path("outputs")
 #: the train stage's "latest" pointers a bare ``siamdepth infer`` reads, in order: (pointer, architecture)
@@ -177,7 +179,8 @@ class InferResult:
 def declare(rec: Recording, source, lm: LoadedModel, st: infer_stream.StreamSettings) -> cache.Stage:
     """The stage declaration of one recording (module doc): params, deps, outs."""
     params = {"recording": rec.id, "size": list(st.size), "precision": st.precision, "device": st.device.type,
-              "save_raw": bool(st.save_raw), "fill_occlusions": bool(st.fill_occlusions)}
+              "save_raw": bool(st.save_raw), "fill_occlusions": bool(st.fill_occlusions),
+              "refine": refine_settings() if st.refine else False}
     deps = {"input": source.identity, "rectified": rec.rectified,
             "calibration": None if rec.rectified else cache.file_identity(rec.calibration),
             "checkpoint": lm.sha256}
@@ -208,12 +211,12 @@ def infer_recording(rec: Recording, lm: LoadedModel, *, out: Path | None = None,
                     batch_size: int = DEFAULT_BATCH, save_raw: bool = False, device: torch.device | None = None,
                     precision: str = "auto", progress: bool = True, overwrite: bool = False,
                     max_damaged: float | None = None, fill_occlusions: bool = scoring.FILL_OCCLUSIONS,
-                    clock: infer_stream.StageClock = infer_stream.NO_CLOCK) -> InferResult:
+                    refine: bool = scoring.REFINE, clock: infer_stream.StageClock = infer_stream.NO_CLOCK) -> InferResult:
     """Infer one recording into the cache and export it to ``out`` (default ``outputs/<name>``); ``size``: see
     ``net_size``. An ``out`` holding our export of another key (checkpoint, settings) is refused before any
     work unless ``overwrite``. ``max_damaged``: the fraction of frames that may be lost to damage (default
     ``stereo_io.DEFAULT_MAX_DAMAGED``), checked on the cached result too (``stereo_io.check_damage``).
-    ``fill_occlusions=False``: the network's raw maps (module doc).
+    ``fill_occlusions=False`` and ``refine=False``: the network's raw maps (module doc).
     ``clock`` receives the stream's per-stage times (``bench infer``)."""
     from pipeline.io import stereo_io
 
@@ -234,7 +237,7 @@ def infer_recording(rec: Recording, lm: LoadedModel, *, out: Path | None = None,
         st = infer_stream.StreamSettings(net_size(size, lm, source.view_size, rec.video), batch_size, device,
                                          pick_precision(device, precision), save_raw,
                                          None if rect is None else rect.focal_px * rect.baseline_mm,
-                                         fill_occlusions)
+                                         fill_occlusions, refine)
         stage = declare(rec, source, lm, st)
         if not overwrite:
             infer_outputs.check_same_result(out, stage.key)
@@ -322,7 +325,8 @@ def main(video: str | None, *, right: Path | None = None, layout: str | None = N
          manifest_path: Path | None = None, split: str | None = None, shard: str | None = None,
          precision: str = "auto", device: str | None = None, progress: bool = True, adapt_cfg=None,
          overwrite: bool = False, engine=None, max_damaged: float | None = None,
-         fill_occlusions: bool = scoring.FILL_OCCLUSIONS, log: Callable[[str], None] = print) -> int:
+         fill_occlusions: bool = scoring.FILL_OCCLUSIONS, refine: bool = scoring.REFINE,
+         log: Callable[[str], None] = print) -> int:
     """``siamdepth infer``: one recording (VIDEO) or every recording of ``manifest_path`` (the CLI has checked
     that the options fit together); ``adapt_cfg`` (an ``AdaptConfig``): adapt the network to each recording
     first (``siamdepth infer --adapt``); ``engine``: how a manifest's recordings are run. Returns the exit code."""
@@ -341,7 +345,8 @@ def main(video: str | None, *, right: Path | None = None, layout: str | None = N
     log(f"checkpoint: {ckpt}{'' if why is None else f' ({why})'}: {cfg.get('arch')} width {cfg.get('width')}; "
         f"device {dev}, {prec}")
     kw = dict(size=size, batch_size=batch_size, save_raw=save_raw, device=dev, precision=prec, progress=progress,
-              overwrite=overwrite, max_damaged=max_damaged, fill_occlusions=fill_occlusions)
+              overwrite=overwrite, max_damaged=max_damaged, fill_occlusions=fill_occlusions,
+              refine=refine)
     if adapt_cfg is not None:
         adapt_cfg.validate()
     if rec is not None:

@@ -4,7 +4,8 @@ Pipeline (streamed, memory bounded whatever the recording's length)::
 
     decode -> split -> rectify -> resize   (decode thread, bounded queue of batches)
       -> network forward, both views       (main thread: ``models.scoring.predict_disparity``)
-      -> left-right check + background fill of both maps (``models.scoring.postprocess``, unless off),
+      -> both maps refined on the pair, then left-right checked and background filled
+         (``models.scoring.postprocess``, each unless off),
          I_l* = I_r(x - D_l), I_r* = I_l(x + D_r) and their SSIM (``models.scoring.reconstruction_ssim``),
          per-frame disparity statistics, then colour map + H.264 + CSV rows   (encode thread, bounded queue)
 
@@ -217,6 +218,7 @@ class StreamSettings:
     save_raw: bool = False
     focal_baseline: float | None = None
     fill_occlusions: bool = scoring.FILL_OCCLUSIONS
+    refine: bool = scoring.REFINE
 
 
 def preview_frames(total: int) -> list[int]:
@@ -248,7 +250,7 @@ def stream(source, rect, lm, folder: Path, st: StreamSettings, *, progress: bool
         left, right, d_l, d_r, frames, first, numbers, with_recon = job
         t0 = time.perf_counter()
         with torch.inference_mode():
-            d_l, d_r = scoring.postprocess(d_l, d_r, st.fill_occlusions)
+            d_l, d_r = scoring.postprocess(d_l, d_r, st.fill_occlusions, (left, right) if st.refine else None)
             res = score_batch(left, right, d_l, d_r, disp_scale=disp_scale, focal_baseline=st.focal_baseline,
                               with_recon=with_recon)
             item = to_item(res, frames, first, numbers)

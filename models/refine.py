@@ -1,0 +1,105 @@
+"""Sub-pixel refinement of disparity maps by their own image pair: OpenCV's variational refinement.
+
+A network's map is smooth and, after adaptation, within about a pixel of the truth almost everywhere, but it is
+not matched pixel by pixel: on the clean test recording the adapted network's error away from edges and
+occlusions is about twice SGBM's (docs/experiments.md, "Variational refinement"). ``cv2.VariationalRefinement``
+(the refinement stage of OpenCV's DIS optical flow: brightness and gradient constancy with a smoothness term,
+fixed-point iterations of the Euler-Lagrange equations linearised around the flow it starts from, each solved
+by SOR) is started from the network's map and moves it towards the images' photometric optimum nearby; it
+cannot find a match far from where it starts, so the network's map decides which surface a pixel belongs to.
+One call linearises once and goes only part of the way (from a uniform 0.5 px offset of a band-limited texture
+it ends 0.37 px off after 10 iterations, 0.22 px after 100), so the solver is called ``WARPS`` times, each
+re-warping the image by the flow so far (``FIXED_POINT_ITERATIONS`` each; 0.10 px off after 3 x 10).
+``settings()`` is what the infer and eval cache keys hold of it.
+
+Conventions as in ``models.warp`` and ``models.occlusion``: disparities positive, in pixels; a left pixel x is
+seen in the right view at ``x - D_l(x)``, a right pixel x in the left view at ``x + D_r(x)``. The left map is
+refined as the horizontal flow ``-D_l`` from the left image to the right one, the right map as ``+D_r`` from
+the right image to the left one; the vertical component the solver also estimates is discarded (the views are
+rectified). OpenCV's default weights are kept (``alpha`` 20, ``delta`` 5, ``gamma`` 10); images are
+converted to 8-bit grey (``cv2.COLOR_RGB2GRAY`` of the 8-bit pixels) as the solver requires. The solver runs on the CPU, frame by frame,
+whatever device the maps are on; its result does not depend on OpenCV's thread count.
+"""
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import torch
+
+#: solver calls (each re-warps by the flow so far) and fixed-point iterations per call (OpenCV's default: 5);
+#: chosen on the validation recordings (docs/experiments.md).
+WARPS = 3
+FIXED_POINT_ITERATIONS = 10
+#: infer's and eval's default for the networks' maps (``models.scoring``).
+REFINE = True
+
+def grey_u8(images: torch.Tensor) -> np.ndarray:
+    """(B, 3, H, W) RGB float in [0, 1] (any device) -> (B, H, W) uint8 grey on the CPU: the 8-bit pixels
+    (``round(255 x)``, exact for images that were 8-bit) through ``cv2.cvtColor(..., COLOR_RGB2GRAY)``."""
+    if images.ndim != 4 or images.shape[1] != 3:
+        raise ValueError(f"images must be (B, 3, H, W), got {tuple(images.shape)}")
+    u8 = (images.float().clamp(0, 1) * 255 + 0.5).to(torch.uint8).permute(0, 2, 3, 1).cpu().numpy()
+    return np.stack([cv2.cvtColor(np.ascontiguousarray(im), cv2.COLOR_RGB2GRAY) for im in u8])
+
+
+def settings(warps: int = WARPS, iterations: int = FIXED_POINT_ITERATIONS) -> dict:
+    """The refinement's settings, for cache keys and reports (OpenCV's weights read from the solver)."""
+    v = _solver(iterations)
+    return {"method": "cv2.VariationalRefinement", "opencv": cv2.__version__, "warps": int(warps),
+            "iterations": int(iterations), "alpha": v.getAlpha(), "delta": v.getDelta(), "gamma": v.getGamma(),
+            "sor_iterations": v.getSorIterations(), "omega": round(v.getOmega(), 6)}
+
+
+def _solver(iterations: int) -> cv2.VariationalRefinement:
+    v = cv2.VariationalRefinement_create()
+    v.setFixedPointIterations(int(iterations))
+    return v
+
+
+def refine_flow(src: np.ndarray, dst: np.ndarray, flow_x: np.ndarray, warps: int = WARPS,
+                iterations: int = FIXED_POINT_ITERATIONS) -> np.ndarray:
+    """Refine a horizontal flow ``flow_x`` (H, W) float so that ``src(x, y) ~ dst(x + flow_x, y)``: ``warps``
+    solver calls of ``iterations`` fixed-point iterations each.
+
+    src, dst: (H, W) uint8 grey. Returns (H, W) float32 (a new array; the vertical flow is dropped)."""
+    if src.shape != dst.shape or src.shape != flow_x.shape or src.ndim != 2:
+        raise ValueError(f"src, dst and flow_x must be (H, W) of one shape, got {src.shape}, {dst.shape}, "
+                         f"{flow_x.shape}")
+    if src.dtype != np.uint8 or dst.dtype != np.uint8:
+        raise ValueError(f"src and dst must be uint8, got {src.dtype} and {dst.dtype}")
+    u = np.array(flow_x, np.float32, copy=True)
+    v = np.zeros_like(u)
+    solver = _solver(iterations)
+    for _ in range(warps):
+        solver.calcUV(src, dst, u, v)
+    return u
+
+
+def refine_maps(left: torch.Tensor, right: torch.Tensor, disp_left: torch.Tensor, disp_right: torch.Tensor,
+                warps: int = WARPS, iterations: int = FIXED_POINT_ITERATIONS) -> tuple[torch.Tensor, torch.Tensor]:
+    """Both maps refined on their images (module doc); disparities kept >= 0.
+
+    Args:
+        left, right: (B, 3, H, W) float images in [0, 1].
+        disp_left, disp_right: (B, 1, H, W) disparities in pixels.
+    Returns:
+        ``(D_l, D_r)`` refined, (B, 1, H, W), on the maps' device and in their dtype.
+    """
+    if disp_left.shape != disp_right.shape or disp_left.ndim != 4 or disp_left.shape[1] != 1:
+        raise ValueError(f"disparities must be (B, 1, H, W) of one shape, got {tuple(disp_left.shape)} and "
+                         f"{tuple(disp_right.shape)}")
+    if left.shape[0] != disp_left.shape[0] or left.shape[2:] != disp_left.shape[2:]:
+        raise ValueError(f"images {tuple(left.shape)} do not match the disparities {tuple(disp_left.shape)}")
+    gl, gr = grey_u8(left), grey_u8(right)
+    dl = disp_left[:, 0].float().cpu().numpy()
+    dr = disp_right[:, 0].float().cpu().numpy()
+    out_l = np.stack([-refine_flow(gl[i], gr[i], -dl[i], warps, iterations) for i in range(len(gl))])
+    out_r = np.stack([refine_flow(gr[i], gl[i], dr[i], warps, iterations) for i in range(len(gl))])
+
+    def back(a: np.ndarray, like: torch.Tensor) -> torch.Tensor:
+        return torch.from_numpy(np.maximum(a, 0.0)[:, None]).to(device=like.device, dtype=like.dtype)
+
+    return back(out_l, disp_left), back(out_r, disp_right)
+
+
+__all__ = ["WARPS", "FIXED_POINT_ITERATIONS", "REFINE", "settings", "grey_u8", "refine_flow", "refine_maps"]

@@ -1,0 +1,133 @@
+"""models.refine: the variational refinement of disparity maps, on a hand-shifted textured pair."""
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from models import refine, scoring
+
+H, W = 48, 96
+TRUE = 3.4  # px: the right view is the left one shifted left by 3.4 px (left x is seen at x - 3.4)
+
+
+def _pair(d: float = TRUE, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
+    """Left and right views (1, 3, H, W) in [0, 1] with ``left(x) = right(x - d)`` exactly: a band-limited
+    texture (40 random plane waves of periods over 6 px), evaluated analytically at x and x + d, three equal
+    channels, quantised to 8 bits as a camera would."""
+    rng = np.random.default_rng(seed)
+    omega, phase = rng.uniform(-1.0, 1.0, (40, 2)), rng.uniform(0, 2 * np.pi, 40)
+    amp = rng.uniform(0.5, 1.0, 40)
+    y, x = np.mgrid[0:H, 0:W].astype(np.float64)
+
+    def tex(xx):
+        return sum(a * np.cos(o[0] * xx + o[1] * y + p) for a, o, p in zip(amp, omega, phase, strict=True))
+
+    left, right = tex(x), tex(x + d)
+    lo, hi = min(left.min(), right.min()), max(left.max(), right.max())
+
+    def t(a):
+        a = np.round((0.1 + 0.8 * (a - lo) / (hi - lo)) * 255) / 255
+        return torch.from_numpy(a.astype(np.float32)).expand(1, 3, H, W).clone()
+
+    return t(left), t(right)
+
+
+def _inner(a: torch.Tensor) -> torch.Tensor:
+    """The pixels away from the borders (the left border's matches fall outside the right view)."""
+    return a[..., 6:-6, 10:-6]
+
+
+@pytest.mark.parametrize("offset", [-0.5, 0.5])
+def test_refinement_moves_an_offset_map_towards_the_hand_shifted_disparity(offset):
+    left, right = _pair()
+    start = torch.full((1, 1, H, W), TRUE + offset)  # half a pixel off everywhere
+    d_l, d_r = refine.refine_maps(left, right, start, start.clone())
+    for d in (d_l, d_r):  # the right map with its own sign convention
+        err = (_inner(d) - TRUE).abs()
+        assert float(err.mean()) < 0.15  # 0.5 px -> 0.10 (from below) / 0.12 (from above) measured
+        assert float(err.max()) < 0.2
+    assert d_l.shape == start.shape and d_l.dtype == start.dtype
+
+
+def test_the_exact_map_stays_where_it_is():
+    left, right = _pair()
+    exact = torch.full((1, 1, H, W), TRUE)
+    d_l, d_r = refine.refine_maps(left, right, exact, exact.clone())
+    assert float((_inner(d_l) - TRUE).abs().max()) < 0.02
+    assert float((_inner(d_r) - TRUE).abs().max()) < 0.02
+
+
+def test_more_warps_go_further():
+    """One solver call of 10 iterations linearises once and goes a quarter of the way; each further call re-warps (module doc)."""
+    left, right = _pair()
+    start = torch.full((1, 1, H, W), TRUE - 0.5)
+    errs = [float((_inner(refine.refine_maps(left, right, start, start.clone(), warps=k)[0]) - TRUE).abs().mean())
+            for k in (1, 3)]
+    assert 0.25 < errs[0] < 0.45 and errs[1] < 0.4 * errs[0]  # 0.37 -> 0.10 measured
+
+
+def test_refine_flow_sign_convention_against_a_shift():
+    """src(x) = dst(x + flow): the left image is the right one read 3.4 px to the left, so flow = -3.4."""
+    left, right = _pair()
+    gl, gr = refine.grey_u8(left)[0], refine.grey_u8(right)[0]
+    flow = refine.refine_flow(gl, gr, np.full((H, W), -3.0, np.float32))
+    assert abs(float(flow[6:-6, 10:-6].mean()) + TRUE) < 0.1  # from 0.4 px off
+
+
+def test_grey_matches_opencv():
+    rng = np.random.default_rng(1)
+    rgb = rng.integers(0, 256, (2, 20, 30, 3), dtype=np.uint8)
+    t = torch.from_numpy(rgb).permute(0, 3, 1, 2).float() / 255
+    ref = np.stack([cv2.cvtColor(im, cv2.COLOR_RGB2GRAY) for im in rgb])
+    np.testing.assert_array_equal(refine.grey_u8(t), ref)
+
+
+def test_result_does_not_depend_on_the_opencv_thread_count():
+    left, right = _pair()
+    start = torch.full((1, 1, H, W), TRUE - 0.5)
+    before = cv2.getNumThreads()
+    try:
+        cv2.setNumThreads(1)
+        one = refine.refine_maps(left, right, start, start.clone())
+        cv2.setNumThreads(2)
+        two = refine.refine_maps(left, right, start, start.clone())
+    finally:
+        cv2.setNumThreads(before)
+    assert torch.equal(one[0], two[0]) and torch.equal(one[1], two[1])
+
+
+def test_disparities_stay_non_negative():
+    left, right = _pair(0.0)
+    start = torch.full((1, 1, H, W), 0.3)
+    d_l, d_r = refine.refine_maps(left, right, start, start.clone())
+    assert float(d_l.min()) >= 0 and float(d_r.min()) >= 0
+
+
+def test_bad_shapes_are_refused():
+    left, right = _pair()
+    with pytest.raises(ValueError, match="disparities must be"):
+        refine.refine_maps(left, right, torch.zeros(1, 1, H, W), torch.zeros(1, 1, H, W - 2))
+    with pytest.raises(ValueError, match="do not match"):
+        refine.refine_maps(left, right, torch.zeros(1, 1, H // 2, W), torch.zeros(1, 1, H // 2, W))
+    with pytest.raises(ValueError, match="images must be"):
+        refine.grey_u8(torch.zeros(1, 1, H, W))
+    g = np.zeros((H, W), np.uint8)
+    with pytest.raises(ValueError, match="uint8"):
+        refine.refine_flow(g.astype(np.float32), g, np.zeros((H, W), np.float32))
+    with pytest.raises(ValueError, match="one shape"):
+        refine.refine_flow(g, g[:, :-1], np.zeros((H, W), np.float32))
+
+
+def test_postprocess_refines_then_fills():
+    """``scoring.postprocess`` with the images: the refined maps, then the fill of ``fill=True`` on them."""
+    left, right = _pair()
+    start = torch.full((1, 1, H, W), TRUE - 0.5)
+    want_l, want_r = refine.refine_maps(left, right, start, start.clone())
+    got_l, got_r = scoring.postprocess(start, start.clone(), False, (left, right))
+    assert torch.equal(got_l, want_l) and torch.equal(got_r, want_r)
+    from models.occlusion import fill_occlusions
+    f_l, f_r = fill_occlusions(want_l, want_r)
+    got_l, got_r = scoring.postprocess(start, start.clone(), True, (left, right))
+    assert torch.equal(got_l, f_l) and torch.equal(got_r, f_r)
+    same_l, _ = scoring.postprocess(start, start.clone(), False)  # no images: no refinement
+    assert torch.equal(same_l, start)
