@@ -751,11 +751,13 @@ def test_bench_infer_figures_are_consistent(tmp_path):
     (r,) = bench_infer.run_bench(frames=16, batch_size=4, clip_size=(128, 64), log=lambda m: None, wide=False)
     assert r["frames_short"] == 16 and r["frames_long"] == 64
     assert set(r["stage_ms"]) == set(bench_infer.STAGES)
-    for k in ("network_fps", "end_to_end_fps", "stage_sum_ms", "end_to_end_ms", "peak_rss_mb_short",
+    for k in ("network_fps", "method_fps", "end_to_end_fps", "stage_sum_ms", "end_to_end_ms", "peak_rss_mb_short",
               "peak_rss_mb_long", "network_fps_best_short"):
         assert np.isfinite(r[k]) and r[k] > 0, k
     assert r["stage_sum_ms"] == pytest.approx(sum(r["stage_ms"].values()))
     assert r["ratio_vs_network"] == pytest.approx(r["end_to_end_fps"] / r["network_fps"])
+    assert r["ratio_vs_method"] == pytest.approx(r["end_to_end_fps"] / r["method_fps"])
+    assert 0 < r["method_fps"] < r["network_fps"] * 1.05  # the refinement adds work to the network's
     assert r["ratio_vs_stage_sum"] == pytest.approx(r["stage_sum_ms"] / r["end_to_end_ms"])
     assert r["end_to_end_ms"] == pytest.approx(min(r["end_to_end_ms_short"], r["end_to_end_ms_long"]))
     # the stricter reference is the best of shorter stretches: never slower than the window reference

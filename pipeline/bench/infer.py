@@ -15,7 +15,8 @@ clip's run:
   thread;
 * ``network``: uint8 batch -> float tensors + ``models.scoring.predict_disparity`` (both views, the device's
   precision), main thread (on CUDA the device is synchronised before the time is read);
-* ``warp_ssim``: the left-right check and occlusion fill (``models.scoring.postprocess``, infer's default) +
+* ``warp_ssim``: the refinement of both maps, the left-right check and occlusion fill
+  (``models.scoring.postprocess``, infer's defaults) +
   ``models.scoring.reconstruction_ssim`` + the disparity statistics + the copy to the CPU, encode thread;
 * ``encode_csv``: ``OutputWriter.write`` (colour map, H.264 of left | disparity, CSV rows) + close, encode thread.
 
@@ -30,8 +31,10 @@ many frames as the short clip (a window as long as the end-to-end run's), the be
 against best over windows of like length, so that a shared machine's quiet moments favour neither side.
 ``network_fps_best_short`` and ``ratio_vs_network_best_short`` keep the stricter reference (the best 4-batch
 stretch of the children). OpenMP runs with the environment's wait policy (libgomp's default unless
-``OMP_WAIT_POLICY`` is set), as ``infer`` does. Target for width 1.0:
-``end_to_end_fps >= 0.85 x network_fps`` (``ratio_vs_network``). Peak memory: ``VmHWM`` of each subprocess
+``OMP_WAIT_POLICY`` is set), as ``infer`` does. ``method_fps``: the same loop with the network's maps refined on
+the pair (``models.refine.refine_maps``, what infer does to every frame by default): the estimator's own
+compute. Target for width 1.0: ``end_to_end_fps >= 0.85 x method_fps`` (``ratio_vs_method``: the pipeline
+around the estimator costs little); ``ratio_vs_network`` (against the network alone) is printed beside it. Peak memory: ``VmHWM`` of each subprocess
 (reset after the model is loaded and warmed up, so that it covers the streaming), short vs 4x long clip within
 10 %.
 """
@@ -47,6 +50,7 @@ from pathlib import Path
 
 import torch
 
+from models.refine import refine_maps
 from models.scoring import predict_disparity
 from pipeline.bench.procmem import peak_mb, reset_peak, vm_mb
 from pipeline.checkpoint import load_model
@@ -91,14 +95,21 @@ def run_child(clip: Path, calib: Path, ckpt: Path, workdir: Path, batch_size: in
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
-def _network_alone(lm, batch: int, net_frames: int, device: torch.device, precision: str) -> tuple[float, float]:
-    """Seconds per frame of the network alone on random input: over ``net_frames`` frames (a window as long as
-    the short clip's run) and over its best 4-batch stretch."""
+def _network_alone(lm, batch: int, net_frames: int, device: torch.device, precision: str,
+                   refine: bool = False) -> tuple[float, float]:
+    """Seconds per frame of the network alone on random input (``refine``: its maps refined too): over
+    ``net_frames`` frames (a window as long as the short clip's run) and over its best 4-batch stretch."""
     w, h = lm.size
     x = torch.rand(batch, 3, h, w, device=device)
     sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
+
+    def run():
+        d_l, d_r = predict_disparity(lm.model, x, x, precision)
+        if refine:
+            refine_maps(x, x, d_l, d_r)
+
     with torch.inference_mode():
-        predict_disparity(lm.model, x, x, precision)  # warm-up (kernel selection, oneDNN primitive caches)
+        run()  # warm-up (kernel selection, oneDNN primitive caches)
         groups = max(1, -(-net_frames // (4 * batch)))
         short_s = []
         sync()
@@ -106,7 +117,7 @@ def _network_alone(lm, batch: int, net_frames: int, device: torch.device, precis
         for _ in range(groups):
             t0 = time.perf_counter()
             for _ in range(4):
-                predict_disparity(lm.model, x, x, precision)
+                run()
             sync()
             short_s.append((time.perf_counter() - t0) / (4 * batch))
     return (time.perf_counter() - t_all) / (groups * 4 * batch), min(short_s)
@@ -122,6 +133,7 @@ def _child(argv: list[str]) -> None:
     precision = pick_precision(device)
     lm = load_model(ckpt, device)
     net_window, net_short = _network_alone(lm, int(batch), int(net_frames), device, precision)
+    method_window, _ = _network_alone(lm, int(batch), int(net_frames), device, precision, refine=True)
     imports = vm_mb("VmRSS")
     hwm = reset_peak()
     out = Path(tempfile.mkdtemp(prefix="out-", dir=workdir)) / "rec"
@@ -134,7 +146,8 @@ def _child(argv: list[str]) -> None:
     peak = peak_mb(hwm)
     print(json.dumps({"frames": r.summary["frames"], "stream_s": r.summary["seconds"], "wall_s": wall,
                       "stage_ms": clock.ms_per_frame(), "network_ms": net_window * 1000.0,
-                      "network_ms_best_short": net_short * 1000.0, "peak_rss_mb": peak, "before_rss_mb": imports,
+                      "network_ms_best_short": net_short * 1000.0,
+                      "method_ms": method_window * 1000.0, "peak_rss_mb": peak, "before_rss_mb": imports,
                       "device": str(device), "precision": precision}))
 
 
@@ -150,6 +163,7 @@ def _figures(name: str, mcfg: dict, size, rs: dict, rl: dict) -> dict:
     # streaming); end to end: the best of the two clips. Best against best over windows of like length.
     net_fps = 1000.0 / min(rs["network_ms"], rl["network_ms"])
     net_fps_short = 1000.0 / min(rs["network_ms_best_short"], rl["network_ms_best_short"])
+    method_fps = 1000.0 / min(rs["method_ms"], rl["method_ms"])
     return {
         "model": name, "model_config": mcfg, "network_size": list(size), "device": rs["device"],
         "precision": rs["precision"], "frames_short": rs["frames"], "frames_long": rl["frames"],
@@ -157,7 +171,8 @@ def _figures(name: str, mcfg: dict, size, rs: dict, rl: dict) -> dict:
         "stage_sum_ms": stage_sum, "end_to_end_ms": e2e,
         "end_to_end_ms_short": rs["stream_s"] / rs["frames"] * 1000.0,
         "end_to_end_ms_long": rl["stream_s"] / rl["frames"] * 1000.0,
-        "ratio_vs_network": (1000.0 / e2e) / net_fps, "ratio_vs_stage_sum": stage_sum / e2e,
+        "ratio_vs_network": (1000.0 / e2e) / net_fps, "method_fps": method_fps,
+        "ratio_vs_method": (1000.0 / e2e) / method_fps, "ratio_vs_stage_sum": stage_sum / e2e,
         "network_fps_best_short": net_fps_short, "ratio_vs_network_best_short": (1000.0 / e2e) / net_fps_short,
         "peak_rss_mb_short": rs["peak_rss_mb"], "peak_rss_mb_long": rl["peak_rss_mb"],
         "rss_before_mb": rs["before_rss_mb"],
@@ -204,10 +219,13 @@ def format_table(results: list[dict]) -> str:
             f"{r['end_to_end_ms_long']:.2f})",
             f"  {'network only':<28} {1000.0 / r['network_fps']:9.2f} ms/frame  ({r['network_fps']:.1f} "
             f"frames/s; best 4-batch stretch {1000.0 / r['network_fps_best_short']:.2f})",
+            f"  {'network + refinement only':<28} {1000.0 / r['method_fps']:9.2f} ms/frame  ({r['method_fps']:.1f} "
+            "frames/s: the estimator infer runs)",
             f"  stage sum / end to end = {r['ratio_vs_stage_sum']:.3f} (target >= {1 / 1.1:.3f}: "
             "little time outside the stages; above 1: the threads overlap)",
+            f"  end-to-end fps / (network + refinement) fps = {r['ratio_vs_method']:.3f}"
+            + (" (target >= 0.85)" if r["model_config"]["width"] == 1.0 else ""),
             f"  end-to-end fps / network fps = {r['ratio_vs_network']:.3f}"
-            + (" (target >= 0.85)" if r["model_config"]["width"] == 1.0 else "")
             + f"; against the best 4-batch stretch {r['ratio_vs_network_best_short']:.3f}",
             f"  peak RSS {r['frames_short']} frames {r['peak_rss_mb_short']:.0f} MiB, {r['frames_long']} frames "
             f"{r['peak_rss_mb_long']:.0f} MiB: ratio {r['peak_rss_mb_long'] / r['peak_rss_mb_short']:.3f} "
