@@ -9,7 +9,8 @@ by SOR) is started from the network's map and moves it towards the images' photo
 cannot find a match far from where it starts, so the network's map decides which surface a pixel belongs to.
 One call linearises once and goes only part of the way (from a uniform 0.5 px offset of a band-limited texture
 it ends 0.37 px off after 10 iterations, 0.22 px after 100), so the solver is called ``WARPS`` times, each
-re-warping the image by the flow so far (``FIXED_POINT_ITERATIONS`` each; 0.10 px off after 3 x 10).
+re-warping the image by the flow so far (``FIXED_POINT_ITERATIONS`` each; 0.10 px off after 3 x 10); the
+vertical flow is estimated with it throughout and dropped at the end.
 ``settings()`` is what the infer and eval cache keys hold of it.
 
 Conventions as in ``models.warp`` and ``models.occlusion``: disparities positive, in pixels; a left pixel x is
@@ -88,8 +89,9 @@ def refine_maps(left: torch.Tensor, right: torch.Tensor, disp_left: torch.Tensor
     if disp_left.shape != disp_right.shape or disp_left.ndim != 4 or disp_left.shape[1] != 1:
         raise ValueError(f"disparities must be (B, 1, H, W) of one shape, got {tuple(disp_left.shape)} and "
                          f"{tuple(disp_right.shape)}")
-    if left.shape[0] != disp_left.shape[0] or left.shape[2:] != disp_left.shape[2:]:
-        raise ValueError(f"images {tuple(left.shape)} do not match the disparities {tuple(disp_left.shape)}")
+    if left.shape != right.shape or left.shape[0] != disp_left.shape[0] or left.shape[2:] != disp_left.shape[2:]:
+        raise ValueError(f"images {tuple(left.shape)}, {tuple(right.shape)} do not match the disparities "
+                         f"{tuple(disp_left.shape)}")
     gl, gr = grey_u8(left), grey_u8(right)
     dl = disp_left[:, 0].float().cpu().numpy()
     dr = disp_right[:, 0].float().cpu().numpy()

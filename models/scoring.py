@@ -73,12 +73,12 @@ def postprocess(disp_left: torch.Tensor, disp_right: torch.Tensor, fill: bool,
     """The maps as they are, or post-processed (autocast off): with ``images = (left, right)`` ((B, 3, H, W)
     float in [0, 1]) first refined on them (``models.refine.refine_maps``), then with ``fill`` left-right
     checked and background filled (``models.occlusion.fill_occlusions``). (B, 1, H, W) each."""
-    if images is not None:
-        disp_left, disp_right = refine_maps(images[0], images[1], disp_left, disp_right)
-    if not fill:
-        return disp_left, disp_right
     with torch.autocast(device_type=disp_left.device.type, enabled=False):
-        return fill_occlusions(disp_left, disp_right)
+        if images is not None:
+            disp_left, disp_right = refine_maps(images[0], images[1], disp_left, disp_right)
+        if fill:
+            disp_left, disp_right = fill_occlusions(disp_left, disp_right)
+    return disp_left, disp_right
 
 
 def reconstruct(left: torch.Tensor, right: torch.Tensor, disp_left: torch.Tensor, disp_right: torch.Tensor

@@ -11,7 +11,7 @@ import pytest
 import torch
 from helpers import two_plane_scene
 
-from models import scoring
+from models import refine, scoring
 from pipeline import baselines, metrics
 from pipeline.checkpoint import load_model, save_checkpoint
 from pipeline.errors import SiamdepthError
@@ -382,7 +382,7 @@ def test_demo_trains_basic_then_siamese_infers_with_siamese_and_prints_table2(tm
     assert f"evaluation:      {evaluate.DEFAULT_OUT}" in r.stdout
 
 
-def test_networks_maps_are_refined_and_filled_by_default(tmp_path):
+def test_networks_maps_are_refined_and_filled_by_default(tmp_path, monkeypatch):
     """eval refines the networks' maps and fills their occlusions (``scoring.REFINE``,
     ``scoring.FILL_OCCLUSIONS``); ``fill=False`` / ``refine=False`` leave that step out: each equals
     ``scoring.score_network`` with those settings, and they are different stage entries."""
@@ -421,8 +421,13 @@ def test_networks_maps_are_refined_and_filled_by_default(tmp_path):
         meta = json.loads((tmp_path / out / "eval.json").read_text())
         assert meta["fill_occlusions"] is fill
         assert meta["methods"]["Siamese-w0.125"]["settings"]["fill_occlusions"] is fill
-        assert meta["refine"] is ref and meta["methods"]["Siamese-w0.125"]["settings"]["refine"] is ref
+        assert meta["refine"] is ref
+        assert meta["methods"]["Siamese-w0.125"]["settings"]["refine"] == (refine.settings() if ref else False)
     assert len(folders) == 4
+    monkeypatch.setattr(evaluate, "refine_settings", lambda: {**refine.settings(), "warps": 99})
+    rep = evaluate.run_eval(manifest, checkpoints=[ck], methods=["nets"], out_dir=tmp_path / "w99", device="cpu",
+                            batch_size=2, progress=False)
+    assert rep.folder not in folders  # the refinement's settings are in the key
     raw, filled, refined = (read_csv(tmp_path / o / "frames_Siamese-w0.125.csv") for o in ("raw", "filled", "refined"))
     for other in (filled, refined):  # each step did something
         assert any(abs(float(a["ssim_left"]) - float(b["ssim_left"])) > 1e-4 for a, b in zip(raw, other, strict=True))

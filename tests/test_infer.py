@@ -445,7 +445,7 @@ def test_cache_reuse_and_export(data, tmp_path, run_cli, monkeypatch, isolated_c
     assert r.exit_code != 0 and "recomputed" in r.output
 
 
-def test_stage_declaration(data):
+def test_stage_declaration(data, monkeypatch):
     """The key holds what changes the bytes (name, size, precision, device type, save_raw, input, calibration,
     checkpoint) and not the batch size."""
     from pipeline.checkpoint import load_model
@@ -462,9 +462,13 @@ def test_stage_declaration(data):
         base = key()
         assert key(batch_size=3) == base
         others = [key(size=(32, 32)), key(precision="bf16"), key(device=torch.device("cuda")), key(save_raw=True),
+                  key(refine=False), key(fill_occlusions=False),
                   key(inp=Recording("other", "side-by-side", data["clip"], calibration=data["calib"])),
                   key(inp=Recording("clip", "side-by-side", data["clip"], rectified=True))]
         assert len({base, *others}) == 1 + len(others)
+        monkeypatch.setattr(infer, "refine_settings", lambda: {"method": "x", "warps": 99})
+        assert key() != base  # the refinement's settings are in the key
+        monkeypatch.undo()
         stage = infer.declare(inp, src, lm, infer_stream.StreamSettings(NET, 8, cpu, "fp32"))
     assert stage.name == "infer" and stage.version == infer.VERSION
     assert stage.deps["checkpoint"] == lm.sha256 and stage.deps["calibration"] == cache.file_identity(data["calib"])
@@ -784,4 +788,5 @@ def test_infer_no_fill_no_refine_give_the_raw_maps(data, tmp_path, run_cli):
     assert len({s["key"] for s in summaries.values()}) == 4
     raw = summaries[False, False]["table2"]["mean_ssim"]
     assert abs(raw - summaries[True, False]["table2"]["mean_ssim"]) > 1e-3  # the fill did something
-    assert abs(raw - summaries[False, True]["table2"]["mean_ssim"]) > 1e-3  # so did the refinement
+    assert abs(raw - summaries[False, True]["table2"]["mean_ssim"]) > 1e-3  # so did the refinement (this untrained
+    # network's maps are far from the pair's optimum, so the refined SSIM is not higher here)

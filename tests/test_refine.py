@@ -89,18 +89,70 @@ def test_result_does_not_depend_on_the_opencv_thread_count():
     try:
         cv2.setNumThreads(1)
         one = refine.refine_maps(left, right, start, start.clone())
-        cv2.setNumThreads(2)
-        two = refine.refine_maps(left, right, start, start.clone())
+        others = []
+        for n in (2, 4, 8):
+            cv2.setNumThreads(n)
+            others.append(refine.refine_maps(left, right, start, start.clone()))
     finally:
         cv2.setNumThreads(before)
-    assert torch.equal(one[0], two[0]) and torch.equal(one[1], two[1])
+    for other in others:
+        assert torch.equal(one[0], other[0]) and torch.equal(one[1], other[1])
 
 
 def test_disparities_stay_non_negative():
-    left, right = _pair(0.0)
+    """A pair whose photometric optimum is a negative disparity (-1 px): the refined maps are clamped at 0."""
+    left, right = _pair(-1.0)
     start = torch.full((1, 1, H, W), 0.3)
     d_l, d_r = refine.refine_maps(left, right, start, start.clone())
-    assert float(d_l.min()) >= 0 and float(d_r.min()) >= 0
+    for d in (d_l, d_r):
+        assert float(d.min()) == 0.0 and float((d == 0).float().mean()) > 0.2
+
+
+def _slanted_pair(a: float = 2.0, b: float = 0.1, seed: int = 3):
+    """A slanted plane: ``D_l(x) = a + b x``, so ``D_r(x') = a + b (x' + a) / (1 - b)`` on the right view's
+    grid (the right pixel x' = x - D_l(x) sees the left pixel x); the two maps differ at every column (by
+    ``b D_l / (1 - b)``, 0.2-1.3 px here). Views: one band-limited texture T, ``left(x) = T(x)``,
+    ``right(x') = T(x' + D_r(x'))``, evaluated analytically and quantised to 8 bits."""
+    rng = np.random.default_rng(seed)
+    omega, phase = rng.uniform(-1.0, 1.0, (40, 2)), rng.uniform(0, 2 * np.pi, 40)
+    amp = rng.uniform(0.5, 1.0, 40)
+    y, x = np.mgrid[0:H, 0:W].astype(np.float64)
+    d_l = a + b * x
+    d_r = a + b * (x + a) / (1 - b)
+
+    def tex(xx):
+        return sum(c * np.cos(o[0] * xx + o[1] * y + p) for c, o, p in zip(amp, omega, phase, strict=True))
+
+    left, right = tex(x), tex(x + d_r)
+    lo, hi = min(left.min(), right.min()), max(left.max(), right.max())
+
+    def t(v):
+        v = np.round((0.1 + 0.8 * (v - lo) / (hi - lo)) * 255) / 255
+        return torch.from_numpy(v.astype(np.float32)).expand(1, 3, H, W).clone()
+
+    as_map = lambda m: torch.from_numpy(m.astype(np.float32))[None, None]  # noqa: E731
+    return t(left), t(right), as_map(d_l), as_map(d_r)
+
+
+def test_each_map_is_refined_on_its_own_view():
+    """Slanted plane (the maps differ by 0.75 px on average): each true map stays where it is, each map offset by
+    0.5 px, or started from the other view's map, ends near its own truth, far from the other view's."""
+    left, right, t_l, t_r = _slanted_pair()
+
+    def err(d, t):
+        return float((_inner(d) - _inner(t)).abs().mean())
+
+    for start_l, start_r, tol in ((t_l, t_r, 0.06), (t_l - 0.5, t_r - 0.5, 0.12), (t_r, t_l, 0.2)):
+        d_l, d_r = refine.refine_maps(left, right, start_l, start_r)
+        assert err(d_l, t_l) < tol and err(d_r, t_r) < tol  # measured 0.03-0.05 / 0.04-0.14
+        assert err(d_l, t_r) > 0.5 and err(d_r, t_l) > 0.5
+
+
+def test_float64_maps_stay_float64():
+    left, right = _pair()
+    start = torch.full((1, 1, H, W), TRUE, dtype=torch.float64)
+    d_l, d_r = refine.refine_maps(left, right, start, start.clone())
+    assert d_l.dtype == torch.float64 and d_r.dtype == torch.float64
 
 
 def test_bad_shapes_are_refused():
@@ -109,6 +161,8 @@ def test_bad_shapes_are_refused():
         refine.refine_maps(left, right, torch.zeros(1, 1, H, W), torch.zeros(1, 1, H, W - 2))
     with pytest.raises(ValueError, match="do not match"):
         refine.refine_maps(left, right, torch.zeros(1, 1, H // 2, W), torch.zeros(1, 1, H // 2, W))
+    with pytest.raises(ValueError, match="do not match"):
+        refine.refine_maps(left, right[..., :-2], torch.zeros(1, 1, H, W), torch.zeros(1, 1, H, W))
     with pytest.raises(ValueError, match="images must be"):
         refine.grey_u8(torch.zeros(1, 1, H, W))
     g = np.zeros((H, W), np.uint8)

@@ -92,7 +92,7 @@ class NetMethod:
         return {"checkpoint": str(self.checkpoint), "sha256": self.loaded.sha256, "model": c.get("model"),
                 "loss_preset": (c.get("loss") or {}).get("preset"), "size": c.get("size"),
                 "epoch": self.loaded.epoch, "precision": self.precision, "fill_occlusions": self.fill,
-                "refine": self.refine}
+                "refine": refine.settings() if self.refine else False}
 
 
 class MatcherMethod:

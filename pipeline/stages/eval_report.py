@@ -154,6 +154,9 @@ def format_markdown(rows: list[dict], meta: dict) -> str:
              "- density: % of valid-GT pixels (all pixels without GT) that the method estimated itself, before "
              "its invalid pixels were filled (LR check, then the background-side row fill; the networks' raw maps "
              "are dense).",
+             "- Networks: their maps refined on the pair (OpenCV's variational refinement started from the "
+             "network's map) unless eval.json's refine is false, then checked and filled as the matchers' are "
+             "unless its fill_occlusions is false.",
              "- frames/s: both disparity maps per frame, measured in this run on this machine"
              f" (networks in batches of {meta['batch_size']}).",
              "- Rows with source `paper (their in-vivo data)` are the figures of Ye et al.'s Table 2, on their "

@@ -11,15 +11,17 @@ frames_<method>.csv, ssim_box.png, qualitative.png, and eval.json (settings, mat
 frame selection).
 
 The stage's key hashes the methods, the evaluation settings (split, size, stride, max_frames, qualitative
-frames), the networks' resolved precision, whether their maps are filled, and the device type (params), and the test recordings' ingest
+frames), the networks' resolved precision, their post-processing (the refinement's settings when their maps
+are refined, whether they are filled), and the device type (params), and the test recordings' ingest
 keys and the checkpoints' sha256 (deps). The network batch size is not in it: it changes the speed
 measured, not the result. A rerun with the same key reuses the entry and measures nothing.
 
 Measures: every method's disparities go through ``models.scoring.reconstruction_ssim`` (the one warp and
 SSIM: I_l vs I_l* = I_r(x - D_l), I_r vs I_r* = I_l(x + D_r)); the networks' disparities come from
 ``models.scoring.predict_disparity`` under ``pipeline.precision.pick_precision(device, "auto")``, the rule
-train and infer use, left-right checked and background filled as the matchers' are (``fill``, infer's default
-too; ``fill=False`` gives the raw maps, which training's per-epoch evaluation scores), so Table 2's mean SSIM
+train and infer use, refined on the pair (``refine``, ``models.refine``) and left-right checked and background
+filled as the matchers' are (``fill``; both infer's defaults too; ``refine=False, fill=False`` gives the raw
+maps, which training's per-epoch evaluation scores), so Table 2's mean SSIM
 of a checkpoint equals infer's ``summary.json`` on the same frames. Table 2 pools all per-image SSIMs of both views (``metrics.pooled_ssim``, the paper: "SSIs are
 calculated between every pair of I_l and I_l*, and I_r and I_r*"). Ground-truth metrics are on the left
 view, pixel-pooled over the frames that have GT, in pixels of the evaluation resolution. Speed: frames/s of
@@ -259,7 +261,8 @@ class EvalSetup:
                   "recordings": [r.id for r in self.test_set], "stride": self.stride,
                   "max_frames": self.max_frames, "qualitative": list(self.qualitative),
                   "precision": self.precision, "device": self.device.type, "adapt": self.adapt,
-                  "fill_occlusions": self.fill, "refine": refine_settings() if self.refine else False}
+                  "fill_occlusions": self.fill,
+                  "refine": refine_settings() if self.refine and self.nets else False}
         deps = {"ingest": [r.folder.name for r in self.test_set],  # keys: videos, calibration, ingest params
                 "checkpoints": [n.loaded.sha256 for n in self.nets]}  # adapted weights follow from these
         return cache.Stage(STAGE, VERSION, params, deps, OUTS)
