@@ -475,6 +475,28 @@ def test_stage_declaration(data, monkeypatch):
     assert stage.deps["input"]["video"] == cache.file_identity(data["clip"])
 
 
+def test_a_refine_thread_failure_fails_the_run(data, tmp_path, run_cli, monkeypatch, isolated_cache):
+    """An error in the refine thread (between the network and the encoder) reaches the caller; nothing is left."""
+    from models import scoring
+
+    calls = []
+    real = scoring.postprocess
+
+    def fail_midway(d_l, d_r, fill, images=None):
+        if images is not None:  # the refine thread's call (the network's own one passes no images)
+            calls.append(1)
+            if len(calls) == 2:
+                raise RuntimeError("refinement failed (test)")
+        return real(d_l, d_r, fill, images)
+
+    monkeypatch.setattr(scoring, "postprocess", fail_midway)
+    out = tmp_path / "out"
+    with pytest.raises(RuntimeError, match="refinement failed"):
+        run_cli(*infer_args(data, out, "--batch-size", "4"))
+    assert len(calls) == 2 and not out.exists()
+    assert [p for p in (isolated_cache / "infer").iterdir() if not p.name.startswith(".")] == []
+
+
 def test_atomic_output_on_failure(data, tmp_path, run_cli, monkeypatch, isolated_cache):
     out = tmp_path / "out"
     assert run_cli(*infer_args(data, out)).exit_code == 0

@@ -15,14 +15,15 @@ clip's run:
   thread;
 * ``network``: uint8 batch -> float tensors + ``models.scoring.predict_disparity`` (both views, the device's
   precision), main thread (on CUDA the device is synchronised before the time is read);
-* ``warp_ssim``: the refinement of both maps, the left-right check and occlusion fill
-  (``models.scoring.postprocess``, infer's defaults) +
-  ``models.scoring.reconstruction_ssim`` + the disparity statistics + the copy to the CPU, encode thread;
+* ``refine_fill``: the refinement of both maps, the left-right check and occlusion fill
+  (``models.scoring.postprocess``, infer's defaults), refine thread;
+* ``warp_ssim``: ``models.scoring.reconstruction_ssim`` + the disparity statistics + the copy to the CPU,
+  encode thread;
 * ``encode_csv``: ``OutputWriter.write`` (colour map, H.264 of left | disparity, CSV rows) + close, encode thread.
 
 The threads overlap and share the cores, so a stage's time includes the waits for a core the others hold, and
 the sum of stages exceeds the end-to-end time when the overlap wins (``ratio_vs_stage_sum`` > 1); target
-``ratio_vs_stage_sum >= 0.91`` (little end-to-end time is spent outside the five stages).
+``ratio_vs_stage_sum >= 0.91`` (little end-to-end time is spent outside the six stages).
 
 End to end: ``infer.infer_recording`` in a fresh subprocess per clip (model loaded and one batch run
 before); ``end_to_end_ms`` = streaming seconds per frame (decode to the last encoded frame), the best of the

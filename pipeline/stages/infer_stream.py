@@ -5,13 +5,15 @@ Pipeline (streamed, memory bounded whatever the recording's length)::
     decode -> split -> rectify -> resize   (decode thread, bounded queue of batches)
       -> network forward, both views       (main thread: ``models.scoring.predict_disparity``)
       -> both maps refined on the pair, then left-right checked and background filled
-         (``models.scoring.postprocess``, each unless off),
-         I_l* = I_r(x - D_l), I_r* = I_l(x + D_r) and their SSIM (``models.scoring.reconstruction_ssim``),
+         (``models.scoring.postprocess``, each unless off)      (refine thread, bounded queue)
+      -> I_l* = I_r(x - D_l), I_r* = I_l(x + D_r) and their SSIM (``models.scoring.reconstruction_ssim``),
          per-frame disparity statistics, then colour map + H.264 + CSV rows   (encode thread, bounded queue)
 
 The network runs under the precision ``pipeline.precision.pick_precision`` resolves; warps and SSIM run in
 float32 (the one rule of ``models.scoring``, which train's evaluation and eval follow too). The main thread only
-runs the network, so it never waits for scoring. Queues hold at most ``QUEUE_DEPTH`` batches.
+runs the network, so it never waits for scoring; the refinement (OpenCV, on the CPU, the costliest step after
+the network) has a thread of its own, so that it overlaps the scoring and encoding of the batch before. Queues
+hold at most ``QUEUE_DEPTH`` batches.
 
 ``StageClock`` is the loop's timer: the stream adds each stage's seconds and frames to it (``bench infer`` passes
 one; the default ``NO_CLOCK`` drops them).
@@ -35,7 +37,7 @@ from pipeline.io.threads import Worker, prefetch
 
 QUEUE_DEPTH = 3  # batches in flight between decode -> model and model -> encode
 PREVIEW_FRAMES = 4
-STAGES = ("decode", "rectify_resize", "network", "warp_ssim", "encode_csv")
+STAGES = ("decode", "rectify_resize", "network", "refine_fill", "warp_ssim", "encode_csv")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -250,7 +252,6 @@ def stream(source, rect, lm, folder: Path, st: StreamSettings, *, progress: bool
         left, right, d_l, d_r, frames, first, numbers, with_recon = job
         t0 = time.perf_counter()
         with torch.inference_mode():
-            d_l, d_r = scoring.postprocess(d_l, d_r, st.fill_occlusions, (left, right) if st.refine else None)
             res = score_batch(left, right, d_l, d_r, disp_scale=disp_scale, focal_baseline=st.focal_baseline,
                               with_recon=with_recon)
             item = to_item(res, frames, first, numbers)
@@ -259,7 +260,17 @@ def stream(source, rect, lm, folder: Path, st: StreamSettings, *, progress: bool
         clock.add("warp_ssim", t1 - t0, len(frames))
         clock.add("encode_csv", time.perf_counter() - t1, len(frames))
 
-    worker = Worker(score_and_write, QUEUE_DEPTH, "siamdepth-infer-encode")
+    encoder = Worker(score_and_write, QUEUE_DEPTH, "siamdepth-infer-encode")
+
+    def refine_and_fill(job: tuple) -> None:  # the refine thread
+        left, right, d_l, d_r, *rest = job
+        t0 = time.perf_counter()
+        with torch.inference_mode():
+            d_l, d_r = scoring.postprocess(d_l, d_r, st.fill_occlusions, (left, right) if st.refine else None)
+        clock.add("refine_fill", time.perf_counter() - t0, len(rest[0]))
+        encoder.put((left, right, d_l, d_r, *rest))  # re-raises the encoder's error here
+
+    worker = Worker(refine_and_fill, QUEUE_DEPTH, "siamdepth-infer-refine")
     bar = tqdm(total=total or None, desc=desc, unit="frame", file=sys.stderr, disable=not progress,
                dynamic_ncols=True, leave=False)
     batches = prefetch(indexed_batches(source, rect, st.size, st.batch_size, clock), QUEUE_DEPTH,
@@ -283,6 +294,7 @@ def stream(source, rect, lm, folder: Path, st: StreamSettings, *, progress: bool
                 done += n
                 bar.update(n)
         worker.close()
+        encoder.close()
         t0 = time.perf_counter()
         start = (source.frame_range or (0, 0))[0]
         writer.close(until=start + source.damage.expected)
@@ -294,6 +306,7 @@ def stream(source, rect, lm, folder: Path, st: StreamSettings, *, progress: bool
         source.close()
         if not ok:
             worker.close(abort=True)
+            encoder.close(abort=True)
             writer.abort()
     return StreamResult(writer.frames, time.perf_counter() - t_start, writer.values, writer.colour, writer.previews,
                         writer.raw_chunks, source.damage)
