@@ -19,9 +19,14 @@ refined as the horizontal flow ``-D_l`` from the left image to the right one, th
 the right image to the left one; the vertical component the solver also estimates is discarded (the views are
 rectified). OpenCV's default weights are kept (``alpha`` 20, ``delta`` 5, ``gamma`` 10); images are
 converted to 8-bit grey (``cv2.COLOR_RGB2GRAY`` of the 8-bit pixels) as the solver requires. The solver runs on the CPU, frame by frame,
-whatever device the maps are on; its result does not depend on OpenCV's thread count.
+whatever device the maps are on, the maps of a batch side by side in a pool of threads (one per core; OpenCV
+releases the GIL: 9.0 against 12.5 ms per frame on two cores, and it scales with the cores where OpenCV's own
+threads do not, at this image size); its result does not depend on OpenCV's thread count or the pool's.
 """
 from __future__ import annotations
+
+import os
+from concurrent.futures import ThreadPoolExecutor
 
 import cv2
 import numpy as np
@@ -49,6 +54,11 @@ def settings(warps: int = WARPS, iterations: int = FIXED_POINT_ITERATIONS) -> di
     return {"method": "cv2.VariationalRefinement", "opencv": cv2.__version__, "warps": int(warps),
             "iterations": int(iterations), "alpha": v.getAlpha(), "delta": v.getDelta(), "gamma": v.getGamma(),
             "sor_iterations": v.getSorIterations(), "omega": round(v.getOmega(), 6)}
+
+
+def _cores() -> int:
+    """The cores this process may run on."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
 
 
 def _solver(iterations: int) -> cv2.VariationalRefinement:
@@ -95,8 +105,15 @@ def refine_maps(left: torch.Tensor, right: torch.Tensor, disp_left: torch.Tensor
     gl, gr = grey_u8(left), grey_u8(right)
     dl = disp_left[:, 0].float().cpu().numpy()
     dr = disp_right[:, 0].float().cpu().numpy()
-    out_l = np.stack([-refine_flow(gl[i], gr[i], -dl[i], warps, iterations) for i in range(len(gl))])
-    out_r = np.stack([refine_flow(gr[i], gl[i], dr[i], warps, iterations) for i in range(len(gl))])
+    b = len(gl)
+    jobs = [(gl[i], gr[i], -dl[i]) for i in range(b)] + [(gr[i], gl[i], dr[i]) for i in range(b)]
+
+    def run(job):
+        return refine_flow(*job, warps, iterations)
+
+    with ThreadPoolExecutor(max(1, min(len(jobs), _cores()))) as pool:
+        flows = list(pool.map(run, jobs))
+    out_l, out_r = -np.stack(flows[:b]), np.stack(flows[b:])
 
     def back(a: np.ndarray, like: torch.Tensor) -> torch.Tensor:
         return torch.from_numpy(np.maximum(a, 0.0)[:, None]).to(device=like.device, dtype=like.dtype)

@@ -148,6 +148,20 @@ def test_each_map_is_refined_on_its_own_view():
         assert err(d_l, t_r) > 0.5 and err(d_r, t_l) > 0.5
 
 
+def test_a_batch_equals_its_frames_one_by_one():
+    """The batch's maps are refined side by side in threads: the same bytes as each frame alone."""
+    pairs = [_pair(d, seed=s) for d, s in ((3.4, 0), (2.0, 1), (5.1, 2))]
+    left, right = torch.cat([p[0] for p in pairs]), torch.cat([p[1] for p in pairs])
+    start = torch.stack([torch.full((1, H, W), v) for v in (3.0, 2.3, 4.8)])
+    d_l, d_r = refine.refine_maps(left, right, start, start + 0.1)
+    for i in range(3):
+        gl, gr = refine.grey_u8(left[i:i + 1])[0], refine.grey_u8(right[i:i + 1])[0]
+        want_l = np.maximum(-refine.refine_flow(gl, gr, -start[i, 0].numpy()), 0)
+        want_r = np.maximum(refine.refine_flow(gr, gl, start[i, 0].numpy() + 0.1), 0)
+        np.testing.assert_array_equal(d_l[i, 0].numpy(), want_l)
+        np.testing.assert_array_equal(d_r[i, 0].numpy(), want_r)
+
+
 def test_float64_maps_stay_float64():
     left, right = _pair()
     start = torch.full((1, 1, H, W), TRUE, dtype=torch.float64)
