@@ -10,26 +10,31 @@ H, W = 48, 96
 TRUE = 3.4  # px: the right view is the left one shifted left by 3.4 px (left x is seen at x - 3.4)
 
 
-def _pair(d: float = TRUE, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
-    """Left and right views (1, 3, H, W) in [0, 1] with ``left(x) = right(x - d)`` exactly: a band-limited
-    texture (40 random plane waves of periods over 6 px), evaluated analytically at x and x + d, three equal
-    channels, quantised to 8 bits as a camera would."""
+def _views(shift_right, seed: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Left and right views (1, 3, H, W) in [0, 1] of one band-limited texture T (40 random plane waves of periods
+    over 6 px), evaluated analytically: ``left(x) = T(x)``, ``right(x) = T(x + shift_right)`` (a number or an
+    (H, W) array), three equal channels, quantised to 8 bits as a camera would."""
     rng = np.random.default_rng(seed)
     omega, phase = rng.uniform(-1.0, 1.0, (40, 2)), rng.uniform(0, 2 * np.pi, 40)
     amp = rng.uniform(0.5, 1.0, 40)
     y, x = np.mgrid[0:H, 0:W].astype(np.float64)
 
     def tex(xx):
-        return sum(a * np.cos(o[0] * xx + o[1] * y + p) for a, o, p in zip(amp, omega, phase, strict=True))
+        return sum(c * np.cos(o[0] * xx + o[1] * y + p) for c, o, p in zip(amp, omega, phase, strict=True))
 
-    left, right = tex(x), tex(x + d)
+    left, right = tex(x), tex(x + shift_right)
     lo, hi = min(left.min(), right.min()), max(left.max(), right.max())
 
-    def t(a):
-        a = np.round((0.1 + 0.8 * (a - lo) / (hi - lo)) * 255) / 255
-        return torch.from_numpy(a.astype(np.float32)).expand(1, 3, H, W).clone()
+    def t(v):
+        v = np.round((0.1 + 0.8 * (v - lo) / (hi - lo)) * 255) / 255
+        return torch.from_numpy(v.astype(np.float32)).expand(1, 3, H, W).clone()
 
     return t(left), t(right)
+
+
+def _pair(d: float = TRUE, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
+    """A fronto-parallel pair with ``left(x) = right(x - d)`` exactly (``_views``)."""
+    return _views(d, seed)
 
 
 def _inner(a: torch.Tensor) -> torch.Tensor:
@@ -111,27 +116,17 @@ def test_disparities_stay_non_negative():
 def _slanted_pair(a: float = 2.0, b: float = 0.1, seed: int = 3):
     """A slanted plane: ``D_l(x) = a + b x``, so ``D_r(x') = a + b (x' + a) / (1 - b)`` on the right view's
     grid (the right pixel x' = x - D_l(x) sees the left pixel x); the two maps differ at every column (by
-    ``b D_l / (1 - b)``, 0.2-1.3 px here). Views: one band-limited texture T, ``left(x) = T(x)``,
-    ``right(x') = T(x' + D_r(x'))``, evaluated analytically and quantised to 8 bits."""
-    rng = np.random.default_rng(seed)
-    omega, phase = rng.uniform(-1.0, 1.0, (40, 2)), rng.uniform(0, 2 * np.pi, 40)
-    amp = rng.uniform(0.5, 1.0, 40)
-    y, x = np.mgrid[0:H, 0:W].astype(np.float64)
+    ``b D_l / (1 - b)``, 0.2-1.3 px here). Views (``_views``): ``left(x) = T(x)``, ``right(x') = T(x' + D_r(x'))``.
+    Returns left, right and the two true maps (1, 1, H, W)."""
+    x = np.mgrid[0:H, 0:W][1].astype(np.float64)
     d_l = a + b * x
     d_r = a + b * (x + a) / (1 - b)
+    left, right = _views(d_r, seed)
 
-    def tex(xx):
-        return sum(c * np.cos(o[0] * xx + o[1] * y + p) for c, o, p in zip(amp, omega, phase, strict=True))
+    def as_map(m):
+        return torch.from_numpy(m.astype(np.float32))[None, None]
 
-    left, right = tex(x), tex(x + d_r)
-    lo, hi = min(left.min(), right.min()), max(left.max(), right.max())
-
-    def t(v):
-        v = np.round((0.1 + 0.8 * (v - lo) / (hi - lo)) * 255) / 255
-        return torch.from_numpy(v.astype(np.float32)).expand(1, 3, H, W).clone()
-
-    as_map = lambda m: torch.from_numpy(m.astype(np.float32))[None, None]  # noqa: E731
-    return t(left), t(right), as_map(d_l), as_map(d_r)
+    return left, right, as_map(d_l), as_map(d_r)
 
 
 def test_each_map_is_refined_on_its_own_view():
