@@ -9,7 +9,8 @@ by SOR) is started from the network's map and moves it towards the images' photo
 cannot find a match far from where it starts, so the network's map decides which surface a pixel belongs to.
 One call linearises once and goes only part of the way (from a uniform 0.5 px offset of a band-limited texture
 it ends 0.37 px off after 10 iterations, 0.22 px after 100), so the solver is called ``WARPS`` times, each
-re-warping the image by the flow so far (``FIXED_POINT_ITERATIONS`` each; 0.10 px off after 3 x 10); the
+re-warping the image by the flow so far (``FIXED_POINT_ITERATIONS`` each; 0.10 px off after 3 x 10, 0.03 px after
+6 x 10); the
 vertical flow is estimated with it throughout and dropped at the end.
 ``settings()`` is what the infer and eval cache keys hold of it.
 
@@ -34,7 +35,7 @@ import torch
 
 #: solver calls (each re-warps by the flow so far) and fixed-point iterations per call (OpenCV's default: 5);
 #: chosen on the validation recordings (docs/experiments.md).
-WARPS = 3
+WARPS = 6
 FIXED_POINT_ITERATIONS = 10
 #: infer's and eval's default for the networks' maps (``models.scoring``).
 REFINE = True

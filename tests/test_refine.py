@@ -49,8 +49,8 @@ def test_refinement_moves_an_offset_map_towards_the_hand_shifted_disparity(offse
     d_l, d_r = refine.refine_maps(left, right, start, start.clone())
     for d in (d_l, d_r):  # the right map with its own sign convention
         err = (_inner(d) - TRUE).abs()
-        assert float(err.mean()) < 0.15  # 0.5 px -> 0.10 (from below) / 0.12 (from above) measured
-        assert float(err.max()) < 0.2
+        assert float(err.mean()) < 0.06  # 0.5 px -> 0.02 (from below) / 0.03 (from above) measured
+        assert float(err.max()) < 0.1
     assert d_l.shape == start.shape and d_l.dtype == start.dtype
 
 
@@ -137,9 +137,9 @@ def test_each_map_is_refined_on_its_own_view():
     def err(d, t):
         return float((_inner(d) - _inner(t)).abs().mean())
 
-    for start_l, start_r, tol in ((t_l, t_r, 0.06), (t_l - 0.5, t_r - 0.5, 0.12), (t_r, t_l, 0.2)):
+    for start_l, start_r, tol in ((t_l, t_r, 0.06), (t_l - 0.5, t_r - 0.5, 0.08), (t_r, t_l, 0.12)):
         d_l, d_r = refine.refine_maps(left, right, start_l, start_r)
-        assert err(d_l, t_l) < tol and err(d_r, t_r) < tol  # measured 0.03-0.05 / 0.04-0.14
+        assert err(d_l, t_l) < tol and err(d_r, t_r) < tol  # measured 0.035-0.037 / 0.045-0.081
         assert err(d_l, t_r) > 0.5 and err(d_r, t_l) > 0.5
 
 
