@@ -9,20 +9,20 @@ by SOR) is started from the network's map and moves it towards the images' photo
 cannot find a match far from where it starts, so the network's map decides which surface a pixel belongs to.
 One call linearises once and goes only part of the way (from a uniform 0.5 px offset of a band-limited texture
 it ends 0.37 px off after 10 iterations, 0.22 px after 100), so the solver is called ``WARPS`` times, each
-re-warping the image by the flow so far (``FIXED_POINT_ITERATIONS`` each; 0.10 px off after 3 x 10, 0.03 px after
-6 x 10); the
-vertical flow is estimated with it throughout and dropped at the end.
-``settings()`` is what the infer and eval cache keys hold of it.
+re-warping the image by the flow so far (``FIXED_POINT_ITERATIONS`` each; 0.10 px off after 3 x 10, 0.03 px
+after 6 x 10); the vertical flow is estimated with it throughout and dropped at the end. ``settings()`` is what
+the infer and eval cache keys hold of it.
 
 Conventions as in ``models.warp`` and ``models.occlusion``: disparities positive, in pixels; a left pixel x is
 seen in the right view at ``x - D_l(x)``, a right pixel x in the left view at ``x + D_r(x)``. The left map is
 refined as the horizontal flow ``-D_l`` from the left image to the right one, the right map as ``+D_r`` from
 the right image to the left one; the vertical component the solver also estimates is discarded (the views are
 rectified). OpenCV's default weights are kept (``alpha`` 20, ``delta`` 5, ``gamma`` 10); images are
-converted to 8-bit grey (``cv2.COLOR_RGB2GRAY`` of the 8-bit pixels) as the solver requires. The solver runs on the CPU, frame by frame,
-whatever device the maps are on, the maps of a batch side by side in a pool of threads (one per core; OpenCV
-releases the GIL: 9.0 against 12.5 ms per frame on two cores, and it scales with the cores where OpenCV's own
-threads do not, at this image size); its result does not depend on OpenCV's thread count or the pool's.
+converted to 8-bit grey (``cv2.COLOR_RGB2GRAY`` of the 8-bit pixels) as the solver requires. The solver runs
+on the CPU, frame by frame, whatever device the maps are on, the maps of a batch side by side in a pool of
+threads (one per core; OpenCV releases the GIL: 9.0 against 12.5 ms per frame on two cores, and it scales with
+the cores where OpenCV's own threads do not, at this image size); its result does not depend on OpenCV's
+thread count or the pool's.
 """
 from __future__ import annotations
 
@@ -39,6 +39,7 @@ WARPS = 6
 FIXED_POINT_ITERATIONS = 10
 #: infer's and eval's default for the networks' maps (``models.scoring``).
 REFINE = True
+
 
 def grey_u8(images: torch.Tensor) -> np.ndarray:
     """(B, 3, H, W) RGB float in [0, 1] (any device) -> (B, H, W) uint8 grey on the CPU: the 8-bit pixels

@@ -78,9 +78,7 @@ class NetMethod:
     def predict(self, left: np.ndarray, right: np.ndarray):
         """Both maps; with ``fill`` also the pixels that passed the left-right check (what density counts)."""
         lt, rt = to_tensor(left, self.device), to_tensor(right, self.device)
-        d_l, d_r = scoring.predict_disparity(self.loaded.model, lt, rt, self.precision)
-        if self.refine:
-            d_l, d_r = refine.refine_maps(lt, rt, d_l, d_r)
+        d_l, d_r = scoring.predict_disparity(self.loaded.model, lt, rt, self.precision, refine=self.refine)
         if not self.fill:
             return d_l[:, 0].cpu().numpy(), d_r[:, 0].cpu().numpy(), None, None
         d_l, d_r, v_l, v_r = occlusion.check_and_fill(d_l, d_r)  # = scoring.postprocess(fill=True), with masks
