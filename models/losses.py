@@ -157,6 +157,28 @@ def edge_aware_smoothness(disp: torch.Tensor, image: torch.Tensor) -> torch.Tens
     return (dx_d * torch.exp(-dx_i)).mean() + (dy_d * torch.exp(-dy_i)).mean()
 
 
+def proxy_loss(disp_left: torch.Tensor, disp_right: torch.Tensor | None, proxy: torch.Tensor) -> torch.Tensor:
+    """Proxy-label term (Tonioni et al., "Unsupervised Adaptation for Deep Stereo", ICCV 2017): the mean L1
+    distance, as a fraction of the image width, between the network's maps and a classical matcher's maps
+    where the matcher is confident (finite entries of ``proxy``; NaN marks a pixel without a label).
+    disp_left, disp_right: (B, 1, H, W) px (``disp_right`` None: the left map alone, ``proxy[:, :1]``);
+    proxy: (B, 2, H, W) px, channel 0 the left view's labels, 1 the right view's -> scalar, the mean over the
+    views used of each view's mean over its labelled pixels (0 for a view without any). In float32."""
+    maps = [disp_left] if disp_right is None else [disp_left, disp_right]
+    if proxy.ndim != 4 or proxy.shape[1] != 2 or proxy.shape[0] != disp_left.shape[0] \
+            or proxy.shape[2:] != disp_left.shape[2:]:
+        raise ValueError(f"proxy must be (B, 2, H, W) = {(disp_left.shape[0], 2, *disp_left.shape[2:])}, "
+                         f"got {tuple(proxy.shape)}")
+    total = disp_left.new_zeros((), dtype=torch.float32)
+    for c, d in enumerate(maps):
+        p = proxy[:, c:c + 1].float()
+        labelled = torch.isfinite(p)
+        n = labelled.sum()
+        diff = torch.where(labelled, d.float() - torch.nan_to_num(p), torch.zeros_like(p)).abs().sum()
+        total = total + torch.where(n > 0, diff / n.clamp(min=1), torch.zeros_like(diff))
+    return total / (len(maps) * disp_left.shape[-1])
+
+
 # ---------------------------------------------------------------------------------------------- total loss
 def _check(left, right, out: StereoOutput, cfg: LossConfig, arch: str) -> None:
     if arch not in ARCHS:
@@ -227,5 +249,5 @@ def stereo_loss(
 
 __all__ = [
     "LossConfig", "LossTerms", "stereo_loss", "appearance_loss", "ssim_dissimilarity", "lr_consistency",
-    "lr_consistency_right", "edge_aware_smoothness",
+    "lr_consistency_right", "edge_aware_smoothness", "proxy_loss",
 ]

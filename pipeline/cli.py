@@ -14,6 +14,7 @@ import click
 from pipeline.bench import commands as bench_commands
 from pipeline.cli_calibrate import calibrate as calibrate_command
 from pipeline.cli_options import (
+    ADAPT_PROXY,
     FILL_OCCLUSIONS,
     LAYOUTS,
     MAX_DAMAGED,
@@ -289,13 +290,14 @@ def train(dataset_dir, config_name, arch, preset, width, epochs, batch_size, lr,
               help="First adapt the network to each recording by the self-supervised loss (siamdepth adapt, "
                    "cached), then infer with the adapted weights.")
 @click.option("--adapt-steps", type=int, default=None, help="Adaptation steps with --adapt [default: adapt's].")
+@ADAPT_PROXY
 @FILL_OCCLUSIONS
 @REFINE
 @MAX_DAMAGED
 @engine_options
 def infer(video, right, layout, calib_path, rectified, checkpoint, out_dir, overwrite, batch_size, save_raw, size,
-          manifest_path, split, shard, precision, device, adapt_flag, adapt_steps, fill_occlusions, refine,
-          max_damaged, engine):
+          manifest_path, split, shard, precision, device, adapt_flag, adapt_steps, adapt_proxy, fill_occlusions,
+          refine, max_damaged, engine):
     """Disparity video, per-frame SSIM CSV and summary of a stereo recording (or of a whole manifest).
 
     \b
@@ -322,7 +324,8 @@ def infer(video, right, layout, calib_path, rectified, checkpoint, out_dir, over
     infer_stage.main(video, right=right, layout=layout, calib=calib_path, rectified=rectified,
                      checkpoint=checkpoint, out=out_dir, batch_size=batch_size, save_raw=save_raw, size=size,
                      manifest_path=manifest_path, split=split, shard=shard, precision=precision, device=device,
-                     adapt_cfg=adapt_config(adapt_steps, precision=precision) if adapt_flag else None,
+                     adapt_cfg=adapt_config(adapt_steps, precision=precision, proxy=adapt_proxy) if adapt_flag
+                     else None,
                      overwrite=overwrite, engine=engine, max_damaged=max_damaged, fill_occlusions=fill_occlusions,
                      refine=refine, log=click.echo)
 
@@ -348,12 +351,17 @@ def infer(video, right, layout, calib_path, rectified, checkpoint, out_dir, over
                    "only [default: 0, adapt on every frame].")
 @click.option("--batch-size", type=int, default=None, help="Pairs per step [default: 4].")
 @click.option("--seed", type=int, default=None, help="Seed of the frame draw [default: 0].")
+@click.option("--proxy", type=click.Choice(["none", "SGBM"]), default=None,
+              help="Proxy labels: also pull the maps towards this classical matcher's left-right-checked "
+                   "disparities, with --proxy-weight [default: adapt's].")
+@click.option("--proxy-weight", type=float, default=None,
+              help="Weight of the proxy term (L1 as a fraction of the width) [default: adapt's].")
 @click.option("--precision", type=click.Choice(["auto", "bf16", "fp32"]), default=None,
               help="Network precision [default: auto].")
 @click.option("--device", default=None, help="torch device [default: cuda if available, else cpu].")
 @engine_options
 def adapt(video, right, layout, calib_path, rectified, manifest_path, split, checkpoint, steps, lr, schedule, loss,
-          holdout, batch_size, seed, precision, device, engine):
+          holdout, batch_size, seed, proxy, proxy_weight, precision, device, engine):
     """Fine-tune a trained network on one recording by the paper's self-supervised loss (no labels).
 
     \b
@@ -366,7 +374,7 @@ def adapt(video, right, layout, calib_path, rectified, manifest_path, split, che
     Identical reruns reuse it; a killed run resumes.
     """
     cfg = adapt_config(steps, lr=lr, schedule=schedule, loss=loss, holdout=holdout, batch_size=batch_size,
-                       seed=seed, precision=precision)
+                       seed=seed, proxy=proxy, proxy_weight=proxy_weight, precision=precision)
     if video is None and (manifest_path is None or any(x is not None for x in (right, layout, calib_path))
                           or rectified):
         raise SiamdepthError("give a VIDEO (file or recording id), or --manifest FILE alone to adapt to every "
@@ -424,13 +432,14 @@ def adapt(video, right, layout, calib_path, rectified, manifest_path, split, che
 @click.option("--config", "configs", multiple=True, help="With --seeds: a training config (repeatable; a Siamese "
               "one brings its Basic twin) [default: cpu-default, cpu-default-basic].")
 @click.option("--pairs", type=click.IntRange(min=1), help="With --seeds: the dataset's pairs [default: 4000].")
+@ADAPT_PROXY
 @FILL_OCCLUSIONS
 @REFINE
 def eval_cmd(manifest_path: Path | None, split: str, checkpoints: tuple[Path, ...], methods: str,
              max_frames: int | None, stride: int, size: tuple[int, int] | None, device: str | None,
              batch_size: int, out_dir: Path | None, adapt_flag: bool, adapt_steps: int | None,
-             seeds: str | None, configs: tuple[str, ...], pairs: int | None, fill_occlusions: bool,
-             refine: bool) -> None:
+             seeds: str | None, configs: tuple[str, ...], pairs: int | None, adapt_proxy: str | None,
+             fill_occlusions: bool, refine: bool) -> None:
     """The paper's Table 2 on held-out recordings: networks vs ELAS / SGBM / BM.
 
     \b
@@ -447,7 +456,7 @@ def eval_cmd(manifest_path: Path | None, split: str, checkpoints: tuple[Path, ..
 
     kw = dict(split=split, methods=eval_methods.parse_methods(methods), max_frames=max_frames, stride=stride,
               size=size, out_dir=out_dir, device=device, batch_size=batch_size, log=lambda s: click.echo(s, err=True),
-              adapt_cfg=adapt_config(adapt_steps) if adapt_flag else None, fill=fill_occlusions,
+              adapt_cfg=adapt_config(adapt_steps, proxy=adapt_proxy) if adapt_flag else None, fill=fill_occlusions,
               refine=refine)
     if seeds is not None:
         report = eval_seeds.run_cli(manifest_path, seeds, configs, pairs, checkpoints, **kw)

@@ -94,6 +94,11 @@ REFINE = click.option(
          "from the network's map) before the occlusion fill; --no-refine: the network's own maps.")
 
 
+ADAPT_PROXY = click.option(
+    "--adapt-proxy", "adapt_proxy", type=click.Choice(["none", "SGBM"]), default=None,
+    help="With --adapt: the adaptation's proxy labels (siamdepth adapt --proxy) [default: adapt's].")
+
+
 def input_options(command):
     """``--right``, ``--layout``, ``--calib``, ``--rectified``: how one VIDEO is read (infer, adapt)."""
     for option in reversed((

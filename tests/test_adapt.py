@@ -309,7 +309,13 @@ def test_adapt_cli_prints_its_folder_and_fails_cleanly(rec, base_ckpt, run_cli):
     assert r.exit_code == 0, r.output
     folder = Path(r.stdout.strip().splitlines()[-1])
     assert cache.is_done(folder) and (folder / "best.pt").is_file() and folder.parent.name == "adapt"
-    for extra, msg in ((["--holdout", "0.7"], "holdout"), (["--steps", "0"], "steps")):
+    proxied = run_cli("adapt", str(rec.video), "--rectified", "--checkpoint", str(base_ckpt), "--steps", "10",
+                      "--batch-size", "4", "--proxy", "SGBM", "--proxy-weight", "0.5")
+    assert proxied.exit_code == 0, proxied.output
+    cfg = adapt.read_config(Path(proxied.stdout.strip().splitlines()[-1]))["adapt"]
+    assert (cfg["proxy"], cfg["proxy_weight"]) == ("SGBM", 0.5)
+    for extra, msg in ((["--holdout", "0.7"], "holdout"), (["--steps", "0"], "steps"),
+                       (["--proxy-weight", "-1"], "proxy-weight")):
         bad = run_cli("adapt", str(rec.video), "--rectified", "--checkpoint", str(base_ckpt), *extra)
         assert bad.exit_code == 1 and msg in bad.output and "Traceback" not in bad.output
         assert len(bad.output.strip().splitlines()) == 1
@@ -419,3 +425,59 @@ def test_a_failing_side_by_side_job_raises_or_is_left_to_the_sequential_pass(rec
         adapt.adapt_in_parallel(jobs, base_ckpt, "cpu", workers=2, progress=False, log=lambda s: None)
     assert adapt.adapt_in_parallel(jobs, base_ckpt, "cpu", workers=2, keep_going=True, progress=False,
                                    log=lambda s: None) == set()  # one job left: nothing side by side
+
+
+def test_proxy_labels_are_the_matchers_confident_shift_and_are_written_once(tmp_path, monkeypatch):
+    frames = _shift_frames(tmp_path)
+    path = tmp_path / "proxy.npy"
+    labels = adapt.proxy_labels(frames, np.array([0, 2, 5]), "SGBM", path, progress=False)
+    assert labels.shape == (FRAMES, 2, H, W) and labels.dtype == np.float16
+    for r in (0, 2, 5):
+        for view in (0, 1):
+            lab = labels[r, view].astype(np.float32)
+            ok = np.isfinite(lab)
+            assert ok.mean() > 0.6  # most of the textured view is labelled ...
+            assert np.abs(lab[ok] - D).mean() < 0.25  # ... with the known shift (a hand-shifted pair)
+    assert np.isnan(labels[[1, 3, 4, 6]].astype(np.float32)).all()  # rows not asked for: no labels
+    assert not list(tmp_path.glob("*.tmp"))
+
+    def no_matcher(*a, **k):
+        raise AssertionError("labels recomputed")
+
+    monkeypatch.setattr("pipeline.baselines.make_matcher", no_matcher)
+    again = adapt.proxy_labels(frames, np.array([0, 2, 5]), "SGBM", path, progress=False)  # complete: reused
+    assert np.array_equal(np.asarray(again), np.asarray(labels), equal_nan=True)
+    rows = np.array([[5, 0, 2, 2]])
+    (_, _, _, lab), = list(adapt.FrameBatches(frames, rows, labels))
+    assert lab.dtype == torch.float32 and lab.shape == (4, 2, H, W)
+    assert torch.equal(torch.nan_to_num(lab, -1), torch.nan_to_num(torch.from_numpy(
+        labels[rows[0]].astype(np.float32)), -1))
+
+
+def test_adaptation_with_proxy_labels_logs_the_term_and_leaves_no_labels_behind(tmp_path, base_ckpt):
+    frames = _shift_frames(tmp_path)
+    cfg = replace(CFG, steps=20, proxy="SGBM", proxy_weight=1.0)
+    work = _run(tmp_path, "proxy", base_ckpt, cfg, frames)
+    rows = read_rows(work)
+    assert rows[0]["proxy"] == "" and float(rows[1]["proxy"]) > float(rows[2]["proxy"]) > 0
+    plain = read_rows(_run(tmp_path, "plain", base_ckpt, replace(cfg, proxy="none"), frames))
+    assert float(plain[1]["proxy"]) == 0.0
+    assert float(rows[-1]["loss"]) != float(plain[-1]["loss"])  # the term is in the optimised total
+    assert not (work / adapt.PROXY_FILE).exists()
+    keys = {adapt.adapt_stage("ing", "sha", c, "fp32").key for c in (cfg, replace(cfg, proxy="none"),
+                                                                     replace(cfg, proxy_weight=0.5))}
+    assert len(keys) == 3
+
+
+def test_bad_proxy_settings_fail_cleanly(rec, base_ckpt):
+    for bad, msg in ((replace(CFG, proxy="ELAS9"), "unknown proxy"), (replace(CFG, proxy_weight=-1.0), "weight")):
+        with pytest.raises(SiamdepthError, match=msg):
+            adapt.adapt_recording(rec, base_ckpt, bad, progress=False, log=lambda m: None)
+    from pipeline.config import AugmentConfig
+    from pipeline.stages.train_loop import train_one_epoch
+
+    net = StereoNet(StereoNetConfig(width=0.125))
+    with pytest.raises(ValueError, match="flip"):
+        train_one_epoch(net, [], torch.optim.Adam(net.parameters()), None, torch.device("cpu"), epoch=0,
+                        arch="siamese", augment_cfg=AugmentConfig(flip=True), seed=0, proxy_weight=1.0,
+                        progress=False)

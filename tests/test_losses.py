@@ -12,6 +12,7 @@ from models.losses import (
     edge_aware_smoothness,
     lr_consistency,
     lr_consistency_right,
+    proxy_loss,
     ssim_dissimilarity,
     stereo_loss,
 )
@@ -206,3 +207,30 @@ def test_bad_inputs_and_configs():
     for bad in (dict(alpha_l=-1), dict(ssim_alpha=1.5), dict(scales=0), dict(scales=1.5), dict(smooth_weight=-0.1)):
         with pytest.raises(ValueError):
             LossConfig(**bad)
+
+
+def test_proxy_loss_is_the_mean_l1_over_labelled_pixels_as_a_fraction_of_the_width():
+    b, h, w = 2, 4, 8
+    d_l, d_r = _const(3.0, b, h, w), _const(10.0, b, h, w)
+    proxy = torch.full((b, 2, h, w), float("nan"))
+    proxy[0, 0, 0, :2] = 5.0  # |3 - 5| = 2 at two pixels
+    proxy[1, 0, 3, 7] = 2.0  # |3 - 2| = 1 at one: left mean (2 + 2 + 1) / 3
+    proxy[:, 1] = 10.0  # the right map matches its labels everywhere
+    left_mean = 5.0 / 3.0
+    assert proxy_loss(d_l, d_r, proxy).item() == pytest.approx((left_mean + 0.0) / 2 / w)
+    assert proxy_loss(d_l, None, proxy).item() == pytest.approx(left_mean / w)  # basic: the left map alone
+    none = torch.full((b, 2, h, w), float("nan"))
+    assert proxy_loss(d_l, d_r, none).item() == 0.0  # no labels: no term, not NaN
+
+
+def test_proxy_loss_pulls_only_labelled_pixels_towards_their_labels():
+    b, h, w = 1, 4, 8
+    d_l = _const(3.0, b, h, w).requires_grad_()
+    proxy = torch.full((b, 2, h, w), float("nan"))
+    proxy[0, 0, 1, 2], proxy[0, 0, 2, 5] = 6.0, 1.0
+    proxy_loss(d_l, None, proxy).backward()
+    g = d_l.grad[0, 0]
+    assert g[1, 2] < 0 < g[2, 5]  # descent raises the first towards 6, lowers the second towards 1
+    assert torch.count_nonzero(g) == 2 and torch.isfinite(g).all()
+    with pytest.raises(ValueError, match="proxy must be"):
+        proxy_loss(d_l, None, torch.zeros(b, 1, h, w))

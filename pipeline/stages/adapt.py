@@ -7,8 +7,14 @@ recording's length); a background thread reads the next batches out of it while 
 block of ``round(F * frames)`` frames out of adaptation, for measurement only; ``holdout = 0`` adapts on every
 frame (what ``infer --adapt`` does).
 
+Proxy labels (``AdaptConfig.proxy = "SGBM"``, off by default; Tonioni et al., ICCV 2017): a classical matcher's
+left-right-checked disparities of the adapted frames, computed once into the work folder (``proxy_labels``), and
+``proxy_weight * models.losses.proxy_loss`` added to the loss; measured on the validation recordings and not
+adopted (docs/experiments.md).
+
 Declaration (``Stage``): name ``adapt``; deps: the ingest entry's key and the base checkpoint's sha256; params:
-``AdaptConfig`` (steps, lr, loss preset, batch size, seed, holdout, evaluation cadence), the resolved precision and,
+``AdaptConfig`` (steps, lr, loss preset, batch size, seed, holdout, evaluation cadence, proxy labels), the
+resolved precision and,
 on a CPU, the thread count (``resolved_threads``: the weights depend on it).
 Outs: ``config.json`` (the settings and the base checkpoint), ``metrics.csv`` (every ``eval_every`` steps: loss
 terms, and SSIM -- with ground truth also EPE -- on the adapted frames and on the held-out block), ``loss.png``,
@@ -38,11 +44,15 @@ from pipeline.io.threads import Prefetched
 from pipeline.precision import pick_device, pick_precision
 
 STAGE = "adapt"
-VERSION = 2  # 2: the CPU thread count in the key (params.threads)
+VERSION = 3  # 2: the CPU thread count in the key (params.threads); 3: proxy labels (params.proxy, proxy_weight)
 LOSS_PRESETS = ("plus", "paper")
+#: where proxy labels come from: "none", or a classical matcher of ``pipeline.baselines`` (always available)
+PROXIES = ("none", "SGBM")
 OUTS = ("config.json", "metrics.csv", "loss.png", "best.pt", "last.pt")
-METRIC_FIELDS = ("step", "loss", "l_l", "l_r", "l_c", "smooth", "lr", "seconds", "adapted_ssim", "adapted_epe_px",
-                 "heldout_ssim", "heldout_epe_px")
+METRIC_FIELDS = ("step", "loss", "l_l", "l_r", "l_c", "smooth", "proxy", "lr", "seconds", "adapted_ssim",
+                 "adapted_epe_px", "heldout_ssim", "heldout_epe_px")
+#: the proxy labels of a run in progress, in its work folder (removed when the run is done)
+PROXY_FILE = "proxy.npy"
 MAX_HOLDOUT = 0.5
 #: batches read ahead of the optimiser by a background thread (bounded: ~0.44 MB each at 192x96, batch 4).
 PREFETCH_BATCHES = 4
@@ -68,6 +78,8 @@ class AdaptConfig:
     eval_every: int = 50
     eval_frames: int = 32
     threads: int | None = None
+    proxy: str = "none"
+    proxy_weight: float = 1.0
 
     def validate(self, where: str | Path | None = None) -> AdaptConfig:
         if self.steps < 1:
@@ -80,6 +92,10 @@ class AdaptConfig:
             raise SiamdepthError(f"unknown loss preset '{self.loss}' (one of {', '.join(LOSS_PRESETS)})", where)
         if self.batch_size < 1 or self.eval_every < 1 or self.eval_frames < 1:
             raise SiamdepthError("batch size, eval_every and eval_frames must be at least 1", where)
+        if self.proxy not in PROXIES:
+            raise SiamdepthError(f"unknown proxy '{self.proxy}' (one of {', '.join(PROXIES)})", where)
+        if not self.proxy_weight >= 0:
+            raise SiamdepthError(f"--proxy-weight must be >= 0, got {self.proxy_weight}", where)
         if self.threads is not None and self.threads < 1:
             raise SiamdepthError(f"threads must be at least 1, got {self.threads}", where)
         if self.holdout != 0 and not 0 < self.holdout <= MAX_HOLDOUT:
@@ -137,10 +153,11 @@ class FrameBatches:
     """The batches ``(rows, left, right)`` of an ingest memmap ``frames`` (F, 2, H, W, 3) uint8 at the row numbers
     ``batches`` (N, B): ``rows`` an int64 tensor (B,), left and right contiguous (B, 3, H, W) uint8 tensors (the
     training loader's format). Read by numpy alone (one copy out of the memmap), so that a prefetch thread
-    reading them takes no share of torch's OpenMP threads."""
+    reading them takes no share of torch's OpenMP threads. With ``proxy`` (F, 2, H, W) px (``proxy_labels``)
+    each batch also carries its rows' labels, a float32 (B, 2, H, W) tensor."""
 
-    def __init__(self, frames: np.ndarray, batches: np.ndarray):
-        self.frames, self.batches = frames, np.asarray(batches, np.int64)
+    def __init__(self, frames: np.ndarray, batches: np.ndarray, proxy: np.ndarray | None = None):
+        self.frames, self.batches, self.proxy = frames, np.asarray(batches, np.int64), proxy
 
     def __len__(self) -> int:
         return len(self.batches)
@@ -152,7 +169,38 @@ class FrameBatches:
             for j, r in enumerate(rows):
                 pair[:, j] = self.frames[r].transpose(0, 3, 1, 2)
             both = torch.from_numpy(pair)
-            yield torch.from_numpy(rows.copy()), both[0], both[1]
+            if self.proxy is None:
+                yield torch.from_numpy(rows.copy()), both[0], both[1]
+            else:
+                labels = np.stack([np.asarray(self.proxy[r], np.float32) for r in rows])
+                yield torch.from_numpy(rows.copy()), both[0], both[1], torch.from_numpy(labels)
+
+
+def proxy_labels(frames: np.ndarray, rows: np.ndarray, matcher_name: str, path: Path, *, progress: bool = True,
+                 desc: str = "proxy labels") -> np.ndarray:
+    """The classical matcher ``matcher_name``'s confident disparities of the frames ``rows`` of ``frames`` (F, 2,
+    H, W, 3) uint8, as an (F, 2, H, W) float16 array memory-mapped from ``path`` (px; channel 0 the left view's,
+    1 the right view's; NaN where the matcher's left-right check rejected the pixel, and on every row not in
+    ``rows``). Written to a temporary file and renamed, so an existing ``path`` is complete and is reused."""
+    from tqdm import tqdm
+
+    from pipeline import baselines
+
+    if path.is_file():
+        return np.load(path, mmap_mode="r")
+    f, _, h, w, _ = frames.shape
+    matcher = baselines.make_matcher(matcher_name, (w, h))
+    tmp = path.with_name(path.name + ".tmp")
+    out = np.lib.format.open_memmap(tmp, mode="w+", dtype=np.float16, shape=(f, 2, h, w))
+    out[:] = np.nan
+    for r in tqdm(rows, desc=desc, unit="frame", disable=not progress, leave=False):
+        res = matcher.compute(np.asarray(frames[r, 0]), np.asarray(frames[r, 1]))
+        out[r, 0] = np.where(res.valid_left, res.disp_left, np.nan)
+        out[r, 1] = np.where(res.valid_right, res.disp_right, np.nan)
+    out.flush()
+    del out
+    tmp.replace(path)
+    return np.load(path, mmap_mode="r")
 
 
 @torch.no_grad()
@@ -331,7 +379,7 @@ def run_adaptation(inp: AdaptInput, cfg: AdaptConfig, work: Path, manifest: dict
         row = {"step": step}
         if stats is not None:
             row.update(loss=stats.loss, l_l=stats.l_l, l_r=stats.l_r, l_c=stats.l_c, smooth=stats.smooth,
-                       lr=stats.lr, seconds=stats.seconds)
+                       proxy=stats.proxy, lr=stats.lr, seconds=stats.seconds)
         for block, rws in probe.items():
             m = measure(model, inp.frames, rws, inp.gt, inp.device, inp.precision, cfg.batch_size)
             row[f"{block}_ssim"], row[f"{block}_epe_px"] = m["ssim"], m["epe_px"]
@@ -340,6 +388,10 @@ def run_adaptation(inp: AdaptInput, cfg: AdaptConfig, work: Path, manifest: dict
     if not rows:
         rows = [measure_row(0)]
         save_checkpoint(work / "best.pt", model=model, epoch=0, config=ck_config, metrics=rows)
+    proxy = None
+    if cfg.proxy != "none":
+        proxy = proxy_labels(inp.frames, adapt_rows, cfg.proxy, work / PROXY_FILE, progress=progress,
+                             desc=f"adapt {inp.name}: {cfg.proxy} proxy labels")
     no_aug = AugmentConfig(flip=False, colour=False)
     amp = inp.precision == "bf16"
     n_chunks = -(-cfg.steps // cfg.eval_every)
@@ -347,11 +399,12 @@ def run_adaptation(inp: AdaptInput, cfg: AdaptConfig, work: Path, manifest: dict
         steps = min(cfg.eval_every, cfg.steps - chunk * cfg.eval_every)
         for group in optimizer.param_groups:
             group["lr"] = lr_at_chunk(cfg, chunk)
-        reader = FrameBatches(inp.frames, batch_rows(adapt_rows, cfg, chunk)[:steps])
+        reader = FrameBatches(inp.frames, batch_rows(adapt_rows, cfg, chunk)[:steps], proxy)
         with Prefetched(reader, PREFETCH_BATCHES, "siamdepth-adapt-batches") as batches:
             stats = train_one_epoch(model, batches, optimizer, loss_cfg, inp.device, epoch=chunk, arch=arch,
                                     augment_cfg=no_aug, seed=cfg.seed, amp=amp, max_steps=steps, progress=progress,
-                                    desc=f"adapt {inp.name} {chunk * cfg.eval_every + steps}/{cfg.steps}")
+                                    desc=f"adapt {inp.name} {chunk * cfg.eval_every + steps}/{cfg.steps}",
+                                    proxy_weight=cfg.proxy_weight if proxy is not None else 0.0)
         done = chunk * cfg.eval_every + steps
         rows.append(measure_row(done, stats))
         best = max(rows, key=lambda r: -1.0 if r["adapted_ssim"] is None else r["adapted_ssim"])
@@ -361,6 +414,7 @@ def run_adaptation(inp: AdaptInput, cfg: AdaptConfig, work: Path, manifest: dict
                         metrics=rows)
         write_metrics(work / "metrics.csv", rows)
     write_metrics(work / "metrics.csv", rows)
+    (work / PROXY_FILE).unlink(missing_ok=True)  # the labels are re-made from the ingest entry if ever needed
     plot_adaptation(work / "loss.png", rows, f"adapt {inp.name} ({arch}, {cfg.loss} loss, lr {cfg.lr:g})")
     best = max(rows, key=lambda r: -1.0 if r["adapted_ssim"] is None else r["adapted_ssim"])
     manifest.update(recording=inp.name, base_checkpoint=str(inp.checkpoint), base_sha256=lm.sha256,

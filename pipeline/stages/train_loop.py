@@ -27,6 +27,8 @@ from pipeline.distributed import DistInfo, all_reduce_mean, make_sampler, unwrap
 from pipeline.errors import SiamdepthError
 
 LOSS_TERMS = ("loss", "l_l", "l_r", "l_c", "smooth")
+#: the terms averaged over an epoch's steps: the loss terms and the proxy-label term (0 without labels)
+STEP_TERMS = (*LOSS_TERMS, "proxy")
 #: below this mean spatial std of D_l (pixels) the disparity maps count as constant (a collapsed network).
 COLLAPSE_STD_PX = 0.05
 
@@ -132,51 +134,64 @@ class EpochStats:
     seconds: float
     pairs_per_s: float
     steps: int
+    proxy: float = 0.0  # the proxy-label term (``models.losses.proxy_loss``), before its weight
 
 
-def _terms_vector(terms) -> torch.Tensor:
-    vals = []
-    for name in ("total", "l_l", "l_r", "l_c", "smooth"):
+def _terms_vector(terms, total: torch.Tensor, proxy: torch.Tensor) -> torch.Tensor:
+    vals = [total.detach().float().reshape(())]
+    for name in ("l_l", "l_r", "l_c", "smooth"):
         v = getattr(terms, name, None)
-        vals.append(torch.zeros((), device=terms.total.device) if v is None else v.detach().float().reshape(()))
+        vals.append(torch.zeros((), device=total.device) if v is None else v.detach().float().reshape(()))
+    vals.append(proxy.detach().float().reshape(()))
     return torch.stack(vals)
 
 
 def train_one_epoch(model: nn.Module, loader, optimizer, loss_cfg, device: torch.device, *, epoch: int,
                     arch: str, augment_cfg, seed: int, amp: bool = False, max_steps: int | None = None,
-                    world_size: int = 1, progress: bool = True, desc: str = "") -> EpochStats:
+                    world_size: int = 1, progress: bool = True, desc: str = "",
+                    proxy_weight: float = 0.0) -> EpochStats:
     """One pass over ``loader`` (at most ``max_steps`` steps), in the model's float dtype, the network under
     bf16 autocast when ``amp``, the losses in float32. ``epoch`` is 0-based (messages say ``epoch+1``). A
     non-finite loss raises SiamdepthError naming the epoch and step, BEFORE the optimiser step (the weights
-    stay those of the last good step)."""
-    from models.losses import stereo_loss
+    stay those of the last good step). ``proxy_weight > 0``: the loader's batches are ``(idx, left, right,
+    proxy)`` with proxy labels (``models.losses.proxy_loss``; (B, 2, H, W) px, NaN unlabelled), and the total
+    gains ``proxy_weight * proxy_loss`` (no flip augmentation then: the labels are not flipped)."""
+    from models.losses import proxy_loss, stereo_loss
     from models.stereo import StereoOutput
 
     model.train()
     dtype = next(model.parameters()).dtype
     n_steps = len(loader) if max_steps is None else min(len(loader), max_steps)
-    sums = torch.zeros(5, dtype=torch.float64)
+    if proxy_weight > 0 and augment_cfg.flip:
+        raise ValueError("proxy labels with flip augmentation: the labels would not match the flipped pairs")
+    sums = torch.zeros(len(STEP_TERMS), dtype=torch.float64)
     lr = optimizer.param_groups[0]["lr"]
     pairs = 0
     t0 = time.perf_counter()
     bar = tqdm(total=n_steps, desc=desc or f"epoch {epoch + 1}", disable=not progress, leave=False,
                file=sys.stderr, dynamic_ncols=True)
-    for step, (idx, left_u8, right_u8) in enumerate(loader):
+    for step, batch in enumerate(loader):
         if step >= n_steps:
             break
+        idx, left_u8, right_u8 = batch[:3]
         left, right = to_float(left_u8, device, dtype, amp), to_float(right_u8, device, dtype, amp)
         left, right = aug.augment_batch(left, right, idx, epoch, seed, augment_cfg)
         with torch.autocast(device.type, dtype=torch.bfloat16, enabled=amp):
             out = model(left, right)
         out = StereoOutput(out.disp_left.to(dtype), None if out.disp_right is None else out.disp_right.to(dtype))
         terms = stereo_loss(left, right, out, loss_cfg, arch)
-        vec = all_reduce_mean(_terms_vector(terms), world_size).cpu().double()
+        total, proxy = terms.total, terms.total.new_zeros(())
+        if proxy_weight > 0:
+            proxy = proxy_loss(out.disp_left, out.disp_right if arch == "siamese" else None,
+                               batch[3].to(device, non_blocking=True))
+            total = total + proxy_weight * proxy
+        vec = all_reduce_mean(_terms_vector(terms, total, proxy), world_size).cpu().double()
         if not torch.isfinite(vec).all():
-            bad = [n for n, v in zip(LOSS_TERMS, vec.tolist(), strict=True) if not math.isfinite(v)]
-            raise SiamdepthError(f"non-finite loss ({', '.join(bad)} = {vec[LOSS_TERMS.index(bad[0])].item()}) "
+            bad = [n for n, v in zip(STEP_TERMS, vec.tolist(), strict=True) if not math.isfinite(v)]
+            raise SiamdepthError(f"non-finite loss ({', '.join(bad)} = {vec[STEP_TERMS.index(bad[0])].item()}) "
                                  f"at epoch {epoch + 1}, step {step + 1}; training stopped")
         optimizer.zero_grad(set_to_none=True)
-        terms.total.backward()
+        total.backward()
         optimizer.step()
         sums += vec
         pairs += left.shape[0] * world_size
@@ -187,8 +202,8 @@ def train_one_epoch(model: nn.Module, loader, optimizer, loss_cfg, device: torch
         torch.cuda.synchronize(device)
     seconds = time.perf_counter() - t0
     mean = (sums / max(n_steps, 1)).tolist()
-    return EpochStats(epoch + 1, *mean, lr=lr, seconds=seconds, pairs_per_s=pairs / max(seconds, 1e-9),
-                      steps=n_steps)
+    return EpochStats(epoch + 1, *mean[:len(LOSS_TERMS)], lr=lr, seconds=seconds,
+                      pairs_per_s=pairs / max(seconds, 1e-9), steps=n_steps, proxy=mean[-1])
 
 
 # ------------------------------------------------------------------------------------------------
