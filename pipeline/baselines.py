@@ -123,11 +123,17 @@ class Matcher:
         d_rm, v_rm = self._match_left(np.ascontiguousarray(right[:, ::-1]), np.ascontiguousarray(left[:, ::-1]))
         return d_l, v_l, np.ascontiguousarray(d_rm[:, ::-1]), np.ascontiguousarray(v_rm[:, ::-1])
 
-    def compute(self, left: np.ndarray, right: np.ndarray) -> StereoResult:
-        """Both disparity maps, LR-checked and filled, with the pre-fill validity masks."""
+    def confident(self, left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, ...]:
+        """``(disp_left, valid_left, disp_right, valid_right)``: both maps as matched, not filled, with the
+        masks of the pixels the matcher estimated and the left-right check kept."""
         _check_pair(left, right)
         d_l, v_l, d_r, v_r = self._match_both(left, right)
         v_l, v_r = lr_consistency(d_l, d_r, v_l, v_r)
+        return d_l, v_l, d_r, v_r
+
+    def compute(self, left: np.ndarray, right: np.ndarray) -> StereoResult:
+        """Both disparity maps, LR-checked and filled, with the pre-fill validity masks."""
+        d_l, v_l, d_r, v_r = self.confident(left, right)
         return StereoResult(fill_invalid(d_l, v_l), fill_invalid(d_r, v_r), v_l, v_r)
 
     def __call__(self, left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

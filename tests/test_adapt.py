@@ -312,10 +312,12 @@ def test_adapt_cli_prints_its_folder_and_fails_cleanly(rec, base_ckpt, run_cli):
     proxied = run_cli("adapt", str(rec.video), "--rectified", "--checkpoint", str(base_ckpt), "--steps", "10",
                       "--batch-size", "4", "--proxy", "SGBM", "--proxy-weight", "0.5")
     assert proxied.exit_code == 0, proxied.output
-    cfg = adapt.read_config(Path(proxied.stdout.strip().splitlines()[-1]))["adapt"]
+    folder = Path(proxied.stdout.strip().splitlines()[-1])
+    cfg = adapt.read_config(folder)["adapt"]
     assert (cfg["proxy"], cfg["proxy_weight"]) == ("SGBM", 0.5)
+    assert not (folder / adapt.PROXY_FILE).exists() and not (folder / adapt.PROXY_ROWS_FILE).exists()
     for extra, msg in ((["--holdout", "0.7"], "holdout"), (["--steps", "0"], "steps"),
-                       (["--proxy-weight", "-1"], "proxy-weight")):
+                       (["--proxy", "SGBM", "--proxy-weight", "-1"], "proxy weight")):
         bad = run_cli("adapt", str(rec.video), "--rectified", "--checkpoint", str(base_ckpt), *extra)
         assert bad.exit_code == 1 and msg in bad.output and "Traceback" not in bad.output
         assert len(bad.output.strip().splitlines()) == 1
@@ -429,29 +431,70 @@ def test_a_failing_side_by_side_job_raises_or_is_left_to_the_sequential_pass(rec
 
 def test_proxy_labels_are_the_matchers_confident_shift_and_are_written_once(tmp_path, monkeypatch):
     frames = _shift_frames(tmp_path)
-    path = tmp_path / "proxy.npy"
-    labels = adapt.proxy_labels(frames, np.array([0, 2, 5]), "SGBM", path, progress=False)
-    assert labels.shape == (FRAMES, 2, H, W) and labels.dtype == np.float16
-    for r in (0, 2, 5):
+    rows, labels = adapt.proxy_labels(frames, np.array([5, 0, 2, 2]), "SGBM", tmp_path, progress=False)
+    assert rows.tolist() == [0, 2, 5]  # the rows drawn, once each, sorted
+    assert labels.shape == (3, 2, H, W) and labels.dtype == np.float16
+    for i in range(3):
         for view in (0, 1):
-            lab = labels[r, view].astype(np.float32)
+            lab = labels[i, view].astype(np.float32)
             ok = np.isfinite(lab)
             assert ok.mean() > 0.6  # most of the textured view is labelled ...
             assert np.abs(lab[ok] - D).mean() < 0.25  # ... with the known shift (a hand-shifted pair)
-    assert np.isnan(labels[[1, 3, 4, 6]].astype(np.float32)).all()  # rows not asked for: no labels
     assert not list(tmp_path.glob("*.tmp"))
 
     def no_matcher(*a, **k):
         raise AssertionError("labels recomputed")
 
-    monkeypatch.setattr("pipeline.baselines.make_matcher", no_matcher)
-    again = adapt.proxy_labels(frames, np.array([0, 2, 5]), "SGBM", path, progress=False)  # complete: reused
-    assert np.array_equal(np.asarray(again), np.asarray(labels), equal_nan=True)
-    rows = np.array([[5, 0, 2, 2]])
-    (_, _, _, lab), = list(adapt.FrameBatches(frames, rows, labels))
+    with monkeypatch.context() as m:
+        m.setattr("pipeline.baselines.make_matcher", no_matcher)
+        again = adapt.proxy_labels(frames, np.array([0, 2, 5]), "SGBM", tmp_path, progress=False)  # reused
+    assert np.array_equal(np.asarray(again[1]), np.asarray(labels), equal_nan=True)
+    other_rows, other = adapt.proxy_labels(frames, np.array([1, 3]), "SGBM", tmp_path, progress=False)
+    assert other_rows.tolist() == [1, 3] and other.shape[0] == 2  # other rows: made anew, not the stale file
+    batch = np.array([[3, 1, 1, 3]])
+    (_, _, _, lab), = list(adapt.FrameBatches(frames, batch, (other_rows, other)))
     assert lab.dtype == torch.float32 and lab.shape == (4, 2, H, W)
-    assert torch.equal(torch.nan_to_num(lab, -1), torch.nan_to_num(torch.from_numpy(
-        labels[rows[0]].astype(np.float32)), -1))
+    want = torch.from_numpy(np.asarray(other, np.float32)[[1, 0, 0, 1]])
+    assert torch.equal(torch.nan_to_num(lab, -1), torch.nan_to_num(want, -1))
+    with pytest.raises(ValueError, match="no proxy labels for rows"):
+        list(adapt.FrameBatches(frames, np.array([[1, 2]]), (other_rows, other)))
+
+
+def _one_step(net, batch, proxy_weight, lr=1.0):
+    """One plain-SGD step of ``train_one_epoch`` on ``batch``; the weights after it."""
+    from pipeline.config import AugmentConfig
+    from pipeline.stages.train_loop import train_one_epoch
+
+    opt = torch.optim.SGD(net.parameters(), lr=lr)
+    stats = train_one_epoch(net, [batch], opt, CFG.loss_config(), torch.device("cpu"), epoch=0, arch="siamese",
+                            augment_cfg=AugmentConfig(flip=False, colour=False), seed=0, progress=False,
+                            proxy_weight=proxy_weight)
+    return stats, [p.detach().clone() for p in net.parameters()]
+
+
+def test_the_proxy_term_is_in_the_gradient_and_weight_zero_changes_nothing(tmp_path, base_ckpt):
+    from models.losses import proxy_loss, stereo_loss
+    from pipeline.checkpoint import load_model
+
+    frames = _shift_frames(tmp_path)
+    rows, labels = adapt.proxy_labels(frames, np.arange(4), "SGBM", tmp_path, progress=False)
+    (idx, left, right, lab), = list(adapt.FrameBatches(frames, np.arange(4)[None], (rows, labels)))
+
+    def fresh():
+        return load_model(base_ckpt, torch.device("cpu")).model
+
+    _, plain = _one_step(fresh(), (idx, left, right), 0.0)
+    _, zero = _one_step(fresh(), (idx, left, right, lab), 0.0)
+    assert all(torch.equal(a, b) for a, b in zip(plain, zero, strict=True))  # labels at weight 0: no effect
+    stats, stepped = _one_step(fresh(), (idx, left, right, lab), 0.7)
+    net = fresh().train()  # the reference gradient, by hand: d/dw (stereo loss + 0.7 proxy loss)
+    lf, rf = left.float() / 255, right.float() / 255
+    out = net(lf, rf)
+    proxy = proxy_loss(out.disp_left, out.disp_right, lab)
+    (stereo_loss(lf, rf, out, CFG.loss_config(), "siamese").total + 0.7 * proxy).backward()
+    for p0, p1, p in zip(fresh().parameters(), stepped, net.parameters(), strict=True):
+        torch.testing.assert_close(p0.detach() - p1, p.grad, rtol=1e-4, atol=1e-6)  # SGD, lr 1: step = -grad
+    assert stats.proxy == pytest.approx(proxy.item(), rel=1e-5) and stats.proxy > 0
 
 
 def test_adaptation_with_proxy_labels_logs_the_term_and_leaves_no_labels_behind(tmp_path, base_ckpt):
@@ -459,18 +502,26 @@ def test_adaptation_with_proxy_labels_logs_the_term_and_leaves_no_labels_behind(
     cfg = replace(CFG, steps=20, proxy="SGBM", proxy_weight=1.0)
     work = _run(tmp_path, "proxy", base_ckpt, cfg, frames)
     rows = read_rows(work)
-    assert rows[0]["proxy"] == "" and float(rows[1]["proxy"]) > float(rows[2]["proxy"]) > 0
-    plain = read_rows(_run(tmp_path, "plain", base_ckpt, replace(cfg, proxy="none"), frames))
-    assert float(plain[1]["proxy"]) == 0.0
-    assert float(rows[-1]["loss"]) != float(plain[-1]["loss"])  # the term is in the optimised total
-    assert not (work / adapt.PROXY_FILE).exists()
-    keys = {adapt.adapt_stage("ing", "sha", c, "fp32").key for c in (cfg, replace(cfg, proxy="none"),
-                                                                     replace(cfg, proxy_weight=0.5))}
-    assert len(keys) == 3
+    assert rows[0]["proxy"] == "" and float(rows[1]["proxy"]) > 0 and float(rows[2]["proxy"]) > 0
+    plain_work = _run(tmp_path, "plain", base_ckpt, replace(cfg, proxy="none"), frames)
+    assert float(read_rows(plain_work)[1]["proxy"]) == 0.0
+    a, b = load_checkpoint(work / "last.pt")["model"], load_checkpoint(plain_work / "last.pt")["model"]
+    assert any(not torch.equal(a[k], b[k]) for k in a)  # the labels moved the weights
+    assert not (work / adapt.PROXY_FILE).exists() and not (work / adapt.PROXY_ROWS_FILE).exists()
+
+
+def test_proxy_settings_are_in_the_key_only_where_labels_are_used():
+    key = lambda c: adapt.adapt_stage("ing", "sha", c, "fp32").key  # noqa: E731
+    on = replace(CFG, proxy="SGBM", proxy_weight=1.0)
+    assert "proxy" not in CFG.key_params() and "proxy_weight" not in CFG.key_params()
+    assert key(CFG) == key(replace(CFG, proxy_weight=0.5)) == key(replace(on, proxy_weight=0.0))  # no labels
+    assert len({key(CFG), key(on), key(replace(on, proxy_weight=0.5))}) == 3
+    assert not replace(on, proxy_weight=0.0).uses_proxy() and on.uses_proxy()
 
 
 def test_bad_proxy_settings_fail_cleanly(rec, base_ckpt):
-    for bad, msg in ((replace(CFG, proxy="ELAS9"), "unknown proxy"), (replace(CFG, proxy_weight=-1.0), "weight")):
+    for bad, msg in ((replace(CFG, proxy="ELAS9"), "unknown proxy"), (replace(CFG, proxy_weight=-1.0), "weight"),
+                     (replace(CFG, proxy="SGBM", proxy_weight=float("inf")), "finite")):
         with pytest.raises(SiamdepthError, match=msg):
             adapt.adapt_recording(rec, base_ckpt, bad, progress=False, log=lambda m: None)
     from pipeline.config import AugmentConfig
@@ -481,3 +532,29 @@ def test_bad_proxy_settings_fail_cleanly(rec, base_ckpt):
         train_one_epoch(net, [], torch.optim.Adam(net.parameters()), None, torch.device("cpu"), epoch=0,
                         arch="siamese", augment_cfg=AugmentConfig(flip=True), seed=0, proxy_weight=1.0,
                         progress=False)
+
+
+def test_adapt_proxy_reaches_the_adaptation_of_infer_and_eval(run_cli, monkeypatch, tmp_path):
+    import click
+
+    from pipeline import cli, cli_options
+    from pipeline.stages import evaluate
+    from pipeline.stages import infer as infer_stage
+
+    seen = {}
+
+    def capture(name):
+        def stop(*args, **kwargs):
+            seen[name] = kwargs["adapt_cfg"]
+            raise SiamdepthError("stopped here")
+        return stop
+
+    monkeypatch.setattr(evaluate, "run_eval", capture("eval"))
+    monkeypatch.setattr(infer_stage, "main", capture("infer"))
+    assert run_cli("eval", "--adapt", "--adapt-proxy", "SGBM").exit_code == 1
+    assert run_cli("infer", "x.mp4", "--rectified", "--adapt", "--adapt-proxy", "SGBM").exit_code == 1
+    assert seen["eval"].proxy == seen["infer"].proxy == "SGBM"
+    assert run_cli("eval", "--adapt").exit_code == 1 and seen["eval"].proxy == "none"  # adapt's default
+    choices = [p.type.choices for c in (cli.cli.commands["adapt"],) for p in c.params if p.name == "proxy"]
+    probe = click.command()(cli_options.ADAPT_PROXY(lambda adapt_proxy: None))
+    assert list(choices[0]) == list(probe.params[0].type.choices) == list(adapt.PROXIES)

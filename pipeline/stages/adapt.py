@@ -8,7 +8,8 @@ block of ``round(F * frames)`` frames out of adaptation, for measurement only; `
 frame (what ``infer --adapt`` does).
 
 Proxy labels (``AdaptConfig.proxy = "SGBM"``, off by default; Tonioni et al., ICCV 2017): a classical matcher's
-left-right-checked disparities of the adapted frames, computed once into the work folder (``proxy_labels``), and
+left-right-checked disparities of the frames the run draws, computed once per run into its work folder and removed
+when it is done (``proxy_labels``; the matcher at the run's CPU thread count), and
 ``proxy_weight * models.losses.proxy_loss`` added to the loss; measured on the validation recordings and not
 adopted (docs/experiments.md).
 
@@ -44,17 +45,19 @@ from pipeline.io.threads import Prefetched
 from pipeline.precision import pick_device, pick_precision
 
 STAGE = "adapt"
-VERSION = 3  # 2: the CPU thread count in the key (params.threads); 3: proxy labels (params.proxy, proxy_weight)
+VERSION = 2  # 2: the CPU thread count in the key (params.threads)
 LOSS_PRESETS = ("plus", "paper")
 #: where proxy labels come from: "none", or a classical matcher of ``pipeline.baselines`` (always available)
 PROXIES = ("none", "SGBM")
 OUTS = ("config.json", "metrics.csv", "loss.png", "best.pt", "last.pt")
 METRIC_FIELDS = ("step", "loss", "l_l", "l_r", "l_c", "smooth", "proxy", "lr", "seconds", "adapted_ssim",
                  "adapted_epe_px", "heldout_ssim", "heldout_epe_px")
-#: the proxy labels of a run in progress, in its work folder (removed when the run is done)
-PROXY_FILE = "proxy.npy"
+#: the proxy labels of a run in progress and the recording rows they are of, in its work folder (removed when the
+#: run is done)
+PROXY_FILE, PROXY_ROWS_FILE = "proxy.npy", "proxy_rows.npy"
 MAX_HOLDOUT = 0.5
-#: batches read ahead of the optimiser by a background thread (bounded: ~0.44 MB each at 192x96, batch 4).
+#: batches read ahead of the optimiser by a background thread (bounded: ~0.44 MB each at 192x96, batch 4; ~1 MB
+#: with proxy labels).
 PREFETCH_BATCHES = 4
 
 
@@ -94,14 +97,25 @@ class AdaptConfig:
             raise SiamdepthError("batch size, eval_every and eval_frames must be at least 1", where)
         if self.proxy not in PROXIES:
             raise SiamdepthError(f"unknown proxy '{self.proxy}' (one of {', '.join(PROXIES)})", where)
-        if not self.proxy_weight >= 0:
-            raise SiamdepthError(f"--proxy-weight must be >= 0, got {self.proxy_weight}", where)
+        if not (math.isfinite(self.proxy_weight) and self.proxy_weight >= 0):
+            raise SiamdepthError(f"the proxy weight must be finite and >= 0, got {self.proxy_weight}", where)
         if self.threads is not None and self.threads < 1:
             raise SiamdepthError(f"threads must be at least 1, got {self.threads}", where)
         if self.holdout != 0 and not 0 < self.holdout <= MAX_HOLDOUT:
             raise SiamdepthError(f"--holdout must be in (0, {MAX_HOLDOUT}] (or 0: adapt on every frame), "
                                  f"got {self.holdout}", where)
         return self
+
+    def uses_proxy(self) -> bool:
+        return self.proxy != "none" and self.proxy_weight > 0
+
+    def key_params(self) -> dict:
+        """The settings as cache keys hold them: every field, the proxy's only where proxy labels are used (a
+        setting that changes nothing changes no key; an adaptation without them keeps its earlier key)."""
+        params = asdict(self)
+        if not self.uses_proxy():
+            del params["proxy"], params["proxy_weight"]
+        return params
 
     def loss_config(self):
         """The ``models.losses.LossConfig`` of the ``loss`` preset."""
@@ -153,10 +167,11 @@ class FrameBatches:
     """The batches ``(rows, left, right)`` of an ingest memmap ``frames`` (F, 2, H, W, 3) uint8 at the row numbers
     ``batches`` (N, B): ``rows`` an int64 tensor (B,), left and right contiguous (B, 3, H, W) uint8 tensors (the
     training loader's format). Read by numpy alone (one copy out of the memmap), so that a prefetch thread
-    reading them takes no share of torch's OpenMP threads. With ``proxy`` (F, 2, H, W) px (``proxy_labels``)
-    each batch also carries its rows' labels, a float32 (B, 2, H, W) tensor."""
+    reading them takes no share of torch's OpenMP threads. With ``proxy = (rows, labels)`` (``proxy_labels``:
+    sorted recording rows and their (N, 2, H, W) labels) each batch also carries its rows' labels, a float32
+    (B, 2, H, W) tensor."""
 
-    def __init__(self, frames: np.ndarray, batches: np.ndarray, proxy: np.ndarray | None = None):
+    def __init__(self, frames: np.ndarray, batches: np.ndarray, proxy: tuple[np.ndarray, np.ndarray] | None = None):
         self.frames, self.batches, self.proxy = frames, np.asarray(batches, np.int64), proxy
 
     def __len__(self) -> int:
@@ -172,35 +187,61 @@ class FrameBatches:
             if self.proxy is None:
                 yield torch.from_numpy(rows.copy()), both[0], both[1]
             else:
-                labels = np.stack([np.asarray(self.proxy[r], np.float32) for r in rows])
-                yield torch.from_numpy(rows.copy()), both[0], both[1], torch.from_numpy(labels)
+                have, labels = self.proxy
+                at = np.searchsorted(have, rows)
+                if not np.array_equal(have[np.minimum(at, len(have) - 1)], rows):
+                    raise ValueError(f"no proxy labels for rows {sorted(set(rows.tolist()) - set(have.tolist()))}")
+                lab = np.stack([np.asarray(labels[i], np.float32) for i in at])
+                yield torch.from_numpy(rows.copy()), both[0], both[1], torch.from_numpy(lab)
 
 
-def proxy_labels(frames: np.ndarray, rows: np.ndarray, matcher_name: str, path: Path, *, progress: bool = True,
-                 desc: str = "proxy labels") -> np.ndarray:
-    """The classical matcher ``matcher_name``'s confident disparities of the frames ``rows`` of ``frames`` (F, 2,
-    H, W, 3) uint8, as an (F, 2, H, W) float16 array memory-mapped from ``path`` (px; channel 0 the left view's,
-    1 the right view's; NaN where the matcher's left-right check rejected the pixel, and on every row not in
-    ``rows``). Written to a temporary file and renamed, so an existing ``path`` is complete and is reused."""
+def proxy_labels(frames: np.ndarray, rows: np.ndarray, matcher_name: str, folder: Path, *, progress: bool = True,
+                 desc: str = "proxy labels") -> tuple[np.ndarray, np.ndarray]:
+    """The classical matcher ``matcher_name``'s confident disparities (``Matcher.confident``: matched, left-right
+    checked, not filled) of the recording rows ``rows`` of ``frames`` (F, 2, H, W, 3) uint8: ``(sorted unique
+    rows (N,) int64, labels (N, 2, H, W) float16 px)``, channel 0 the left view's, 1 the right view's, NaN where
+    the matcher gave no label; the labels memory-mapped from ``folder / PROXY_FILE``. The rows are written
+    first, the labels to a temporary file renamed last, so existing files of the same rows are complete and are
+    reused (a resumed run); others are replaced."""
     from tqdm import tqdm
 
     from pipeline import baselines
 
-    if path.is_file():
-        return np.load(path, mmap_mode="r")
-    f, _, h, w, _ = frames.shape
+    rows = np.unique(np.asarray(rows, np.int64))
+    _, _, h, w, _ = frames.shape
+    lab_path, rows_path = folder / PROXY_FILE, folder / PROXY_ROWS_FILE
+    if lab_path.is_file() and rows_path.is_file():
+        labels = np.load(lab_path, mmap_mode="r")
+        if np.array_equal(np.load(rows_path), rows) and labels.shape == (len(rows), 2, h, w):
+            return rows, labels
+        del labels
+    lab_path.unlink(missing_ok=True)
+    np.save(rows_path, rows)
     matcher = baselines.make_matcher(matcher_name, (w, h))
-    tmp = path.with_name(path.name + ".tmp")
-    out = np.lib.format.open_memmap(tmp, mode="w+", dtype=np.float16, shape=(f, 2, h, w))
-    out[:] = np.nan
-    for r in tqdm(rows, desc=desc, unit="frame", disable=not progress, leave=False):
-        res = matcher.compute(np.asarray(frames[r, 0]), np.asarray(frames[r, 1]))
-        out[r, 0] = np.where(res.valid_left, res.disp_left, np.nan)
-        out[r, 1] = np.where(res.valid_right, res.disp_right, np.nan)
+    tmp = lab_path.with_name(lab_path.name + ".tmp")
+    out = np.lib.format.open_memmap(tmp, mode="w+", dtype=np.float16, shape=(len(rows), 2, h, w))
+    for i, r in enumerate(tqdm(rows, desc=desc, unit="frame", disable=not progress, leave=False)):
+        d_l, v_l, d_r, v_r = matcher.confident(np.asarray(frames[r, 0]), np.asarray(frames[r, 1]))
+        out[i, 0] = np.where(v_l, d_l, np.nan)
+        out[i, 1] = np.where(v_r, d_r, np.nan)
     out.flush()
     del out
-    tmp.replace(path)
-    return np.load(path, mmap_mode="r")
+    tmp.replace(lab_path)
+    return rows, np.load(lab_path, mmap_mode="r")
+
+
+@contextlib.contextmanager
+def cv2_threads(n: int | None):
+    """``with cv2_threads(n):`` OpenCV's threads set to ``n`` (None: left alone), restored after."""
+    import cv2
+
+    before = cv2.getNumThreads()
+    if n is not None:
+        cv2.setNumThreads(n)
+    try:
+        yield
+    finally:
+        cv2.setNumThreads(before)
 
 
 @torch.no_grad()
@@ -275,7 +316,7 @@ def adapt_stage(ingest_key: str, checkpoint_sha256: str, cfg: AdaptConfig, preci
                 threads: int | None = None) -> cache.Stage:
     """The stage declaration of adapting the checkpoint ``checkpoint_sha256`` to the ingest entry ``ingest_key``
     (``precision``: the resolved "bf16" | "fp32"; ``threads``: ``resolved_threads``)."""
-    params = {**asdict(cfg), "precision": precision, "threads": threads}
+    params = {**cfg.key_params(), "precision": precision, "threads": threads}
     deps = {"ingest": ingest_key, "checkpoint": checkpoint_sha256}
     return cache.Stage(STAGE, VERSION, params, deps, OUTS)
 
@@ -388,18 +429,24 @@ def run_adaptation(inp: AdaptInput, cfg: AdaptConfig, work: Path, manifest: dict
     if not rows:
         rows = [measure_row(0)]
         save_checkpoint(work / "best.pt", model=model, epoch=0, config=ck_config, metrics=rows)
+    n_chunks = -(-cfg.steps // cfg.eval_every)
+
+    def chunk_batches(chunk: int) -> np.ndarray:
+        return batch_rows(adapt_rows, cfg, chunk)[:min(cfg.eval_every, cfg.steps - chunk * cfg.eval_every)]
+
     proxy = None
-    if cfg.proxy != "none":
-        proxy = proxy_labels(inp.frames, adapt_rows, cfg.proxy, work / PROXY_FILE, progress=progress,
-                             desc=f"adapt {inp.name}: {cfg.proxy} proxy labels")
+    if cfg.uses_proxy() and done < cfg.steps:  # labels of the rows the run draws (a function of seed and chunk)
+        drawn = np.concatenate([chunk_batches(c).ravel() for c in range(n_chunks)])
+        with cv2_threads(resolved_threads(cfg, inp.device)):
+            proxy = proxy_labels(inp.frames, drawn, cfg.proxy, work, progress=progress,
+                                 desc=f"adapt {inp.name}: {cfg.proxy} proxy labels")
     no_aug = AugmentConfig(flip=False, colour=False)
     amp = inp.precision == "bf16"
-    n_chunks = -(-cfg.steps // cfg.eval_every)
     for chunk in range(done // cfg.eval_every, n_chunks):
         steps = min(cfg.eval_every, cfg.steps - chunk * cfg.eval_every)
         for group in optimizer.param_groups:
             group["lr"] = lr_at_chunk(cfg, chunk)
-        reader = FrameBatches(inp.frames, batch_rows(adapt_rows, cfg, chunk)[:steps], proxy)
+        reader = FrameBatches(inp.frames, chunk_batches(chunk), proxy)
         with Prefetched(reader, PREFETCH_BATCHES, "siamdepth-adapt-batches") as batches:
             stats = train_one_epoch(model, batches, optimizer, loss_cfg, inp.device, epoch=chunk, arch=arch,
                                     augment_cfg=no_aug, seed=cfg.seed, amp=amp, max_steps=steps, progress=progress,
@@ -414,7 +461,9 @@ def run_adaptation(inp: AdaptInput, cfg: AdaptConfig, work: Path, manifest: dict
                         metrics=rows)
         write_metrics(work / "metrics.csv", rows)
     write_metrics(work / "metrics.csv", rows)
-    (work / PROXY_FILE).unlink(missing_ok=True)  # the labels are re-made from the ingest entry if ever needed
+    del proxy
+    for name in (PROXY_FILE, PROXY_ROWS_FILE):  # not outputs: re-made from the ingest entry if ever needed
+        (work / name).unlink(missing_ok=True)
     plot_adaptation(work / "loss.png", rows, f"adapt {inp.name} ({arch}, {cfg.loss} loss, lr {cfg.lr:g})")
     best = max(rows, key=lambda r: -1.0 if r["adapted_ssim"] is None else r["adapted_ssim"])
     manifest.update(recording=inp.name, base_checkpoint=str(inp.checkpoint), base_sha256=lm.sha256,

@@ -337,7 +337,7 @@ def prepare(manifest_path: Path, *, split: str, checkpoints: list[Path], methods
     if adapt_cfg is not None:
         from pipeline.stages.adapt import resolved_threads
 
-        adapt = {**dataclasses.asdict(adapt_cfg), "threads": resolved_threads(adapt_cfg, dev), "heldout_row": HELDOUT,
+        adapt = {**adapt_cfg.key_params(), "threads": resolved_threads(adapt_cfg, dev), "heldout_row": HELDOUT,
                  "networks": [n.loaded.sha256 for n in adapted]}
     else:
         adapt = None
