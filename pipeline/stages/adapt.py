@@ -230,18 +230,11 @@ def proxy_labels(frames: np.ndarray, rows: np.ndarray, matcher_name: str, folder
     return rows, np.load(lab_path, mmap_mode="r")
 
 
-@contextlib.contextmanager
 def cv2_threads(n: int | None):
     """``with cv2_threads(n):`` OpenCV's threads set to ``n`` (None: left alone), restored after."""
     import cv2
 
-    before = cv2.getNumThreads()
-    if n is not None:
-        cv2.setNumThreads(n)
-    try:
-        yield
-    finally:
-        cv2.setNumThreads(before)
+    return _threads(cv2.getNumThreads, cv2.setNumThreads, n)
 
 
 @torch.no_grad()
@@ -521,16 +514,20 @@ def adapt_recording(rec, checkpoint: str | Path, cfg: AdaptConfig = AdaptConfig(
     return res
 
 
-@contextlib.contextmanager
 def torch_threads(n: int | None):
     """``with torch_threads(n):`` torch's intra-op threads set to ``n`` (None: left alone), restored after."""
-    before = torch.get_num_threads()
+    return _threads(torch.get_num_threads, torch.set_num_threads, n)
+
+
+@contextlib.contextmanager
+def _threads(get: Callable[[], int], set_to: Callable[[int], None], n: int | None):
+    before = get()
     if n is not None:
-        torch.set_num_threads(n)
+        set_to(n)
     try:
         yield
     finally:
-        torch.set_num_threads(before)
+        set_to(before)
 
 
 def _adapt_in_worker(rec, checkpoint: str, cfg: AdaptConfig, root: str) -> None:
