@@ -410,8 +410,9 @@ def adapt(video, right, layout, calib_path, rectified, manifest_path, split, che
               help="Which recordings of the manifest to evaluate on.")
 @click.option("--checkpoint", "checkpoints", multiple=True, type=click.Path(dir_okay=False, path_type=Path),
               help="A trained network (best.pt / last.pt); repeat for several (Basic, Siamese, variants).")
-@click.option("--methods", default="ELAS,SGBM,BM,nets", show_default=True,
-              help="Comma-separated methods: ELAS, SGBM, BM, nets (= every --checkpoint).")
+@click.option("--methods", default="ELAS,SGBM,BM,nets,GT", show_default=True,
+              help="Comma-separated methods: ELAS, SGBM, BM, nets (= every --checkpoint), GT (the ground truth "
+                   "itself as a reference row, where every test recording has it).")
 @click.option("--max-frames", type=click.IntRange(min=1), default=None,
               help="Evaluate at most N frames in total (after --stride) [default: all].")
 @click.option("--stride", type=click.IntRange(min=1), default=1, show_default=True,

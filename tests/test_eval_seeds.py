@@ -22,7 +22,7 @@ from pipeline.stages.adapt import AdaptConfig
 
 SEEDS = [0, 1]
 PAIRS = 32
-MATCHERS = {"ELAS", "SGBM", "BM"}
+MATCHERS = {"ELAS", "SGBM", "BM", "ground truth"}  # the deterministic rows (the GT's a reference)
 
 
 def read_csv(path):
@@ -193,10 +193,11 @@ def test_a_seeds_row_is_what_eval_checkpoint_prints(seeded, run_cli, tmp_path):
     ckpt = seeded.report.runs[1][0] / "best.pt"  # seed 1's Siamese run
     r = run_cli("eval", "--manifest", str(seeded.manifest), "--checkpoint", str(ckpt), "--out", str(tmp_path / "e"))
     assert r.exit_code == 0, r.output
-    table = {t["method"]: t for t in read_csv(tmp_path / "e" / "table2.csv") if t["source"] == "measured"}
+    table = {t["method"]: t for t in read_csv(tmp_path / "e" / "table2.csv")
+             if t["source"] in ("measured", "reference")}
     per_seed = read_csv(seeded.out / "table2_per_seed.csv")
     mine = [p for p in per_seed if p["seed"] in ("1", "-") and p["checkpoint"] in ("", str(ckpt))]
-    assert {p["method"] for p in mine} == set(table)  # the network and the matchers
+    assert {p["method"] for p in mine} == set(table)  # the network, the matchers and the ground truth
     for p in mine:
         t = table[p["method"]]
         for col, digits in (("mean_ssim", 3), ("epe_px", 2), ("bad1_pct", 1)):

@@ -431,3 +431,43 @@ def test_networks_maps_are_refined_and_filled_by_default(tmp_path, monkeypatch):
     raw, filled, refined = (read_csv(tmp_path / o / "frames_Siamese-w0.125.csv") for o in ("raw", "filled", "refined"))
     for other in (filled, refined):  # each step did something
         assert any(abs(float(a["ssim_left"]) - float(b["ssim_left"])) > 1e-4 for a, b in zip(raw, other, strict=True))
+
+
+def test_ground_truth_row_is_the_gt_through_the_same_warp(tmp_path, run_cli):
+    """``GT``: a reference row (not bolded, no speed) whose per-frame SSIMs are the reconstructions from each frame's
+    own ground truth (recomputed here from gt.npz, out-of-view pixels filled as a matcher's); EPE 0 by definition.
+    The scene moves by a pixel a frame, so a row built from another frame's GT would differ."""
+    manifest = make_recording(tmp_path / "rec")
+    out = tmp_path / "eval"
+    r = run_cli("eval", "--manifest", str(manifest), "--methods", "SGBM,gt", "--size", "64x32", "--out", str(out))
+    assert r.exit_code == 0, r.output
+    rows = {(x["method"], x["source"]): x for x in read_csv(out / "table2.csv")}
+    gt_row = rows[(eval_methods.GROUND_TRUTH, eval_methods.REFERENCE)]
+    assert float(gt_row["epe_px"]) == 0 and float(gt_row["bad1_pct"]) == 0 and gt_row["fps"] == ""
+    assert int(gt_row["frames"]) == N
+    md = (out / "table2.md").read_text()
+    assert "| ground truth |" in md and "**ground truth**" not in md and "source `reference`" in md
+    (rec,) = evaluate.load_test_set(manifest, "test", (W, H), progress=False)
+    enc = np.load(tmp_path / "rec" / "gt.npz")
+    per_frame = read_csv(out / eval_report.frames_csv_name(eval_methods.GROUND_TRUTH))
+    for f, got in enumerate(per_frame):
+        maps = []
+        for view in ("left", "right"):
+            d = enc[view][f].astype(np.float64) / 256
+            maps.append(torch.from_numpy(baselines.fill_invalid(d, enc[view][f] > 0))[None, None])
+        pair = torch.from_numpy(np.array(rec.frames[f])).permute(0, 3, 1, 2).float()[:, None] / 255
+        s_l, s_r = scoring.reconstruction_ssim(pair[0], pair[1], *maps)
+        assert (float(got["ssim_left"]), float(got["ssim_right"])) == pytest.approx((float(s_l), float(s_r)),
+                                                                                     abs=1e-5)
+    assert min(float(x["ssim_left"]) for x in per_frame) > 0.9
+
+
+def test_ground_truth_row_needs_every_recordings_gt(tmp_path, run_cli):
+    manifest = make_recording(tmp_path / "rec", n=3, gt=False)
+    out = tmp_path / "eval"
+    r = run_cli("eval", "--manifest", str(manifest), "--methods", "SGBM,GT", "--size", "64x32", "--out", str(out))
+    assert r.exit_code == 0, r.output
+    assert "no ground-truth row" in r.output
+    assert [x["method"] for x in read_csv(out / "table2.csv") if x["source"] in ("measured", "reference")] == ["SGBM"]
+    with pytest.raises(SiamdepthError, match="no ground truth for tiny"):
+        eval_methods.GroundTruthMethod(evaluate.load_test_set(manifest, "test", (W, H), progress=False))

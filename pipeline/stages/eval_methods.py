@@ -7,7 +7,9 @@ left-right check; None for a network's raw maps). Networks run through
 ``models.scoring.predict_disparity`` under the precision ``pipeline.precision.pick_precision`` resolves, their
 maps refined on the pair unless ``refine`` is off (``models.refine``, ``models.scoring.REFINE``), then left-right
 checked and background filled like the matchers' unless ``fill`` is off (``models.scoring.FILL_OCCLUSIONS``);
-matchers are ``pipeline.baselines``. ``method.settings()`` is what eval.json records about it.
+matchers are ``pipeline.baselines``. ``method.settings()`` is what eval.json records about it. ``GT`` (the
+``GroundTruthMethod``) is the recordings' ground-truth disparity itself, a reference row: what the exact geometry
+scores on the photometric measure.
 """
 from __future__ import annotations
 
@@ -22,7 +24,9 @@ from pipeline.checkpoint import LoadedModel, load_model
 from pipeline.errors import SiamdepthError
 
 DEFAULT_SIZE = (192, 96)
-DEFAULT_METHODS = ("ELAS", "SGBM", "BM", "nets")
+DEFAULT_METHODS = ("ELAS", "SGBM", "BM", "nets", "GT")
+#: the ``GT`` row's name and source (not a method's measurement: a reference)
+GROUND_TRUTH, REFERENCE = "ground truth", "reference"
 
 
 def network_name(config: dict) -> str:
@@ -132,6 +136,39 @@ class AdaptedNetMethod:
                 "adapted_from": self.current.config.get("adapted_from"), "held_from": self.held_from}
 
 
+class GroundTruthMethod:
+    """The test recordings' ground-truth disparity maps as a method (``GT``): every frame's D_l and D_r from the
+    GT, its invalid pixels filled as a matcher's are (``baselines.fill_invalid``), so the row shows what exact
+    geometry scores on the reconstruction SSIM (occluded pixels, view-dependent light, noise and compression keep
+    it below 1). ``predict`` needs the frame numbers (``wants_frames``); ``for_recording`` says whose."""
+
+    name, source, wants_frames = GROUND_TRUTH, REFERENCE, True
+
+    def __init__(self, test_set: list):
+        self.by_id = {r.id: r for r in test_set}
+        missing = [r.id for r in test_set if r.gt_left is None or r.gt_right is None]
+        if missing:
+            raise SiamdepthError(f"no ground truth for {', '.join(missing)}")
+        self.current = test_set[0] if test_set else None
+
+    def for_recording(self, rec_id: str, indices: list[int]) -> list[int]:
+        self.current = self.by_id[rec_id]
+        return indices
+
+    def predict(self, left: np.ndarray, right: np.ndarray, frames: list[int]):
+        out = []
+        for gt in (self.current.gt_left, self.current.gt_right):
+            d = np.asarray(gt[frames], np.float32)  # (B, H, W), NaN where invalid
+            valid = np.isfinite(d)
+            out.append((np.stack([baselines.fill_invalid(np.nan_to_num(x, nan=0.0), v)
+                                  for x, v in zip(d, valid, strict=True)]), valid))
+        (d_l, v_l), (d_r, v_r) = out
+        return d_l, d_r, v_l, v_r
+
+    def settings(self) -> dict:
+        return {"reference": "the recordings' ground-truth disparity, invalid pixels filled as a matcher's"}
+
+
 def load_networks(checkpoints: list[Path], device: torch.device, precision: str = "fp32",
                   fill: bool = scoring.FILL_OCCLUSIONS, refine: bool = scoring.REFINE) -> list[NetMethod]:
     """Each checkpoint through ``checkpoint.load_model``, named by ``network_name`` (made unique)."""
@@ -161,7 +198,7 @@ def resolve_size(nets: list[NetMethod], size: tuple[int, int] | None) -> tuple[i
 
 
 def parse_methods(text: str | None) -> list[str]:
-    """``"ELAS,SGBM,BM,nets"`` (case-insensitive) -> canonical names, in the given order."""
+    """``"ELAS,SGBM,BM,nets,GT"`` (case-insensitive) -> canonical names, in the given order."""
     if text is None:
         return list(DEFAULT_METHODS)
     canon = {m.lower(): m for m in DEFAULT_METHODS}
@@ -178,5 +215,5 @@ def parse_methods(text: str | None) -> list[str]:
     return out
 
 
-__all__ = ["DEFAULT_METHODS", "DEFAULT_SIZE", "NetMethod", "MatcherMethod", "load_networks", "network_name",
+__all__ = ["DEFAULT_METHODS", "DEFAULT_SIZE", "NetMethod", "MatcherMethod", "GroundTruthMethod", "load_networks", "network_name",
            "unique_names", "resolve_size", "parse_methods", "to_tensor"]

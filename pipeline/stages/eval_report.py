@@ -4,7 +4,8 @@ Pure rendering of ``MethodResult``s (``pipeline.stages.evaluate`` measures them)
 
     table2.md, table2.csv   one row per method: mean_ssim, std_ssim (the paper's measure, both views pooled:
                             ``metrics.pooled_ssim``), epe_px, epe_scaled_px, bad1_pct, bad3_pct, absrel,
-                            rmse_mm, density_pct (where GT exists), fps, frames, source, note; then the methods
+                            rmse_mm, density_pct (where GT exists), fps, frames, source ("measured", or
+                            "reference" for the ground truth's own row), note; then the methods
                             that could not run, SPS (not run) and the paper's own Table 2 figures (source "paper")
     frames_<method>.csv     per frame: ssim_left, ssim_right and the GT metrics
     ssim_box.png            distribution of the per-image SSIMs per method (paper means as markers)
@@ -162,6 +163,11 @@ def format_markdown(rows: list[dict], meta: dict) -> str:
              "- Rows with source `paper (their in-vivo data)` are the figures of Ye et al.'s Table 2, on their "
              "in-vivo partial-nephrectomy test video (3000 pairs at 192x96): a reference, not measured on this "
              "data."]
+    if any(r.get("source") == "reference" for r in rows):
+        notes.append("- ground truth (source `reference`): the recordings' ground-truth disparity itself through the "
+                     "same warp and SSIM, not a method: what the exact geometry scores (occluded pixels, "
+                     "view-dependent light, noise and compression keep it below 1). A method above it fits the "
+                     "images more closely than the scene's true depth does.")
     for r in rows:
         if r.get("source") in ("not available", "not run"):
             notes.append(f"- {r['method']}: {r['source']}: {r['note']}")
@@ -235,7 +241,7 @@ def plot_ssim_box(results: list[MethodResult], path: Path) -> None:
 def plot_qualitative(test_set: list, results: list[MethodResult], frames: tuple[int, ...],
                      path: Path) -> None:
     """The paper's Fig. 2 on this data: per chosen frame, the left input, the GT (where present) and each
-    method's D_l, all disparities on ONE colour scale (brighter = larger disparity = nearer). ``test_set``:
+    measured method's D_l, all disparities on ONE colour scale (brighter = larger disparity = nearer). ``test_set``:
     ``evaluate.TestRecording``s; ``frames``: global frame numbers (recordings' selected frames in order)."""
     import matplotlib
 
@@ -244,6 +250,7 @@ def plot_qualitative(test_set: list, results: list[MethodResult], frames: tuple[
 
     from pipeline.plots import DEFAULT_CMAP, auto_disparity_range
 
+    results = [r for r in results if r.source == "measured"]  # the GT has its own panel
     flat = [(rec, i) for rec in test_set for i in rec.indices]
     frames = tuple(f for f in frames if f < len(flat))
     has_gt = any(flat[f][0].gt_left is not None for f in frames)

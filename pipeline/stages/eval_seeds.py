@@ -173,11 +173,12 @@ def recording_figures(frames: list[dict], counts: dict[int, int] | None) -> dict
 
 
 def recording_rows(report: evaluate.EvalReport, test_set: list[evaluate.TestRecording]) -> list[dict]:
-    """One row per measured method of ``report`` and test recording (``recording_figures``)."""
+    """One row per measured method (and the ground truth's reference row) of ``report`` and test recording
+    (``recording_figures``)."""
     counts = {r.id: valid_counts(r) for r in test_set}
     rows = []
     for row in report.rows:
-        if row["source"] != "measured":
+        if row["source"] not in ("measured", "reference"):  # the ground truth: deterministic, like a matcher
             continue
         frames = eval_report.read_csv(report.folder / eval_report.frames_csv_name(row["method"]))
         for rec in test_set:
@@ -268,7 +269,7 @@ def network_of(method: str, names: list[str]) -> int:
 
 
 def run_seeds(manifest_path: str | Path, seeds: list[int], configs: Sequence[str] = DEFAULT_CONFIGS, *,
-              pairs: int = sample.DEFAULT_PAIRS, matchers: Sequence[str] = ("ELAS", "SGBM", "BM"),
+              pairs: int = sample.DEFAULT_PAIRS, matchers: Sequence[str] = ("ELAS", "SGBM", "BM", "GT"),
               split: str = "test", max_frames: int | None = None, stride: int = 1, device=None,
               batch_size: int = evaluate.NET_BATCH, adapt_cfg=None, size: tuple[int, int] | None = None,
               out_dir: str | Path | None = None, missing_hint: str | None = None, progress: bool = True,

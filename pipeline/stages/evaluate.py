@@ -26,7 +26,8 @@ of a checkpoint equals infer's ``summary.json`` on the same frames. Table 2 pool
 calculated between every pair of I_l and I_l*, and I_r and I_r*"). Ground-truth metrics are on the left
 view, pixel-pooled over the frames that have GT, in pixels of the evaluation resolution. Speed: frames/s of
 producing both disparity maps (networks: batches of ``batch_size`` pairs, transfers included, after one
-untimed warm-up batch), measured in the same run.
+untimed warm-up batch), measured in the same run. ``GT`` (where every test recording has ground truth): the
+ground-truth maps themselves through the same warp and SSIM, a reference row (source ``reference``, no speed).
 """
 from __future__ import annotations
 
@@ -159,12 +160,20 @@ def _sync(device: torch.device) -> None:
         torch.cuda.synchronize(device)
 
 
-def run_batch(method, left: np.ndarray, right: np.ndarray, device: torch.device) -> BatchOutput:
+def _predict(method, left: np.ndarray, right: np.ndarray, frames: list[int]):
+    """``method.predict``, given the batch's frame numbers where it ``wants_frames`` (the ground truth's row)."""
+    if getattr(method, "wants_frames", False):
+        return method.predict(left, right, frames)
+    return method.predict(left, right)
+
+
+def run_batch(method, left: np.ndarray, right: np.ndarray, device: torch.device,
+              frames: list[int] | None = None) -> BatchOutput:
     """``method.predict`` (timed) then ``models.scoring.reconstruction_ssim`` on ``device``.
-    left, right: (B, H, W, 3) uint8."""
+    left, right: (B, H, W, 3) uint8; ``frames``: their frame numbers in the current recording."""
     _sync(device)
     t0 = time.perf_counter()
-    d_l, d_r, v_l, _ = method.predict(left, right)
+    d_l, d_r, v_l, _ = _predict(method, left, right, frames)
     _sync(device)
     seconds = time.perf_counter() - t0
     disp = [torch.from_numpy(np.ascontiguousarray(d))[:, None].to(device) for d in (d_l, d_r)]
@@ -188,7 +197,7 @@ def frame_row(rec: TestRecording, frame: int, out: BatchOutput, j: int, acc: met
 def evaluate_method(method, test_set: list[TestRecording], device: torch.device, batch_size: int = NET_BATCH,
                     qualitative: tuple[int, ...] = (), progress: bool = True) -> MethodResult:
     """Run ``method`` on every selected frame; SSIM of both reconstructions, GT metrics, speed."""
-    res = MethodResult(method.name, settings=method.settings())
+    res = MethodResult(method.name, source=getattr(method, "source", "measured"), settings=method.settings())
     acc = metrics.GTAccumulator()
     ssl, ssr = [], []
     elapsed, dens_num, dens_den, offset = 0.0, 0, 0, 0  # offset: global number of the recording's first frame
@@ -197,8 +206,9 @@ def evaluate_method(method, test_set: list[TestRecording], device: torch.device,
     first = next(r for r in test_set if picks[r.id])
     if hasattr(method, "for_recording"):
         method.for_recording(first.id, first.indices)
-    warm = first.frames[picks[first.id][: min(batch_size, len(picks[first.id]))]]
-    method.predict(warm[:, 0], warm[:, 1])  # warm-up (untimed)
+    warm_idx = picks[first.id][: min(batch_size, len(picks[first.id]))]
+    warm = first.frames[warm_idx]
+    _predict(method, warm[:, 0], warm[:, 1], warm_idx)  # warm-up (untimed)
     total = sum(len(v) for v in picks.values())
     with tqdm(total=total, desc=f"eval {method.name}", unit="frame", disable=not progress, leave=False) as bar:
         for rec in test_set:
@@ -207,7 +217,7 @@ def evaluate_method(method, test_set: list[TestRecording], device: torch.device,
             for s in range(0, len(indices), batch_size):
                 idx = indices[s:s + batch_size]
                 pair = np.asarray(rec.frames[idx])  # (B, 2, H, W, 3)
-                out = run_batch(method, pair[:, 0], pair[:, 1], device)
+                out = run_batch(method, pair[:, 0], pair[:, 1], device, idx)
                 elapsed += out.seconds
                 dens_num += int(out.valid_left.sum()) if out.valid_left is not None else out.disp_left.size
                 dens_den += out.disp_left.size  # left view, like the GT metrics
@@ -225,7 +235,7 @@ def evaluate_method(method, test_set: list[TestRecording], device: torch.device,
     res.gt = acc.totals() if res.gt_frames else None
     res.density_all_pct = 100.0 * dens_num / max(dens_den, 1)
     res.seconds = elapsed
-    res.fps = total / elapsed if elapsed > 0 else float("inf")
+    res.fps = float("nan") if res.source != "measured" else total / elapsed if elapsed > 0 else float("inf")
     return res
 
 
@@ -328,6 +338,12 @@ def prepare(manifest_path: Path, *, split: str, checkpoints: list[Path], methods
             for net in nets:
                 runnable += [net, *adapted_methods(net, test_set, adapt_cfg if net in adapted else None, dev,
                                                    progress, log)]
+            continue
+        if m == "GT":
+            if test_set and all(r.gt_left is not None and r.gt_right is not None for r in test_set):
+                runnable.append(eval_methods.GroundTruthMethod(test_set))
+            else:
+                log("note: GT: no ground-truth row (not every test recording has ground truth)")
             continue
         try:
             runnable.append(eval_methods.MatcherMethod(baselines.make_matcher(m, eval_size)))
