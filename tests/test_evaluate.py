@@ -471,3 +471,15 @@ def test_ground_truth_row_needs_every_recordings_gt(tmp_path, run_cli):
     assert [x["method"] for x in read_csv(out / "table2.csv") if x["source"] in ("measured", "reference")] == ["SGBM"]
     with pytest.raises(SiamdepthError, match="no ground truth for tiny"):
         eval_methods.GroundTruthMethod(evaluate.load_test_set(manifest, "test", (W, H), progress=False))
+
+
+def test_qualitative_columns_leave_out_empty_and_reference_rows(tmp_path):
+    sgbm = eval_report.MethodResult("SGBM", qualitative={1: np.ones((H, W), np.float32)})
+    held = eval_report.MethodResult("net+adapt (held-out block)", qualitative={})  # measured on other frames
+    gt = eval_report.MethodResult(eval_methods.GROUND_TRUTH, source=eval_methods.REFERENCE,
+                                  qualitative={1: np.ones((H, W), np.float32)})
+    assert [r.name for r in eval_report.qualitative_columns([sgbm, held, gt], (1, 5))] == ["SGBM"]
+    assert eval_report.qualitative_columns([held, gt], (1,)) == []
+    (rec,) = evaluate.load_test_set(make_recording(tmp_path / "rec", n=3), "test", (W, H), progress=False)
+    eval_report.plot_qualitative([rec], [held], (1,), tmp_path / "q.png")  # only the input and GT columns
+    assert (tmp_path / "q.png").read_bytes()[:4] == b"\x89PNG"

@@ -250,9 +250,9 @@ def plot_qualitative(test_set: list, results: list[MethodResult], frames: tuple[
 
     from pipeline.plots import DEFAULT_CMAP, auto_disparity_range
 
-    results = [r for r in results if r.source == "measured"]  # the GT has its own panel
     flat = [(rec, i) for rec in test_set for i in rec.indices]
     frames = tuple(f for f in frames if f < len(flat))
+    results = qualitative_columns(results, frames)
     has_gt = any(flat[f][0].gt_left is not None for f in frames)
     cols = 1 + int(has_gt) + len(results)
     gt_maps, maps = [], []
@@ -296,6 +296,13 @@ def plot_qualitative(test_set: list, results: list[MethodResult], frames: tuple[
     plt.close(fig)
 
 
+def qualitative_columns(results: list[MethodResult], frames: tuple[int, ...]) -> list[MethodResult]:
+    """The methods ``plot_qualitative`` draws a column for: the measured ones with a map of at least one of
+    ``frames`` (the ground truth has its own column; a row measured on other frames only, such as a held-out
+    block the chosen frames miss, would be an empty column)."""
+    return [r for r in results if r.source == "measured" and any(f in r.qualitative for f in frames)]
+
+
 def qualitative_frames(total: int, n: int = QUALITATIVE_FRAMES) -> tuple[int, ...]:
     """``n`` frame numbers spread evenly over ``total`` frames (global numbering)."""
     if total <= 0 or n <= 0:
@@ -306,4 +313,4 @@ def qualitative_frames(total: int, n: int = QUALITATIVE_FRAMES) -> tuple[int, ..
 
 __all__ = ["PAPER_TABLE2", "COLUMNS", "FRAME_COLUMNS", "MethodResult", "summary_rows", "format_markdown", "write_csv",
            "read_csv", "write_report", "is_report_file", "frames_csv_name", "plot_ssim_box", "plot_qualitative",
-           "qualitative_frames"]
+           "qualitative_columns", "qualitative_frames"]

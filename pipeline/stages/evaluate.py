@@ -55,7 +55,8 @@ from pipeline.stages.eval_methods import NetMethod, to_tensor
 from pipeline.stages.eval_report import MethodResult
 
 STAGE = "eval"
-VERSION = 5  # 4: the networks' maps are left-right checked and filled by default; 5: and refined first
+VERSION = 6  # 4: the networks' maps are left-right checked and filled by default; 5: and refined first; 6:
+# qualitative.png without empty columns
 DEFAULT_OUT = Path("outputs/eval")
 NET_BATCH = 8
 EVAL_JSON = "eval.json"
