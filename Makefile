@@ -34,6 +34,9 @@ CHECKPOINT ?=
 ADAPT ?=
 ADAPT_STEPS ?=
 ADAPT_OPT = $(if $(ADAPT),--adapt $(if $(ADAPT_STEPS),--adapt-steps $(ADAPT_STEPS)))
+# REFINE_CALLS=N: the refinement's solver calls for the networks' maps (infer, eval; default 6, fewer = faster)
+REFINE_CALLS ?=
+REFINE_OPT = $(if $(REFINE_CALLS),--refine-calls $(REFINE_CALLS))
 # ENGINE=ray: a manifest's recordings as Ray tasks (infer; see README "Bulk processing")
 ENGINE ?=
 ENGINE_OPT = $(if $(ENGINE),--engine $(ENGINE))
@@ -73,10 +76,10 @@ infer: $(STAMP)
 	$(SD) infer $(if $(VIDEO),$(VIDEO) $(INFER_MANIFEST),--manifest $(or $(MANIFEST),data_manifests/synthetic.toml)) \
 	  $(if $(RIGHT),--right $(RIGHT)) $(if $(LAYOUT),--layout $(LAYOUT)) $(if $(CALIB),--calib $(CALIB)) \
 	  $(if $(RECTIFIED),--rectified) $(if $(CHECKPOINT),--checkpoint $(CHECKPOINT)) $(if $(SPLIT),--split $(SPLIT)) \
-	  $(ADAPT_OPT) $(ENGINE_OPT)
+	  $(ADAPT_OPT) $(REFINE_OPT) $(ENGINE_OPT)
 
 eval: $(STAMP)
-	$(SD) eval $(MANIFEST_OPT) --split test $(foreach c,$(CHECKPOINT),--checkpoint $(c)) $(ADAPT_OPT)
+	$(SD) eval $(MANIFEST_OPT) --split test $(foreach c,$(CHECKPOINT),--checkpoint $(c)) $(ADAPT_OPT) $(REFINE_OPT)
 
 # Table 2 over training seeds: one run per seed of CONFIG and its Basic twin (trained or reused on the dataset
 # `make dataset` builds with PAIRS), each evaluated; mean and std per method and test recording

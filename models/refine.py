@@ -11,7 +11,8 @@ One call linearises once and goes only part of the way (from a uniform 0.5 px of
 it ends 0.37 px off after 10 iterations, 0.22 px after 100), so the solver is called ``WARPS`` times, each
 re-warping the image by the flow so far (``FIXED_POINT_ITERATIONS`` each; 0.10 px off after 3 x 10, 0.03 px
 after 6 x 10); the vertical flow is estimated with it throughout and dropped at the end. ``settings()`` is what
-the infer and eval cache keys hold of it.
+the infer and eval cache keys hold of it. Callers say ``refine`` as True (``WARPS`` calls), False (none) or a
+number of calls (``calls``: fewer calls, faster and a little less exact).
 
 Conventions as in ``models.warp`` and ``models.occlusion``: disparities positive, in pixels; a left pixel x is
 seen in the right view at ``x - D_l(x)``, a right pixel x in the left view at ``x + D_r(x)``. The left map is
@@ -37,8 +38,20 @@ import torch
 #: chosen on the validation recordings (docs/experiments.md).
 WARPS = 6
 FIXED_POINT_ITERATIONS = 10
+MAX_WARPS = 50
 #: infer's and eval's default for the networks' maps (``models.scoring``).
 REFINE = True
+
+
+def calls(refine: bool | int) -> int:
+    """The solver calls a ``refine`` setting means: False none, True ``WARPS`` (the default), an int N that
+    many (0 none)."""
+    if isinstance(refine, bool):
+        return WARPS if refine else 0
+    n = int(refine)
+    if not 0 <= n <= MAX_WARPS:
+        raise ValueError(f"refinement calls must be in [0, {MAX_WARPS}], got {refine}")
+    return n
 
 
 def grey_u8(images: torch.Tensor) -> np.ndarray:
@@ -123,4 +136,4 @@ def refine_maps(left: torch.Tensor, right: torch.Tensor, disp_left: torch.Tensor
     return back(out_l, disp_left), back(out_r, disp_right)
 
 
-__all__ = ["WARPS", "FIXED_POINT_ITERATIONS", "REFINE", "settings", "grey_u8", "refine_flow", "refine_maps"]
+__all__ = ["WARPS", "FIXED_POINT_ITERATIONS", "MAX_WARPS", "REFINE", "calls", "settings", "grey_u8", "refine_flow", "refine_maps"]

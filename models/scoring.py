@@ -25,7 +25,7 @@ from __future__ import annotations
 import torch
 
 from models.occlusion import fill_occlusions
-from models.refine import REFINE, refine_maps
+from models.refine import REFINE, WARPS, calls, refine_maps
 from models.ssim import ssim
 from models.warp import reconstruct_left, reconstruct_right
 
@@ -48,14 +48,14 @@ def autocast(device: torch.device, precision: str):
 
 
 def predict_disparity(model: torch.nn.Module, left: torch.Tensor, right: torch.Tensor, precision: str = "fp32",
-                      fill: bool = False, refine: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
+                      fill: bool = False, refine: bool | int = False) -> tuple[torch.Tensor, torch.Tensor]:
     """Both disparity maps of an eval-mode network (``model.predict``).
 
     Args:
         left, right: (B, 3, H, W) float in [0, 1], rectified, on the model's device.
         precision: "bf16" | "fp32" (module doc).
         fill: left-right check and background fill of both maps (``postprocess``).
-        refine: both maps refined on the pair first (``postprocess``).
+        refine: both maps refined on the pair first (``postprocess``; True, or the solver calls: ``refine.calls``).
     Returns:
         ``D_l, D_r``: (B, 1, H, W) contiguous, positive pixels; float32 (float64 for a float64 model).
     """
@@ -65,17 +65,18 @@ def predict_disparity(model: torch.nn.Module, left: torch.Tensor, right: torch.T
                             right.contiguous(memory_format=torch.channels_last))
     dtype = torch.float64 if left.dtype == torch.float64 else torch.float32
     return postprocess(out.disp_left.to(dtype).contiguous(), out.disp_right.to(dtype).contiguous(), fill,
-                       (left, right) if refine else None)
+                       (left, right) if calls(refine) else None, calls(refine) or WARPS)
 
 
 def postprocess(disp_left: torch.Tensor, disp_right: torch.Tensor, fill: bool,
-                images: tuple[torch.Tensor, torch.Tensor] | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+                images: tuple[torch.Tensor, torch.Tensor] | None = None, warps: int = WARPS
+                ) -> tuple[torch.Tensor, torch.Tensor]:
     """The maps as they are, or post-processed (autocast off): with ``images = (left, right)`` ((B, 3, H, W)
-    float in [0, 1]) first refined on them (``models.refine.refine_maps``), then with ``fill`` left-right
+    float in [0, 1]) first refined on them (``models.refine.refine_maps``, ``warps`` solver calls), then with ``fill`` left-right
     checked and background filled (``models.occlusion.fill_occlusions``). (B, 1, H, W) each."""
     with torch.autocast(device_type=disp_left.device.type, enabled=False):
         if images is not None:
-            disp_left, disp_right = refine_maps(images[0], images[1], disp_left, disp_right)
+            disp_left, disp_right = refine_maps(images[0], images[1], disp_left, disp_right, warps)
         if fill:
             disp_left, disp_right = fill_occlusions(disp_left, disp_right)
     return disp_left, disp_right
@@ -107,7 +108,7 @@ def reconstruction_ssim(left: torch.Tensor, right: torch.Tensor, disp_left: torc
 
 
 def score_network(model: torch.nn.Module, left: torch.Tensor, right: torch.Tensor, precision: str = "fp32",
-                  fill: bool = False, refine: bool = False
+                  fill: bool = False, refine: bool | int = False
                   ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """``predict_disparity`` then ``reconstruction_ssim``: ``(D_l, D_r, ssim_left, ssim_right)``, shapes
     (B, 1, H, W), (B, 1, H, W), (B,), (B,)."""

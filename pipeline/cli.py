@@ -19,11 +19,13 @@ from pipeline.cli_options import (
     LAYOUTS,
     MAX_DAMAGED,
     REFINE,
+    REFINE_CALLS,
     SIZE,
     SIZE_OR_AUTO,
     adapt_config,
     engine_options,
     input_options,
+    refine_setting,
 )
 from pipeline.errors import SiamdepthError
 
@@ -293,11 +295,12 @@ def train(dataset_dir, config_name, arch, preset, width, epochs, batch_size, lr,
 @ADAPT_PROXY
 @FILL_OCCLUSIONS
 @REFINE
+@REFINE_CALLS
 @MAX_DAMAGED
 @engine_options
 def infer(video, right, layout, calib_path, rectified, checkpoint, out_dir, overwrite, batch_size, save_raw, size,
           manifest_path, split, shard, precision, device, adapt_flag, adapt_steps, adapt_proxy, fill_occlusions,
-          refine, max_damaged, engine):
+          refine, refine_calls, max_damaged, engine):
     """Disparity video, per-frame SSIM CSV and summary of a stereo recording (or of a whole manifest).
 
     \b
@@ -327,7 +330,7 @@ def infer(video, right, layout, calib_path, rectified, checkpoint, out_dir, over
                      adapt_cfg=adapt_config(adapt_steps, precision=precision, proxy=adapt_proxy) if adapt_flag
                      else None,
                      overwrite=overwrite, engine=engine, max_damaged=max_damaged, fill_occlusions=fill_occlusions,
-                     refine=refine, log=click.echo)
+                     refine=refine_setting(refine, refine_calls), log=click.echo)
 
 
 @cli.command()
@@ -436,11 +439,12 @@ def adapt(video, right, layout, calib_path, rectified, manifest_path, split, che
 @ADAPT_PROXY
 @FILL_OCCLUSIONS
 @REFINE
+@REFINE_CALLS
 def eval_cmd(manifest_path: Path | None, split: str, checkpoints: tuple[Path, ...], methods: str,
              max_frames: int | None, stride: int, size: tuple[int, int] | None, device: str | None,
              batch_size: int, out_dir: Path | None, adapt_flag: bool, adapt_steps: int | None,
              seeds: str | None, configs: tuple[str, ...], pairs: int | None, adapt_proxy: str | None,
-             fill_occlusions: bool, refine: bool) -> None:
+             fill_occlusions: bool, refine: bool, refine_calls: int | None) -> None:
     """The paper's Table 2 on held-out recordings: networks vs ELAS / SGBM / BM.
 
     \b
@@ -458,7 +462,7 @@ def eval_cmd(manifest_path: Path | None, split: str, checkpoints: tuple[Path, ..
     kw = dict(split=split, methods=eval_methods.parse_methods(methods), max_frames=max_frames, stride=stride,
               size=size, out_dir=out_dir, device=device, batch_size=batch_size, log=lambda s: click.echo(s, err=True),
               adapt_cfg=adapt_config(adapt_steps, proxy=adapt_proxy) if adapt_flag else None, fill=fill_occlusions,
-              refine=refine)
+              refine=refine_setting(refine, refine_calls))
     if seeds is not None:
         report = eval_seeds.run_cli(manifest_path, seeds, configs, pairs, checkpoints, **kw)
     elif configs or pairs:

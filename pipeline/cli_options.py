@@ -94,6 +94,25 @@ REFINE = click.option(
          "from the network's map) before the occlusion fill; --no-refine: the network's own maps.")
 
 
+REFINE_CALLS = click.option(
+    "--refine-calls", "refine_calls", type=int, default=None,
+    help="Solver calls of the refinement (each re-warps by the flow so far) [default: 6]: fewer are faster "
+         "and a little less exact (3: about twice infer's speed on a CPU).")
+
+
+def refine_setting(refine: bool, refine_calls: int | None):
+    """``--refine/--no-refine`` with ``--refine-calls N``: False, True (the default calls) or N."""
+    from models.refine import MAX_WARPS
+
+    if refine_calls is None:
+        return refine
+    if not refine:
+        raise click.UsageError("--refine-calls asks for a refinement that --no-refine turns off")
+    if not 1 <= refine_calls <= MAX_WARPS:
+        raise click.BadParameter(f"must be in [1, {MAX_WARPS}], got {refine_calls}", param_hint="'--refine-calls'")
+    return refine_calls
+
+
 ADAPT_PROXY = click.option(
     "--adapt-proxy", "adapt_proxy", type=click.Choice(["none", "SGBM"]), default=None,
     help="With --adapt: the adaptation's proxy labels (siamdepth adapt --proxy) [default: adapt's].")

@@ -424,7 +424,17 @@ def test_networks_maps_are_refined_and_filled_by_default(tmp_path, monkeypatch):
         assert meta["refine"] is ref
         assert meta["methods"]["Siamese-w0.125"]["settings"]["refine"] == (refine.settings() if ref else False)
     assert len(folders) == 4
-    monkeypatch.setattr(evaluate, "refine_settings", lambda: {**refine.settings(), "warps": 99})
+    two = evaluate.run_eval(manifest, checkpoints=[ck], methods=["nets"], out_dir=tmp_path / "two", device="cpu",
+                            batch_size=2, progress=False, refine=2)  # --refine-calls 2
+    _, _, s_l, _ = scoring.score_network(lm.model, left, right, pick_precision(dev, "auto"), True, 2)
+    frames = read_csv(tmp_path / "two" / "frames_Siamese-w0.125.csv")
+    np.testing.assert_allclose([float(f["ssim_left"]) for f in frames], s_l.double().numpy(), atol=1e-5)
+    meta = json.loads((tmp_path / "two" / "eval.json").read_text())
+    assert meta["methods"]["Siamese-w0.125"]["settings"]["refine"]["warps"] == 2
+    six = evaluate.run_eval(manifest, checkpoints=[ck], methods=["nets"], out_dir=tmp_path / "six", device="cpu",
+                            batch_size=2, progress=False, refine=refine.WARPS)
+    assert two.folder not in folders and six.folder in folders  # the default's count is the default's entry
+    monkeypatch.setattr(evaluate, "refine_settings", lambda *a: {**refine.settings(), "warps": 99})
     rep = evaluate.run_eval(manifest, checkpoints=[ck], methods=["nets"], out_dir=tmp_path / "w99", device="cpu",
                             batch_size=2, progress=False)
     assert rep.folder not in folders  # the refinement's settings are in the key

@@ -246,11 +246,11 @@ def test_bf16_matches_fp32_within_tolerance():
 # one recording, end to end
 
 
-def independent_reference(data, frame: int, fill: bool = True, refine: bool = True) -> dict:
+def independent_reference(data, frame: int, fill: bool = True, refine: bool | int = True) -> dict:
     """SSIM of frame ``frame`` recomputed without pipeline.stages.infer: decode, split, OpenCV rectify, resize,
     the network in fp32, (``refine``: OpenCV's variational refinement of each map, called here directly;
     ``fill``: the matchers' left-right check and background fill, numpy, per map), models.warp, models.ssim
-    and skimage."""
+    and skimage. ``refine``: True (the default solver calls) or a number of calls."""
     from skimage.metrics import structural_similarity
 
     from models.ssim import ssim
@@ -278,7 +278,7 @@ def independent_reference(data, frame: int, fill: bool = True, refine: bool = Tr
         for src, dst, d, sign in ((gl, gr, d_l, -1.0), (gr, gl, d_r, 1.0)):
             u = (sign * d[0, 0].numpy()).astype(np.float32)
             v = np.zeros_like(u)
-            for _ in range(WARPS):
+            for _ in range(WARPS if refine is True else int(refine)):
                 vr.calcUV(src, dst, u, v)
             maps.append(torch.from_numpy(np.maximum(sign * u, 0))[None, None])
         d_l, d_r = maps
@@ -466,7 +466,7 @@ def test_stage_declaration(data, monkeypatch):
                   key(inp=Recording("other", "side-by-side", data["clip"], calibration=data["calib"])),
                   key(inp=Recording("clip", "side-by-side", data["clip"], rectified=True))]
         assert len({base, *others}) == 1 + len(others)
-        monkeypatch.setattr(infer, "refine_settings", lambda: {"method": "x", "warps": 99})
+        monkeypatch.setattr(infer, "refine_settings", lambda *a: {"method": "x", "warps": 99})
         assert key() != base  # the refinement's settings are in the key
         monkeypatch.undo()
         stage = infer.declare(inp, src, lm, infer_stream.StreamSettings(NET, 8, cpu, "fp32"))
@@ -482,12 +482,12 @@ def test_a_refine_thread_failure_fails_the_run(data, tmp_path, run_cli, monkeypa
     calls = []
     real = scoring.postprocess
 
-    def fail_midway(d_l, d_r, fill, images=None):
+    def fail_midway(d_l, d_r, fill, images=None, warps=None):
         if images is not None:  # the refine thread's call (the network's own one passes no images)
             calls.append(1)
             if len(calls) == 2:
                 raise RuntimeError("refinement failed (test)")
-        return real(d_l, d_r, fill, images)
+        return real(d_l, d_r, fill, images, warps)
 
     monkeypatch.setattr(scoring, "postprocess", fail_midway)
     out = tmp_path / "out"
@@ -812,3 +812,24 @@ def test_infer_no_fill_no_refine_give_the_raw_maps(data, tmp_path, run_cli):
     assert abs(raw - summaries[True, False]["table2"]["mean_ssim"]) > 1e-3  # the fill did something
     assert abs(raw - summaries[False, True]["table2"]["mean_ssim"]) > 1e-3  # so did the refinement (this untrained
     # network's maps are far from the pair's optimum, so the refined SSIM is not higher here)
+
+
+@pytest.mark.slow  # two infer runs end to end
+def test_refine_calls_sets_the_solver_calls(data, tmp_path, run_cli):
+    """--refine-calls N: the maps refined with N solver calls (the independent recomputation with N calls), N in
+    the key and summary.json; N = the default is the default's key; with --no-refine or out of range: one line."""
+    two, six = tmp_path / "two", tmp_path / "six"
+    assert run_cli(*infer_args(data, two, "--refine-calls", "2")).exit_code == 0
+    assert run_cli(*infer_args(data, six, "--refine-calls", "6")).exit_code == 0
+    s2, s6 = (json.loads((o / "summary.json").read_text()) for o in (two, six))
+    assert s2["params"]["refine"]["warps"] == 2 and s6["params"]["refine"]["warps"] == 6
+    default = run_cli(*infer_args(data, tmp_path / "default"))
+    assert default.exit_code == 0 and "reused" in default.output  # 6 calls: the default's own entry
+    assert s2["key"] != s6["key"]
+    want = independent_reference(data, 11, refine=2)
+    row = read_csv(two / "ssim.csv")[11]
+    assert float(row["ssim_left"]) == pytest.approx(want["ssim_left"], abs=1e-4)
+    assert abs(float(row["ssim_left"]) - float(read_csv(six / "ssim.csv")[11]["ssim_left"])) > 1e-4
+    for extra, msg in ((["--no-refine", "--refine-calls", "2"], "--no-refine"), (["--refine-calls", "0"], "refine-calls")):
+        bad = run_cli(*infer_args(data, tmp_path / "bad", *extra))
+        assert bad.exit_code == 1 and msg in bad.output and "Traceback" not in bad.output

@@ -67,7 +67,7 @@ class NetMethod:
     occlusions filled (module doc)."""
 
     def __init__(self, name: str, loaded: LoadedModel, device: torch.device, precision: str,
-                 fill: bool = scoring.FILL_OCCLUSIONS, refine: bool = scoring.REFINE):
+                 fill: bool = scoring.FILL_OCCLUSIONS, refine: bool | int = scoring.REFINE):
         self.name, self.loaded, self.device, self.precision = name, loaded, device, precision
         self.fill, self.refine = fill, refine
 
@@ -94,7 +94,7 @@ class NetMethod:
         return {"checkpoint": str(self.checkpoint), "sha256": self.loaded.sha256, "model": c.get("model"),
                 "loss_preset": (c.get("loss") or {}).get("preset"), "size": c.get("size"),
                 "epoch": self.loaded.epoch, "precision": self.precision, "fill_occlusions": self.fill,
-                "refine": refine.settings() if self.refine else False}
+                "refine": refine.settings(refine.calls(self.refine)) if refine.calls(self.refine) else False}
 
 
 class MatcherMethod:
@@ -170,7 +170,7 @@ class GroundTruthMethod:
 
 
 def load_networks(checkpoints: list[Path], device: torch.device, precision: str = "fp32",
-                  fill: bool = scoring.FILL_OCCLUSIONS, refine: bool = scoring.REFINE) -> list[NetMethod]:
+                  fill: bool = scoring.FILL_OCCLUSIONS, refine: bool | int = scoring.REFINE) -> list[NetMethod]:
     """Each checkpoint through ``checkpoint.load_model``, named by ``network_name`` (made unique)."""
     loaded = [load_model(p, device) for p in checkpoints]
     names = unique_names([network_name(lm.config) for lm in loaded])

@@ -273,7 +273,7 @@ def run_seeds(manifest_path: str | Path, seeds: list[int], configs: Sequence[str
               split: str = "test", max_frames: int | None = None, stride: int = 1, device=None,
               batch_size: int = evaluate.NET_BATCH, adapt_cfg=None, size: tuple[int, int] | None = None,
               out_dir: str | Path | None = None, missing_hint: str | None = None, progress: bool = True,
-              fill: bool = scoring.FILL_OCCLUSIONS, refine: bool = scoring.REFINE,
+              fill: bool = scoring.FILL_OCCLUSIONS, refine: bool | int = scoring.REFINE,
               log: Log | None = None) -> SeedsReport:
     """Train or reuse one run per seed and config, evaluate each seed's runs and the matchers, write the
     tables (module doc). ``matchers``: the classical methods to score once ([] for none); ``size``: None or

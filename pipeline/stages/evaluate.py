@@ -44,6 +44,7 @@ import torch
 from tqdm import tqdm
 
 from models import scoring
+from models.refine import calls as refine_calls
 from models.refine import settings as refine_settings
 from pipeline import baselines, metrics
 from pipeline.errors import SiamdepthError
@@ -264,7 +265,7 @@ class EvalSetup:
     batch_size: int
     adapt: dict | None = None  # AdaptConfig as a dict (and the held-out fraction) when --adapt
     fill: bool = scoring.FILL_OCCLUSIONS  # the networks' maps left-right checked and filled
-    refine: bool = scoring.REFINE  # the networks' maps refined on the pair first (models.refine)
+    refine: bool | int = scoring.REFINE  # the networks' maps refined on the pair first (models.refine.calls)
 
     def stage(self) -> cache.Stage:
         params = {"manifest": str(self.manifest), "split": self.split, "methods": self.methods,
@@ -273,7 +274,8 @@ class EvalSetup:
                   "max_frames": self.max_frames, "qualitative": list(self.qualitative),
                   "precision": self.precision, "device": self.device.type, "adapt": self.adapt,
                   "fill_occlusions": self.fill,
-                  "refine": refine_settings() if self.refine and self.nets else False}
+                  "refine": refine_settings(refine_calls(self.refine)) if refine_calls(self.refine) and self.nets
+                  else False}
         deps = {"ingest": [r.folder.name for r in self.test_set],  # keys: videos, calibration, ingest params
                 "checkpoints": [n.loaded.sha256 for n in self.nets]}  # adapted weights follow from these
         return cache.Stage(STAGE, VERSION, params, deps, OUTS)
@@ -311,7 +313,7 @@ def prepare(manifest_path: Path, *, split: str, checkpoints: list[Path], methods
             max_frames: int | None, stride: int, size: tuple[int, int] | None, device, batch_size: int,
             n_qualitative: int, progress: bool, log: Log, adapt_cfg=None,
             adapt_checkpoints: list[Path] | None = None, fill: bool = scoring.FILL_OCCLUSIONS,
-            refine: bool = scoring.REFINE) -> EvalSetup:
+            refine: bool | int = scoring.REFINE) -> EvalSetup:
     """Load the networks, resolve size, device and precision, ingest the test set, build the matchers.
     ``adapt_cfg`` adds the adapted rows of each network in ``adapt_checkpoints`` (default: every one);
     ``fill``: the networks' maps left-right checked and background filled, ``refine``: refined on the pair first
@@ -419,7 +421,7 @@ def run_eval(manifest_path: str | Path, split: str = "test", checkpoints: list[s
              device: str | torch.device | None = None, batch_size: int = NET_BATCH,
              n_qualitative: int = eval_report.QUALITATIVE_FRAMES, progress: bool = True, log: Log | None = None,
              adapt_cfg=None, adapt_checkpoints: list[str | Path] | None = None,
-             fill: bool = scoring.FILL_OCCLUSIONS, refine: bool = scoring.REFINE) -> EvalReport:
+             fill: bool = scoring.FILL_OCCLUSIONS, refine: bool | int = scoring.REFINE) -> EvalReport:
     """Evaluate every method on the same held-out frames (cached stage) and export the Table 2 folder to
     ``out_dir`` (default ``default_out(manifest_path)``); see the module docstring. With ``adapt_cfg``, the
     networks of ``adapt_checkpoints`` (default: all) also get their adapted rows; ``fill=False`` and

@@ -38,6 +38,7 @@ from pathlib import Path
 import torch
 
 from models import scoring
+from models.refine import calls as refine_calls
 from models.refine import settings as refine_settings
 from pipeline.checkpoint import LoadedModel, load_model
 from pipeline.errors import SiamdepthError, warn
@@ -180,7 +181,7 @@ def declare(rec: Recording, source, lm: LoadedModel, st: infer_stream.StreamSett
     """The stage declaration of one recording (module doc): params, deps, outs."""
     params = {"recording": rec.id, "size": list(st.size), "precision": st.precision, "device": st.device.type,
               "save_raw": bool(st.save_raw), "fill_occlusions": bool(st.fill_occlusions),
-              "refine": refine_settings() if st.refine else False}
+              "refine": refine_settings(refine_calls(st.refine)) if refine_calls(st.refine) else False}
     deps = {"input": source.identity, "rectified": rec.rectified,
             "calibration": None if rec.rectified else cache.file_identity(rec.calibration),
             "checkpoint": lm.sha256}
@@ -211,7 +212,7 @@ def infer_recording(rec: Recording, lm: LoadedModel, *, out: Path | None = None,
                     batch_size: int = DEFAULT_BATCH, save_raw: bool = False, device: torch.device | None = None,
                     precision: str = "auto", progress: bool = True, overwrite: bool = False,
                     max_damaged: float | None = None, fill_occlusions: bool = scoring.FILL_OCCLUSIONS,
-                    refine: bool = scoring.REFINE, clock: infer_stream.StageClock = infer_stream.NO_CLOCK) -> InferResult:
+                    refine: bool | int = scoring.REFINE, clock: infer_stream.StageClock = infer_stream.NO_CLOCK) -> InferResult:
     """Infer one recording into the cache and export it to ``out`` (default ``outputs/<name>``); ``size``: see
     ``net_size``. An ``out`` holding our export of another key (checkpoint, settings) is refused before any
     work unless ``overwrite``. ``max_damaged``: the fraction of frames that may be lost to damage (default
@@ -325,7 +326,7 @@ def main(video: str | None, *, right: Path | None = None, layout: str | None = N
          manifest_path: Path | None = None, split: str | None = None, shard: str | None = None,
          precision: str = "auto", device: str | None = None, progress: bool = True, adapt_cfg=None,
          overwrite: bool = False, engine=None, max_damaged: float | None = None,
-         fill_occlusions: bool = scoring.FILL_OCCLUSIONS, refine: bool = scoring.REFINE,
+         fill_occlusions: bool = scoring.FILL_OCCLUSIONS, refine: bool | int = scoring.REFINE,
          log: Callable[[str], None] = print) -> int:
     """``siamdepth infer``: one recording (VIDEO) or every recording of ``manifest_path`` (the CLI has checked
     that the options fit together); ``adapt_cfg`` (an ``AdaptConfig``): adapt the network to each recording

@@ -31,6 +31,8 @@ import numpy as np
 import torch
 
 from models import scoring
+from models.refine import WARPS
+from models.refine import calls as refine_calls
 from pipeline.io.damage import Damage
 from pipeline.io.infer_outputs import CSV_COLUMNS, DEPTH_COLUMN, OutputWriter, WriteItem
 from pipeline.io.threads import Worker, prefetch
@@ -220,7 +222,7 @@ class StreamSettings:
     save_raw: bool = False
     focal_baseline: float | None = None
     fill_occlusions: bool = scoring.FILL_OCCLUSIONS
-    refine: bool = scoring.REFINE
+    refine: bool | int = scoring.REFINE  # True, False or the refinement's solver calls (models.refine.calls)
 
 
 def preview_frames(total: int) -> list[int]:
@@ -266,7 +268,8 @@ def stream(source, rect, lm, folder: Path, st: StreamSettings, *, progress: bool
         left, right, d_l, d_r, *rest = job
         t0 = time.perf_counter()
         with torch.inference_mode():
-            d_l, d_r = scoring.postprocess(d_l, d_r, st.fill_occlusions, (left, right) if st.refine else None)
+            n = refine_calls(st.refine)
+            d_l, d_r = scoring.postprocess(d_l, d_r, st.fill_occlusions, (left, right) if n else None, n or WARPS)
         clock.add("refine_fill", time.perf_counter() - t0, len(rest[0]))
         encoder.put((left, right, d_l, d_r, *rest))  # re-raises the encoder's error here
 
