@@ -85,7 +85,7 @@ eval: $(STAMP)
 # `make dataset` builds with PAIRS), each evaluated; mean and std per method and test recording
 SEEDS ?= 0,1,2
 eval-seeds: $(STAMP) $(NEEDS_SYNTH)
-	$(SD) eval $(MANIFEST_OPT) --split test --seeds $(SEEDS) --config $(CONFIG) --pairs $(PAIRS) $(ADAPT_OPT)
+	$(SD) eval $(MANIFEST_OPT) --split test --seeds $(SEEDS) --config $(CONFIG) --pairs $(PAIRS) $(ADAPT_OPT) $(REFINE_OPT)
 
 # a stereo calibration from a checkerboard recording: VIDEO (+ LAYOUT, RIGHT) or LEFT + RIGHT image folders/globs;
 # writes CALIB (default calib.yaml) with calibration_report.json and calibration_preview.png beside it

@@ -48,6 +48,8 @@ def calls(refine: bool | int) -> int:
     many (0 none)."""
     if isinstance(refine, bool):
         return WARPS if refine else 0
+    if not isinstance(refine, (int, np.integer)):
+        raise ValueError(f"refinement calls must be a whole number, got {refine!r}")
     n = int(refine)
     if not 0 <= n <= MAX_WARPS:
         raise ValueError(f"refinement calls must be in [0, {MAX_WARPS}], got {refine}")

@@ -96,8 +96,8 @@ REFINE = click.option(
 
 REFINE_CALLS = click.option(
     "--refine-calls", "refine_calls", type=int, default=None,
-    help="Solver calls of the refinement (each re-warps by the flow so far) [default: 6]: fewer are faster "
-         "and a little less exact (3: about twice infer's speed on a CPU).")
+    help="Solver calls of the refinement (each re-warps by the flow so far) [default: models.refine.WARPS, 6]: "
+         "fewer are faster and a little less exact (3: about twice infer's speed on a CPU).")
 
 
 def refine_setting(refine: bool, refine_calls: int | None):

@@ -311,6 +311,13 @@ def test_eval_user_errors(tmp_path, run_cli):
     assert r.exit_code == 1 and f"error: {bad}:" in r.output
     r = run_cli("eval", "--manifest", str(manifest), "--methods", "nets", "--out", str(tmp_path / "o"))
     assert r.exit_code == 1 and "no --checkpoint" in r.output
+    for extra, msg in ((["--no-refine", "--refine-calls", "2"], "--no-refine"), (["--refine-calls", "99"],
+                                                                                  "refine-calls")):
+        r = run_cli("eval", "--manifest", str(manifest), *extra, "--out", str(tmp_path / "o"))
+        assert r.exit_code == 1 and msg in r.output and len(r.output.strip().splitlines()) == 1
+    r = run_cli("eval", "--manifest", str(manifest), "--methods", "ELAS,SGBM,BM,nets", "--max-frames", "1",
+                "--size", "64x32", "--out", str(tmp_path / "old-default"))
+    assert r.exit_code == 0 and "matchers only" in r.output  # the default before the GT row: still a note
     r = run_cli("eval", "--manifest", str(manifest), "--split", "train", "--out", str(tmp_path / "o"))
     assert r.exit_code == 1 and "no recordings with split = 'train'" in r.output
     r = run_cli("eval", "--manifest", str(tmp_path / "missing.toml"), "--out", str(tmp_path / "o"))
@@ -421,7 +428,7 @@ def test_networks_maps_are_refined_and_filled_by_default(tmp_path, monkeypatch):
         meta = json.loads((tmp_path / out / "eval.json").read_text())
         assert meta["fill_occlusions"] is fill
         assert meta["methods"]["Siamese-w0.125"]["settings"]["fill_occlusions"] is fill
-        assert meta["refine"] is ref
+        assert meta["refine"] == (refine.WARPS if ref else 0)  # the solver calls
         assert meta["methods"]["Siamese-w0.125"]["settings"]["refine"] == (refine.settings() if ref else False)
     assert len(folders) == 4
     two = evaluate.run_eval(manifest, checkpoints=[ck], methods=["nets"], out_dir=tmp_path / "two", device="cpu",
@@ -430,7 +437,9 @@ def test_networks_maps_are_refined_and_filled_by_default(tmp_path, monkeypatch):
     frames = read_csv(tmp_path / "two" / "frames_Siamese-w0.125.csv")
     np.testing.assert_allclose([float(f["ssim_left"]) for f in frames], s_l.double().numpy(), atol=1e-5)
     meta = json.loads((tmp_path / "two" / "eval.json").read_text())
-    assert meta["methods"]["Siamese-w0.125"]["settings"]["refine"]["warps"] == 2
+    assert meta["methods"]["Siamese-w0.125"]["settings"]["refine"]["warps"] == meta["refine"] == 2
+    default = read_csv(tmp_path / "both" / "frames_Siamese-w0.125.csv")
+    assert max(abs(float(a["ssim_left"]) - float(b["ssim_left"])) for a, b in zip(frames, default, strict=True)) > 1e-4
     six = evaluate.run_eval(manifest, checkpoints=[ck], methods=["nets"], out_dir=tmp_path / "six", device="cpu",
                             batch_size=2, progress=False, refine=refine.WARPS)
     assert two.folder not in folders and six.folder in folders  # the default's count is the default's entry

@@ -199,7 +199,7 @@ def test_postprocess_refines_then_fills():
 def test_calls_of_a_refine_setting():
     assert refine.calls(True) == refine.WARPS and refine.calls(False) == 0
     assert refine.calls(3) == 3 and refine.calls(0) == 0
-    for bad in (-1, refine.MAX_WARPS + 1):
+    for bad in (-1, refine.MAX_WARPS + 1, 2.5, "3"):
         with pytest.raises(ValueError, match="refinement calls"):
             refine.calls(bad)
     assert refine.settings(refine.calls(True)) == refine.settings()  # True and the default count: one key

@@ -156,8 +156,8 @@ def format_markdown(rows: list[dict], meta: dict) -> str:
              "its invalid pixels were filled (LR check, then the background-side row fill; the networks' raw maps "
              "are dense).",
              "- Networks: their maps refined on the pair (OpenCV's variational refinement started from the "
-             "network's map) unless eval.json's refine is false, then checked and filled as the matchers' are "
-             "unless its fill_occlusions is false.",
+             f"network's map, {meta.get('refine', 0)} solver calls; 0: not refined), then checked and filled as "
+             "the matchers' are unless eval.json's fill_occlusions is false.",
              "- frames/s: both disparity maps per frame, measured in this run on this machine"
              f" (networks in batches of {meta['batch_size']}).",
              "- Rows with source `paper (their in-vivo data)` are the figures of Ye et al.'s Table 2, on their "

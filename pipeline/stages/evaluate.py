@@ -325,7 +325,7 @@ def prepare(manifest_path: Path, *, split: str, checkpoints: list[Path], methods
     dev = pick_device(device)
     precision = pick_precision(dev, "auto")
     if "nets" in methods and not checkpoints:
-        if methods != list(eval_methods.DEFAULT_METHODS):
+        if [m for m in methods if m != "GT"] != [m for m in eval_methods.DEFAULT_METHODS if m != "GT"]:
             raise SiamdepthError("--methods asks for 'nets' but no --checkpoint was given")
         log("note: no --checkpoint given, evaluating the classical matchers only")
     nets = eval_methods.load_networks(checkpoints, dev, precision, fill, refine) if "nets" in methods else []
@@ -404,10 +404,11 @@ def write_eval(setup: EvalSetup, folder: Path, key: str, progress: bool) -> list
             "gt_frames": sum(len(r.indices) for r in ts if r.gt_left is not None), "recordings": [r.id for r in ts],
             "device": _device_desc(setup.device), "precision": setup.precision, "batch_size": setup.batch_size,
             "stride": setup.stride, "max_frames": setup.max_frames, "best": sorted(best),
-            "fill_occlusions": setup.fill, "refine": setup.refine}
+            "fill_occlusions": setup.fill, "refine": refine_calls(setup.refine)}
     eval_report.write_report(folder, results, rows, meta, ts, setup.qualitative)
     summary = {**meta, "version": VERSION, "key": key, "created": time.strftime("%Y-%m-%dT%H:%M:%S"),
-               "methods": {r.name: {"settings": r.settings, "seconds": r.seconds, "fps": r.fps,
+               "methods": {r.name: {"settings": r.settings, "seconds": r.seconds,
+                                    "fps": r.fps if math.isfinite(r.fps) else None,
                                     "frames": len(r.frames), "gt_frames": r.gt_frames} for r in results},
                "unavailable": dict(setup.unavailable), "ingest": {r.id: str(r.folder) for r in ts},
                "qualitative_frames": list(setup.qualitative)}
