@@ -65,7 +65,7 @@ def predict_disparity(model: torch.nn.Module, left: torch.Tensor, right: torch.T
                             right.contiguous(memory_format=torch.channels_last))
     dtype = torch.float64 if left.dtype == torch.float64 else torch.float32
     return postprocess(out.disp_left.to(dtype).contiguous(), out.disp_right.to(dtype).contiguous(), fill,
-                       (left, right) if calls(refine) else None, calls(refine) or WARPS)
+                       (left, right) if calls(refine) else None, calls(refine))
 
 
 def postprocess(disp_left: torch.Tensor, disp_right: torch.Tensor, fill: bool,
