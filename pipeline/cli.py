@@ -385,13 +385,13 @@ def adapt(video, right, layout, calib_path, rectified, manifest_path, split, che
     if video is not None and split is not None:
         raise SiamdepthError("--split applies to whole-manifest runs (no VIDEO)")
     from pipeline.stages import adapt as adapt_stage
-    from pipeline.stages import bulk
+    from pipeline.stages import adapt_bulk, bulk
     from pipeline.stages import infer as infer_stage
 
     if video is None:
         ckpt, why, _ = infer_stage.resolve_checkpoint(checkpoint)
         click.echo(f"checkpoint: {ckpt}{'' if why is None else f' ({why})'}")
-        rows = adapt_stage.adapt_manifest(manifest_path, ckpt, cfg, split=split, device=device, engine=engine,
+        rows = adapt_bulk.adapt_manifest(manifest_path, ckpt, cfg, split=split, device=device, engine=engine,
                                           log=click.echo)
         bulk.report(rows, manifest_path, click.echo)
         return

@@ -27,7 +27,7 @@ from pipeline.errors import SiamdepthError
 from pipeline.io import cache, threads
 from pipeline.io.manifest import Recording
 from pipeline.io.video import VideoWriter
-from pipeline.stages import adapt
+from pipeline.stages import adapt, adapt_bulk
 
 W, H, D, FRAMES = 64, 32, 3, 24
 CFG = adapt.AdaptConfig(steps=30, lr=2e-3, loss="plus", batch_size=4, eval_every=10, eval_frames=8)
@@ -404,12 +404,12 @@ def test_side_by_side_adaptations_write_what_one_by_one_does(rec, base_ckpt, tmp
     jobs = [(rec, cfg), (rec, replace(cfg, holdout=0.25))]
     quiet = {"progress": False, "log": lambda s: None}
     cache.set_cache_root(tmp_path / "side-by-side")
-    here = adapt.adapt_in_parallel(jobs, base_ckpt, "cpu", workers=2, **quiet)
+    here = adapt_bulk.adapt_in_parallel(jobs, base_ckpt, "cpu", workers=2, **quiet)
     par = [adapt.adapt_recording(r, base_ckpt, c, device="cpu", **quiet) for r, c in jobs]
     assert all(p.reused for p in par) and here == {p.folder for p in par}
-    assert adapt.adapt_in_parallel(jobs, base_ckpt, "cpu", workers=2, **quiet) == set()  # all cached
+    assert adapt_bulk.adapt_in_parallel(jobs, base_ckpt, "cpu", workers=2, **quiet) == set()  # all cached
     cache.set_cache_root(tmp_path / "one-by-one")
-    assert adapt.adapt_in_parallel(jobs[:1], base_ckpt, "cpu", workers=2, **quiet) == set()  # one job: not here
+    assert adapt_bulk.adapt_in_parallel(jobs[:1], base_ckpt, "cpu", workers=2, **quiet) == set()  # one job: not here
     torch.set_num_threads(2)  # the config's thread count applies while adapting, then this one is back
     seq = [adapt.adapt_recording(r, base_ckpt, c, device="cpu", **quiet) for r, c in jobs]
     assert torch.get_num_threads() == 2
@@ -424,8 +424,8 @@ def test_a_failing_side_by_side_job_raises_or_is_left_to_the_sequential_pass(rec
     bad = replace(rec, id="missing", video=tmp_path / "nope.mkv")
     jobs = [(rec, replace(CFG, steps=10)), (bad, replace(CFG, steps=10))]
     with pytest.raises(SiamdepthError):
-        adapt.adapt_in_parallel(jobs, base_ckpt, "cpu", workers=2, progress=False, log=lambda s: None)
-    assert adapt.adapt_in_parallel(jobs, base_ckpt, "cpu", workers=2, keep_going=True, progress=False,
+        adapt_bulk.adapt_in_parallel(jobs, base_ckpt, "cpu", workers=2, progress=False, log=lambda s: None)
+    assert adapt_bulk.adapt_in_parallel(jobs, base_ckpt, "cpu", workers=2, keep_going=True, progress=False,
                                    log=lambda s: None) == set()  # one job left: nothing side by side
 
 

@@ -463,7 +463,7 @@ def run_adaptation(inp: AdaptInput, cfg: AdaptConfig, work: Path, manifest: dict
                     steps=done, best_step=best["step"], first=rows[0], final=rows[-1], best=best)
 
 
-def _base(checkpoint: str | Path) -> tuple[Path, tuple[int, int], str]:
+def read_base(checkpoint: str | Path) -> tuple[Path, tuple[int, int], str]:
     """The base checkpoint's path, training size and sha256 (refuses non-checkpoints and pickle payloads)."""
     from pipeline.stages import ingest
 
@@ -473,9 +473,9 @@ def _base(checkpoint: str | Path) -> tuple[Path, tuple[int, int], str]:
     return checkpoint, size, cache.file_identity(checkpoint)["sha256"]
 
 
-def _declare(rec, base: tuple[Path, tuple[int, int], str], cfg: AdaptConfig, dev: torch.device, progress: bool,
+def declare(rec, base: tuple[Path, tuple[int, int], str], cfg: AdaptConfig, dev: torch.device, progress: bool,
              log: Callable[[str], None]) -> tuple[cache.Stage, Path, str]:
-    """The stage declaration of adapting ``base`` (``_base``) to ``rec`` (ingested first, cached), the ingest
+    """The stage declaration of adapting ``base`` (``read_base``) to ``rec`` (ingested first, cached), the ingest
     folder and the resolved precision."""
     from pipeline.stages import ingest
 
@@ -491,9 +491,9 @@ def _prepare(rec, checkpoint: str | Path, cfg: AdaptConfig, device, progress: bo
     from pipeline.stages import ingest
 
     cfg.validate(rec.video)
-    base = _base(checkpoint)  # before any work
+    base = read_base(checkpoint)  # before any work
     dev = pick_device(device)
-    stage, folder, prec = _declare(rec, base, cfg, dev, progress, log)
+    stage, folder, prec = declare(rec, base, cfg, dev, progress, log)
     gt = open_gt_left(folder / "gt.npz") if (folder / "gt.npz").is_file() else None
     return stage, AdaptInput(ingest.open_frames(folder), gt, base[0], dev, prec, rec.id)
 
@@ -530,89 +530,6 @@ def _threads(get: Callable[[], int], set_to: Callable[[int], None], n: int | Non
         set_to(before)
 
 
-def _adapt_in_worker(rec, checkpoint: str, cfg: AdaptConfig, root: str) -> None:
-    """One adaptation in a spawned process: the parent's cache root, no output."""
-    cache.set_cache_root(root)  # a spawned process does not inherit --cache-dir
-    adapt_recording(rec, checkpoint, cfg, device="cpu", progress=False, log=lambda s: None)
-
-
-def adapt_in_parallel(jobs: list[tuple[object, AdaptConfig]], checkpoint: str | Path, device=None, *,
-                      workers: int | None = None, keep_going: bool = False, progress: bool = True,
-                      log: Callable[[str], None] = print) -> set[Path]:
-    """Run the adaptations of ``jobs`` (``(recording, AdaptConfig)`` pairs, one base ``checkpoint``) that the cache
-    does not hold yet side by side in spawned processes, ``workers`` at a time (default: as many as the cores
-    hold at ``CPU_THREADS`` each, at most one per job). Each runs exactly what ``adapt_recording`` runs here, with
-    the same key (the thread count is the config's, not the process's). Only on a CPU and with more than one
-    pending job; otherwise nothing runs here (``adapt_recording`` then adapts one after another). ``keep_going``
-    (bulk runs): a job that fails is logged and left to that sequential pass, which reports it, instead of
-    raising. Returns the cache folders adapted here."""
-    import multiprocessing as mp
-    import os
-    from concurrent.futures import ProcessPoolExecutor, as_completed
-
-    from tqdm import tqdm
-
-    dev = pick_device(device)
-    if dev.type != "cpu":
-        return set()
-    pending = []
-    try:
-        base = _base(checkpoint)  # read once for every job
-    except Exception:  # noqa: BLE001 -- the sequential pass reports it
-        if not keep_going:
-            raise
-        return set()
-    for rec, cfg in jobs:
-        try:
-            folder = _declare(rec, base, cfg, dev, progress, lambda m: None)[0].folder
-        except Exception:  # noqa: BLE001 -- the sequential pass reports it (its own error, its own row)
-            if not keep_going:
-                raise
-            continue
-        if not cache.is_done(folder):
-            pending.append((rec, cfg, folder))
-    threads = max(resolved_threads(cfg, dev) for _, cfg, _ in pending) if pending else 1
-    n = min(len(pending), workers or max(1, (os.cpu_count() or 1) // threads))
-    if n < 2:
-        return set()
-    log(f"adapt: {len(pending)} adaptations, {n} at a time")
-    root = str(cache.cache_root())
-    done: set[Path] = set()
-    pool = ProcessPoolExecutor(n, mp_context=mp.get_context("spawn"))
-    try:
-        with tqdm(total=len(pending), desc="adapt", unit="recording", disable=not progress, leave=False) as bar:
-            futures = {pool.submit(_adapt_in_worker, rec, str(checkpoint), cfg, root): (rec, folder)
-                       for rec, cfg, folder in pending}
-            for fut in as_completed(futures):
-                rec, folder = futures[fut]
-                err = fut.exception()
-                if err is not None and not keep_going:
-                    raise err
-                if err is None:
-                    done.add(folder)
-                else:
-                    log(f"adapt {getattr(rec, 'id', rec)}: failed side by side ({err}); tried again alone")
-                bar.update(1)
-    except BaseException:
-        pool.shutdown(wait=False, cancel_futures=True)  # the queued ones never start; the error now
-        raise
-    pool.shutdown(wait=True)
-    return done
-
-
-def side_by_side_first(engine, recs: list, checkpoint: str | Path, cfg: AdaptConfig, device=None, *,
-                       progress: bool = True, log: Callable[[str], None] = print) -> set[Path]:
-    """Before a bulk run on the local engine (this machine's cores), ``adapt_in_parallel`` of every recording
-    (failures left to the bulk table); nothing for another engine, whose tasks spread the work themselves.
-    Returns the cache folders adapted here."""
-    from pipeline.engine import LocalEngine
-
-    if not isinstance(engine, LocalEngine):
-        return set()
-    return adapt_in_parallel([(r, cfg) for r in recs], checkpoint, device, keep_going=True, progress=progress,
-                             log=log)
-
-
 def adapted_model(rec, base, cfg: AdaptConfig, device: torch.device, *, progress: bool = True,
                   log: Callable[[str], None] = print):
     """``base`` (a ``LoadedModel`` of a checkpoint file) adapted to ``rec``: the adapted ``best.pt`` loaded
@@ -623,26 +540,6 @@ def adapted_model(rec, base, cfg: AdaptConfig, device: torch.device, *, progress
     return load_model(res.folder / "best.pt", device, expect_arch=base.arch)
 
 
-def adapt_manifest(manifest_path: str | Path, checkpoint: str | Path, cfg: AdaptConfig = AdaptConfig(), *,
-                   split: str | None = None, device=None, engine=None, log: Callable[[str], None] = print) -> list:
-    """Adapt ``checkpoint`` to every recording of a manifest (of ``split``): one ``bulk.BulkRow`` each, its SSIM
-    the best on the adapted frames; a failure is reported and the others go on. ``engine`` (``pipeline.engine``;
-    default local): how the recordings are run."""
-    from pipeline.engine import LocalEngine
-    from pipeline.stages import bulk
-
-    engine = engine or LocalEngine()
-    recs = bulk.manifest_recordings(manifest_path, split)
-    here = side_by_side_first(engine, recs, checkpoint, cfg, device, log=log)
-
-    def run_one(rec) -> bulk.BulkRow:
-        res = adapt_recording(rec, checkpoint, cfg, device=device, progress=engine.inner_progress, log=log)
-        return bulk.BulkRow(rec.id, "reused" if res.reused and res.folder not in here else "done", res.folder,
-                            ssim=res.manifest["best"].get("adapted_ssim"))
-
-    return engine.run(recs, run_one, log)
-
-
 def _fmt(v) -> str:
     return "n/a" if v is None else f"{v:.4f}"
 
@@ -651,4 +548,5 @@ def read_config(folder: Path) -> dict:
     return json.loads((Path(folder) / "config.json").read_text())
 
 
-__all__ = ["AdaptConfig", "adapt_recording", "adapt_in_parallel", "side_by_side_first", "resolved_threads", "torch_threads", "CPU_THREADS", "adapt_manifest", "adapted_model", "adapt_stage", "split_frames", "measure", "run_adaptation"]
+__all__ = ["AdaptConfig", "adapt_recording", "resolved_threads", "torch_threads", "cv2_threads", "CPU_THREADS",
+           "adapted_model", "adapt_stage", "declare", "read_base", "split_frames", "measure", "run_adaptation", "proxy_labels", "FrameBatches"]

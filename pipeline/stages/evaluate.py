@@ -372,12 +372,12 @@ def adapted_methods(net: NetMethod, test_set: list[TestRecording], adapt_cfg, de
                     progress: bool, log: Log) -> list:
     """``<net>+adapt`` (each recording adapted to itself on all its frames) and ``<net>+adapt (held-out block)``
     (adapted with the trailing ``HELDOUT`` kept out, measured on that block only); [] without ``adapt_cfg``. On a
-    CPU the missing adaptations run side by side first (``adapt.adapt_in_parallel``)."""
-    from pipeline.stages import adapt
+    CPU the missing adaptations run side by side first (``adapt_bulk.adapt_in_parallel``)."""
+    from pipeline.stages import adapt, adapt_bulk
 
     if adapt_cfg is None:
         return []
-    adapt.adapt_in_parallel([(r.recording, dataclasses.replace(adapt_cfg, holdout=h)) for h, _ in ADAPT_VARIANTS
+    adapt_bulk.adapt_in_parallel([(r.recording, dataclasses.replace(adapt_cfg, holdout=h)) for h, _ in ADAPT_VARIANTS
                              for r in test_set], net.loaded.path, device, progress=progress, log=log)
     rows = []
     for holdout, suffix in ADAPT_VARIANTS:

@@ -46,7 +46,8 @@ from pipeline.io import cache, infer_outputs
 from pipeline.io.manifest import DEFAULT_MANIFEST, Recording, check_files, load_manifest
 from pipeline.precision import pick_device, pick_precision
 from pipeline.stages import bulk, infer_stream
-from pipeline.stages.adapt import adapted_model, side_by_side_first
+from pipeline.stages.adapt import adapted_model
+from pipeline.stages.adapt_bulk import side_by_side_first
 
 STAGE = "infer"
 VERSION = 5  # 4: the maps are left-right checked and filled by default (fill_occlusions); 5: refined first
