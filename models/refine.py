@@ -65,8 +65,12 @@ def grey_u8(images: torch.Tensor) -> np.ndarray:
     return np.stack([cv2.cvtColor(np.ascontiguousarray(im), cv2.COLOR_RGB2GRAY) for im in u8])
 
 
-def settings(warps: int = WARPS, iterations: int = FIXED_POINT_ITERATIONS) -> dict:
-    """The refinement's settings, for cache keys and reports (OpenCV's weights read from the solver)."""
+def settings(refine: bool | int = True, iterations: int = FIXED_POINT_ITERATIONS) -> dict | bool:
+    """The refinement's settings for a ``refine`` setting (``calls``), for cache keys and reports (OpenCV's
+    weights read from the solver); False where it asks for no refinement."""
+    warps = calls(refine)
+    if not warps:
+        return False
     v = _solver(iterations)
     return {"method": "cv2.VariationalRefinement", "opencv": cv2.__version__, "warps": int(warps),
             "iterations": int(iterations), "alpha": v.getAlpha(), "delta": v.getDelta(), "gamma": v.getGamma(),

@@ -94,7 +94,7 @@ class NetMethod:
         return {"checkpoint": str(self.checkpoint), "sha256": self.loaded.sha256, "model": c.get("model"),
                 "loss_preset": (c.get("loss") or {}).get("preset"), "size": c.get("size"),
                 "epoch": self.loaded.epoch, "precision": self.precision, "fill_occlusions": self.fill,
-                "refine": refine.settings(refine.calls(self.refine)) if refine.calls(self.refine) else False}
+                "refine": refine.settings(self.refine)}
 
 
 class MatcherMethod:

@@ -237,7 +237,9 @@ def evaluate_method(method, test_set: list[TestRecording], device: torch.device,
     res.gt = acc.totals() if res.gt_frames else None
     res.density_all_pct = 100.0 * dens_num / max(dens_den, 1)
     res.seconds = elapsed
-    res.fps = float("nan") if res.source != "measured" else total / elapsed if elapsed > 0 else float("inf")
+    res.fps = total / elapsed if elapsed > 0 else float("inf")
+    if res.source != "measured":  # a reference row has no speed of its own
+        res.fps = float("nan")
     return res
 
 
@@ -274,8 +276,7 @@ class EvalSetup:
                   "max_frames": self.max_frames, "qualitative": list(self.qualitative),
                   "precision": self.precision, "device": self.device.type, "adapt": self.adapt,
                   "fill_occlusions": self.fill,
-                  "refine": refine_settings(refine_calls(self.refine)) if refine_calls(self.refine) and self.nets
-                  else False}
+                  "refine": refine_settings(self.refine) if self.nets else False}
         deps = {"ingest": [r.folder.name for r in self.test_set],  # keys: videos, calibration, ingest params
                 "checkpoints": [n.loaded.sha256 for n in self.nets]}  # adapted weights follow from these
         return cache.Stage(STAGE, VERSION, params, deps, OUTS)
@@ -343,10 +344,10 @@ def prepare(manifest_path: Path, *, split: str, checkpoints: list[Path], methods
                                                    progress, log)]
             continue
         if m == "GT":
-            if test_set and all(r.gt_left is not None and r.gt_right is not None for r in test_set):
+            try:
                 runnable.append(eval_methods.GroundTruthMethod(test_set))
-            else:
-                log("note: GT: no ground-truth row (not every test recording has ground truth)")
+            except SiamdepthError as e:
+                log(f"note: GT: no ground-truth row ({e})")
             continue
         try:
             runnable.append(eval_methods.MatcherMethod(baselines.make_matcher(m, eval_size)))

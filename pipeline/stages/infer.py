@@ -38,7 +38,6 @@ from pathlib import Path
 import torch
 
 from models import scoring
-from models.refine import calls as refine_calls
 from models.refine import settings as refine_settings
 from pipeline.checkpoint import LoadedModel, load_model
 from pipeline.errors import SiamdepthError, warn
@@ -182,7 +181,7 @@ def declare(rec: Recording, source, lm: LoadedModel, st: infer_stream.StreamSett
     """The stage declaration of one recording (module doc): params, deps, outs."""
     params = {"recording": rec.id, "size": list(st.size), "precision": st.precision, "device": st.device.type,
               "save_raw": bool(st.save_raw), "fill_occlusions": bool(st.fill_occlusions),
-              "refine": refine_settings(refine_calls(st.refine)) if refine_calls(st.refine) else False}
+              "refine": refine_settings(st.refine)}
     deps = {"input": source.identity, "rectified": rec.rectified,
             "calibration": None if rec.rectified else cache.file_identity(rec.calibration),
             "checkpoint": lm.sha256}
