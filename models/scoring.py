@@ -25,7 +25,7 @@ from __future__ import annotations
 import torch
 
 from models.occlusion import fill_occlusions
-from models.refine import REFINE, WARPS, calls, refine_maps
+from models.refine import REFINE, calls, refine_maps
 from models.ssim import ssim
 from models.warp import reconstruct_left, reconstruct_right
 
@@ -65,17 +65,19 @@ def predict_disparity(model: torch.nn.Module, left: torch.Tensor, right: torch.T
                             right.contiguous(memory_format=torch.channels_last))
     dtype = torch.float64 if left.dtype == torch.float64 else torch.float32
     return postprocess(out.disp_left.to(dtype).contiguous(), out.disp_right.to(dtype).contiguous(), fill,
-                       (left, right) if calls(refine) else None, calls(refine))
+                       (left, right) if refine else None, refine)
 
 
 def postprocess(disp_left: torch.Tensor, disp_right: torch.Tensor, fill: bool,
-                images: tuple[torch.Tensor, torch.Tensor] | None = None, warps: int = WARPS
+                images: tuple[torch.Tensor, torch.Tensor] | None = None, refine: bool | int = REFINE
                 ) -> tuple[torch.Tensor, torch.Tensor]:
     """The maps as they are, or post-processed (autocast off): with ``images = (left, right)`` ((B, 3, H, W)
-    float in [0, 1]) first refined on them (``models.refine.refine_maps``, ``warps`` solver calls), then with ``fill`` left-right
-    checked and background filled (``models.occlusion.fill_occlusions``). (B, 1, H, W) each."""
+    float in [0, 1]) first refined on them (``models.refine.refine_maps``) with the solver calls ``refine``
+    asks for (``models.refine.calls``: True the default count, N that many, False or 0 none), then with ``fill``
+    left-right checked and background filled (``models.occlusion.fill_occlusions``). (B, 1, H, W) each."""
+    warps = calls(refine) if images is not None else 0
     with torch.autocast(device_type=disp_left.device.type, enabled=False):
-        if images is not None:
+        if warps:
             disp_left, disp_right = refine_maps(images[0], images[1], disp_left, disp_right, warps)
         if fill:
             disp_left, disp_right = fill_occlusions(disp_left, disp_right)

@@ -97,7 +97,6 @@ def side_by_side_first(engine, recs: list, checkpoint: str | Path, cfg: AdaptCon
                              log=log)
 
 
-
 def adapt_manifest(manifest_path: str | Path, checkpoint: str | Path, cfg: AdaptConfig = AdaptConfig(), *,
                    split: str | None = None, device=None, engine=None, log: Callable[[str], None] = print) -> list:
     """Adapt ``checkpoint`` to every recording of a manifest (of ``split``): one ``bulk.BulkRow`` each, its SSIM

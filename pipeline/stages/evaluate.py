@@ -237,9 +237,8 @@ def evaluate_method(method, test_set: list[TestRecording], device: torch.device,
     res.gt = acc.totals() if res.gt_frames else None
     res.density_all_pct = 100.0 * dens_num / max(dens_den, 1)
     res.seconds = elapsed
-    res.fps = total / elapsed if elapsed > 0 else float("inf")
-    if res.source != "measured":  # a reference row has no speed of its own
-        res.fps = float("nan")
+    # a reference row has no speed of its own
+    res.fps = float("nan") if res.source != "measured" else total / elapsed if elapsed > 0 else float("inf")
     return res
 
 

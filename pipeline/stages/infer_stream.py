@@ -31,7 +31,6 @@ import numpy as np
 import torch
 
 from models import scoring
-from models.refine import calls as refine_calls
 from pipeline.io.damage import Damage
 from pipeline.io.infer_outputs import CSV_COLUMNS, DEPTH_COLUMN, OutputWriter, WriteItem
 from pipeline.io.threads import Worker, prefetch
@@ -267,8 +266,7 @@ def stream(source, rect, lm, folder: Path, st: StreamSettings, *, progress: bool
         left, right, d_l, d_r, *rest = job
         t0 = time.perf_counter()
         with torch.inference_mode():
-            n = refine_calls(st.refine)
-            d_l, d_r = scoring.postprocess(d_l, d_r, st.fill_occlusions, (left, right) if n else None, n)
+            d_l, d_r = scoring.postprocess(d_l, d_r, st.fill_occlusions, (left, right), st.refine)
         clock.add("refine_fill", time.perf_counter() - t0, len(rest[0]))
         encoder.put((left, right, d_l, d_r, *rest))  # re-raises the encoder's error here
 
