@@ -113,15 +113,52 @@ class LossTerms:
 
 
 # ---------------------------------------------------------------------------------------------- term functions
+#: the 3x3 window's offsets (row, column) in the order ``F.avg_pool2d``'s CPU kernel sums them (row-major), and
+#: the order its backward adds an input pixel's gradient contributions (output pixels row-major: reversed).
+_BOX_OFFSETS = tuple((i, j) for i in range(3) for j in range(3))
+
+
+class _BoxMean3(torch.autograd.Function):
+    """``F.avg_pool2d(x, 3, 1)`` as shifted-slice sums: the same float operations in the same order, forward
+    and backward, so values and gradients are bit-identical (tested), ~4x faster on the CPU (whose pooling
+    kernel adds one pixel at a time; here every add is one vectorised pass over the tensor)."""
+
+    @staticmethod
+    def forward(ctx, x: torch.Tensor) -> torch.Tensor:
+        h, w = x.shape[-2] - 2, x.shape[-1] - 2
+        ctx.in_shape = x.shape
+        s = x[..., 0:h, 0:w] + x[..., 0:h, 1:w + 1]
+        for i, j in _BOX_OFFSETS[2:]:
+            s.add_(x[..., i:i + h, j:j + w])
+        return s.div_(9)
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor) -> torch.Tensor:
+        h, w = grad.shape[-2:]
+        share = grad / 9
+        out = grad.new_zeros(ctx.in_shape)
+        for i, j in reversed(_BOX_OFFSETS):
+            out[..., i:i + h, j:j + w].add_(share)
+        return out
+
+
+def box_mean3(x: torch.Tensor) -> torch.Tensor:
+    """3x3 mean, no padding: (B, C, H, W) -> (B, C, H - 2, W - 2); equal to ``F.avg_pool2d(x, 3, 1)`` bit for
+    bit, values and gradients (``_BoxMean3``)."""
+    if x.ndim != 4 or min(x.shape[-2:]) < 3:
+        raise ValueError(f"x must be (B, C, H, W) with H, W >= 3, got {tuple(x.shape)}")
+    return _BoxMean3.apply(x)
+
+
 def ssim_dissimilarity(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
     """Training SSIM term (1 - SSIM) / 2 in [0, 1], 3x3 average windows, reflection padding.
     x, y: (B, C, H, W) in [0, 1] -> (B, C, H, W)."""
     x = F.pad(x, (1, 1, 1, 1), mode="reflect")
     y = F.pad(y, (1, 1, 1, 1), mode="reflect")
-    mu_x, mu_y = F.avg_pool2d(x, 3, 1), F.avg_pool2d(y, 3, 1)
-    var_x = F.avg_pool2d(x * x, 3, 1) - mu_x**2
-    var_y = F.avg_pool2d(y * y, 3, 1) - mu_y**2
-    cov = F.avg_pool2d(x * y, 3, 1) - mu_x * mu_y
+    mu_x, mu_y = box_mean3(x), box_mean3(y)
+    var_x = box_mean3(x * x) - mu_x**2
+    var_y = box_mean3(y * y) - mu_y**2
+    cov = box_mean3(x * y) - mu_x * mu_y
     num = (2 * mu_x * mu_y + SSIM_C1) * (2 * cov + SSIM_C2)
     den = (mu_x**2 + mu_y**2 + SSIM_C1) * (var_x + var_y + SSIM_C2)
     return ((1 - num / den) / 2).clamp(0, 1)
@@ -248,6 +285,6 @@ def stereo_loss(
 
 
 __all__ = [
-    "LossConfig", "LossTerms", "stereo_loss", "appearance_loss", "ssim_dissimilarity", "lr_consistency",
+    "LossConfig", "LossTerms", "stereo_loss", "appearance_loss", "ssim_dissimilarity", "box_mean3", "lr_consistency",
     "lr_consistency_right", "edge_aware_smoothness", "proxy_loss",
 ]

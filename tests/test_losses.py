@@ -9,6 +9,7 @@ from skimage.metrics import structural_similarity
 from models.losses import (
     LossConfig,
     appearance_loss,
+    box_mean3,
     edge_aware_smoothness,
     lr_consistency,
     lr_consistency_right,
@@ -169,6 +170,53 @@ def test_training_ssim_term_matches_skimage_3x3_uniform_in_the_interior():
     ref = np.clip((1 - s) / 2, 0, 1)
     np.testing.assert_allclose(ours[:, 1:-1, 1:-1], ref[:, 1:-1, 1:-1], atol=1e-6)  # padding differs at borders
     assert ssim_dissimilarity(x, x).abs().max().item() < 1e-6
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("channels_last", [False, True])
+def test_box_mean3_equals_avg_pool_bit_for_bit_values_and_gradients(dtype, channels_last):
+    g = torch.Generator().manual_seed(5)
+    x = torch.rand(2, 5, 17, 30, generator=g, dtype=dtype)
+    if channels_last:
+        x = x.contiguous(memory_format=torch.channels_last)
+    grad = torch.randn(2, 5, 15, 28, generator=g, dtype=dtype)
+    a, b = x.clone().requires_grad_(), x.clone().requires_grad_()
+    ref, ours = torch.nn.functional.avg_pool2d(a, 3, 1), box_mean3(b)
+    assert torch.equal(ours, ref)  # the same sums in the same order, not merely close
+    ref.backward(grad)
+    ours.backward(grad)
+    assert torch.equal(b.grad, a.grad)
+    assert ours[0, 0, 0, 0].item() == pytest.approx(x[0, 0, :3, :3].mean().item(), rel=1e-6)
+    assert torch.autograd.gradcheck(box_mean3, (torch.rand(1, 2, 4, 5, dtype=torch.float64, requires_grad=True),))
+    with pytest.raises(ValueError, match="H, W >= 3"):
+        box_mean3(torch.zeros(1, 1, 2, 8))
+
+
+def test_one_plus_adaptation_step_is_unchanged_by_the_box_filter(monkeypatch):
+    """The plus loss's SSIM with ``box_mean3`` trains exactly as it did with ``F.avg_pool2d``: the same weights
+    after several Adam steps, bit for bit (no adapted figure or cache key moves)."""
+    import models.losses as losses
+    from models.stereo import StereoNet, StereoNetConfig
+
+    g = torch.Generator().manual_seed(6)
+    left = torch.rand(2, 3, 32, 64, generator=g)
+    right = torch.roll(left, -2, dims=-1)
+
+    def weights_after_steps() -> list[torch.Tensor]:
+        torch.manual_seed(0)
+        net = StereoNet(StereoNetConfig(arch="siamese", width=0.125)).train()
+        opt = torch.optim.Adam(net.parameters(), 1e-3)
+        for _ in range(3):
+            total = stereo_loss(left, right, net(left, right), LossConfig.plus(), "siamese").total
+            opt.zero_grad()
+            total.backward()
+            opt.step()
+        return [p.detach().clone() for p in net.parameters()]
+
+    ours = weights_after_steps()
+    monkeypatch.setattr(losses, "box_mean3", lambda x: torch.nn.functional.avg_pool2d(x, 3, 1))
+    ref = weights_after_steps()
+    assert all(torch.equal(p, q) for p, q in zip(ours, ref, strict=True))
 
 
 def test_smoothness_is_scale_free_and_edge_aware():
