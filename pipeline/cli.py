@@ -343,7 +343,7 @@ def infer(video, right, layout, calib_path, rectified, checkpoint, out_dir, over
               help="With --manifest and no VIDEO: only the recordings of this split.")
 @click.option("--checkpoint", type=click.Path(path_type=Path), default=None,
               help="Base network [default: the latest Siamese training run].")
-@click.option("--steps", type=int, default=None, help="Optimiser steps [default: 600].")
+@click.option("--steps", type=int, default=None, help="Optimiser steps [default: 800].")
 @click.option("--lr", type=float, default=None, help="Adam learning rate [default: 1e-3].")
 @click.option("--lr-schedule", "schedule", type=click.Choice(["constant", "cosine"]), default=None,
               help="constant, or a half cosine from --lr to 0 over the steps [default: constant].")

@@ -558,3 +558,19 @@ def test_adapt_proxy_reaches_the_adaptation_of_infer_and_eval(run_cli, monkeypat
     choices = [p.type.choices for c in (cli.cli.commands["adapt"],) for p in c.params if p.name == "proxy"]
     probe = click.command()(cli_options.ADAPT_PROXY(lambda adapt_proxy: None))
     assert list(choices[0]) == list(probe.params[0].type.choices) == list(adapt.PROXIES)
+
+
+def test_adapt_help_states_the_stage_defaults():
+    """The CLI keeps torch out of its import (the help text is written out); it must say what AdaptConfig does."""
+    from click.testing import CliRunner
+
+    from pipeline.cli import cli
+    from pipeline.stages.adapt import AdaptConfig
+
+    text = " ".join(CliRunner().invoke(cli, ["adapt", "--help"], terminal_width=200).output.split())
+    d = AdaptConfig()
+    for option, value in (("--steps", d.steps), ("--lr", d.lr), ("--batch-size", d.batch_size),
+                          ("--seed", d.seed), ("--lr-schedule", d.schedule), ("--loss", d.loss)):
+        said = text.split(option + " ", 1)[1].split("[default: ", 1)[1].split("]", 1)[0]
+        said = said.split(" ", 1)[0].rstrip(",")
+        assert (float(said) == value) if isinstance(value, float) else said == str(value), (option, said)

@@ -66,12 +66,13 @@ class AdaptConfig:
     """Settings of one adaptation. ``eval_frames``: evenly spaced frames of each block measured every
     ``eval_every`` steps (bounded work whatever the recording's length). The defaults were chosen on the
     validation recordings (docs/experiments.md): batch 4 adapts as far per step as batch 8 at about half the
-    time per step; 600 steps, not 400, on 12 validation recordings over seeds (the held-out EPE falls to 800
-    steps on most of them; 800 would pass the 3 minutes one recording may take on a 2-core CPU). ``threads``: torch's CPU threads while adapting (None: ``CPU_THREADS``); the
-    adapted weights depend on it in their last bits, which compound over the steps, so the key holds the count
+    time per step; 800 steps, on 12 validation recordings over seeds (the held-out EPE falls from 400 through
+    600 and 700 to 800 steps on most of them; 800 is the most that fits the 3 minutes one recording may take on
+    a 2-core CPU: ~150 s). ``threads``: torch's CPU threads while adapting (None: ``CPU_THREADS``); the adapted
+    weights depend on it in their last bits, which compound over the steps, so the key holds the count
     resolved (``resolved_threads``)."""
 
-    steps: int = 600
+    steps: int = 800
     lr: float = 1e-3
     schedule: str = "constant"  # or "cosine": lr_at_chunk
     loss: str = "plus"
