@@ -34,6 +34,9 @@ CHECKPOINT ?=
 ADAPT ?=
 ADAPT_STEPS ?=
 ADAPT_OPT = $(if $(ADAPT),--adapt $(if $(ADAPT_STEPS),--adapt-steps $(ADAPT_STEPS)))
+# ADAPT_SEEDS=0,1,2 with ADAPT=1 (eval, eval-seeds): each network adapted once per seed, mean and std over them
+ADAPT_SEEDS ?=
+ADAPT_SEEDS_OPT = $(if $(and $(ADAPT),$(ADAPT_SEEDS)),--adapt-seeds $(ADAPT_SEEDS))
 # REFINE_CALLS=N: the refinement's solver calls for the networks' maps (infer, eval; default 6, fewer = faster)
 REFINE_CALLS ?=
 REFINE_OPT = $(if $(REFINE_CALLS),--refine-calls $(REFINE_CALLS))
@@ -79,13 +82,15 @@ infer: $(STAMP)
 	  $(ADAPT_OPT) $(REFINE_OPT) $(ENGINE_OPT)
 
 eval: $(STAMP)
-	$(SD) eval $(MANIFEST_OPT) --split test $(foreach c,$(CHECKPOINT),--checkpoint $(c)) $(ADAPT_OPT) $(REFINE_OPT)
+	$(SD) eval $(MANIFEST_OPT) --split test $(foreach c,$(CHECKPOINT),--checkpoint $(c)) $(ADAPT_OPT) \
+	  $(ADAPT_SEEDS_OPT) $(REFINE_OPT)
 
 # Table 2 over training seeds: one run per seed of CONFIG and its Basic twin (trained or reused on the dataset
 # `make dataset` builds with PAIRS), each evaluated; mean and std per method and test recording
 SEEDS ?= 0,1,2
 eval-seeds: $(STAMP) $(NEEDS_SYNTH)
-	$(SD) eval $(MANIFEST_OPT) --split test --seeds $(SEEDS) --config $(CONFIG) --pairs $(PAIRS) $(ADAPT_OPT) $(REFINE_OPT)
+	$(SD) eval $(MANIFEST_OPT) --split test --seeds $(SEEDS) --config $(CONFIG) --pairs $(PAIRS) $(ADAPT_OPT) \
+	  $(ADAPT_SEEDS_OPT) $(REFINE_OPT)
 
 # a stereo calibration from a checkerboard recording: VIDEO (+ LAYOUT, RIGHT) or LEFT + RIGHT image folders/globs;
 # writes CALIB (default calib.yaml) with calibration_report.json and calibration_preview.png beside it

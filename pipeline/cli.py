@@ -427,7 +427,8 @@ def adapt(video, right, layout, calib_path, rectified, manifest_path, split, che
               help="Pairs per network batch (speed is measured with it).")
 @click.option("--out", "out_dir", type=click.Path(file_okay=False, path_type=Path), default=None,
               help="Output folder (replaced atomically; never one holding other files) [default: outputs/eval "
-                   "for the default manifest, outputs/eval-<manifest stem> for any other; --seeds: that + -seeds].")
+                   "for the default manifest, outputs/eval-<manifest stem> for any other; --seeds: that + -seeds; "
+                   "--adapt-seeds without --seeds: that + -adapt-seeds].")
 @click.option("--adapt", "adapt_flag", is_flag=True,
               help="Add per network a '+adapt' row (each test recording adapted to itself, `siamdepth adapt`) and "
                    "a '+adapt (held-out block)' row (adapted without its last quarter, measured on it).")
@@ -436,6 +437,10 @@ def adapt(video, right, layout, calib_path, rectified, manifest_path, split, che
 @click.option("--config", "configs", multiple=True, help="With --seeds: a training config (repeatable; a Siamese "
               "one brings its Basic twin) [default: cpu-default, cpu-default-basic].")
 @click.option("--pairs", type=click.IntRange(min=1), help="With --seeds: the dataset's pairs [default: 4000].")
+@click.option("--adapt-seeds", metavar="S,S,...",
+              help="With --adapt: adapt each network once per seed (its frame draw) and report the adapted rows "
+                   "as mean, std over the runs; with --checkpoint (no --seeds) for the given networks [default: "
+                   "one adaptation, adapt's seed].")
 @ADAPT_PROXY
 @FILL_OCCLUSIONS
 @REFINE
@@ -443,8 +448,8 @@ def adapt(video, right, layout, calib_path, rectified, manifest_path, split, che
 def eval_cmd(manifest_path: Path | None, split: str, checkpoints: tuple[Path, ...], methods: str,
              max_frames: int | None, stride: int, size: tuple[int, int] | None, device: str | None,
              batch_size: int, out_dir: Path | None, adapt_flag: bool, adapt_steps: int | None,
-             seeds: str | None, configs: tuple[str, ...], pairs: int | None, adapt_proxy: str | None,
-             fill_occlusions: bool, refine: bool, refine_calls: int | None) -> None:
+             seeds: str | None, configs: tuple[str, ...], pairs: int | None, adapt_seeds: str | None,
+             adapt_proxy: str | None, fill_occlusions: bool, refine: bool, refine_calls: int | None) -> None:
     """The paper's Table 2 on held-out recordings: networks vs ELAS / SGBM / BM.
 
     \b
@@ -453,8 +458,10 @@ def eval_cmd(manifest_path: Path | None, split: str, checkpoints: tuple[Path, ..
     into --out (by default outputs/eval for data_manifests/synthetic.toml, outputs/eval-mine for
     --manifest mine.toml). The result is cached: the same recordings, checkpoints and settings again
     measure nothing. Prints the table, then the output folder as the last line.
-    Example:
+    Examples:
       siamdepth eval --checkpoint basic/best.pt --checkpoint siamese/best.pt
+      siamdepth eval --seeds 0,1,2                 # over training seeds: outputs/eval-seeds
+      siamdepth eval --checkpoint siamese/best.pt --methods nets --adapt --adapt-seeds 0,1,2
     """
     from pipeline.io.manifest import DEFAULT_MANIFEST
     from pipeline.stages import eval_methods, eval_seeds, evaluate
@@ -463,8 +470,8 @@ def eval_cmd(manifest_path: Path | None, split: str, checkpoints: tuple[Path, ..
               size=size, out_dir=out_dir, device=device, batch_size=batch_size, log=lambda s: click.echo(s, err=True),
               adapt_cfg=adapt_config(adapt_steps, proxy=adapt_proxy) if adapt_flag else None, fill=fill_occlusions,
               refine=refine_setting(refine, refine_calls))
-    if seeds is not None:
-        report = eval_seeds.run_cli(manifest_path, seeds, configs, pairs, checkpoints, **kw)
+    if seeds is not None or adapt_seeds is not None:
+        report = eval_seeds.run_cli(manifest_path, seeds, configs, pairs, checkpoints, adapt_seeds=adapt_seeds, **kw)
     elif configs or pairs:
         raise SiamdepthError("--config and --pairs go with --seeds (the runs it trains)")
     else:

@@ -64,6 +64,34 @@ def test_seeds_options_that_do_not_go_together(run_cli, tmp_path):
     assert r.exit_code == 1 and "--methods must include nets" in r.output
 
 
+def test_adapt_seeds_options_that_do_not_go_together(run_cli, tmp_path, isolated_cache):
+    r = run_cli("eval", "--adapt-seeds", "0,1", "--checkpoint", str(tmp_path / "x.pt"))
+    assert r.exit_code == 1 and "--adapt-seeds goes with --adapt" in r.output
+    r = run_cli("eval", "--adapt", "--adapt-seeds", "0,1")
+    assert r.exit_code == 1 and "name them with --checkpoint" in r.output
+    r = run_cli("eval", "--adapt", "--adapt-seeds", "0,0", "--checkpoint", str(tmp_path / "x.pt"))
+    lines = [ln for ln in r.output.splitlines() if ln.strip()]
+    assert r.exit_code == 1 and len(lines) == 1 and lines[0].startswith("error: --adapt-seeds '0,0'")
+    r = run_cli("eval", "--adapt", "--adapt-seeds", "0,1", "--checkpoint", str(tmp_path / "x.pt"))
+    assert r.exit_code == 1 and "x.pt" in r.output and "Traceback" not in r.output  # no such checkpoint
+    assert not (isolated_cache / "adapt").exists()
+
+
+def test_runs_are_named_by_their_training_and_adaptation_seeds():
+    assert [eval_seeds.run_label(*a) for a in ((2, None), (2, 1), ("-", 3))] == ["2", "2/a1", "a3"]
+    assert [eval_seeds.eval_folder(*a) for a in ((2, None), (2, 1), ("-", 3))] == ["seed2", "seed2-a1", "a3"]
+    per_seed = [{"method": "Siamese+adapt", "recording": "r", "seed": 0, "run": f"0/a{a}", "mean_ssim": v,
+                 "epe_px": e, "bad1_pct": 1.0} for a, v, e in ((0, 0.8, 2.0), (1, 0.9, 4.0))]
+    (row,) = eval_seeds.summarise(per_seed)
+    assert row["seeds"] == "0/a0,0/a1" and row["epe_px_mean"] == 3.0
+    assert row["epe_px_std"] == pytest.approx(np.std([2.0, 4.0], ddof=1))
+    assert eval_seeds.describe_seeds([0, 1], [2]) == "training seeds 0, 1 and adaptation seeds 2"
+    assert eval_seeds.describe_seeds(None, [0, 1]) == "adaptation seeds 0, 1"
+    for manifest in ("data_manifests/synthetic.toml", "mine.toml"):  # beside, not over, the training seeds' table
+        seeds, adapt = eval_seeds.default_out(manifest), eval_seeds.default_out(manifest, "adapt-seeds")
+        assert adapt.parent == seeds.parent and adapt.name == seeds.name[:-len("seeds")] + "adapt-seeds"
+
+
 def test_a_siamese_config_brings_its_basic_twin_once(tmp_path):
     default = eval_seeds.resolve_configs(eval_seeds.DEFAULT_CONFIGS)
     assert [(c.name, c.model.arch) for c in default] == [("cpu-default", "siamese"), ("cpu-default-basic", "basic")]
@@ -249,3 +277,45 @@ def test_an_adapted_row_belongs_to_its_network():
     assert eval_seeds.network_of("Siamese-w0.125-2+adapt (held-out block)", names) == 1
     assert eval_seeds.network_of("Siamese-w0.125+adapt", names) == 0
     assert eval_seeds.network_of("Basic-w0.125", names) == 2
+
+
+@pytest.mark.slow
+def test_adapt_seeds_repeat_the_adaptations_and_only_them(seeded, tmp_path):
+    """Training seed 0 (reused), adaptation seeds 0 and 1: the network's own row once, each adapted row over
+    both adaptations; the adapted row of adaptation seed 1 is what one eval with that seed gives."""
+    cache.set_cache_root(seeded.root)
+    basic = tmp_path / "basic.json"
+    tiny = {k: v for k, v in json.loads(seeded.config.read_text()).items() if k != "name"}
+    basic.write_text(json.dumps({**tiny, "model": {"arch": "basic"}}))
+    # enough steps at a high rate that best.pt is past the base (step 0 is a candidate of best.pt)
+    cfg = dataclasses.replace(AdaptConfig(), steps=4, eval_every=4, lr=1e-2, batch_size=4, eval_frames=4)
+    out = tmp_path / "o"
+    rep = eval_seeds.run_seeds(seeded.manifest, [0], [str(basic)], pairs=PAIRS, matchers=[], out_dir=out,
+                               adapt_cfg=cfg, adapt_seeds=[0, 1], progress=False)
+    assert [(r["method"], r["seeds"]) for r in rep.rows] == [
+        ("Basic-w0.125", "0"), ("Basic-w0.125+adapt", "0/a0,0/a1"),
+        ("Basic-w0.125+adapt (held-out block)", "0/a0,0/a1")]
+    adapted = [r for r in rep.per_seed if r["method"] == "Basic-w0.125+adapt"]
+    assert [r["adapt_seed"] for r in adapted] == [0, 1]
+    assert adapted[0]["mean_ssim"] != adapted[1]["mean_ssim"]  # two frame draws, two networks
+    assert sorted(p.name for p in out.iterdir() if p.is_dir()) == ["seed0-a0", "seed0-a1"]
+    assert "adaptation seeds 0, 1" in rep.markdown
+    one = evaluate.run_eval(seeded.manifest, checkpoints=[rep.runs[0][0] / "best.pt"], methods=["nets"],
+                            adapt_cfg=dataclasses.replace(cfg, seed=1), out_dir=tmp_path / "one", progress=False)
+    (mine,) = [r for r in eval_seeds.recording_rows(one, evaluate.load_test_set(
+        seeded.manifest, "test", (64, 32), 1, None, progress=False)) if r["method"] == "Basic-w0.125+adapt"]
+    assert mine["mean_ssim"] == adapted[1]["mean_ssim"]
+    per_seed_csv = read_csv(out / "table2_per_seed.csv")
+    assert [r["adapt_seed"] for r in per_seed_csv] == ["-", "0", "0", "1", "1"]
+
+    # the same networks given as a checkpoint: no training seed, the network's own row deterministic
+    rep2 = eval_seeds.run_adapt_seeds(seeded.manifest, [rep.runs[0][0] / "best.pt"], [0, 1], cfg, matchers=["SGBM"],
+                                      out_dir=tmp_path / "c", progress=False)
+    rows = {r["method"]: r for r in rep2.rows}
+    assert [r["method"] for r in rep2.rows][:1] == ["SGBM"]
+    assert rows["Basic-w0.125"]["seeds"] == "-" and rows["Basic-w0.125"]["mean_ssim_std"] == 0.0
+    assert rows["Basic-w0.125+adapt"]["seeds"] == "a0,a1"
+    by_seed = {r["adapt_seed"]: r["mean_ssim"] for r in rep2.per_seed if r["method"] == "Basic-w0.125+adapt"}
+    assert by_seed == {r["adapt_seed"]: r["mean_ssim"] for r in adapted}  # the same cached adaptations
+    assert sorted(p.name for p in (tmp_path / "c").iterdir() if p.is_dir()) == ["a0", "a1", "matchers"]
+

@@ -12,6 +12,14 @@ this reports every network's figures as mean and std over seeds. ``run_seeds(...
    (deterministic: one run is their figure). Every eval is the eval stage's cache entry, so a rerun with the
    same seeds trains nothing and measures nothing.
 
+Adaptation seeds (``--adapt --adapt-seeds 0,1,2``): an adapted network also depends on its adaptation's frame
+draw (``AdaptConfig.seed``), and on hard recordings more than on the training seed. With ``adapt_seeds`` every
+network is adapted once per adaptation seed (one eval each, the networks' own rows taken from the first: they do
+not depend on it), and an adapted row's mean and std are over every (training seed, adaptation seed) run; its
+seeds cell names each run as ``T/aA`` (training seed T, adaptation seed A). ``run_adapt_seeds`` does the same
+for given checkpoints (``siamdepth eval --checkpoint PT --adapt --adapt-seeds 0,1,2``), no training: the
+networks' own rows are then deterministic like the matchers' (seeds ``-``) and the runs are named ``aA``.
+
 Configurations: ``DEFAULT_CONFIGS`` (the demo's Siamese and Basic presets) or the given ones; a Siamese config
 brings its Basic counterpart (the same config with ``model.arch = "basic"``) unless one with the same cache
 key is listed. All must share one training size (one evaluation size).
@@ -23,13 +31,15 @@ pixel-pooled over its frames, each frame weighted by its number of valid ground-
 seeds: the mean and the sample standard deviation (``ddof=1``; empty for one seed); the matchers' std is 0.
 
 Files in ``out`` (``default_out``: ``outputs/eval-seeds`` for the default manifest, ``outputs/eval-<stem>-seeds``
-for any other; the single-run ``outputs/eval`` is left alone)::
+for any other; ``run_adapt_seeds``: ``outputs/eval-adapt-seeds``, ...; the single-run ``outputs/eval`` is left
+alone)::
 
     table2_seeds.csv     per method and recording: SEEDS_COLUMNS
     table2_per_seed.csv  per method, seed and recording: PER_SEED_COLUMNS
     table2_seeds.md      the printed table
     table2_seeds.png     per-seed mean SSIM and EPE as boxes over seeds (``plots.plot_over_seeds``)
-    seed<k>/, matchers/  each eval's own export (table2.md, frames_<method>.csv, qualitative.png, ...)
+    seed<k>/, matchers/  each eval's own export (table2.md, frames_<method>.csv, qualitative.png, ...);
+                         with adaptation seeds seed<k>-a<j>/ (``run_adapt_seeds``: a<j>/)
 """
 from __future__ import annotations
 
@@ -57,8 +67,8 @@ SEEDS_CSV, PER_SEED_CSV, SEEDS_MD, SEEDS_PNG = ("table2_seeds.csv", "table2_per_
                                                 "table2_seeds.png")
 SEEDS_COLUMNS = ("method", "recording", "seeds", "mean_ssim_mean", "mean_ssim_std", "epe_px_mean", "epe_px_std",
                  "bad1_pct_mean")
-PER_SEED_COLUMNS = ("method", "recording", "seed", "config", "mean_ssim", "epe_px", "bad1_pct", "frames",
-                    "checkpoint")
+PER_SEED_COLUMNS = ("method", "recording", "seed", "adapt_seed", "config", "mean_ssim", "epe_px", "bad1_pct",
+                    "frames", "checkpoint")
 MATCHERS_DIR = "matchers"
 NO_SEED = "-"  # the seed cell of a deterministic matcher
 WHAT = "a siamdepth eval --seeds output"
@@ -66,29 +76,47 @@ WHAT = "a siamdepth eval --seeds output"
 Log = Callable[[str], None]
 
 
-def parse_seeds(text: str) -> list[int]:
-    """``"0,1,2"`` -> ``[0, 1, 2]``: a comma list of distinct non-negative integers, else ``SiamdepthError``."""
+def parse_seeds(text: str, option: str = "--seeds") -> list[int]:
+    """``"0,1,2"`` -> ``[0, 1, 2]``: a comma list of distinct non-negative integers, else ``SiamdepthError``
+    naming ``option``."""
     parts = [p.strip() for p in str(text).split(",")]
     if not all(re.fullmatch(r"\d+", p) for p in parts):
-        raise SiamdepthError(f"--seeds {text!r}: expected a comma list of non-negative integers, e.g. 0,1,2")
+        raise SiamdepthError(f"{option} {text!r}: expected a comma list of non-negative integers, e.g. 0,1,2")
     seeds = [int(p) for p in parts]
     repeated = sorted({s for s in seeds if seeds.count(s) > 1})
     if repeated:
-        raise SiamdepthError(f"--seeds {text!r}: seed {repeated[0]} is given more than once")
+        raise SiamdepthError(f"{option} {text!r}: seed {repeated[0]} is given more than once")
     return seeds
 
 
-def default_out(manifest_path: str | Path) -> Path:
-    """Beside the single-run eval folder: ``outputs/eval-seeds``, ``outputs/eval-<manifest stem>-seeds``."""
+def default_out(manifest_path: str | Path, over: str = "seeds") -> Path:
+    """Beside the single-run eval folder: ``outputs/eval-seeds``, ``outputs/eval-<manifest stem>-seeds``
+    (``over="adapt-seeds"``, ``run_adapt_seeds``'s: ``outputs/eval-adapt-seeds``, ...)."""
     single = evaluate.default_out(manifest_path)
-    return single.with_name(f"{single.name}-seeds")
+    return single.with_name(f"{single.name}-{over}")
+
+
+def eval_folder(seed: int | str, adapt_seed: int | None) -> str:
+    """The folder of one eval in the output: ``seed<T>``, ``seed<T>-a<A>`` with an adaptation seed, ``a<A>`` for
+    given checkpoints (no training seed)."""
+    if seed == NO_SEED:
+        return f"a{adapt_seed}"
+    return f"seed{seed}" if adapt_seed is None else f"seed{seed}-a{adapt_seed}"
+
+
+def run_label(seed: int | str, adapt_seed: int | None) -> str:
+    """One run's name in a seeds cell: ``T``, ``T/aA`` with an adaptation seed, ``aA`` without a training seed,
+    ``-`` for a deterministic row."""
+    if adapt_seed is None:
+        return str(seed)
+    return f"a{adapt_seed}" if seed == NO_SEED else f"{seed}/a{adapt_seed}"
 
 
 def _owned(p: Path) -> bool:
     if p.is_symlink():
         return False
     if p.is_dir():
-        return p.name == MATCHERS_DIR or bool(re.fullmatch(r"seed\d+", p.name))
+        return p.name == MATCHERS_DIR or bool(re.fullmatch(r"seed\d+(-a\d+)?|a\d+", p.name))
     return p.is_file() and p.name in (SEEDS_CSV, PER_SEED_CSV, SEEDS_MD, SEEDS_PNG)
 
 
@@ -204,11 +232,12 @@ def summarise(per_seed: list[dict]) -> list[dict]:
         groups.setdefault((r["method"], r["recording"]), []).append(r)
     out = []
     for (method, recording), rows in groups.items():
-        seeded = rows[0]["seed"] != NO_SEED
+        runs = [r.get("run", str(r["seed"])) for r in rows]  # run_label; rows built by hand may carry only seed
+        seeded = runs[0] != NO_SEED
         (ms, ss), (me, se), (mb, _) = (_mean_std([r[k] for r in rows], seeded)
                                        for k in ("mean_ssim", "epe_px", "bad1_pct"))
         out.append({"method": method, "recording": recording,
-                    "seeds": ",".join(str(r["seed"]) for r in rows) if seeded else NO_SEED,
+                    "seeds": ",".join(runs) if seeded else NO_SEED,
                     "mean_ssim_mean": ms, "mean_ssim_std": ss, "epe_px_mean": me, "epe_px_std": se,
                     "bad1_pct_mean": mb})
     return out
@@ -223,12 +252,22 @@ def _pm(mean: float, std: float, digits: int, seeded: bool) -> str:
     return f"{m} ± {_num(std, digits)}" if m and seeded and math.isfinite(std) else m
 
 
-def format_markdown(rows: list[dict], seeds: list[int], configs: list[TrainConfig], split: str) -> str:
-    """The seeds table as markdown, with a header saying what it is."""
-    lines = [f"# Table 2 over training seeds {', '.join(map(str, seeds))} ({split} split, per recording)", "",
-             f"Configs: {', '.join(c.name for c in configs)}. Networks: mean ± sample std over seeds of each "
-             "seed's figure; matchers are deterministic (one run). Mean SSIM: both views pooled; EPE (px) and "
-             "bad-1 (%): left view, pixel-pooled, at the training resolution.", "",
+def describe_seeds(seeds: list[int] | None, adapt_seeds: list[int] | None) -> str:
+    """What a table is over: "training seeds 0, 1, 2", "... and adaptation seeds 0, 1", "adaptation seeds 0, 1"."""
+    parts = [f"training seeds {', '.join(map(str, seeds))}"] if seeds else []
+    if adapt_seeds:
+        parts.append(f"adaptation seeds {', '.join(map(str, adapt_seeds))}")
+    return " and ".join(parts)
+
+
+def format_markdown(rows: list[dict], over: str, networks: str, split: str) -> str:
+    """The seeds table as markdown, with a header saying what it is over (``describe_seeds``) and of which
+    networks (``networks``: the configs, or the checkpoints)."""
+    lines = [f"# Table 2 over {over} ({split} split, per recording)", "",
+             f"{networks}. Networks: mean ± sample std over the runs of each run's figure (the seeds column "
+             "names them: training seed T, T/aA with adaptation seed A); matchers are deterministic (one run). "
+             "Mean SSIM: both views pooled; EPE (px) and bad-1 (%): left view, pixel-pooled, at the training "
+             "resolution.", "",
              "| Method | Recording | Seeds | Mean SSIM | EPE (px) | bad-1 % |", "|---|---|---|---|---|---|"]
     for r in rows:
         seeded = r["seeds"] != NO_SEED
@@ -243,7 +282,8 @@ def _csv_rows(rows: list[dict]) -> list[dict]:
             for r in rows]
 
 
-def write_outputs(out: Path, rows: list[dict], per_seed: list[dict], markdown: str) -> None:
+def write_outputs(out: Path, rows: list[dict], per_seed: list[dict], markdown: str,
+                  over: str = "training seeds") -> None:
     """The four files of the module docstring, each written atomically, the seeds table last."""
     out.mkdir(parents=True, exist_ok=True)
     cache.write_csv_atomic(out / PER_SEED_CSV, _csv_rows(per_seed), PER_SEED_COLUMNS)
@@ -258,7 +298,7 @@ def write_outputs(out: Path, rows: list[dict], per_seed: list[dict], markdown: s
         if math.isfinite(r["epe_px"]):
             panels["EPE (px)"].setdefault(label, []).append(r["epe_px"])
     plots.plot_over_seeds(out / SEEDS_PNG, {k: v for k, v in panels.items() if v},
-                          title="Table 2 figures over training seeds (one dot per seed)")
+                          title=f"Table 2 figures over {over} (one dot per run)")
     cache.write_csv_atomic(out / SEEDS_CSV, _csv_rows(rows), SEEDS_COLUMNS)
 
 
@@ -268,16 +308,62 @@ def network_of(method: str, names: list[str]) -> int:
     return next(i for i, n in enumerate(names) if method == n or method.startswith(n + "+"))
 
 
+def score_networks(manifest_path: Path, ckpts: list[Path], config_names: list[str], names: list[str],
+                   seed: int | str, out: Path, test_set: list[evaluate.TestRecording], *, adapt_cfg=None,
+                   adapt_seeds: list[int] | None = None, fill: bool, refine: bool | int, common: dict
+                   ) -> tuple[list[dict], list[str]]:
+    """The per-seed rows of one set of networks (``ckpts``, Table 2 names ``names``; training seed ``seed`` or
+    ``NO_SEED``): one ``evaluate.run_eval`` of them, or one per adaptation seed (``adapt_seeds``, with
+    ``adapt_cfg``; the networks' own rows from the first), and the eval folders written."""
+    rows, folders = [], []
+    draws: list[int | None] = list(adapt_seeds) if adapt_seeds and adapt_cfg is not None else [None]
+    for k, a in enumerate(draws):
+        acfg = adapt_cfg if a is None else dataclasses.replace(adapt_cfg, seed=a)
+        folders.append(eval_folder(seed, a))
+        rep = evaluate.run_eval(manifest_path, checkpoints=ckpts, methods=["nets"], adapt_cfg=acfg,
+                                out_dir=out / folders[-1], fill=fill, refine=refine, **common)
+        for r in recording_rows(rep, test_set):
+            i = network_of(r["method"], names)
+            adapted = r["method"] != names[i]
+            if k > 0 and not adapted:  # a network's own rows do not depend on the adaptation seed
+                continue
+            rows.append({**r, "seed": seed, "adapt_seed": acfg.seed if adapted else NO_SEED,
+                         "run": run_label(seed, a if adapted else None), "config": config_names[i],
+                         "checkpoint": str(ckpts[i])})
+    return rows, folders
+
+
+def _matcher_rows(manifest_path: Path, matchers: Sequence[str], size, out: Path, test_set, common: dict
+                  ) -> list[dict]:
+    if not matchers:
+        return []
+    rep = evaluate.run_eval(manifest_path, methods=list(matchers), size=size, out_dir=out / MATCHERS_DIR, **common)
+    return [{**r, "seed": NO_SEED, "adapt_seed": NO_SEED, "run": NO_SEED, "config": "", "checkpoint": ""}
+            for r in recording_rows(rep, test_set)]
+
+
+def _finish(out: Path, per_seed: list[dict], folders: list[str], over: str, networks: str, split: str
+            ) -> tuple[list[dict], str]:
+    """Stale eval folders removed, the tables written (``write_outputs``): (summary rows, markdown)."""
+    for stale in (p for p in out.iterdir() if p.is_dir() and _owned(p) and p.name != MATCHERS_DIR
+                  and p.name not in folders):
+        shutil.rmtree(stale)
+    rows = summarise(per_seed)  # matchers first, as in Table 2
+    md = format_markdown(rows, over, networks, split)
+    write_outputs(out, rows, per_seed, md, over)
+    return rows, md
+
+
 def run_seeds(manifest_path: str | Path, seeds: list[int], configs: Sequence[str] = DEFAULT_CONFIGS, *,
               pairs: int = sample.DEFAULT_PAIRS, matchers: Sequence[str] = ("ELAS", "SGBM", "BM", "GT"),
               split: str = "test", max_frames: int | None = None, stride: int = 1, device=None,
-              batch_size: int = evaluate.NET_BATCH, adapt_cfg=None, size: tuple[int, int] | None = None,
-              out_dir: str | Path | None = None, missing_hint: str | None = None, progress: bool = True,
-              fill: bool = scoring.FILL_OCCLUSIONS, refine: bool | int = scoring.REFINE,
-              log: Log | None = None) -> SeedsReport:
-    """Train or reuse one run per seed and config, evaluate each seed's runs and the matchers, write the
-    tables (module doc). ``matchers``: the classical methods to score once ([] for none); ``size``: None or
-    the configs' training size."""
+              batch_size: int = evaluate.NET_BATCH, adapt_cfg=None, adapt_seeds: list[int] | None = None,
+              size: tuple[int, int] | None = None, out_dir: str | Path | None = None,
+              missing_hint: str | None = None, progress: bool = True, fill: bool = scoring.FILL_OCCLUSIONS,
+              refine: bool | int = scoring.REFINE, log: Log | None = None) -> SeedsReport:
+    """Train or reuse one run per seed and config, evaluate each seed's runs (adapted once per ``adapt_seeds``
+    with ``adapt_cfg``) and the matchers, write the tables (module doc). ``matchers``: the classical methods to
+    score once ([] for none); ``size``: None or the configs' training size."""
     log = log or (lambda s: None)
     manifest_path = Path(manifest_path)
     out = Path(out_dir) if out_dir is not None else default_out(manifest_path)
@@ -292,44 +378,82 @@ def run_seeds(manifest_path: str | Path, seeds: list[int], configs: Sequence[str
                   progress=progress, log=log)  # the matchers' eval does not depend on ``fill``, ``refine``
     names = eval_methods.unique_names([eval_methods.network_name(c.to_dict()) for c in cfgs])
     test_set = evaluate.load_test_set(manifest_path, split, size, stride, max_frames, progress=False)
-    per_seed: list[dict] = []
-    if matchers:
-        rep = evaluate.run_eval(manifest_path, methods=list(matchers), size=size, out_dir=out / MATCHERS_DIR,
-                                **common)
-        per_seed += [{**r, "seed": NO_SEED, "config": "", "checkpoint": ""} for r in recording_rows(rep, test_set)]
+    per_seed = _matcher_rows(manifest_path, matchers, size, out, test_set, common)
+    folders: list[str] = []
     for seed in seeds:
         log(f"== eval seed {seed}: {', '.join(str(r) for r in runs[seed])}")
-        ckpts = [r / "best.pt" for r in runs[seed]]
-        rep = evaluate.run_eval(manifest_path, checkpoints=ckpts, methods=["nets"], adapt_cfg=adapt_cfg,
-                                out_dir=out / f"seed{seed}", fill=fill, refine=refine,
-                                **common)
-        for r in recording_rows(rep, test_set):
-            i = network_of(r["method"], names)
-            per_seed.append({**r, "seed": seed, "config": cfgs[i].name, "checkpoint": str(ckpts[i])})
-    for stale in (p for p in out.glob("seed*") if _owned(p) and p.is_dir() and int(p.name[4:]) not in seeds):
-        shutil.rmtree(stale)
-    rows = summarise(per_seed)  # matchers first, as in Table 2
-    md = format_markdown(rows, seeds, cfgs, split)
-    write_outputs(out, rows, per_seed, md)
+        rows, written = score_networks(manifest_path, [r / "best.pt" for r in runs[seed]], [c.name for c in cfgs],
+                                       names, seed, out, test_set, adapt_cfg=adapt_cfg, adapt_seeds=adapt_seeds,
+                                       fill=fill, refine=refine, common=common)
+        per_seed += rows
+        folders += written
+    over = describe_seeds(seeds, adapt_seeds if adapt_cfg is not None else None)
+    rows, md = _finish(out, per_seed, folders, over, f"Configs: {', '.join(c.name for c in cfgs)}", split)
     return SeedsReport(out, rows, per_seed, md, runs)
 
 
-def run_cli(manifest_path: Path | None, seeds: str, configs: Sequence[str], pairs: int | None,
-            checkpoints: Sequence[Path], *, methods: list[str], **kw) -> SeedsReport:
-    """``siamdepth eval --seeds``: its options checked (a bad one is one ``SiamdepthError`` line before any
-    work), then ``run_seeds`` on the default manifest unless one is given; ``kw``: ``run_seeds``'s settings."""
+def run_adapt_seeds(manifest_path: str | Path, checkpoints: Sequence[str | Path], adapt_seeds: list[int],
+                    adapt_cfg, *, matchers: Sequence[str] = ("ELAS", "SGBM", "BM", "GT"), split: str = "test",
+                    max_frames: int | None = None, stride: int = 1, device=None,
+                    batch_size: int = evaluate.NET_BATCH, size: tuple[int, int] | None = None,
+                    out_dir: str | Path | None = None, progress: bool = True,
+                    fill: bool = scoring.FILL_OCCLUSIONS, refine: bool | int = scoring.REFINE,
+                    log: Log | None = None) -> SeedsReport:
+    """Given networks, each adapted once per adaptation seed: the networks' own rows and the matchers once, the
+    adapted rows as mean and std over ``adapt_seeds`` (module doc). Nothing is trained."""
+    import torch
+
+    log = log or (lambda s: None)
+    manifest_path = Path(manifest_path)
+    out = Path(out_dir) if out_dir is not None else default_out(manifest_path, "adapt-seeds")
+    cache.check_replaceable(out, _owned, WHAT)
+    ckpts = [Path(c) for c in checkpoints]
+    nets = eval_methods.load_networks(ckpts, torch.device("cpu"))  # a bad checkpoint: one line, no work
+    size = eval_methods.resolve_size(nets, size)
+    common = dict(split=split, max_frames=max_frames, stride=stride, device=device, batch_size=batch_size,
+                  progress=progress, log=log)
+    test_set = evaluate.load_test_set(manifest_path, split, size, stride, max_frames, progress=False)
+    per_seed = _matcher_rows(manifest_path, matchers, size, out, test_set, common)
+    rows, folders = score_networks(manifest_path, ckpts, [n.config.get("name", "") for n in nets],
+                                   [n.name for n in nets], NO_SEED, out, test_set, adapt_cfg=adapt_cfg,
+                                   adapt_seeds=adapt_seeds, fill=fill, refine=refine, common=common)
+    per_seed += rows
+    rows, md = _finish(out, per_seed, folders, describe_seeds(None, adapt_seeds),
+                       f"Networks: {', '.join(map(str, ckpts))}", split)
+    return SeedsReport(out, rows, per_seed, md, {})
+
+
+def run_cli(manifest_path: Path | None, seeds: str | None, configs: Sequence[str], pairs: int | None,
+            checkpoints: Sequence[Path], *, methods: list[str], adapt_seeds: str | None = None,
+            **kw) -> SeedsReport:
+    """``siamdepth eval --seeds`` / ``--adapt-seeds``: the options checked (a bad one is one ``SiamdepthError``
+    line before any work), then ``run_seeds`` (training seeds) or ``run_adapt_seeds`` (given checkpoints, no
+    ``--seeds``) on the default manifest unless one is given; ``kw``: their settings."""
     from pipeline.io.manifest import DEFAULT_MANIFEST
 
-    seed_list = parse_seeds(seeds)
+    seed_list = parse_seeds(seeds) if seeds is not None else None
+    adapt_list = parse_seeds(adapt_seeds, "--adapt-seeds") if adapt_seeds is not None else None
+    if adapt_list is not None and kw.get("adapt_cfg") is None:
+        raise SiamdepthError("--adapt-seeds goes with --adapt (the adaptations it repeats)")
+    if "nets" not in methods:
+        raise SiamdepthError(f"{'--seeds' if seed_list is not None else '--adapt-seeds'} scores networks: "
+                             "--methods must include nets")
+    matchers = [m for m in methods if m != "nets"]
+    if seed_list is None:
+        if configs or pairs:
+            raise SiamdepthError("--config and --pairs go with --seeds (the runs it trains)")
+        if not checkpoints:
+            raise SiamdepthError("--adapt-seeds without --seeds adapts given networks: name them with --checkpoint")
+        return run_adapt_seeds(manifest_path or DEFAULT_MANIFEST, checkpoints, adapt_list, kw.pop("adapt_cfg"),
+                               matchers=matchers, **kw)
     if checkpoints:
         raise SiamdepthError("--seeds trains the runs it evaluates; leave out --checkpoint")
-    if "nets" not in methods:
-        raise SiamdepthError("--seeds scores trained networks: --methods must include nets")
     hint = None if manifest_path else "run `make synth` first to generate the synthetic recordings"
     return run_seeds(manifest_path or DEFAULT_MANIFEST, seed_list, configs or DEFAULT_CONFIGS,
-                     pairs=pairs or sample.DEFAULT_PAIRS, matchers=[m for m in methods if m != "nets"],
+                     pairs=pairs or sample.DEFAULT_PAIRS, matchers=matchers, adapt_seeds=adapt_list,
                      missing_hint=hint, **kw)
 
 
-__all__ = ["run_cli", "network_of", "run_seeds", "parse_seeds", "resolve_configs", "default_out", "summarise", "recording_rows",
-           "recording_figures", "SeedsReport", "DEFAULT_CONFIGS", "SEEDS_COLUMNS", "PER_SEED_COLUMNS"]
+__all__ = ["run_cli", "network_of", "run_seeds", "run_adapt_seeds", "score_networks", "parse_seeds",
+           "resolve_configs", "default_out", "summarise", "recording_rows", "recording_figures", "run_label",
+           "eval_folder", "describe_seeds", "SeedsReport", "DEFAULT_CONFIGS", "SEEDS_COLUMNS", "PER_SEED_COLUMNS"]
