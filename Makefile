@@ -36,7 +36,7 @@ ADAPT_STEPS ?=
 ADAPT_OPT = $(if $(ADAPT),--adapt $(if $(ADAPT_STEPS),--adapt-steps $(ADAPT_STEPS)))
 # ADAPT_SEEDS=0,1,2 with ADAPT=1 (eval, eval-seeds): each network adapted once per seed, mean and std over them
 ADAPT_SEEDS ?=
-ADAPT_SEEDS_OPT = $(if $(and $(ADAPT),$(ADAPT_SEEDS)),--adapt-seeds $(ADAPT_SEEDS))
+ADAPT_SEEDS_OPT = $(if $(ADAPT_SEEDS),--adapt-seeds $(ADAPT_SEEDS))
 # REFINE_CALLS=N: the refinement's solver calls for the networks' maps (infer, eval; default 6, fewer = faster)
 REFINE_CALLS ?=
 REFINE_OPT = $(if $(REFINE_CALLS),--refine-calls $(REFINE_CALLS))

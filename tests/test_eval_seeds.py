@@ -77,6 +77,16 @@ def test_adapt_seeds_options_that_do_not_go_together(run_cli, tmp_path, isolated
     assert not (isolated_cache / "adapt").exists()
 
 
+def test_a_users_own_numbered_folder_is_not_taken_for_an_eval(tmp_path):
+    mine, ours = tmp_path / "a1", tmp_path / "a2"
+    mine.mkdir()
+    ours.mkdir()
+    (ours / evaluate.EVAL_JSON).write_text("{}")
+    assert not eval_seeds._owned(mine) and eval_seeds._owned(ours)
+    with pytest.raises(SiamdepthError, match="a1"):
+        cache.check_replaceable(tmp_path, eval_seeds._owned, eval_seeds.WHAT)
+
+
 def test_runs_are_named_by_their_training_and_adaptation_seeds():
     assert [eval_seeds.run_label(*a) for a in ((2, None), (2, 1), ("-", 3))] == ["2", "2/a1", "a3"]
     assert [eval_seeds.eval_folder(*a) for a in ((2, None), (2, 1), ("-", 3))] == ["seed2", "seed2-a1", "a3"]
@@ -193,6 +203,7 @@ def test_the_tables_their_columns_and_the_matchers_once(seeded):
     assert len({p for ps in runs.values() for p in ps}) == 4  # two configs x two seeds, each its own run
     assert (out / "table2_seeds.png").stat().st_size > 0 and (out / "seed0" / "table2.csv").is_file()
     assert (out / "table2_seeds.md").read_text() == seeded.report.markdown
+    assert "over training seeds 0, 1 (" in seeded.report.markdown and "T/aA" not in seeded.report.markdown
 
 
 @pytest.mark.slow
@@ -309,6 +320,8 @@ def test_adapt_seeds_repeat_the_adaptations_and_only_them(seeded, tmp_path):
     assert [r["adapt_seed"] for r in per_seed_csv] == ["-", "0", "0", "1", "1"]
 
     # the same networks given as a checkpoint: no training seed, the network's own row deterministic
+    with pytest.raises(ValueError, match="adaptation seed"):
+        eval_seeds.run_adapt_seeds(seeded.manifest, [rep.runs[0][0] / "best.pt"], [], cfg, out_dir=tmp_path / "x")
     rep2 = eval_seeds.run_adapt_seeds(seeded.manifest, [rep.runs[0][0] / "best.pt"], [0, 1], cfg, matchers=["SGBM"],
                                       out_dir=tmp_path / "c", progress=False)
     rows = {r["method"]: r for r in rep2.rows}

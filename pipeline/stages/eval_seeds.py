@@ -1,4 +1,4 @@
-"""``siamdepth eval --seeds 0,1,2``: Table 2 over training seeds, per test recording.
+"""``siamdepth eval --seeds 0,1,2`` (and ``--adapt --adapt-seeds``): Table 2 over seeds, per test recording.
 
 One seed's Table 2 cannot say whether Siamese beats Basic when seeds spread as wide as the gap between them;
 this reports every network's figures as mean and std over seeds. ``run_seeds(...) -> SeedsReport``:
@@ -67,11 +67,11 @@ SEEDS_CSV, PER_SEED_CSV, SEEDS_MD, SEEDS_PNG = ("table2_seeds.csv", "table2_per_
                                                 "table2_seeds.png")
 SEEDS_COLUMNS = ("method", "recording", "seeds", "mean_ssim_mean", "mean_ssim_std", "epe_px_mean", "epe_px_std",
                  "bad1_pct_mean")
-PER_SEED_COLUMNS = ("method", "recording", "seed", "adapt_seed", "config", "mean_ssim", "epe_px", "bad1_pct",
-                    "frames", "checkpoint")
+PER_SEED_COLUMNS = ("method", "recording", "seed", "config", "mean_ssim", "epe_px", "bad1_pct", "frames",
+                    "checkpoint", "adapt_seed")
 MATCHERS_DIR = "matchers"
-NO_SEED = "-"  # the seed cell of a deterministic matcher
-WHAT = "a siamdepth eval --seeds output"
+NO_SEED = "-"  # the seed cell of a deterministic row: a matcher's, or given networks' own
+WHAT = "a siamdepth eval --seeds / --adapt-seeds output"
 
 Log = Callable[[str], None]
 
@@ -115,8 +115,9 @@ def run_label(seed: int | str, adapt_seed: int | None) -> str:
 def _owned(p: Path) -> bool:
     if p.is_symlink():
         return False
-    if p.is_dir():
-        return p.name == MATCHERS_DIR or bool(re.fullmatch(r"seed\d+(-a\d+)?|a\d+", p.name))
+    if p.is_dir():  # an "a<k>" folder only with an eval's export in it: a user's own a1/ is not ours
+        return (p.name == MATCHERS_DIR or bool(re.fullmatch(r"seed\d+(-a\d+)?", p.name))
+                or (bool(re.fullmatch(r"a\d+", p.name)) and (p / evaluate.EVAL_JSON).is_file()))
     return p.is_file() and p.name in (SEEDS_CSV, PER_SEED_CSV, SEEDS_MD, SEEDS_PNG)
 
 
@@ -147,7 +148,8 @@ def resolve_configs(names: Sequence[str]) -> list[TrainConfig]:
 
 @dataclass
 class SeedsReport:
-    """A finished ``run_seeds``: the output folder, both tables' rows (floats) and the printed markdown."""
+    """A finished ``run_seeds`` / ``run_adapt_seeds``: the output folder, both tables' rows (floats), the printed
+    markdown and the training runs (seed -> run folders; empty for given checkpoints)."""
 
     out_dir: Path
     rows: list[dict]
@@ -260,14 +262,15 @@ def describe_seeds(seeds: list[int] | None, adapt_seeds: list[int] | None) -> st
     return " and ".join(parts)
 
 
-def format_markdown(rows: list[dict], over: str, networks: str, split: str) -> str:
-    """The seeds table as markdown, with a header saying what it is over (``describe_seeds``) and of which
-    networks (``networks``: the configs, or the checkpoints)."""
+def format_markdown(rows: list[dict], over: str, networks: str, split: str, runs: str | None = None) -> str:
+    """The seeds table as markdown, with a header saying what it is over (``describe_seeds``), of which
+    networks (``networks``: the configs, or the checkpoints) and, with adaptation seeds, how the seeds column
+    names the runs (``runs``)."""
+    spread = (f"mean ± sample std over the runs of each run's figure ({runs})" if runs
+              else "mean ± sample std over seeds of each seed's figure")
     lines = [f"# Table 2 over {over} ({split} split, per recording)", "",
-             f"{networks}. Networks: mean ± sample std over the runs of each run's figure (the seeds column "
-             "names them: training seed T, T/aA with adaptation seed A); matchers are deterministic (one run). "
-             "Mean SSIM: both views pooled; EPE (px) and bad-1 (%): left view, pixel-pooled, at the training "
-             "resolution.", "",
+             f"{networks}. Networks: {spread}; matchers are deterministic (one run). Mean SSIM: both views "
+             "pooled; EPE (px) and bad-1 (%): left view, pixel-pooled, at the training resolution.", "",
              "| Method | Recording | Seeds | Mean SSIM | EPE (px) | bad-1 % |", "|---|---|---|---|---|---|"]
     for r in rows:
         seeded = r["seeds"] != NO_SEED
@@ -283,7 +286,7 @@ def _csv_rows(rows: list[dict]) -> list[dict]:
 
 
 def write_outputs(out: Path, rows: list[dict], per_seed: list[dict], markdown: str,
-                  over: str = "training seeds") -> None:
+                  over: str | None = None) -> None:
     """The four files of the module docstring, each written atomically, the seeds table last."""
     out.mkdir(parents=True, exist_ok=True)
     cache.write_csv_atomic(out / PER_SEED_CSV, _csv_rows(per_seed), PER_SEED_COLUMNS)
@@ -298,7 +301,8 @@ def write_outputs(out: Path, rows: list[dict], per_seed: list[dict], markdown: s
         if math.isfinite(r["epe_px"]):
             panels["EPE (px)"].setdefault(label, []).append(r["epe_px"])
     plots.plot_over_seeds(out / SEEDS_PNG, {k: v for k, v in panels.items() if v},
-                          title=f"Table 2 figures over {over} (one dot per run)")
+                          title=f"Table 2 figures over {over} (one dot per run)" if over else
+                          "Table 2 figures over training seeds (one dot per seed)")
     cache.write_csv_atomic(out / SEEDS_CSV, _csv_rows(rows), SEEDS_COLUMNS)
 
 
@@ -342,15 +346,16 @@ def _matcher_rows(manifest_path: Path, matchers: Sequence[str], size, out: Path,
             for r in recording_rows(rep, test_set)]
 
 
-def _finish(out: Path, per_seed: list[dict], folders: list[str], over: str, networks: str, split: str
-            ) -> tuple[list[dict], str]:
-    """Stale eval folders removed, the tables written (``write_outputs``): (summary rows, markdown)."""
+def _finish(out: Path, per_seed: list[dict], folders: list[str], over: str, networks: str, split: str,
+            runs: str | None = None) -> tuple[list[dict], str]:
+    """Stale eval folders removed, the tables written (``write_outputs``; ``runs``: how the seeds column names
+    adaptation runs, None without adaptation seeds): (summary rows, markdown)."""
     for stale in (p for p in out.iterdir() if p.is_dir() and _owned(p) and p.name != MATCHERS_DIR
                   and p.name not in folders):
         shutil.rmtree(stale)
     rows = summarise(per_seed)  # matchers first, as in Table 2
-    md = format_markdown(rows, over, networks, split)
-    write_outputs(out, rows, per_seed, md, over)
+    md = format_markdown(rows, over, networks, split, runs)
+    write_outputs(out, rows, per_seed, md, over if runs else None)
     return rows, md
 
 
@@ -387,8 +392,10 @@ def run_seeds(manifest_path: str | Path, seeds: list[int], configs: Sequence[str
                                        fill=fill, refine=refine, common=common)
         per_seed += rows
         folders += written
-    over = describe_seeds(seeds, adapt_seeds if adapt_cfg is not None else None)
-    rows, md = _finish(out, per_seed, folders, over, f"Configs: {', '.join(c.name for c in cfgs)}", split)
+    varied = adapt_seeds if adapt_cfg is not None and adapt_seeds else None
+    rows, md = _finish(out, per_seed, folders, describe_seeds(seeds, varied),
+                       f"Configs: {', '.join(c.name for c in cfgs)}", split,
+                       "T: training seed, T/aA: adapted with adaptation seed A" if varied else None)
     return SeedsReport(out, rows, per_seed, md, runs)
 
 
@@ -403,6 +410,8 @@ def run_adapt_seeds(manifest_path: str | Path, checkpoints: Sequence[str | Path]
     adapted rows as mean and std over ``adapt_seeds`` (module doc). Nothing is trained."""
     import torch
 
+    if adapt_cfg is None or not adapt_seeds:
+        raise ValueError("run_adapt_seeds needs an adapt_cfg and at least one adaptation seed")
     log = log or (lambda s: None)
     manifest_path = Path(manifest_path)
     out = Path(out_dir) if out_dir is not None else default_out(manifest_path, "adapt-seeds")
@@ -419,7 +428,8 @@ def run_adapt_seeds(manifest_path: str | Path, checkpoints: Sequence[str | Path]
                                    adapt_seeds=adapt_seeds, fill=fill, refine=refine, common=common)
     per_seed += rows
     rows, md = _finish(out, per_seed, folders, describe_seeds(None, adapt_seeds),
-                       f"Networks: {', '.join(map(str, ckpts))}", split)
+                       f"Networks: {', '.join(map(str, ckpts))}", split,
+                       "aA: adapted with adaptation seed A; the networks' own rows, like the matchers', are one run")
     return SeedsReport(out, rows, per_seed, md, {})
 
 
