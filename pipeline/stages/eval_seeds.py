@@ -428,7 +428,7 @@ def run_adapt_seeds(manifest_path: str | Path, checkpoints: Sequence[str | Path]
                                    adapt_seeds=adapt_seeds, fill=fill, refine=refine, common=common)
     per_seed += rows
     rows, md = _finish(out, per_seed, folders, describe_seeds(None, adapt_seeds),
-                       f"Networks: {', '.join(map(str, ckpts))}", split,
+                       f"Checkpoints: {', '.join(map(str, ckpts))}", split,
                        "aA: adapted with adaptation seed A; the networks' own rows, like the matchers', are one run")
     return SeedsReport(out, rows, per_seed, md, {})
 
