@@ -317,10 +317,10 @@ def score_networks(manifest_path: Path, ckpts: list[Path], config_names: list[st
                    adapt_seeds: list[int] | None = None, fill: bool, refine: bool | int, common: dict
                    ) -> tuple[list[dict], list[str]]:
     """The per-seed rows of one set of networks (``ckpts``, Table 2 names ``names``; training seed ``seed`` or
-    ``NO_SEED``): one ``evaluate.run_eval`` of them, or one per adaptation seed (``adapt_seeds``, with
+    ``NO_SEED``): one ``evaluate.run_eval`` of them, or one per adaptation seed (``adapt_seeds``, which needs
     ``adapt_cfg``; the networks' own rows from the first), and the eval folders written."""
     rows, folders = [], []
-    draws: list[int | None] = list(adapt_seeds) if adapt_seeds and adapt_cfg is not None else [None]
+    draws: list[int | None] = list(adapt_seeds) if adapt_seeds else [None]
     for k, a in enumerate(draws):
         acfg = adapt_cfg if a is None else dataclasses.replace(adapt_cfg, seed=a)
         folders.append(eval_folder(seed, a))
@@ -369,6 +369,8 @@ def run_seeds(manifest_path: str | Path, seeds: list[int], configs: Sequence[str
     """Train or reuse one run per seed and config, evaluate each seed's runs (adapted once per ``adapt_seeds``
     with ``adapt_cfg``) and the matchers, write the tables (module doc). ``matchers``: the classical methods to
     score once ([] for none); ``size``: None or the configs' training size."""
+    if adapt_seeds and adapt_cfg is None:
+        raise ValueError("adapt_seeds needs an adapt_cfg (the adaptation they repeat)")
     log = log or (lambda s: None)
     manifest_path = Path(manifest_path)
     out = Path(out_dir) if out_dir is not None else default_out(manifest_path)
@@ -392,10 +394,9 @@ def run_seeds(manifest_path: str | Path, seeds: list[int], configs: Sequence[str
                                        fill=fill, refine=refine, common=common)
         per_seed += rows
         folders += written
-    varied = adapt_seeds if adapt_cfg is not None and adapt_seeds else None
-    rows, md = _finish(out, per_seed, folders, describe_seeds(seeds, varied),
+    rows, md = _finish(out, per_seed, folders, describe_seeds(seeds, adapt_seeds),
                        f"Configs: {', '.join(c.name for c in cfgs)}", split,
-                       "T: training seed, T/aA: adapted with adaptation seed A" if varied else None)
+                       "T: training seed, T/aA: adapted with adaptation seed A" if adapt_seeds else None)
     return SeedsReport(out, rows, per_seed, md, runs)
 
 
