@@ -44,7 +44,7 @@ REFINE_OPT = $(if $(REFINE_CALLS),--refine-calls $(REFINE_CALLS))
 ENGINE ?=
 ENGINE_OPT = $(if $(ENGINE),--engine $(ENGINE))
 
-.PHONY: setup synth dataset train infer eval eval-seeds demo calibrate test test-fast lint bench clean
+.PHONY: setup synth dataset train infer eval eval-seeds eval-middlebury demo calibrate test test-fast lint bench clean
 SPLIT ?=
 
 setup: $(STAMP)
@@ -91,6 +91,12 @@ SEEDS ?= 0,1,2
 eval-seeds: $(STAMP) $(NEEDS_SYNTH)
 	$(SD) eval $(MANIFEST_OPT) --split test --seeds $(SEEDS) --config $(CONFIG) --pairs $(PAIRS) $(ADAPT_OPT) \
 	  $(ADAPT_SEEDS_OPT) $(REFINE_OPT)
+
+# the networks (CHECKPOINT, default the latest runs), each adapted to it, and the matchers on a real stereo clip
+# unlike the training scenes (`siamdepth middlebury` writes it and prints its manifest; README "A real scene")
+eval-middlebury: $(STAMP)
+	m="$$($(SD) middlebury)" && $(SD) eval --manifest "$${m##*$$'\n'}" --split test $(foreach c,$(CHECKPOINT),--checkpoint $(c)) \
+	  --adapt $(if $(ADAPT_STEPS),--adapt-steps $(ADAPT_STEPS)) $(ADAPT_SEEDS_OPT) $(REFINE_OPT)
 
 # a stereo calibration from a checkerboard recording: VIDEO (+ LAYOUT, RIGHT) or LEFT + RIGHT image folders/globs;
 # writes CALIB (default calib.yaml) with calibration_report.json and calibration_preview.png beside it

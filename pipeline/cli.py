@@ -116,6 +116,28 @@ def synth(out: Path | None, use_default: bool, recordings: int | None, frames: i
     click.echo(str(path))
 
 
+# --- middlebury ---------------------------------------------------------------------------------
+@cli.command()
+@click.option("--out", type=click.Path(path_type=Path), default=None,
+              help="Folder to write the clip and its manifest (middlebury.toml) into [default: data/middlebury].")
+@click.option("--frames", type=click.IntRange(1, 1000), default=None, help="Frames of the clip [default: 60].")
+def middlebury(out: Path | None, frames: int | None) -> None:
+    """Write a real stereo clip unlike the training scenes, with ground truth.
+
+    The clip pans over the Middlebury 2014 Motorcycle pair that scikit-image ships (640x320 crops of both
+    views at one offset, so each frame's ground truth is the pair's): a rectified image-folder recording
+    (left/, right/, gt_disparity.npz) listed as a test recording in OUT/middlebury.toml. Measure the networks,
+    their adaptation and the matchers on it with
+    `siamdepth eval --manifest data/middlebury/middlebury.toml --adapt` (`make eval-middlebury`).
+    """
+    from pipeline import middlebury as mb
+
+    path, made = mb.generate(out or mb.DEFAULT_OUT, frames or mb.FRAMES)
+    if not made:
+        click.echo(f"clip already complete in {path.parent}; nothing to do")
+    click.echo(str(path))
+
+
 # --- rectify ----------------------------------------------------------------------------------
 @cli.command()
 @click.argument("video", type=click.Path(path_type=Path))

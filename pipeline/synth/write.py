@@ -19,7 +19,6 @@ import io
 import json
 import os
 import shutil
-import uuid
 import zipfile
 from dataclasses import asdict
 from pathlib import Path
@@ -64,7 +63,7 @@ def recording_stage(cfg: SynthConfig, spec: RecordingSpec) -> cache.Stage:
 _CRF = 18  # H.264 quality of recordings without phenomena (nearly lossless)
 
 
-def _save_npz(path: Path, arrays: dict) -> None:
+def save_npz(path: Path, arrays: dict) -> None:
     """``np.savez_compressed`` layout with fixed zip timestamps (byte-identical for identical arrays); deflate
     level 6: on the disparity maps about a fifth smaller than level 3 for twice its CPU time (about 1 s more
     per 300-frame recording; figures in docs/synthetic.md)."""
@@ -118,7 +117,7 @@ def write_recording(cfg: SynthConfig, spec: RecordingSpec, folder: Path, on_fram
     finally:
         for wr in writers:
             wr.close()
-    _save_npz(folder / "gt_disparity.npz", {**gt, "scale": np.array(GT_SCALE, np.int32)})
+    save_npz(folder / "gt_disparity.npz", {**gt, "scale": np.array(GT_SCALE, np.int32)})
     info = {
         "key": recording_stage(cfg, spec).key, "version": VERSION, "id": spec.id, "split": spec.split,
         "layout": spec.layout, "files": spec.videos + ["calib.yaml", "gt_disparity.npz"],
@@ -229,8 +228,8 @@ def generate(cfg: SynthConfig, out: str | Path, progress: bool = True, jobs: int
                 _render_parallel(cfg, todo, min(jobs, len(todo)), bar, lambda spec: _export(cfg, spec, out))
         finally:
             bar.close()
-        _write_atomic(out / MANIFEST_NAME, manifest_text(cfg))
-        _write_atomic(out / DONE_NAME, json.dumps(_set_record(cfg), indent=1, sort_keys=True) + "\n")
+        cache.write_text_atomic(out / MANIFEST_NAME, manifest_text(cfg))
+        cache.write_text_atomic(out / DONE_NAME, json.dumps(_set_record(cfg), indent=1, sort_keys=True) + "\n")
     return out / MANIFEST_NAME, True
 
 
@@ -268,7 +267,3 @@ def _render_parallel(cfg: SynthConfig, todo: list, jobs: int, bar, on_done) -> N
             raise
 
 
-def _write_atomic(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}.tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
