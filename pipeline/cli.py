@@ -451,6 +451,9 @@ def adapt(video, right, layout, calib_path, rectified, manifest_path, split, che
               help="Output folder (replaced atomically; never one holding other files) [default: outputs/eval "
                    "for the default manifest, outputs/eval-<manifest stem> for any other; --seeds: that + -seeds; "
                    "--adapt-seeds without --seeds: that + -adapt-seeds].")
+@click.option("--latest", "use_latest", is_flag=True,
+              help="The latest Basic and Siamese training runs' best.pt as the checkpoints (instead of "
+                   "--checkpoint).")
 @click.option("--adapt", "adapt_flag", is_flag=True,
               help="Add per network a '+adapt' row (each test recording adapted to itself, `siamdepth adapt`) and "
                    "a '+adapt (held-out block)' row (adapted without its last quarter, measured on it).")
@@ -469,7 +472,7 @@ def adapt(video, right, layout, calib_path, rectified, manifest_path, split, che
 @REFINE_CALLS
 def eval_cmd(manifest_path: Path | None, split: str, checkpoints: tuple[Path, ...], methods: str,
              max_frames: int | None, stride: int, size: tuple[int, int] | None, device: str | None,
-             batch_size: int, out_dir: Path | None, adapt_flag: bool, adapt_steps: int | None,
+             batch_size: int, out_dir: Path | None, use_latest: bool, adapt_flag: bool, adapt_steps: int | None,
              seeds: str | None, configs: tuple[str, ...], pairs: int | None, adapt_seeds: str | None,
              adapt_proxy: str | None, fill_occlusions: bool, refine: bool, refine_calls: int | None) -> None:
     """The paper's Table 2 on held-out recordings: networks vs ELAS / SGBM / BM.
@@ -488,6 +491,12 @@ def eval_cmd(manifest_path: Path | None, split: str, checkpoints: tuple[Path, ..
     from pipeline.io.manifest import DEFAULT_MANIFEST
     from pipeline.stages import eval_methods, eval_seeds, evaluate
 
+    if use_latest:
+        if checkpoints or seeds is not None:
+            raise click.UsageError("--latest picks the checkpoints: drop --checkpoint and --seeds")
+        from pipeline.stages.infer import latest_checkpoints
+
+        checkpoints = tuple(latest_checkpoints())
     kw = dict(split=split, methods=eval_methods.parse_methods(methods), max_frames=max_frames, stride=stride,
               size=size, out_dir=out_dir, device=device, batch_size=batch_size, log=lambda s: click.echo(s, err=True),
               adapt_cfg=adapt_config(adapt_steps, proxy=adapt_proxy) if adapt_flag else None, fill=fill_occlusions,

@@ -567,6 +567,24 @@ def test_default_checkpoint_is_the_latest_siamese_run(data, tmp_path, run_cli, i
     assert r.exit_code == 0 and f"checkpoint: {data['ckpt']}: siamese" in r.output, r.output
 
 
+def test_latest_checkpoints_are_basic_then_siamese_and_eval_latest_takes_them(data, tmp_path, run_cli,
+                                                                                isolated_cache):
+    from pipeline.stages.infer import latest_checkpoints
+
+    with pytest.raises(SiamdepthError, match="no trained model found"):
+        latest_checkpoints()
+    s = fake_train_run(isolated_cache, "siamkey", data["ckpt"], arch="siamese")
+    assert latest_checkpoints() == [s / "best.pt"]  # the one there is
+    basic = write_ckpt(tmp_path / "basic.pt", StereoNet(StereoNetConfig(arch="basic", width=0.125)).eval())
+    b = fake_train_run(isolated_cache, "basickey", basic, arch="basic")
+    assert latest_checkpoints() == [b / "best.pt", s / "best.pt"]
+    r = run_cli("eval", "--latest", "--checkpoint", str(data["ckpt"]))
+    assert r.exit_code == 1 and "--latest picks the checkpoints" in one_error_line(r.output)
+    fake_train_run(isolated_cache, "collapsedkey", data["ckpt"], arch="basic", collapsed=True)
+    with pytest.raises(SiamdepthError, match="collapsed"):
+        latest_checkpoints()
+
+
 def test_refuses_foreign_output_folder(data, tmp_path, run_cli):
     out = tmp_path / "mine"
     out.mkdir()

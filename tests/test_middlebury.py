@@ -3,15 +3,19 @@ from __future__ import annotations
 
 import csv
 import json
+from dataclasses import asdict
 
 import numpy as np
 import pytest
 import torch
 
 from models.ssim import ssim
+from models.stereo import StereoNet, StereoNetConfig
 from models.warp import reconstruct_left, reconstruct_right
 from pipeline import middlebury as mb
+from pipeline.checkpoint import save_checkpoint
 from pipeline.errors import SiamdepthError
+from pipeline.io import cache
 from pipeline.io.manifest import load_manifest
 
 NAN = np.nan
@@ -64,8 +68,6 @@ def test_offsets_stay_inside_the_pair_and_error_paths():
 def clip(tmp_path_factory):
     out = tmp_path_factory.mktemp("mb") / "clip"
     root = tmp_path_factory.mktemp("mbcache")
-    from pipeline.io import cache
-
     cache.set_cache_root(root)
     try:
         path, made = mb.generate(out, frames=3)
@@ -125,7 +127,7 @@ def test_generate_writes_a_test_recording_and_a_rerun_does_nothing(clip, tmp_pat
     assert (stranger / "notes.txt").read_text() == "mine"
 
 
-def test_cli_writes_the_clip_and_eval_scores_its_ground_truth(run_cli, tmp_path):
+def test_cli_writes_the_clip_and_eval_scores_its_ground_truth(run_cli, tmp_path, isolated_cache):
     out = tmp_path / "mb"
     r = run_cli("middlebury", "--out", str(out), "--frames", "2")
     assert r.exit_code == 0, r.output
@@ -139,3 +141,16 @@ def test_cli_writes_the_clip_and_eval_scores_its_ground_truth(run_cli, tmp_path)
         rows = {row["method"]: row for row in csv.DictReader(fh)}
     assert float(rows["ground truth"]["epe_px"]) == pytest.approx(0.0, abs=1e-6)
     assert 0.0 < float(rows["SGBM"]["epe_px"]) < 3.0  # SGBM sees this scene (1.04 px on the 60-frame clip)
+    # `make eval-middlebury`'s --latest: the latest training runs' best.pt
+    run = isolated_cache / "train" / "somekey"
+    run.mkdir(parents=True)
+    net = StereoNet(StereoNetConfig(arch="siamese", width=0.125)).eval()
+    save_checkpoint(run / "best.pt", model=net, epoch=1, config={"name": "tiny", "model": asdict(net.cfg),
+                                                                  "size": [64, 32]})
+    (run / "manifest.json").write_text(json.dumps({"stage": "train", "arch": "siamese"}))
+    cache.write_latest("train", run, "latest-siamese")
+    r = run_cli("eval", "--manifest", str(out / mb.MANIFEST_NAME), "--latest", "--methods", "nets",
+                "--out", str(tmp_path / "ev2"))
+    assert r.exit_code == 0, r.output
+    with open(tmp_path / "ev2" / "table2.csv") as fh:
+        assert [row["method"] for row in csv.DictReader(fh) if row["source"] == "measured"] == ["Siamese-w0.125"]

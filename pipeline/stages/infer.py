@@ -64,6 +64,31 @@ RECTIFIED_CHECK_FRAMES = 5
 # which checkpoint, which input
 
 
+def _latest_best(pointer: str, arch: str) -> Path | None:
+    """``best.pt`` of the training run the pointer names, None without one; a run whose manifest says
+    ``"collapsed": true`` is refused, naming ``--checkpoint`` as the way to pick another."""
+    run = cache.read_latest("train", pointer)
+    if run is None:
+        return None
+    where = cache.latest_file("train", pointer)
+    if cache.read_manifest(run).get("collapsed"):
+        raise SiamdepthError(f"the latest {arch} training run (pointer {where}) collapsed to a constant "
+                             "disparity map (its manifest.json says \"collapsed\": true); not using it: pass "
+                             "--checkpoint FILE to pick another run's best.pt", run)
+    best = run / "best.pt"
+    if not best.is_file():
+        raise SiamdepthError("the latest training run has no best.pt (pass --checkpoint FILE)", run)
+    return best
+
+
+def _no_model() -> SiamdepthError:
+    names = " or ".join(f"{p}.json" for p, _ in LATEST)
+    return SiamdepthError(f"no trained model found (no {names} pointer in the cache root "
+                          f"{cache.cache_root().resolve()}: run `make train` there, point --cache-dir or "
+                          f"${cache.ENV_CACHE} at the cache that holds your training runs, or pass --checkpoint FILE)",
+                          cache.cache_root().resolve() / "train")
+
+
 def resolve_checkpoint(path: str | Path | None) -> tuple[Path, str | None, str | None]:
     """``(checkpoint, why, arch)``: ``path`` as given (``why``, ``arch`` None), or the ``best.pt`` of the latest
     Siamese training run (else the latest Basic one) with the reason and its architecture. A latest run whose
@@ -71,24 +96,21 @@ def resolve_checkpoint(path: str | Path | None) -> tuple[Path, str | None, str |
     if path is not None:
         return Path(path), None, None
     for pointer, arch in LATEST:
-        run = cache.read_latest("train", pointer)
-        if run is None:
+        best = _latest_best(pointer, arch)
+        if best is None:
             continue
-        where = cache.latest_file("train", pointer)
-        if cache.read_manifest(run).get("collapsed"):
-            raise SiamdepthError(f"the latest {arch} training run (pointer {where}) collapsed to a constant "
-                                 "disparity map (its manifest.json says \"collapsed\": true); not using it: pass "
-                                 "--checkpoint FILE to pick another run's best.pt", run)
-        best = run / "best.pt"
-        if not best.is_file():
-            raise SiamdepthError("the latest training run has no best.pt (pass --checkpoint FILE)", run)
         fallback = "" if arch == "siamese" else ", as there is no Siamese run"
-        return best, f"the latest {arch} training run, pointer {where}{fallback}", arch
-    names = " or ".join(f"{p}.json" for p, _ in LATEST)
-    raise SiamdepthError(f"no trained model found (no {names} pointer in the cache root "
-                         f"{cache.cache_root().resolve()}: run `make train` there, point --cache-dir or "
-                         f"${cache.ENV_CACHE} at the cache that holds your training runs, or pass --checkpoint FILE)",
-                         cache.cache_root().resolve() / "train")
+        return best, f"the latest {arch} training run, pointer {cache.latest_file('train', pointer)}{fallback}", arch
+    raise _no_model()
+
+
+def latest_checkpoints() -> list[Path]:
+    """``best.pt`` of the latest Basic and the latest Siamese training runs, those that exist (Basic first, as
+    Table 2 lists them); ``SiamdepthError`` when there is neither (or one collapsed)."""
+    found = [b for p, a in reversed(LATEST) if (b := _latest_best(p, a)) is not None]
+    if not found:
+        raise _no_model()
+    return found
 
 
 def net_size(size, lm: LoadedModel, view_size: tuple[int, int], where=None) -> tuple[int, int]:
