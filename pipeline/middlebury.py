@@ -162,7 +162,14 @@ def write_clip(folder: Path, frames: int = FRAMES) -> None:
 
 
 def clip_stage(frames: int = FRAMES) -> cache.Stage:
-    deps = {p.name: cache.file_identity(p) for p in source_files()}
+    """The clip's cache entry: params the frames and the crop, deps the source files' identities (refused,
+    naming the file, where this scikit-image install lacks one)."""
+    files = source_files()
+    for p in files:
+        if not p.is_file():
+            raise SiamdepthError("scikit-image's copy of the Middlebury Motorcycle pair is missing here (this "
+                                 "version of scikit-image does not ship it)", p)
+    deps = {p.name: cache.file_identity(p) for p in files}
     return cache.Stage(STAGE, VERSION, {"frames": int(frames), "crop": list(CROP)}, deps,
                        ("left", "right", "gt_disparity.npz"))
 

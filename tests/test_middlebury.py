@@ -154,3 +154,10 @@ def test_cli_writes_the_clip_and_eval_scores_its_ground_truth(run_cli, tmp_path,
     assert r.exit_code == 0, r.output
     with open(tmp_path / "ev2" / "table2.csv") as fh:
         assert [row["method"] for row in csv.DictReader(fh) if row["source"] == "measured"] == ["Siamese-w0.125"]
+
+
+def test_a_missing_source_file_is_one_clear_error(tmp_path, monkeypatch, run_cli):
+    monkeypatch.setattr(mb, "source_files", lambda: [tmp_path / "motorcycle_left.png"])
+    r = run_cli("middlebury", "--out", str(tmp_path / "mb"))
+    assert r.exit_code == 1 and "motorcycle_left.png" in r.output and "missing" in r.output
+    assert "Traceback" not in r.output and not (tmp_path / "mb").exists()
