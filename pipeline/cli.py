@@ -462,6 +462,9 @@ def adapt(video, right, layout, calib_path, rectified, manifest_path, split, che
 @click.option("--config", "configs", multiple=True, help="With --seeds: a training config (repeatable; a Siamese "
               "one brings its Basic twin) [default: cpu-default, cpu-default-basic].")
 @click.option("--pairs", type=click.IntRange(min=1), help="With --seeds: the dataset's pairs [default: 4000].")
+@click.option("--train-manifest", type=click.Path(dir_okay=False, path_type=Path), default=None,
+              help="With --seeds: the manifest whose recordings the runs are trained on [default: --manifest], "
+                   "e.g. data_manifests/synthetic.toml to score the synthetic runs on your own test recordings.")
 @click.option("--adapt-seeds", metavar="S,S,...",
               help="With --adapt: adapt each network once per seed (its frame draw) and report the adapted rows "
                    "as mean, std over the runs; with --checkpoint (no --seeds) for the given networks [default: "
@@ -473,7 +476,8 @@ def adapt(video, right, layout, calib_path, rectified, manifest_path, split, che
 def eval_cmd(manifest_path: Path | None, split: str, checkpoints: tuple[Path, ...], methods: str,
              max_frames: int | None, stride: int, size: tuple[int, int] | None, device: str | None,
              batch_size: int, out_dir: Path | None, use_latest: bool, adapt_flag: bool, adapt_steps: int | None,
-             seeds: str | None, configs: tuple[str, ...], pairs: int | None, adapt_seeds: str | None,
+             seeds: str | None, configs: tuple[str, ...], pairs: int | None, train_manifest: Path | None,
+             adapt_seeds: str | None,
              adapt_proxy: str | None, fill_occlusions: bool, refine: bool, refine_calls: int | None) -> None:
     """The paper's Table 2 on held-out recordings: networks vs ELAS / SGBM / BM.
 
@@ -502,9 +506,10 @@ def eval_cmd(manifest_path: Path | None, split: str, checkpoints: tuple[Path, ..
               adapt_cfg=adapt_config(adapt_steps, proxy=adapt_proxy) if adapt_flag else None, fill=fill_occlusions,
               refine=refine_setting(refine, refine_calls))
     if seeds is not None or adapt_seeds is not None:
-        report = eval_seeds.run_cli(manifest_path, seeds, configs, pairs, checkpoints, adapt_seeds=adapt_seeds, **kw)
-    elif configs or pairs:
-        raise SiamdepthError("--config and --pairs go with --seeds (the runs it trains)")
+        report = eval_seeds.run_cli(manifest_path, seeds, configs, pairs, checkpoints, adapt_seeds=adapt_seeds,
+                                    train_manifest=train_manifest, **kw)
+    elif configs or pairs or train_manifest is not None:
+        raise SiamdepthError("--config, --pairs and --train-manifest go with --seeds (the runs it trains)")
     else:
         report = evaluate.run_eval(manifest_path or DEFAULT_MANIFEST, checkpoints=list(checkpoints), **kw)
     click.echo(report.markdown)

@@ -57,7 +57,12 @@ def test_bad_seeds_are_one_line_exit_1(text, why, run_cli, isolated_cache):
 
 def test_seeds_options_that_do_not_go_together(run_cli, tmp_path):
     r = run_cli("eval", "--config", "cpu-default")
-    assert r.exit_code == 1 and "--config and --pairs go with --seeds" in r.output
+    assert r.exit_code == 1 and "--config, --pairs and --train-manifest go with --seeds" in r.output
+    r = run_cli("eval", "--train-manifest", str(tmp_path / "m.toml"))
+    assert r.exit_code == 1 and "--train-manifest go with --seeds" in r.output
+    r = run_cli("eval", "--adapt", "--adapt-seeds", "0", "--checkpoint", str(tmp_path / "x.pt"),
+                "--train-manifest", str(tmp_path / "m.toml"))
+    assert r.exit_code == 1 and "--train-manifest go with --seeds" in r.output
     r = run_cli("eval", "--seeds", "0", "--checkpoint", str(tmp_path / "x.pt"))
     assert r.exit_code == 1 and "leave out --checkpoint" in r.output
     r = run_cli("eval", "--seeds", "0", "--methods", "SGBM")
@@ -264,6 +269,41 @@ def test_a_rerun_trains_and_scores_nothing(seeded, run_cli, monkeypatch):
     assert (seeded.out / "table2_seeds.csv").read_bytes() == before
     assert r.stdout.strip().splitlines()[-1] == str(seeded.out)
     assert "| Siamese-w0.125 |" in r.stdout and "± " in r.stdout  # the table is printed
+
+
+@pytest.mark.slow
+def test_train_manifest_scores_the_same_runs_on_another_manifest(seeded, run_cli, monkeypatch):
+    # a manifest of the held-out recording alone: nothing to train on, so the runs come from --train-manifest
+    text = seeded.manifest.read_text()
+    head, *entries = text.split("[[recording]]")
+    test_only = seeded.manifest.with_name("test_only.toml")
+    test_only.write_text(head + "".join("[[recording]]" + e for e in entries if 'split = "test"' in e))
+    assert sum('split = "test"' in e for e in entries) == 1 and len(entries) > 1
+    cache.set_cache_root(seeded.root)
+    calls = {"train": 0}
+
+    def counting(*a, **kw):
+        calls["train"] += 1
+        return real(*a, **kw)
+
+    real = train._train
+    monkeypatch.setattr(train, "_train", counting)
+    out = seeded.out.with_name("out-test-only")
+    r = run_cli("eval", "--seeds", "0,1", "--manifest", str(test_only), "--train-manifest", str(seeded.manifest),
+                "--config", str(seeded.config), "--pairs", str(PAIRS), "--methods", "nets", "--out", str(out))
+    assert r.exit_code == 0, r.output
+    assert calls["train"] == 0  # the runs trained on the set are reused
+    mine = {(x["method"], x["recording"], x["seed"]): x for x in read_csv(out / "table2_per_seed.csv")}
+    ref = {(x["method"], x["recording"], x["seed"]): x for x in read_csv(seeded.out / "table2_per_seed.csv")
+           if x["method"] in {m for m, _, _ in mine}}
+    assert mine.keys() == ref.keys() and len(mine) == 4
+    assert all(mine[k]["mean_ssim"] == ref[k]["mean_ssim"] and mine[k]["checkpoint"] == ref[k]["checkpoint"]
+               for k in mine)
+    # without it the test manifest is also the training one, and it has no training recordings
+    r = run_cli("eval", "--seeds", "0", "--manifest", str(test_only), "--config", str(seeded.config),
+                "--pairs", str(PAIRS), "--methods", "nets", "--out", str(out.with_name("out-x")))
+    assert r.exit_code == 1 and "Traceback" not in r.output and calls["train"] == 0
+    assert 'no recording has split = "train"' in r.output and str(test_only) in r.output
 
 
 @pytest.mark.slow

@@ -365,10 +365,13 @@ def run_seeds(manifest_path: str | Path, seeds: list[int], configs: Sequence[str
               batch_size: int = evaluate.NET_BATCH, adapt_cfg=None, adapt_seeds: list[int] | None = None,
               size: tuple[int, int] | None = None, out_dir: str | Path | None = None,
               missing_hint: str | None = None, progress: bool = True, fill: bool = scoring.FILL_OCCLUSIONS,
-              refine: bool | int = scoring.REFINE, log: Log | None = None) -> SeedsReport:
+              refine: bool | int = scoring.REFINE, log: Log | None = None,
+              train_manifest: str | Path | None = None) -> SeedsReport:
     """Train or reuse one run per seed and config, evaluate each seed's runs (adapted once per ``adapt_seeds``
     with ``adapt_cfg``) and the matchers, write the tables (module doc). ``matchers``: the classical methods to
-    score once ([] for none); ``size``: None or the configs' training size."""
+    score once ([] for none); ``size``: None or the configs' training size; ``train_manifest``: the manifest
+    whose recordings the runs are trained on (default: ``manifest_path``, whose ``split`` recordings are
+    scored)."""
     if adapt_seeds and adapt_cfg is None:
         raise ValueError("adapt_seeds needs an adapt_cfg (the adaptation they repeat)")
     log = log or (lambda s: None)
@@ -379,7 +382,8 @@ def run_seeds(manifest_path: str | Path, seeds: list[int], configs: Sequence[str
     if size is not None and tuple(size) != tuple(cfgs[0].size):
         raise SiamdepthError(f"--size {size[0]}x{size[1]} differs from the configs' training size "
                              f"{cfgs[0].size[0]}x{cfgs[0].size[1]}")
-    runs = train_seeds(manifest_path, cfgs, seeds, pairs, missing_hint=missing_hint, progress=progress, log=log)
+    runs = train_seeds(Path(train_manifest) if train_manifest is not None else manifest_path, cfgs, seeds, pairs,
+                       missing_hint=missing_hint, progress=progress, log=log)
     size = tuple(cfgs[0].size)
     common = dict(split=split, max_frames=max_frames, stride=stride, device=device, batch_size=batch_size,
                   progress=progress, log=log)  # the matchers' eval does not depend on ``fill``, ``refine``
@@ -436,7 +440,7 @@ def run_adapt_seeds(manifest_path: str | Path, checkpoints: Sequence[str | Path]
 
 def run_cli(manifest_path: Path | None, seeds: str | None, configs: Sequence[str], pairs: int | None,
             checkpoints: Sequence[Path], *, methods: list[str], adapt_seeds: str | None = None,
-            **kw) -> SeedsReport:
+            train_manifest: Path | None = None, **kw) -> SeedsReport:
     """``siamdepth eval --seeds`` / ``--adapt-seeds``: the options checked (a bad one is one ``SiamdepthError``
     line before any work), then ``run_seeds`` (training seeds) or ``run_adapt_seeds`` (given checkpoints, no
     ``--seeds``) on the default manifest unless one is given; ``kw``: their settings."""
@@ -451,18 +455,20 @@ def run_cli(manifest_path: Path | None, seeds: str | None, configs: Sequence[str
                              "--methods must include nets")
     matchers = [m for m in methods if m != "nets"]
     if seed_list is None:
-        if configs or pairs:
-            raise SiamdepthError("--config and --pairs go with --seeds (the runs it trains)")
+        if configs or pairs or train_manifest is not None:
+            raise SiamdepthError("--config, --pairs and --train-manifest go with --seeds (the runs it trains)")
         if not checkpoints:
             raise SiamdepthError("--adapt-seeds without --seeds adapts given networks: name them with --checkpoint")
         return run_adapt_seeds(manifest_path or DEFAULT_MANIFEST, checkpoints, adapt_list, kw.pop("adapt_cfg"),
                                matchers=matchers, **kw)
     if checkpoints:
         raise SiamdepthError("--seeds trains the runs it evaluates; leave out --checkpoint")
-    hint = None if manifest_path else "run `make synth` first to generate the synthetic recordings"
+    train_from = train_manifest if train_manifest is not None else manifest_path
+    hint = ("run `make synth` first to generate the synthetic recordings"
+            if train_from is None or Path(train_from) == DEFAULT_MANIFEST else None)
     return run_seeds(manifest_path or DEFAULT_MANIFEST, seed_list, configs or DEFAULT_CONFIGS,
                      pairs=pairs or sample.DEFAULT_PAIRS, matchers=matchers, adapt_seeds=adapt_list,
-                     missing_hint=hint, **kw)
+                     missing_hint=hint, train_manifest=train_manifest, **kw)
 
 
 __all__ = ["run_cli", "network_of", "run_seeds", "run_adapt_seeds", "score_networks", "parse_seeds",
