@@ -94,10 +94,11 @@ eval-seeds: $(STAMP) $(NEEDS_SYNTH)
 
 # the networks (CHECKPOINT, default the latest runs), each adapted to it, and the matchers on a real stereo clip
 # unlike the training scenes (`siamdepth middlebury` writes it and prints its manifest; README "A real scene")
+eval-middlebury: ADAPT = 1
 eval-middlebury: $(STAMP)
 	m="$$($(SD) middlebury)" && $(SD) eval --manifest "$${m##*$$'\n'}" --split test \
 	  $(if $(CHECKPOINT),$(foreach c,$(CHECKPOINT),--checkpoint $(c)),--latest) \
-	  --adapt $(if $(ADAPT_STEPS),--adapt-steps $(ADAPT_STEPS)) $(ADAPT_SEEDS_OPT) $(REFINE_OPT)
+	  $(ADAPT_OPT) $(ADAPT_SEEDS_OPT) $(REFINE_OPT)
 
 # a stereo calibration from a checkerboard recording: VIDEO (+ LAYOUT, RIGHT) or LEFT + RIGHT image folders/globs;
 # writes CALIB (default calib.yaml) with calibration_report.json and calibration_preview.png beside it

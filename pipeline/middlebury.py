@@ -13,7 +13,8 @@ the right map (``right_from_left``) is the left one carried to the right view (e
 ``x - d``; between two neighbouring left pixels of one surface, less than 1 px of disparity apart, it is
 interpolated; where surfaces overlap the nearer one wins; unreached pixels are invalid). Occlusion masks
 (``occlusion_masks``) mark the pixels the other view's crop does not see: carried outside it, or behind a
-nearer surface there.
+nearer surface there. Right-view pixels hidden from the left view have no ground truth at all (nothing lands
+there), so ``occ_right`` marks only the crop's border; they are left out of every measure as invalid.
 
 Files (``<out>/motorcycle/``): ``left/%06d.png``, ``right/%06d.png``, ``gt_disparity.npz`` (the synthetic set's
 format: ``left``, ``right`` uint16 = round(d x 64), 0 = invalid; ``occ_left``, ``occ_right``; ``scale``), and
@@ -24,6 +25,7 @@ hardlinks to it, and a rerun with the same settings does nothing.
 from __future__ import annotations
 
 import json
+import shutil
 from pathlib import Path
 
 import cv2
@@ -196,12 +198,21 @@ def generate(out: str | Path = DEFAULT_OUT, frames: int = FRAMES) -> tuple[Path,
     mpath, rec = out / MANIFEST_NAME, out / RECORDING
     if _is_complete(out, stage, text):
         return mpath, False
-    res = cache.run_stage(stage, lambda folder, m: write_clip(folder, frames))
-    out.mkdir(parents=True, exist_ok=True)
     what = "a siamdepth middlebury clip"
+    ours = {"left", "right", "gt_disparity.npz", MARKER}
+    # refused before any work: a folder of someone else's, or a path under a file
     cache.check_replaceable(out, lambda p: p.name in (MANIFEST_NAME, RECORDING) or p.name.startswith("."), what)
-    cache.export_folder(res.folder, rec, lambda p: p.name in {"left", "right", "gt_disparity.npz", MARKER}, what,
-                        marker=MARKER, marker_body={"key": stage.key}, link=True)
+    cache.check_replaceable(rec, lambda p: p.name in ours, what)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise SiamdepthError(f"cannot create the output folder ({e.strerror})", out) from None
+    for stale in [*out.glob(f".{RECORDING}.tmp-*"), *out.glob(f".{RECORDING}.old-*"),
+                  *out.glob(f".{MANIFEST_NAME}.*.tmp")]:  # a killed export's leftovers
+        shutil.rmtree(stale) if stale.is_dir() else stale.unlink()
+    res = cache.run_stage(stage, lambda folder, m: write_clip(folder, frames))
+    cache.export_folder(res.folder, rec, lambda p: p.name in ours, what, marker=MARKER,
+                        marker_body={"key": stage.key}, link=True)
     cache.write_text_atomic(mpath, text)  # last: the clip is complete
     return mpath, True
 

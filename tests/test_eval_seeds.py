@@ -304,6 +304,11 @@ def test_train_manifest_scores_the_same_runs_on_another_manifest(seeded, run_cli
                 "--pairs", str(PAIRS), "--methods", "nets", "--out", str(out.with_name("out-x")))
     assert r.exit_code == 1 and "Traceback" not in r.output and calls["train"] == 0
     assert 'no recording has split = "train"' in r.output and str(test_only) in r.output
+    # a missing --manifest is named first, before the training manifest is read (this one would fail too)
+    r = run_cli("eval", "--seeds", "0", "--manifest", str(test_only.with_name("nope.toml")), "--train-manifest",
+                str(test_only), "--config", str(seeded.config), "--pairs", str(PAIRS), "--out",
+                str(out.with_name("out-y")))
+    assert r.exit_code == 1 and "nope.toml" in r.output and "split = " not in r.output
 
 
 @pytest.mark.slow

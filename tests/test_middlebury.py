@@ -35,6 +35,17 @@ def test_right_from_left_interpolates_a_subpixel_disparity():
     assert np.isnan(r[:, 9:]).all()  # left x = 11 lands at 8.5
 
 
+def test_right_from_left_on_a_slope_is_the_closed_form():
+    # d(x) = 1 + x / 4: left x lands at 3x / 4 - 1, so the right pixel xr sees x = 4 (xr + 1) / 3
+    w = 40
+    d = np.tile(1 + np.arange(w, dtype=np.float32) / 4, (2, 1))
+    r = mb.right_from_left(d)
+    xr = np.arange(w)
+    reached = xr <= 0.75 * (w - 1) - 1
+    np.testing.assert_allclose(r[0, reached], 1 + (xr[reached] + 1) / 3, rtol=0, atol=1e-5)
+    assert np.isnan(r[:, ~reached]).all()
+
+
 def test_right_from_left_keeps_the_nearer_surface_and_the_masks_mark_occlusions():
     # background 2 px at x = 0..5, foreground 5 px at x = 6..11
     d = np.array([[2, 2, 2, 2, 2, 2, 5, 5, 5, 5, 5, 5]], np.float32)
@@ -123,8 +134,28 @@ def test_generate_writes_a_test_recording_and_a_rerun_does_nothing(clip, tmp_pat
     stranger.mkdir()
     (stranger / "notes.txt").write_text("mine")
     with pytest.raises(SiamdepthError, match="refusing"):
-        mb.generate(stranger, frames=3)
+        mb.generate(stranger, frames=2)
     assert (stranger / "notes.txt").read_text() == "mine"
+    assert not mb.clip_stage(2).folder.exists()  # refused before any work
+    afile = tmp_path / "afile"
+    afile.write_text("x")
+    with pytest.raises(SiamdepthError, match="cannot create the output folder"):
+        mb.generate(afile / "sub", frames=2)
+
+
+def test_a_killed_export_is_cleaned_up_and_the_clip_reused(tmp_path, isolated_cache):
+    out = tmp_path / "mb"
+    path, made = mb.generate(out, frames=2)
+    entry = mb.clip_stage(2).folder
+    stamp = (entry / "gt_disparity.npz").stat().st_mtime_ns
+    # killed after the export, before the manifest; and an export's leftover beside it
+    path.unlink()
+    (out / f".{mb.RECORDING}.tmp-dead").mkdir()
+    (out / f".{mb.MANIFEST_NAME}.dead.tmp").write_text("half")
+    assert mb.generate(out, frames=2) == (path, True)
+    assert sorted(p.name for p in out.iterdir()) == [mb.MANIFEST_NAME, mb.RECORDING]
+    assert (entry / "gt_disparity.npz").stat().st_mtime_ns == stamp  # the cache entry reused, not rendered
+    assert mb.generate(out, frames=2) == (path, False)
 
 
 def test_cli_writes_the_clip_and_eval_scores_its_ground_truth(run_cli, tmp_path, isolated_cache):
