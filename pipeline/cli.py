@@ -505,11 +505,9 @@ def eval_cmd(manifest_path: Path | None, split: str, checkpoints: tuple[Path, ..
               size=size, out_dir=out_dir, device=device, batch_size=batch_size, log=lambda s: click.echo(s, err=True),
               adapt_cfg=adapt_config(adapt_steps, proxy=adapt_proxy) if adapt_flag else None, fill=fill_occlusions,
               refine=refine_setting(refine, refine_calls))
-    if seeds is not None or adapt_seeds is not None:
+    if seeds is not None or adapt_seeds is not None or configs or pairs or train_manifest is not None:
         report = eval_seeds.run_cli(manifest_path, seeds, configs, pairs, checkpoints, adapt_seeds=adapt_seeds,
-                                    train_manifest=train_manifest, **kw)
-    elif configs or pairs or train_manifest is not None:
-        raise SiamdepthError("--config, --pairs and --train-manifest go with --seeds (the runs it trains)")
+                                    train_manifest=train_manifest, **kw)  # refuses the options without --seeds
     else:
         report = evaluate.run_eval(manifest_path or DEFAULT_MANIFEST, checkpoints=list(checkpoints), **kw)
     click.echo(report.markdown)

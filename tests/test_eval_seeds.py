@@ -60,6 +60,9 @@ def test_seeds_options_that_do_not_go_together(run_cli, tmp_path):
     assert r.exit_code == 1 and "--config, --pairs and --train-manifest go with --seeds" in r.output
     r = run_cli("eval", "--train-manifest", str(tmp_path / "m.toml"))
     assert r.exit_code == 1 and "--train-manifest go with --seeds" in r.output
+    r = run_cli("eval", "--pairs", "10", "--methods", "SGBM")
+    lines = [ln for ln in r.output.splitlines() if ln.strip()]
+    assert r.exit_code == 1 and len(lines) == 1 and "--train-manifest go with --seeds" in lines[0]
     r = run_cli("eval", "--adapt", "--adapt-seeds", "0", "--checkpoint", str(tmp_path / "x.pt"),
                 "--train-manifest", str(tmp_path / "m.toml"))
     assert r.exit_code == 1 and "--train-manifest go with --seeds" in r.output

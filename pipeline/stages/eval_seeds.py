@@ -451,6 +451,8 @@ def run_cli(manifest_path: Path | None, seeds: str | None, configs: Sequence[str
 
     seed_list = parse_seeds(seeds) if seeds is not None else None
     adapt_list = parse_seeds(adapt_seeds, "--adapt-seeds") if adapt_seeds is not None else None
+    if seed_list is None and (configs or pairs or train_manifest is not None):
+        raise SiamdepthError("--config, --pairs and --train-manifest go with --seeds (the runs it trains)")
     if adapt_list is not None and kw.get("adapt_cfg") is None:
         raise SiamdepthError("--adapt-seeds goes with --adapt (the adaptations it repeats)")
     if "nets" not in methods:
@@ -458,8 +460,6 @@ def run_cli(manifest_path: Path | None, seeds: str | None, configs: Sequence[str
                              "--methods must include nets")
     matchers = [m for m in methods if m != "nets"]
     if seed_list is None:
-        if configs or pairs or train_manifest is not None:
-            raise SiamdepthError("--config, --pairs and --train-manifest go with --seeds (the runs it trains)")
         if not checkpoints:
             raise SiamdepthError("--adapt-seeds without --seeds adapts given networks: name them with --checkpoint")
         return run_adapt_seeds(manifest_path or DEFAULT_MANIFEST, checkpoints, adapt_list, kw.pop("adapt_cfg"),
