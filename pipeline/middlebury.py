@@ -39,6 +39,8 @@ STAGE = "middlebury"
 VERSION = 1
 DEFAULT_OUT = Path("data/middlebury")
 MANIFEST_NAME = "middlebury.toml"
+MARKER = ".middlebury.json"  # in the exported recording folder: the cache key it holds
+LOCK_NAME = ".middlebury.lock"
 RECORDING = "motorcycle"
 CROP = (640, 320)  #: (W, H) of every frame: 2:1 like the synthetic views
 FRAMES = 60
@@ -187,37 +189,30 @@ def manifest_text(frames: int) -> str:
 
 def generate(out: str | Path = DEFAULT_OUT, frames: int = FRAMES) -> tuple[Path, bool]:
     """Write the clip into ``out`` (module doc): returns ``(manifest path, made)``; ``made`` is False when
-    ``out`` already held it with these settings."""
+    ``out`` already held it with these settings. One run at a time per ``out`` (a lock, as ``synth``'s)."""
     if frames < 1:
         raise ValueError(f"frames must be >= 1, got {frames}")
-    out = Path(out)
-    if out.exists() and not out.is_dir():
-        raise SiamdepthError("exists and is not a folder", out)
     stage = clip_stage(frames)
     text = manifest_text(frames)
+    out = cache.output_folder(out)
     mpath, rec = out / MANIFEST_NAME, out / RECORDING
-    if _is_complete(out, stage, text):
-        return mpath, False
-    what = "a siamdepth middlebury clip"
-    ours = {"left", "right", "gt_disparity.npz", MARKER}
-    # refused before any work: a folder of someone else's, or a path under a file
-    cache.check_replaceable(out, lambda p: p.name in (MANIFEST_NAME, RECORDING) or p.name.startswith("."), what)
-    cache.check_replaceable(rec, lambda p: p.name in ours, what)
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as e:
-        raise SiamdepthError(f"cannot create the output folder ({e.strerror})", out) from None
-    for stale in [*out.glob(f".{RECORDING}.tmp-*"), *out.glob(f".{RECORDING}.old-*"),
-                  *out.glob(f".{MANIFEST_NAME}.*.tmp")]:  # a killed export's leftovers
-        shutil.rmtree(stale) if stale.is_dir() else stale.unlink()
-    res = cache.run_stage(stage, lambda folder, m: write_clip(folder, frames))
-    cache.export_folder(res.folder, rec, lambda p: p.name in ours, what, marker=MARKER,
-                        marker_body={"key": stage.key}, link=True)
-    cache.write_text_atomic(mpath, text)  # last: the clip is complete
+    with cache.file_lock(out / LOCK_NAME):
+        if _is_complete(out, stage, text):
+            return mpath, False
+        what = "a siamdepth middlebury clip"
+        ours = {"left", "right", "gt_disparity.npz", MARKER}
+        # refused before any work: a folder of someone else's
+        cache.check_replaceable(out, lambda p: p.name in (MANIFEST_NAME, RECORDING) or p.name.startswith("."),
+                                what)
+        cache.check_replaceable(rec, lambda p: p.name in ours, what)
+        for stale in [*out.glob(f".{RECORDING}.tmp-*"), *out.glob(f".{RECORDING}.old-*"),
+                      *out.glob(f".{MANIFEST_NAME}.*.tmp")]:  # a killed export's leftovers (we hold the lock)
+            shutil.rmtree(stale) if stale.is_dir() else stale.unlink()
+        res = cache.run_stage(stage, lambda folder, m: write_clip(folder, frames))
+        cache.export_folder(res.folder, rec, lambda p: p.name in ours, what, marker=MARKER,
+                            marker_body={"key": stage.key}, link=True)
+        cache.write_text_atomic(mpath, text)  # last: the clip is complete
     return mpath, True
-
-
-MARKER = ".middlebury.json"
 
 
 def _is_complete(out: Path, stage: cache.Stage, text: str) -> bool:

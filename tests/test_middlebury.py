@@ -153,7 +153,7 @@ def test_a_killed_export_is_cleaned_up_and_the_clip_reused(tmp_path, isolated_ca
     (out / f".{mb.RECORDING}.tmp-dead").mkdir()
     (out / f".{mb.MANIFEST_NAME}.dead.tmp").write_text("half")
     assert mb.generate(out, frames=2) == (path, True)
-    assert sorted(p.name for p in out.iterdir()) == [mb.MANIFEST_NAME, mb.RECORDING]
+    assert sorted(p.name for p in out.iterdir() if p.name != mb.LOCK_NAME) == [mb.MANIFEST_NAME, mb.RECORDING]
     assert (entry / "gt_disparity.npz").stat().st_mtime_ns == stamp  # the cache entry reused, not rendered
     assert mb.generate(out, frames=2) == (path, False)
 

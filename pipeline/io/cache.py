@@ -272,6 +272,19 @@ def read_latest(stage_name: str, name: str = "latest") -> Path | None:
 # user-named output folders (``--out``): refuse someone else's, replace our own atomically
 
 
+def output_folder(out: str | Path) -> Path:
+    """``out`` as a folder, created with its parents where missing; ``SiamdepthError`` naming it when it is a
+    file or cannot be created (a parent is a file, no permission)."""
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise SiamdepthError("exists and is not a folder", out)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise SiamdepthError(f"cannot create the output folder ({e.strerror})", out) from None
+    return out
+
+
 def check_replaceable(out: Path, owned: Callable[[Path], bool], what: str, marker: str | None = None) -> None:
     """Refuse (``SiamdepthError``) to replace ``out`` when it exists and is not a folder (or is a link), or
     holds an entry that ``owned`` rejects, or (``marker``: a file name) is not empty but lacks ``marker``.

@@ -383,15 +383,19 @@ def run_seeds(manifest_path: str | Path, seeds: list[int], configs: Sequence[str
         raise SiamdepthError(f"--size {size[0]}x{size[1]} differs from the configs' training size "
                              f"{cfgs[0].size[0]}x{cfgs[0].size[1]}")
     size = tuple(cfgs[0].size)
-    if train_manifest is not None:  # the recordings to score are checked before any training
-        test_set = evaluate.load_test_set(manifest_path, split, size, stride, max_frames, progress=False)
+
+    def load_test_set():
+        return evaluate.load_test_set(manifest_path, split, size, stride, max_frames, progress=False)
+
+    # another training manifest: the recordings to score are checked before any training; one manifest: the
+    # dataset build checks its files first (with the missing-file hint)
+    test_set = load_test_set() if train_manifest is not None else None
     runs = train_seeds(Path(train_manifest) if train_manifest is not None else manifest_path, cfgs, seeds, pairs,
                        missing_hint=missing_hint, progress=progress, log=log)
+    test_set = test_set if test_set is not None else load_test_set()
     common = dict(split=split, max_frames=max_frames, stride=stride, device=device, batch_size=batch_size,
                   progress=progress, log=log)  # the matchers' eval does not depend on ``fill``, ``refine``
     names = eval_methods.unique_names([eval_methods.network_name(c.to_dict()) for c in cfgs])
-    if train_manifest is None:
-        test_set = evaluate.load_test_set(manifest_path, split, size, stride, max_frames, progress=False)
     per_seed = _matcher_rows(manifest_path, matchers, size, out, test_set, common)
     folders: list[str] = []
     for seed in seeds:

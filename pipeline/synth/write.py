@@ -27,7 +27,6 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from pipeline.errors import SiamdepthError
 from pipeline.io import cache, calib
 from pipeline.io.video import VideoWriter
 from pipeline.synth.params import (
@@ -181,17 +180,6 @@ def default_jobs() -> int:
     return max(1, min(8, os.cpu_count() or 1))
 
 
-def _set_folder(out: str | Path) -> Path:
-    out = Path(out)
-    if out.exists() and not out.is_dir():
-        raise SiamdepthError("exists and is not a folder", out)
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as e:
-        raise SiamdepthError(f"cannot create the output folder ({e.strerror})", out) from None
-    return out
-
-
 def _export(cfg: SynthConfig, spec: RecordingSpec, out: Path) -> None:
     """``out/<id>`` = hardlinks of the recording's cache entry (refused where it holds other files)."""
     names = set(recording_files(spec))
@@ -205,7 +193,7 @@ def generate(cfg: SynthConfig, out: str | Path, progress: bool = True, jobs: int
     ``jobs`` in parallel processes (the files do not depend on it), and each is exported as soon as it is done,
     so a killed run keeps what it finished. Returns ``(manifest path, made)``; ``made`` is False when the set
     was already complete."""
-    out = _set_folder(out)
+    out = cache.output_folder(out)
     with cache.file_lock(out / ".synth.lock"):
         if is_complete(cfg, out):
             return out / MANIFEST_NAME, False
@@ -265,5 +253,3 @@ def _render_parallel(cfg: SynthConfig, todo: list, jobs: int, bar, on_done) -> N
             for fut in pending:
                 fut.cancel()
             raise
-
-
