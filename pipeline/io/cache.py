@@ -9,6 +9,8 @@ the same stage key; the second one waits and then reuses the first one's result.
 
 Every stage declares itself as a ``Stage`` (name, version, params, deps, outs) and runs through ``run_stage``;
 "latest" is a pointer file a stage writes at publish time (``read_latest``), never guessed from timestamps.
+``manifest.json`` also records the machine and library versions the entry was made with
+(``pipeline.io.environment``); they are not part of the key.
 """
 from __future__ import annotations
 
@@ -27,6 +29,7 @@ from pathlib import Path
 from typing import Any
 
 from pipeline.errors import SiamdepthError
+from pipeline.io.environment import environment
 
 ENV_CACHE = "SIAMDEPTH_CACHE"
 DEFAULT_CACHE = Path("cache")
@@ -238,6 +241,7 @@ def _build(stage: Stage, work: Callable[[Path, dict], None], resume: bool) -> St
         if missing:
             raise RuntimeError(f"stage {stage.name} did not write {', '.join(missing)}")
         manifest.setdefault("created", time.strftime("%Y-%m-%dT%H:%M:%S"))
+        manifest.setdefault("environment", environment())  # recorded, never hashed (pipeline.io.environment)
         write_json_atomic(tmp / MANIFEST, manifest)
         os.rename(tmp, final)
     except BaseException:

@@ -48,7 +48,7 @@ from models.refine import calls as refine_calls
 from models.refine import settings as refine_settings
 from pipeline import baselines, metrics
 from pipeline.errors import SiamdepthError
-from pipeline.io import cache
+from pipeline.io import cache, environment
 from pipeline.io.manifest import DEFAULT_MANIFEST
 from pipeline.precision import pick_device, pick_precision
 from pipeline.stages import eval_methods, eval_report
@@ -457,9 +457,7 @@ def run_eval(manifest_path: str | Path, split: str = "test", checkpoints: list[s
 def _device_desc(dev: torch.device) -> str:
     if dev.type == "cuda":
         return f"cuda ({torch.cuda.get_device_name(dev)})"
-    import platform
-
-    return f"cpu ({platform.processor() or platform.machine()}, {torch.get_num_threads()} threads)"
+    return f"cpu ({environment.cpu_label()}, {torch.get_num_threads()} threads)"
 
 
 __all__ = ["run_eval", "EvalReport", "EvalSetup", "default_out", "prepare", "evaluate_method", "run_batch",
