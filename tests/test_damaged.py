@@ -339,9 +339,11 @@ def test_infer_threshold_and_the_bulk_table(tmp_path, isolated_cache, run_cli):
 
 # sha256 of the outputs of a fixed undamaged clip, measured with the code of commit 2cfdd5b (before damaged
 # recordings were read): frames.npy of ingest, ssim.csv and disparity.mp4 of infer with ConstantStub.
+# disparity.mp4 re-pinned when the video writer became bitexact (no muxer version string): 2cfdd5b's file was
+# 7f171ef03774e1c96969b637ce26423ea13029e90c78df2dc703ee814ad895e8, and both decode to the same 12 frames.
 BEFORE = {"frames.npy": "ada37eacea5ef96a9fe9ba68fa597287c4b62d99daf6bef255d6d53ebd8d4203",
           "ssim.csv": "7cea6a3c7d467c49f0653ac33883ae879b4312a74e8d3c4d1e85142b96ad69f1",
-          "disparity.mp4": "7f171ef03774e1c96969b637ce26423ea13029e90c78df2dc703ee814ad895e8"}
+          "disparity.mp4": "08cef78f2aefb7df438a6dc1cf34d76cce2d3f58c5a08b05b90b52269ba49708"}
 
 
 @pytest.mark.slow

@@ -1,6 +1,7 @@
 """stereo_io: layouts split exactly (lossless videos / PNG folders), streaming, identities, bad input."""
 from __future__ import annotations
 
+import re
 import tracemalloc
 
 import cv2
@@ -292,3 +293,20 @@ def test_example_manifests_parse(tmp_path):
     (tmp_path / "raw.toml").write_text(body)
     (rec,) = load_manifest(tmp_path / "raw.toml")
     assert rec.layout == "separate" and rec.calibration.name == "f7" and not rec.rectified
+
+
+@pytest.mark.parametrize("lossless", [True, False])
+def test_written_videos_carry_no_library_version(tmp_path, lossless):
+    """The muxer's version string (``Lavf<major>.<minor>.<micro>``) would make every file, and every cache key
+    hashed from it, change with a PyAV release; the writer asks for bitexact output. Two writes are identical."""
+    frames = [f for pair in views(4, 32, 16) for f in pair]
+    paths = [tmp_path / f"v{i}.{'mkv' if lossless else 'mp4'}" for i in range(2)]
+    for p in paths:
+        with VideoWriter(p, 25, lossless=lossless, crf=18, threads=1) as w:
+            for f in frames:
+                w.write(f)
+    data = paths[0].read_bytes()
+    assert re.search(rb"Lav[fc]\d", data) is None  # bitexact Matroska still names "Lavf", without a version
+    assert data == paths[1].read_bytes()
+    with open_source(paths[0], "side-by-side") as src:  # still a readable video of every frame
+        assert sum(1 for _ in src) == len(frames)

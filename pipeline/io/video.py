@@ -165,6 +165,10 @@ class VideoWriter:
         self.fps = Fraction(fps).limit_denominator(1001)
         self.lossless, self.crf, self.preset = lossless, crf, preset
         self._c = av.open(str(self.path), mode="w")
+        # bitexact: the muxer writes no version string of its own (``Lavf62.12.103``), so a PyAV release that
+        # changes nothing else leaves the file byte for byte as it was (and every cache key hashed from it)
+        bitexact = av.container.Flags.bitexact
+        self._c.flags |= getattr(bitexact, "value", bitexact)
         self._s = None
         self.frames = 0
 

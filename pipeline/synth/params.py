@@ -14,7 +14,8 @@ import numpy as np
 
 from pipeline.io import manifest
 
-VERSION = 4  # of the rendered recordings: bumped when the same settings would give other files
+VERSION = 5  # of the rendered recordings: bumped when the same settings would give other files
+#  (5: the videos carry no muxer version string; every frame as in version 4)
 GT_SCALE = 64  # stored disparity = round(px * 64): steps of 1/64 px (see docs/synthetic.md)
 FPS = 25.0
 DEFAULT_OUT = Path("data/synthetic")
