@@ -14,7 +14,10 @@ The stage's key hashes the methods, the evaluation settings (split, size, stride
 frames), the networks' resolved precision, their post-processing (the refinement's settings when their maps
 are refined, whether they are filled), and the device type (params), and the test recordings' ingest
 keys and the checkpoints' sha256 (deps). The network batch size is not in it: it changes the speed
-measured, not the result. A rerun with the same key reuses the entry and measures nothing.
+measured, not the result. A rerun with the same key reuses the entry and measures nothing. Each method's row
+is a cache entry of its own (``eval_score``, keyed the same way on that method alone), so an eval measures only
+the rows no earlier eval measured (the matchers and unadapted networks of every ``--adapt-seeds`` seed, a table
+that gains a method); a reused row keeps the speed measured with it.
 
 Measures: every method's disparities go through ``models.scoring.reconstruction_ssim`` (the one warp and
 SSIM: I_l vs I_l* = I_r(x - D_l), I_r vs I_r* = I_l(x + D_r)); the networks' disparities come from
@@ -51,7 +54,7 @@ from pipeline.errors import SiamdepthError
 from pipeline.io import cache, environment
 from pipeline.io.manifest import DEFAULT_MANIFEST
 from pipeline.precision import pick_device, pick_precision
-from pipeline.stages import eval_methods, eval_report
+from pipeline.stages import eval_methods, eval_report, eval_score
 from pipeline.stages.eval_methods import NetMethod, to_tensor
 from pipeline.stages.eval_report import MethodResult
 
@@ -391,10 +394,20 @@ def adapted_methods(net: NetMethod, test_set: list[TestRecording], adapt_cfg, de
     return rows
 
 
+def score_method(method, setup: EvalSetup, progress: bool) -> MethodResult:
+    """``method``'s row on the setup's test set: measured (``evaluate_method``) once per test set and settings,
+    then reused by every eval that holds it (``eval_score``: its own cache entry)."""
+    def score() -> MethodResult:
+        return evaluate_method(method, setup.test_set, setup.device, setup.batch_size, setup.qualitative, progress)
+
+    res, _ = eval_score.scored(method, setup.test_set, score, size=setup.size, qualitative=setup.qualitative,
+                               precision=setup.precision, device_type=setup.device.type)
+    return res
+
+
 def write_eval(setup: EvalSetup, folder: Path, key: str, progress: bool) -> list[MethodResult]:
     """The stage's work: every method on the test set, then the report files and eval.json into ``folder``."""
-    results = [evaluate_method(m, setup.test_set, setup.device, setup.batch_size, setup.qualitative, progress)
-               for m in setup.runnable]
+    results = [score_method(m, setup, progress) for m in setup.runnable]
     rows = eval_report.summary_rows(results, setup.unavailable)
     measured = [r for r in rows if r["source"] == "measured"]
     best = {max(measured, key=lambda r: r["mean_ssim"])["method"]} if measured else set()
