@@ -215,6 +215,17 @@ def test_the_tables_their_columns_and_the_matchers_once(seeded):
 
 
 @pytest.mark.slow
+def test_the_runs_an_evaluation_trains_move_no_latest_pointer(seeded):
+    """``infer`` / ``adapt`` / ``train`` default to the latest run or dataset: an evaluation that trains
+    seeds 0 and 1 of a config leaves those pointers alone (here: none was ever set in this cache root)."""
+    cache.set_cache_root(seeded.root)
+    assert cache.is_done(next(p for ps in seeded.report.runs.values() for p in ps))  # runs were trained here
+    for arch in ("siamese", "basic"):
+        assert cache.read_latest("train", train.latest_name(arch)) is None
+    assert cache.read_latest("dataset") is None
+
+
+@pytest.mark.slow
 def test_mean_and_std_agree_with_numpy_over_the_per_seed_table(seeded):
     per_seed = read_csv(seeded.out / "table2_per_seed.csv")
     exact = seeded.report.per_seed  # the table's rows before they are written to 6 significant digits

@@ -160,9 +160,11 @@ class SeedsReport:
 
 def train_seeds(manifest_path: Path, configs: list[TrainConfig], seeds: list[int], pairs: int, *,
                 missing_hint: str | None, progress: bool, log: Log) -> dict[int, list[Path]]:
-    """The dataset (built or reused), then one run per seed and config (trained or reused)."""
+    """The dataset (built or reused), then one run per seed and config (trained or reused). Neither moves a
+    ``latest`` pointer: after an evaluation, ``siamdepth train`` / ``infer`` / ``adapt`` still default to what
+    was last trained or sampled by hand (or by ``make demo``)."""
     dataset = sample.build_dataset(manifest_path, pairs=pairs, size=tuple(configs[0].size), progress=progress,
-                                   log=log, missing_hint=missing_hint)
+                                   log=log, missing_hint=missing_hint, set_latest=False)
     log(f"dataset: {dataset}")
     runs: dict[int, list[Path]] = {s: [] for s in seeds}
     with tqdm(total=len(seeds) * len(configs), desc="eval --seeds: runs", unit="run", disable=not progress) as bar:
@@ -170,7 +172,7 @@ def train_seeds(manifest_path: Path, configs: list[TrainConfig], seeds: list[int
             for cfg in configs:
                 bar.set_postfix_str(f"{cfg.name} seed {seed}")
                 runs[seed].append(train.main(dataclasses.replace(cfg, seed=seed), dataset, resume=True,
-                                             progress=progress))
+                                             progress=progress, set_latest=False))
                 bar.update(1)
     return runs
 

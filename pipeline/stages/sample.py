@@ -34,7 +34,7 @@ Sampling (as the paper's 20,000 pairs from 11 videos), a pure function of the fr
 ``declare`` is the stage: deps = the ingest keys (with each recording's id and split), params = pairs, size,
 seed, resolved val_pairs and shard size; it runs through ``cache.run_stage`` with the pointer ``latest``:
 ``cache_root()/dataset/latest.json`` names the dataset the last call returned (built or reused), which
-``shards.latest_dataset()`` (``siamdepth train``'s default) reads.
+``shards.latest_dataset()`` (``siamdepth train``'s default) reads (``set_latest=False``: it stays as it was).
 """
 from __future__ import annotations
 
@@ -187,7 +187,7 @@ def _warn_repetition(pairs: int, n_val: int, usable: int, size: tuple[int, int],
 def build_dataset(manifest_path: str | Path, pairs: int = DEFAULT_PAIRS, size=ingest.DEFAULT_SIZE,
                   seed: int = DEFAULT_SEED, val_pairs: int | None = None, *, progress: bool = True,
                   log: ingest.Log | None = None, missing_hint: str | None = None,
-                  max_damaged: float = stereo_io.DEFAULT_MAX_DAMAGED, engine=None) -> Path:
+                  max_damaged: float = stereo_io.DEFAULT_MAX_DAMAGED, engine=None, set_latest: bool = True) -> Path:
     """Ingest every recording of ``manifest_path`` and sample the training shards (see module doc).
 
     ``missing_hint`` is appended to the error when a listed file is missing (the CLI says to run
@@ -229,7 +229,7 @@ def build_dataset(manifest_path: str | Path, pairs: int = DEFAULT_PAIRS, size=in
                      [r.id for r in (val_recs or train_recs)],
                      {r: ingest.frame_numbers(d) for r, (d, _) in ingested.items()}, size, progress)
 
-    result = cache.run_stage(stage, work, latest="latest")
+    result = cache.run_stage(stage, work, latest="latest" if set_latest else None)
     if log:
         src = f"{len(val_recs)} validation recording(s)" if val_recs else "held-out training frames"
         log(f"dataset: reused {result.folder}" if result.reused else

@@ -23,7 +23,8 @@ see ``augment.py``) do not depend on any RNG stream, so a resumed run ends with 
 uninterrupted one (bitwise on CPU).
 
 "Latest": every run (built or reused) sets the pointer ``latest-<arch>`` (``cache.read_latest("train",
-"latest-siamese")``), which a bare ``siamdepth infer`` reads.
+"latest-siamese")``), which a bare ``siamdepth infer`` reads; the runs an evaluation trains (``eval --seeds``)
+leave it where it was (``set_latest=False``).
 
 Evaluation = the paper's measure: mean SSIM of I_l vs I_l* and I_r vs I_r*, pooled, through ``models.scoring``
 under the run's precision (``train_loop.evaluate``). ``val_ssim`` on the val shard, smoothed over ``eval.select_window`` epochs, picks ``best.pt``;
@@ -198,9 +199,11 @@ class RunState:
 # the stage
 
 
-def main(cfg: TrainConfig, dataset_dir: str | Path, resume: bool = False, *, progress: bool = True) -> Path:
+def main(cfg: TrainConfig, dataset_dir: str | Path, resume: bool = False, *, progress: bool = True,
+         set_latest: bool = True) -> Path:
     """Train (or find already trained) and return the run folder. ``resume``: continue an unfinished run of
-    this configuration from its ``last.pt`` (without it, such a run is an error). See the module docstring."""
+    this configuration from its ``last.pt`` (without it, such a run is an error). ``set_latest=False``: leave
+    the ``latest-<arch>`` pointer as it is (the runs ``eval --seeds`` trains). See the module docstring."""
     cfg = cfg.validate()
     dataset_dir = Path(dataset_dir)
     info, owned = init_distributed()
@@ -212,7 +215,8 @@ def main(cfg: TrainConfig, dataset_dir: str | Path, resume: bool = False, *, pro
                   info, progress)
         finished: list[RunState] = []
         result = cache.run_stage(run.stage, lambda folder, manifest: finished.append(
-            _train(run, resume, folder, manifest)), resume=True, latest=latest_name(cfg.model.arch),
+            _train(run, resume, folder, manifest)), resume=True,
+            latest=latest_name(cfg.model.arch) if set_latest else None,
             lead=info.is_main)
         barrier(info)
         if info.is_main and result.reused:
