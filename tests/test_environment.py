@@ -57,3 +57,21 @@ def test_every_manifest_records_the_environment_outside_the_key(monkeypatch):
     assert again.reused and again.folder == r.folder and again.manifest["environment"] == env
     rebuilt = cache.run_stage(cache.Stage("toy", 1, {"n": 2}, {}, ("out.txt",)), work)
     assert rebuilt.manifest["environment"] == other
+
+
+def test_environment_is_a_copy_and_never_raises(monkeypatch):
+    a = environment.environment()
+    a["cpu"]["model"] = "changed"
+    assert environment.environment()["cpu"]["model"] != "changed"
+
+    def broken():
+        raise RuntimeError("no platform")
+
+    environment._environment.cache_clear()
+    monkeypatch.setattr(environment, "cpu", broken)
+    try:
+        assert environment.environment() == {"error": "RuntimeError: no platform"}
+    finally:
+        environment._environment.cache_clear()
+    monkeypatch.setattr(environment.metadata, "version", lambda name: (_ for _ in ()).throw(KeyError(name)))
+    assert environment.package_versions(("numpy",)) == {"numpy": None}

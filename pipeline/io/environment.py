@@ -10,6 +10,7 @@ machine that made it and two runs that disagree can be told apart.
 """
 from __future__ import annotations
 
+import copy
 import functools
 import os
 import platform
@@ -28,7 +29,7 @@ def package_versions(names=PACKAGES) -> dict[str, str | None]:
     for name in names:
         try:
             out[name] = metadata.version(name)
-        except metadata.PackageNotFoundError:
+        except Exception:  # not installed (PackageNotFoundError), or broken metadata: unknown, never fatal
             out[name] = None
     return out
 
@@ -69,11 +70,19 @@ def cpu_label() -> str:
 
 
 @functools.lru_cache(maxsize=1)
+def _environment() -> dict:
+    try:
+        return {"python": platform.python_version(), "implementation": sys.implementation.name,
+                "os": f"{platform.system()} {platform.release()}", "machine": platform.machine(),
+                "cpu": cpu(), "packages": package_versions()}
+    except Exception as e:  # a record, never a reason to lose the work it is written after
+        return {"error": f"{type(e).__name__}: {e}"}
+
+
 def environment() -> dict:
-    """What a manifest records of the machine: Python, the ``PACKAGES`` versions, the OS and the CPU."""
-    return {"python": platform.python_version(), "implementation": sys.implementation.name,
-            "os": f"{platform.system()} {platform.release()}", "machine": platform.machine(),
-            "cpu": cpu(), "packages": package_versions()}
+    """What a manifest records of the machine: Python, the ``PACKAGES`` versions, the OS and the CPU (a copy:
+    computed once per process, never raises)."""
+    return copy.deepcopy(_environment())
 
 
 __all__ = ["environment", "cpu", "cpu_label", "package_versions", "parse_cpuinfo", "PACKAGES", "CPU_FLAGS"]

@@ -149,6 +149,16 @@ def iter_frames(path: str | Path, threads: int = 0, start: int = 0, stop: int | 
         raise SiamdepthError(f"decoding failed ({e.strerror or type(e).__name__})", path) from None
 
 
+def _flag_value(name: str) -> int:
+    """A container flag's value: PyAV 14+ spells the members in lower case, earlier releases in upper case."""
+    flags = av.container.Flags
+    member = getattr(flags, name.lower(), None) or getattr(flags, name.upper())
+    return int(getattr(member, "value", member))
+
+
+_BITEXACT = _flag_value("bitexact")
+
+
 class VideoWriter:
     """Encode RGB frames to a file. ``lossless=True`` uses FFV1 (for ``.mkv``), else H.264 (libx264).
 
@@ -165,10 +175,10 @@ class VideoWriter:
         self.fps = Fraction(fps).limit_denominator(1001)
         self.lossless, self.crf, self.preset = lossless, crf, preset
         self._c = av.open(str(self.path), mode="w")
-        # bitexact: the muxer writes no version string of its own (``Lavf62.12.103``), so a PyAV release that
-        # changes nothing else leaves the file byte for byte as it was (and every cache key hashed from it)
-        bitexact = av.container.Flags.bitexact
-        self._c.flags |= getattr(bitexact, "value", bitexact)
+        # bitexact: the muxer writes no version string of its own (``Lavf62.12.103``), so a PyAV release with
+        # the same encoder leaves the file byte for byte as it was (and every cache key hashed from it); the
+        # H.264 stream still names its x264 build, which a release bundling another x264 changes anyway
+        self._c.flags = int(self._c.flags) | _BITEXACT
         self._s = None
         self.frames = 0
 

@@ -158,8 +158,9 @@ def format_markdown(rows: list[dict], meta: dict) -> str:
              "- Networks: their maps refined on the pair (OpenCV's variational refinement started from the "
              f"network's map, {meta.get('refine', 0)} solver calls; 0: not refined), then checked and filled as "
              "the matchers' are unless eval.json's fill_occlusions is false.",
-             "- frames/s: both disparity maps per frame, measured in this run on this machine"
-             f" (networks in batches of {meta['batch_size']}).",
+             "- frames/s: both disparity maps per frame, measured when the row was scored (networks in batches of "
+             f"{meta['batch_size']}); a row an earlier eval scored is reused with its speed (eval.json's `rows`: "
+             "each row's score entry, when and on which CPU it was measured).",
              "- Rows with source `paper (their in-vivo data)` are the figures of Ye et al.'s Table 2, on their "
              "in-vivo partial-nephrectomy test video (3000 pairs at 192x96): a reference, not measured on this "
              "data."]

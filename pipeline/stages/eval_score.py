@@ -14,7 +14,8 @@ The key holds what the row's numbers depend on and nothing else:
 - the test set: each recording's ingest key (video, calibration, ingest settings) and the frames selected of it,
   the evaluation size, and the qualitative frames;
 - the precision and device type the networks run under (not the batch size: like the eval's key, it changes the
-  speed measured, not the result).
+  speed measured, not the result), and the version of the code that measures a row (``evaluate.VERSION``);
+  ``VERSION`` here is bumped when what an entry holds changes.
 A reused row keeps the speed measured when it was scored (its ``seconds`` and ``fps``).
 """
 from __future__ import annotations
@@ -46,10 +47,15 @@ def _without_paths(value):
     return value
 
 
-def identity(method) -> dict:
-    """What a method's row depends on: its class, source and ``settings()`` without file paths (JSON-able)."""
-    return {"kind": type(method).__name__, "source": getattr(method, "source", "measured"),
-            "settings": json.loads(json.dumps(_without_paths(method.settings()), sort_keys=True, default=str))}
+def identity(method, settings: dict | None = None) -> dict:
+    """What a method's row depends on: its class (a matcher's too), source and ``settings()`` (or the given
+    ``settings``) without file paths, JSON-able."""
+    settings = method.settings() if settings is None else settings
+    kind = type(method).__name__
+    if hasattr(method, "matcher"):
+        kind += f":{type(method.matcher).__name__}"
+    return {"kind": kind, "source": getattr(method, "source", "measured"),
+            "settings": json.loads(json.dumps(_without_paths(settings), sort_keys=True, default=str))}
 
 
 def test_set_identity(test_set, size: tuple[int, int], qualitative: tuple[int, ...]) -> dict:
@@ -62,11 +68,20 @@ def test_set_identity(test_set, size: tuple[int, int], qualitative: tuple[int, .
 
 
 def declare(method, test_set, *, size: tuple[int, int], qualitative: tuple[int, ...], precision: str,
-            device_type: str) -> cache.Stage:
-    """The ``score`` stage of ``method`` on ``test_set`` (module doc)."""
-    params = {"method": identity(method), "precision": precision, "device": device_type}
+            device_type: str, measure_version: int, settings: dict | None = None) -> cache.Stage:
+    """The ``score`` stage of ``method`` on ``test_set`` (module doc). ``measure_version``: the version of the
+    code that measures a row (``evaluate.VERSION``), so that bumping it re-measures every row as well."""
+    params = {"method": identity(method, settings), "precision": precision, "device": device_type,
+              "measure_version": measure_version}
     deps = {"test_set": test_set_identity(test_set, size, qualitative)}
     return cache.Stage(STAGE, VERSION, params, deps, OUTS)
+
+
+def _plain(value):
+    """A numpy scalar as the Python number it is (anything else is an error, as json's)."""
+    if isinstance(value, np.generic):
+        return value.item()
+    raise TypeError(f"{type(value).__name__} is not JSON serialisable")
 
 
 def save(res: MethodResult, folder: Path) -> None:
@@ -75,7 +90,7 @@ def save(res: MethodResult, folder: Path) -> None:
            "gt": None if res.gt is None else asdict(res.gt), "gt_frames": res.gt_frames,
            "density_all_pct": res.density_all_pct, "fps": res.fps, "seconds": res.seconds,
            "qualitative": sorted(int(g) for g in res.qualitative)}
-    (folder / RESULT).write_text(json.dumps(doc, indent=1))  # NaN as NaN: Python's json reads it back
+    (folder / RESULT).write_text(json.dumps(doc, indent=1, default=_plain))  # NaN as NaN: json reads it back
     arrays = {"ssim_left": res.ssim_left, "ssim_right": res.ssim_right,
               **{f"q{g}": d for g, d in res.qualitative.items()}}
     np.savez(folder / ARRAYS, **arrays)
@@ -93,19 +108,30 @@ def load(folder: Path, name: str, settings: dict) -> MethodResult:
                         settings=settings, qualitative={g: arrays[f"q{g}"] for g in doc["qualitative"]})
 
 
+def provenance(done: cache.StageResult) -> dict:
+    """What eval.json says of a row: its score entry, whether this eval reused it, when and on which CPU it
+    was measured."""
+    m = done.manifest
+    cpu = (m.get("environment") or {}).get("cpu") or {}
+    return {"score": done.folder.name, "reused": done.reused, "measured": m.get("created"),
+            "cpu": cpu.get("model")}
+
+
 def scored(method, test_set, score, *, size: tuple[int, int], qualitative: tuple[int, ...], precision: str,
-           device_type: str) -> tuple[MethodResult, bool]:
+           device_type: str, measure_version: int) -> tuple[MethodResult, dict]:
     """``method``'s row on ``test_set``: ``score()`` (which measures it) run once through the ``score`` stage,
-    else the earlier entry's. Returns ``(result, reused)``."""
+    else the earlier entry's. The method's settings are read once, before it runs (an adapted row's name the
+    recording it starts on). Returns ``(result, provenance)``."""
+    settings = method.settings()
     stage = declare(method, test_set, size=size, qualitative=qualitative, precision=precision,
-                    device_type=device_type)
+                    device_type=device_type, measure_version=measure_version, settings=settings)
 
     def work(folder: Path, manifest: dict) -> None:
         save(score(), folder)
         manifest["method"] = method.name
 
     done = cache.run_stage(stage, work)
-    return load(done.folder, method.name, method.settings()), done.reused
+    return load(done.folder, method.name, settings), provenance(done)
 
 
-__all__ = ["identity", "test_set_identity", "declare", "save", "load", "scored", "STAGE", "VERSION"]
+__all__ = ["identity", "test_set_identity", "declare", "save", "load", "scored", "provenance", "STAGE", "VERSION"]

@@ -60,7 +60,8 @@ from pipeline.stages.eval_report import MethodResult
 
 STAGE = "eval"
 VERSION = 6  # 4: the networks' maps are left-right checked and filled by default; 5: and refined first; 6:
-# qualitative.png without empty columns
+# qualitative.png without empty columns. Every row's key holds it too (eval_score's measure_version): a bump
+# measures the rows again.
 DEFAULT_OUT = Path("outputs/eval")
 NET_BATCH = 8
 EVAL_JSON = "eval.json"
@@ -394,20 +395,21 @@ def adapted_methods(net: NetMethod, test_set: list[TestRecording], adapt_cfg, de
     return rows
 
 
-def score_method(method, setup: EvalSetup, progress: bool) -> MethodResult:
+def score_method(method, setup: EvalSetup, progress: bool) -> tuple[MethodResult, dict]:
     """``method``'s row on the setup's test set: measured (``evaluate_method``) once per test set and settings,
-    then reused by every eval that holds it (``eval_score``: its own cache entry)."""
+    then reused by every eval that holds it (``eval_score``: its own cache entry). Returns the row and its
+    provenance (``eval_score.provenance``)."""
     def score() -> MethodResult:
         return evaluate_method(method, setup.test_set, setup.device, setup.batch_size, setup.qualitative, progress)
 
-    res, _ = eval_score.scored(method, setup.test_set, score, size=setup.size, qualitative=setup.qualitative,
-                               precision=setup.precision, device_type=setup.device.type)
-    return res
+    return eval_score.scored(method, setup.test_set, score, size=setup.size, qualitative=setup.qualitative,
+                             precision=setup.precision, device_type=setup.device.type, measure_version=VERSION)
 
 
 def write_eval(setup: EvalSetup, folder: Path, key: str, progress: bool) -> list[MethodResult]:
     """The stage's work: every method on the test set, then the report files and eval.json into ``folder``."""
-    results = [score_method(m, setup, progress) for m in setup.runnable]
+    scored = [score_method(m, setup, progress) for m in setup.runnable]
+    results = [r for r, _ in scored]
     rows = eval_report.summary_rows(results, setup.unavailable)
     measured = [r for r in rows if r["source"] == "measured"]
     best = {max(measured, key=lambda r: r["mean_ssim"])["method"]} if measured else set()
@@ -423,6 +425,7 @@ def write_eval(setup: EvalSetup, folder: Path, key: str, progress: bool) -> list
                "methods": {r.name: {"settings": r.settings, "seconds": r.seconds,
                                     "fps": r.fps if math.isfinite(r.fps) else None,
                                     "frames": len(r.frames), "gt_frames": r.gt_frames} for r in results},
+               "rows": {r.name: p for r, p in scored},
                "unavailable": dict(setup.unavailable), "ingest": {r.id: str(r.folder) for r in ts},
                "qualitative_frames": list(setup.qualitative)}
     (folder / EVAL_JSON).write_text(json.dumps(summary, indent=2, sort_keys=True, default=str))
