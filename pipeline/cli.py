@@ -30,23 +30,49 @@ from pipeline.cli_options import (
 from pipeline.errors import SiamdepthError
 
 
+def _print_version(ctx: click.Context, _param, value: bool) -> None:
+    """``--version``: siamdepth's version, then what its numbers depend on (``pipeline.io.environment``)."""
+    if not value or ctx.resilient_parsing:
+        return
+    from importlib import metadata
+
+    from pipeline.io import environment
+
+    env = environment.environment()
+    try:
+        version = metadata.version("siamdepth")
+    except metadata.PackageNotFoundError:
+        version = "(not installed)"
+    click.echo(f"siamdepth {version}")
+    libs = ", ".join(f"{k} {v}" for k, v in (env.get("packages") or {}).items() if v)
+    click.echo(f"Python {env.get('python', '?')}; {libs}")
+    click.echo(f"CPU: {environment.cpu_label()}, {(env.get('cpu') or {}).get('cores')} cores")
+    ctx.exit()
+
+
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
 @click.option("--cache-dir", type=click.Path(file_okay=False, path_type=Path), default=None,
               help="Cache root (default ./cache, or $SIAMDEPTH_CACHE).")
 @click.option("--debug", is_flag=True, help="Show full tracebacks on errors.")
+@click.option("--version", is_flag=True, expose_value=False, is_eager=True, callback=_print_version,
+              help="Print the version, the library versions and the CPU (what the figures depend on), then exit.")
 @click.pass_context
 def cli(ctx: click.Context, cache_dir: Path | None, debug: bool) -> None:
     """siamdepth: self-supervised stereo depth for surgical video (Ye et al.), as cached stages.
 
     \b
     Stages, in order:
-      synth    make synthetic stereo surgical recordings with ground truth
-      rectify  decode + rectify one recording, to check a calibration
-      dataset  ingest (decode, rectify, resize) + sample random pairs into shards
-      train    train the Basic or Siamese autoencoder on the shards
-      infer    disparity video, per-frame SSIM CSV and summary for recordings
-      eval     the paper's Table 2 against ELAS / SGBM / BM on held-out recordings
-      bench    speed and memory figures of a stage
+      synth       make synthetic stereo surgical recordings with ground truth
+      calibrate   a stereo calibration from a checkerboard recording
+      rectify     decode + rectify one recording, to check a calibration
+      dataset     ingest (decode, rectify, resize) + sample random pairs into shards
+      train       train the Basic or Siamese autoencoder on the shards
+      adapt       fine-tune a trained network on one recording by the same loss
+      infer       disparity video, per-frame SSIM CSV and summary for recordings
+      eval        the paper's Table 2 against ELAS / SGBM / BM on held-out recordings
+      middlebury  a real stereo clip with ground truth, for eval
+      bench       speed and memory figures of a stage
+      demo        the whole chain on the synthetic default
     """
     from pipeline.io import cache
 
@@ -62,7 +88,7 @@ def cli(ctx: click.Context, cache_dir: Path | None, debug: bool) -> None:
               help="Folder to write the recordings and their manifest (synthetic.toml) into "
                    "[default with --default: data/synthetic, where data_manifests/synthetic.toml points].")
 @click.option("--default", "use_default", is_flag=True,
-              help="The default set (version 4): 8 training recordings, 2 test (synth08 clean, synth10 with "
+              help="The default set (version 5): 8 training recordings, 2 test (synth08 clean, synth10 with "
                    "the in-vivo phenomena at strength) and 3 validation recordings (synth09, 11, 12), 300 frames "
                    "at 25 fps, 384x192 per view, seed 0 (what `make synth` writes into data/synthetic).")
 @click.option("--recordings", type=click.IntRange(1, 100), default=None,

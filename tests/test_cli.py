@@ -63,3 +63,28 @@ def test_rectify_and_infer_exit_alike_for_the_same_problem(run_cli, tmp_path):
 def test_bare_command_prints_help(run_cli):
     r = run_cli()
     assert r.exit_code == 0 and "Usage: siamdepth" in r.output and "error:" not in r.output
+
+
+def test_version_names_what_the_figures_depend_on(run_cli):
+    import numpy as np
+    import torch
+
+    from pipeline.io import environment
+
+    r = run_cli("--version")
+    assert r.exit_code == 0
+    lines = r.stdout.strip().splitlines()
+    assert lines[0].startswith("siamdepth ") and len(lines) == 3
+    assert f"numpy {np.__version__}" in lines[1] and f"torch {torch.__version__}" in lines[1]
+    assert lines[2].startswith(f"CPU: {environment.cpu_label()}")
+
+
+def test_the_top_level_help_lists_every_command_and_synth_names_its_version(run_cli):
+    from pipeline.cli import cli
+    from pipeline.synth.params import VERSION
+
+    text = run_cli("--help").stdout
+    stages = text.split("Stages, in order:")[1].split("Options:")[0]
+    listed = {line.split()[0] for line in stages.strip().splitlines()}
+    assert listed == set(cli.commands)
+    assert f"The default set (version {VERSION})" in " ".join(run_cli("synth", "--help").stdout.split())

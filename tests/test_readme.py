@@ -64,8 +64,12 @@ def test_siamdepth_command_and_flags_exist(line):
     words = shlex.split(re.sub(r"[\[\]()|]", " ", line))[1:]
     words = [w for w in words if w != "..."]
     group_flags = _flags(cli)
+    eager = False  # --version / --help: the group answers and exits, no subcommand needed
     while words and words[0] in group_flags:  # --debug, --cache-dir DIR before the subcommand
+        eager |= words[0] in ("--version", "--help")
         words = words[2:] if words[0] == "--cache-dir" else words[1:]
+    if eager and not words:
+        return
     cmd, rest = _resolve(words)
     assert cmd is not cli, f"no subcommand in README line: {line}"
     for w in rest:
