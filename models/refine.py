@@ -14,6 +14,12 @@ after 6 x 10); the vertical flow is estimated with it throughout and dropped at 
 the infer and eval cache keys hold of it. Callers say ``refine`` as True (``WARPS`` calls), False (none) or a
 number of calls (``calls``: fewer calls, faster and a little less exact).
 
+After the solver, one pass of neighbour propagation (``propagate``, PatchMatch's spatial step): every pixel
+takes, of its own and its 8 neighbours' disparities, the one whose 3x3-averaged photometric error is smallest.
+The solver's smoothness term leaves depth edges blurred over a few pixels; the propagation snaps them to one
+of the surfaces beside them. Chosen on the validation recordings (900 frames, the adapted networks: mean SSIM
+0.8985 -> 0.9027, EPE 0.771 -> 0.767 px; docs/experiments.md), at 4.4 ms per map and frame at 192x96 here.
+
 Conventions as in ``models.warp`` and ``models.occlusion``: disparities positive, in pixels; a left pixel x is
 seen in the right view at ``x - D_l(x)``, a right pixel x in the left view at ``x + D_r(x)``. The left map is
 refined as the horizontal flow ``-D_l`` from the left image to the right one, the right map as ``+D_r`` from
@@ -33,6 +39,9 @@ from concurrent.futures import ThreadPoolExecutor
 import cv2
 import numpy as np
 import torch
+import torch.nn.functional as F
+
+from models.warp import warp_horizontal
 
 #: solver calls (each re-warps by the flow so far) and fixed-point iterations per call (OpenCV's default: 5);
 #: chosen on the validation recordings (docs/experiments.md).
@@ -41,6 +50,11 @@ FIXED_POINT_ITERATIONS = 10
 MAX_WARPS = 50
 #: infer's and eval's default for the networks' maps (``models.scoring``).
 REFINE = True
+#: the neighbour propagation after the solver (``propagate``): candidates from a (2 r + 1)^2 neighbourhood, the
+#: photometric error averaged over a ``PROPAGATE_WINDOW``^2 window; chosen on the validation recordings
+#: (docs/experiments.md, "Neighbour propagation").
+PROPAGATE_RADIUS = 1
+PROPAGATE_WINDOW = 3
 
 
 def calls(refine: bool | int) -> int:
@@ -74,7 +88,8 @@ def settings(refine: bool | int = True, iterations: int = FIXED_POINT_ITERATIONS
     v = _solver(iterations)
     return {"method": "cv2.VariationalRefinement", "opencv": cv2.__version__, "warps": int(warps),
             "iterations": int(iterations), "alpha": v.getAlpha(), "delta": v.getDelta(), "gamma": v.getGamma(),
-            "sor_iterations": v.getSorIterations(), "omega": round(v.getOmega(), 6)}
+            "sor_iterations": v.getSorIterations(), "omega": round(v.getOmega(), 6),
+            "propagate": {"radius": PROPAGATE_RADIUS, "window": PROPAGATE_WINDOW}}
 
 
 def _cores() -> int:
@@ -105,6 +120,38 @@ def refine_flow(src: np.ndarray, dst: np.ndarray, flow_x: np.ndarray, warps: int
     for _ in range(warps):
         solver.calcUV(src, dst, u, v)
     return u
+
+
+def propagate(disp: torch.Tensor, src: torch.Tensor, ref: torch.Tensor, sign: int, radius: int = PROPAGATE_RADIUS,
+              window: int = PROPAGATE_WINDOW) -> torch.Tensor:
+    """Neighbour propagation (PatchMatch's spatial step, once): every pixel takes, of the disparities of its
+    ``(2 radius + 1)^2`` neighbourhood (its own among them; the border replicated), the one whose photometric
+    error ``mean_c |src - warp(ref, d)|``, averaged over a ``window x window`` box around the pixel, is smallest
+    (ties: the first in row-major order). A smooth map's blurred depth edge thus snaps to one of the surfaces
+    beside it, and a pixel whose neighbour explains the images better takes that neighbour's value.
+
+    Args:
+        disp: (B, 1, H, W) disparity of the view ``src`` in pixels.
+        src, ref: (B, C, H, W) float images: the map's own view and the other one.
+        sign: ``-1`` for a left map (``src`` = left, seen in ``ref`` = right at ``x - D``), ``+1`` for a right one.
+    Returns:
+        (B, 1, H, W) in ``disp``'s dtype, each value one of the input's.
+    """
+    if disp.ndim != 4 or disp.shape[1] != 1 or src.shape != ref.shape or src.ndim != 4 \
+            or src.shape[0] != disp.shape[0] or src.shape[2:] != disp.shape[2:]:
+        raise ValueError(f"disp must be (B, 1, H, W) and src, ref (B, C, H, W) of its size, got "
+                         f"{tuple(disp.shape)}, {tuple(src.shape)}, {tuple(ref.shape)}")
+    if radius < 1 or window < 1 or window % 2 == 0:
+        raise ValueError(f"radius must be >= 1 and window odd and >= 1, got radius {radius}, window {window}")
+    h, w = disp.shape[-2:]
+    k = 2 * radius + 1
+    d = disp.float()
+    padded = F.pad(d, (radius, radius, radius, radius), mode="replicate")
+    cands = torch.stack([padded[..., i:i + h, j:j + w] for i in range(k) for j in range(k)])  # (k^2, B, 1, H, W)
+    src, ref = src.float(), ref.float()
+    costs = torch.stack([F.avg_pool2d((src - warp_horizontal(ref, c, sign)).abs().mean(1, keepdim=True), window, 1,
+                                      window // 2, count_include_pad=False) for c in cands])
+    return cands.gather(0, costs.argmin(0, keepdim=True))[0].to(disp.dtype)
 
 
 def refine_maps(left: torch.Tensor, right: torch.Tensor, disp_left: torch.Tensor, disp_right: torch.Tensor,
@@ -139,7 +186,10 @@ def refine_maps(left: torch.Tensor, right: torch.Tensor, disp_left: torch.Tensor
     def back(a: np.ndarray, like: torch.Tensor) -> torch.Tensor:
         return torch.from_numpy(np.maximum(a, 0.0)[:, None]).to(device=like.device, dtype=like.dtype)
 
-    return back(out_l, disp_left), back(out_r, disp_right)
+    ref_l, ref_r = back(out_l, disp_left), back(out_r, disp_right)
+    imgs = left.to(ref_l.device), right.to(ref_l.device)
+    return propagate(ref_l, imgs[0], imgs[1], -1), propagate(ref_r, imgs[1], imgs[0], +1)
 
 
-__all__ = ["WARPS", "FIXED_POINT_ITERATIONS", "MAX_WARPS", "REFINE", "calls", "settings", "grey_u8", "refine_flow", "refine_maps"]
+__all__ = ["WARPS", "FIXED_POINT_ITERATIONS", "MAX_WARPS", "REFINE", "PROPAGATE_RADIUS", "PROPAGATE_WINDOW", "calls",
+           "settings", "grey_u8", "refine_flow", "refine_maps", "propagate"]

@@ -246,6 +246,28 @@ def test_bf16_matches_fp32_within_tolerance():
 # one recording, end to end
 
 
+def _propagate_np(d: np.ndarray, src: np.ndarray, ref: np.ndarray, sign: int) -> np.ndarray:
+    """The neighbour propagation (models.refine.propagate) written out in numpy: each pixel takes, of the 3x3
+    neighbourhood's disparities (edge-replicated, row-major), the first with the smallest 3x3 box mean (over
+    the pixels inside the image) of the channel-mean |src - ref(x + sign d)|, ref read by np.interp."""
+    h, w = d.shape
+    padded, xs = np.pad(d, 1, mode="edge"), np.arange(w, dtype=np.float64)
+    ones = np.pad(np.ones((h, w)), 1)
+    count = sum(ones[i:i + h, j:j + w] for i in range(3) for j in range(3))
+    best, best_cost = d.copy(), np.full((h, w), np.inf)
+    for i in range(3):
+        for j in range(3):
+            c = padded[i:i + h, j:j + w]
+            x = np.clip(xs + sign * c, 0, w - 1)
+            warped = np.stack([np.stack([np.interp(x[y], xs, ref[y, :, ch]) for ch in range(3)], -1)
+                               for y in range(h)])
+            e = np.pad(np.abs(src - warped).mean(-1), 1)
+            cost = sum(e[a:a + h, b:b + w] for a in range(3) for b in range(3)) / count
+            better = cost < best_cost
+            best[better], best_cost[better] = c[better], cost[better]
+    return best
+
+
 def independent_reference(data, frame: int, fill: bool = True, refine: bool | int = True) -> dict:
     """SSIM of frame ``frame`` recomputed without pipeline.stages.infer: decode, split, OpenCV rectify, resize,
     the network in fp32, (``refine``: OpenCV's variational refinement of each map, called here directly;
@@ -280,8 +302,10 @@ def independent_reference(data, frame: int, fill: bool = True, refine: bool | in
             v = np.zeros_like(u)
             for _ in range(WARPS if refine is True else int(refine)):
                 vr.calcUV(src, dst, u, v)
-            maps.append(torch.from_numpy(np.maximum(sign * u, 0))[None, None])
-        d_l, d_r = maps
+            maps.append(np.maximum(sign * u, 0))
+        fl, fr = (x.astype(np.float64) / 255 for x in (left, right))
+        d_l, d_r = (torch.from_numpy(_propagate_np(m, s, r, sign).astype(np.float32))[None, None]
+                    for m, s, r, sign in ((maps[0], fl, fr, -1), (maps[1], fr, fl, +1)))
     if fill:
         a, b = d_l[0, 0].numpy(), d_r[0, 0].numpy()
         v_l, v_r = lr_consistency(a, b, np.ones_like(a, bool), np.ones_like(b, bool))

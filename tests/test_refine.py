@@ -153,6 +153,9 @@ def test_a_batch_equals_its_frames_one_by_one():
         gl, gr = refine.grey_u8(left[i:i + 1])[0], refine.grey_u8(right[i:i + 1])[0]
         want_l = np.maximum(-refine.refine_flow(gl, gr, -start[i, 0].numpy()), 0)
         want_r = np.maximum(refine.refine_flow(gr, gl, start[i, 0].numpy() + 0.1), 0)
+        li, ri = left[i:i + 1], right[i:i + 1]  # then the propagation, frame by frame too
+        want_l = refine.propagate(torch.from_numpy(want_l)[None, None], li, ri, -1)[0, 0].numpy()
+        want_r = refine.propagate(torch.from_numpy(want_r)[None, None], ri, li, +1)[0, 0].numpy()
         np.testing.assert_array_equal(d_l[i, 0].numpy(), want_l)
         np.testing.assert_array_equal(d_r[i, 0].numpy(), want_r)
 
@@ -203,3 +206,51 @@ def test_calls_of_a_refine_setting():
         with pytest.raises(ValueError, match="refinement calls"):
             refine.calls(bad)
     assert refine.settings(refine.calls(True)) == refine.settings()  # True and the default count: one key
+
+
+# ----------------------------------------------------------------------------------------------
+# neighbour propagation
+
+
+def _band_pair():
+    """The two-plane scene (background 4 px, a nearer band 9 px) as (1, 3, H, W) float tensors, and its GT."""
+    from helpers import two_plane_scene
+
+    left, right, gl, gr, _, _ = two_plane_scene(96, 48, d_bg=4, d_fg=9, fg=(40, 64))
+    t = lambda a: torch.from_numpy(a).permute(2, 0, 1)[None].float() / 255  # noqa: E731
+    return t(left), t(right), torch.from_numpy(np.nan_to_num(gl, nan=4.0))[None, None]
+
+
+def test_propagation_snaps_a_blurred_depth_edge_and_keeps_flat_regions():
+    left, right, gt = _band_pair()
+    ramp = torch.nn.functional.avg_pool2d(gt, (1, 5), 1, (0, 2), count_include_pad=False)  # edges blurred over 5 px
+    out = refine.propagate(ramp, left, right, -1)
+    flat = (torch.nn.functional.max_pool2d(ramp, 3, 1, 1) == -torch.nn.functional.max_pool2d(-ramp, 3, 1, 1))
+    assert torch.equal(out[flat], ramp[flat])  # every candidate equal: nothing to choose
+    edge = ~flat
+    err_before, err_after = (ramp - gt).abs()[edge].mean(), (out - gt).abs()[edge].mean()
+    # one pass moves a value by one neighbour: 1.00 -> 0.60 px measured (the ramp's middle keeps ramp values)
+    assert float(err_after) < 0.7 * float(err_before)
+    exact = refine.propagate(gt, left, right, -1)  # the true map explains the images best off the occlusions
+    assert float((exact - gt).abs()[..., 8:-8].mean()) < 0.2
+
+
+def test_propagation_takes_one_of_the_neighbours_values():
+    rng = np.random.default_rng(0)
+    d = torch.from_numpy(rng.uniform(2, 6, (2, 1, 12, 20)).astype(np.float32))
+    img = torch.from_numpy(rng.uniform(0, 1, (2, 3, 12, 20)).astype(np.float32))
+    out = refine.propagate(d, img, img.flip(-1), +1)
+    padded = torch.nn.functional.pad(d, (1, 1, 1, 1), mode="replicate")
+    neigh = torch.stack([padded[..., i:i + 12, j:j + 20] for i in range(3) for j in range(3)])
+    assert bool((neigh == out[None]).any(0).all()) and out.dtype == d.dtype and out.shape == d.shape
+
+
+def test_propagation_refuses_bad_input():
+    d, img = torch.zeros(1, 1, 8, 8), torch.zeros(1, 3, 8, 8)
+    with pytest.raises(ValueError, match="must be"):
+        refine.propagate(d[0], img, img, -1)
+    with pytest.raises(ValueError, match="must be"):
+        refine.propagate(d, img, img[..., :4], -1)
+    with pytest.raises(ValueError, match="window odd"):
+        refine.propagate(d, img, img, -1, window=2)
+    assert refine.settings(True)["propagate"] == {"radius": refine.PROPAGATE_RADIUS, "window": refine.PROPAGATE_WINDOW}
