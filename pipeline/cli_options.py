@@ -91,7 +91,8 @@ FILL_OCCLUSIONS = click.option(
 REFINE = click.option(
     "--refine/--no-refine", "refine", default=True, show_default=True,
     help="Refine the network's two maps on the image pair itself (OpenCV's variational refinement, started "
-         "from the network's map) before the occlusion fill; --no-refine: the network's own maps.")
+         "from the network's map, then one pass of neighbour propagation) before the occlusion fill; "
+         "--no-refine: the network's own maps.")
 
 
 REFINE_CALLS = click.option(

@@ -156,7 +156,8 @@ def format_markdown(rows: list[dict], meta: dict) -> str:
              "its invalid pixels were filled (LR check, then the background-side row fill; the networks' raw maps "
              "are dense).",
              "- Networks: their maps refined on the pair (OpenCV's variational refinement started from the "
-             f"network's map, {meta.get('refine', 0)} solver calls; 0: not refined), then checked and filled as "
+             f"network's map, {meta.get('refine', 0)} solver calls, then one pass of neighbour propagation; 0: not "
+             "refined), then checked and filled as "
              "the matchers' are unless eval.json's fill_occlusions is false.",
              "- frames/s: both disparity maps per frame, measured when the row was scored (networks in batches of "
              f"{meta['batch_size']}); a row an earlier eval scored is reused with its speed (eval.json's `rows`: "
