@@ -48,7 +48,7 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 
-from models.stereo import ARCHS, StereoOutput
+from models.stereo import ARCHS, TWO_MAPS, StereoOutput
 from models.warp import reconstruct_left, reconstruct_right, warp_horizontal
 
 SSIM_C1 = 0.01**2
@@ -226,9 +226,9 @@ def _check(left, right, out: StereoOutput, cfg: LossConfig, arch: str) -> None:
         )
     b, _, h, w = left.shape
     maps = [("disp_left", out.disp_left)]
-    if arch == "siamese":
+    if arch in TWO_MAPS:
         if out.disp_right is None:
-            raise ValueError("siamese loss needs out.disp_right, got None")
+            raise ValueError(f"{arch} loss needs out.disp_right, got None")
         maps.append(("disp_right", out.disp_right))
     for name, d in maps:
         if tuple(d.shape) != (b, 1, h, w):
@@ -243,9 +243,10 @@ def stereo_loss(
     left: torch.Tensor, right: torch.Tensor, out: StereoOutput, cfg: LossConfig, arch: str
 ) -> LossTerms:
     """Loss for one batch. left, right: (B, 3, H, W) in [0, 1]; out: the network's ``StereoOutput`` (px);
-    arch: "basic" (Eq. 1: l_l, + smoothness) or "siamese" (Eq. 2). Returns ``LossTerms`` of scalar tensors."""
+    arch: "basic" (Eq. 1: l_l, + smoothness) or "siamese" / "match" (Eq. 2, both maps). Returns ``LossTerms`` of
+    scalar tensors."""
     _check(left, right, out, cfg, arch)
-    siamese = arch == "siamese"
+    siamese = arch in TWO_MAPS
     with torch.autocast(device_type=left.device.type, enabled=False):
         left, right = left.float(), right.float()
         d_l = out.disp_left.float()

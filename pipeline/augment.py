@@ -11,6 +11,9 @@ DataLoader workers, the number of DDP ranks, or whether the run was resumed.
   with the same positive disparity (and the mirrored left a valid new right view).
 * colour (probability ``p_colour``): ``clip(x ** gamma * brightness * colour[c], 0, 1)`` with the SAME
   gamma, brightness and per-channel colour factors for both views of a pair (Godard et al. 2017).
+* views (probability ``p_views``, ``jitter_views``): each view its OWN gain, gamma, colour balance, vignette,
+  noise and blur, as the two cameras of a stereo endoscope differ. Applied to the network's input only: the
+  losses compare the pair as it was, so the network learns to match views that do not look alike.
 """
 from __future__ import annotations
 
@@ -86,3 +89,61 @@ def augment_batch(left, right, indices, epoch: int, seed: int, cfg: AugmentConfi
     if not (cfg.flip or cfg.colour):
         return left, right
     return apply(left, right, sample_params(indices, epoch, seed, cfg))
+
+
+def _gaussian_blur(x: torch.Tensor, sigma: torch.Tensor) -> torch.Tensor:
+    """Separable Gaussian blur of (B, C, H, W) with a per-image sigma (B,) px (sigma 0: unchanged); 5-tap."""
+    b = x.shape[0]
+    t = torch.arange(-2, 3, device=x.device, dtype=x.dtype).view(1, 5)
+    s = sigma.to(x.device, x.dtype).clamp_min(1e-3).view(b, 1)
+    k = torch.exp(-0.5 * (t / s) ** 2)
+    k = k / k.sum(dim=1, keepdim=True)  # (B, 5)
+    c = x.shape[1]
+    xp = torch.nn.functional.pad(x, (2, 2, 2, 2), mode="replicate")
+    w = k.repeat_interleave(c, dim=0)  # (B*C, 5)
+    xp = xp.reshape(1, b * c, *xp.shape[-2:])
+    y = torch.nn.functional.conv2d(xp, w.view(b * c, 1, 1, 5), groups=b * c)
+    y = torch.nn.functional.conv2d(y, w.view(b * c, 1, 5, 1), groups=b * c)
+    return y.view_as(x)
+
+
+def jitter_views(left: torch.Tensor, right: torch.Tensor, indices, epoch: int, seed: int, cfg: AugmentConfig
+                 ) -> tuple[torch.Tensor, torch.Tensor]:
+    """The network's input for a batch: each view of each pair (with probability ``p_views``) its own gain,
+    gamma, colour balance, vignette, noise and blur (``AugmentConfig``); parameters a pure function of
+    ``(seed, epoch, index)`` as ``sample_params``'. (B, 3, H, W) float in [0, 1] each -> new tensors in [0, 1];
+    the inputs as they are when ``cfg.views`` is off."""
+    if not cfg.views:
+        return left, right
+    if left.shape != right.shape or left.dim() != 4:
+        raise ValueError(f"expected two (B, 3, H, W) batches, got {tuple(left.shape)} and {tuple(right.shape)}")
+    b, _, h, w = left.shape
+    dev, dt = left.device, left.dtype
+    idx = [int(i) for i in indices]
+    u = np.stack([np.random.default_rng((seed, epoch, i, 1)).random(2 * 8 + 1) for i in idx])  # (B, 17)
+    yy, xx = torch.meshgrid(torch.linspace(-1, 1, h, device=dev, dtype=dt),
+                            torch.linspace(-1, 1, w, device=dev, dtype=dt), indexing="ij")
+    r2 = ((xx**2 + yy**2) / 2).view(1, 1, h, w)  # 0 at the centre, 1 at the corners
+    on = torch.from_numpy(u[:, 0] < cfg.p_views).to(dev).view(b, 1, 1, 1)
+
+    def span(col, lo_hi):
+        lo, hi = lo_hi
+        return torch.from_numpy(lo + (hi - lo) * col).to(dev, dt)
+
+    out = []
+    for v, x in enumerate((left, right)):
+        c = u[:, 1 + 8 * v: 9 + 8 * v]
+        gain = span(c[:, 0], cfg.view_gain).view(b, 1, 1, 1)
+        gamma = span(c[:, 1], cfg.view_gamma).view(b, 1, 1, 1)
+        colour = span(c[:, 2:5], cfg.view_colour).view(b, 3, 1, 1)
+        vign = 1 - span(c[:, 5], (0.0, cfg.vignette)).view(b, 1, 1, 1) * r2
+        y = (x.clamp_min(0) ** gamma) * gain * colour * vign
+        sigma_blur = span(c[:, 6], (0.0, cfg.blur))
+        if cfg.blur > 0:
+            y = _gaussian_blur(y, sigma_blur)
+        sigma_noise = span(c[:, 7], (0.0, cfg.noise)).view(b, 1, 1, 1)
+        noise = torch.stack([torch.randn(x.shape[1:], dtype=dt, generator=torch.Generator().manual_seed(
+            seed * 1_000_003 + epoch * 7919 + i * 2 + v)) for i in idx])
+        y = y + sigma_noise * noise.to(dev)
+        out.append(torch.where(on, y.clamp(0, 1), x))
+    return out[0], out[1]

@@ -123,6 +123,13 @@ class LoadedModel:
         return self.model_config.get("arch")
 
     @property
+    def divisor(self) -> int:
+        """The multiple its input sides must be (``models.stereo.divisor``)."""
+        from models.stereo import divisor
+
+        return divisor(self.arch)
+
+    @property
     def size(self) -> tuple[int, int] | None:
         s = self.config.get("size")
         return (int(s[0]), int(s[1])) if s else None

@@ -11,6 +11,7 @@ from pathlib import Path
 
 import click
 
+from models.stereo import ARCHS
 from pipeline.bench import commands as bench_commands
 from pipeline.cli_calibrate import calibrate as calibrate_command
 from pipeline.cli_data import middlebury as middlebury_command
@@ -68,7 +69,7 @@ def cli(ctx: click.Context, cache_dir: Path | None, debug: bool) -> None:
       calibrate   a stereo calibration from a checkerboard recording
       rectify     decode + rectify one recording, to check a calibration
       dataset     ingest (decode, rectify, resize) + sample random pairs into shards
-      train       train the Basic or Siamese autoencoder on the shards
+      train       train a network (two-view match, or the paper's Basic / Siamese) on the shards
       adapt       fine-tune a trained network on one recording by the same loss
       infer       disparity video, per-frame SSIM CSV and summary for recordings
       eval        the paper's Table 2 against ELAS / SGBM / BM on held-out recordings
@@ -174,7 +175,8 @@ def dataset(manifest_path: Path | None, pairs: int, size: tuple[int, int], seed:
 @click.option("--config", "config_name", default="cpu-default", show_default=True,
               help="Training config: a preset name in pipeline/configs/ (paper-siamese, paper-basic, "
                    "cpu-default, cpu-default-basic) or a JSON file.")
-@click.option("--arch", type=click.Choice(["siamese", "basic"]), default=None, help="Override the architecture.")
+@click.option("--arch", type=click.Choice(list(ARCHS)), default=None,
+              help="Override the architecture (match: the two-view network; siamese, basic: the paper's).")
 @click.option("--preset", type=click.Choice(["paper", "plus"]), default=None, help="Override the loss preset.")
 @click.option("--width", type=float, default=None, help="Override the channel width multiplier.")
 @click.option("--epochs", type=int, default=None, help="Override the number of epochs.")
@@ -192,7 +194,7 @@ def dataset(manifest_path: Path | None, pairs: int, size: tuple[int, int], seed:
 @click.option("--resume", is_flag=True, help="Continue an interrupted run of this configuration from its last.pt.")
 def train(dataset_dir, config_name, arch, preset, width, epochs, batch_size, lr, steps_per_epoch, seed,
           precision, num_workers, sets, resume):
-    """Train the Basic or Siamese autoencoder; prints the run folder (a cache entry) as the last line.
+    """Train a network (two-view match, or the paper's Basic / Siamese); prints the run folder (a cache entry).
 
     Works as is under `torchrun --nproc_per_node=N -m pipeline.cli train ...` (DDP; --batch-size stays
     the global batch). Running the same command again reuses the finished run ("already trained").
@@ -235,8 +237,8 @@ def train(dataset_dir, config_name, arch, preset, width, epochs, batch_size, lr,
 @click.argument("video", required=False)
 @input_options
 @click.option("--checkpoint", type=click.Path(path_type=Path), default=None,
-              help="Trained checkpoint (.pt) [default: best.pt of the latest Siamese training run, else of "
-                   "the latest Basic one; a run that collapsed to a constant map is refused].")
+              help="Trained checkpoint (.pt) [default: best.pt of the latest match training run, else Siamese, "
+                   "else Basic; a run that collapsed to a constant map is refused].")
 @click.option("--out", "out_dir", type=click.Path(file_okay=False, path_type=Path), default=None,
               help="Output folder [default: outputs/<recording>]; with --manifest: the parent of one folder "
                    "per recording [default: outputs/]. One holding the result of another checkpoint or "
@@ -315,7 +317,7 @@ def infer(video, right, layout, calib_path, rectified, checkpoint, out_dir, over
 @click.option("--split", type=click.Choice(["train", "val", "test"]), default=None,
               help="With --manifest and no VIDEO: only the recordings of this split.")
 @click.option("--checkpoint", type=click.Path(path_type=Path), default=None,
-              help="Base network [default: the latest Siamese training run].")
+              help="Base network [default: the latest match training run, else Siamese, else Basic].")
 @click.option("--steps", type=int, default=None, help="Optimiser steps [default: 800].")
 @click.option("--lr", type=float, default=None, help="Adam learning rate [default: 1e-3].")
 @click.option("--lr-schedule", "schedule", type=click.Choice(["constant", "cosine"]), default=None,
@@ -403,7 +405,7 @@ def adapt(video, right, layout, calib_path, rectified, manifest_path, split, che
                    "for the default manifest, outputs/eval-<manifest stem> for any other; --seeds: that + -seeds; "
                    "--adapt-seeds without --seeds: that + -adapt-seeds].")
 @click.option("--latest", "use_latest", is_flag=True,
-              help="The latest Basic and Siamese training runs' best.pt as the checkpoints (instead of "
+              help="The latest Basic, Siamese and match training runs' best.pt as the checkpoints (instead of "
                    "--checkpoint).")
 @click.option("--adapt", "adapt_flag", is_flag=True,
               help="Add per network a '+adapt' row (each test recording adapted to itself, `siamdepth adapt`) and "
@@ -411,7 +413,7 @@ def adapt(video, right, layout, calib_path, rectified, manifest_path, split, che
 @click.option("--adapt-steps", type=int, default=None, help="Adaptation steps with --adapt [default: adapt's].")
 @click.option("--seeds", metavar="S,S,...", help="Train or reuse a run per seed (0,1,2) and --config: mean, std over seeds.")
 @click.option("--config", "configs", multiple=True, help="With --seeds: a training config (repeatable; a Siamese "
-              "one brings its Basic twin) [default: cpu-default, cpu-default-basic].")
+              "one brings its Basic twin) [default: cpu-match, cpu-default, cpu-default-basic].")
 @click.option("--pairs", type=click.IntRange(min=1), help="With --seeds: the dataset's pairs [default: 4000].")
 @click.option("--train-manifest", type=click.Path(dir_okay=False, path_type=Path), default=None,
               help="With --seeds: the manifest whose recordings the runs are trained on [default: --manifest], "
@@ -472,8 +474,8 @@ def eval_cmd(manifest_path: Path | None, split: str, checkpoints: tuple[Path, ..
 def demo(pairs: int | None) -> None:
     """The whole chain on the embedded synthetic default (what `make demo` runs).
 
-    synth -> dataset -> train Basic then Siamese (cpu-default-basic, cpu-default) -> infer on the
-    held-out recording with the Siamese best.pt -> eval (Table 2, printed). Every stage is cached: a
+    synth -> dataset -> train Basic, Siamese, match (cpu-default-basic, cpu-default, cpu-match) -> infer
+    on the held-out recordings with the match best.pt -> eval (Table 2, printed). Every stage is cached: a
     second run only prints the results.
     """
     from pipeline import demo as demo_stage

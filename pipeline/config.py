@@ -108,6 +108,18 @@ class AugmentConfig:
     gamma: tuple[float, float] = (0.8, 1.2)
     brightness: tuple[float, float] = (0.5, 2.0)
     colour_range: tuple[float, float] = (0.8, 1.2)
+    # ``views`` (probability ``p_views``): what a real rig does to one camera and not the other, applied to the
+    # NETWORK'S INPUT only (the losses still compare the pair as it was, pipeline.augment.jitter_views): each view
+    # its own gain, gamma and colour balance, a radial vignette of up to ``vignette`` darkening at the corners,
+    # Gaussian noise of sigma up to ``noise`` and a Gaussian blur of sigma up to ``blur`` px.
+    views: bool = False
+    p_views: float = 0.5
+    view_gain: tuple[float, float] = (0.75, 1.33)
+    view_gamma: tuple[float, float] = (0.8, 1.25)
+    view_colour: tuple[float, float] = (0.9, 1.1)
+    vignette: float = 0.3
+    noise: float = 0.02
+    blur: float = 0.8
 
 
 @dataclass(frozen=True)
@@ -177,8 +189,9 @@ class TrainConfig:
             (self.eval.select_window >= 1, f"eval.select_window must be >= 1, got {self.eval.select_window}"),
             (self.steps_per_epoch is None or self.steps_per_epoch >= 1,
              f"steps_per_epoch must be >= 1, got {self.steps_per_epoch}"),
-            (len(self.size) == 2 and self.size[0] % 32 == 0 and self.size[1] % 32 == 0,
-             f"size must be WxH with sides divisible by 32, got {self.size}"),
+            (len(self.size) == 2 and self.size[0] % self.model.divisor == 0
+             and self.size[1] % self.model.divisor == 0,
+             f"size must be WxH with sides divisible by {self.model.divisor} ({self.model.arch}), got {self.size}"),
         ]
         for ok, msg in checks:
             if not ok:

@@ -1,11 +1,11 @@
 """``siamdepth demo`` / ``make demo``: the whole chain on the embedded synthetic default.
 
-synth (data/synthetic) -> dataset (ingest + shards) -> train Basic then Siamese (``cpu-default-basic``,
-``cpu-default``) -> infer on the held-out recordings with the Siamese run's ``best.pt``, named explicitly ->
-eval (Table 2: the matchers, Siamese and Basic, and the Siamese network adapted to each test recording by
-the self-supervised loss: ``+adapt`` on all its frames, ``+adapt (held-out block)`` measured on its last
-quarter, never adapted on; ``siamdepth eval --adapt`` adapts every network). Every stage is cached, so a second run only prints the
-results. Nothing here knows a path of its own: each stage's public function returns its output folder and
+synth (data/synthetic) -> dataset (ingest + shards) -> train Basic, Siamese and the two-view match network
+(``cpu-default-basic``, ``cpu-default``, ``cpu-match``) -> infer on the held-out recordings with the match run's
+``best.pt``, named explicitly -> eval (Table 2: the matchers, the three networks, and the match network adapted to
+each test recording by the self-supervised loss: ``+adapt`` on all its frames, ``+adapt (held-out block)``
+measured on its last quarter, never adapted on; ``siamdepth eval --adapt`` adapts every network). Every stage
+is cached, so a second run only prints the results. Nothing here knows a path of its own: each stage's public function returns its output folder and
 this module hands it to the next one.
 """
 from __future__ import annotations
@@ -23,10 +23,10 @@ from pipeline.stages import evaluate, infer, sample, train
 from pipeline.stages.adapt import AdaptConfig
 
 DEFAULT_PAIRS = 4000  # the synthetic set has ~2,400 training frames; more pairs only repeat them
-BASIC, SIAMESE = "cpu-default-basic", "cpu-default"
-TRAIN_CONFIGS = (BASIC, SIAMESE)  # training order
-EVAL_CONFIGS = (SIAMESE, BASIC)  # Table 2's network rows, in this order
-ADAPT = AdaptConfig()  # the Siamese network adapted to each test recording (the +adapt rows)
+BASIC, SIAMESE, MATCH = "cpu-default-basic", "cpu-default", "cpu-match"
+TRAIN_CONFIGS = (BASIC, SIAMESE, MATCH)  # training order
+EVAL_CONFIGS = (MATCH, SIAMESE, BASIC)  # Table 2's network rows, in this order
+ADAPT = AdaptConfig()  # the match network adapted to each test recording (the +adapt rows)
 
 Log = Callable[[str], None]
 
@@ -55,7 +55,7 @@ def infer_test(checkpoint: Path, log: Log) -> list[Path]:
     """Infer every held-out (split "test") recording of the default manifest with ``checkpoint``."""
     recs = select(load_manifest(DEFAULT_MANIFEST), "test")
     log(f"== 4/5 infer: {', '.join(r.id for r in recs)} with {checkpoint}")
-    lm = load_model(checkpoint, pick_device(), expect_arch="siamese")
+    lm = load_model(checkpoint, pick_device(), expect_arch="match")
     outs = []
     for rec in recs:
         r = infer.infer_recording(check_files(rec), lm, overwrite=True)  # the demo's own
@@ -75,9 +75,9 @@ def run(pairs: int = DEFAULT_PAIRS, seed: int = 0, log: Log = print) -> DemoResu
     log(str(dataset))
 
     runs = train_runs(dataset, log)
-    infer_outs = infer_test(runs[SIAMESE] / "best.pt", log)
+    infer_outs = infer_test(runs[MATCH] / "best.pt", log)
 
     log("== 5/5 eval: Table 2 on the held-out recordings")
     report = evaluate.run_eval(DEFAULT_MANIFEST, "test", [runs[n] / "best.pt" for n in EVAL_CONFIGS], log=log,
-                               adapt_cfg=ADAPT, adapt_checkpoints=[runs[SIAMESE] / "best.pt"])
+                               adapt_cfg=ADAPT, adapt_checkpoints=[runs[MATCH] / "best.pt"])
     return DemoResult(dataset, runs, infer_outs, report.out_dir, report.markdown, time.time() - t0)

@@ -19,6 +19,8 @@ from torch import nn
 from torch.utils.data import Dataset
 from torch.utils.data.distributed import DistributedSampler
 
+from models.stereo import channels_last as to_channels_last
+
 
 @dataclass(frozen=True)
 class DistInfo:
@@ -160,7 +162,7 @@ def wrap_model(model: nn.Module, device: torch.device, info: DistInfo, *, sync_b
         model = convert_sync_bn(model, device)
     model = model.to(device)
     if device.type == "cuda" or channels_last:
-        model = model.to(memory_format=torch.channels_last)
+        model = to_channels_last(model)
     if info.enabled:
         from torch.nn.parallel import DistributedDataParallel as DDP
 

@@ -112,9 +112,11 @@ def test_runs_are_named_by_their_training_and_adaptation_seeds():
 
 def test_a_siamese_config_brings_its_basic_twin_once(tmp_path):
     default = eval_seeds.resolve_configs(eval_seeds.DEFAULT_CONFIGS)
-    assert [(c.name, c.model.arch) for c in default] == [("cpu-default", "siamese"), ("cpu-default-basic", "basic")]
+    assert [(c.name, c.model.arch) for c in default] == [("cpu-match", "match"), ("cpu-default", "siamese"),
+                                                         ("cpu-default-basic", "basic")]
     alone = eval_seeds.resolve_configs(["cpu-default"])
-    assert [c.key_params() for c in alone] == [c.key_params() for c in default]  # the twin is the preset's run
+    assert [c.key_params() for c in alone] == [c.key_params() for c in default[1:]]  # the twin is the preset's run
+    assert [c.model.arch for c in eval_seeds.resolve_configs(["cpu-match"])] == ["match"]  # no twin
     assert [c.model.arch for c in eval_seeds.resolve_configs(["cpu-default-basic"])] == ["basic"]
     other = tmp_path / "big.json"
     other.write_text(json.dumps({"base": "cpu-default", "size": [256, 128]}))

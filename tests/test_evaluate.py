@@ -96,8 +96,11 @@ def test_size_comes_from_checkpoints_and_must_agree(tmp_path):
     assert eval_methods.resolve_size([], (96, 64)) == (96, 64)
     with pytest.raises(SiamdepthError, match="different sizes"):
         eval_methods.resolve_size(a + b, None)
-    with pytest.raises(SiamdepthError, match="differs from the checkpoints"):
-        eval_methods.resolve_size(a, (96, 64))
+    assert eval_methods.resolve_size(a + b, (128, 64)) == (128, 64)  # --size: any size the networks can take
+    m = eval_methods.load_networks([make_checkpoint(tmp_path / "m.pt", arch="match", size=(64, 32))], dev)
+    assert eval_methods.resolve_size(m, (72, 40)) == (72, 40)
+    with pytest.raises(SiamdepthError, match="the siamese network needs sides that are multiples of 32"):
+        eval_methods.resolve_size(a + m, (72, 40))
 
 
 # ----------------------------------------------------------------------------------------------
@@ -346,10 +349,10 @@ def test_table2_mean_equals_infer_summary(tmp_path):
 
 
 @pytest.mark.slow
-def test_demo_trains_basic_then_siamese_infers_with_siamese_and_prints_table2(tmp_path, run_cli, monkeypatch):
+def test_demo_trains_three_networks_infers_with_match_and_prints_table2(tmp_path, run_cli, monkeypatch):
     """`siamdepth demo` on a tiny recording: synth, dataset and training stand in (tiny checkpoints), infer and
-    eval are the real stages. Basic trains first, infer uses the Siamese best.pt (not whatever is latest),
-    Table 2 is printed and its Siamese mean SSIM equals infer's summary.json (1e-4)."""
+    eval are the real stages. Basic, Siamese, match train in that order, infer uses the match best.pt (not whatever
+    is latest), Table 2 is printed and its Match mean SSIM equals infer's summary.json (1e-4)."""
     from pipeline import demo
     from pipeline.stages import infer
 
@@ -372,18 +375,19 @@ def test_demo_trains_basic_then_siamese_infers_with_siamese_and_prints_table2(tm
     monkeypatch.chdir(tmp_path)
     r = run_cli("demo", "--pairs", "10")
     assert r.exit_code == 0, r.output
-    assert trained == ["basic", "siamese"]
+    assert trained == ["basic", "siamese", "match"]
     summary = json.loads((tmp_path / infer.DEFAULT_OUT_ROOT / "tiny" / "summary.json").read_text())
-    siamese = tmp_path / "runs" / demo.SIAMESE / "best.pt"
-    assert summary["checkpoint"]["sha256"] == cache.file_identity(siamese)["sha256"]
+    net = tmp_path / "runs" / demo.MATCH / "best.pt"
+    assert summary["checkpoint"]["sha256"] == cache.file_identity(net)["sha256"]
     rows = read_csv(tmp_path / evaluate.DEFAULT_OUT / "table2.csv")
     measured = [x["method"] for x in rows if x["source"] == "measured"]
-    nets = [m.split("-")[0] + m[len(m.split("+")[0]):] for m in measured if m.split("-")[0] in ("Siamese", "Basic")]
-    assert nets == ["Siamese", "Siamese+adapt", "Siamese+adapt (held-out block)",  # after the matchers
-                    "Basic"]  # the demo adapts the Siamese network only
+    nets = [m.split("-")[0] + m[len(m.split("+")[0]):] for m in measured
+            if m.split("-")[0].split("+")[0] in ("Match", "Siamese", "Basic")]
+    assert nets == ["Match", "Match+adapt", "Match+adapt (held-out block)",  # after the matchers
+                    "Siamese", "Basic"]  # the demo adapts the match network only
     printed = [ln.split("|")[1].strip(" *") for ln in r.stdout.splitlines() if ln.startswith("| ")]
     assert set(measured) <= set(printed)  # Table 2 printed, the networks' own rows included
-    (row,) = [x for x in rows if x["source"] == "measured" and x["method"].startswith("Siamese")
+    (row,) = [x for x in rows if x["source"] == "measured" and x["method"].startswith("Match")
               and "adapt" not in x["method"]]
     assert float(row["mean_ssim"]) == pytest.approx(summary["table2"]["mean_ssim"], abs=1e-4)
     assert f"evaluation:      {evaluate.DEFAULT_OUT}" in r.stdout

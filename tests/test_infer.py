@@ -560,7 +560,7 @@ def fake_train_run(root: Path, key: str, ckpt: Path, *, arch: str, collapsed: bo
     return run
 
 
-def test_default_checkpoint_is_the_latest_siamese_run(data, tmp_path, run_cli, isolated_cache):
+def test_default_checkpoint_is_the_latest_match_then_siamese_then_basic_run(data, tmp_path, run_cli, isolated_cache):
     args = ["infer", str(data["clip"]), "--calib", str(data["calib"]), "--precision", "fp32"]
     r = run_cli(*args, "--out", str(tmp_path / "o"))
     line = one_error_line(r.output)
@@ -572,7 +572,7 @@ def test_default_checkpoint_is_the_latest_siamese_run(data, tmp_path, run_cli, i
     r = run_cli(*args, "--out", str(tmp_path / "b"))
     assert r.exit_code == 0, r.output
     assert (f"checkpoint: {b / 'best.pt'} (the latest basic training run, pointer "
-            f"{isolated_cache / 'train' / 'latest-basic.json'}, as there is no Siamese run)") in r.output
+            f"{isolated_cache / 'train' / 'latest-basic.json'}, as there is no match or siamese run)") in r.output
     # a Siamese run wins over the Basic one, whichever finished last
     s = fake_train_run(isolated_cache, "siamkey", data["ckpt"], arch="siamese")
     r = run_cli(*args, "--out", str(tmp_path / "o"))
@@ -589,6 +589,11 @@ def test_default_checkpoint_is_the_latest_siamese_run(data, tmp_path, run_cli, i
     # an explicit --checkpoint is used as given
     r = run_cli(*args, "--out", str(tmp_path / "c"), "--checkpoint", str(data["ckpt"]))
     assert r.exit_code == 0 and f"checkpoint: {data['ckpt']}: siamese" in r.output, r.output
+    # a two-view (match) run wins over both
+    match = write_ckpt(tmp_path / "match.pt", StereoNet(StereoNetConfig(arch="match", width=0.25)).eval())
+    m = fake_train_run(isolated_cache, "matchkey", match, arch="match")
+    r = run_cli(*args, "--out", str(tmp_path / "m"))
+    assert r.exit_code == 0 and f"checkpoint: {m / 'best.pt'} (the latest match training run, pointer " in r.output
 
 
 def test_latest_checkpoints_are_basic_then_siamese_and_eval_latest_takes_them(data, tmp_path, run_cli,
@@ -627,7 +632,7 @@ def test_refuses_foreign_output_folder(data, tmp_path, run_cli):
 
 def test_size_auto_keeps_the_aspect_and_a_squash_is_warned(data, tmp_path, run_cli):
     class Ckpt:  # what net_size reads of a LoadedModel
-        size, path = (128, 64), Path("c.pt")
+        size, path, divisor = (128, 64), Path("c.pt"), 32
 
     with pytest.warns(SiamdepthWarning) as w:  # the training size on 4:3 views: squashed, said once
         assert infer.net_size(None, Ckpt, (640, 480), "v.mp4") == (128, 64)

@@ -40,7 +40,7 @@ def test_no_model_or_dataset_names_the_absolute_cache_root(run_cli, tmp_path, mo
     monkeypatch.setattr(infer, "check_input", lambda inp: None)  # an empty file stands in for the video
     r = run_cli("infer", str(clip), "--rectified")
     line = only_line(r)
-    assert r.exit_code == 1 and f"no trained model found (no latest-siamese.json or latest-basic.json pointer in " \
+    assert r.exit_code == 1 and f"no trained model found (no latest-match.json or latest-siamese.json or latest-basic.json pointer in " \
         f"the cache root {root}: " in line, line
     assert "--cache-dir" in line and "$SIAMDEPTH_CACHE" in line and "--checkpoint FILE" in line
     # --cache-dir: that root is the one named

@@ -24,18 +24,22 @@ from pipeline.checkpoint import LoadedModel, load_model
 from pipeline.errors import SiamdepthError
 
 DEFAULT_SIZE = (192, 96)
+#: the loss preset a network's name leaves unsaid (the match network trains with ``plus``, the paper's with ``paper``)
+DEFAULT_PRESET = {"match": "plus"}
 DEFAULT_METHODS = ("ELAS", "SGBM", "BM", "nets", "GT")
 #: the ``GT`` row's name and source (not a method's measurement: a reference)
 GROUND_TRUTH, REFERENCE = "ground truth", "reference"
 
 
 def network_name(config: dict) -> str:
-    """``Basic`` / ``Siamese`` plus a suffix per non-default setting: ``-<loss preset>`` (e.g. ``-plus``),
+    """``Basic`` / ``Siamese`` / ``Match`` plus a suffix per non-default setting: ``-<loss preset>`` (e.g.
+    ``-plus``; ``DEFAULT_PRESET``),
     ``-w<width>``, ``-md<max_disp>``."""
     m = config.get("model", {}) or {}
-    name = {"basic": "Basic", "siamese": "Siamese"}.get(m.get("arch", "siamese"), str(m.get("arch")))
-    preset = (config.get("loss") or {}).get("preset", "paper")
-    if preset and preset != "paper":
+    arch = m.get("arch", "siamese")
+    name = {"basic": "Basic", "siamese": "Siamese", "match": "Match"}.get(arch, str(arch))
+    preset = (config.get("loss") or {}).get("preset", DEFAULT_PRESET.get(arch, "paper"))
+    if preset and preset != DEFAULT_PRESET.get(arch, "paper"):
         name += f"-{preset}"
     if float(m.get("width", 1.0)) != 1.0:
         name += f"-w{float(m['width']):g}"
@@ -178,7 +182,15 @@ def load_networks(checkpoints: list[Path], device: torch.device, precision: str 
 
 
 def resolve_size(nets: list[NetMethod], size: tuple[int, int] | None) -> tuple[int, int]:
-    """The evaluation size: the checkpoints' training size (all must agree), else ``size``, else 192x96."""
+    """The evaluation size: ``size`` when given (its sides multiples of every network's divisor, as
+    ``StereoNetConfig.divisor``), else the checkpoints' training size (all must agree), else 192x96."""
+    if size is not None:
+        for n in nets:
+            div = n.loaded.divisor
+            if size[0] % div or size[1] % div:
+                raise SiamdepthError(f"--size {size[0]}x{size[1]}: the {n.loaded.arch} network needs sides that "
+                                     f"are multiples of {div}", n.checkpoint)
+        return tuple(size)
     sizes = {}
     for n in nets:
         s = n.config.get("size")
@@ -187,14 +199,12 @@ def resolve_size(nets: list[NetMethod], size: tuple[int, int] | None) -> tuple[i
         sizes[tuple(int(v) for v in s)] = n.checkpoint
     if len(sizes) > 1:
         desc = ", ".join(f"{w}x{h} ({p})" for (w, h), p in sizes.items())
-        raise SiamdepthError(f"checkpoints were trained at different sizes: {desc}; evaluate them separately")
+        raise SiamdepthError(f"checkpoints were trained at different sizes: {desc}; pass --size WxH to evaluate "
+                             "them at one size, or evaluate them separately")
     if sizes:
         (ck,) = sizes
-        if size is not None and tuple(size) != ck:
-            raise SiamdepthError(f"--size {size[0]}x{size[1]} differs from the checkpoints' training size "
-                                 f"{ck[0]}x{ck[1]}", next(iter(sizes.values())))
         return ck
-    return tuple(size) if size is not None else DEFAULT_SIZE
+    return DEFAULT_SIZE
 
 
 def parse_methods(text: str | None) -> list[str]:

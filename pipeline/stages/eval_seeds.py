@@ -20,7 +20,7 @@ seeds cell names each run as ``T/aA`` (training seed T, adaptation seed A). ``ru
 for given checkpoints (``siamdepth eval --checkpoint PT --adapt --adapt-seeds 0,1,2``), no training: the
 networks' own rows are then deterministic like the matchers' (seeds ``-``) and the runs are named ``aA``.
 
-Configurations: ``DEFAULT_CONFIGS`` (the demo's Siamese and Basic presets) or the given ones; a Siamese config
+Configurations: ``DEFAULT_CONFIGS`` (the demo's match, Siamese and Basic presets) or the given ones; a Siamese config
 brings its Basic counterpart (the same config with ``model.arch = "basic"``) unless one with the same cache
 key is listed. All must share one training size (one evaluation size).
 
@@ -62,7 +62,7 @@ from pipeline.errors import SiamdepthError
 from pipeline.io import cache
 from pipeline.stages import eval_methods, eval_report, evaluate, sample, train
 
-DEFAULT_CONFIGS = ("cpu-default", "cpu-default-basic")  # the demo's networks, Table 2's order
+DEFAULT_CONFIGS = ("cpu-match", "cpu-default", "cpu-default-basic")  # the demo's networks, Table 2's order
 SEEDS_CSV, PER_SEED_CSV, SEEDS_MD, SEEDS_PNG = ("table2_seeds.csv", "table2_per_seed.csv", "table2_seeds.md",
                                                 "table2_seeds.png")
 SEEDS_COLUMNS = ("method", "recording", "seeds", "mean_ssim_mean", "mean_ssim_std", "epe_px_mean", "epe_px_std",

@@ -334,8 +334,6 @@ def prepare(manifest_path: Path, *, split: str, checkpoints: list[Path], methods
         log("note: no --checkpoint given, evaluating the classical matchers only")
     nets = eval_methods.load_networks(checkpoints, dev, precision, fill, refine) if "nets" in methods else []
     eval_size = eval_methods.resolve_size(nets, size)
-    if nets and (eval_size[0] % 32 or eval_size[1] % 32):
-        raise SiamdepthError(f"the networks need sides divisible by 32, got {eval_size[0]}x{eval_size[1]}")
     test_set = load_test_set(manifest_path, split, eval_size, stride, max_frames, progress, log)
     qual = eval_report.qualitative_frames(sum(len(r.indices) for r in test_set), n_qualitative)
     adapted = [net for c, net in zip(checkpoints, nets, strict=True) if c in adapt_these] if nets else []

@@ -53,7 +53,7 @@ VERSION = 5  # 4: the maps are left-right checked and filled by default (fill_oc
 DEFAULT_BATCH = 8
 DEFAULT_OUT_ROOT = Path("outputs")
 #: the train stage's "latest" pointers a bare ``siamdepth infer`` reads, in order: (pointer, architecture)
-LATEST = (("latest-siamese", "siamese"), ("latest-basic", "basic"))
+LATEST = (("latest-match", "match"), ("latest-siamese", "siamese"), ("latest-basic", "basic"))
 #: a network size whose aspect differs from the input's by more than this fraction is warned about
 ASPECT_TOLERANCE = 0.10
 #: frames of a ``--rectified`` input whose feature matches are checked for a vertical offset
@@ -91,21 +91,21 @@ def _no_model() -> SiamdepthError:
 
 def resolve_checkpoint(path: str | Path | None) -> tuple[Path, str | None, str | None]:
     """``(checkpoint, why, arch)``: ``path`` as given (``why``, ``arch`` None), or the ``best.pt`` of the latest
-    Siamese training run (else the latest Basic one) with the reason and its architecture. A latest run whose
+    two-view (match) training run (else Siamese, else Basic) with the reason and its architecture. A latest run whose
     manifest says ``"collapsed": true`` is refused, naming ``--checkpoint`` as the way to pick another."""
     if path is not None:
         return Path(path), None, None
-    for pointer, arch in LATEST:
+    for i, (pointer, arch) in enumerate(LATEST):
         best = _latest_best(pointer, arch)
         if best is None:
             continue
-        fallback = "" if arch == "siamese" else ", as there is no Siamese run"
+        fallback = f", as there is no {' or '.join(a for _, a in LATEST[:i])} run" if i else ""
         return best, f"the latest {arch} training run, pointer {cache.latest_file('train', pointer)}{fallback}", arch
     raise _no_model()
 
 
 def latest_checkpoints() -> list[Path]:
-    """``best.pt`` of the latest Basic and the latest Siamese training runs, those that exist (Basic first, as
+    """``best.pt`` of the latest Basic, Siamese and match training runs, those that exist (in that order, as
     Table 2 lists them); ``SiamdepthError`` when there is neither (or one collapsed)."""
     found = [b for p, a in reversed(LATEST) if (b := _latest_best(p, a)) is not None]
     if not found:
@@ -115,27 +115,31 @@ def latest_checkpoints() -> list[Path]:
 
 def net_size(size, lm: LoadedModel, view_size: tuple[int, int], where=None) -> tuple[int, int]:
     """The network input size for ``--size``: WxH as given, ``"auto"`` (the checkpoint's training width, the
-    height from the input views' aspect rounded to a multiple of 32) or None (the checkpoint's training size).
+    height from the input views' aspect rounded to a multiple of the network's divisor) or None (the checkpoint's training size).
     Warns in one line when it changes the views' aspect by more than 10 % (``ASPECT_TOLERANCE``)."""
     train = tuple(lm.size or (192, 96))
     vw, vh = view_size
     if size == "auto":
-        size = (train[0], max(32, round(train[0] * vh / vw / 32) * 32))
         hint = ""
     else:
         hint = "; --size auto keeps the input's aspect"
-    w, h = check_net_size(size or train, lm.path)
+    div = lm.divisor
+    if size == "auto":
+        size = (train[0], max(div, round(train[0] * vh / vw / div) * div))
+    w, h = check_net_size(size or train, lm.path, div)
     if abs((w / h) / (vw / vh) - 1) > ASPECT_TOLERANCE:
         warn(f"the network size {w}x{h} (aspect {w / h:.2f}) squashes the {vw}x{vh} input views (aspect "
              f"{vw / vh:.2f}){hint}", where)
     return w, h
 
 
-def check_net_size(size, where=None) -> tuple[int, int]:
+def check_net_size(size, where=None, divisor: int = 32) -> tuple[int, int]:
+    """``(w, h)`` of ``size``, or ``SiamdepthError`` unless both are positive multiples of the network's
+    ``divisor`` (``StereoNetConfig.divisor``)."""
     w, h = int(size[0]), int(size[1])
-    if w <= 0 or h <= 0 or w % 32 or h % 32:
-        raise SiamdepthError(f"network input size {w}x{h}: width and height must be positive multiples of 32",
-                             where)
+    if w <= 0 or h <= 0 or w % divisor or h % divisor:
+        raise SiamdepthError(f"network input size {w}x{h}: width and height must be positive multiples of "
+                             f"{divisor}", where)
     return w, h
 
 

@@ -157,7 +157,7 @@ def train_one_epoch(model: nn.Module, loader, optimizer, loss_cfg, device: torch
     proxy)`` with proxy labels (``models.losses.proxy_loss``; (B, 2, H, W) px, NaN unlabelled), and the total
     gains ``proxy_weight * proxy_loss`` (no flip augmentation then: the labels are not flipped)."""
     from models.losses import proxy_loss, stereo_loss
-    from models.stereo import StereoOutput
+    from models.stereo import TWO_MAPS, StereoOutput
 
     model.train()
     dtype = next(model.parameters()).dtype
@@ -176,13 +176,14 @@ def train_one_epoch(model: nn.Module, loader, optimizer, loss_cfg, device: torch
         idx, left_u8, right_u8 = batch[:3]
         left, right = to_float(left_u8, device, dtype, amp), to_float(right_u8, device, dtype, amp)
         left, right = aug.augment_batch(left, right, idx, epoch, seed, augment_cfg)
+        net_left, net_right = aug.jitter_views(left, right, idx, epoch, seed, augment_cfg)
         with torch.autocast(device.type, dtype=torch.bfloat16, enabled=amp):
-            out = model(left, right)
+            out = model(net_left, net_right)
         out = StereoOutput(out.disp_left.to(dtype), None if out.disp_right is None else out.disp_right.to(dtype))
         terms = stereo_loss(left, right, out, loss_cfg, arch)
         total, proxy = terms.total, terms.total.new_zeros(())
         if proxy_weight > 0:
-            proxy = proxy_loss(out.disp_left, out.disp_right if arch == "siamese" else None,
+            proxy = proxy_loss(out.disp_left, out.disp_right if arch in TWO_MAPS else None,
                                batch[3].to(device, non_blocking=True))
             total = total + proxy_weight * proxy
         vec = all_reduce_mean(_terms_vector(terms, total, proxy), world_size).cpu().double()
