@@ -2,28 +2,29 @@
 
 Why this design (CPU budget: tens of frames/s on 2 cores at 192x96, trainable in minutes):
 
-- **Shared feature pyramid** at 1/2, 1/4, 1/8 (StereoNet, Khamis et al. 2018; MADNet's pyramid): stride-2
-  convolutions and residual blocks, computed once for both images, each image first standardised per channel
-  (``standardise``), so that one view's gain or colour balance does not reach the features.
-- **Full-range group-wise correlation volume at 1/8** (GwcNet, Guo et al. 2019): features split into
+- **Shared features at 1/4 resolution** (StereoNet, Khamis et al. 2018): two stride-2 convolutions and residual
+  blocks (the last two dilated, for context), computed once for both images, each image first standardised per
+  channel (``standardise``) so that one view's gain or colour balance does not reach the features.
+- **Full-range group-wise correlation volume at 1/4** (GwcNet, Guo et al. 2019): features split into
   ``GROUPS`` groups, each group's mean product of left and shifted right features; ``GROUPS`` channels instead
-  of GC-Net/PSMNet's 2C, 64x fewer voxels than a full-resolution volume. Its ``D`` levels cover ``max_disp`` of
+  of GC-Net/PSMNet's 2C, 16x fewer voxels than a full-resolution volume. Its ``D`` levels cover ``max_disp`` of
   the width, so the same weights run at any size (the level count grows with W); 2-D aggregation with the
-  levels as channels (DispNet-C) would tie the network to one level count.
+  levels as channels (DispNet-C) would tie the network to one level count. (A volume at 1/8 was tried first: on
+  the synthetic surgical scenes, 24 x 12 features at 192x96 are too coarse to match, docs/experiments.md.)
 - **3-D aggregation** (GC-Net), then **soft-argmin**: the expected level under a softmax, differentiable and
   sub-pixel.
-- **A local residual volume at 1/4** (PWC-Net / MADNet coarse-to-fine): the target features warped by the
-  upsampled coarse map, correlated at ``LOCAL_RADIUS`` offsets either side; a fixed number of channels (size
-  independent), decoded by 2-D convolutions into a residual.
+- **A local residual volume at 1/2** (PWC-Net / MADNet coarse-to-fine): the target's 1/2-resolution features
+  warped by the upsampled map, correlated at ``LOCAL_RADIUS`` offsets either side; a fixed number of channels
+  (size independent), decoded by 2-D convolutions into a residual.
 - **Image-guided refinement at full resolution** (StereoNet's edge-aware refinement, with iResNet's photometric
-  error as an input): the x4 bilinear map, the reference image and ``|I_ref - I_tgt(x - d)|`` through dilated
+  error as an input): the x2 bilinear map, the reference image and ``|I_ref - I_tgt(x - d)|`` through dilated
   3x3 convolutions give a residual that puts the map's edges on the image's edges.
 - **Right map by mirroring** (as the Basic network's ``predict``): a mirrored right view looks like a left view
   whose match lies in the mirrored left view; the features are computed once for both images and the second
   half of the batch is the mirrored pair, so both maps come from one batched pass.
 
 Conventions as in ``models.warp``: disparity positive, in pixels of the input width; left pixel x matches right
-pixel x - D_l. Inputs ``(B, 3, H, W)`` float in [0, 1], H and W multiples of ``DIVISOR`` (8); outputs
+pixel x - D_l. Inputs ``(B, 3, H, W)`` float in [0, 1], H and W multiples of ``DIVISOR`` (4); outputs
 ``(B, 1, H, W)`` in ``[0, max_disp * W]``. Correlation level k compares reference column x with target column
 x - k (columns x < k compare against nothing and get 0).
 """
@@ -38,12 +39,12 @@ from torch import nn
 
 from models.warp import reconstruct_left
 
-#: the input sides must be multiples of this (three stride-2 convolutions before the volume).
-DIVISOR = 8
+#: the input sides must be multiples of this (two stride-2 convolutions before the volume).
+DIVISOR = 4
 #: feature groups of the full-range correlation volume and of the local one.
 GROUPS = 8
 LOCAL_GROUPS = 4
-#: offsets either side of the coarse map searched at 1/4 resolution, in 1/4-resolution pixels.
+#: offsets either side of the coarse map searched at 1/2 resolution, in 1/2-resolution pixels.
 LOCAL_RADIUS = 2
 #: the fewest volume levels a size may have (below it the volume cannot resolve the disparity range).
 MIN_LEVELS = 2
@@ -51,7 +52,7 @@ MIN_LEVELS = 2
 
 @dataclass
 class MatchConfig:
-    """width: multiplier on the channel counts (1.0: features 16 / 24 / 32 at 1/2, 1/4, 1/8; 8 in the volume);
+    """width: multiplier on the channel counts (1.0: features 16 / 32 at 1/2, 1/4; 8 in the volume);
     max_disp: the disparity range as a fraction of the input width."""
 
     width: float = 1.0
@@ -69,7 +70,7 @@ class MatchConfig:
 
 
 def levels(width: int, max_disp: float) -> int:
-    """Volume levels at 1/8 resolution for an input ``width`` px wide: ``ceil(max_disp * width / 8)``."""
+    """Volume levels at 1/4 resolution for an input ``width`` px wide: ``ceil(max_disp * width / 4)``."""
     return math.ceil(max_disp * width / DIVISOR)
 
 
@@ -162,20 +163,20 @@ class ResBlock(nn.Module):
 
 
 class Features(nn.Module):
-    """(B, 3, H, W) in [0, 1] -> matching features (B, c4, H/4, W/4) and (B, c8, H/8, W/8)."""
+    """(B, 3, H, W) in [0, 1] -> matching features (B, c2, H/2, W/2) and (B, c4, H/4, W/4)."""
 
-    def __init__(self, c2: int, c4: int, c8: int):
+    def __init__(self, c2: int, c4: int):
         super().__init__()
         self.conv1 = nn.Sequential(_conv_bn(3, c2, stride=2), ResBlock(c2))  # H/2
-        self.conv2 = nn.Sequential(_conv_bn(c2, c4, stride=2), ResBlock(c4))  # H/4
-        self.conv3 = nn.Sequential(_conv_bn(c4, c8, stride=2), ResBlock(c8), ResBlock(c8, dilation=2))  # H/8
+        self.conv2 = nn.Sequential(_conv_bn(c2, c4, stride=2), ResBlock(c4), ResBlock(c4, dilation=2),
+                                   ResBlock(c4, dilation=4))  # H/4
+        self.out2 = nn.Conv2d(c2, c2, 3, 1, 1)
         self.out4 = nn.Conv2d(c4, c4, 3, 1, 1)
-        self.out8 = nn.Conv2d(c8, c8, 3, 1, 1)
 
     def forward(self, x):
-        f4 = self.conv2(self.conv1(standardise(x)))
-        f8 = self.conv3(f4)
-        return self.out4(f4), self.out8(f8)
+        f2 = self.conv1(standardise(x))
+        f4 = self.conv2(f2)
+        return self.out2(f2), self.out4(f4)
 
 
 class Aggregation(nn.Module):
@@ -191,8 +192,8 @@ class Aggregation(nn.Module):
 
 
 class LocalUpdate(nn.Module):
-    """Residual of the 1/4-resolution map from the local correlation, the reference features and the map:
-    -> (B, 1, h, w) in 1/4-resolution pixels."""
+    """Residual of the 1/2-resolution map from the local correlation, the reference features and the map:
+    -> (B, 1, h, w) in 1/2-resolution pixels."""
 
     def __init__(self, c_feat: int, c: int):
         super().__init__()
@@ -228,10 +229,10 @@ class MatchNet(nn.Module):
     def __init__(self, cfg: MatchConfig | None = None):
         super().__init__()
         self.cfg = cfg = cfg or MatchConfig()
-        c2, c4, c8 = cfg.channels(16), cfg.channels(24), cfg.channels(32)
-        self.features = Features(c2, c4, c8)
+        c2, c4 = cfg.channels(16), cfg.channels(32)
+        self.features = Features(c2, c4)
         self.aggregation = Aggregation(cfg.channels(8))
-        self.local = LocalUpdate(c4, c8)
+        self.local = LocalUpdate(c2, c2)
         self.refinement = Refinement(c2)
 
     def check_input(self, left: torch.Tensor, right: torch.Tensor) -> None:
@@ -252,24 +253,25 @@ class MatchNet(nn.Module):
         self.check_input(left, right)
         h, w = left.shape[-2:]
         max_px = self.cfg.max_disp * w
-        f4, f8 = self.features(torch.cat([left, right], dim=0))  # (2B, c4, H/4, W/4), (2B, c8, H/8, W/8)
+        f2, f4 = self.features(torch.cat([left, right], dim=0))  # (2B, c2, H/2, W/2), (2B, c4, H/4, W/4)
 
         def pair(f):  # references (left, mirrored right) and their targets (right, mirrored left)
             f_l, f_r = f.chunk(2, dim=0)
             return torch.cat([f_l, f_r.flip(-1)], dim=0), torch.cat([f_r, f_l.flip(-1)], dim=0)
 
-        ref8, tgt8 = pair(f8)
-        vol = group_correlation(ref8, tgt8, levels(w, self.cfg.max_disp))  # (2B, G, D, H/8, W/8)
-        d8 = soft_argmin(self.aggregation(vol))  # (2B, 1, H/8, W/8), 1/8-resolution px
         ref4, tgt4 = pair(f4)
+        vol = group_correlation(ref4, tgt4, levels(w, self.cfg.max_disp))  # (2B, G, D, H/4, W/4)
+        vol = vol.contiguous(memory_format=torch.channels_last_3d)
+        d4 = soft_argmin(self.aggregation(vol))  # (2B, 1, H/4, W/4), 1/4-resolution px
+        ref2, tgt2 = pair(f2)
         with torch.autocast(device_type=left.device.type, enabled=False):
-            d4 = F.interpolate(d8, scale_factor=2, mode="bilinear", align_corners=False) * 2.0  # 1/4 px
-            corr = local_correlation(ref4.float(), tgt4.float(), d4)
-        d4 = (d4 + self.local(corr.to(ref4.dtype), ref4, d4.to(ref4.dtype), max_px / 4).float()).clamp_min(0.0)
+            d2 = F.interpolate(d4, scale_factor=2, mode="bilinear", align_corners=False) * 2.0  # 1/2 px
+            corr = local_correlation(ref2.float(), tgt2.float(), d2)
+        d2 = (d2 + self.local(corr.to(ref2.dtype), ref2, d2.to(ref2.dtype), max_px / 2).float()).clamp_min(0.0)
         img_ref = torch.cat([left, right.flip(-1)], dim=0)
         img_tgt = torch.cat([right, left.flip(-1)], dim=0)
         with torch.autocast(device_type=left.device.type, enabled=False):
-            up = F.interpolate(d4, size=(h, w), mode="bilinear", align_corners=False) * 4.0  # full-resolution px
+            up = F.interpolate(d2, size=(h, w), mode="bilinear", align_corners=False) * 2.0  # full-resolution px
             error = (reconstruct_left(img_tgt.float(), up) - img_ref.float()).abs().mean(dim=1, keepdim=True)
         disp = up + self.refinement(img_ref, up.to(img_ref.dtype), error.to(img_ref.dtype), max_px).float()
         d_l, d_r_mirrored = disp.clamp(0.0, max_px).chunk(2, dim=0)

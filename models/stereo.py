@@ -13,7 +13,7 @@
 
 Disparities are positive, in pixels of the input width (see ``models.warp`` for the sign convention and
 ``models.autoencoder`` for the bounded output ``max_disp * W * sigmoid``). Inputs: ``(B, 3, H, W)`` float in
-[0, 1], H and W multiples of ``StereoNetConfig.divisor`` (32 for the autoencoders, 8 for ``match``). Everything is channels_last friendly (``model.to_channels_last()``).
+[0, 1], H and W multiples of ``StereoNetConfig.divisor`` (32 for the autoencoders, 4 for ``match``). Everything is channels_last friendly (``model.to_channels_last()``).
 """
 from __future__ import annotations
 
@@ -58,7 +58,7 @@ class StereoNetConfig:
 
 
 def divisor(arch: str | None) -> int:
-    """The multiple the input sides of an ``arch`` network must be: 8 for ``match``, 32 for the autoencoders."""
+    """The multiple the input sides of an ``arch`` network must be: 4 for ``match``, 32 for the autoencoders."""
     return match.DIVISOR if arch == "match" else autoencoder.DIVISOR
 
 

@@ -11,6 +11,9 @@ DataLoader workers, the number of DDP ranks, or whether the run was resumed.
   with the same positive disparity (and the mirrored left a valid new right view).
 * colour (probability ``p_colour``): ``clip(x ** gamma * brightness * colour[c], 0, 1)`` with the SAME
   gamma, brightness and per-channel colour factors for both views of a pair (Godard et al. 2017).
+* shift (probability ``p_shift``, ``shift_disparity``): the right view moved left by a random whole number of
+  pixels s (``right'(x) = right(x + s)``, the border column repeated), so every disparity of the pair grows by s:
+  a left pixel x seen at x - d in the right view is seen at x - d - s in the shifted one.
 * views (probability ``p_views``, ``jitter_views``): each view its OWN gain, gamma, colour balance, vignette,
   noise and blur, as the two cameras of a stereo endoscope differ. Applied to the network's input only: the
   losses compare the pair as it was, so the network learns to match views that do not look alike.
@@ -147,3 +150,22 @@ def jitter_views(left: torch.Tensor, right: torch.Tensor, indices, epoch: int, s
         y = y + sigma_noise * noise.to(dev)
         out.append(torch.where(on, y.clamp(0, 1), x))
     return out[0], out[1]
+
+
+def shift_disparity(left: torch.Tensor, right: torch.Tensor, indices, epoch: int, seed: int, cfg: AugmentConfig
+                    ) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(left, right')`` with ``right'(x) = right(x + s)`` (border column repeated) for a per-pair whole
+    number ``s`` in ``[0, shift_range * W]`` (probability ``p_shift``, else 0), a pure function of ``(seed, epoch,
+    index)``: every disparity grows by ``s``. (B, 3, H, W) each; the inputs as they are when ``cfg.shift`` is
+    off."""
+    if not cfg.shift:
+        return left, right
+    from models.warp import warp_horizontal
+
+    b, _, h, w = right.shape
+    u = np.stack([np.random.default_rng((seed, epoch, int(i), 2)).random(2) for i in indices])  # (B, 2)
+    s = np.where(u[:, 0] < cfg.p_shift, np.floor(u[:, 1] * (cfg.shift_range * w + 1)), 0.0)
+    if not s.any():
+        return left, right
+    disp = torch.from_numpy(s).to(right.device, right.dtype).view(b, 1, 1, 1).expand(b, 1, h, w)
+    return left, warp_horizontal(right, disp, +1)

@@ -89,6 +89,8 @@ class OptimConfig:
     lr_step: int = 5
     lr_gamma: float = 0.5
     weight_decay: float = 0.0
+    # the gradient's global norm clipped to this before each step (None: not clipped)
+    clip_grad_norm: float | None = None
 
 
 @dataclass(frozen=True)
@@ -112,6 +114,13 @@ class AugmentConfig:
     # NETWORK'S INPUT only (the losses still compare the pair as it was, pipeline.augment.jitter_views): each view
     # its own gain, gamma and colour balance, a radial vignette of up to ``vignette`` darkening at the corners,
     # Gaussian noise of sigma up to ``noise`` and a Gaussian blur of sigma up to ``blur`` px.
+    # ``shift`` (probability ``p_shift``): the right view moved left by a random whole number of pixels, up to
+    # ``shift_range`` of the width (its last columns repeat the border): every disparity of the pair grows by it,
+    # so the network cannot answer from the training scenes' usual disparities and has to match (both the
+    # network's input and the losses see the shifted pair).
+    shift: bool = False
+    p_shift: float = 0.5
+    shift_range: float = 0.08
     views: bool = False
     p_views: float = 0.5
     view_gain: tuple[float, float] = (0.75, 1.33)

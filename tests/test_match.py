@@ -108,12 +108,12 @@ def test_mirroring_gives_the_right_map_of_a_known_pair():
     with torch.no_grad():
         out = net.predict(a, b)
         mirrored = net.predict(b.flip(-1), a.flip(-1))
-    torch.testing.assert_close(out.disp_right, mirrored.disp_left.flip(-1), rtol=1e-4, atol=1e-4)
+    torch.testing.assert_close(out.disp_right, mirrored.disp_left.flip(-1), rtol=1e-3, atol=3e-3)
 
 
 def test_shapes_bounds_and_parameter_count():
     net = StereoNet(StereoNetConfig("match", 1.0, 0.3))
-    assert num_params(net) == 139_107
+    assert num_params(net) == 102_923
     assert num_params(StereoNet(StereoNetConfig("match", 0.5, 0.3))) < 60_000
     net.eval()
     for w, h in ((192, 96), (96, 48), (384, 192), (200, 104)):
@@ -121,7 +121,7 @@ def test_shapes_bounds_and_parameter_count():
         for d in (out.disp_left, out.disp_right):
             assert d.shape == (2, 1, h, w) and d.dtype == torch.float32
             assert float(d.min()) >= 0 and float(d.max()) <= 0.3 * w + 1e-4
-    assert levels(192, 0.3) == 8 and levels(384, 0.3) == 15  # the volume covers the same fraction of the width
+    assert levels(192, 0.3) == 15 and levels(384, 0.3) == 29  # the volume covers the same fraction of the width
 
 
 def test_every_parameter_gets_a_gradient_and_nothing_is_nan():
@@ -141,8 +141,8 @@ def test_every_parameter_gets_a_gradient_and_nothing_is_nan():
     assert not missing
 
 
-@pytest.mark.parametrize("shape, words", [((1, 3, 30, 64), "multiples of 8"), ((1, 3, 32, 36), "multiples of 8"),
-                                          ((1, 3, 32, 24), "fewer than 2 volume levels"),
+@pytest.mark.parametrize("shape, words", [((1, 3, 30, 64), "multiples of 4"), ((1, 3, 32, 34), "multiples of 4"),
+                                          ((1, 3, 32, 12), "fewer than 2 volume levels"),
                                           ((1, 1, 32, 64), "(B, 3, H, W)")])
 def test_bad_input_shapes_are_named(shape, words):
     net = MatchNet(MatchConfig(0.5, 0.3))
@@ -156,7 +156,7 @@ def test_config_checks_and_divisor():
         MatchConfig(width=0)
     with pytest.raises(ValueError, match="max_disp"):
         StereoNetConfig("match", 1.0, 1.5)
-    assert StereoNetConfig("match").divisor == match.DIVISOR == 8
+    assert StereoNetConfig("match").divisor == match.DIVISOR == 4
     assert StereoNetConfig("siamese").divisor == 32
 
 

@@ -320,7 +320,8 @@ def _one_epoch(run: Run, state: RunState, loader, sampler, epoch: int, evalsets,
         stats = train_one_epoch(state.model, loader, state.optimizer, cfg.loss, run.device, epoch=epoch,
                                 arch=cfg.model.arch, augment_cfg=cfg.augment, seed=cfg.seed, amp=run.amp,
                                 max_steps=cfg.steps_per_epoch, world_size=run.info.world_size,
-                                progress=run.progress and run.info.is_main, desc=f"epoch {epoch + 1}/{cfg.epochs}")
+                                progress=run.progress and run.info.is_main, desc=f"epoch {epoch + 1}/{cfg.epochs}",
+                                clip_grad_norm=cfg.optim.clip_grad_norm)
     except SiamdepthError as e:
         last = folder / "last.pt"
         kept = f"the last good checkpoint (epoch {epoch}) is kept: {last}" if last.exists() else \

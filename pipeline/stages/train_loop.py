@@ -149,13 +149,14 @@ def _terms_vector(terms, total: torch.Tensor, proxy: torch.Tensor) -> torch.Tens
 def train_one_epoch(model: nn.Module, loader, optimizer, loss_cfg, device: torch.device, *, epoch: int,
                     arch: str, augment_cfg, seed: int, amp: bool = False, max_steps: int | None = None,
                     world_size: int = 1, progress: bool = True, desc: str = "",
-                    proxy_weight: float = 0.0) -> EpochStats:
+                    proxy_weight: float = 0.0, clip_grad_norm: float | None = None) -> EpochStats:
     """One pass over ``loader`` (at most ``max_steps`` steps), in the model's float dtype, the network under
     bf16 autocast when ``amp``, the losses in float32. ``epoch`` is 0-based (messages say ``epoch+1``). A
     non-finite loss raises SiamdepthError naming the epoch and step, BEFORE the optimiser step (the weights
     stay those of the last good step). ``proxy_weight > 0``: the loader's batches are ``(idx, left, right,
     proxy)`` with proxy labels (``models.losses.proxy_loss``; (B, 2, H, W) px, NaN unlabelled), and the total
-    gains ``proxy_weight * proxy_loss`` (no flip augmentation then: the labels are not flipped)."""
+    gains ``proxy_weight * proxy_loss`` (no flip augmentation then: the labels are not flipped). ``clip_grad_norm``:
+    the gradient's global norm clipped to it before each step (``torch.nn.utils.clip_grad_norm_``; None: not)."""
     from models.losses import proxy_loss, stereo_loss
     from models.stereo import TWO_MAPS, StereoOutput
 
@@ -176,6 +177,7 @@ def train_one_epoch(model: nn.Module, loader, optimizer, loss_cfg, device: torch
         idx, left_u8, right_u8 = batch[:3]
         left, right = to_float(left_u8, device, dtype, amp), to_float(right_u8, device, dtype, amp)
         left, right = aug.augment_batch(left, right, idx, epoch, seed, augment_cfg)
+        left, right = aug.shift_disparity(left, right, idx, epoch, seed, augment_cfg)
         net_left, net_right = aug.jitter_views(left, right, idx, epoch, seed, augment_cfg)
         with torch.autocast(device.type, dtype=torch.bfloat16, enabled=amp):
             out = model(net_left, net_right)
@@ -193,6 +195,8 @@ def train_one_epoch(model: nn.Module, loader, optimizer, loss_cfg, device: torch
                                  f"at epoch {epoch + 1}, step {step + 1}; training stopped")
         optimizer.zero_grad(set_to_none=True)
         total.backward()
+        if clip_grad_norm is not None:
+            nn.utils.clip_grad_norm_(model.parameters(), clip_grad_norm)
         optimizer.step()
         sums += vec
         pairs += left.shape[0] * world_size
