@@ -57,6 +57,18 @@ class StereoNetConfig:
         return divisor(self.arch)
 
 
+def size_problem(arch: str | None, max_disp: float, width: int, height: int) -> str | None:
+    """Why an ``arch`` network cannot take ``width x height`` inputs (None: it can): sides not multiples of its
+    ``divisor``, or, for ``match``, a disparity range of fewer than ``models.match.MIN_LEVELS`` volume levels."""
+    div = divisor(arch)
+    if width <= 0 or height <= 0 or width % div or height % div:
+        return f"width and height must be positive multiples of {div}"
+    if arch == "match" and match.levels(width, max_disp) < match.MIN_LEVELS:
+        return (f"the disparity range ({max_disp:g} of the width) covers fewer than {match.MIN_LEVELS} volume "
+                f"levels of {match.DIVISOR} px")
+    return None
+
+
 def divisor(arch: str | None) -> int:
     """The multiple the input sides of an ``arch`` network must be: 4 for ``match``, 32 for the autoencoders."""
     return match.DIVISOR if arch == "match" else autoencoder.DIVISOR
@@ -141,4 +153,4 @@ def num_params(model: nn.Module, trainable_only: bool = True) -> int:
     return sum(p.numel() for p in model.parameters() if p.requires_grad or not trainable_only)
 
 
-__all__ = ["ARCHS", "TWO_MAPS", "channels_last", "divisor", "StereoNet", "StereoNetConfig", "StereoOutput", "num_params"]
+__all__ = ["ARCHS", "TWO_MAPS", "channels_last", "divisor", "size_problem", "StereoNet", "StereoNetConfig", "StereoOutput", "num_params"]

@@ -129,6 +129,12 @@ class LoadedModel:
 
         return divisor(self.arch)
 
+    def size_problem(self, width: int, height: int) -> str | None:
+        """Why it cannot take ``width x height`` inputs, None when it can (``models.stereo.size_problem``)."""
+        from models.stereo import size_problem
+
+        return size_problem(self.arch, self.max_disp or 0.3, width, height)
+
     @property
     def size(self) -> tuple[int, int] | None:
         s = self.config.get("size")

@@ -22,7 +22,7 @@ from torch import nn
 from torch.utils.data import DataLoader, Dataset, RandomSampler
 
 from models.stereo import StereoNet, StereoNetConfig
-from pipeline.checkpoint import load_checkpoint, save_checkpoint
+from pipeline.checkpoint import load_checkpoint, load_model, save_checkpoint
 from pipeline.errors import SiamdepthError
 from pipeline.io import cache, threads
 from pipeline.io.manifest import Recording
@@ -230,6 +230,20 @@ def test_adaptation_lowers_loss_and_epe_and_reruns_reuse(rec, base_ckpt):
     assert best["epoch"] == res.manifest["best_step"] and best["config"]["model"]["width"] == 0.125
     again = adapt.adapt_recording(rec, base_ckpt, replace(CFG, holdout=0.25), progress=False, log=lambda m: None)
     assert again.reused and again.folder == res.folder
+
+
+def test_the_two_view_network_adapts_through_the_same_stage(rec, tmp_path):
+    """A match network (no special case in the stage): its adaptation lowers the loss and the error on frames
+    it never saw, and its best.pt is a match checkpoint that infer and eval load."""
+    torch.manual_seed(0)
+    net = StereoNet(StereoNetConfig(arch="match", width=0.5))
+    ck = save_checkpoint(tmp_path / "match.pt", model=net.eval(), epoch=1,
+                         config={"name": "tiny", "model": asdict(net.cfg), "size": [W, H]})
+    res = adapt.adapt_recording(rec, ck, replace(CFG, holdout=0.25, steps=40), progress=False, log=lambda m: None)
+    rows = read_rows(res.folder)
+    assert float(rows[-1]["loss"]) < float(rows[1]["loss"])
+    assert float(rows[-1]["heldout_epe_px"]) < 0.7 * float(rows[0]["heldout_epe_px"])
+    assert load_model(res.folder / "best.pt", "cpu", expect_arch="match").arch == "match"
 
 
 def test_key_changes_with_checkpoint_steps_and_holdout():

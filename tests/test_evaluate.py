@@ -99,8 +99,11 @@ def test_size_comes_from_checkpoints_and_must_agree(tmp_path):
     assert eval_methods.resolve_size(a + b, (128, 64)) == (128, 64)  # --size: any size the networks can take
     m = eval_methods.load_networks([make_checkpoint(tmp_path / "m.pt", arch="match", size=(64, 32))], dev)
     assert eval_methods.resolve_size(m, (72, 40)) == (72, 40)
-    with pytest.raises(SiamdepthError, match="the siamese network needs sides that are multiples of 32"):
+    with pytest.raises(SiamdepthError, match="the siamese network cannot take it: width and height must be "
+                                             "positive multiples of 32"):
         eval_methods.resolve_size(a + m, (72, 40))
+    with pytest.raises(SiamdepthError, match="fewer than 2 volume levels"):
+        eval_methods.resolve_size(m, (12, 8))
 
 
 # ----------------------------------------------------------------------------------------------
@@ -329,13 +332,15 @@ def test_eval_user_errors(tmp_path, run_cli):
 
 
 @pytest.mark.slow
-def test_table2_mean_equals_infer_summary(tmp_path):
+@pytest.mark.parametrize("arch", ["siamese", "match"])
+def test_table2_mean_equals_infer_summary(tmp_path, arch):
     """One checkpoint, one recording, all its frames: infer's summary.json and Table 2 give the same mean SSIM
-    (both go through models.scoring under the "auto" precision and pool both views) to 1e-4."""
+    (both go through models.scoring under the "auto" precision and pool both views) to 1e-4, for the paper's
+    network and the two-view one alike."""
     from pipeline.stages import infer
 
     manifest = make_recording(tmp_path / "rec", n=5, gt=False)
-    ck = make_checkpoint(tmp_path / "s.pt", seed=3)
+    ck = make_checkpoint(tmp_path / "s.pt", arch=arch, seed=3)
     code = infer.main(None, manifest_path=manifest, split="test", checkpoint=ck, out=tmp_path / "inf",
                       device="cpu", progress=False, log=lambda s: None)
     assert code == 0

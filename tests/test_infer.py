@@ -631,8 +631,8 @@ def test_refuses_foreign_output_folder(data, tmp_path, run_cli):
 
 
 def test_size_auto_keeps_the_aspect_and_a_squash_is_warned(data, tmp_path, run_cli):
-    class Ckpt:  # what net_size reads of a LoadedModel
-        size, path, divisor = (128, 64), Path("c.pt"), 32
+    Ckpt = LoadedModel(None, {"model": {"arch": "siamese", "max_disp": 0.3}, "size": [128, 64]}, Path("c.pt"), "")
+    Match = LoadedModel(None, {"model": {"arch": "match", "max_disp": 0.3}, "size": [128, 64]}, Path("m.pt"), "")
 
     with pytest.warns(SiamdepthWarning) as w:  # the training size on 4:3 views: squashed, said once
         assert infer.net_size(None, Ckpt, (640, 480), "v.mp4") == (128, 64)
@@ -646,6 +646,12 @@ def test_size_auto_keeps_the_aspect_and_a_squash_is_warned(data, tmp_path, run_c
         assert infer.net_size((64, 64), Ckpt, (100, 100)) == (64, 64)
     with pytest.raises(SiamdepthError, match="multiples of 32"):
         infer.net_size((100, 64), Ckpt, (640, 480))
+    assert infer.net_size("auto", Match, (640, 480)) == (128, 96)
+    assert infer.net_size((100, 76), Match, (640, 480)) == (100, 76)  # the two-view network: multiples of 4
+    with pytest.raises(SiamdepthError, match="100x74: width and height must be positive multiples of 4"):
+        infer.net_size((100, 74), Match, (640, 480))
+    with pytest.raises(SiamdepthError, match="8x12: the disparity range .* fewer than 2 volume levels"):
+        infer.net_size((8, 12), Match, (640, 480))
     # through the CLI: a square clip, the checkpoint trained at 64x32
     clip = write_clip(tmp_path / "square.mkv", frames=3, w=64, h=64)
     calib = write_calib(tmp_path / "square.yaml", (64, 64))

@@ -1,7 +1,8 @@
 """``siamdepth bench infer``: the infer stage's cost per stage, end to end, and its peak memory.
 
-For two models, in one run on the same machine: the ``cpu-default`` preset's network (``config.load_config``)
-and the same at width 1.0 (the paper's 31.8 M parameters), random-initialised weights (the speed does not
+For four models, in one run on the same machine: the ``cpu-default`` preset's network (``config.load_config``),
+the same at width 1.0 (the paper's 31.8 M parameters) and the two-view ``cpu-match`` network at 192x96 and at
+384x192, random-initialised weights (the speed does not
 depend on them), saved as a checkpoint so that the real ``infer`` path loads it. Input: generated side-by-side
 H.264 clips (``bench.clips.write_clip``: a moving texture, 1280x512 by default, with a calibration so that the
 remap runs) of ``--frames`` frames and of 4x as many.
@@ -65,13 +66,17 @@ CLIP_SIZE = (1280, 512)
 
 
 def model_configs() -> list[tuple[str, dict, tuple[int, int]]]:
-    """``[(name, model config dict, network size)]``: cpu-default and the same at width 1.0."""
+    """``[(name, model config dict, network size)]``: cpu-default, the same at width 1.0, and the two-view
+    ``cpu-match`` network at its training size and at twice it."""
     from pipeline.config import load_config
 
     cfg = load_config("cpu-default")
     m = asdict(cfg.model)
     size = tuple(cfg.size)
-    return [(f"cpu-default (width {m['width']:g})", m, size), ("width 1.0", {**m, "width": 1.0}, size)]
+    match = load_config("cpu-match")
+    mm, ms = asdict(match.model), tuple(match.size)
+    return [(f"cpu-default (width {m['width']:g})", m, size), ("width 1.0", {**m, "width": 1.0}, size),
+            (f"cpu-match {ms[0]}x{ms[1]}", mm, ms), (f"cpu-match {2 * ms[0]}x{2 * ms[1]}", mm, (2 * ms[0], 2 * ms[1]))]
 
 
 def make_checkpoint(path: Path, model_cfg: dict, size: tuple[int, int]) -> Path:
@@ -182,7 +187,7 @@ def _figures(name: str, mcfg: dict, size, rs: dict, rl: dict) -> dict:
 
 def run_bench(frames: int = 200, batch_size: int = inf.DEFAULT_BATCH, clip_size: tuple[int, int] = CLIP_SIZE,
               log=print, wide: bool = True) -> list[dict]:
-    """The figures of both models (``wide=False``: cpu-default only, for a quick check)."""
+    """The figures of every model (``wide=False``: cpu-default only, for a quick check)."""
     from pipeline.bench.clips import demo_calibration, write_clip
     from pipeline.io.calib import write_calibration_yaml
 
@@ -194,8 +199,8 @@ def run_bench(frames: int = 200, batch_size: int = inf.DEFAULT_BATCH, clip_size:
         long = write_clip(tmp / "long.mp4", 4 * frames, clip_size)
         calib = tmp / "calib.yaml"
         write_calibration_yaml(calib, demo_calibration((clip_size[0] // 2, clip_size[1])))
-        for name, mcfg, size in model_configs()[:None if wide else 1]:
-            ckpt = make_checkpoint(tmp / f"{mcfg['width']:g}.pt", mcfg, size)
+        for i, (name, mcfg, size) in enumerate(model_configs()[:None if wide else 1]):
+            ckpt = make_checkpoint(tmp / f"model{i}.pt", mcfg, size)
             log(f"{name}: end to end, {frames} frames ...")
             rs = run_child(short, calib, ckpt, tmp, batch_size, frames)
             log(f"{name}: end to end, {4 * frames} frames ...")
@@ -225,7 +230,7 @@ def format_table(results: list[dict]) -> str:
             f"  stage sum / end to end = {r['ratio_vs_stage_sum']:.3f} (target >= {1 / 1.1:.3f}: "
             "little time outside the stages; above 1: the threads overlap)",
             f"  end-to-end fps / (network + refinement) fps = {r['ratio_vs_method']:.3f}"
-            + (" (target >= 0.85)" if r["model_config"]["width"] == 1.0 else ""),
+            + (" (target >= 0.85)" if r["name"] == "width 1.0" else ""),
             f"  end-to-end fps / network fps = {r['ratio_vs_network']:.3f}"
             + f"; against the best 4-batch stretch {r['ratio_vs_network_best_short']:.3f}",
             f"  peak RSS {r['frames_short']} frames {r['peak_rss_mb_short']:.0f} MiB, {r['frames_long']} frames "

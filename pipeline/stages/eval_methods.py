@@ -186,10 +186,10 @@ def resolve_size(nets: list[NetMethod], size: tuple[int, int] | None) -> tuple[i
     ``StereoNetConfig.divisor``), else the checkpoints' training size (all must agree), else 192x96."""
     if size is not None:
         for n in nets:
-            div = n.loaded.divisor
-            if size[0] % div or size[1] % div:
-                raise SiamdepthError(f"--size {size[0]}x{size[1]}: the {n.loaded.arch} network needs sides that "
-                                     f"are multiples of {div}", n.checkpoint)
+            why = n.loaded.size_problem(*size)
+            if why:
+                raise SiamdepthError(f"--size {size[0]}x{size[1]}: the {n.loaded.arch} network cannot take it: "
+                                     f"{why}", n.checkpoint)
         return tuple(size)
     sizes = {}
     for n in nets:

@@ -115,31 +115,30 @@ def latest_checkpoints() -> list[Path]:
 
 def net_size(size, lm: LoadedModel, view_size: tuple[int, int], where=None) -> tuple[int, int]:
     """The network input size for ``--size``: WxH as given, ``"auto"`` (the checkpoint's training width, the
-    height from the input views' aspect rounded to a multiple of the network's divisor) or None (the checkpoint's training size).
-    Warns in one line when it changes the views' aspect by more than 10 % (``ASPECT_TOLERANCE``)."""
+    height from the input views' aspect rounded to a multiple of the network's divisor) or None (the checkpoint's
+    training size). Warns in one line when it changes the views' aspect by more than 10 % (``ASPECT_TOLERANCE``)."""
     train = tuple(lm.size or (192, 96))
     vw, vh = view_size
     if size == "auto":
+        div = lm.divisor
+        size = (train[0], max(div, round(train[0] * vh / vw / div) * div))
         hint = ""
     else:
         hint = "; --size auto keeps the input's aspect"
-    div = lm.divisor
-    if size == "auto":
-        size = (train[0], max(div, round(train[0] * vh / vw / div) * div))
-    w, h = check_net_size(size or train, lm.path, div)
+    w, h = check_net_size(size or train, lm.path, lm.size_problem)
     if abs((w / h) / (vw / vh) - 1) > ASPECT_TOLERANCE:
         warn(f"the network size {w}x{h} (aspect {w / h:.2f}) squashes the {vw}x{vh} input views (aspect "
              f"{vw / vh:.2f}){hint}", where)
     return w, h
 
 
-def check_net_size(size, where=None, divisor: int = 32) -> tuple[int, int]:
-    """``(w, h)`` of ``size``, or ``SiamdepthError`` unless both are positive multiples of the network's
-    ``divisor`` (``StereoNetConfig.divisor``)."""
+def check_net_size(size, where, problem) -> tuple[int, int]:
+    """``(w, h)`` of ``size``, or ``SiamdepthError`` naming what ``problem(w, h)`` says (the network's
+    ``LoadedModel.size_problem``)."""
     w, h = int(size[0]), int(size[1])
-    if w <= 0 or h <= 0 or w % divisor or h % divisor:
-        raise SiamdepthError(f"network input size {w}x{h}: width and height must be positive multiples of "
-                             f"{divisor}", where)
+    why = problem(w, h)
+    if why:
+        raise SiamdepthError(f"network input size {w}x{h}: {why}", where)
     return w, h
 
 
