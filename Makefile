@@ -85,12 +85,14 @@ eval: $(STAMP)
 	$(SD) eval $(MANIFEST_OPT) --split test $(foreach c,$(CHECKPOINT),--checkpoint $(c)) $(ADAPT_OPT) \
 	  $(ADAPT_SEEDS_OPT) $(REFINE_OPT)
 
-# Table 2 over training seeds: one run per seed of CONFIG and its Basic twin (trained or reused on the dataset
-# `make dataset` builds with PAIRS), each evaluated; mean and std per method and test recording
+# Table 2 over training seeds: one run per seed of each of SEEDS_CONFIGS (a Siamese one brings its Basic twin;
+# trained or reused on the dataset `make dataset` builds with PAIRS), each evaluated; mean and std per method and
+# test recording
 SEEDS ?= 0,1,2
+SEEDS_CONFIGS ?= cpu-match cpu-default
 eval-seeds: $(STAMP) $(NEEDS_SYNTH)
-	$(SD) eval $(MANIFEST_OPT) --split test --seeds $(SEEDS) --config $(CONFIG) --pairs $(PAIRS) $(ADAPT_OPT) \
-	  $(ADAPT_SEEDS_OPT) $(REFINE_OPT)
+	$(SD) eval $(MANIFEST_OPT) --split test --seeds $(SEEDS) $(foreach c,$(SEEDS_CONFIGS),--config $(c)) \
+	  --pairs $(PAIRS) $(ADAPT_OPT) $(ADAPT_SEEDS_OPT) $(REFINE_OPT)
 
 # the networks (CHECKPOINT, default the latest runs), each adapted to it, and the matchers on a real stereo clip
 # unlike the training scenes (`siamdepth middlebury` writes it and prints its manifest; README "A real scene")

@@ -2,10 +2,10 @@
 
 synth (data/synthetic) -> dataset (ingest + shards) -> train Basic, Siamese and the two-view match network
 (``cpu-default-basic``, ``cpu-default``, ``cpu-match``) -> infer on the held-out recordings with the match run's
-``best.pt``, named explicitly -> eval (Table 2: the matchers, the three networks, and the match network adapted to
-each test recording by the self-supervised loss: ``+adapt`` on all its frames, ``+adapt (held-out block)``
-measured on its last quarter, never adapted on; ``siamdepth eval --adapt`` adapts every network). Every stage
-is cached, so a second run only prints the results. Nothing here knows a path of its own: each stage's public function returns its output folder and
+``best.pt``, named explicitly -> eval (Table 2: the matchers and the three networks). The demo adapts no network
+(``ADAPT`` None): the match network's training takes the time the Siamese network's four adaptations took, and
+adapting the match network gains little on the validation recordings (docs/experiments.md); ``make eval ADAPT=1``
+adds the ``+adapt`` rows. Every stage is cached, so a second run only prints the results. Nothing here knows a path of its own: each stage's public function returns its output folder and
 this module hands it to the next one.
 """
 from __future__ import annotations
@@ -26,7 +26,7 @@ DEFAULT_PAIRS = 4000  # the synthetic set has ~2,400 training frames; more pairs
 BASIC, SIAMESE, MATCH = "cpu-default-basic", "cpu-default", "cpu-match"
 TRAIN_CONFIGS = (BASIC, SIAMESE, MATCH)  # training order
 EVAL_CONFIGS = (MATCH, SIAMESE, BASIC)  # Table 2's network rows, in this order
-ADAPT = AdaptConfig()  # the match network adapted to each test recording (the +adapt rows)
+ADAPT: AdaptConfig | None = None  # an AdaptConfig: the match network adapted to each test recording too
 
 Log = Callable[[str], None]
 
@@ -79,5 +79,5 @@ def run(pairs: int = DEFAULT_PAIRS, seed: int = 0, log: Log = print) -> DemoResu
 
     log("== 5/5 eval: Table 2 on the held-out recordings")
     report = evaluate.run_eval(DEFAULT_MANIFEST, "test", [runs[n] / "best.pt" for n in EVAL_CONFIGS], log=log,
-                               adapt_cfg=ADAPT, adapt_checkpoints=[runs[MATCH] / "best.pt"])
+                               adapt_cfg=ADAPT, adapt_checkpoints=[runs[MATCH] / "best.pt"] if ADAPT else None)
     return DemoResult(dataset, runs, infer_outs, report.out_dir, report.markdown, time.time() - t0)

@@ -389,7 +389,7 @@ def test_demo_trains_three_networks_infers_with_match_and_prints_table2(tmp_path
     nets = [m.split("-")[0] + m[len(m.split("+")[0]):] for m in measured
             if m.split("-")[0].split("+")[0] in ("Match", "Siamese", "Basic")]
     assert nets == ["Match", "Match+adapt", "Match+adapt (held-out block)",  # after the matchers
-                    "Siamese", "Basic"]  # the demo adapts the match network only
+                    "Siamese", "Basic"]  # with an ADAPT config, the demo adapts the match network only
     printed = [ln.split("|")[1].strip(" *") for ln in r.stdout.splitlines() if ln.startswith("| ")]
     assert set(measured) <= set(printed)  # Table 2 printed, the networks' own rows included
     (row,) = [x for x in rows if x["source"] == "measured" and x["method"].startswith("Match")

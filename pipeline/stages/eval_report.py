@@ -133,7 +133,7 @@ def format_markdown(rows: list[dict], meta: dict) -> str:
             "density_pct", "fps", "source"]
     lines = [f"# Table 2: SSIM of reconstructions from estimated disparity ({meta['split']} split)", "",
              f"Data: {meta['frames']} frames of {', '.join(meta['recordings'])} from `{meta['manifest']}`, "
-             f"rectified and resized to {w}x{h} (the training resolution); GT metrics (left view, pixel-pooled, "
+             f"rectified and resized to {w}x{h} (the evaluation size); GT metrics (left view, pixel-pooled, "
              f"in {w}x{h} pixels) on {meta['gt_frames']} frames with ground truth. Device: {meta['device']}.",
              "", "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in rows:

@@ -272,7 +272,7 @@ def format_markdown(rows: list[dict], over: str, networks: str, split: str, runs
               else "mean ± sample std over seeds of each seed's figure")
     lines = [f"# Table 2 over {over} ({split} split, per recording)", "",
              f"{networks}. Networks: {spread}; matchers are deterministic (one run). Mean SSIM: both views "
-             "pooled; EPE (px) and bad-1 (%): left view, pixel-pooled, at the training resolution.", "",
+             "pooled; EPE (px) and bad-1 (%): left view, pixel-pooled, at the evaluation size.", "",
              "| Method | Recording | Seeds | Mean SSIM | EPE (px) | bad-1 % |", "|---|---|---|---|---|---|"]
     for r in rows:
         seeded = r["seeds"] != NO_SEED
