@@ -121,9 +121,14 @@ def local_correlation(ref: torch.Tensor, tgt: torch.Tensor, disp: torch.Tensor, 
     return torch.cat(out, dim=1)
 
 
+def full(x: torch.Tensor) -> torch.Tensor:
+    """``x`` in float32 when it is bf16 / fp16 (what autocast gives), as it is otherwise (float64 stays)."""
+    return x.float() if x.dtype in (torch.bfloat16, torch.float16) else x
+
+
 def soft_argmin(logits: torch.Tensor) -> torch.Tensor:
-    """Expected level under a softmax over dim 1: (B, D, H, W) -> (B, 1, H, W), in levels (float32)."""
-    p = torch.softmax(logits.float(), dim=1)
+    """Expected level under a softmax over dim 1: (B, D, H, W) -> (B, 1, H, W), in levels (at least float32)."""
+    p = torch.softmax(full(logits), dim=1)
     k = torch.arange(logits.shape[1], device=logits.device, dtype=p.dtype).view(1, -1, 1, 1)
     return (p * k).sum(dim=1, keepdim=True)
 
@@ -132,7 +137,7 @@ def standardise(x: torch.Tensor, eps: float = 1e-3) -> torch.Tensor:
     """Each image's channels to zero mean and unit variance over its pixels: (B, C, H, W) -> same. A gain or a
     colour balance of one view (the two cameras of a stereo endoscope differ in both) leaves the features as
     they were."""
-    x = x.float()
+    x = full(x)
     mean = x.mean(dim=(2, 3), keepdim=True)
     std = x.std(dim=(2, 3), keepdim=True)
     return (x - mean) / (std + eps)
@@ -185,7 +190,7 @@ class Aggregation(nn.Module):
     def __init__(self, c: int):
         super().__init__()
         self.body = nn.Sequential(_conv3d_bn(GROUPS, c), _conv3d_bn(c, c), _conv3d_bn(c, c))
-        self.out = nn.Conv3d(c, 1, 3, 1, 1)
+        self.out = nn.Conv3d(c, 1, 3, 1, 1, bias=False)  # a bias shared by every level leaves the softmax as it is
 
     def forward(self, vol):
         return self.out(self.body(vol))[:, 0]
@@ -266,14 +271,14 @@ class MatchNet(nn.Module):
         ref2, tgt2 = pair(f2)
         with torch.autocast(device_type=left.device.type, enabled=False):
             d2 = F.interpolate(d4, scale_factor=2, mode="bilinear", align_corners=False) * 2.0  # 1/2 px
-            corr = local_correlation(ref2.float(), tgt2.float(), d2)
-        d2 = (d2 + self.local(corr.to(ref2.dtype), ref2, d2.to(ref2.dtype), max_px / 2).float()).clamp_min(0.0)
+            corr = local_correlation(full(ref2), full(tgt2), d2)
+        d2 = (d2 + full(self.local(corr.to(ref2.dtype), ref2, d2.to(ref2.dtype), max_px / 2))).clamp_min(0.0)
         img_ref = torch.cat([left, right.flip(-1)], dim=0)
         img_tgt = torch.cat([right, left.flip(-1)], dim=0)
         with torch.autocast(device_type=left.device.type, enabled=False):
             up = F.interpolate(d2, size=(h, w), mode="bilinear", align_corners=False) * 2.0  # full-resolution px
-            error = (reconstruct_left(img_tgt.float(), up) - img_ref.float()).abs().mean(dim=1, keepdim=True)
-        disp = up + self.refinement(img_ref, up.to(img_ref.dtype), error.to(img_ref.dtype), max_px).float()
+            error = (reconstruct_left(full(img_tgt), up) - full(img_ref)).abs().mean(dim=1, keepdim=True)
+        disp = up + full(self.refinement(img_ref, up.to(img_ref.dtype), error.to(img_ref.dtype), max_px))
         d_l, d_r_mirrored = disp.clamp(0.0, max_px).chunk(2, dim=0)
         return d_l, d_r_mirrored.flip(-1)
 

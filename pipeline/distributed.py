@@ -106,29 +106,30 @@ class _AllReduceSum(torch.autograd.Function):
         return _AllReduceSum.apply(grad)
 
 
-class CPUSyncBatchNorm(nn.BatchNorm2d):
-    """BatchNorm2d whose training statistics are those of the GLOBAL batch across all ranks, for CPU
-    (gloo) where ``nn.SyncBatchNorm`` is unsupported. Sums travel through a differentiable
-    all-reduce, so gradients flow across ranks exactly as in one process.
-    Two passes (mean, then centred sum of squares) for accuracy. Outside DDP training it is a plain
-    BatchNorm2d (same state-dict keys)."""
+class _CPUSyncStats:
+    """The forward of a BatchNorm whose training statistics are those of the GLOBAL batch across all ranks, for
+    CPU (gloo) where ``nn.SyncBatchNorm`` is unsupported, for 2-D and 3-D inputs alike. Sums travel through a
+    differentiable all-reduce, so gradients flow across ranks exactly as in one process. Two passes (mean, then
+    centred sum of squares) for accuracy. Outside DDP training it is the plain BatchNorm (same state-dict keys)."""
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if not (self.training and dist.is_available() and dist.is_initialized() and dist.get_world_size() > 1):
             return super().forward(x)
         all_reduce = _AllReduceSum.apply
-        if x.dtype in (torch.bfloat16, torch.float16):  # under autocast: statistics in float32, as BatchNorm2d
+        if x.dtype in (torch.bfloat16, torch.float16):  # under autocast: statistics in float32, as BatchNorm
             x = x.float()
         c = x.shape[1]
+        dims = (0, *range(2, x.ndim))
+        shape = (1, c) + (1,) * (x.ndim - 2)
         n_local = x.numel() // c
-        s = all_reduce(torch.cat([x.sum(dim=(0, 2, 3)), x.new_tensor([float(n_local)])]))
+        s = all_reduce(torch.cat([x.sum(dim=dims), x.new_tensor([float(n_local)])]))
         n = s[c].detach()
         mean = s[:c] / n
-        xc = x - mean.view(1, c, 1, 1)
-        var = all_reduce((xc * xc).sum(dim=(0, 2, 3))) / n
-        y = xc * torch.rsqrt(var + self.eps).view(1, c, 1, 1)
+        xc = x - mean.view(shape)
+        var = all_reduce((xc * xc).sum(dim=dims)) / n
+        y = xc * torch.rsqrt(var + self.eps).view(shape)
         if self.affine:
-            y = y * self.weight.view(1, c, 1, 1).to(y.dtype) + self.bias.view(1, c, 1, 1).to(y.dtype)
+            y = y * self.weight.view(shape).to(y.dtype) + self.bias.view(shape).to(y.dtype)
         if self.track_running_stats:
             with torch.no_grad():
                 self.num_batches_tracked.add_(1)
@@ -138,15 +139,25 @@ class CPUSyncBatchNorm(nn.BatchNorm2d):
         return y
 
 
+class CPUSyncBatchNorm(_CPUSyncStats, nn.BatchNorm2d):
+    """BatchNorm2d with global-batch statistics under CPU DDP (``_CPUSyncStats``)."""
+
+
+class CPUSyncBatchNorm3d(_CPUSyncStats, nn.BatchNorm3d):
+    """BatchNorm3d (the match network's volume) with global-batch statistics under CPU DDP (``_CPUSyncStats``)."""
+
+
 def convert_sync_bn(module: nn.Module, device: torch.device) -> nn.Module:
-    """Replace every BatchNorm2d by a synchronised one (SyncBatchNorm on CUDA, CPUSyncBatchNorm on CPU)."""
+    """Replace every BatchNorm2d / BatchNorm3d by a synchronised one (SyncBatchNorm on CUDA, CPUSyncBatchNorm /
+    CPUSyncBatchNorm3d on CPU)."""
     if device.type == "cuda":
         return nn.SyncBatchNorm.convert_sync_batchnorm(module)
     for name, child in module.named_children():
-        if isinstance(child, nn.BatchNorm2d) and not isinstance(child, CPUSyncBatchNorm):
+        kind = {nn.BatchNorm2d: CPUSyncBatchNorm, nn.BatchNorm3d: CPUSyncBatchNorm3d}.get(type(child))
+        if kind is not None:
             ref = child.running_mean if child.running_mean is not None else child.weight
-            new = CPUSyncBatchNorm(child.num_features, child.eps, child.momentum, child.affine,
-                                   child.track_running_stats, device=ref.device, dtype=ref.dtype)
+            new = kind(child.num_features, child.eps, child.momentum, child.affine,
+                       child.track_running_stats, device=ref.device, dtype=ref.dtype)
             new.load_state_dict(child.state_dict())
             setattr(module, name, new)
         else:
@@ -178,5 +189,5 @@ def unwrap(model: nn.Module) -> nn.Module:
     return getattr(model, "module", model)
 
 
-__all__ = ["CPUSyncBatchNorm", "DistInfo", "all_reduce_mean", "barrier", "broadcast_object", "cleanup",
+__all__ = ["CPUSyncBatchNorm", "CPUSyncBatchNorm3d", "DistInfo", "all_reduce_mean", "barrier", "broadcast_object", "cleanup",
            "convert_sync_bn", "init_distributed", "make_sampler", "unwrap", "wrap_model"]

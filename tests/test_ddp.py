@@ -19,9 +19,11 @@ import torch
 import torch.multiprocessing as mp
 from helpers import make_pair_dataset, tiny_config
 
-from models.stereo import StereoNet
+from models.losses import LossConfig
+from models.stereo import StereoNet, StereoNetConfig
 from pipeline import distributed
 from pipeline.checkpoint import load_checkpoint
+from pipeline.config import AugmentConfig
 from pipeline.io import cache
 from pipeline.stages import train, train_loop
 
@@ -66,10 +68,14 @@ def _worker(rank: int, world: int, port: int, cfg, ds, cache_dir, out_dir) -> No
 
 
 @pytest.mark.slow
-def test_two_ranks_equal_one_process(tmp_path, monkeypatch):
+@pytest.mark.parametrize("arch", ["siamese", "match"])
+def test_two_ranks_equal_one_process(tmp_path, monkeypatch, arch):
     ds = make_pair_dataset(tmp_path / "data", n_train=32, n_val=4, n_test=4)
-    # 4 pairs per rank, augmentation on; float64 networks never autocast
-    cfg = tiny_config(epochs=1, steps_per_epoch=STEPS, batch_size=8, precision="fp32")
+    # 4 pairs per rank, augmentation on (match: with its shift and per-view jitter); float64 networks never autocast
+    extra = {} if arch == "siamese" else {
+        "model": StereoNetConfig("match", 0.25, 0.3), "loss": LossConfig.plus(),
+        "augment": AugmentConfig(shift=True, views=True)}
+    cfg = tiny_config(epochs=1, steps_per_epoch=STEPS, batch_size=8, precision="fp32", **extra)
     ddp_cache = tmp_path / "ddp-cache"
     mp.spawn(_worker, args=(2, _free_port(), cfg, ds, ddp_cache, tmp_path), nprocs=2, join=True)
     r0, r1 = torch.load(tmp_path / "rank0.pt"), torch.load(tmp_path / "rank1.pt")
@@ -101,7 +107,8 @@ def test_two_ranks_equal_one_process(tmp_path, monkeypatch):
             torch.testing.assert_close(r0[k], ref[k], rtol=1e-6, atol=1e-9, msg=k)
         else:
             assert torch.equal(r0[k], ref[k]), k  # num_batches_tracked
-    assert int(r0["autoencoder.conv1_1.bn.num_batches_tracked"]) == STEPS
+    tracked = [k for k in r0 if k.endswith("num_batches_tracked")]
+    assert tracked and all(int(r0[k]) == STEPS for k in tracked)  # 2-D and 3-D BatchNorms synchronised alike
     # the logged (all-reduced) epoch losses and the evaluation agree too (models.losses works in float32)
     ddp_rows, one_rows = (load_checkpoint(d / "last.pt")["metrics"] for d in (run_dir, single))
     for a, b in zip(ddp_rows, one_rows, strict=True):

@@ -113,7 +113,7 @@ def test_mirroring_gives_the_right_map_of_a_known_pair():
 
 def test_shapes_bounds_and_parameter_count():
     net = StereoNet(StereoNetConfig("match", 1.0, 0.3))
-    assert num_params(net) == 102_923
+    assert num_params(net) == 102_922
     assert num_params(StereoNet(StereoNetConfig("match", 0.5, 0.3))) < 60_000
     net.eval()
     for w, h in ((192, 96), (96, 48), (384, 192), (200, 104)):
@@ -137,7 +137,7 @@ def test_every_parameter_gets_a_gradient_and_nothing_is_nan():
     net.zero_grad()
     stereo_loss(left, right, net(left, right), LossConfig.plus(), "match").total.backward()
     missing = [n for n, p in net.named_parameters() if p.grad is None or not torch.isfinite(p.grad).all()
-               or float(p.grad.abs().sum()) == 0]
+               or float(p.grad.abs().sum()) < 1e-9]
     assert not missing
 
 
