@@ -469,6 +469,29 @@ def test_cache_reuse_and_export(data, tmp_path, run_cli, monkeypatch, isolated_c
     assert r.exit_code != 0 and "recomputed" in r.output
 
 
+def test_the_default_output_folder_takes_the_latest_settings(data, tmp_path, run_cli, monkeypatch, isolated_cache):
+    """The README's order (infer, then infer with other settings, e.g. --adapt) works: the default folder
+    outputs/<recording> is the tool's own, so a result of other settings replaces the one there, with a warning
+    naming it; the earlier result stays in the cache and its command exports it again without recomputing."""
+    monkeypatch.chdir(tmp_path)
+    args = ["infer", str(data["clip"]), "--calib", str(data["calib"]), "--checkpoint", str(data["ckpt"]),
+            "--precision", "fp32"]
+    assert run_cli(*args).exit_code == 0
+    out = tmp_path / infer.DEFAULT_OUT_ROOT / data["clip"].stem
+    first = json.loads((out / "summary.json").read_text())
+    r = run_cli(*args, "--no-refine")
+    assert r.exit_code == 0, r.output
+    warned = [ln for ln in r.output.splitlines() if ln.startswith("warning: ")]
+    assert warned == [f"warning: {infer.DEFAULT_OUT_ROOT / data['clip'].stem}: replacing the infer result of another "
+                      f"checkpoint or settings (checkpoint {data['ckpt'].resolve()}, network size 64x32) in this "
+                      "default output folder; it stays in the cache, and its command exports it again"]
+    assert json.loads((out / "summary.json").read_text())["key"] != first["key"]
+    monkeypatch.setattr(infer_stream, "stream", lambda *a, **k: (_ for _ in ()).throw(SiamdepthError("recomputed")))
+    r = run_cli(*args)
+    assert r.exit_code == 0 and "reused" in r.output, r.output
+    assert json.loads((out / "summary.json").read_text())["key"] == first["key"]
+
+
 def test_stage_declaration(data, monkeypatch):
     """The key holds what changes the bytes (name, size, precision, device type, save_raw, input, calibration,
     checkpoint) and not the batch size."""

@@ -307,20 +307,26 @@ def check_out(out: Path) -> None:
     cache.check_replaceable(out, owned, WHAT, marker=MARKER)
 
 
-def check_same_result(out: Path, key: str) -> None:
-    """SiamdepthError when ``out`` holds our export of ANOTHER cache key (another checkpoint or settings), naming
-    what is there: such a result is replaced only with ``--overwrite`` (an export of ``key`` itself, or a
-    folder that holds no export, passes)."""
+def other_result(out: Path, key: str) -> str | None:
+    """What ``out`` holds when it is our export of ANOTHER cache key (another checkpoint or settings): its
+    checkpoint and network size, else its key; None when it holds an export of ``key`` itself or none."""
     marker = read_marker(out) if out.is_dir() else None
     if marker is None or marker.get("key") == key:
-        return
+        return None
     try:
         there = json.loads((out / SUMMARY).read_text())
-        what = f"checkpoint {there['checkpoint']['path']}, network size {'x'.join(map(str, there['network_size']))}"
+        return f"checkpoint {there['checkpoint']['path']}, network size {'x'.join(map(str, there['network_size']))}"
     except (OSError, ValueError, KeyError, TypeError):
-        what = f"cache key {marker.get('key')}"
-    raise SiamdepthError(f"holds the infer result of another checkpoint or settings ({what}); pass --overwrite "
-                         "to replace it, or another --out", out)
+        return f"cache key {marker.get('key')}"
+
+
+def check_same_result(out: Path, key: str) -> None:
+    """SiamdepthError when ``out`` holds our export of ANOTHER cache key (``other_result``), naming what is
+    there: such a result is replaced only with ``--overwrite``."""
+    what = other_result(out, key)
+    if what:
+        raise SiamdepthError(f"holds the infer result of another checkpoint or settings ({what}); pass "
+                             "--overwrite to replace it, or another --out", out)
 
 
 def _signature(folder: Path) -> dict[str, tuple[int, int]]:

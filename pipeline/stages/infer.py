@@ -237,10 +237,12 @@ def infer_recording(rec: Recording, lm: LoadedModel, *, out: Path | None = None,
                     batch_size: int = DEFAULT_BATCH, save_raw: bool = False, device: torch.device | None = None,
                     precision: str = "auto", progress: bool = True, overwrite: bool = False,
                     max_damaged: float | None = None, fill_occlusions: bool = scoring.FILL_OCCLUSIONS,
-                    refine: bool | int = scoring.REFINE, clock: infer_stream.StageClock = infer_stream.NO_CLOCK) -> InferResult:
+                    refine: bool | int = scoring.REFINE, clock: infer_stream.StageClock = infer_stream.NO_CLOCK,
+                    replace_other: bool | None = None) -> InferResult:
     """Infer one recording into the cache and export it to ``out`` (default ``outputs/<name>``); ``size``: see
     ``net_size``. An ``out`` holding our export of another key (checkpoint, settings) is refused before any
-    work unless ``overwrite``. ``max_damaged``: the fraction of frames that may be lost to damage (default
+    work unless ``overwrite``, or replaced with a warning when ``replace_other`` (default: when ``out`` is the
+    default folder, which is the tool's own; the earlier result stays in the cache). ``max_damaged``: the fraction of frames that may be lost to damage (default
     ``stereo_io.DEFAULT_MAX_DAMAGED``), checked on the cached result too (``stereo_io.check_damage``).
     ``fill_occlusions=False`` and ``refine=False``: the network's raw maps (module doc).
     ``clock`` receives the stream's per-stage times (``bench infer``)."""
@@ -250,6 +252,7 @@ def infer_recording(rec: Recording, lm: LoadedModel, *, out: Path | None = None,
     device = pick_device(device)
     if batch_size < 1:
         raise SiamdepthError(f"batch size must be >= 1, got {batch_size}")
+    replace_other = out is None if replace_other is None else replace_other
     out = Path(out) if out is not None else default_out(rec.id)
     if rec.calibration is None and not rec.rectified:
         raise SiamdepthError("no calibration given and the input is not marked rectified (--calib or --rectified)",
@@ -265,7 +268,12 @@ def infer_recording(rec: Recording, lm: LoadedModel, *, out: Path | None = None,
                                          None if rect is None else rect.focal_px * rect.baseline_mm,
                                          fill_occlusions, refine)
         stage = declare(rec, source, lm, st)
-        if not overwrite:
+        if replace_other and not overwrite:
+            other = infer_outputs.other_result(out, stage.key)
+            if other:
+                warn(f"replacing the infer result of another checkpoint or settings ({other}) in this default "
+                     "output folder; it stays in the cache, and its command exports it again", out)
+        elif not overwrite:
             infer_outputs.check_same_result(out, stage.key)
 
         def work(folder: Path, manifest: dict) -> None:
@@ -338,7 +346,7 @@ def infer_manifest(manifest_path: str | Path, lm: LoadedModel, *, split: str | N
     def run_one(rec) -> bulk.BulkRow:
         use = lm if adapt_cfg is None else adapted_model(rec, lm, adapt_cfg, kw.get("device"), log=log,
                                                           progress=kw.get("progress", True))
-        r = infer_recording(check_files(rec), use, out=root / rec.id, **kw)
+        r = infer_recording(check_files(rec), use, out=root / rec.id, replace_other=out_root is None, **kw)
         return bulk.BulkRow(rec.id, r.status, r.out, r.summary["frames"], r.summary["table2"]["mean_ssim"],
                             damaged=(r.summary.get("damaged_frames") or {}).get("count", 0))
 
