@@ -258,7 +258,7 @@ def test_key_changes_with_checkpoint_steps_and_holdout():
 
 
 @pytest.mark.slow  # end to end: ingest, adapt (and infer / eval)
-def test_killed_run_resumes_where_it_stopped(rec, base_ckpt, monkeypatch):
+def test_killed_run_resumes_where_it_stopped(rec, base_ckpt, monkeypatch, capsys):
     cfg = replace(CFG, steps=20, seed=1)
     real = adapt.write_metrics
     calls = []
@@ -275,8 +275,13 @@ def test_killed_run_resumes_where_it_stopped(rec, base_ckpt, monkeypatch):
     stage_dir = cache.cache_root() / "adapt"
     assert not [p for p in stage_dir.iterdir() if cache.is_done(p)]  # nothing looks finished
     monkeypatch.setattr(adapt, "write_metrics", real)
-    res = adapt.adapt_recording(rec, base_ckpt, cfg, progress=False, log=lambda m: None)
+    capsys.readouterr()
+    said = []
+    res = adapt.adapt_recording(rec, base_ckpt, cfg, progress=True, log=said.append)
     assert [int(r["step"]) for r in read_rows(res.folder)] == [0, 10, 20]
+    assert "adapt shift3: resuming at step 10 of 20" in said  # said, and one bar over all the steps from there
+    err = capsys.readouterr().err
+    assert "| 20/20 [" in err and "/10 [" not in err, err[-500:]
     fresh = adapt.adapt_recording(rec, base_ckpt, replace(cfg, seed=1, eval_frames=7), progress=False,
                                   log=lambda m: None)  # another key, uninterrupted: the same trajectory
     a, b = read_rows(res.folder), read_rows(fresh.folder)

@@ -30,6 +30,7 @@ from __future__ import annotations
 import contextlib
 import json
 import math
+import sys
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -37,6 +38,7 @@ from pathlib import Path
 import numpy as np
 import torch
 from torch.utils.data import RandomSampler
+from tqdm import tqdm
 
 from pipeline.checkpoint import load_checkpoint, load_model, save_checkpoint, set_rng_state
 from pipeline.errors import SiamdepthError
@@ -437,6 +439,10 @@ def run_adaptation(inp: AdaptInput, cfg: AdaptConfig, work: Path, manifest: dict
                                  desc=f"adapt {inp.name}: {cfg.proxy} proxy labels")
     no_aug = AugmentConfig(flip=False, colour=False)
     amp = inp.precision == "bf16"
+    if 0 < done < cfg.steps:
+        log(f"adapt {inp.name}: resuming at step {done} of {cfg.steps}")
+    bar = tqdm(total=cfg.steps, initial=done, desc=f"adapt {inp.name}", disable=not progress, leave=False,
+               file=sys.stderr, dynamic_ncols=True)  # one bar over every step: its ETA is the run's
     for chunk in range(done // cfg.eval_every, n_chunks):
         steps = min(cfg.eval_every, cfg.steps - chunk * cfg.eval_every)
         for group in optimizer.param_groups:
@@ -445,8 +451,7 @@ def run_adaptation(inp: AdaptInput, cfg: AdaptConfig, work: Path, manifest: dict
         with Prefetched(reader, PREFETCH_BATCHES, "siamdepth-adapt-batches") as batches:
             stats = train_one_epoch(model, batches, optimizer, loss_cfg, inp.device, epoch=chunk, arch=arch,
                                     augment_cfg=no_aug, seed=cfg.seed, amp=amp, max_steps=steps, progress=progress,
-                                    desc=f"adapt {inp.name} {chunk * cfg.eval_every + steps}/{cfg.steps}",
-                                    proxy_weight=cfg.proxy_weight if proxy is not None else 0.0)
+                                    proxy_weight=cfg.proxy_weight if proxy is not None else 0.0, bar=bar)
         done = chunk * cfg.eval_every + steps
         rows.append(measure_row(done, stats))
         best = max(rows, key=lambda r: -1.0 if r["adapted_ssim"] is None else r["adapted_ssim"])
@@ -455,6 +460,7 @@ def run_adaptation(inp: AdaptInput, cfg: AdaptConfig, work: Path, manifest: dict
         save_checkpoint(work / "last.pt", model=model, optimizer=optimizer, epoch=done, config=ck_config,
                         metrics=rows)
         write_metrics(work / "metrics.csv", rows)
+    bar.close()
     write_metrics(work / "metrics.csv", rows)
     del proxy
     for name in (PROXY_FILE, PROXY_ROWS_FILE):  # not outputs: re-made from the ingest entry if ever needed

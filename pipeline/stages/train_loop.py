@@ -149,14 +149,16 @@ def _terms_vector(terms, total: torch.Tensor, proxy: torch.Tensor) -> torch.Tens
 def train_one_epoch(model: nn.Module, loader, optimizer, loss_cfg, device: torch.device, *, epoch: int,
                     arch: str, augment_cfg, seed: int, amp: bool = False, max_steps: int | None = None,
                     world_size: int = 1, progress: bool = True, desc: str = "",
-                    proxy_weight: float = 0.0, clip_grad_norm: float | None = None) -> EpochStats:
+                    proxy_weight: float = 0.0, clip_grad_norm: float | None = None, bar=None) -> EpochStats:
     """One pass over ``loader`` (at most ``max_steps`` steps), in the model's float dtype, the network under
     bf16 autocast when ``amp``, the losses in float32. ``epoch`` is 0-based (messages say ``epoch+1``). A
     non-finite loss raises SiamdepthError naming the epoch and step, BEFORE the optimiser step (the weights
     stay those of the last good step). ``proxy_weight > 0``: the loader's batches are ``(idx, left, right,
     proxy)`` with proxy labels (``models.losses.proxy_loss``; (B, 2, H, W) px, NaN unlabelled), and the total
     gains ``proxy_weight * proxy_loss`` (no flip augmentation then: the labels are not flipped). ``clip_grad_norm``:
-    the gradient's global norm clipped to it before each step (``torch.nn.utils.clip_grad_norm_``; None: not)."""
+    the gradient's global norm clipped to it before each step (``torch.nn.utils.clip_grad_norm_``; None: not).
+    ``bar``: a tqdm bar of the caller's (one over several calls, e.g. adapt's) that each step advances, instead
+    of a bar of this epoch's own."""
     from models.losses import proxy_loss, stereo_loss
     from models.stereo import TWO_MAPS, StereoOutput
 
@@ -169,8 +171,10 @@ def train_one_epoch(model: nn.Module, loader, optimizer, loss_cfg, device: torch
     lr = optimizer.param_groups[0]["lr"]
     pairs = 0
     t0 = time.perf_counter()
-    bar = tqdm(total=n_steps, desc=desc or f"epoch {epoch + 1}", disable=not progress, leave=False,
-               file=sys.stderr, dynamic_ncols=True)
+    own_bar = bar is None
+    if own_bar:
+        bar = tqdm(total=n_steps, desc=desc or f"epoch {epoch + 1}", disable=not progress, leave=False,
+                   file=sys.stderr, dynamic_ncols=True)
     for step, batch in enumerate(loader):
         if step >= n_steps:
             break
@@ -202,7 +206,8 @@ def train_one_epoch(model: nn.Module, loader, optimizer, loss_cfg, device: torch
         pairs += left.shape[0] * world_size
         bar.update(1)
         bar.set_postfix(loss=f"{vec[0].item():.4f}")
-    bar.close()
+    if own_bar:
+        bar.close()
     if device.type == "cuda":
         torch.cuda.synchronize(device)
     seconds = time.perf_counter() - t0
