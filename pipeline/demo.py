@@ -5,8 +5,8 @@ synth (data/synthetic) -> dataset (ingest + shards) -> train Basic, Siamese and 
 ``best.pt``, named explicitly -> eval (Table 2: the matchers and the three networks). The demo adapts no network
 (``ADAPT`` None): the match network's training takes the time the Siamese network's four adaptations took, and
 adapting the match network gains little on the validation recordings (docs/experiments.md); ``make eval ADAPT=1``
-adds the ``+adapt`` rows. Every stage is cached, so a second run only prints the results. Nothing here knows a path of its own: each stage's public function returns its output folder and
-this module hands it to the next one.
+adds the ``+adapt`` rows. Every stage is cached, so a second run only prints the results. Nothing here knows a
+path of its own: each stage's public function returns its output folder and this module hands it to the next one.
 """
 from __future__ import annotations
 

@@ -75,6 +75,8 @@ def test_network_names_and_uniqueness():
     assert eval_methods.network_name({"model": {"arch": "siamese"}, "loss": {"preset": "plus"}}) == "Siamese-plus"
     assert eval_methods.network_name({"model": {"arch": "siamese", "width": 0.25, "max_disp": 0.2}}) == \
         "Siamese-w0.25-md0.2"
+    adapted = {"model": {"arch": "match"}, "adapted_from": {"recording": "synth08", "checkpoint": "b.pt"}}
+    assert eval_methods.network_name(adapted) == "Match+adapt synth08"  # not the base network's name
     assert eval_methods.unique_names(["Basic", "Siamese", "Siamese", "Siamese-2", "Siamese"]) == \
         ["Basic", "Siamese", "Siamese-3", "Siamese-2", "Siamese-4"]
 

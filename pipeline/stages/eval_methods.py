@@ -33,8 +33,8 @@ GROUND_TRUTH, REFERENCE = "ground truth", "reference"
 
 def network_name(config: dict) -> str:
     """``Basic`` / ``Siamese`` / ``Match`` plus a suffix per non-default setting: ``-<loss preset>`` (e.g.
-    ``-plus``; ``DEFAULT_PRESET``),
-    ``-w<width>``, ``-md<max_disp>``."""
+    ``-plus``; ``DEFAULT_PRESET``), ``-w<width>``, ``-md<max_disp>``; an adapted checkpoint then
+    ``+adapt <recording>``."""
     m = config.get("model", {}) or {}
     arch = m.get("arch", "siamese")
     name = {"basic": "Basic", "siamese": "Siamese", "match": "Match"}.get(arch, str(arch))
@@ -45,6 +45,9 @@ def network_name(config: dict) -> str:
         name += f"-w{float(m['width']):g}"
     if float(m.get("max_disp", 0.3)) != 0.3:
         name += f"-md{float(m['max_disp']):g}"
+    src = config.get("adapted_from")
+    if isinstance(src, dict):  # an adapted checkpoint given as one: what it is adapted to
+        name += f"+adapt {src.get('recording', '?')}"
     return name
 
 
