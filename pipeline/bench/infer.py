@@ -230,7 +230,7 @@ def format_table(results: list[dict]) -> str:
             f"  stage sum / end to end = {r['ratio_vs_stage_sum']:.3f} (target >= {1 / 1.1:.3f}: "
             "little time outside the stages; above 1: the threads overlap)",
             f"  end-to-end fps / (network + refinement) fps = {r['ratio_vs_method']:.3f}"
-            + (" (target >= 0.85)" if r["name"] == "width 1.0" else ""),
+            + (" (target >= 0.85)" if r["model"] == "width 1.0" else ""),
             f"  end-to-end fps / network fps = {r['ratio_vs_network']:.3f}"
             + f"; against the best 4-batch stretch {r['ratio_vs_network_best_short']:.3f}",
             f"  peak RSS {r['frames_short']} frames {r['peak_rss_mb_short']:.0f} MiB, {r['frames_long']} frames "
