@@ -31,6 +31,8 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
+from models.common import check_width_max_disp
+
 #: conv0 bias at initialisation: initial disparity ~= sigmoid(-3) * max_disp * W.
 CONV0_INIT_BIAS = -3.0
 #: the input sides must be divisible by this (2 ** number of pooling layers).
@@ -66,10 +68,7 @@ class AutoencoderConfig:
     max_disp: float = 0.3
 
     def __post_init__(self):
-        if not self.width > 0:
-            raise ValueError(f"width must be > 0, got {self.width}")
-        if not 0 < self.max_disp <= 1:
-            raise ValueError(f"max_disp must be in (0, 1] (fraction of the image width), got {self.max_disp}")
+        check_width_max_disp(self.width, self.max_disp)
 
 
 def scaled(channels: int, width: float) -> int:

@@ -37,6 +37,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from models.common import check_width_max_disp
 from models.warp import reconstruct_left
 
 #: the input sides must be multiples of this (two stride-2 convolutions before the volume).
@@ -59,10 +60,7 @@ class MatchConfig:
     max_disp: float = 0.3
 
     def __post_init__(self):
-        if not self.width > 0:
-            raise ValueError(f"width must be > 0, got {self.width}")
-        if not 0 < self.max_disp <= 1:
-            raise ValueError(f"max_disp must be in (0, 1] (fraction of the image width), got {self.max_disp}")
+        check_width_max_disp(self.width, self.max_disp)
 
     def channels(self, c: int) -> int:
         """``c`` under the width multiplier, rounded to a multiple of ``GROUPS`` (at least ``GROUPS``)."""
