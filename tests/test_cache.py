@@ -177,6 +177,30 @@ def test_run_stage_concurrent_runs_one_result(tmp_path):
     assert (f / "out.txt").read_text() == cache.read_manifest(f)["tag"]
 
 
+def test_a_run_that_waits_on_the_lock_says_so_once(capsys):
+    """The second of two identical runs waits on the first's lock: one line says so, then it reuses."""
+    import threading
+
+    s = _stage()
+    started, release = threading.Event(), threading.Event()
+
+    def slow(folder, manifest):
+        started.set()
+        release.wait(5)
+        (folder / "out.txt").write_text("3")
+
+    first = threading.Thread(target=cache.run_stage, args=(s, slow))
+    first.start()
+    started.wait(5)
+    threading.Timer(0.3, release.set).start()
+    assert cache.run_stage(s, _writer([])).reused
+    first.join(5)
+    err = capsys.readouterr().err.splitlines()
+    assert err == [f"waiting for another run of {s.name} {s.key} (it holds the lock)"]
+    cache.run_stage(s, _writer([]))
+    assert capsys.readouterr().err == ""  # no wait, no line
+
+
 def test_export_folder_copies_claims_and_refuses_foreign(tmp_path):
     s = _stage()
     cache.run_stage(s, _writer([]))

@@ -21,6 +21,7 @@ import hashlib
 import json
 import os
 import shutil
+import sys
 import time
 import uuid
 from collections.abc import Callable, Iterator
@@ -132,11 +133,17 @@ def write_csv_atomic(path: Path, rows: list[dict], fields: tuple[str, ...]) -> N
 
 
 @contextlib.contextmanager
-def file_lock(lock_path: Path) -> Iterator[None]:
-    """Exclusive advisory lock (blocks until the other holder is done or dead)."""
+def file_lock(lock_path: Path, waiting: str | None = None) -> Iterator[None]:
+    """Exclusive advisory lock (blocks until the other holder is done or dead); ``waiting``: a line printed to
+    stderr when another holder makes it wait."""
     lock_path.parent.mkdir(parents=True, exist_ok=True)
     with open(lock_path, "a+") as fh:
-        fcntl.flock(fh, fcntl.LOCK_EX)
+        try:
+            fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            if waiting:
+                print(waiting, file=sys.stderr, flush=True)
+            fcntl.flock(fh, fcntl.LOCK_EX)
         try:
             yield
         finally:
@@ -212,7 +219,8 @@ def run_stage(stage: Stage, work: Callable[[Path, dict], None], *, resume: bool 
         stage.work_folder.mkdir(exist_ok=True)
         work(stage.work_folder, manifest)
         return StageResult(final, manifest, False)
-    with file_lock(final.parent / f".{final.name}.lock"):
+    with file_lock(final.parent / f".{final.name}.lock",
+                   waiting=f"waiting for another run of {stage.name} {final.name} (it holds the lock)"):
         if is_done(final):
             result = StageResult(final, read_manifest(final), True)
         else:
