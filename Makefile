@@ -136,5 +136,6 @@ lint: $(STAMP)
 	$(BIN)/ruff check pipeline models tests
 
 clean:
+	@echo "make clean: removing ./cache (trained networks, datasets, every cached stage) and ./outputs; data/ stays"
 	rm -rf cache outputs .pytest_cache .ruff_cache
 	find . -name __pycache__ -type d -prune -exec rm -rf {} +
