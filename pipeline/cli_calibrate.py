@@ -72,6 +72,8 @@ def calibrate(video: Path | None, layout: str | None, right: Path | None, left: 
     cfg = calibrate_stage.CalibrateConfig(b, every=every, max_pairs=max_pairs, min_pairs=min_pairs,
                                           distortion=distortion, refine_intrinsics=intrinsics == "refine")
     res = calibrate_stage.run_calibrate(cfg, out, video, layout=layout, right=right, left=left)
+    if res.reused:
+        click.echo(f"reused the calibration of the same input and settings ({res.entry})", err=True)
     r = res.report
     click.echo(f"{r['pairs_used']} pairs used of {r['frames_examined']} frames examined; RMS stereo "
                f"{r['rms_px']['stereo']:.3f} px, baseline {r['baseline_mm']:.3f} mm, rectified focal "

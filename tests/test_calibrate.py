@@ -189,13 +189,22 @@ def test_rectify_through_clirunner(tmp_path, pairs, runner):
     assert baseline == pytest.approx(RIG.baseline_mm, rel=1e-2)
 
 
-def test_the_stage_reuses_its_cache_entry(tmp_path, pairs):
+def test_the_stage_reuses_its_cache_entry(tmp_path, pairs, run_cli):
     left, right = write_folders(tmp_path / "imgs", pairs[:10])
     first = calibrate.run_calibrate(CFG, tmp_path / "a.yaml", left=left, right=right, progress=False)
     second = calibrate.run_calibrate(CFG, tmp_path / "b" / "a.yaml", left=left, right=right, progress=False)
     assert not first.reused and second.reused
     assert (tmp_path / "a.yaml").read_bytes() == (tmp_path / "b" / "a.yaml").read_bytes()
     assert (tmp_path / "a.yaml").read_text().splitlines()[1] == calibrate.MARKER
+    # the same images under another path: reused, said so, and the report names this run's input
+    import shutil
+    shutil.copytree(tmp_path / "imgs", tmp_path / "copy")
+    cleft, cright = (str(p).replace(str(tmp_path / "imgs"), str(tmp_path / "copy")) for p in (left, right))
+    r = run_cli(*calibrate_args(tmp_path / "c" / "a.yaml", "--left", cleft, "--right", cright))
+    assert r.exit_code == 0, r.output
+    assert f"reused the calibration of the same input and settings ({first.entry})" in r.output
+    report = json.loads((tmp_path / "c" / calibrate.REPORT_FILE).read_text())
+    assert report["input"] and all(str(tmp_path / "copy") in p for p in report["input"])
 
 
 # ----------------------------------------------------------------------------------------------

@@ -370,16 +370,19 @@ def check_out(out: Path) -> None:
                                  "(choose another --out, or move the file)", p)
 
 
-def publish(folder: Path, out: Path) -> None:
-    """Copy the finished entry's files to ``out`` and beside it: every file copied to a temporary name first,
-    then each renamed into place (``os.replace``), the calibration last."""
+def publish(folder: Path, out: Path, report: dict) -> None:
+    """Copy the finished entry's files to ``out`` and beside it (the report as ``report``, this run's): every file
+    written to a temporary name first, then each renamed into place (``os.replace``), the calibration last."""
     out.parent.mkdir(parents=True, exist_ok=True)
-    targets = [(folder / PREVIEW_FILE, out.with_name(PREVIEW_FILE)), (folder / REPORT_FILE, out.with_name(REPORT_FILE)),
+    targets = [(folder / PREVIEW_FILE, out.with_name(PREVIEW_FILE)), (None, out.with_name(REPORT_FILE)),
                (folder / CALIB_FILE, out)]
     tmps = [dst.with_name(f".{dst.name}.{uuid.uuid4().hex[:8]}.tmp") for _, dst in targets]
     try:
         for (src, _), tmp in zip(targets, tmps, strict=True):
-            shutil.copyfile(src, tmp)
+            if src is None:
+                tmp.write_text(json.dumps(report, indent=2))
+            else:
+                shutil.copyfile(src, tmp)
         check_out(out)
         for (_, dst), tmp in zip(targets, tmps, strict=True):
             os.replace(tmp, dst)
@@ -393,6 +396,7 @@ class CalibrationResult:
     out: Path
     report: dict
     reused: bool
+    entry: Path | None = None  # the cache entry it came from
 
 
 def run_calibrate(cfg: CalibrateConfig, out: str | Path, video: str | Path | None = None, *,
@@ -418,5 +422,8 @@ def run_calibrate(cfg: CalibrateConfig, out: str | Path, video: str | Path | Non
         manifest["pairs_used"] = len(kept)
 
     result = cache.run_stage(stage, work)
-    publish(result.folder, out)
-    return CalibrationResult(out, json.loads((result.folder / REPORT_FILE).read_text()), result.reused)
+    report = json.loads((result.folder / REPORT_FILE).read_text())
+    # a reused entry may come from another path with the same content: the report names this run's input
+    report["input"] = [str(p) for p in source.paths]
+    publish(result.folder, out, report)
+    return CalibrationResult(out, report, result.reused, result.folder)
