@@ -492,6 +492,25 @@ def test_the_default_output_folder_takes_the_latest_settings(data, tmp_path, run
     assert json.loads((out / "summary.json").read_text())["key"] == first["key"]
 
 
+def test_a_nearly_constant_map_is_warned_about_and_recorded(data, tmp_path, run_cli):
+    """A network whose map hardly varies over a frame (here: one that always answers the same disparity) gets one
+    warning line with the figures and what to do, on the run and on a reused run, and summary.json records it."""
+    from pipeline.io.infer_outputs import FLAT_SPREAD, flat_map_warning
+
+    assert flat_map_warning({"disp_mean_px": [10.0, 10.0], "disp_p5_px": [9.0, 9.5], "disp_p95_px": [11.0, 11.5]}) \
+        is None  # a 20 % spread varies
+    line = flat_map_warning({"disp_mean_px": [17.6], "disp_p5_px": [17.2], "disp_p95_px": [18.1]})
+    assert line.startswith("the disparity map is nearly constant: its 5th-95th percentile spread is 5.1% of its mean "
+                           "(17.2-18.1 px on the median frame)") and "--adapt" in line and FLAT_SPREAD > 0.051
+    lm = LoadedModel(ShiftStub(4.0), {"model": {"arch": "stub", "max_disp": 0.3}, "size": list(NET)}, None, "stub")
+    rec = Recording(id="flat", layout="side-by-side", video=data["clip"], calibration=data["calib"], split="test")
+    for _ in range(2):  # built, then reused
+        with pytest.warns(SiamdepthWarning, match="nearly constant") as w:
+            r = infer.infer_recording(rec, lm, out=tmp_path / "flat", device="cpu", precision="fp32", progress=False)
+        assert len([x for x in w if "nearly constant" in str(x.message)]) == 1
+    assert r.summary["warnings"] and "nearly constant" in r.summary["warnings"][0]
+
+
 def test_stage_declaration(data, monkeypatch):
     """The key holds what changes the bytes (name, size, precision, device type, save_raw, input, calibration,
     checkpoint) and not the batch size."""

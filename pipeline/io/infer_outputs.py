@@ -200,6 +200,26 @@ def column_stats(values) -> dict:
     return {"mean": float(a.mean()) if a.size else None, "std": float(a.std()) if a.size else None}
 
 
+#: a left map whose 5th-95th percentile spread is under this fraction of its mean, on the median frame, is "flat"
+FLAT_SPREAD = 0.08
+
+
+def flat_map_warning(values: dict) -> str | None:
+    """The warning for a (nearly) constant map (``FLAT_SPREAD``), from the per-frame CSV columns ``values``
+    (``disp_mean_px``, ``disp_p5_px``, ``disp_p95_px``); None for a map that varies."""
+    mean, p5, p95 = (np.asarray(values[c], float) for c in ("disp_mean_px", "disp_p5_px", "disp_p95_px"))
+    ok = np.isfinite(mean) & np.isfinite(p5) & np.isfinite(p95) & (mean > 0)
+    if not ok.any():
+        return None
+    rel = float(np.median((p95[ok] - p5[ok]) / mean[ok]))
+    if rel >= FLAT_SPREAD:
+        return None
+    return (f"the disparity map is nearly constant: its 5th-95th percentile spread is {rel:.1%} of its mean "
+            f"({float(np.median(p5[ok])):.1f}-{float(np.median(p95[ok])):.1f} px on the median frame); unless the "
+            "scene is one flat surface facing the camera, the network is not matching this recording: adapt it "
+            "(--adapt) or use the two-view match network (--checkpoint of a cpu-match run)")
+
+
 def write_summary(folder: Path, head: dict, res) -> dict:
     """``summary.json`` = ``head`` (what was run on what) + the stream's figures (``res``: a ``StreamResult``)."""
     from pipeline.io.damage import Damage
@@ -227,6 +247,7 @@ def write_summary(folder: Path, head: dict, res) -> dict:
         "csv_units": "disparities in pixels of the rectified input resolution; depth_median_mm = median of "
                      "focal_px * baseline_mm / disparity",
         "created": time.strftime("%Y-%m-%dT%H:%M:%S"),
+        "warnings": [w for w in (flat_map_warning(res.values),) if w],
     }
     if res.raw_chunks:
         _write_raw_index(folder, summary, res)

@@ -49,7 +49,7 @@ from pipeline.stages.adapt import adapted_model
 from pipeline.stages.adapt_bulk import side_by_side_first
 
 STAGE = "infer"
-VERSION = 5  # 4: the maps are left-right checked and filled by default (fill_occlusions); 5: refined first
+VERSION = 6  # summary.json holds the run's warnings (a nearly constant map)
 DEFAULT_BATCH = 8
 DEFAULT_OUT_ROOT = Path("outputs")
 #: the train stage's "latest" pointers a bare ``siamdepth infer`` reads, in order: (pointer, architecture)
@@ -287,6 +287,8 @@ def infer_recording(rec: Recording, lm: LoadedModel, *, out: Path | None = None,
     finally:
         source.close()
     summary = json.loads((result.folder / infer_outputs.SUMMARY).read_text())
+    for w in summary.get("warnings", []):  # said on every run, a reused one too
+        warn(w, rec.video)
     stereo_io.check_damage(stereo_io.Damage.from_json(summary.get("damaged_frames"), summary["frames"]),
                            max_damaged, rec.video)
     exported = export(result.folder, out, stage.key)
