@@ -152,6 +152,42 @@ def test_rectified_input_with_a_vertical_offset_warns(run_cli, tmp_path):
     assert calib.check_rectified([(flat, flat)] * 3) is None
 
 
+def _repetitive_pair(dy: float, gain: float, unique: float = 0.1, seed: int = 0):
+    """A pair of a scene that is a 16 px random tile repeated in both directions over a fainter unique texture
+    (weight ``unique``): the right view is the left shifted 6 px sideways and ``dy`` px down, ``gain`` times as
+    bright."""
+    import cv2
+    rng = np.random.default_rng(seed)
+    h, w = 240, 320
+    tex = cv2.GaussianBlur(rng.random((h + 20, w + 40)).astype(np.float32), (0, 0), 1.2)
+    tile = rng.random((16, 16)).astype(np.float32)
+    pattern = np.tile(tile, ((h + 20) // 16 + 1, (w + 40) // 16 + 1))[:h + 20, :w + 40]
+    scene = (1 - unique) * pattern + unique * (tex - tex.min()) / np.ptp(tex)
+    left = cv2.warpAffine(scene, np.float32([[1, 0, 10], [0, 1, 10]]), (w, h), flags=cv2.INTER_LINEAR)
+    right = cv2.warpAffine(scene, np.float32([[1, 0, 16], [0, 1, 10 + dy]]), (w, h), flags=cv2.INTER_LINEAR) * gain
+    to_rgb = lambda x: np.repeat((np.clip(x, 0, 1) * 255).astype(np.uint8)[..., None], 3, axis=2)  # noqa: E731
+    return to_rgb(left), to_rgb(right)
+
+
+@pytest.mark.parametrize("dy, gain, unique, warned", [(0.0, 1.0, 0.1, False), (0.0, 0.5, 0.1, False),
+                                                      (0.0, 0.5, 0.0, False), (3.0, 1.0, 0.1, True),
+                                                      (3.0, 0.5, 0.1, True)])
+def test_the_rectification_check_on_repetitive_texture_and_a_darker_right_view(dy, gain, unique, warned):
+    """Ratio test + RANSAC: a rectified pair of repetitive texture with a darker right camera is not warned about
+    (with nothing but the repeated tile, cross-checked ORB matches without them put its rows 1.7 px apart: a
+    false warning); the same pair 3 px off vertically is."""
+    import warnings as w
+
+    pair = _repetitive_pair(dy, gain, unique)
+    with w.catch_warnings(record=True) as caught:
+        w.simplefilter("always")
+        median = calib.check_rectified([pair] * 2)
+    said = [c for c in caught if issubclass(c.category, SiamdepthWarning)]
+    assert bool(said) == warned, (median, [str(c.message) for c in said])
+    if unique:
+        assert median == pytest.approx(dy, abs=0.3)
+
+
 def test_a_missing_file_of_a_manifest_names_the_recording(run_cli, tmp_path):
     from pipeline.io import manifest, stereo_io
 

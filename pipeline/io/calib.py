@@ -439,20 +439,37 @@ RECTIFIED_TOL_PX = 1.0
 MIN_MATCHES = 20
 
 
-def vertical_offsets(left: np.ndarray, right: np.ndarray, features: int = 500) -> np.ndarray:
-    """``|y_r - y_l|`` (px) of the cross-checked ORB matches of one pair of views ``(H, W, 3)`` uint8 RGB; in a
-    rectified pair a point lies on the same row in both views, so these are ~0."""
-    orb = cv2.ORB_create(nfeatures=features)
-    (k1, d1), (k2, d2) = (orb.detectAndCompute(cv2.cvtColor(np.ascontiguousarray(v), cv2.COLOR_RGB2GRAY), None)
+#: Lowe's ratio test: a match is kept when its descriptor distance is under this fraction of the second best's
+RATIO = 0.75
+#: RANSAC threshold (px) of the fundamental-matrix fit that keeps the matches of one rigid geometry
+RANSAC_PX = 1.0
+
+
+def vertical_offsets(left: np.ndarray, right: np.ndarray, features: int = 1000) -> np.ndarray:
+    """``|y_r - y_l|`` (px) of the SIFT matches of one pair of views ``(H, W, 3)`` uint8 RGB that pass the ratio test
+    (``RATIO``) and a RANSAC fundamental-matrix fit (``RANSAC_PX``); in a rectified pair a point lies on the same row
+    in both views, so these are ~0. Each view is histogram-equalised first (one camera darker than the other
+    changes nothing), the ratio test drops the ambiguous matches of repetitive texture, and the fit the outliers."""
+    sift = cv2.SIFT_create(nfeatures=features)
+    (k1, d1), (k2, d2) = (sift.detectAndCompute(cv2.equalizeHist(cv2.cvtColor(np.ascontiguousarray(v),
+                                                                               cv2.COLOR_RGB2GRAY)), None)
                           for v in (left, right))
-    if d1 is None or d2 is None:
+    if d1 is None or d2 is None or len(k1) < 2 or len(k2) < 2:
         return np.zeros(0)
-    matches = cv2.BFMatcher(cv2.NORM_HAMMING, crossCheck=True).match(d1, d2)
-    return np.array([abs(k2[m.trainIdx].pt[1] - k1[m.queryIdx].pt[1]) for m in matches], np.float64)
+    pairs = cv2.BFMatcher(cv2.NORM_L2).knnMatch(d1, d2, k=2)
+    good = [p[0] for p in pairs if len(p) == 2 and p[0].distance < RATIO * p[1].distance]
+    p1 = np.float32([k1[m.queryIdx].pt for m in good]).reshape(-1, 2)
+    p2 = np.float32([k2[m.trainIdx].pt for m in good]).reshape(-1, 2)
+    if len(good) >= 8:
+        _, mask = cv2.findFundamentalMat(p1, p2, cv2.FM_RANSAC, RANSAC_PX, 0.999)
+        if mask is not None:
+            keep = mask.ravel().astype(bool)
+            p1, p2 = p1[keep], p2[keep]
+    return np.abs(p2[:, 1] - p1[:, 1]).astype(np.float64)
 
 
 def check_rectified(pairs, path: str | Path | None = None) -> float | None:
-    """The median vertical offset (px) of ORB matches over ``pairs`` (``(left, right)`` views; a handful of
+    """The median vertical offset (px) of the feature matches (``vertical_offsets``) over ``pairs`` (``(left, right)`` views; a handful of
     frames), warning in one line when it exceeds ``RECTIFIED_TOL_PX``: the input said to be rectified is not.
     None, and no warning, when fewer than ``MIN_MATCHES`` matches are found."""
     from pipeline.errors import warn
