@@ -188,6 +188,40 @@ def test_the_rectification_check_on_repetitive_texture_and_a_darker_right_view(d
         assert median == pytest.approx(dy, abs=0.3)
 
 
+def test_a_layout_that_does_not_fit_is_warned_about_naming_the_likely_one(tmp_path):
+    """A side-by-side clip read as top-bottom: its two 'views' are different halves of the picture, and one warning
+    line names side-by-side; read as side-by-side (or a top-bottom clip as top-bottom), no warning."""
+    import warnings as w
+
+    from pipeline.io import stereo_io
+
+    from skimage import data
+
+    left, right, _ = data.stereo_motorcycle()  # a real stereo pair (scikit-image's Middlebury "Motorcycle")
+    left, right = (cv2.resize(v, (320, 220), interpolation=cv2.INTER_AREA) for v in (left, right))
+    assert stereo_io.halves_match(left, right) > 0.6
+    sbs, tb = np.concatenate([left, right], axis=1), np.concatenate([left, right], axis=0)
+    hint = stereo_io.layout_hint(*stereo_io.split_views(sbs, "top-bottom"), "top-bottom")
+    assert hint is not None and hint.startswith("split as top-bottom, the first frame's two views do not look like one "
+                                                "scene") and hint.endswith("--layout side-by-side?")
+    assert stereo_io.layout_hint(*stereo_io.split_views(tb, "side-by-side"), "side-by-side").endswith(
+        "--layout top-bottom?")
+    with w.catch_warnings():
+        w.simplefilter("error")
+        assert stereo_io.layout_hint(left, right, "side-by-side") is None
+        assert stereo_io.layout_hint(left, right, "top-bottom") is None
+    # through infer's pre-work check, on a video
+    clip = tmp_path / "sbs.mkv"
+    with VideoWriter(clip, 25, lossless=True) as vw:
+        for _ in range(3):
+            vw.write(sbs)
+    with pytest.warns(SiamdepthWarning, match="--layout side-by-side"):
+        infer.check_input(Recording("sbs", "top-bottom", clip, rectified=True))
+    with w.catch_warnings():
+        w.simplefilter("error")
+        infer.check_input(Recording("sbs", "side-by-side", clip, rectified=True))
+
+
 def test_a_missing_file_of_a_manifest_names_the_recording(run_cli, tmp_path):
     from pipeline.io import manifest, stereo_io
 

@@ -96,6 +96,46 @@ def view_size_of(frame_size: tuple[int, int], layout: str) -> tuple[int, int]:
     return w, h
 
 
+#: ``halves_match`` below this for the given layout, and this much higher for another: the layout is warned about
+LAYOUT_MATCH_MIN, LAYOUT_MATCH_MARGIN = 0.5, 0.25
+_PACKED = {"side-by-side": 1, "top-bottom": 0}  # the axis along which the two views are packed
+
+
+def halves_match(left: np.ndarray, right: np.ndarray) -> float:
+    """How well two views show one scene: the best normalised cross-correlation (``cv2.TM_CCOEFF_NORMED``) of the
+    left view's central part (the middle 60 % of each side, grey, at most 320 px wide) over the right view, which
+    allows any horizontal or small vertical shift between them. ~1 for a stereo pair, low for two different
+    pictures."""
+    def grey(v):
+        g = cv2.cvtColor(np.ascontiguousarray(v), cv2.COLOR_RGB2GRAY).astype(np.float32)
+        f = min(1.0, 320.0 / g.shape[1])
+        return cv2.resize(g, (max(8, round(g.shape[1] * f)), max(8, round(g.shape[0] * f))), interpolation=cv2.INTER_AREA)
+
+    a, b = grey(left), grey(right)
+    h, w = a.shape
+    t = a[h // 5: h - h // 5, w // 5: w - w // 5]
+    if t.std() < 1e-3 or b.shape[0] < t.shape[0] or b.shape[1] < t.shape[1]:
+        return 0.0
+    return float(cv2.matchTemplate(b, t, cv2.TM_CCOEFF_NORMED).max())
+
+
+def layout_hint(left: np.ndarray, right: np.ndarray, layout: str) -> str | None:
+    """A one-line warning when a side-by-side / top-bottom frame split as ``layout`` gives two views that do not
+    show one scene while the other packing does (``halves_match``, ``LAYOUT_MATCH_*``); None otherwise."""
+    if layout not in _PACKED:
+        return None
+    frame = np.concatenate([left, right], axis=_PACKED[layout])
+    other = next(k for k in _PACKED if k != layout)
+    try:
+        given, alt = halves_match(left, right), halves_match(*split_views(frame, other))
+    except ValueError:  # the other split has an odd side: no hint
+        return None
+    if given < LAYOUT_MATCH_MIN and alt > given + LAYOUT_MATCH_MARGIN:
+        return (f"split as {layout}, the first frame's two views do not look like one scene (match {given:.2f}); "
+                f"split as {other} they do ({alt:.2f}): --layout {other}?")
+    return None
+
+
 # ----------------------------------------------------------------------------------------------
 # video files
 

@@ -172,16 +172,23 @@ def resolve_input(video: str, *, right: Path | None, layout: str | None, calib: 
 
 def check_input(rec: Recording) -> None:
     """Open the recording and its calibration once (SiamdepthError for missing / non-video files, a wrong
-    layout for the frame size, a calibration of another image size, ...); a ``--rectified`` input whose first
-    frames' feature matches are vertically offset is warned about (``calib.check_rectified``)."""
+    layout for the frame size, a calibration of another image size, ...); a layout whose two views do not show one
+    scene while the other packing's do (``stereo_io.layout_hint``) and a ``--rectified`` input whose first frames'
+    feature matches are vertically offset (``calib.check_rectified``) are warned about."""
     from pipeline.io import calib, stereo_io
 
     if rec.calibration is None and not rec.rectified:
         raise SiamdepthError("no calibration given and the input is not marked rectified", rec.video)
     with stereo_io.open_source(rec.video, rec.layout, right=rec.right, frame_range=rec.frame_range) as src:
+        frames = iter(src)
+        first = next(frames, None)
+        if first is not None and (hint := stereo_io.layout_hint(*first, rec.layout)):
+            warn(hint, rec.video)
+            return  # the calibration and rectification checks would only repeat the wrong split's symptoms
         stereo_io.load_rectification(rec.calibration, src.view_size, rectified=rec.rectified, layout=rec.layout)
-        if rec.rectified:  # a cheap look at a few frames: is it really?
-            calib.check_rectified(itertools.islice(src, RECTIFIED_CHECK_FRAMES), rec.video)
+        if rec.rectified and first is not None:  # a cheap look at a few frames: is it really?
+            calib.check_rectified(itertools.chain([first], itertools.islice(frames, RECTIFIED_CHECK_FRAMES - 1)),
+                                  rec.video)
 
 
 def default_out(name: str) -> Path:
