@@ -193,9 +193,9 @@ def test_a_layout_that_does_not_fit_is_warned_about_naming_the_likely_one(tmp_pa
     line names side-by-side; read as side-by-side (or a top-bottom clip as top-bottom), no warning."""
     import warnings as w
 
-    from pipeline.io import stereo_io
-
     from skimage import data
+
+    from pipeline.io import stereo_io
 
     left, right, _ = data.stereo_motorcycle()  # a real stereo pair (scikit-image's Middlebury "Motorcycle")
     left, right = (cv2.resize(v, (320, 220), interpolation=cv2.INTER_AREA) for v in (left, right))
