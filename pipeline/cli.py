@@ -30,7 +30,7 @@ from pipeline.cli_options import (
     input_options,
     refine_setting,
 )
-from pipeline.errors import SiamdepthError
+from pipeline.errors import SiamdepthError, install_warning_format
 
 
 def _print_version(ctx: click.Context, _param, value: bool) -> None:
@@ -497,23 +497,6 @@ cli.add_command(bench_commands.bench)
 # --- end of commands --------------------------------------------------------------------------
 
 
-def _install_warning_format() -> None:
-    """Print ``SiamdepthWarning`` as ``warning: <file>: <problem>`` (other warnings unchanged)."""
-    import warnings
-
-    from pipeline.errors import SiamdepthWarning
-
-    default = warnings.showwarning
-
-    def show(message, category, filename, lineno, file=None, line=None):
-        if issubclass(category, SiamdepthWarning):
-            click.echo(f"warning: {message}", err=True)
-        else:
-            default(message, category, filename, lineno, file, line)
-
-    warnings.showwarning = show
-
-
 def _one_line(e: click.ClickException) -> str:
     """A click usage error as one line: its message, and where the command's help is."""
     msg = " ".join(e.format_message().split()).rstrip(".")
@@ -526,7 +509,7 @@ def main(argv: list[str] | None = None) -> None:
     ``error: <problem>`` + exit 1."""
     args = sys.argv[1:] if argv is None else argv
     debug = "--debug" in args
-    _install_warning_format()
+    install_warning_format()
     try:
         cli.main(args=args, prog_name="siamdepth", standalone_mode=False)
     except SiamdepthError as e:

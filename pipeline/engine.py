@@ -24,7 +24,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Protocol
 
-from pipeline.errors import SiamdepthError
+from pipeline.errors import SiamdepthError, install_warning_format
 from pipeline.io import cache
 from pipeline.stages import bulk
 
@@ -94,6 +94,7 @@ def check_shared(ctx: TaskContext) -> str | None:
 
 def _task(run_one: RunOne, rec, ctx: TaskContext) -> bulk.BulkRow:
     """One recording on a Ray worker: the shared-filesystem check, then ``run_one`` as the local engine runs it."""
+    install_warning_format()  # a warning on the worker reads as on the driver: one line, no source line
     why = check_shared(ctx)
     if why is not None:
         return bulk.BulkRow(rec.id, "failed", error=why)

@@ -25,3 +25,23 @@ def warn(message: str, path: str | Path | None = None) -> None:
     import warnings
 
     warnings.warn(SiamdepthWarning(f"{path}: {message}" if path is not None else message), stacklevel=2)
+
+
+def install_warning_format() -> None:
+    """Print ``SiamdepthWarning`` as one line ``warning: <file>: <problem>`` on stderr, without the source line
+    Python's default adds (other warnings unchanged); idempotent. The CLI calls it, and so does a Ray worker."""
+    import sys
+    import warnings
+
+    if getattr(warnings.showwarning, "_siamdepth", False):
+        return
+    default = warnings.showwarning
+
+    def show(message, category, filename, lineno, file=None, line=None):
+        if issubclass(category, SiamdepthWarning):
+            print(f"warning: {message}", file=sys.stderr, flush=True)
+        else:
+            default(message, category, filename, lineno, file, line)
+
+    show._siamdepth = True
+    warnings.showwarning = show

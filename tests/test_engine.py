@@ -159,6 +159,23 @@ def test_a_worker_that_cannot_see_the_cache_root_fails_its_recordings(data, tmp_
     assert not (tmp_path / "ray").exists()
 
 
+def test_a_warning_on_a_worker_is_one_line_without_source(capsys):
+    """What a Ray task installs first (``engine._task``): a SiamdepthWarning prints as ``warning: <file>: <problem>``,
+    without the line of the tool's source Python's default format adds."""
+    import warnings
+
+    from pipeline.errors import install_warning_format, warn
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("always")
+        install_warning_format()
+        install_warning_format()  # idempotent
+        warn("2 frames could not be decoded", "clip.mp4")
+    err = capsys.readouterr().err.splitlines()
+    assert err[0] == "warning: clip.mp4: 2 frames could not be decoded"
+    assert err == ["warning: clip.mp4: 2 frames could not be decoded"]  # one line: no source line after it
+
+
 def test_engine_ray_without_ray_installed_says_how_to_install(data, tmp_path, run_cli, monkeypatch):
     monkeypatch.setitem(sys.modules, "ray", None)  # `import ray` raises ImportError
     line = one_error_line(run_cli(*infer_args(data, tmp_path / "o", "--engine", "ray")).output)
