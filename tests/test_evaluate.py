@@ -77,6 +77,9 @@ def test_network_names_and_uniqueness():
         "Siamese-w0.25-md0.2"
     adapted = {"model": {"arch": "match"}, "adapted_from": {"recording": "synth08", "checkpoint": "b.pt"}}
     assert eval_methods.network_name(adapted) == "Match+adapt synth08"  # not the base network's name
+    runs = [{"model": {"arch": "match"}, "seed": s} for s in (0, 1)] + [{"model": {"arch": "basic"}, "seed": 0}]
+    assert eval_methods.distinct_names(runs) == ["Match-seed0", "Match-seed1", "Basic"]  # two runs of one recipe
+    assert eval_methods.distinct_names([runs[0], runs[0]]) == ["Match", "Match"]  # left to unique_names
     assert eval_methods.unique_names(["Basic", "Siamese", "Siamese", "Siamese-2", "Siamese"]) == \
         ["Basic", "Siamese", "Siamese-3", "Siamese-2", "Siamese-4"]
 

@@ -51,6 +51,18 @@ def network_name(config: dict) -> str:
     return name
 
 
+def distinct_names(configs: list[dict]) -> list[str]:
+    """``network_name`` of each config; configs that share a name but not a training seed get ``-seed<S>`` (two
+    runs of one recipe), so that a table says which is which (``unique_names`` numbers what is left)."""
+    names = [network_name(c) for c in configs]
+    out = []
+    for n, c in zip(names, configs, strict=True):
+        same = [d for m, d in zip(names, configs, strict=True) if m == n]
+        seeds = {d.get("seed") for d in same}
+        out.append(f"{n}-seed{c['seed']}" if len(same) > 1 and len(seeds) == len(same) else n)
+    return out
+
+
 def unique_names(names: list[str]) -> list[str]:
     """Make names unique in order: a repeated name gets ``-2``, ``-3``, ..."""
     out: list[str] = []
@@ -180,7 +192,7 @@ def load_networks(checkpoints: list[Path], device: torch.device, precision: str 
                   fill: bool = scoring.FILL_OCCLUSIONS, refine: bool | int = scoring.REFINE) -> list[NetMethod]:
     """Each checkpoint through ``checkpoint.load_model``, named by ``network_name`` (made unique)."""
     loaded = [load_model(p, device) for p in checkpoints]
-    names = unique_names([network_name(lm.config) for lm in loaded])
+    names = unique_names(distinct_names([lm.config for lm in loaded]))
     return [NetMethod(n, lm, device, precision, fill, refine) for n, lm in zip(names, loaded, strict=True)]
 
 
@@ -228,5 +240,5 @@ def parse_methods(text: str | None) -> list[str]:
     return out
 
 
-__all__ = ["DEFAULT_METHODS", "DEFAULT_SIZE", "NetMethod", "MatcherMethod", "GroundTruthMethod", "load_networks", "network_name",
+__all__ = ["DEFAULT_METHODS", "DEFAULT_SIZE", "NetMethod", "MatcherMethod", "GroundTruthMethod", "load_networks", "network_name", "distinct_names",
            "unique_names", "resolve_size", "parse_methods", "to_tensor"]
