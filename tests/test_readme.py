@@ -132,3 +132,8 @@ def test_readme_names_code_paths():
 @pytest.mark.parametrize("path", PATHS)
 def test_code_path_exists(path):
     assert (ROOT / path).exists(), f"README names {path}, which does not exist"
+
+
+def test_readme_is_a_page_not_a_notebook():
+    """A product page a new user reads in minutes: at most 300 lines."""
+    assert len(README.splitlines()) <= 300
