@@ -73,6 +73,13 @@ def test_presets_match_the_paper():
     assert cpu.model == StereoNetConfig("siamese", 0.125, 0.3) and (cpu.epochs, cpu.steps_per_epoch) == (8, 100)
     assert cpub.name == "cpu-default-basic" and cpub.model.arch == "basic"
     assert dataclasses.replace(cpub, name="x", model=cpu.model) == dataclasses.replace(cpu, name="x")
+    m, g = load_config("cpu-match"), load_config("gpu-match")
+    assert m.model == StereoNetConfig("match", 1.0, 0.3) and m.loss == LossConfig.plus()
+    assert (m.epochs, m.steps_per_epoch, m.batch_size, m.optim.clip_grad_norm) == (6, 100, 8, 1.0)
+    assert m.augment.shift and m.augment.views and m.augment.flip  # what the two-view network trains with
+    assert g.model.width == 2.0 and (g.epochs, g.steps_per_epoch, g.batch_size) == (30, 500, 16)
+    assert dataclasses.replace(g, name="x", model=m.model, optim=m.optim, epochs=6, steps_per_epoch=100,
+                               batch_size=8, num_workers=0) == dataclasses.replace(m, name="x")  # cpu-match's recipe
 
 
 def test_overrides_and_loss_presets(tmp_path):
