@@ -72,6 +72,17 @@ def levels(width: int, max_disp: float) -> int:
     return math.ceil(max_disp * width / DIVISOR)
 
 
+def size_problem(width: int, height: int, max_disp: float) -> str | None:
+    """Why inputs of ``width x height`` do not fit the network (None: they do): sides not multiples of
+    ``DIVISOR``, or a disparity range of fewer than ``MIN_LEVELS`` volume levels."""
+    if width <= 0 or height <= 0 or width % DIVISOR or height % DIVISOR:
+        return f"width and height must be positive multiples of {DIVISOR}"
+    if levels(width, max_disp) < MIN_LEVELS:
+        return (f"the disparity range ({max_disp:g} of the width) covers fewer than {MIN_LEVELS} volume levels of "
+                f"{DIVISOR} px")
+    return None
+
+
 def group_correlation(ref: torch.Tensor, tgt: torch.Tensor, n_levels: int, groups: int = GROUPS) -> torch.Tensor:
     """Group-wise correlation volume.
 
@@ -245,12 +256,9 @@ class MatchNet(nn.Module):
             raise ValueError(f"left/right must be (B, 3, H, W) of one shape, got {tuple(left.shape)} and "
                              f"{tuple(right.shape)}")
         h, w = left.shape[-2:]
-        if h == 0 or w == 0 or h % DIVISOR or w % DIVISOR:
-            raise ValueError(f"image height and width must be positive multiples of {DIVISOR}, got shape "
-                             f"{tuple(left.shape)}")
-        if levels(w, self.cfg.max_disp) < MIN_LEVELS:
-            raise ValueError(f"width {w}: the disparity range {self.cfg.max_disp:g} x {w} px covers fewer than "
-                             f"{MIN_LEVELS} volume levels of {DIVISOR} px")
+        why = size_problem(w, h, self.cfg.max_disp)
+        if why:
+            raise ValueError(f"images of shape {tuple(left.shape)}: {why}")
 
     def forward(self, left: torch.Tensor, right: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         self.check_input(left, right)
@@ -284,4 +292,4 @@ class MatchNet(nn.Module):
         return self.cfg.max_disp * width
 
 
-__all__ = ["MatchNet", "MatchConfig", "group_correlation", "local_correlation", "soft_argmin", "standardise", "levels", "DIVISOR", "GROUPS"]
+__all__ = ["MatchNet", "MatchConfig", "group_correlation", "local_correlation", "soft_argmin", "standardise", "levels", "size_problem", "DIVISOR", "GROUPS"]

@@ -60,12 +60,11 @@ class StereoNetConfig:
 def size_problem(arch: str | None, max_disp: float, width: int, height: int) -> str | None:
     """Why an ``arch`` network cannot take ``width x height`` inputs (None: it can): sides not multiples of its
     ``divisor``, or, for ``match``, a disparity range of fewer than ``models.match.MIN_LEVELS`` volume levels."""
-    div = divisor(arch)
+    if arch == "match":
+        return match.size_problem(width, height, max_disp)
+    div = autoencoder.DIVISOR
     if width <= 0 or height <= 0 or width % div or height % div:
         return f"width and height must be positive multiples of {div}"
-    if arch == "match" and match.levels(width, max_disp) < match.MIN_LEVELS:
-        return (f"the disparity range ({max_disp:g} of the width) covers fewer than {match.MIN_LEVELS} volume "
-                f"levels of {match.DIVISOR} px")
     return None
 
 
@@ -86,12 +85,6 @@ def _check_pair(left: torch.Tensor, right: torch.Tensor) -> None:
     if left.shape != right.shape:
         raise ValueError(f"left and right images differ in shape: {tuple(left.shape)} vs {tuple(right.shape)}")
     Autoencoder.check_input(left)
-
-
-def _check_match_pair(net: MatchNet, left: torch.Tensor, right: torch.Tensor) -> None:
-    if left.shape != right.shape:
-        raise ValueError(f"left and right images differ in shape: {tuple(left.shape)} vs {tuple(right.shape)}")
-    net.check_input(left, right)
 
 
 class StereoNet(nn.Module):
