@@ -244,12 +244,11 @@ def infer_recording(rec: Recording, lm: LoadedModel, *, out: Path | None = None,
                     batch_size: int = DEFAULT_BATCH, save_raw: bool = False, device: torch.device | None = None,
                     precision: str = "auto", progress: bool = True, overwrite: bool = False,
                     max_damaged: float | None = None, fill_occlusions: bool = scoring.FILL_OCCLUSIONS,
-                    refine: bool | int = scoring.REFINE, clock: infer_stream.StageClock = infer_stream.NO_CLOCK,
-                    replace_other: bool | None = None) -> InferResult:
+                    refine: bool | int = scoring.REFINE, clock: infer_stream.StageClock = infer_stream.NO_CLOCK) -> InferResult:
     """Infer one recording into the cache and export it to ``out`` (default ``outputs/<name>``); ``size``: see
     ``net_size``. An ``out`` holding our export of another key (checkpoint, settings) is refused before any
-    work unless ``overwrite``, or replaced with a warning when ``replace_other`` (default: when ``out`` is the
-    default folder, which is the tool's own; the earlier result stays in the cache). ``max_damaged``: the fraction of frames that may be lost to damage (default
+    work unless ``overwrite``; in the default folder (``out`` None), which is the tool's own, it is replaced with a
+    warning (the earlier result stays in the cache). ``max_damaged``: the fraction of frames that may be lost to damage (default
     ``stereo_io.DEFAULT_MAX_DAMAGED``), checked on the cached result too (``stereo_io.check_damage``).
     ``fill_occlusions=False`` and ``refine=False``: the network's raw maps (module doc).
     ``clock`` receives the stream's per-stage times (``bench infer``)."""
@@ -259,7 +258,7 @@ def infer_recording(rec: Recording, lm: LoadedModel, *, out: Path | None = None,
     device = pick_device(device)
     if batch_size < 1:
         raise SiamdepthError(f"batch size must be >= 1, got {batch_size}")
-    replace_other = out is None if replace_other is None else replace_other
+    replace_other = out is None
     out = Path(out) if out is not None else default_out(rec.id)
     if rec.calibration is None and not rec.rectified:
         raise SiamdepthError("no calibration given and the input is not marked rectified (--calib or --rectified)",
@@ -348,14 +347,13 @@ def infer_manifest(manifest_path: str | Path, lm: LoadedModel, *, split: str | N
     mine = bulk.shard_recordings(recs, *shard)
     if shard[1] > 1:
         log(f"shard {shard[0]}/{shard[1]}: {len(mine)} of {len(recs)} recordings")
-    root = DEFAULT_OUT_ROOT if out_root is None else Path(out_root)
     if adapt_cfg is not None and lm.path is not None:
         side_by_side_first(engine, mine, lm.path, adapt_cfg, kw.get("device"), progress=kw["progress"], log=log)
 
     def run_one(rec) -> bulk.BulkRow:
         use = lm if adapt_cfg is None else adapted_model(rec, lm, adapt_cfg, kw.get("device"), log=log,
                                                           progress=kw.get("progress", True))
-        r = infer_recording(check_files(rec), use, out=root / rec.id, replace_other=out_root is None, **kw)
+        r = infer_recording(check_files(rec), use, out=None if out_root is None else Path(out_root) / rec.id, **kw)
         return bulk.BulkRow(rec.id, r.status, r.out, r.summary["frames"], r.summary["table2"]["mean_ssim"],
                             damaged=(r.summary.get("damaged_frames") or {}).get("count", 0))
 
