@@ -25,6 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from models.warp import warp_horizontal
 from pipeline.config import AugmentConfig
 
 
@@ -160,8 +161,6 @@ def shift_disparity(left: torch.Tensor, right: torch.Tensor, indices, epoch: int
     off."""
     if not cfg.shift:
         return left, right
-    from models.warp import warp_horizontal
-
     b, _, h, w = right.shape
     u = np.stack([np.random.default_rng((seed, epoch, int(i), 2)).random(2) for i in indices])  # (B, 2)
     s = np.where(u[:, 0] < cfg.p_shift, np.floor(u[:, 1] * (cfg.shift_range * w + 1)), 0.0)
