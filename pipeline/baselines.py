@@ -294,5 +294,48 @@ def make_matcher(name: str, image_size: tuple[int, int], num_disparities: int | 
     raise ValueError(f"unknown matcher '{name}' (one of {', '.join(CLASSICAL)})")
 
 
-__all__ = ["CLASSICAL", "BaselineUnavailable", "StereoResult", "default_num_disparities", "lr_consistency",
+# ----------------------------------------------------------------------------------------------
+# a matcher behind a network's interface (``siamdepth infer --method``)
+
+#: what a classical row in ``infer`` is keyed on besides its name and size (bump when the settings above change)
+MATCHER_VERSION = 1
+
+
+def to_uint8(images: torch.Tensor) -> np.ndarray:
+    """(B, 3, H, W) float in [0, 1] -> (B, H, W, 3) uint8 (exact for images that were uint8 / 255)."""
+    return (images.float() * 255.0).round_().clamp_(0, 255).to(torch.uint8).permute(0, 2, 3, 1).cpu().numpy()
+
+
+class MatcherNet(torch.nn.Module):
+    """A classical matcher with a network's ``predict(left, right)``: (B, 3, H, W) float in [0, 1] -> a
+    ``models.stereo.StereoOutput`` of both maps (B, 1, H, W) float32, left-right checked and filled exactly as
+    ``Matcher.compute`` (Table 2's rows); one matcher per image size, made on first use."""
+
+    def __init__(self, name: str):
+        super().__init__()
+        if name not in CLASSICAL:
+            raise ValueError(f"unknown matcher '{name}' (one of {', '.join(CLASSICAL)})")
+        self.name = name
+        self._matchers: dict[tuple[int, int], Matcher] = {}
+
+    def __getstate__(self) -> dict:  # OpenCV's matchers do not pickle (Ray tasks): remade where used
+        return {**self.__dict__, "_matchers": {}}
+
+    def matcher(self, size: tuple[int, int]) -> Matcher:
+        if size not in self._matchers:
+            self._matchers[size] = make_matcher(self.name, size)
+        return self._matchers[size]
+
+    def predict(self, left: torch.Tensor, right: torch.Tensor):
+        from models.stereo import StereoOutput
+
+        h, w = left.shape[-2:]
+        m = self.matcher((w, h))
+        res = [m.compute(a, b) for a, b in zip(to_uint8(left), to_uint8(right), strict=True)]
+        d_l, d_r = (torch.from_numpy(np.stack([getattr(r, k) for r in res]))[:, None].to(left.device)
+                    for k in ("disp_left", "disp_right"))
+        return StereoOutput(d_l, d_r)
+
+
+__all__ = ["MATCHER_VERSION", "MatcherNet", "to_uint8", "CLASSICAL", "BaselineUnavailable", "StereoResult", "default_num_disparities", "lr_consistency",
            "fill_invalid", "Matcher", "SGBM", "SGBMParams", "BM", "ELAS", "elas_status", "make_matcher"]

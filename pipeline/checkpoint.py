@@ -146,6 +146,39 @@ class LoadedModel:
         return None if v is None else float(v)
 
 
+@dataclass
+class LoadedMatcher(LoadedModel):
+    """A classical matcher (``pipeline.baselines.MatcherNet``) where a ``LoadedModel`` goes (``infer --method``):
+    no checkpoint file; ``sha256`` hashes its name and settings version; any size of at least
+    ``MIN_MATCHER_SIDE`` pixels a side."""
+
+    @property
+    def divisor(self) -> int:
+        return 1
+
+    def size_problem(self, width: int, height: int) -> str | None:
+        if min(width, height) < MIN_MATCHER_SIDE:
+            return f"the classical matchers need at least {MIN_MATCHER_SIDE} px a side"
+        return None
+
+
+MIN_MATCHER_SIDE = 32
+
+
+def load_matcher(name: str, size: tuple[int, int] = (192, 96)) -> LoadedMatcher:
+    """``"SGBM" | "ELAS" | "BM"`` as a ``LoadedMatcher`` whose default size is ``size`` (eval's); ELAS without
+    pyelas: ``SiamdepthError`` naming the install line."""
+    from pipeline import baselines
+    from pipeline.io.cache import hash_obj
+
+    if name == "ELAS" and (why := baselines.elas_status()):
+        raise SiamdepthError(f"--method ELAS: {why}")
+    config = {"name": name, "method": "classical", "model": {"arch": name, "max_disp": baselines.MAX_DISP_FRACTION},
+              "size": list(size)}
+    sha = hash_obj({"matcher": name, "version": baselines.MATCHER_VERSION})
+    return LoadedMatcher(baselines.MatcherNet(name), config, None, sha)
+
+
 def load_model(path: str | Path, device: str | torch.device = "cpu", expect_arch: str | None = None
                ) -> LoadedModel:
     """Rebuild the network from the checkpoint's own config (nanoGPT-style) -> ``LoadedModel``.

@@ -239,6 +239,9 @@ def train(dataset_dir, config_name, arch, preset, width, epochs, batch_size, lr,
 @click.option("--checkpoint", type=click.Path(path_type=Path), default=None,
               help="Trained checkpoint (.pt) [default: best.pt of the latest match training run, else Siamese, "
                    "else Basic; a run that collapsed to a constant map is refused].")
+@click.option("--method", type=click.Choice(["SGBM", "ELAS", "BM"]), default=None,
+              help="A classical matcher instead of a network, through the same pipeline and outputs (its maps "
+                   "left-right checked and filled as in Table 2) [default: a network].")
 @click.option("--out", "out_dir", type=click.Path(file_okay=False, path_type=Path), default=None,
               help="Output folder [default: outputs/<recording>]; with --manifest: the parent of one folder "
                    "per recording [default: outputs/]. One holding the result of another checkpoint or "
@@ -273,14 +276,15 @@ def train(dataset_dir, config_name, arch, preset, width, epochs, batch_size, lr,
 @REFINE_CALLS
 @MAX_DAMAGED
 @engine_options
-def infer(video, right, layout, calib_path, rectified, checkpoint, out_dir, overwrite, batch_size, save_raw, size,
-          manifest_path, split, shard, precision, device, adapt_flag, adapt_steps, adapt_proxy, fill_occlusions,
-          refine, refine_calls, max_damaged, engine):
+def infer(video, right, layout, calib_path, rectified, checkpoint, method, out_dir, overwrite, batch_size, save_raw,
+          size, manifest_path, split, shard, precision, device, adapt_flag, adapt_steps, adapt_proxy,
+          fill_occlusions, refine, refine_calls, max_damaged, engine):
     """Disparity video, per-frame SSIM CSV and summary of a stereo recording (or of a whole manifest).
 
     \b
     Examples:
       siamdepth infer stereo.mp4 --calib calib.yaml                 # outputs/stereo/
+      siamdepth infer stereo.mp4 --calib calib.yaml --method SGBM   # OpenCV's SGBM instead of a network
       siamdepth infer synth03 --manifest data_manifests/synthetic.toml
       siamdepth infer --manifest data_manifests/synthetic.toml --split test
       siamdepth infer --manifest m.toml --shard 0/2     # and --shard 1/2 on a second machine
@@ -297,6 +301,8 @@ def infer(video, right, layout, calib_path, rectified, checkpoint, out_dir, over
     if video is None and (any(x is not None for x in (right, layout, calib_path)) or rectified):
         raise SiamdepthError("--right/--layout/--calib/--rectified describe one VIDEO; a manifest gives them "
                              "per recording", manifest_path)
+    if method is not None and (checkpoint is not None or adapt_flag):
+        raise SiamdepthError(f"--method {method} runs a classical matcher: it takes no --checkpoint and no --adapt")
     from pipeline.stages import infer as infer_stage
 
     infer_stage.main(video, right=right, layout=layout, calib=calib_path, rectified=rectified,
@@ -305,7 +311,7 @@ def infer(video, right, layout, calib_path, rectified, checkpoint, out_dir, over
                      adapt_cfg=adapt_config(adapt_steps, precision=precision, proxy=adapt_proxy) if adapt_flag
                      else None,
                      overwrite=overwrite, engine=engine, max_damaged=max_damaged, fill_occlusions=fill_occlusions,
-                     refine=refine_setting(refine, refine_calls), log=click.echo)
+                     refine=refine_setting(refine, refine_calls), method=method, log=click.echo)
 
 
 @cli.command()

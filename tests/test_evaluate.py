@@ -516,3 +516,16 @@ def test_qualitative_columns_leave_out_empty_and_reference_rows(tmp_path):
     (rec,) = evaluate.load_test_set(make_recording(tmp_path / "rec", n=3), "test", (W, H), progress=False)
     eval_report.plot_qualitative([rec], [held], (1,), tmp_path / "q.png")  # only the input and GT columns
     assert (tmp_path / "q.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def test_the_qualitative_colour_bar_names_its_pixels(tmp_path, monkeypatch):
+    """qualitative.png's bar is in pixels of the evaluation size, and says so."""
+    from matplotlib.figure import Figure
+
+    labels = []
+    monkeypatch.setattr(Figure, "savefig", lambda fig, path, **k: labels.extend(
+        a.get_ylabel() for a in fig.axes if a.get_ylabel()))
+    (rec,) = evaluate.load_test_set(make_recording(tmp_path / "rec", n=3), "test", (W, H), progress=False)
+    sgbm = eval_report.MethodResult("SGBM", qualitative={1: np.ones((H, W), np.float32)})
+    eval_report.plot_qualitative([rec], [sgbm], (1,), tmp_path / "q.png")
+    assert labels == [f"disparity (px of the {W}x{H} evaluation size), brighter = nearer"]

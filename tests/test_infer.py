@@ -461,8 +461,8 @@ def test_cache_reuse_and_export(data, tmp_path, run_cli, monkeypatch, isolated_c
     r = run_cli(*infer_args(data, out, "--size", "32x32"))
     line = [ln for ln in r.output.splitlines() if ln.startswith("error: ")]
     assert r.exit_code == 1 and len(line) == 1 and "recomputed" not in r.output, r.output
-    assert line[0] == (f"error: {out}: holds the infer result of another checkpoint or settings (checkpoint "
-                       f"{data['ckpt'].resolve()}, network size 64x32); pass --overwrite to replace it, or another "
+    assert line[0] == (f"error: {out}: holds the infer result of another checkpoint or settings (Siamese-w0.125, "
+                       f"checkpoint {data['ckpt'].resolve()}, network size 64x32); pass --overwrite to replace it, or another "
                        "--out")
     assert {p.name: p.stat().st_mtime_ns for p in out.iterdir()} == before
     r = run_cli(*infer_args(data, out, "--size", "32x32", "--overwrite"))
@@ -481,9 +481,10 @@ def test_the_default_output_folder_takes_the_latest_settings(data, tmp_path, run
     first = json.loads((out / "summary.json").read_text())
     r = run_cli(*args, "--no-refine")
     assert r.exit_code == 0, r.output
-    warned = [ln for ln in r.output.splitlines() if ln.startswith("warning: ")]
+    warned = [ln for ln in r.output.splitlines() if ln.startswith("warning: ") and "far below SGBM" not in ln]
     assert warned == [f"warning: {infer.DEFAULT_OUT_ROOT / data['clip'].stem}: replacing the infer result of another "
-                      f"checkpoint or settings (checkpoint {data['ckpt'].resolve()}, network size 64x32) in this "
+                      f"checkpoint or settings (Siamese-w0.125, checkpoint {data['ckpt'].resolve()}, network size "
+                      "64x32) in this "
                       "default output folder; it stays in the cache, and its command exports it again"]
     assert json.loads((out / "summary.json").read_text())["key"] != first["key"]
     monkeypatch.setattr(infer_stream, "stream", lambda *a, **k: (_ for _ in ()).throw(SiamdepthError("recomputed")))
@@ -703,7 +704,7 @@ def test_size_auto_keeps_the_aspect_and_a_squash_is_warned(data, tmp_path, run_c
     assert ("warning: " + str(clip) + ": the network size 64x32 (aspect 2.00) squashes the 64x64 input views "
             "(aspect 1.00); --size auto keeps the input's aspect") in r.output
     r = run_cli(*args, "--size", "auto", "--out", str(tmp_path / "auto"))
-    assert r.exit_code == 0 and "warning" not in r.output, r.output
+    assert r.exit_code == 0 and "squashes" not in r.output, r.output
     s = json.loads((tmp_path / "auto" / "summary.json").read_text())
     assert s["network_size"] == [64, 64] and s["params"]["size"] == [64, 64]
     r = run_cli(*args, "--size", "auto64")

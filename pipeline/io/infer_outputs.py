@@ -220,8 +220,9 @@ def flat_map_warning(values: dict) -> str | None:
             "(--adapt) or use the two-view match network (--checkpoint of a cpu-match run)")
 
 
-def write_summary(folder: Path, head: dict, res) -> dict:
-    """``summary.json`` = ``head`` (what was run on what) + the stream's figures (``res``: a ``StreamResult``)."""
+def write_summary(folder: Path, head: dict, res, warnings: tuple[str, ...] = ()) -> dict:
+    """``summary.json`` = ``head`` (what was run on what) + the stream's figures (``res``: a ``StreamResult``);
+    ``warnings``: said on every run of it besides the flat-map one (``flat_map_warning``)."""
     from pipeline.io.damage import Damage
     from pipeline.metrics import pooled_ssim
 
@@ -247,7 +248,7 @@ def write_summary(folder: Path, head: dict, res) -> dict:
         "csv_units": "disparities in pixels of the rectified input resolution; depth_median_mm = median of "
                      "focal_px * baseline_mm / disparity",
         "created": time.strftime("%Y-%m-%dT%H:%M:%S"),
-        "warnings": [w for w in (flat_map_warning(res.values),) if w],
+        "warnings": [w for w in (flat_map_warning(res.values), *warnings) if w],
     }
     if res.raw_chunks:
         _write_raw_index(folder, summary, res)
@@ -336,7 +337,9 @@ def other_result(out: Path, key: str) -> str | None:
         return None
     try:
         there = json.loads((out / SUMMARY).read_text())
-        return f"checkpoint {there['checkpoint']['path']}, network size {'x'.join(map(str, there['network_size']))}"
+        path = there["checkpoint"]["path"]
+        return (f"{there.get('method', 'network')}{'' if path is None else f', checkpoint {path}'}, network size "
+                f"{'x'.join(map(str, there['network_size']))}")
     except (OSError, ValueError, KeyError, TypeError):
         return f"cache key {marker.get('key')}"
 
@@ -348,6 +351,25 @@ def check_same_result(out: Path, key: str) -> None:
     if what:
         raise SiamdepthError(f"holds the infer result of another checkpoint or settings ({what}); pass "
                              "--overwrite to replace it, or another --out", out)
+
+
+def check_adapted_result(out: Path, recording: str, adapt_cfg) -> None:
+    """Before an ``--adapt`` run: SiamdepthError when ``out`` holds our export of a result that this run cannot
+    reproduce, i.e. one not adapted to ``recording`` with these adaptation settings (``adapt_cfg``, an
+    ``AdaptConfig``). The same adaptation of another base network is left to ``check_same_result`` once the
+    adapted network's hash is known."""
+    from dataclasses import asdict
+
+    if not out.is_dir() or read_marker(out) is None:
+        return
+    try:
+        there = json.loads((out / SUMMARY).read_text()).get("adapted_from") or {}
+    except (OSError, ValueError):
+        there = {}
+    if there.get("recording") == recording and there.get("adapt") == json.loads(json.dumps(asdict(adapt_cfg))):
+        return
+    what = "not adapted" if not there else f"adapted to {there.get('recording')} with other settings"
+    raise SiamdepthError(f"holds an infer result {what}; pass --overwrite to replace it, or another --out", out)
 
 
 def _signature(folder: Path) -> dict[str, tuple[int, int]]:
@@ -370,5 +392,6 @@ def clean_leftovers(out: Path) -> None:
 
 
 __all__ = ["OUTPUT_FILES", "CSV_COLUMNS", "DEPTH_COLUMN", "RAW_DIR", "MARKER", "WriteItem", "OutputWriter",
-           "write_summary", "write_plots", "load_raw", "owned", "check_out", "check_same_result", "holds_export",
+           "write_summary", "write_plots", "load_raw", "owned", "check_out", "check_same_result", "check_adapted_result",
+           "holds_export",
            "depth_mm"]

@@ -293,7 +293,7 @@ def plot_qualitative(test_set: list, results: list[MethodResult], frames: tuple[
             a.set_yticks([])
     if im is not None:
         cb = fig.colorbar(im, ax=axes, fraction=0.03, pad=0.01)
-        cb.set_label("disparity (px), brighter = nearer", fontsize=7)
+        cb.set_label(f"disparity (px of the {w}x{h} evaluation size), brighter = nearer", fontsize=7)
     fig.savefig(path)
     plt.close(fig)
 

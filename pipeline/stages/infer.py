@@ -35,11 +35,12 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
 import torch
 
 from models import scoring
 from models.refine import settings as refine_settings
-from pipeline.checkpoint import LoadedModel, load_model
+from pipeline.checkpoint import LoadedMatcher, LoadedModel, load_matcher, load_model
 from pipeline.errors import SiamdepthError, warn
 from pipeline.io import cache, infer_outputs
 from pipeline.io.manifest import DEFAULT_MANIFEST, Recording, check_files, load_manifest
@@ -47,6 +48,7 @@ from pipeline.precision import pick_device, pick_precision
 from pipeline.stages import bulk, infer_stream
 from pipeline.stages.adapt import adapted_model
 from pipeline.stages.adapt_bulk import side_by_side_first
+from pipeline.stages.eval_methods import network_name
 
 STAGE = "infer"
 VERSION = 6  # summary.json holds the run's warnings (a nearly constant map)
@@ -226,6 +228,7 @@ def _summary_head(stage: cache.Stage, rec: Recording, source, rect, lm: LoadedMo
     """What ran on what, for ``summary.json`` (``infer_outputs.write_summary`` adds the figures)."""
     return {
         "stage": STAGE, "version": VERSION, "key": stage.key, "recording": rec.id, "fps": source.fps,
+        "method": network_name(lm.config),
         "checkpoint": {"path": None if lm.path is None else str(Path(lm.path).resolve()), "sha256": lm.sha256},
         "adapted_from": lm.config.get("adapted_from"),
         "model": lm.model_config, "train_config": lm.config.get("name"),
@@ -238,6 +241,32 @@ def _summary_head(stage: cache.Stage, rec: Recording, source, rect, lm: LoadedMo
         "baseline_mm": None if rect is None else rect.baseline_mm,
         "params": stage.params, "device": str(st.device), "batch_size": st.batch_size,
     }
+
+
+#: the matcher a network's first frames are compared with, and the SSIM shortfall that is warned about
+GAP_REFERENCE, SSIM_GAP = "SGBM", 0.05
+
+
+def matcher_gap_warning(lm: LoadedModel, res: infer_stream.StreamResult) -> str | None:
+    """The warning for a network whose mean SSIM on the stream's first frames (``res.head``) is more than
+    ``SSIM_GAP`` below ``GAP_REFERENCE``'s on the same frames (None otherwise, and for a classical method)."""
+    from pipeline.baselines import MatcherNet
+
+    if isinstance(lm, LoadedMatcher) or res.head is None or not len(res.head):
+        return None
+    n = len(res.head)
+    with torch.inference_mode():
+        left, right = infer_stream.frames_to_tensors(torch.from_numpy(res.head))
+        ref = MatcherNet(GAP_REFERENCE).predict(left, right)
+        s_l, s_r = scoring.reconstruction_ssim(left, right, ref.disp_left, ref.disp_right)
+    ref_ssim = 0.5 * float((s_l + s_r).mean())
+    net = np.frombuffer(res.values["ssim_mean"])[:n]
+    net_ssim = float(np.nanmean(net)) if np.isfinite(net).any() else np.nan
+    if not net_ssim < ref_ssim - SSIM_GAP:
+        return None
+    return (f"the network's SSIM on the first {n} frames, {net_ssim:.3f}, is far below {GAP_REFERENCE}'s "
+            f"{ref_ssim:.3f} on the same frames: adapt it (--adapt), try another network (--checkpoint), or use "
+            f"the matcher itself (--method {GAP_REFERENCE})")
 
 
 def infer_recording(rec: Recording, lm: LoadedModel, *, out: Path | None = None, size: tuple[int, int] | None = None,
@@ -285,7 +314,8 @@ def infer_recording(rec: Recording, lm: LoadedModel, *, out: Path | None = None,
         def work(folder: Path, manifest: dict) -> None:
             res = infer_stream.stream(source, rect, lm, folder, st, progress=progress, desc=rec.id, clock=clock)
             stereo_io.refuse_damage(res.damage, max_damaged, rec.video)
-            summary = infer_outputs.write_summary(folder, _summary_head(stage, rec, source, rect, lm, st), res)
+            summary = infer_outputs.write_summary(folder, _summary_head(stage, rec, source, rect, lm, st), res,
+                                                  (matcher_gap_warning(lm, res),))
             infer_outputs.write_plots(folder, rec.id, res, summary)
             manifest.update(recording=rec.id, frames=summary["frames"], table2=summary["table2"])
 
@@ -367,24 +397,32 @@ def main(video: str | None, *, right: Path | None = None, layout: str | None = N
          precision: str = "auto", device: str | None = None, progress: bool = True, adapt_cfg=None,
          overwrite: bool = False, engine=None, max_damaged: float | None = None,
          fill_occlusions: bool = scoring.FILL_OCCLUSIONS, refine: bool | int = scoring.REFINE,
-         log: Callable[[str], None] = print) -> int:
+         method: str | None = None, log: Callable[[str], None] = print) -> int:
     """``siamdepth infer``: one recording (VIDEO) or every recording of ``manifest_path`` (the CLI has checked
     that the options fit together); ``adapt_cfg`` (an ``AdaptConfig``): adapt the network to each recording
-    first (``siamdepth infer --adapt``); ``engine``: how a manifest's recordings are run. Returns the exit code."""
+    first (``siamdepth infer --adapt``); ``engine``: how a manifest's recordings are run; ``method``: a classical
+    matcher (``pipeline.baselines.CLASSICAL``) instead of a network. Returns the exit code."""
     rec = None
     if video is not None:  # bad input and a user's --out fail before a model is loaded
         rec = resolve_input(video, right=right, layout=layout, calib=calib, rectified=rectified,
                             manifest_path=manifest_path)
         check_input(rec)
         infer_outputs.check_out(Path(out) if out is not None else default_out(rec.id))
+        if out is not None and adapt_cfg is not None and not overwrite:
+            infer_outputs.check_adapted_result(Path(out), rec.id, adapt_cfg)
     shard_kn = bulk.parse_shard(shard) if video is None else (0, 1)
-    ckpt, why, arch = resolve_checkpoint(checkpoint)
     dev = pick_device(device)
     prec = pick_precision(dev, precision)
-    lm = load_model(ckpt, dev, expect_arch=arch)
-    cfg = lm.model_config
-    log(f"checkpoint: {ckpt}{'' if why is None else f' ({why})'}: {cfg.get('arch')} width {cfg.get('width')}; "
-        f"device {dev}, {prec}")
+    if method is not None:  # a classical matcher: its maps are checked and filled by itself (pipeline.baselines)
+        lm = load_matcher(method)
+        fill_occlusions, refine = False, False
+        log(f"method: {method} (OpenCV / libelas, left-right checked and filled as in Table 2)")
+    else:
+        ckpt, why, arch = resolve_checkpoint(checkpoint)
+        lm = load_model(ckpt, dev, expect_arch=arch)
+        cfg = lm.model_config
+        log(f"checkpoint: {ckpt}{'' if why is None else f' ({why})'}: {cfg.get('arch')} width {cfg.get('width')}; "
+            f"device {dev}, {prec}")
     kw = dict(size=size, batch_size=batch_size, save_raw=save_raw, device=dev, precision=prec, progress=progress,
               overwrite=overwrite, max_damaged=max_damaged, fill_occlusions=fill_occlusions,
               refine=refine)

@@ -37,6 +37,7 @@ from pipeline.io.threads import Worker, prefetch
 
 QUEUE_DEPTH = 3  # batches in flight between decode -> model and model -> encode
 PREVIEW_FRAMES = 4
+HEAD_FRAMES = 8  # network inputs kept for a look after the stream (``StreamResult.head``)
 STAGES = ("decode", "rectify_resize", "network", "refine_fill", "warp_ssim", "encode_csv")
 
 
@@ -207,6 +208,7 @@ class StreamResult:
     previews: list[tuple[int, list[np.ndarray]]]
     raw_chunks: list[dict]
     damage: Damage | None = None  # the source frames that could not be decoded (None: all were)
+    head: np.ndarray | None = None  # (n, 2, h, w, 3) uint8: the first HEAD_FRAMES network inputs (None: no frame)
 
 
 @dataclass(frozen=True)
@@ -277,11 +279,13 @@ def stream(source, rect, lm, folder: Path, st: StreamSettings, *, progress: bool
                        "siamdepth-infer-decode")
     cuda = st.device.type == "cuda"
     t_start = time.perf_counter()
-    done, ok = 0, False
+    done, ok, head = 0, False, None
     try:
         with torch.inference_mode():
             for frames, numbers in batches:
                 n = frames.shape[0]
+                if head is None:
+                    head = frames[:HEAD_FRAMES].copy()
                 t0 = time.perf_counter()
                 t = torch.from_numpy(frames)
                 left, right = frames_to_tensors((t.pin_memory() if cuda else t).to(st.device, non_blocking=True))
@@ -309,7 +313,7 @@ def stream(source, rect, lm, folder: Path, st: StreamSettings, *, progress: bool
             encoder.close(abort=True)
             writer.abort()
     return StreamResult(writer.frames, time.perf_counter() - t_start, writer.values, writer.colour, writer.previews,
-                        writer.raw_chunks, source.damage)
+                        writer.raw_chunks, source.damage, head)
 
 
 __all__ = ["StageClock", "NO_CLOCK", "STAGES", "BatchResult", "disparity_stats", "score_batch", "infer_batch",
