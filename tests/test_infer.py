@@ -870,7 +870,10 @@ def test_bench_infer_figures_are_consistent(tmp_path):
 
     from pipeline.bench import infer as bench_infer
 
-    (r,) = bench_infer.run_bench(frames=16, batch_size=4, clip_size=(128, 64), log=lambda m: None, wide=False)
+    r, sgbm = bench_infer.run_bench(frames=16, batch_size=4, clip_size=(128, 64), log=lambda m: None, wide=False)
+    assert sgbm["model_config"] == {"method": "SGBM"} and sgbm["network_size"] == r["network_size"]
+    assert r["ratio_vs_sgbm"] == pytest.approx(r["end_to_end_fps"] / sgbm["end_to_end_fps"])
+    assert "end-to-end fps / SGBM's end-to-end fps at 192x96" in bench_infer.format_table([r, sgbm])
     assert r["frames_short"] == 16 and r["frames_long"] == 64
     assert set(r["stage_ms"]) == set(bench_infer.STAGES)
     for k in ("network_fps", "method_fps", "end_to_end_fps", "stage_sum_ms", "end_to_end_ms", "peak_rss_mb_short",

@@ -1,9 +1,11 @@
 """``siamdepth bench infer``: the infer stage's cost per stage, end to end, and its peak memory.
 
-For four models, in one run on the same machine: the ``cpu-default`` preset's network (``config.load_config``),
-the same at width 1.0 (the paper's 31.8 M parameters) and the two-view ``cpu-match`` network at 192x96 and at
-384x192, random-initialised weights (the speed does not
-depend on them), saved as a checkpoint so that the real ``infer`` path loads it. Input: generated side-by-side
+For four networks and one matcher, in one run on the same machine: the ``cpu-default`` preset's network
+(``config.load_config``), the same at width 1.0 (the paper's 31.8 M parameters) and the two-view ``cpu-match``
+network at 192x96 and at 384x192, random-initialised weights (the speed does not depend on them), saved as a
+checkpoint so that the real ``infer`` path loads it; and OpenCV's SGBM at both sizes through the same ``infer``
+path (``infer --method SGBM``), so that each network row's ``ratio_vs_sgbm`` (end-to-end frames/s over SGBM's at
+its size; target >= 1) is measured in the same run. Input: generated side-by-side
 H.264 clips (``bench.clips.write_clip``: a moving texture, 1280x512 by default, with a calibration so that the
 remap runs) of ``--frames`` frames and of 4x as many.
 
@@ -55,7 +57,7 @@ import torch
 from models.refine import refine_maps
 from models.scoring import predict_disparity
 from pipeline.bench.procmem import peak_mb, reset_peak, vm_mb
-from pipeline.checkpoint import load_model
+from pipeline.checkpoint import load_matcher, load_model
 from pipeline.io import cache
 from pipeline.io.manifest import Recording
 from pipeline.precision import pick_device, pick_precision
@@ -75,14 +77,20 @@ def model_configs() -> list[tuple[str, dict, tuple[int, int]]]:
     size = tuple(cfg.size)
     match = load_config("cpu-match")
     mm, ms = asdict(match.model), tuple(match.size)
+    big = (2 * ms[0], 2 * ms[1])
     return [(f"cpu-default (width {m['width']:g})", m, size), ("width 1.0", {**m, "width": 1.0}, size),
-            (f"cpu-match {ms[0]}x{ms[1]}", mm, ms), (f"cpu-match {2 * ms[0]}x{2 * ms[1]}", mm, (2 * ms[0], 2 * ms[1]))]
+            (f"cpu-match {ms[0]}x{ms[1]}", mm, ms), (f"cpu-match {big[0]}x{big[1]}", mm, big),
+            (f"SGBM {size[0]}x{size[1]}", {"method": "SGBM"}, size), (f"SGBM {big[0]}x{big[1]}", {"method": "SGBM"}, big)]
 
 
-def make_checkpoint(path: Path, model_cfg: dict, size: tuple[int, int]) -> Path:
+def make_checkpoint(path: Path, model_cfg: dict, size: tuple[int, int]) -> Path | str:
+    """A random-initialised checkpoint of ``model_cfg`` at ``size``; for a classical row (``{"method": M}``) the
+    string ``method:M:WxH`` the child loads as ``checkpoint.load_matcher``."""
     from models.stereo import StereoNet, StereoNetConfig
     from pipeline.checkpoint import save_checkpoint
 
+    if "method" in model_cfg:
+        return f"method:{model_cfg['method']}:{size[0]}x{size[1]}"
     torch.manual_seed(0)
     net = StereoNet(StereoNetConfig(**model_cfg))
     return save_checkpoint(path, model=net, epoch=0, config={"name": "bench", "model": model_cfg, "size": list(size)})
@@ -137,9 +145,14 @@ def _child(argv: list[str]) -> None:
     cache.set_cache_root(Path(tempfile.mkdtemp(prefix="cache-", dir=workdir)))
     device = pick_device()
     precision = pick_precision(device)
-    lm = load_model(ckpt, device)
+    classical = ckpt.startswith("method:")
+    if classical:
+        _, name, size = ckpt.split(":")
+        lm = load_matcher(name, tuple(int(v) for v in size.split("x")))
+    else:
+        lm = load_model(ckpt, device)
     net_window, net_short = _network_alone(lm, int(batch), int(net_frames), device, precision)
-    method_window, _ = _network_alone(lm, int(batch), int(net_frames), device, precision, refine=True)
+    method_window, _ = _network_alone(lm, int(batch), int(net_frames), device, precision, refine=not classical)
     imports = vm_mb("VmRSS")
     hwm = reset_peak()
     out = Path(tempfile.mkdtemp(prefix="out-", dir=workdir)) / "rec"
@@ -187,7 +200,7 @@ def _figures(name: str, mcfg: dict, size, rs: dict, rl: dict) -> dict:
 
 def run_bench(frames: int = 200, batch_size: int = inf.DEFAULT_BATCH, clip_size: tuple[int, int] = CLIP_SIZE,
               log=print, wide: bool = True) -> list[dict]:
-    """The figures of every model (``wide=False``: cpu-default only, for a quick check)."""
+    """The figures of every model (``wide=False``: cpu-default and SGBM only, for a quick check)."""
     from pipeline.bench.clips import demo_calibration, write_clip
     from pipeline.io.calib import write_calibration_yaml
 
@@ -199,7 +212,10 @@ def run_bench(frames: int = 200, batch_size: int = inf.DEFAULT_BATCH, clip_size:
         long = write_clip(tmp / "long.mp4", 4 * frames, clip_size)
         calib = tmp / "calib.yaml"
         write_calibration_yaml(calib, demo_calibration((clip_size[0] // 2, clip_size[1])))
-        for i, (name, mcfg, size) in enumerate(model_configs()[:None if wide else 1]):
+        rows = model_configs()
+        if not wide:  # cpu-default and SGBM at its size
+            rows = [rows[0], *(r for r in rows if r[1].get("method") == "SGBM" and r[2] == rows[0][2])]
+        for i, (name, mcfg, size) in enumerate(rows):
             ckpt = make_checkpoint(tmp / f"model{i}.pt", mcfg, size)
             log(f"{name}: end to end, {frames} frames ...")
             rs = run_child(short, calib, ckpt, tmp, batch_size, frames)
@@ -207,7 +223,15 @@ def run_bench(frames: int = 200, batch_size: int = inf.DEFAULT_BATCH, clip_size:
             rl = run_child(long, calib, ckpt, tmp, batch_size, frames)
             results.append({**_figures(name, mcfg, size, rs, rl), "batch_size": batch_size,
                             "clip_size": list(clip_size), "torch_threads": torch.get_num_threads()})
-    return results
+    return with_sgbm_ratios(results)
+
+
+def with_sgbm_ratios(results: list[dict]) -> list[dict]:
+    """Each row's ``ratio_vs_sgbm``: its end-to-end frames/s over SGBM's at the same network size, in this run
+    (None where no SGBM row has that size)."""
+    sgbm = {tuple(r["network_size"]): r["end_to_end_fps"] for r in results if r["model_config"].get("method") == "SGBM"}
+    return [{**r, "ratio_vs_sgbm": (r["end_to_end_fps"] / sgbm[tuple(r["network_size"])]
+                                    if tuple(r["network_size"]) in sgbm else None)} for r in results]
 
 
 def format_table(results: list[dict]) -> str:
@@ -233,6 +257,9 @@ def format_table(results: list[dict]) -> str:
             + (" (target >= 0.85)" if r["model"] == "width 1.0" else ""),
             f"  end-to-end fps / network fps = {r['ratio_vs_network']:.3f}"
             + f"; against the best 4-batch stretch {r['ratio_vs_network_best_short']:.3f}",
+            *([f"  end-to-end fps / SGBM's end-to-end fps at {r['network_size'][0]}x{r['network_size'][1]} = "
+               f"{r['ratio_vs_sgbm']:.3f} (target >= 1)"] if r.get("ratio_vs_sgbm") is not None
+              and r["model_config"].get("method") is None else []),
             f"  peak RSS {r['frames_short']} frames {r['peak_rss_mb_short']:.0f} MiB, {r['frames_long']} frames "
             f"{r['peak_rss_mb_long']:.0f} MiB: ratio {r['peak_rss_mb_long'] / r['peak_rss_mb_short']:.3f} "
             f"(target within 10%; resident before streaming {r['rss_before_mb']:.0f} MiB)",

@@ -280,10 +280,13 @@ def infer_recording(rec: Recording, lm: LoadedModel, *, out: Path | None = None,
     warning (the earlier result stays in the cache). ``max_damaged``: the fraction of frames that may be lost to damage (default
     ``stereo_io.DEFAULT_MAX_DAMAGED``), checked on the cached result too (``stereo_io.check_damage``).
     ``fill_occlusions=False`` and ``refine=False``: the network's raw maps (module doc).
-    ``clock`` receives the stream's per-stage times (``bench infer``)."""
+    ``clock`` receives the stream's per-stage times (``bench infer``). A classical matcher (``LoadedMatcher``) is
+    neither refined nor filled again: its maps are checked and filled as in Table 2."""
     from pipeline.io import stereo_io
 
     max_damaged = stereo_io.DEFAULT_MAX_DAMAGED if max_damaged is None else max_damaged
+    if isinstance(lm, LoadedMatcher):  # its maps are checked and filled by the matcher itself
+        fill_occlusions, refine = False, False
     device = pick_device(device)
     if batch_size < 1:
         raise SiamdepthError(f"batch size must be >= 1, got {batch_size}")
@@ -415,7 +418,6 @@ def main(video: str | None, *, right: Path | None = None, layout: str | None = N
     prec = pick_precision(dev, precision)
     if method is not None:  # a classical matcher: its maps are checked and filled by itself (pipeline.baselines)
         lm = load_matcher(method)
-        fill_occlusions, refine = False, False
         log(f"method: {method} (OpenCV / libelas, left-right checked and filled as in Table 2)")
     else:
         ckpt, why, arch = resolve_checkpoint(checkpoint)
