@@ -13,6 +13,7 @@ import click
 
 from models.stereo import ARCHS
 from pipeline.bench import commands as bench_commands
+from pipeline.cli_cache import cache_group
 from pipeline.cli_calibrate import calibrate as calibrate_command
 from pipeline.cli_data import middlebury as middlebury_command
 from pipeline.cli_data import synth as synth_command
@@ -72,9 +73,11 @@ def cli(ctx: click.Context, cache_dir: Path | None, debug: bool) -> None:
       train       train a network (two-view match, or the paper's Basic / Siamese) on the shards
       adapt       fine-tune a trained network on one recording by the same loss
       infer       disparity video, per-frame SSIM CSV and summary for recordings
+      export-ply  point clouds (PLY, mm) of frames of an infer output
       eval        the paper's Table 2 against ELAS / SGBM / BM on held-out recordings
       middlebury  a real stereo clip with ground truth, for eval
       bench       speed and memory figures of a stage
+      cache       list, size, verify and prune the cache
       demo        the whole chain on the synthetic default
     """
     from pipeline.io import cache
@@ -314,6 +317,23 @@ def infer(video, right, layout, calib_path, rectified, checkpoint, method, out_d
                      refine=refine_setting(refine, refine_calls), method=method, log=click.echo)
 
 
+@cli.command("export-ply")
+@click.argument("out_dir", type=click.Path(file_okay=False, path_type=Path))
+@click.option("--frames", required=True, metavar="F,F,...",
+              help="Source frame numbers (ssim.csv's frame column), e.g. 0,150,299.")
+def export_ply(out_dir, frames):
+    """Coloured point clouds (binary PLY, mm, rectified left camera) of frames of an infer output made with
+    --save-raw and a calibration: OUT_DIR/points/NNNNNN.ply, the pixels failing the left-right check left out.
+    They open in MeshLab, Open3D or CloudCompare."""
+    from pipeline.stages.export_ply import export_ply as run
+
+    try:
+        numbers = [int(x) for x in frames.split(",") if x.strip()]
+    except ValueError:
+        raise SiamdepthError(f"--frames must be comma-separated frame numbers, got {frames!r}") from None
+    run(out_dir, numbers, log=click.echo)
+
+
 @cli.command()
 @click.argument("video", required=False)
 @input_options
@@ -498,6 +518,7 @@ def demo(pairs: int | None) -> None:
 
 
 cli.add_command(bench_commands.bench)
+cli.add_command(cache_group)  # siamdepth cache ls | du | verify | gc (pipeline/cli_cache.py)
 
 
 # --- end of commands --------------------------------------------------------------------------

@@ -11,6 +11,12 @@ Every stage declares itself as a ``Stage`` (name, version, params, deps, outs) a
 "latest" is a pointer file a stage writes at publish time (``read_latest``), never guessed from timestamps.
 ``manifest.json`` also records the machine and library versions the entry was made with
 (``pipeline.io.environment``); they are not part of the key.
+
+``manifest.json`` records every file of the entry (``files``: relative path -> size and sha256). An entry is only
+served after a cheap check (``entry_problem``: the manifest reads, every recorded file exists with its recorded
+size); a damaged one is moved aside into ``<cache_root>/.quarantine/<stage>/<key>-<time>/`` with one warning line
+and the stage builds it again (``usable``). ``siamdepth cache verify`` re-hashes (``pipeline.io.cache_admin``).
+A stage that declares ``size_hint`` (bytes it is about to write) stops with one line when the disk has less free.
 """
 from __future__ import annotations
 
@@ -21,15 +27,16 @@ import hashlib
 import json
 import os
 import shutil
+import socket
 import sys
 import time
 import uuid
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from pipeline.errors import SiamdepthError
+from pipeline.errors import SiamdepthError, warn
 from pipeline.io.environment import environment
 
 ENV_CACHE = "SIAMDEPTH_CACHE"
@@ -85,11 +92,7 @@ def file_identity(path: str | Path) -> dict:
             size += sub["size"]
         ident = {"size": size, "sha256": h.hexdigest()}
     else:
-        h = hashlib.sha256()
-        with open(p, "rb") as fh:
-            for block in iter(lambda: fh.read(1 << 20), b""):
-                h.update(block)
-        ident = {"size": st.st_size, "sha256": h.hexdigest()}
+        ident = {"size": st.st_size, "sha256": sha256_file(p)}
     if not p.is_dir():  # a folder's mtime does not change when a file inside is rewritten: never memoise it
         _identity_memo[memo_key] = ident
     return ident
@@ -102,6 +105,98 @@ def stage_key(stage: str, version: int, params: dict, inputs: dict) -> str:
 
 def is_done(folder: Path) -> bool:
     return (folder / MANIFEST).is_file()
+
+
+QUARANTINE = ".quarantine"
+#: free space a stage with a ``size_hint`` leaves on the disk beyond its estimate
+FREE_MARGIN = 64 << 20
+
+
+def sha256_file(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def record_files(folder: Path) -> dict[str, dict]:
+    """``{relative path: {"size", "sha256"}}`` of every file under ``folder`` but its manifest (what
+    ``manifest.json`` records as ``files``)."""
+    folder = Path(folder)
+    return {p.relative_to(folder).as_posix(): {"size": p.stat().st_size, "sha256": sha256_file(p)}
+            for p in sorted(folder.rglob("*")) if p.is_file() and p.relative_to(folder).as_posix() != MANIFEST}
+
+
+def entry_problem(folder: Path, *, full: bool = False) -> str | None:
+    """Why the done entry ``folder`` must not be served, None when it may: its manifest unreadable, a recorded
+    file missing or of another size (``full``: or of other content, by its sha256). An entry made before files
+    were recorded is checked for its declared ``outs``."""
+    try:
+        m = read_manifest(folder)
+    except (OSError, ValueError, UnicodeDecodeError):
+        return f"its {MANIFEST} is unreadable (truncated?)"
+    if not isinstance(m, dict):
+        return f"its {MANIFEST} is not an object"
+    files = m.get("files")
+    if not isinstance(files, dict):
+        missing = [o for o in m.get("outs") or [] if not (folder / o).exists()]
+        return f"{missing[0]} is missing" if missing else None
+    for rel, want in files.items():
+        p = folder / rel
+        try:
+            size = p.stat().st_size
+        except OSError:
+            return f"{rel} is missing"
+        if size != want.get("size"):
+            return f"{rel} has {size} bytes, {want.get('size')} recorded"
+        if full and sha256_file(p) != want.get("sha256"):
+            return f"{rel} differs from its recorded sha256"
+    return None
+
+
+def quarantine(folder: Path, problem: str) -> Path | None:
+    """Move the damaged entry ``folder`` (``<root>/<stage>/<key>``) to ``<root>/.quarantine/<stage>/<key>-<time>``
+    with one warning line; None when another process moved it first."""
+    folder = Path(folder)
+    dest = folder.parent.parent / QUARANTINE / folder.parent.name / f"{folder.name}-{time.strftime('%Y%m%dT%H%M%S')}"
+    while dest.exists():
+        dest = dest.with_name(dest.name + "x")
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        os.rename(folder, dest)
+    except FileNotFoundError:
+        return None
+    warn(f"damaged cache entry ({problem}): moved aside to {dest}, not used", folder)
+    return dest
+
+
+def usable(folder: Path) -> bool:
+    """Whether ``folder`` is a done entry that passes the cheap check (``entry_problem``); a damaged one is
+    quarantined (``quarantine``) and is not usable."""
+    if not is_done(folder):
+        return False
+    problem = entry_problem(folder)
+    if problem is None:
+        return True
+    quarantine(folder, problem)
+    return False
+
+
+def free_bytes(path: Path) -> int:
+    """Free bytes on the file system of ``path`` (its nearest existing parent)."""
+    path = Path(path)
+    while not path.exists() and path != path.parent:
+        path = path.parent
+    return shutil.disk_usage(path).free
+
+
+def check_free_space(where: Path, need: int, what: str) -> None:
+    """``SiamdepthError`` naming ``where`` when writing about ``need`` bytes would leave under ``FREE_MARGIN``."""
+    free = free_bytes(where)
+    if need > 0 and free < need + FREE_MARGIN:
+        raise SiamdepthError(f"not enough disk space for {what}: about {need / 2**20:.0f} MiB needed, "
+                             f"{free / 2**20:.0f} MiB free", where)
 
 
 def read_manifest(folder: Path) -> dict:
@@ -161,7 +256,8 @@ class Stage:
     ``name`` is the stage (its folder under the cache root), ``version`` is bumped when the stage's code changes
     the meaning of its outputs, ``params`` are the settings that change the result, ``deps`` the identities of
     what it reads (raw files: ``file_identity``; upstream stages: their keys), ``outs`` the files the work must
-    leave in its folder. The cache key hashes name, version, params and deps; nothing else decides reuse.
+    leave in its folder; ``size_hint`` the bytes it is about to write (checked against the free space, not
+    hashed). The cache key hashes name, version, params and deps; nothing else decides reuse.
     """
 
     name: str
@@ -169,6 +265,7 @@ class Stage:
     params: dict
     deps: dict
     outs: tuple[str, ...] = ()
+    size_hint: int = field(default=0, compare=False)  # bytes the work is about to write (0: not estimated)
 
     @property
     def key(self) -> str:
@@ -213,7 +310,7 @@ def run_stage(stage: Stage, work: Callable[[Path, dict], None], *, resume: bool 
     final = stage.folder
     final.parent.mkdir(parents=True, exist_ok=True)
     if not lead:
-        if is_done(final):
+        if is_done(final) and entry_problem(final) is None:
             return StageResult(final, read_manifest(final), True)
         manifest = stage.manifest()
         stage.work_folder.mkdir(exist_ok=True)
@@ -221,7 +318,7 @@ def run_stage(stage: Stage, work: Callable[[Path, dict], None], *, resume: bool 
         return StageResult(final, manifest, False)
     with file_lock(final.parent / f".{final.name}.lock",
                    waiting=f"waiting for another run of {stage.name} {final.name} (it holds the lock)"):
-        if is_done(final):
+        if usable(final):
             result = StageResult(final, read_manifest(final), True)
         else:
             result = _build(stage, work, resume)
@@ -236,6 +333,7 @@ def _build(stage: Stage, work: Callable[[Path, dict], None], resume: bool) -> St
         shutil.rmtree(stale, ignore_errors=True)
     if final.exists():  # a folder without manifest: an unfinished leftover
         shutil.rmtree(final)
+    check_free_space(final.parent, stage.size_hint, f"{stage.name} {final.name}")
     if resume:
         tmp = stage.work_folder
         tmp.mkdir(exist_ok=True)
@@ -250,6 +348,8 @@ def _build(stage: Stage, work: Callable[[Path, dict], None], resume: bool) -> St
             raise RuntimeError(f"stage {stage.name} did not write {', '.join(missing)}")
         manifest.setdefault("created", time.strftime("%Y-%m-%dT%H:%M:%S"))
         manifest.setdefault("environment", environment())  # recorded, never hashed (pipeline.io.environment)
+        manifest.setdefault("host", socket.gethostname())
+        manifest["files"] = record_files(tmp)
         write_json_atomic(tmp / MANIFEST, manifest)
         os.rename(tmp, final)
     except BaseException:
@@ -270,14 +370,14 @@ def write_latest(stage_name: str, folder: Path, name: str = "latest") -> None:
 
 def read_latest(stage_name: str, name: str = "latest") -> Path | None:
     """The done folder the pointer ``name`` of ``stage_name`` names, else None (no pointer, or its entry is
-    gone or unfinished)."""
+    gone, unfinished or damaged: ``usable``)."""
     f = latest_file(stage_name, name)
     try:
         key = json.loads(f.read_text())["key"]
     except (OSError, ValueError, KeyError, TypeError):
         return None
     folder = cache_root() / stage_name / str(key)
-    return folder if is_done(folder) else None
+    return folder if usable(folder) else None
 
 
 # ----------------------------------------------------------------------------------------------

@@ -35,8 +35,9 @@ SPLITS = ("train", "val")
 def read_dataset(dataset_dir: str | Path) -> dict:
     """The manifest of a done dataset folder (``SiamdepthError`` if it is not one)."""
     d = Path(dataset_dir)
-    if not cache.is_done(d):
-        raise SiamdepthError("not a finished dataset folder (no manifest.json); run `siamdepth dataset`", d)
+    if not cache.usable(d):
+        raise SiamdepthError("not a finished, undamaged dataset folder; run `siamdepth dataset` (it builds one "
+                             "again)", d)
     m = cache.read_manifest(d)
     if m.get("stage") != "dataset":
         raise SiamdepthError(f"manifest.json is from stage '{m.get('stage')}', not a dataset", d)
@@ -117,11 +118,12 @@ class PairDataset(Dataset):
 
 def _ingest_dir(entry: dict, dataset_dir: Path) -> Path:
     d = Path(entry["ingest_dir"])
-    if not cache.is_done(d):  # the cache was moved: ingest folders sit beside the dataset folders
+    if not cache.usable(d):  # the cache was moved: ingest folders sit beside the dataset folders
         alt = dataset_dir.resolve().parent.parent / "ingest" / entry["ingest_key"]
-        if cache.is_done(alt):
+        if cache.usable(alt):
             return alt
-        raise SiamdepthError(f"ingest folder of test recording '{entry['id']}' is missing", d)
+        raise SiamdepthError(f"ingest folder of test recording '{entry['id']}' is missing or damaged; run "
+                             "`siamdepth dataset` again to rebuild it", d)
     return d
 
 

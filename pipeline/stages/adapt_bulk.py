@@ -53,7 +53,7 @@ def adapt_in_parallel(jobs: list[tuple[object, AdaptConfig]], checkpoint: str | 
             if not keep_going:
                 raise
             continue
-        if not cache.is_done(folder):
+        if not cache.usable(folder):
             pending.append((rec, cfg, folder))
     threads = max(resolved_threads(cfg, dev) for _, cfg, _ in pending) if pending else 1
     n = min(len(pending), workers or max(1, (os.cpu_count() or 1) // threads))

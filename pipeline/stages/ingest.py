@@ -336,7 +336,9 @@ def declare(rec, size: tuple[int, int], source: stereo_io.StereoSource) -> cache
     deps = {"source": source.identity,
             "calibration": None if rec.rectified or calib is None else cache.file_identity(calib),
             "ground_truth": None if gt is None else cache.file_identity(gt)}
-    return cache.Stage(STAGE, VERSION, params, deps, OUTS)
+    frames = max(int(source.num_frames or 0), 0)  # frames.npy (+ the ground truth's two uint16 maps)
+    hint = frames * size[0] * size[1] * (2 * 3 + (4 if gt is not None else 0))
+    return cache.Stage(STAGE, VERSION, params, deps, OUTS, size_hint=hint)
 
 
 def ingest_key(rec, size=DEFAULT_SIZE) -> str:
@@ -474,8 +476,9 @@ def _write_entry(folder: Path, manifest: dict, rec, src: stereo_io.StereoSource,
 def read_ingest(folder: str | Path) -> dict:
     """The manifest of a done ingest folder (raises ``SiamdepthError`` when it is not done)."""
     folder = Path(folder)
-    if not cache.is_done(folder):
-        raise SiamdepthError("not a finished ingest folder (no manifest.json)", folder)
+    if not cache.usable(folder):
+        raise SiamdepthError("not a finished, undamaged ingest folder; run the stage that reads it again (it "
+                             "ingests the recording again)", folder)
     return cache.read_manifest(folder)
 
 

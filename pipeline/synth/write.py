@@ -201,7 +201,7 @@ def generate(cfg: SynthConfig, out: str | Path, progress: bool = True, jobs: int
         for stale in [*out.glob(".synth*.tmp-*"), *out.glob(".synth*.old-*")]:  # a killed export's leftovers
             shutil.rmtree(stale, ignore_errors=True)
         specs = [s for s in recording_specs(cfg) if not _recording_done(cfg, s, out)]
-        todo = [s for s in specs if not cache.is_done(recording_stage(cfg, s).folder)]
+        todo = [s for s in specs if not cache.usable(recording_stage(cfg, s).folder)]
         for spec in specs:
             if spec not in todo:
                 _export(cfg, spec, out)

@@ -1,0 +1,205 @@
+"""A cache that never serves a damaged entry (issue 34): recorded files, the reuse check and the quarantine,
+``siamdepth cache ls | du | verify | gc`` and the disk-space check. Stages here are small generic ones (every real
+stage goes through ``cache.run_stage`` / ``cache.usable``), plus the real ingest and infer stages."""
+from __future__ import annotations
+
+import hashlib
+import json
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from pipeline.errors import SiamdepthError, SiamdepthWarning
+from pipeline.io import cache, cache_admin, shards
+
+
+def make_stage(name: str, deps: dict | None = None, files: dict[str, bytes] | None = None, latest=None):
+    """Run a stage writing ``files``; returns (result, calls) where calls counts how often the work ran."""
+    files = files or {"a.bin": b"x" * 100, "sub/b.txt": b"hello"}
+    calls = []
+
+    def work(folder: Path, manifest: dict) -> None:
+        calls.append(1)
+        for rel, data in files.items():
+            (folder / rel).parent.mkdir(parents=True, exist_ok=True)
+            (folder / rel).write_bytes(data)
+
+    stage = cache.Stage(name, 1, {"p": 1}, deps or {}, tuple(files))
+    return cache.run_stage(stage, work, latest=latest), calls, (stage, work)
+
+
+def rerun(stage_work):
+    stage, work = stage_work
+    with warnings.catch_warnings(record=True) as w:
+        warnings.simplefilter("always")
+        res = cache.run_stage(stage, work)
+    return res, [str(x.message) for x in w if issubclass(x.category, SiamdepthWarning)]
+
+
+def test_the_manifest_records_every_file_with_its_size_and_sha256():
+    res, _, _ = make_stage("s")
+    files = cache.read_manifest(res.folder)["files"]
+    assert set(files) == {"a.bin", "sub/b.txt"}
+    for rel, rec in files.items():
+        data = (res.folder / rel).read_bytes()
+        assert rec == {"size": len(data), "sha256": hashlib.sha256(data).hexdigest()}
+
+
+DAMAGE = {
+    "truncated": (lambda f: f.write_bytes(b"x" * 10), "a.bin has 10 bytes, 100 recorded"),
+    "deleted": (lambda f: f.unlink(), "a.bin is missing"),
+    "other content": (lambda f: f.write_bytes(b"y" * 150), "a.bin has 150 bytes, 100 recorded"),
+    "manifest truncated": (lambda f: (f.parent / cache.MANIFEST).write_text('{"stage": "s", "ver'),
+                           "its manifest.json is unreadable (truncated?)"),
+}
+
+
+@pytest.mark.parametrize("kind", list(DAMAGE))
+def test_a_damaged_entry_is_quarantined_with_one_warning_and_rebuilt(kind, isolated_cache):
+    res, calls, sw = make_stage("s")
+    damage, problem = DAMAGE[kind]
+    damage(res.folder / "a.bin")
+    again, lines = rerun(sw)
+    assert not again.reused and len(calls) == 2  # built again
+    assert (again.folder / "a.bin").read_bytes() == b"x" * 100
+    assert len(lines) == 1 and lines[0].startswith(f"{res.folder}: damaged cache entry ({problem}): moved aside to "
+                                                   f"{isolated_cache / '.quarantine' / 's' / res.folder.name}-")
+    (kept,) = (isolated_cache / ".quarantine" / "s").iterdir()  # the damaged copy, kept
+    assert (kept / "sub" / "b.txt").read_bytes() == b"hello"
+    third, lines = rerun(sw)
+    assert third.reused and len(calls) == 2 and lines == []
+
+
+def test_a_one_byte_change_passes_the_cheap_check_and_verify_finds_it(isolated_cache, run_cli):
+    res, calls, sw = make_stage("s")
+    make_stage("t", files={"c.bin": b"c"})
+    (res.folder / "a.bin").write_bytes(b"x" * 99 + b"z")  # same size
+    assert rerun(sw)[0].reused  # the reuse check is sizes only (cheap)
+    r = run_cli("cache", "verify")
+    assert r.exit_code == 1
+    assert r.output.splitlines()[-2:] == [f"damaged: s/{res.folder.name}: a.bin differs from its recorded sha256 "
+                                          "(--fix moves it aside)", "2 entries verified, 1 damaged"]
+    assert res.folder.is_dir()  # without --fix nothing moves
+    r = run_cli("cache", "verify", "--fix")
+    assert r.exit_code == 1 and not res.folder.exists()
+    assert len(list((isolated_cache / ".quarantine" / "s").iterdir())) == 1
+    r = run_cli("cache", "verify")
+    assert r.exit_code == 0 and r.output.splitlines()[-1] == "1 entries verified, 0 damaged"
+    assert not rerun(sw)[0].reused  # rebuilt when next needed
+
+
+def test_a_damaged_latest_entry_is_not_served(isolated_cache):
+    res, _, _ = make_stage("dataset", latest="latest")
+    assert cache.read_latest("dataset") == res.folder
+    (res.folder / "a.bin").unlink()
+    with pytest.warns(SiamdepthWarning, match="damaged cache entry"):
+        assert cache.read_latest("dataset") is None
+    assert not res.folder.exists()
+
+
+def test_train_refuses_a_damaged_dataset_in_one_line(isolated_cache):
+    res, _, _ = make_stage("dataset", files={"train-000.npy": b"0" * 64})
+    (res.folder / "train-000.npy").write_bytes(b"0")
+    with pytest.warns(SiamdepthWarning, match="train-000.npy has 1 bytes, 64 recorded"):
+        with pytest.raises(SiamdepthError, match="not a finished, undamaged dataset folder; run `siamdepth dataset`"):
+            shards.read_dataset(res.folder)
+
+
+def test_real_ingest_and_infer_entries_are_rebuilt_when_damaged(tmp_path, isolated_cache):
+    """The real stages: a truncated frames.npy of an ingest entry and a truncated ssim.csv of an infer entry."""
+    from pipeline.checkpoint import LoadedModel
+    from pipeline.io.manifest import Recording
+    from pipeline.stages import infer, ingest
+    from tests.test_infer import NET, ShiftStub, write_calib, write_clip
+
+    clip, calib = write_clip(tmp_path / "c.mkv", frames=6), write_calib(tmp_path / "c.yaml")
+    rec = Recording(id="c", layout="side-by-side", video=clip, calibration=calib, split="test")
+    folder = ingest.ingest_recording(rec, NET, progress=False)
+    frames = np.load(folder / "frames.npy").copy()
+    with open(folder / "frames.npy", "r+b") as fh:
+        fh.truncate(1000)
+    with pytest.warns(SiamdepthWarning, match=r"frames.npy has 1000 bytes"):
+        again = ingest.ingest_recording(rec, NET, progress=False)
+    np.testing.assert_array_equal(np.load(again / "frames.npy"), frames)
+
+    lm = LoadedModel(ShiftStub(4.0), {"model": {"arch": "stub", "max_disp": 0.3}, "size": list(NET)}, None, "s4")
+    kw = dict(out=tmp_path / "out", device="cpu", precision="fp32", progress=False, refine=False)
+    first = infer.infer_recording(rec, lm, **kw)
+    (first.cache_folder / "ssim.csv").write_text("frame\n")
+    with pytest.warns(SiamdepthWarning, match="ssim.csv has 6 bytes"):
+        second = infer.infer_recording(rec, lm, **kw)
+    assert second.status == "done" and (second.cache_folder / "ssim.csv").read_bytes() == \
+        (tmp_path / "out" / "ssim.csv").read_bytes()
+
+
+def test_gc_keep_latest_frees_the_older_run_and_keeps_what_the_latest_need(isolated_cache, run_cli):
+    """synth -> ingest (by the video's sha256) -> dataset -> train (two runs, the second latest) -> adapt and infer
+    of each (by the checkpoint's sha256): gc --keep-latest removes the old run and what was built from it only;
+    every kept stage is then reused without work."""
+    video = b"video" * 50
+    synth, _, s_synth = make_stage("synth", files={"v.mp4": video})
+    vid_sha = hashlib.sha256(video).hexdigest()
+    ing, _, s_ing = make_stage("ingest", {"source": {"size": len(video), "sha256": vid_sha}})
+    ds, _, s_ds = make_stage("dataset", {"recordings": [ing.folder.name]}, latest="latest")
+    old_t, _, _ = make_stage("train", {"dataset": ds.folder.name, "seed": 0}, {"best.pt": b"old"})
+    new_t, _, s_new = make_stage("train", {"dataset": ds.folder.name, "seed": 1}, {"best.pt": b"new"},
+                                 latest="latest-match")
+    sha = {k: hashlib.sha256(v).hexdigest() for k, v in (("old", b"old"), ("new", b"new"))}
+    old_a, _, _ = make_stage("adapt", {"ingest": ing.folder.name, "checkpoint": sha["old"]})
+    new_a, _, s_na = make_stage("adapt", {"ingest": ing.folder.name, "checkpoint": sha["new"]})
+    new_i, _, s_ni = make_stage("infer", {"input": {"sha256": vid_sha}, "checkpoint": sha["new"]})
+    old_i, _, _ = make_stage("infer", {"input": {"sha256": vid_sha}, "checkpoint": sha["old"]})
+    r = run_cli("cache", "gc", "--keep-latest", "--dry-run")
+    assert r.exit_code == 0, r.output
+    gone = {f"train/{old_t.folder.name}", f"adapt/{old_a.folder.name}", f"infer/{old_i.folder.name}"}
+    assert {ln.split()[2] for ln in r.output.splitlines() if ln.startswith("would remove")} == gone
+    assert old_t.folder.exists()  # dry run
+    r = run_cli("cache", "gc", "--keep-latest")
+    assert r.exit_code == 0 and r.output.splitlines()[-1].startswith("freed ") and "in 3 entries" in r.output
+    assert not old_t.folder.exists() and not old_a.folder.exists() and not old_i.folder.exists()
+    for sw in (s_synth, s_ing, s_ds, s_new, s_na, s_ni):  # everything the latest need: reused, no work
+        assert rerun(sw)[0].reused
+    assert run_cli("cache", "gc").exit_code == 1  # nothing said to keep: refused
+    r = run_cli("cache", "ls")
+    assert r.exit_code == 0 and f"train      {new_t.folder.name}" in r.output and "[train/latest-match.json]" in r.output
+    assert r.output.splitlines()[-1].startswith("6 entries, ")
+    ing_line = next(ln for ln in r.output.splitlines() if ln.startswith(f"ingest     {ing.folder.name}"))
+    assert f"dataset/{ds.folder.name}" in ing_line and f"adapt/{new_a.folder.name}" in ing_line
+    assert run_cli("cache", "du").output.splitlines()[-1].startswith("all              6 entries")
+
+
+def test_gc_older_than_and_hidden_folders(isolated_cache, run_cli, monkeypatch):
+    res, _, _ = make_stage("s")
+    work = isolated_cache / "s" / ".abc.work"
+    work.mkdir()
+    (isolated_cache / "s" / ".abc.lock").write_text("")
+    assert cache_admin.gc_plan(keep_latest=False, older_than_days=1) == []  # made just now
+    plan = cache_admin.gc_plan(keep_latest=False, older_than_days=1, now=res.folder.stat().st_mtime + 2 * 86400)
+    assert [e.key for e in plan] == [res.folder.name]
+    r = run_cli("cache", "gc", "--older-than", "0")
+    assert r.exit_code == 0 and not res.folder.exists() and work.is_dir() and (isolated_cache / "s" / ".abc.lock").exists()
+
+
+def test_a_stage_stops_before_writing_when_the_disk_is_too_full(isolated_cache, monkeypatch):
+    monkeypatch.setattr(cache, "free_bytes", lambda p: 100 << 20)
+    stage = cache.Stage("big", 1, {}, {}, (), size_hint=50 << 20)  # 50 MiB + the 64 MiB margin > 100 MiB
+    with pytest.raises(SiamdepthError, match=r"not enough disk space for big .*: about 50 MiB needed, 100 MiB free"):
+        cache.run_stage(stage, lambda f, m: pytest.fail("the work ran"))
+    assert [p.name for p in (isolated_cache / "big").iterdir() if not p.name.endswith(".lock")] == []
+    ok = cache.Stage("big", 1, {"small": True}, {}, (), size_hint=1 << 20)
+    assert not cache.run_stage(ok, lambda f, m: None).reused
+
+
+def test_an_ingest_declares_what_it_will_write(tmp_path):
+    from pipeline.io import stereo_io
+    from pipeline.io.manifest import Recording
+    from pipeline.stages import ingest
+    from tests.test_infer import write_calib, write_clip
+
+    rec = Recording(id="c", layout="side-by-side", video=write_clip(tmp_path / "c.mkv", frames=5),
+                    calibration=write_calib(tmp_path / "c.yaml"), split="test")
+    with stereo_io.open_recording(rec) as src:
+        assert ingest.declare(rec, (64, 32), src).size_hint == 5 * 64 * 32 * 6
+    json.dumps(cache.Stage("x", 1, {}, {}).manifest())  # the hint is not part of the declaration's manifest
