@@ -255,6 +255,10 @@ def train(dataset_dir, config_name, arch, preset, width, epochs, batch_size, lr,
               help="Stereo frames per network batch.")
 @click.option("--save-raw", is_flag=True,
               help="Also write the raw disparity (float16, network pixels) and depth (mm) per frame.")
+@click.option("--save-frames", "save_frames", default=None, metavar="N|all",
+              help="Also write per-frame files of N evenly spaced frames (or all): disparity/NNNNNN.png (16-bit, "
+                   "x256, KITTI), depth/NNNNNN.tiff (float32 mm, SCARED; with a calibration), "
+                   "confidence/NNNNNN.png (8-bit, 0 = occluded or unreliable).")
 @click.option("--size", type=SIZE_OR_AUTO, default=None,
               help="Network input size WxH (multiples of 32), or auto: the checkpoint's training width and the "
                    "input's aspect (height rounded to 32) [default: the checkpoint's training size; a warning "
@@ -280,7 +284,7 @@ def train(dataset_dir, config_name, arch, preset, width, epochs, batch_size, lr,
 @MAX_DAMAGED
 @engine_options
 def infer(video, right, layout, calib_path, rectified, checkpoint, method, out_dir, overwrite, batch_size, save_raw,
-          size, manifest_path, split, shard, precision, device, adapt_flag, adapt_steps, adapt_proxy,
+          save_frames, size, manifest_path, split, shard, precision, device, adapt_flag, adapt_steps, adapt_proxy,
           fill_occlusions, refine, refine_calls, max_damaged, engine):
     """Disparity video, per-frame SSIM CSV and summary of a stereo recording (or of a whole manifest).
 
@@ -304,6 +308,14 @@ def infer(video, right, layout, calib_path, rectified, checkpoint, method, out_d
     if video is None and (any(x is not None for x in (right, layout, calib_path)) or rectified):
         raise SiamdepthError("--right/--layout/--calib/--rectified describe one VIDEO; a manifest gives them "
                              "per recording", manifest_path)
+    frames_n = 0
+    if save_frames is not None:
+        try:
+            frames_n = -1 if save_frames == "all" else int(save_frames)
+        except ValueError:
+            frames_n = 0
+        if frames_n == 0 or frames_n < -1:
+            raise SiamdepthError(f"--save-frames takes a number of frames (>= 1) or 'all', got {save_frames!r}")
     if method is not None and (checkpoint is not None or adapt_flag):
         raise SiamdepthError(f"--method {method} runs a classical matcher: it takes no --checkpoint and no --adapt")
     from pipeline.stages import infer as infer_stage
@@ -314,7 +326,8 @@ def infer(video, right, layout, calib_path, rectified, checkpoint, method, out_d
                      adapt_cfg=adapt_config(adapt_steps, precision=precision, proxy=adapt_proxy) if adapt_flag
                      else None,
                      overwrite=overwrite, engine=engine, max_damaged=max_damaged, fill_occlusions=fill_occlusions,
-                     refine=refine_setting(refine, refine_calls), method=method, log=click.echo)
+                     refine=refine_setting(refine, refine_calls), method=method, save_frames=frames_n,
+                     log=click.echo)
 
 
 @cli.command("export-ply")

@@ -69,7 +69,8 @@ def one_error_line(output: str) -> str:
 
 
 def same_outputs(a: Path, b: Path) -> None:
-    """Two infer output folders hold the same bytes (summary.json: the same but for its timings and time of creation)."""
+    """Two infer output folders hold the same bytes (summary.json and report.html: the same but for their timings
+    and time of creation)."""
     import json
 
     files = sorted(p.name for p in a.iterdir())
@@ -80,6 +81,12 @@ def same_outputs(a: Path, b: Path) -> None:
             for k in ("seconds", "frames_per_s", "created"):
                 sa.pop(k), sb.pop(k)
             assert sa == sb
+        elif name == "report.html":  # the same page but for the summary's timings and time of creation
+            import re
+
+            pa, pb = (re.sub(r"<tr><th>(frames/s|made)</th><td>[^<]*</td></tr>", "", (d / name).read_text())
+                      for d in (a, b))
+            assert pa == pb
         elif name != "manifest.json":  # its "created" time
             assert (a / name).read_bytes() == (b / name).read_bytes(), name
 
@@ -156,7 +163,7 @@ def test_a_worker_that_cannot_see_the_cache_root_fails_its_recordings(data, tmp_
     r = run_cli(*infer_args(data, tmp_path / "ray", "--engine", "ray"))
     assert r.exit_code == 1 and set(table(r.stdout).values()) == {"failed"}, r.output
     assert "cannot see the driver's cache root" in r.output and "shares, at the same path" in r.output
-    assert not (tmp_path / "ray").exists()
+    assert [p.name for p in (tmp_path / "ray").iterdir()] == ["index.html"]  # the failures listed, no output
 
 
 def test_a_warning_on_a_worker_is_one_line_without_source(capsys):

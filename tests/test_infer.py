@@ -818,7 +818,8 @@ split = "test"
     assert r0.exit_code == 1 and table(r0.output) == {"broken": "failed", "good2": "done"}, r0.output
     assert "bad.mp4: not a readable video" in r0.output
     assert r1.exit_code == 0 and table(r1.output) == {"good1": "done"}, r1.output
-    assert sorted(p.name for p in (tmp_path / "outs").iterdir() if not p.name.startswith(".")) == ["good1", "good2"]
+    assert sorted(p.name for p in (tmp_path / "outs").iterdir() if not p.name.startswith(".")) == [
+        "good1", "good2", "index-0-of-2.html", "index-1-of-2.html"]  # a shard's index lists its share
     # the whole manifest again: the finished ones are reused, the corrupt one fails again; table + exit 1
     r = run_cli(*args)
     assert r.exit_code == 1, r.output

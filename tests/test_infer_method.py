@@ -118,3 +118,144 @@ def test_an_adapt_run_refuses_a_foreign_result_in_out_before_adapting(data, tmp_
     assert r.exit_code == 1, r.output
     assert one_error_line(r.output) == (f"error: {out}: holds an infer result not adapted; pass --overwrite to "
                                         "replace it, or another --out")
+
+
+def test_save_frames_writes_the_fields_formats_and_load_frame_reads_them(data, tmp_path, run_cli):
+    """--save-frames 2: two evenly spaced frames (the first and the last), each as a 16-bit KITTI PNG (x256), a
+    float32 TIFF of depth in mm and an 8-bit confidence PNG, equal to the raw maps; load_frame reads them back."""
+    import cv2
+
+    from tests.test_infer import BASELINE, FOCAL, FRAMES, TRUE_D
+
+    out = tmp_path / "f"
+    r = run_cli("infer", str(data["clip"]), "--calib", str(data["calib"]), "--method", "SGBM", "--size",
+                f"{NET[0]}x{NET[1]}", "--save-raw", "--save-frames", "2", "--out", str(out))
+    assert r.exit_code == 0, r.output
+    names = sorted(p.name for p in (out / "disparity").iterdir())
+    assert names == ["000000.png", f"{FRAMES - 1:06d}.png"]
+    raw = {int(f): d for c in infer_outputs.load_raw(out) for f, d in zip(c["frames"], c["disp_left"], strict=True)}
+    png = cv2.imread(str(out / "disparity" / "000000.png"), cv2.IMREAD_UNCHANGED)
+    assert png.dtype == np.uint16 and png.shape == (NET[1], NET[0])
+    np.testing.assert_array_equal(png, np.round(raw[0].astype(np.float32) * 256).astype(np.uint16))
+    got = infer_outputs.load_frame(out, 0)
+    np.testing.assert_allclose(got["disparity"], raw[0].astype(np.float32), atol=1 / 512)
+    scale = 128 / NET[0]
+    valid = np.isfinite(got["depth_mm"])
+    np.testing.assert_allclose(np.median(got["depth_mm"][valid]), FOCAL * BASELINE / TRUE_D, rtol=0.02)
+    np.testing.assert_allclose(got["depth_mm"][valid], FOCAL * BASELINE / (got["disparity"][valid] * scale), rtol=1e-3)
+    conf = got["confidence"]
+    assert conf.shape == (NET[1], NET[0]) and 0 <= conf.min() and conf.max() <= 1 and np.median(conf) > 0.5
+    summary = json.loads((out / "summary.json").read_text())
+    assert {"disparity", "confidence", "depth"} <= set(summary["files"]) and summary["params"]["save_frames"] == 2
+    r = run_cli("infer", str(data["clip"]), "--calib", str(data["calib"]), "--method", "SGBM", "--save-frames", "0")
+    assert r.exit_code == 1 and "--save-frames takes a number of frames (>= 1) or 'all', got '0'" in r.output
+    with pytest.raises(infer.SiamdepthError, match="no per-frame files of frame 3"):
+        infer_outputs.load_frame(out, 3)
+
+
+def test_confidence_is_zero_where_the_views_disagree():
+    from pipeline.io.infer_outputs import confidence
+
+    rng = np.random.default_rng(0)
+    tex = rng.integers(0, 256, (8, 40, 3), dtype=np.uint8)
+    left, right = tex[:, :32], tex[:, 4:36]  # left(x) = tex(x) = right(x - 4): disparity 4
+    good = np.full((8, 32), 4.0, np.float32)
+    c = confidence(left, right, good, good)
+    assert np.median(c[:, 8:]) == pytest.approx(1.0)
+    bad_r = good.copy()
+    bad_r[:, 10:20] = 9.0  # the right map contradicts the left one there: the check fails at x = 14..23
+    c2 = confidence(left, right, good, bad_r)
+    assert (c2[:, 14:24] == 0).all() and np.median(c2[:, 26:]) == pytest.approx(1.0)
+
+
+def _links(page: str) -> list[str]:
+    from html.parser import HTMLParser
+
+    found = []
+
+    class P(HTMLParser):
+        def handle_starttag(self, tag, attrs):
+            a = dict(attrs)
+            if tag == "a":
+                found.append(a["href"])
+
+    P().feed(page)
+    return found
+
+
+def test_report_html_is_self_contained_and_links_every_file(data, tmp_path, run_cli):
+    """report.html: no external resource (every image and the video are data: URIs, no script), the summary's
+    figures, and a working relative link to every file of the folder; a bulk run writes index.html with the
+    recordings' status and links to their reports, and never replaces an index.html it did not write."""
+    import base64
+    import re
+
+    out = tmp_path / "r"
+    r = run_cli("infer", str(data["clip"]), "--calib", str(data["calib"]), "--method", "SGBM", "--size",
+                f"{NET[0]}x{NET[1]}", "--save-frames", "1", "--out", str(out))
+    assert r.exit_code == 0, r.output
+    page = (out / "report.html").read_text()
+    summary = json.loads((out / "summary.json").read_text())
+    assert "<script" not in page and "http://" not in page and "https://" not in page
+    srcs = re.findall(r'src="([^"]+)"', page)  # 2 plots, the saved frame's disparity and confidence, the video
+    assert len(srcs) == 5 and all(s.startswith(("data:image/png;base64,", "data:video/mp4;base64,")) for s in srcs)
+    assert base64.b64decode(srcs[0].split(",", 1)[1]) == (out / "ssim.png").read_bytes()
+    assert f"{summary['table2']['mean_ssim']:.4f}" in page and "SGBM" in page
+    links = _links(page)
+    assert sorted(links) == sorted(p.relative_to(out).as_posix() for p in out.rglob("*")
+                                   if p.is_file() and p.name != "report.html" and not p.name.startswith("."))
+    assert "disparity/000000.png" in links and all((out / h).is_file() for h in links)
+
+
+def test_a_bulk_run_writes_an_index_of_its_recordings(data, tmp_path, run_cli):
+    m = tmp_path / "m.toml"
+    m.write_text(f'[[recording]]\nid = "a"\nlayout = "side-by-side"\nvideo = "{data["clip"]}"\ncalibration = '
+                 f'"{data["calib"]}"\nsplit = "test"\n[[recording]]\nid = "broken"\nlayout = "side-by-side"\n'
+                 f'video = "{tmp_path / "nope.mkv"}"\nrectified = true\nsplit = "test"\n')
+    (tmp_path / "nope.mkv").write_bytes(b"not a video")
+    root = tmp_path / "all"
+    r = run_cli("infer", "--manifest", str(m), "--method", "SGBM", "--out", str(root))
+    assert r.exit_code == 1  # one recording failed
+    page = (root / "index.html").read_text()
+    assert _links(page) == ["a/report.html"] and (root / "a" / "report.html").is_file()
+    assert "broken" in page and 'class="failed"' in page and "reused" not in page
+    r = run_cli("infer", "--manifest", str(m), "--method", "SGBM", "--out", str(root))
+    assert "reused" in (root / "index.html").read_text()
+    (root / "index.html").write_text("<html>mine</html>")
+    r = run_cli("infer", "--manifest", str(m), "--method", "SGBM", "--out", str(root))
+    assert (root / "index.html").read_text() == "<html>mine</html>" and "not written by siamdepth" in r.output
+
+
+@pytest.mark.slow
+def test_report_renders_in_a_real_browser(data, tmp_path, run_cli):
+    """Headless Chromium (Debian's chromium; .ci/run installs it) opens report.html from disk with no network:
+    the DOM holds the summary table, and the screenshot shows the embedded plots (not a blank page)."""
+    import shutil
+    import subprocess
+
+    import cv2
+
+    browser = shutil.which("chromium") or shutil.which("chromium-browser")
+    if browser is None:
+        pytest.skip("chromium is not installed (apt-get install chromium)")
+    out = tmp_path / "r"
+    assert run_cli("infer", str(data["clip"]), "--calib", str(data["calib"]), "--method", "SGBM", "--out",
+                   str(out)).exit_code == 0
+    page = (out / "report.html").resolve().as_uri()
+    flags = [browser, "--headless", "--no-sandbox", "--disable-gpu", "--no-first-run", f"--user-data-dir={tmp_path / 'p'}"]
+    dom = subprocess.run([*flags, "--dump-dom", page], capture_output=True, text=True, timeout=120, check=True).stdout
+    assert "Table 2 mean SSIM" in dom and "<video" in dom
+    shot = tmp_path / "shot.png"
+    subprocess.run([*flags, f"--screenshot={shot}", "--window-size=1100,1800", page], capture_output=True,
+                   timeout=120, check=True)
+    img = cv2.imread(str(shot))
+    assert img is not None and img.shape[:2] == (1800, 1100)
+    coloured = (img.max(axis=2).astype(int) - img.min(axis=2)) > 40  # the plots' colours, not text on white
+    assert coloured.mean() > 0.01, coloured.mean()
+    from pipeline.io import report
+    from pipeline.stages.bulk import BulkRow
+
+    index = report.write_index(tmp_path, [BulkRow("r", "done", out, 14, 0.9), BulkRow("x", "failed", error="no")])
+    dom = subprocess.run([*flags, "--dump-dom", index.resolve().as_uri()], capture_output=True, text=True,
+                         timeout=120, check=True).stdout
+    assert 'href="r/report.html"' in dom and "failed" in dom and (tmp_path / "r" / "report.html").is_file()

@@ -79,6 +79,10 @@ def test_export_ply_of_an_infer_output(tmp_path, run_cli):
         assert len(xyz) > 0.5 * 64 * 32
         assert np.median(xyz[:, 2]) == pytest.approx(FOCAL * BASELINE / TRUE_D, rel=0.02)
         assert rgb.std() > 5  # the texture's colours, not a constant
+    # the folder stays an infer output of ours: the same infer again reuses and leaves it, another replaces it
+    r = run_cli("infer", str(clip), "--calib", str(calib), "--method", "SGBM", "--size", "64x32", "--save-raw",
+                "--out", str(out))
+    assert r.exit_code == 0 and "already holds it" in r.output, r.output
     r = run_cli("export-ply", str(out), "--frames", "9")
     assert r.exit_code == 1 and r.output.strip().endswith("no frame 9 in this output's raw maps")
     r = run_cli("export-ply", str(tmp_path), "--frames", "0")

@@ -86,7 +86,7 @@ def bench_bulk_cmd(frames: int, json_path: Path | None) -> None:
               help="Also write the figures to this JSON file (one object per model).")
 def bench_infer_cmd(frames: int, batch_size: int, clip_size: tuple[int, int], json_path: Path | None) -> None:
     """Per-stage and end-to-end ms/frame of infer, network-only fps, peak memory (cpu-default, width 1.0, cpu-match
-    at 192x96 and 384x192)."""
+    at 192x96 and 384x192), and SGBM through the same path at both sizes (each network's ratio to it)."""
     from pipeline.bench import infer as bench_infer
 
     bench_infer.main(frames=frames, batch_size=batch_size, clip_size=clip_size, json_path=json_path)

@@ -23,8 +23,14 @@ Files of one recording (a cache entry ``cache_root()/infer/<key>/``, exported to
   left and N right ones together); ``damaged_frames`` (``pipeline.io.damage.Damage.to_json()``: ``count``, ``expected``
   and the inclusive ``ranges`` of source frames that could not be decoded); seconds, frames/s, checkpoint path
   + sha256, model config, input identity, colour scale, the cache ``key``.
+- ``report.html``: one self-contained page of all of it (``pipeline.io.report``).
 - ``ssim.png`` (SSIM over time, the legend beside the axes), ``preview.png`` (a few frames: input, disparity,
   reconstruction, error; its colour bar in rectified-input pixels, as the CSV and ``colour_scale.*_input_px``).
+- with ``--save-frames N|all`` (N frames evenly spaced, or every frame), per frame ``NNNNNN`` (source frame number),
+  at the network resolution: ``disparity/NNNNNN.png`` 16-bit, left disparity in the PNG's pixels x 256 (0 =
+  invalid: KITTI / Middlebury), ``depth/NNNNNN.tiff`` float32 depth in mm (0 = invalid: SCARED; only with a
+  calibration), ``confidence/NNNNNN.png`` 8-bit, 255 x (passes the left-right check) x max(0, 1 - |I_l - I_l*| /
+  ``CONFIDENCE_ERROR``) (0 = occluded or unreliable). ``load_frame`` reads them back.
 - with ``--save-raw``: ``disparity_raw/chunk_NNNNN.npz`` (``frames`` int64 (n,), ``disp_left``,
   ``disp_right`` float16 (n, h, w) in NETWORK pixels, ``depth_mm`` float32 (n, h, w) when calibrated) and
   ``disparity_raw/index.json`` documenting the scale (``disp_scale_to_input_px``: multiply to get
@@ -57,7 +63,14 @@ SUMMARY = "summary.json"
 SSIM_PNG = "ssim.png"
 PREVIEW_PNG = "preview.png"
 RAW_DIR = "disparity_raw"
-OUTPUT_FILES = (VIDEO, CSV_NAME, SUMMARY, SSIM_PNG, PREVIEW_PNG)
+#: ``--save-frames``: one file per chosen frame in each folder (``FrameFiles``)
+DISPARITY_DIR, DEPTH_DIR, CONFIDENCE_DIR = "disparity", "depth", "confidence"
+#: the KITTI / Middlebury 16-bit PNG convention: disparity x 256, 0 = invalid
+PNG_DISPARITY_SCALE = 256.0
+#: channel-mean |I_l - I_l*| (intensities in [0, 1]) at which a pixel's confidence reaches 0
+CONFIDENCE_ERROR = 0.1
+REPORT_HTML = "report.html"  # pipeline.io.report
+OUTPUT_FILES = (VIDEO, CSV_NAME, SUMMARY, SSIM_PNG, PREVIEW_PNG, REPORT_HTML)
 CSV_COLUMNS = ("frame", "time_s", "ssim_left", "ssim_right", "ssim_mean", "disp_mean_px", "disp_p5_px",
                "disp_p95_px", "lr_consistency_px")
 DEPTH_COLUMN = "depth_median_mm"
@@ -70,6 +83,43 @@ def depth_mm(disp_net: np.ndarray, disp_scale: float, focal_baseline: float) -> 
     d = np.asarray(disp_net, np.float32) * np.float32(disp_scale)
     with np.errstate(divide="ignore"):
         return np.where(d > 0, np.float32(focal_baseline) / np.maximum(d, 1e-12), np.inf).astype(np.float32)
+
+
+def confidence(left: np.ndarray, right: np.ndarray, disp_left: np.ndarray, disp_right: np.ndarray) -> np.ndarray:
+    """Per-pixel confidence in [0, 1] of a left map (module doc): the left-right check
+    (``models.occlusion.lr_check``) times ``max(0, 1 - e / CONFIDENCE_ERROR)``, ``e`` the channel mean of
+    ``|I_l - I_r(x - D_l)|``. left, right: (h, w, 3) uint8; disparities (h, w) float px. Returns (h, w) float32."""
+    import torch
+
+    from models.occlusion import lr_check
+    from models.warp import reconstruct_left
+
+    d_l, d_r = torch.from_numpy(np.asarray(disp_left, np.float32)), torch.from_numpy(np.asarray(disp_right, np.float32))
+    ok, _ = lr_check(d_l, d_r)
+    i_l, i_r = (torch.from_numpy(np.asarray(x, np.float32) / 255.0).permute(2, 0, 1)[None] for x in (left, right))
+    err = (i_l - reconstruct_left(i_r, d_l[None, None])).abs().mean(1)[0]
+    return (ok.float() * (1.0 - err / CONFIDENCE_ERROR).clamp(0.0, 1.0)).numpy().astype(np.float32)
+
+
+def load_frame(out_dir: str | Path, frame: int) -> dict[str, np.ndarray]:
+    """The ``--save-frames`` files of source frame ``frame`` of an infer output: ``disparity`` (h, w) float32 px of
+    the files' size (NaN = invalid), ``confidence`` (h, w) float32 in [0, 1], ``depth_mm`` (h, w) float32 (NaN =
+    invalid) where written."""
+    import cv2
+
+    out_dir, name = Path(out_dir), f"{int(frame):06d}"
+    png = out_dir / DISPARITY_DIR / f"{name}.png"
+    if not png.is_file():
+        raise SiamdepthError(f"no per-frame files of frame {frame} here (infer --save-frames)", out_dir)
+    d = cv2.imread(str(png), cv2.IMREAD_UNCHANGED).astype(np.float32)
+    out = {"disparity": np.where(d > 0, d / PNG_DISPARITY_SCALE, np.nan).astype(np.float32),
+           "confidence": cv2.imread(str(out_dir / CONFIDENCE_DIR / f"{name}.png"), cv2.IMREAD_UNCHANGED)
+           .astype(np.float32) / 255.0}
+    tiff = out_dir / DEPTH_DIR / f"{name}.tiff"
+    if tiff.is_file():
+        z = cv2.imread(str(tiff), cv2.IMREAD_UNCHANGED)
+        out["depth_mm"] = np.where(z > 0, z, np.nan).astype(np.float32)
+    return out
 
 
 # ----------------------------------------------------------------------------------------------
@@ -95,7 +145,7 @@ class OutputWriter:
 
     def __init__(self, folder: Path, *, fps: float, frame_offset: int, columns: tuple[str, ...],
                  colour_limit: tuple[float, float] | None, preview_at: list[int], save_raw: bool,
-                 disp_scale: float, focal_baseline: float | None):
+                 disp_scale: float, focal_baseline: float | None, frames_at: set[int] | None = None):
         from pipeline.io.video import VideoWriter
 
         self.folder = folder
@@ -118,6 +168,12 @@ class OutputWriter:
         self.raw_chunks: list[dict] = []
         if save_raw:
             (folder / RAW_DIR).mkdir()
+        self.frames_at = frames_at  # output indices whose per-frame files are written (None: none)
+        self.frame_dirs: tuple[str, ...] = ()
+        if frames_at is not None:
+            self.frame_dirs = (DISPARITY_DIR, CONFIDENCE_DIR) + ((DEPTH_DIR,) if focal_baseline is not None else ())
+            for d in self.frame_dirs:
+                (folder / d).mkdir()
 
     def write(self, item: WriteItem) -> None:
         from pipeline.plots import auto_disparity_range, colorize_disparity, side_by_side
@@ -133,6 +189,8 @@ class OutputWriter:
             self._shown, self._next = shown, int(item.numbers[i]) + 1
         for i in range(n):
             self._row(item, i, colour[i])
+            if self.frames_at is not None and item.first + i in self.frames_at:
+                self._frame_files(item, i)
         if self.save_raw:
             self._raw["frames"].append(np.asarray(item.numbers, np.int64))
             self._raw["disp_left"].append(item.disp_left.astype(np.float16))
@@ -160,6 +218,20 @@ class OutputWriter:
             err = np.abs(left.astype(np.int16) - item.recon_left[i]).astype(np.uint16) * 4
             self.previews.append((frame, [left.copy(), colour.copy(), item.recon_left[i].copy(),
                                           np.clip(err, 0, 255).astype(np.uint8)]))
+
+    def _frame_files(self, item: WriteItem, i: int) -> None:
+        import cv2
+
+        name = f"{int(item.numbers[i]):06d}"
+        d_l, d_r = item.disp_left[i], item.disp_right[i]
+        png = np.clip(np.round(d_l * PNG_DISPARITY_SCALE), 0, 65535).astype(np.uint16)
+        cv2.imwrite(str(self.folder / DISPARITY_DIR / f"{name}.png"), png)
+        conf = confidence(item.frames[i, 0], item.frames[i, 1], d_l, d_r)
+        cv2.imwrite(str(self.folder / CONFIDENCE_DIR / f"{name}.png"), np.round(conf * 255).astype(np.uint8))
+        if self.fb is not None:
+            depth = depth_mm(d_l, self.disp_scale, self.fb)
+            cv2.imwrite(str(self.folder / DEPTH_DIR / f"{name}.tiff"), np.where(np.isfinite(depth), depth, 0)
+                        .astype(np.float32))
 
     def _flush_raw(self) -> None:
         if not self._raw["frames"]:
@@ -244,7 +316,7 @@ def write_summary(folder: Path, head: dict, res, warnings: tuple[str, ...] = ())
                                    f"{COLOUR_MARGIN:.0%} of its span on each side (clipped to 0..max_disp * W), "
                                    "then fixed for the whole video"},
         "video_layout": "rectified left view | colour-mapped left disparity, at the network resolution",
-        "files": list(OUTPUT_FILES) + ([RAW_DIR] if res.raw_chunks else []),
+        "files": list(OUTPUT_FILES) + ([RAW_DIR] if res.raw_chunks else []) + list(res.frame_dirs),
         "csv_units": "disparities in pixels of the rectified input resolution; depth_median_mm = median of "
                      "focal_px * baseline_mm / disparity",
         "created": time.strftime("%Y-%m-%dT%H:%M:%S"),
@@ -321,7 +393,14 @@ def owned(p: Path) -> bool:
         return p.is_dir() and all(q.is_file() and (q.name == "index.json" or
                                                    (q.name.startswith("chunk_") and q.suffix == ".npz"))
                                   for q in p.iterdir())
+    if p.name in FRAME_FILE_SUFFIX:  # --save-frames folders, export-ply's points/: NNNNNN.<suffix> files only
+        return p.is_dir() and all(q.is_file() and q.stem.isdigit() and q.suffix == FRAME_FILE_SUFFIX[p.name]
+                                  for q in p.iterdir())
     return p.name in OUTPUT_FILES and not p.is_dir()
+
+
+#: the per-frame folders an infer output may hold, and their files' suffix
+FRAME_FILE_SUFFIX = {DISPARITY_DIR: ".png", CONFIDENCE_DIR: ".png", DEPTH_DIR: ".tiff", "points": ".ply"}
 
 
 def check_out(out: Path) -> None:
@@ -373,8 +452,10 @@ def check_adapted_result(out: Path, recording: str, adapt_cfg) -> None:
 
 
 def _signature(folder: Path) -> dict[str, tuple[int, int]]:
+    """The exported files' sizes and times (export-ply's ``points/``, written after the export, left out)."""
     return {p.relative_to(folder).as_posix(): (p.stat().st_size, p.stat().st_mtime_ns)
-            for p in folder.rglob("*") if p.is_file() and p.name not in (cache.MANIFEST, MARKER)}
+            for p in folder.rglob("*") if p.is_file() and p.name not in (cache.MANIFEST, MARKER)
+            and p.relative_to(folder).parts[0] != "points"}
 
 
 def holds_export(out: Path, src: Path, key: str) -> bool:
@@ -392,6 +473,6 @@ def clean_leftovers(out: Path) -> None:
 
 
 __all__ = ["OUTPUT_FILES", "CSV_COLUMNS", "DEPTH_COLUMN", "RAW_DIR", "MARKER", "WriteItem", "OutputWriter",
-           "write_summary", "write_plots", "load_raw", "owned", "check_out", "check_same_result", "check_adapted_result",
+           "write_summary", "write_plots", "load_raw", "load_frame", "confidence", "owned", "check_out", "check_same_result", "check_adapted_result",
            "holds_export",
            "depth_mm"]

@@ -21,7 +21,7 @@ from pipeline.errors import SiamdepthError
 from pipeline.io import infer_outputs, stereo_io
 from pipeline.stages import infer_stream
 
-POINTS_DIR = "points"
+POINTS_DIR = "points"  # infer_outputs.FRAME_FILE_SUFFIX knows it: a folder of ours
 
 
 def raw_maps(out_dir: Path, frames: list[int]) -> dict[int, tuple[np.ndarray, np.ndarray]]:

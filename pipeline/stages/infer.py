@@ -3,9 +3,9 @@
 One recording is one stage run (``pipeline.io.cache.run_stage``): its declaration (``declare``) holds
 
 - params: the recording's name (it titles the plots and the summary), the network size, the resolved precision
-  (bf16 / fp32 change the numbers slightly), the device type, ``save_raw``, ``refine`` (the maps refined on
-  the pair, ``models.refine``) and ``fill_occlusions`` (then left-right checked and background filled as the
-  matchers' are, ``models.scoring``; both default on);
+  (bf16 / fp32 change the numbers slightly), the device type, ``save_raw``, ``save_frames`` (when set), ``refine``
+  (the maps refined on the pair, ``models.refine``) and ``fill_occlusions`` (then left-right checked and
+  background filled as the matchers' are, ``models.scoring``; both default on);
 - deps: the recording's raw-input identity (file hashes, layout, frame range), the calibration file's identity
   (or ``rectified``) and the checkpoint's sha256;
 
@@ -17,9 +17,10 @@ folder and writes the files ``pipeline.io.infer_outputs`` documents; the finishe
 refused and left untouched; our own earlier output is replaced atomically (``cache.export_folder``). An
 identical rerun computes nothing: it reuses the entry and exports only when ``--out`` does not hold it already.
 
-Which checkpoint: ``--checkpoint``, else the train stage's pointer ``latest-siamese`` (else ``latest-basic``),
-never a run whose manifest says it collapsed to a constant map. ``infer_manifest`` runs every recording of a
-manifest (this shard's share: ``--shard K/N`` or RANK/WORLD_SIZE; ``bulk``).
+Which checkpoint: ``--checkpoint``, else the train stage's pointer ``latest-match`` (else ``latest-siamese``, else
+``latest-basic``), never a run whose manifest says it collapsed to a constant map; ``--method SGBM|ELAS|BM``: a
+classical matcher instead (``checkpoint.LoadedMatcher``). ``infer_manifest`` runs every recording of a manifest
+(this shard's share: ``--shard K/N`` or RANK/WORLD_SIZE; ``bulk``) and writes ``index.html`` beside them.
 
 Speed: device auto (CUDA, ``cuda:$LOCAL_RANK`` under torchrun, else CPU); precision auto = bf16 autocast for the
 network where the hardware has bf16 (``pipeline.precision``); batches of 8. On a CPU the decoder runs
@@ -42,7 +43,7 @@ from models import scoring
 from models.refine import settings as refine_settings
 from pipeline.checkpoint import LoadedMatcher, LoadedModel, load_matcher, load_model
 from pipeline.errors import SiamdepthError, warn
-from pipeline.io import cache, infer_outputs
+from pipeline.io import cache, infer_outputs, report
 from pipeline.io.manifest import DEFAULT_MANIFEST, Recording, check_files, load_manifest
 from pipeline.precision import pick_device, pick_precision
 from pipeline.stages import bulk, infer_stream
@@ -51,7 +52,7 @@ from pipeline.stages.adapt_bulk import side_by_side_first
 from pipeline.stages.eval_methods import network_name
 
 STAGE = "infer"
-VERSION = 6  # summary.json holds the run's warnings (a nearly constant map)
+VERSION = 7  # report.html
 DEFAULT_BATCH = 8
 DEFAULT_OUT_ROOT = Path("outputs")
 #: the train stage's "latest" pointers a bare ``siamdepth infer`` reads, in order: (pointer, architecture)
@@ -219,6 +220,8 @@ def declare(rec: Recording, source, lm: LoadedModel, st: infer_stream.StreamSett
     deps = {"input": source.identity, "rectified": rec.rectified,
             "calibration": None if rec.rectified else cache.file_identity(rec.calibration),
             "checkpoint": lm.sha256}
+    if st.save_frames:  # only then: the keys of runs without per-frame files stay as they were
+        params["save_frames"] = "all" if st.save_frames < 0 else int(st.save_frames)
     outs = infer_outputs.OUTPUT_FILES + ((infer_outputs.RAW_DIR,) if st.save_raw else ())
     return cache.Stage(STAGE, VERSION, params, deps, outs)
 
@@ -273,14 +276,16 @@ def infer_recording(rec: Recording, lm: LoadedModel, *, out: Path | None = None,
                     batch_size: int = DEFAULT_BATCH, save_raw: bool = False, device: torch.device | None = None,
                     precision: str = "auto", progress: bool = True, overwrite: bool = False,
                     max_damaged: float | None = None, fill_occlusions: bool = scoring.FILL_OCCLUSIONS,
-                    refine: bool | int = scoring.REFINE, clock: infer_stream.StageClock = infer_stream.NO_CLOCK) -> InferResult:
+                    refine: bool | int = scoring.REFINE, clock: infer_stream.StageClock = infer_stream.NO_CLOCK,
+                    save_frames: int = 0) -> InferResult:
     """Infer one recording into the cache and export it to ``out`` (default ``outputs/<name>``); ``size``: see
     ``net_size``. An ``out`` holding our export of another key (checkpoint, settings) is refused before any
     work unless ``overwrite``; in the default folder (``out`` None), which is the tool's own, it is replaced with a
     warning (the earlier result stays in the cache). ``max_damaged``: the fraction of frames that may be lost to damage (default
     ``stereo_io.DEFAULT_MAX_DAMAGED``), checked on the cached result too (``stereo_io.check_damage``).
     ``fill_occlusions=False`` and ``refine=False``: the network's raw maps (module doc).
-    ``clock`` receives the stream's per-stage times (``bench infer``). A classical matcher (``LoadedMatcher``) is
+    ``clock`` receives the stream's per-stage times (``bench infer``). ``save_frames``: per-frame disparity,
+    depth and confidence files (``infer_stream.StreamSettings.save_frames``). A classical matcher (``LoadedMatcher``) is
     neither refined nor filled again: its maps are checked and filled as in Table 2."""
     from pipeline.io import stereo_io
 
@@ -304,7 +309,7 @@ def infer_recording(rec: Recording, lm: LoadedModel, *, out: Path | None = None,
         st = infer_stream.StreamSettings(net_size(size, lm, source.view_size, rec.video), batch_size, device,
                                          pick_precision(device, precision), save_raw,
                                          None if rect is None else rect.focal_px * rect.baseline_mm,
-                                         fill_occlusions, refine)
+                                         fill_occlusions, refine, save_frames)
         stage = declare(rec, source, lm, st)
         if replace_other and not overwrite:
             other = infer_outputs.other_result(out, stage.key)
@@ -320,6 +325,7 @@ def infer_recording(rec: Recording, lm: LoadedModel, *, out: Path | None = None,
             summary = infer_outputs.write_summary(folder, _summary_head(stage, rec, source, rect, lm, st), res,
                                                   (matcher_gap_warning(lm, res),))
             infer_outputs.write_plots(folder, rec.id, res, summary)
+            report.write_report(folder, summary)
             manifest.update(recording=rec.id, frames=summary["frames"], table2=summary["table2"])
 
         result = cache.run_stage(stage, work)
@@ -390,7 +396,12 @@ def infer_manifest(manifest_path: str | Path, lm: LoadedModel, *, split: str | N
         return bulk.BulkRow(rec.id, r.status, r.out, r.summary["frames"], r.summary["table2"]["mean_ssim"],
                             damaged=(r.summary.get("damaged_frames") or {}).get("count", 0))
 
-    return engine.run(mine, run_one, log)
+    rows = engine.run(mine, run_one, log)
+    index = report.write_index(Path(out_root) if out_root is not None else DEFAULT_OUT_ROOT, rows,
+                               report.INDEX if shard[1] == 1 else f"index-{shard[0]}-of-{shard[1]}.html")
+    if index is not None:
+        log(f"index of the recordings: {index}")
+    return rows
 
 
 def main(video: str | None, *, right: Path | None = None, layout: str | None = None, calib: Path | None = None,
@@ -400,7 +411,7 @@ def main(video: str | None, *, right: Path | None = None, layout: str | None = N
          precision: str = "auto", device: str | None = None, progress: bool = True, adapt_cfg=None,
          overwrite: bool = False, engine=None, max_damaged: float | None = None,
          fill_occlusions: bool = scoring.FILL_OCCLUSIONS, refine: bool | int = scoring.REFINE,
-         method: str | None = None, log: Callable[[str], None] = print) -> int:
+         method: str | None = None, save_frames: int = 0, log: Callable[[str], None] = print) -> int:
     """``siamdepth infer``: one recording (VIDEO) or every recording of ``manifest_path`` (the CLI has checked
     that the options fit together); ``adapt_cfg`` (an ``AdaptConfig``): adapt the network to each recording
     first (``siamdepth infer --adapt``); ``engine``: how a manifest's recordings are run; ``method``: a classical
@@ -427,7 +438,7 @@ def main(video: str | None, *, right: Path | None = None, layout: str | None = N
             f"device {dev}, {prec}")
     kw = dict(size=size, batch_size=batch_size, save_raw=save_raw, device=dev, precision=prec, progress=progress,
               overwrite=overwrite, max_damaged=max_damaged, fill_occlusions=fill_occlusions,
-              refine=refine)
+              refine=refine, save_frames=save_frames)
     if adapt_cfg is not None:
         adapt_cfg.validate()
     if rec is not None:

@@ -209,6 +209,7 @@ class StreamResult:
     raw_chunks: list[dict]
     damage: Damage | None = None  # the source frames that could not be decoded (None: all were)
     head: np.ndarray | None = None  # (n, 2, h, w, 3) uint8: the first HEAD_FRAMES network inputs (None: no frame)
+    frame_dirs: tuple[str, ...] = ()  # the --save-frames folders written
 
 
 @dataclass(frozen=True)
@@ -223,11 +224,19 @@ class StreamSettings:
     focal_baseline: float | None = None
     fill_occlusions: bool = scoring.FILL_OCCLUSIONS
     refine: bool | int = scoring.REFINE  # True, False or the refinement's solver calls (models.refine.calls)
+    save_frames: int = 0  # per-frame files (infer_outputs): 0 none, -1 every frame, N frames evenly spaced
 
 
-def preview_frames(total: int) -> list[int]:
-    """Output indices of the preview frames: ``PREVIEW_FRAMES`` evenly spaced over ``total`` frames."""
-    return sorted({int(round(x)) for x in np.linspace(0, max(total - 1, 0), PREVIEW_FRAMES)}) if total else [0]
+def preview_frames(total: int, n: int = PREVIEW_FRAMES) -> list[int]:
+    """Output indices of the preview frames: ``n`` evenly spaced over ``total`` frames."""
+    return sorted({int(round(x)) for x in np.linspace(0, max(total - 1, 0), n)}) if total else [0]
+
+
+def saved_frames(total: int, save_frames: int) -> set[int] | None:
+    """Output indices whose per-frame files are written (``StreamSettings.save_frames``); None: none."""
+    if save_frames == 0:
+        return None
+    return set(range(total)) if save_frames < 0 else set(preview_frames(total, save_frames))
 
 
 def _writer(source, lm, folder: Path, st: StreamSettings, preview_at: list[int]) -> OutputWriter:
@@ -237,7 +246,8 @@ def _writer(source, lm, folder: Path, st: StreamSettings, preview_at: list[int])
     return OutputWriter(folder, fps=source.fps, frame_offset=(source.frame_range or (0, 0))[0], columns=columns,
                         colour_limit=(0.0, max_disp * net_w) if max_disp else None, preview_at=preview_at,
                         save_raw=st.save_raw, disp_scale=source.view_size[0] / net_w,
-                        focal_baseline=st.focal_baseline)
+                        focal_baseline=st.focal_baseline,
+                        frames_at=saved_frames(max(int(source.num_frames or 0), 0), st.save_frames))
 
 
 def stream(source, rect, lm, folder: Path, st: StreamSettings, *, progress: bool = True, desc: str = "infer",
@@ -313,7 +323,7 @@ def stream(source, rect, lm, folder: Path, st: StreamSettings, *, progress: bool
             encoder.close(abort=True)
             writer.abort()
     return StreamResult(writer.frames, time.perf_counter() - t_start, writer.values, writer.colour, writer.previews,
-                        writer.raw_chunks, source.damage, head)
+                        writer.raw_chunks, source.damage, head, writer.frame_dirs)
 
 
 __all__ = ["StageClock", "NO_CLOCK", "STAGES", "BatchResult", "disparity_stats", "score_batch", "infer_batch",

@@ -276,7 +276,8 @@ def declare(recs: list[Recording], ingested: dict, pairs: int, size: tuple[int, 
     params = {"pairs": pairs, "size": list(size), "seed": seed, "val_pairs": val_pairs, "shard_size": SHARD_SIZE}
     deps = {"recordings": [{"id": r.id, "split": r.split, "ingest": ingested[r.id][0].name} for r in recs]}
     shards = tuple(shard_name(i) for i in range(math.ceil(pairs / SHARD_SIZE)))
-    return cache.Stage(STAGE, VERSION, params, deps, (*shards, "val.npy", "index.csv"))
+    hint = (pairs + val_pairs) * 2 * size[0] * size[1] * 3  # the shards and the validation shard, uint8 pairs
+    return cache.Stage(STAGE, VERSION, params, deps, (*shards, "val.npy", "index.csv"), size_hint=hint)
 
 
 def _write_pairs(folder: Path, train: np.ndarray, val: np.ndarray, frames: list, val_frames: list,
