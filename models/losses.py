@@ -37,6 +37,10 @@ plus (what successors found to help; each switch is a config field, 0 / 1 turns 
       disparity divided by the same factor, so it stays in pixels of the smaller image) and averaged over the
       scales; l_c is measured in full-resolution pixels at every scale, and the smoothness of scale s is
       weighted 1 / 2^s (monodepth) since normalised slopes grow with downsampling.
+    - ``occlusion_mask`` (off in both presets): the appearance terms of a two-map network leave out the pixels the
+      other view cannot see, by the maps themselves (detached): their match falls outside the image, or the
+      left-right check fails (``models.occlusion.lr_check``, 1 px); means over the pixels kept. At the smaller
+      scales a pixel is kept where all of its full-resolution pixels are.
 
 Everything is computed in float32 with autocast disabled (variances and pixel disparities in bf16 are too coarse).
 """
@@ -69,6 +73,7 @@ class LossConfig:
     scales: int = 1
     lr_symmetric: bool = False
     lc_units: str = "width"
+    occlusion_mask: bool = False
 
     def __post_init__(self):
         if self.lc_units not in LC_UNITS:
@@ -164,13 +169,29 @@ def ssim_dissimilarity(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
     return ((1 - num / den) / 2).clamp(0, 1)
 
 
-def appearance_loss(target: torch.Tensor, recon: torch.Tensor, ssim_alpha: float = 0.0) -> torch.Tensor:
+def appearance_loss(target: torch.Tensor, recon: torch.Tensor, ssim_alpha: float = 0.0,
+                    mask: torch.Tensor | None = None) -> torch.Tensor:
     """mean |target - recon| (Eq. 1) when ssim_alpha = 0, else ssim_alpha * mean SSIM term + (1 - ssim_alpha) * L1.
-    target, recon: (B, C, H, W) -> scalar."""
-    l1 = (target - recon).abs().mean()
+    target, recon: (B, C, H, W) -> scalar; ``mask`` (B, 1, H, W) float in {0, 1}: means over the kept pixels only."""
+    def mean(x: torch.Tensor) -> torch.Tensor:
+        if mask is None:
+            return x.mean()
+        return (x * mask).sum() / (mask.sum() * x.shape[1]).clamp_min(1.0)
+
+    l1 = mean((target - recon).abs())
     if ssim_alpha == 0:
         return l1
-    return ssim_alpha * ssim_dissimilarity(target, recon).mean() + (1 - ssim_alpha) * l1
+    return ssim_alpha * mean(ssim_dissimilarity(target, recon)) + (1 - ssim_alpha) * l1
+
+
+def visible_masks(disp_left: torch.Tensor, disp_right: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """(B, 1, H, W) float {0, 1} masks of the pixels each view's match is seen in the other (``occlusion_mask``):
+    in the image and confirmed by the other map (``models.occlusion.lr_check``); computed without gradient."""
+    from models.occlusion import lr_check
+
+    with torch.no_grad():
+        ok_l, ok_r = lr_check(disp_left, disp_right)  # its landing pixel in view, and the two maps agree
+    return ok_l.to(disp_left.dtype), ok_r.to(disp_left.dtype)
 
 
 def lr_consistency(disp_left: torch.Tensor, disp_right: torch.Tensor) -> torch.Tensor:
@@ -253,22 +274,25 @@ def stereo_loss(
         d_r = out.disp_right.float() if siamese else None
         zero = left.new_zeros(())
         l_l, l_r, l_c, smooth = zero, zero, zero, zero
+        masks = visible_masks(d_l, d_r) if siamese and cfg.occlusion_mask else (None, None)
         for s in range(cfg.scales):
             f = 2**s
             if f > 1:  # images and disparities of a 1/f-size pair; disparity in pixels of that size
                 il, ir = F.avg_pool2d(left, f), F.avg_pool2d(right, f)
                 dl = F.avg_pool2d(d_l, f) / f
                 dr = F.avg_pool2d(d_r, f) / f if siamese else None
+                m_l, m_r = (None if m is None else -F.max_pool2d(-m, f) for m in masks)
             else:
                 il, ir, dl, dr = left, right, d_l, d_r
-            l_l = l_l + appearance_loss(il, reconstruct_left(ir, dl), cfg.ssim_alpha)
+                m_l, m_r = masks
+            l_l = l_l + appearance_loss(il, reconstruct_left(ir, dl), cfg.ssim_alpha, m_l)
             if cfg.smooth_weight > 0:
                 sm = edge_aware_smoothness(dl, il)
                 if siamese:
                     sm = 0.5 * (sm + edge_aware_smoothness(dr, ir))
                 smooth = smooth + sm / f
             if siamese:
-                l_r = l_r + appearance_loss(ir, reconstruct_right(il, dr), cfg.ssim_alpha)
+                l_r = l_r + appearance_loss(ir, reconstruct_right(il, dr), cfg.ssim_alpha, m_r)
                 lc = lr_consistency(dl, dr)
                 if cfg.lr_symmetric:
                     lc = 0.5 * (lc + lr_consistency_right(dl, dr))
@@ -286,6 +310,6 @@ def stereo_loss(
 
 
 __all__ = [
-    "LossConfig", "LossTerms", "stereo_loss", "appearance_loss", "ssim_dissimilarity", "box_mean3", "lr_consistency",
+    "LossConfig", "LossTerms", "stereo_loss", "appearance_loss", "visible_masks", "ssim_dissimilarity", "box_mean3", "lr_consistency",
     "lr_consistency_right", "edge_aware_smoothness", "proxy_loss",
 ]

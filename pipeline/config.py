@@ -182,10 +182,13 @@ class TrainConfig:
 
     def key_params(self) -> dict:
         """The fields that change the result (the cache key): everything but ``num_workers`` and the
-        descriptive ``name``."""
+        descriptive ``name``; a loss switch added later is left out while off (the runs made before it keep
+        their keys)."""
         d = self.to_dict()
         d.pop("num_workers")
         d.pop("name")
+        if not d["loss"].get("occlusion_mask"):
+            d["loss"].pop("occlusion_mask", None)
         return d
 
     def validate(self) -> TrainConfig:

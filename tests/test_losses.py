@@ -282,3 +282,35 @@ def test_proxy_loss_pulls_only_labelled_pixels_towards_their_labels():
     assert torch.count_nonzero(g) == 2 and torch.isfinite(g).all()
     with pytest.raises(ValueError, match="proxy must be"):
         proxy_loss(d_l, None, torch.zeros(b, 1, h, w))
+
+
+def test_the_occlusion_mask_leaves_out_what_the_other_view_cannot_see():
+    """A random texture shifted by 3 px, at the true maps: the left view's 3 leftmost columns (their match is out
+    of view) and the right view's 3 rightmost are masked; the masked appearance loss is the mean over the rest,
+    and the loss with the mask on is the plain loss over the visible pixels only (0 here: the true maps)."""
+    from models.losses import LossConfig, appearance_loss, stereo_loss, visible_masks
+    from models.stereo import StereoOutput
+
+    torch.manual_seed(0)
+    base = torch.rand(1, 3, 8, 35)
+    left, right = base[..., :32], base[..., 3:35]  # left(x) = base(x) = right(x - 3): disparity 3
+    d = torch.full((1, 1, 8, 32), 3.0)
+    m_l, m_r = visible_masks(d, d)
+    assert (m_l[..., :3] == 0).all() and (m_l[..., 3:] == 1).all()
+    assert (m_r[..., -3:] == 0).all() and (m_r[..., :-3] == 1).all()
+    err = torch.rand(1, 3, 8, 32)
+    want = err[..., 3:].mean()
+    assert torch.allclose(appearance_loss(err, torch.zeros_like(err), 0.0, m_l), want)
+    cfg = LossConfig.plus(occlusion_mask=True, scales=1, smooth_weight=0.0, ssim_alpha=0.0)  # L1: exact zeros
+    on = stereo_loss(left, right, StereoOutput(d, d), cfg, "match")
+    off = stereo_loss(left, right, StereoOutput(d, d), LossConfig.plus(scales=1, smooth_weight=0.0, ssim_alpha=0.0),
+                      "match")
+    assert on.l_l < 1e-6 and on.l_r < 1e-6 and off.l_l > 1e-3  # the border columns cost only without the mask
+
+
+def test_the_mask_switch_changes_no_training_key_while_off():
+    from pipeline.config import load_config
+
+    assert "occlusion_mask" not in load_config("cpu-match").key_params()["loss"]
+    on = load_config("cpu-match", sets={"loss.occlusion_mask": True}).key_params()["loss"]
+    assert on["occlusion_mask"] is True
