@@ -151,23 +151,30 @@ def test_gc_keep_latest_frees_the_older_run_and_keeps_what_the_latest_need(isola
     new_a, _, s_na = make_stage("adapt", {"ingest": ing.folder.name, "checkpoint": sha["new"]})
     new_i, _, s_ni = make_stage("infer", {"input": {"sha256": vid_sha}, "checkpoint": sha["new"]})
     old_i, _, _ = make_stage("infer", {"input": {"sha256": vid_sha}, "checkpoint": sha["old"]})
+    # another data set evaluated with the latest network only (the Middlebury clip): clip -> ingest -> score -> eval
+    clip, _, s_clip = make_stage("middlebury", files={"clip.mp4": b"clip"})
+    ing2, _, s_ing2 = make_stage("ingest", {"source": {"sha256": hashlib.sha256(b"clip").hexdigest()}})
+    score, _, s_score = make_stage("score", {"ingest": [ing2.folder.name], "checkpoint": sha["new"]})
+    ev, _, s_ev = make_stage("eval", {"rows": [score.folder.name]})
+    old_synth, _, _ = make_stage("synth", {"version": 4}, files={"v.mp4": b"older synthetic video"})
     r = run_cli("cache", "gc", "--keep-latest", "--dry-run")
     assert r.exit_code == 0, r.output
-    gone = {f"train/{old_t.folder.name}", f"adapt/{old_a.folder.name}", f"infer/{old_i.folder.name}"}
+    gone = {f"train/{old_t.folder.name}", f"adapt/{old_a.folder.name}", f"infer/{old_i.folder.name}",
+            f"synth/{old_synth.folder.name}"}
     assert {ln.split()[2] for ln in r.output.splitlines() if ln.startswith("would remove")} == gone
     assert old_t.folder.exists()  # dry run
     r = run_cli("cache", "gc", "--keep-latest")
-    assert r.exit_code == 0 and r.output.splitlines()[-1].startswith("freed ") and "in 3 entries" in r.output
+    assert r.exit_code == 0 and r.output.splitlines()[-1].startswith("freed ") and "in 4 entries" in r.output
     assert not old_t.folder.exists() and not old_a.folder.exists() and not old_i.folder.exists()
-    for sw in (s_synth, s_ing, s_ds, s_new, s_na, s_ni):  # everything the latest need: reused, no work
+    for sw in (s_synth, s_ing, s_ds, s_new, s_na, s_ni, s_clip, s_ing2, s_score, s_ev):  # reused, no work
         assert rerun(sw)[0].reused
     assert run_cli("cache", "gc").exit_code == 1  # nothing said to keep: refused
     r = run_cli("cache", "ls")
     assert r.exit_code == 0 and f"train      {new_t.folder.name}" in r.output and "[train/latest-match.json]" in r.output
-    assert r.output.splitlines()[-1].startswith("6 entries, ")
+    assert r.output.splitlines()[-1].startswith("10 entries, ")
     ing_line = next(ln for ln in r.output.splitlines() if ln.startswith(f"ingest     {ing.folder.name}"))
     assert f"dataset/{ds.folder.name}" in ing_line and f"adapt/{new_a.folder.name}" in ing_line
-    assert run_cli("cache", "du").output.splitlines()[-1].startswith("all              6 entries")
+    assert run_cli("cache", "du").output.splitlines()[-1].startswith("all             10 entries")
 
 
 def test_gc_older_than_and_hidden_folders(isolated_cache, run_cli, monkeypatch):

@@ -4,9 +4,9 @@ An entry is a done folder ``<root>/<stage>/<key>/`` (``pipeline.io.cache``: ``ma
 Entry B depends on entry A when B's manifest ``deps`` name A's key or the sha256 of one of A's recorded files
 (a checkpoint is named by its hash: the infer and adapt stages' ``checkpoint`` dep is ``best.pt``'s sha256).
 A latest pointer (``<root>/<stage>/latest*.json``) names the entry a later command takes by default; ``gc`` keeps
-those (``keep_latest``) and the ``--keep`` keys, everything they depend on, transitively, and everything built from
-kept entries only in a stage without pointers (the infer, adapt, eval and score results of the latest networks),
-with what those depend on;
+those (``keep_latest``) and the ``--keep`` keys, everything they depend on, transitively, and everything built on
+kept entries that no older run of a pointed stage went into (the infer, adapt, eval and score results of the
+latest networks), with what those depend on;
 it removes the rest (an older training run, its adaptations and results, an older synthetic set). Hidden names under
 the root (locks, temporary and work folders of running stages, the quarantine, engine markers) are never touched.
 """
@@ -151,9 +151,14 @@ def gc_plan(root: Path | None = None, *, keep_latest: bool = True, keep: Iterabl
     roots = list(keep) + (list(latest_keys(root).values()) if keep_latest else [])
     kept = needed(all_entries, roots)
     pointed = {p.split("/")[0] for p in latest_keys(root)}  # stages whose current entry a pointer says
-    while True:  # what is built from kept entries only is the latest runs' own result: kept too
-        more = [e.key for e in all_entries if e.key not in kept and e.stage not in pointed and e.depends_on
-                and e.depends_on <= kept]
+    stale = {e.key for e in all_entries if e.stage in pointed and e.key not in kept}  # older runs ...
+    while True:  # ... and everything built from them
+        more = {e.key for e in all_entries if e.key not in stale and e.depends_on & stale}
+        if not more:
+            break
+        stale |= more
+    while True:  # what is built on kept entries and on no older run is the latest runs' own result: kept too
+        more = [e.key for e in all_entries if e.key not in kept and e.key not in stale and e.depends_on & kept]
         if not more:
             break
         kept |= needed(all_entries, more)
