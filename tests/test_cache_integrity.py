@@ -13,6 +13,7 @@ import pytest
 
 from pipeline.errors import SiamdepthError, SiamdepthWarning
 from pipeline.io import cache, cache_admin, shards
+from tests.test_adapt import base_ckpt, rec  # noqa: F401 (fixtures)
 
 
 def make_stage(name: str, deps: dict | None = None, files: dict[str, bytes] | None = None, latest=None):
@@ -210,3 +211,78 @@ def test_an_ingest_declares_what_it_will_write(tmp_path):
     with stereo_io.open_recording(rec) as src:
         assert ingest.declare(rec, (64, 32), src).size_hint == 5 * 64 * 32 * 6
     json.dumps(cache.Stage("x", 1, {}, {}).manifest())  # the hint is not part of the declaration's manifest
+
+
+# ----------------------------------------------------------------------------------------------
+# the real train, adapt and score stages
+
+
+def _truncate(path: Path, size: int = 10) -> None:
+    with open(path, "r+b") as fh:
+        fh.truncate(size)
+
+
+def _warned(fn):
+    with warnings.catch_warnings(record=True) as w:
+        warnings.simplefilter("always")
+        out = fn()
+    return out, [str(x.message) for x in w if "damaged cache entry" in str(x.message)]
+
+
+def test_a_damaged_training_run_is_trained_again(tmp_path):
+    from pipeline.stages import train
+    from tests.helpers import make_pair_dataset, tiny_config
+
+    ds = make_pair_dataset(tmp_path / "data")
+    cfg = tiny_config(epochs=1, steps_per_epoch=2)
+    folder = train.main(cfg, ds, progress=False)
+    best = (folder / "best.pt").read_bytes()
+    _truncate(folder / "best.pt")
+    again, lines = _warned(lambda: train.main(cfg, ds, progress=False))
+    assert again == folder and len(lines) == 1 and "best.pt has 10 bytes" in lines[0]
+    assert (folder / "best.pt").stat().st_size == len(best)  # trained again (same seed, same size)
+
+
+def test_a_damaged_adaptation_is_adapted_again(rec, base_ckpt):
+    from pipeline.stages.adapt import AdaptConfig, adapt_recording
+
+    cfg = AdaptConfig(steps=4, eval_every=2, eval_frames=2)
+    res = adapt_recording(rec, base_ckpt, cfg, progress=False, log=lambda m: None)
+    _truncate(res.folder / "best.pt")
+    again, lines = _warned(lambda: adapt_recording(rec, base_ckpt, cfg, progress=False, log=lambda m: None))
+    assert not again.reused and len(lines) == 1 and "best.pt has 10 bytes" in lines[0]
+    assert (again.folder / "best.pt").stat().st_size > 10
+
+
+def test_a_damaged_score_entry_is_measured_again(tmp_path, run_cli):
+    """eval's rows are score entries: a damaged one is not taken into a new table, it is measured again."""
+    from tests.test_evaluate import make_recording
+
+    manifest = make_recording(tmp_path / "rec", n=4)
+    args = ("eval", "--manifest", str(manifest), "--size", "64x32")
+    assert run_cli(*args, "--methods", "SGBM", "--out", str(tmp_path / "e1")).exit_code == 0
+    score = next(p for p in (cache.cache_root() / "score").iterdir()
+                 if '"SGBM"' in (p / cache.MANIFEST).read_text())  # SGBM's row (not the ground truth's)
+    victim = max((p for p in score.iterdir() if p.name != cache.MANIFEST), key=lambda p: p.stat().st_size)
+    _truncate(victim, 1)
+    r = run_cli(*args, "--methods", "SGBM,BM", "--out", str(tmp_path / "e2"))  # a new table: SGBM's row reused?
+    assert r.exit_code == 0, r.output
+    assert "damaged cache entry" in r.output and f"{victim.name} has 1 bytes" in r.output
+    assert (score / victim.name).stat().st_size > 1  # measured again
+
+
+def test_an_infer_with_raw_maps_checks_the_disk_first(tmp_path, monkeypatch):
+    from pipeline.checkpoint import LoadedModel
+    from pipeline.io import infer_outputs
+    from pipeline.io.manifest import Recording
+    from pipeline.stages import infer
+    from tests.test_infer import NET, ShiftStub, write_calib, write_clip
+
+    assert infer_outputs.size_estimate(100, (64, 32), True, 0, True) == 100 * 2048 * 6 // 20 + 100 * 2048 * 8
+    monkeypatch.setattr(cache, "free_bytes", lambda p: cache.FREE_MARGIN)  # nothing free beyond the margin
+    rec = Recording(id="c", layout="side-by-side", video=write_clip(tmp_path / "c.mkv", frames=4),
+                    calibration=write_calib(tmp_path / "c.yaml"), split="test")
+    lm = LoadedModel(ShiftStub(4.0), {"model": {"arch": "stub", "max_disp": 0.3}, "size": list(NET)}, None, "s4")
+    with pytest.raises(SiamdepthError, match="not enough disk space for infer"):
+        infer.infer_recording(rec, lm, out=tmp_path / "o", device="cpu", progress=False, save_raw=True)
+    assert not (tmp_path / "o").exists() and not list((cache.cache_root() / "infer").glob(".*tmp*"))

@@ -4,6 +4,7 @@ width-0.125 network."""
 from __future__ import annotations
 
 import csv
+import json
 import logging
 import os
 import sys
@@ -278,3 +279,18 @@ def test_infer_a_whole_manifest_with_adapt_locally(data, tmp_path, run_cli):
         assert base["sha256"] == load_model(data["ckpt"]).sha256 and base["recording"] == rec
         assert base["adapt"]["steps"] == 2
         assert json.loads((Path(s["checkpoint"]["path"]).parent / "config.json").read_text())["threads"] == CPU_THREADS
+
+
+@pytest.mark.slow
+def test_a_damaged_entry_is_rebuilt_by_a_ray_worker_too(data, tmp_path, run_cli, ray_cluster):
+    """The quarantine runs where the stage runs: a worker finds good1's entry damaged, moves it aside and infers
+    it again; good2's is reused."""
+    cache_dir = tmp_path / "c"
+    args = ("--cache-dir", str(cache_dir), *infer_args(data, tmp_path / "ray", "--engine", "ray"))
+    assert table(run_cli(*args).stdout) == {"good1": "done", "broken": "failed", "good2": "done"}
+    good1 = json.loads((tmp_path / "ray" / "good1" / "summary.json").read_text())["key"]
+    (cache_dir / "infer" / good1 / "ssim.csv").write_text("frame\n")
+    r = run_cli(*args)
+    assert table(r.stdout) == {"good1": "done", "broken": "failed", "good2": "reused"}, r.output
+    (moved,) = (cache_dir / ".quarantine" / "infer").iterdir()
+    assert moved.name.startswith(f"{good1}-") and (moved / "ssim.csv").read_text() == "frame\n"

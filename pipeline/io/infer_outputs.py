@@ -78,6 +78,15 @@ RAW_CHUNK = 128  # frames per raw npz chunk
 COLOUR_MARGIN = 0.5  # the first frame's 1..99th percentile span, widened by this fraction on each side
 
 
+def size_estimate(frames: int, size: tuple[int, int], save_raw: bool, save_frames: int, calibrated: bool) -> int:
+    """Bytes an infer entry of ``frames`` frames at the network ``size`` writes, about (the disk-space check):
+    the video (~1/20 of its raw RGB), the raw maps (two float16 maps, float32 depth) and the per-frame files."""
+    px = size[0] * size[1]
+    n_frames = frames if save_frames < 0 else min(save_frames, frames)
+    return (frames * 2 * px * 3 // 20 + (frames * px * (4 + (4 if calibrated else 0)) if save_raw else 0)
+            + n_frames * px * (3 + (4 if calibrated else 0)))
+
+
 def depth_mm(disp_net: np.ndarray, disp_scale: float, focal_baseline: float) -> np.ndarray:
     """Depth (mm) of network-size disparities: ``f B / (d * disp_scale)``; inf where d <= 0."""
     d = np.asarray(disp_net, np.float32) * np.float32(disp_scale)

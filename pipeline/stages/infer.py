@@ -223,7 +223,8 @@ def declare(rec: Recording, source, lm: LoadedModel, st: infer_stream.StreamSett
     if st.save_frames:  # only then: the keys of runs without per-frame files stay as they were
         params["save_frames"] = "all" if st.save_frames < 0 else int(st.save_frames)
     outs = infer_outputs.OUTPUT_FILES + ((infer_outputs.RAW_DIR,) if st.save_raw else ())
-    return cache.Stage(STAGE, VERSION, params, deps, outs)
+    return cache.Stage(STAGE, VERSION, params, deps, outs, size_hint=infer_outputs.size_estimate(
+        max(int(source.num_frames or 0), 0), st.size, st.save_raw, st.save_frames, st.focal_baseline is not None))
 
 
 def _summary_head(stage: cache.Stage, rec: Recording, source, rect, lm: LoadedModel,
