@@ -259,3 +259,24 @@ def test_report_renders_in_a_real_browser(data, tmp_path, run_cli):
     dom = subprocess.run([*flags, "--dump-dom", index.resolve().as_uri()], capture_output=True, text=True,
                          timeout=120, check=True).stdout
     assert 'href="r/report.html"' in dom and "failed" in dom and (tmp_path / "r" / "report.html").is_file()
+
+
+def test_the_same_video_under_another_id_is_not_inferred_again(data, tmp_path, run_cli, monkeypatch):
+    """Two manifest ids for one video: the second reuses the first's maps, video and CSV (no stream runs), and gets
+    its own summary, ssim.png and report naming it."""
+    m = tmp_path / "m.toml"
+    m.write_text("".join(f'[[recording]]\nid = "{i}"\nlayout = "side-by-side"\nvideo = "{data["clip"]}"\n'
+                         f'calibration = "{data["calib"]}"\nsplit = "test"\n' for i in ("first", "again")))
+    base = ("--manifest", str(m), "--method", "SGBM", "--size", f"{NET[0]}x{NET[1]}", "--save-raw")
+    assert run_cli("infer", "first", *base, "--out", str(tmp_path / "first")).exit_code == 0
+    monkeypatch.setattr(infer_stream, "stream", lambda *a, **k: pytest.fail("inferred again"))
+    r = run_cli("infer", "again", *base, "--out", str(tmp_path / "again"))
+    assert r.exit_code == 0, r.output
+    a, b = tmp_path / "first", tmp_path / "again"
+    for name in ("ssim.csv", "disparity.mp4", "preview.png", "disparity_raw/chunk_00000.npz"):
+        assert (a / name).read_bytes() == (b / name).read_bytes(), name
+    sa, sb = (json.loads((d / "summary.json").read_text()) for d in (a, b))
+    assert sb["recording"] == "again" and sa["recording"] == "first" and sb["key"] != sa["key"]
+    assert sb["table2"] == sa["table2"] and sb["params"]["recording"] == "again"
+    assert "again: depth by SGBM" in (b / "report.html").read_text()
+    assert (a / "ssim.png").read_bytes() != (b / "ssim.png").read_bytes()  # titled by its own id

@@ -352,21 +352,35 @@ def _write_raw_index(folder: Path, summary: dict, res) -> None:
     cache.write_json_atomic(folder / RAW_DIR / "index.json", index)
 
 
-def write_plots(folder: Path, name: str, res, summary: dict) -> None:
-    """``ssim.png`` and ``preview.png`` of a stream (``res``: a ``StreamResult``)."""
-    from pipeline.plots import plot_ssim_over_time, save_preview_grid
+def plot_ssim(folder: Path, name: str, values: dict) -> None:
+    """``ssim.png`` from the per-frame columns ``values`` (``time_s``, ``ssim_left``, ``ssim_right``, ``ssim_mean``)."""
+    from pipeline.plots import plot_ssim_over_time
 
-    v = res.values
-    plot_ssim_over_time(folder / SSIM_PNG, v["time_s"],
-                        {"left": v["ssim_left"], "right": v["ssim_right"], "mean": v["ssim_mean"]},
+    plot_ssim_over_time(folder / SSIM_PNG, values["time_s"],
+                        {"left": values["ssim_left"], "right": values["ssim_right"], "mean": values["ssim_mean"]},
                         title=f"{name}: SSIM of reconstructions (I_l vs I_l*, I_r vs I_r*)")
+
+
+def read_columns(folder: Path) -> dict[str, np.ndarray]:
+    """The columns of ``folder/ssim.csv`` as float arrays."""
+    with open(Path(folder) / CSV_NAME, newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    return {c: np.array([float(r[c]) for r in rows]) for c in (rows[0].keys() if rows else CSV_COLUMNS)}
+
+
+def write_plots(folder: Path, name: str, res, summary: dict) -> None:
+    """``ssim.png`` and ``preview.png`` of a stream (``res``: a ``StreamResult``); the preview does not name the
+    recording (the same video under another id shares it: ``pipeline.stages.infer``)."""
+    from pipeline.plots import save_preview_grid
+
+    plot_ssim(folder, name, res.values)
     rows = [imgs for _, imgs in res.previews] or [[np.zeros((32, 32, 3), np.uint8)]]
     scale = summary["disp_scale_to_input_px"]  # the bar in the CSV's and summary's unit
     vmin, vmax = res.colour
     save_preview_grid(folder / PREVIEW_PNG, rows,
                       ["rectified left I_l", "left disparity D_l", "reconstruction I_l*", "|I_l - I_l*| x4"],
                       row_titles=[f"frame {f}" for f, _ in res.previews],
-                      title=f"{name} (SSIM mean {summary['table2']['mean_ssim']:.3f})",
+                      title=f"SSIM mean {summary['table2']['mean_ssim']:.3f}",
                       colorbar=(vmin * scale, vmax * scale, "disparity (input px), bright = near"))
 
 

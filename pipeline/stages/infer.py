@@ -16,6 +16,8 @@ folder and writes the files ``pipeline.io.infer_outputs`` documents; the finishe
 <recording> = manifest id or the video's stem): a folder holding anything but an infer output of ours is
 refused and left untouched; our own earlier output is replaced atomically (``cache.export_folder``). An
 identical rerun computes nothing: it reuses the entry and exports only when ``--out`` does not hold it already.
+The same video and settings under another recording id (``content_key``: the key without the name) are not
+inferred again: the new entry links the first one's files and makes only the named ones again (``from_twin``).
 
 Which checkpoint: ``--checkpoint``, else the train stage's pointer ``latest-match`` (else ``latest-siamese``, else
 ``latest-basic``), never a run whose manifest says it collapsed to a constant map; ``--method SGBM|ELAS|BM``: a
@@ -32,6 +34,7 @@ from __future__ import annotations
 
 import itertools
 import json
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -320,7 +323,16 @@ def infer_recording(rec: Recording, lm: LoadedModel, *, out: Path | None = None,
         elif not overwrite:
             infer_outputs.check_same_result(out, stage.key)
 
+        content = content_key(stage)
+        twin = cache.read_latest(STAGE, f".content-{content}")
+
         def work(folder: Path, manifest: dict) -> None:
+            manifest["content_key"] = content
+            if twin is not None and twin.name != stage.key:  # the same video and settings under another id
+                summary = from_twin(twin, folder, _summary_head(stage, rec, source, rect, lm, st))
+                manifest.update(recording=rec.id, frames=summary["frames"], table2=summary["table2"],
+                                copied_from=twin.name)
+                return
             res = infer_stream.stream(source, rect, lm, folder, st, progress=progress, desc=rec.id, clock=clock)
             stereo_io.refuse_damage(res.damage, max_damaged, rec.video)
             summary = infer_outputs.write_summary(folder, _summary_head(stage, rec, source, rect, lm, st), res,
@@ -329,7 +341,7 @@ def infer_recording(rec: Recording, lm: LoadedModel, *, out: Path | None = None,
             report.write_report(folder, summary)
             manifest.update(recording=rec.id, frames=summary["frames"], table2=summary["table2"])
 
-        result = cache.run_stage(stage, work)
+        result = cache.run_stage(stage, work, latest=f".content-{content}")
     finally:
         source.close()
     summary = json.loads((result.folder / infer_outputs.SUMMARY).read_text())
@@ -339,6 +351,41 @@ def infer_recording(rec: Recording, lm: LoadedModel, *, out: Path | None = None,
                            max_damaged, rec.video)
     exported = export(result.folder, out, stage.key)
     return InferResult(rec.id, out, "reused" if result.reused else "done", summary, result.folder, exported)
+
+
+def content_key(stage: cache.Stage) -> str:
+    """The key of ``stage`` without the recording's name: equal for the same input, checkpoint and settings
+    under two recording ids (the name only titles the summary and plots)."""
+    params = {k: v for k, v in stage.params.items() if k != "recording"}
+    return cache.stage_key(stage.name, stage.version, params, stage.deps)
+
+
+#: the files of a content twin that name the recording, made again; the others are linked from it
+NAMED_FILES = (infer_outputs.SUMMARY, infer_outputs.SSIM_PNG, infer_outputs.REPORT_HTML)
+
+
+def from_twin(twin: Path, folder: Path, head: dict) -> dict:
+    """Fill ``folder`` from the entry ``twin`` of the same content under another recording id: its files
+    hardlinked (copied where the file system cannot), ``summary.json`` with this run's ``head`` over the twin's
+    figures, ``ssim.png`` and ``report.html`` made again with this name. Returns the summary."""
+    import os
+    import shutil
+
+    for p in sorted(twin.rglob("*")):
+        rel = p.relative_to(twin)
+        if p.is_dir() or rel.as_posix() in (*NAMED_FILES, cache.MANIFEST):
+            continue
+        (folder / rel).parent.mkdir(parents=True, exist_ok=True)
+        try:
+            os.link(p, folder / rel)
+        except OSError:
+            shutil.copy2(p, folder / rel)
+    summary = {**json.loads((twin / infer_outputs.SUMMARY).read_text()), **head}
+    summary["created"] = time.strftime("%Y-%m-%dT%H:%M:%S")
+    cache.write_json_atomic(folder / infer_outputs.SUMMARY, summary)
+    infer_outputs.plot_ssim(folder, head["recording"], infer_outputs.read_columns(folder))
+    report.write_report(folder, summary)
+    return summary
 
 
 def export(src: Path, out: Path, key: str) -> bool:
