@@ -108,31 +108,42 @@ def test_train_refuses_a_damaged_dataset_in_one_line(isolated_cache):
             shards.read_dataset(res.folder)
 
 
-def test_real_ingest_and_infer_entries_are_rebuilt_when_damaged(tmp_path, isolated_cache):
-    """The real stages: a truncated frames.npy of an ingest entry and a truncated ssim.csv of an infer entry."""
+REAL_DAMAGE = {  # damage of a file f of a real entry -> the problem the warning names (f's name first)
+    "truncated": (lambda f: f.write_bytes(f.read_bytes()[:7]), "has 7 bytes"),
+    "deleted": (lambda f: f.unlink(), "is missing"),
+    "other content": (lambda f: f.write_bytes(f.read_bytes() + b"tail"), "bytes,"),
+    "manifest truncated": (lambda f: (f.parent / cache.MANIFEST).write_text("{"), "unreadable (truncated?)"),
+}
+
+
+@pytest.mark.parametrize("kind", list(REAL_DAMAGE))
+def test_real_ingest_and_infer_entries_are_rebuilt_when_damaged(kind, tmp_path, isolated_cache):
+    """The real stages, each damage kind: ingest's frames.npy and infer's ssim.csv; rebuilt, one warning, the
+    same result as before."""
     from pipeline.checkpoint import LoadedModel
     from pipeline.io.manifest import Recording
     from pipeline.stages import infer, ingest
     from tests.test_infer import NET, ShiftStub, write_calib, write_clip
 
+    damage, problem = REAL_DAMAGE[kind]
     clip, calib = write_clip(tmp_path / "c.mkv", frames=6), write_calib(tmp_path / "c.yaml")
     rec = Recording(id="c", layout="side-by-side", video=clip, calibration=calib, split="test")
     folder = ingest.ingest_recording(rec, NET, progress=False)
     frames = np.load(folder / "frames.npy").copy()
-    with open(folder / "frames.npy", "r+b") as fh:
-        fh.truncate(1000)
-    with pytest.warns(SiamdepthWarning, match=r"frames.npy has 1000 bytes"):
-        again = ingest.ingest_recording(rec, NET, progress=False)
+    damage(folder / "frames.npy")
+    again, lines = _warned(lambda: ingest.ingest_recording(rec, NET, progress=False))
+    assert len(lines) == 1 and problem in lines[0], lines
     np.testing.assert_array_equal(np.load(again / "frames.npy"), frames)
 
     lm = LoadedModel(ShiftStub(4.0), {"model": {"arch": "stub", "max_disp": 0.3}, "size": list(NET)}, None, "s4")
     kw = dict(out=tmp_path / "out", device="cpu", precision="fp32", progress=False, refine=False)
     first = infer.infer_recording(rec, lm, **kw)
-    (first.cache_folder / "ssim.csv").write_text("frame\n")
-    with pytest.warns(SiamdepthWarning, match="ssim.csv has 6 bytes"):
-        second = infer.infer_recording(rec, lm, **kw)
-    assert second.status == "done" and (second.cache_folder / "ssim.csv").read_bytes() == \
-        (tmp_path / "out" / "ssim.csv").read_bytes()
+    csv_before = (first.cache_folder / "ssim.csv").read_bytes()
+    damage(first.cache_folder / "ssim.csv")
+    second, lines = _warned(lambda: infer.infer_recording(rec, lm, **kw))
+    assert len(lines) == 1 and problem in lines[0], lines
+    assert second.status == "done" and (second.cache_folder / "ssim.csv").read_bytes() == csv_before
+    assert (tmp_path / "out" / "ssim.csv").read_bytes() == csv_before
 
 
 def test_gc_keep_latest_frees_the_older_run_and_keeps_what_the_latest_need(isolated_cache, run_cli):
