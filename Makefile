@@ -135,9 +135,9 @@ test-fast: $(STAMP)
 lint: $(STAMP)
 	$(BIN)/ruff check pipeline models tests
 
-# the cache root the CLI uses: $SIAMDEPTH_CACHE when set, else ./cache
-CACHE_ROOT = $(or $(SIAMDEPTH_CACHE),cache)
+# ./cache only: a $SIAMDEPTH_CACHE elsewhere (a shared one?) is named and left to its owner
 clean:
-	@echo "make clean: removing $(CACHE_ROOT) (trained networks, datasets, every cached stage) and ./outputs; data/ stays"
-	rm -rf "$(CACHE_ROOT)" outputs .pytest_cache .ruff_cache
+	@echo "make clean: removing ./cache (trained networks, datasets, every cached stage) and ./outputs; data/ stays"
+	$(if $(SIAMDEPTH_CACHE),@echo "make clean: SIAMDEPTH_CACHE=$(SIAMDEPTH_CACHE) is not removed (siamdepth cache gc prunes it)")
+	rm -rf cache outputs .pytest_cache .ruff_cache
 	find . -name __pycache__ -type d -prune -exec rm -rf {} +

@@ -76,9 +76,10 @@ def verify(stage: str | None, fix: bool) -> None:
 
 
 @cache_group.command("gc")
-@click.option("--keep-latest", is_flag=True,
+@click.option("--keep-latest/--no-keep-latest", default=True, show_default=True,
               help="Keep what the latest pointers name (the networks, dataset ... later commands take by default), "
-                   "what they depend on and what was built from kept entries only.")
+                   "what they depend on and what was built on them alone (their infer, adapt, eval results). "
+                   "Other training runs, e.g. eval --seeds' ones, go unless kept with --keep.")
 @click.option("--keep", "keep", multiple=True, metavar="KEY", help="Also keep this entry and what it depends on "
                                                                     "(repeatable).")
 @click.option("--older-than", "older_than", type=click.FloatRange(min=0), default=None, metavar="DAYS",
@@ -86,12 +87,16 @@ def verify(stage: str | None, fix: bool) -> None:
 @click.option("--dry-run", is_flag=True, help="Print what would go, remove nothing.")
 def gc(keep_latest: bool, keep: tuple[str, ...], older_than: float | None, dry_run: bool) -> None:
     """Remove the entries nothing kept needs, printing each and the space freed. Never touches data/, outputs/,
-    or a running stage's lock, temporary or work folder."""
+    or a running stage's lock, temporary or work folder; run it while no other siamdepth command runs."""
     from pipeline.io import cache_admin as ca
 
     if not keep_latest and not keep and older_than is None:
-        raise SiamdepthError("gc removes every entry that nothing kept needs: say what to keep (--keep-latest, "
-                             "--keep KEY) or how old an entry must be (--older-than DAYS)")
+        raise SiamdepthError("--no-keep-latest without --keep KEY or --older-than DAYS would remove every entry; "
+                             "say what to keep or how old an entry must be")
+    known = {e.key for e in ca.entries()}
+    unknown = [k for k in keep if k not in known]
+    if unknown:
+        raise SiamdepthError(f"--keep {unknown[0]}: no such cache entry (siamdepth cache ls lists them)")
     plan = ca.gc_plan(keep_latest=keep_latest, keep=keep, older_than_days=older_than)
     for e in plan:
         click.echo(f"{'would remove' if dry_run else 'removed'} {e.stage}/{e.key} ({ca.human(e.size)})")

@@ -3,8 +3,8 @@
 Geometry (``pipeline.io.calib.Rectification``): in the rectified left camera a pixel ``(x, y)`` of the INPUT
 resolution with disparity ``d`` (input pixels) is the point ``Z = f B / d``, ``X = (x - cx) Z / f``,
 ``Y = (y - cy) Z / f`` (OpenCV's ``Q`` matrix: ``cv2.reprojectImageTo3D``). A map at a smaller network size is
-read at the input pixel of each network pixel's centre (``x_in = (x + 0.5) s - 0.5``, ``s = W_in / w``) with its
-disparity in input pixels (``d s``).
+read at the input pixel of each network pixel's centre (``x_in = (x + 0.5) s_x - 0.5``, ``s_x = W_in / w``, and
+``y_in`` likewise with ``s_y = H_in / h``) with its disparity in input pixels (``d s_x``).
 """
 from __future__ import annotations
 
@@ -25,7 +25,7 @@ def to_points(disparity: np.ndarray, image: np.ndarray, rectification, *, input_
         image: (h, w, 3) uint8 RGB of the same size (the rectified left view at that size).
         rectification: a ``Rectification`` of the INPUT resolution (its ``Q`` and width), or its (4, 4) ``Q``.
         input_width: the rectified input width (default: the rectification's, else ``w``: a map at the input
-            resolution).
+            resolution); the height scale is the rectification's ``H_in / h`` (a bare ``Q``: the width's).
         valid: (h, w) bool, the pixels to keep (e.g. confident ones); disparities <= ``MIN_DISPARITY`` are dropped.
     Returns:
         ``xyz`` (N, 3) float32 in mm in the rectified left camera, ``rgb`` (N, 3) uint8.
@@ -38,8 +38,9 @@ def to_points(disparity: np.ndarray, image: np.ndarray, rectification, *, input_
     if input_width is None and hasattr(rectification, "image_size"):
         input_width = rectification.image_size[0]
     s = (input_width or w) / w
+    s_y = rectification.image_size[1] / h if hasattr(rectification, "image_size") else s
     ys, xs = np.mgrid[0:h, 0:w].astype(np.float64)
-    xin, yin, din = (xs + 0.5) * s - 0.5, (ys + 0.5) * s - 0.5, d * s
+    xin, yin, din = (xs + 0.5) * s - 0.5, (ys + 0.5) * s_y - 0.5, d * s
     hom = np.stack([xin, yin, din, np.ones_like(din)], -1) @ np.asarray(Q, np.float64).T  # (h, w, 4)
     keep = np.isfinite(din) & (din > MIN_DISPARITY)
     if valid is not None:

@@ -180,7 +180,11 @@ def test_gc_keep_latest_frees_the_older_run_and_keeps_what_the_latest_need(isola
     assert not old_t.folder.exists() and not old_a.folder.exists() and not old_i.folder.exists()
     for sw in (s_synth, s_ing, s_ds, s_new, s_na, s_ni, s_clip, s_ing2, s_score, s_ev):  # reused, no work
         assert rerun(sw)[0].reused
-    assert run_cli("cache", "gc").exit_code == 1  # nothing said to keep: refused
+    assert run_cli("cache", "gc", "--no-keep-latest").exit_code == 1  # nothing said to keep: refused
+    r = run_cli("cache", "gc", "--keep", "0123456789abcdef0123")
+    assert r.exit_code == 1 and "--keep 0123456789abcdef0123: no such cache entry" in r.output
+    r = run_cli("cache", "gc", "--older-than", "0")  # the latest pointers stay kept by default
+    assert r.exit_code == 0 and "in 0 entries" in r.output and new_t.folder.exists()
     r = run_cli("cache", "ls")
     assert r.exit_code == 0 and f"train      {new_t.folder.name}" in r.output and "[train/latest-match.json]" in r.output
     assert r.output.splitlines()[-1].startswith("10 entries, ")
@@ -297,3 +301,15 @@ def test_an_infer_with_raw_maps_checks_the_disk_first(tmp_path, monkeypatch):
     with pytest.raises(SiamdepthError, match="not enough disk space for infer"):
         infer.infer_recording(rec, lm, out=tmp_path / "o", device="cpu", progress=False, save_raw=True)
     assert not (tmp_path / "o").exists() and not list((cache.cache_root() / "infer").glob(".*tmp*"))
+
+
+def test_a_damaged_folder_outside_the_cache_is_never_moved(tmp_path):
+    res, _, _ = make_stage("dataset")
+    mine = tmp_path / "my-dataset"
+    import shutil
+
+    shutil.copytree(res.folder, mine)
+    (mine / "a.bin").write_bytes(b"short")
+    with pytest.warns(SiamdepthWarning, match="damaged .*a.bin has 5 bytes.*not used"):
+        assert not cache.usable(mine)
+    assert mine.is_dir() and not (tmp_path / ".quarantine").exists()

@@ -280,3 +280,31 @@ def test_the_same_video_under_another_id_is_not_inferred_again(data, tmp_path, r
     assert sb["table2"] == sa["table2"] and sb["params"]["recording"] == "again"
     assert "again: depth by SGBM" in (b / "report.html").read_text()
     assert (a / "ssim.png").read_bytes() != (b / "ssim.png").read_bytes()  # titled by its own id
+
+
+def test_saved_frames_without_a_known_total():
+    assert 10**6 in infer_stream.saved_frames(0, -1) and 0 in infer_stream.saved_frames(300, -1)
+    assert infer_stream.saved_frames(0, 3) == {0, 1, 2} and infer_stream.saved_frames(10, 2) == {0, 9}
+    assert infer_stream.saved_frames(10, 0) is None
+
+
+def test_a_twin_with_other_content_of_the_same_size_is_not_shared(data, tmp_path, run_cli):
+    """The twin is re-hashed before its files are linked: a one-byte change sends it to the quarantine and the
+    second id is inferred afresh (the right bytes, not the damaged ones)."""
+    from pipeline.io import cache
+
+    m = tmp_path / "m.toml"
+    m.write_text("".join(f'[[recording]]\nid = "{i}"\nlayout = "side-by-side"\nvideo = "{data["clip"]}"\n'
+                         f'calibration = "{data["calib"]}"\nsplit = "test"\n' for i in ("first", "again")))
+    base = ("--manifest", str(m), "--method", "SGBM", "--size", f"{NET[0]}x{NET[1]}")
+    assert run_cli("infer", "first", *base, "--out", str(tmp_path / "first")).exit_code == 0
+    good = (tmp_path / "first" / "ssim.csv").read_bytes()
+    key = json.loads((tmp_path / "first" / "summary.json").read_text())["key"]
+    twin_csv = cache.cache_root() / "infer" / key / "ssim.csv"
+    bad = bytearray(good)
+    bad[-3] = ord("1") if bad[-3] != ord("1") else ord("2")
+    twin_csv.write_bytes(bytes(bad))
+    r = run_cli("infer", "again", *base, "--out", str(tmp_path / "again"))
+    assert r.exit_code == 0 and "differs from its recorded sha256" in r.output, r.output
+    assert (tmp_path / "again" / "ssim.csv").read_bytes() == good
+    assert not (cache.cache_root() / "infer" / key).exists()  # quarantined

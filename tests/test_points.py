@@ -87,3 +87,14 @@ def test_export_ply_of_an_infer_output(tmp_path, run_cli):
     assert r.exit_code == 1 and r.output.strip().endswith("no frame 9 in this output's raw maps")
     r = run_cli("export-ply", str(tmp_path), "--frames", "0")
     assert r.exit_code == 1 and "not an infer output folder" in r.output
+
+
+def test_a_map_squashed_to_another_aspect_keeps_each_axis_scale():
+    """A 128x64 input's map at 64x48 (x scale 2, y scale 4/3): Y is read at the input row of each map row."""
+    rect = rectification()
+    d = np.full((48, 64), 5.0, np.float32)
+    xyz, _ = to_points(d, np.zeros((48, 64, 3), np.uint8), rect)
+    f, z = rect.focal_px, rect.focal_px * rect.baseline_mm / 10.0
+    cy = -rect.Q[1, 3]
+    assert xyz[:, 1].max() == pytest.approx(((47 + 0.5) * 64 / 48 - 0.5 - cy) * z / f, rel=1e-5)
+    assert xyz[:, 1].min() == pytest.approx(((0 + 0.5) * 64 / 48 - 0.5 - cy) * z / f, rel=1e-5)

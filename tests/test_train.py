@@ -164,17 +164,19 @@ def test_make_train_knobs():
     assert "--epochs" not in line and "--set" not in line and "--width" not in line, line
 
 
-def test_make_clean_removes_the_cache_root_the_cli_uses(monkeypatch):
+def test_make_clean_names_a_cache_root_it_leaves(monkeypatch):
+    """make clean removes ./cache; a $SIAMDEPTH_CACHE elsewhere (perhaps shared) is named, not removed."""
     import subprocess
     from pathlib import Path
 
     root = Path(__file__).resolve().parents[1]
     monkeypatch.setenv("SIAMDEPTH_CACHE", "/elsewhere/cache")
     r = subprocess.run(["make", "-n", "-C", str(root), "clean"], capture_output=True, text=True, timeout=60)
-    assert 'rm -rf "/elsewhere/cache" outputs' in r.stdout and "removing /elsewhere/cache" in r.stdout, r.stdout
+    assert "SIAMDEPTH_CACHE=/elsewhere/cache is not removed" in r.stdout and "rm -rf cache outputs" in r.stdout
+    assert "rm -rf /elsewhere" not in r.stdout and 'rm -rf "/elsewhere' not in r.stdout
     monkeypatch.delenv("SIAMDEPTH_CACHE")
     r = subprocess.run(["make", "-n", "-C", str(root), "clean"], capture_output=True, text=True, timeout=60)
-    assert 'rm -rf "cache" outputs' in r.stdout, r.stdout
+    assert "rm -rf cache outputs" in r.stdout and "is not removed" not in r.stdout, r.stdout
 
 
 def test_partial_config_files_fill_from_their_base(tmp_path):

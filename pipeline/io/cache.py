@@ -173,13 +173,17 @@ def quarantine(folder: Path, problem: str) -> Path | None:
 
 def usable(folder: Path) -> bool:
     """Whether ``folder`` is a done entry that passes the cheap check (``entry_problem``); a damaged one is
-    quarantined (``quarantine``) and is not usable."""
+    quarantined (``quarantine``) when it lies in the cache root, else only warned about (a folder the user
+    named is never moved), and is not usable."""
     if not is_done(folder):
         return False
     problem = entry_problem(folder)
     if problem is None:
         return True
-    quarantine(folder, problem)
+    if Path(folder).resolve().is_relative_to(cache_root().resolve()):
+        quarantine(folder, problem)
+    else:
+        warn(f"damaged ({problem}): not used", folder)
     return False
 
 

@@ -154,7 +154,7 @@ class OutputWriter:
 
     def __init__(self, folder: Path, *, fps: float, frame_offset: int, columns: tuple[str, ...],
                  colour_limit: tuple[float, float] | None, preview_at: list[int], save_raw: bool,
-                 disp_scale: float, focal_baseline: float | None, frames_at: set[int] | None = None):
+                 disp_scale: float, focal_baseline: float | None, frames_at=None):
         from pipeline.io.video import VideoWriter
 
         self.folder = folder
@@ -417,7 +417,8 @@ def owned(p: Path) -> bool:
                                                    (q.name.startswith("chunk_") and q.suffix == ".npz"))
                                   for q in p.iterdir())
     if p.name in FRAME_FILE_SUFFIX:  # --save-frames folders, export-ply's points/: NNNNNN.<suffix> files only
-        return p.is_dir() and all(q.is_file() and q.stem.isdigit() and q.suffix == FRAME_FILE_SUFFIX[p.name]
+        return p.is_dir() and all(q.is_file() and ((q.stem.isdigit() and q.suffix == FRAME_FILE_SUFFIX[p.name])
+                                                   or (q.name.startswith(".") and q.suffix == ".tmp"))
                                   for q in p.iterdir())
     return p.name in OUTPUT_FILES and not p.is_dir()
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 import base64
 import html
 from pathlib import Path
+from urllib.parse import quote
 
 from pipeline.io import cache
 
@@ -94,7 +95,8 @@ def recording_report(folder: Path, summary: dict) -> str:
         parts.append(f'<h2>disparity video (rectified left | disparity)</h2><video controls muted src="{src}"></video>')
     files = sorted(p.relative_to(folder).as_posix() for p in folder.rglob("*")
                    if p.is_file() and p.name != REPORT and not p.name.startswith("."))
-    parts.append("<h2>files</h2><ul>" + "".join(f'<li><a href="{e(f)}">{e(f)}</a></li>' for f in files) + "</ul>")
+    parts.append("<h2>files</h2><ul>" + "".join(f'<li><a href="{e(quote(f))}">{e(f)}</a></li>' for f in files)
+                 + "</ul>")
     return _page(f"siamdepth: {s.get('recording', folder.name)}", "\n".join(parts))
 
 
@@ -114,8 +116,8 @@ def bulk_index(root: Path, rows: list) -> str:
     for r in rows:
         link = "—"
         if r.out is not None and (Path(r.out) / REPORT).is_file():
-            href = Path(r.out).resolve().relative_to(Path(root).resolve()).as_posix() \
-                if Path(r.out).resolve().is_relative_to(Path(root).resolve()) else Path(r.out).resolve().as_uri()
+            where, top = Path(r.out).resolve(), Path(root).resolve()
+            href = quote(where.relative_to(top).as_posix()) if where.is_relative_to(top) else where.as_uri()
             link = f'<a href="{e(href)}/{REPORT}">{REPORT}</a>'
         status = e(r.status) + (f': <span class="failed">{e(r.error or "")}</span>' if r.status == "failed" else "")
         body.append(f"<tr><td>{e(r.name)}</td><td>{status}</td><td>{_fmt(r.frames)}</td><td>{_fmt(r.ssim)}</td>"

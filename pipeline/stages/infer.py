@@ -328,7 +328,9 @@ def infer_recording(rec: Recording, lm: LoadedModel, *, out: Path | None = None,
 
         def work(folder: Path, manifest: dict) -> None:
             manifest["content_key"] = content
-            if twin is not None and twin.name != stage.key:  # the same video and settings under another id
+            if twin is not None and twin.name != stage.key and (problem := cache.entry_problem(twin, full=True)):
+                cache.quarantine(twin, problem)  # its files are hashed before they are shared: never a bad copy
+            elif twin is not None and twin.name != stage.key:  # the same video and settings under another id
                 summary = from_twin(twin, folder, _summary_head(stage, rec, source, rect, lm, st))
                 manifest.update(recording=rec.id, frames=summary["frames"], table2=summary["table2"],
                                 copied_from=twin.name)

@@ -232,11 +232,21 @@ def preview_frames(total: int, n: int = PREVIEW_FRAMES) -> list[int]:
     return sorted({int(round(x)) for x in np.linspace(0, max(total - 1, 0), n)}) if total else [0]
 
 
-def saved_frames(total: int, save_frames: int) -> set[int] | None:
-    """Output indices whose per-frame files are written (``StreamSettings.save_frames``); None: none."""
+class _Every:
+    """Contains every output index (``--save-frames all``, whatever the frame count turns out to be)."""
+
+    def __contains__(self, k) -> bool:
+        return True
+
+
+def saved_frames(total: int, save_frames: int):
+    """Output indices whose per-frame files are written (``StreamSettings.save_frames``): None for none, every
+    index for ``-1``, ``N`` evenly spaced over ``total`` (the first ``N`` when the total is not known)."""
     if save_frames == 0:
         return None
-    return set(range(total)) if save_frames < 0 else set(preview_frames(total, save_frames))
+    if save_frames < 0:
+        return _Every()
+    return set(preview_frames(total, save_frames)) if total else set(range(save_frames))
 
 
 def _writer(source, lm, folder: Path, st: StreamSettings, preview_at: list[int]) -> OutputWriter:
