@@ -1,35 +1,26 @@
 """Sub-pixel refinement of disparity maps by their own image pair: OpenCV's variational refinement.
 
-A network's map is smooth and, after adaptation, within about a pixel of the truth almost everywhere, but it is
-not matched pixel by pixel: on the clean test recording the adapted network's error away from edges and
-occlusions is about twice SGBM's (docs/experiments.md, "Variational refinement"). ``cv2.VariationalRefinement``
-(the refinement stage of OpenCV's DIS optical flow: brightness and gradient constancy with a smoothness term,
-fixed-point iterations of the Euler-Lagrange equations linearised around the flow it starts from, each solved
-by SOR) is started from the network's map and moves it towards the images' photometric optimum nearby; it
-cannot find a match far from where it starts, so the network's map decides which surface a pixel belongs to.
-One call linearises once and goes only part of the way (from a uniform 0.5 px offset of a band-limited texture
-it ends 0.37 px off after 10 iterations, 0.22 px after 100), so the solver is called ``WARPS`` times, each
-re-warping the image by the flow so far (``FIXED_POINT_ITERATIONS`` each; 0.10 px off after 3 x 10, 0.03 px
-after 6 x 10); the vertical flow is estimated with it throughout and dropped at the end. ``settings()`` is what
-the infer and eval cache keys hold of it. Callers say ``refine`` as True (``WARPS`` calls), False (none) or a
-number of calls (``calls``: fewer calls, faster and a little less exact).
+``cv2.VariationalRefinement`` (the refinement stage of OpenCV's DIS optical flow: brightness and gradient
+constancy with a smoothness term, fixed-point iterations of the linearised Euler-Lagrange equations, solved by
+SOR) is started from a network's map and moves it towards the images' photometric optimum nearby; it cannot find
+a match far from where it starts, so the network's map decides which surface a pixel belongs to. One call
+linearises once and goes only part of the way, so the solver is called ``WARPS`` times, each re-warping by the
+flow so far (``FIXED_POINT_ITERATIONS`` each); the vertical flow is estimated throughout and dropped at the end.
+``settings()`` is what the infer and eval cache keys hold of it. Callers say ``refine`` as True (``WARPS`` calls),
+False (none) or a number of calls (``calls``).
 
 After the solver, one pass of neighbour propagation (``propagate``, PatchMatch's spatial step): every pixel
-takes, of its own and its 8 neighbours' disparities, the one whose 3x3-averaged photometric error is smallest.
-The solver's smoothness term leaves depth edges blurred over a few pixels; the propagation snaps them to one
-of the surfaces beside them. Chosen on the validation recordings (900 frames, the adapted networks: mean SSIM
-0.8985 -> 0.9027, EPE 0.771 -> 0.767 px; docs/experiments.md), at 4.4 ms per map and frame at 192x96 here.
+takes, of its own and its 8 neighbours' disparities, the one whose 3x3-averaged photometric error is smallest,
+so that depth edges the solver's smoothness blurred snap to one of the surfaces beside them. Both were chosen on
+the validation recordings (docs/experiments.md, "Variational refinement", "Neighbour propagation").
 
 Conventions as in ``models.warp`` and ``models.occlusion``: disparities positive, in pixels; a left pixel x is
 seen in the right view at ``x - D_l(x)``, a right pixel x in the left view at ``x + D_r(x)``. The left map is
 refined as the horizontal flow ``-D_l`` from the left image to the right one, the right map as ``+D_r`` from
-the right image to the left one; the vertical component the solver also estimates is discarded (the views are
-rectified). OpenCV's default weights are kept (``alpha`` 20, ``delta`` 5, ``gamma`` 10); images are
-converted to 8-bit grey (``cv2.COLOR_RGB2GRAY`` of the 8-bit pixels) as the solver requires. The solver runs
-on the CPU, frame by frame, whatever device the maps are on, the maps of a batch side by side in a pool of
-threads (one per core; OpenCV releases the GIL: 9.0 against 12.5 ms per frame on two cores, and it scales with
-the cores where OpenCV's own threads do not, at this image size); its result does not depend on OpenCV's
-thread count or the pool's.
+the right image to the left one. OpenCV's default weights are kept (``alpha`` 20, ``delta`` 5, ``gamma`` 10);
+images are converted to 8-bit grey (``cv2.COLOR_RGB2GRAY``) as the solver requires. The solver runs on the CPU,
+frame by frame, whatever device the maps are on, the maps of a batch side by side in a pool of threads (one per
+core; OpenCV releases the GIL); its result does not depend on OpenCV's thread count or the pool's.
 """
 from __future__ import annotations
 

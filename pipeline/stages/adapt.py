@@ -47,7 +47,7 @@ from pipeline.io.threads import Prefetched
 from pipeline.precision import pick_device, pick_precision
 
 STAGE = "adapt"
-VERSION = 2  # 2: the CPU thread count in the key (params.threads)
+VERSION = 2  # bumped when the same inputs and settings would give other weights
 LOSS_PRESETS = ("plus", "paper")
 #: where proxy labels come from: "none", or a classical matcher of ``pipeline.baselines`` (always available)
 PROXIES = ("none", "SGBM")
@@ -65,14 +65,10 @@ PREFETCH_BATCHES = 4
 
 @dataclass(frozen=True)
 class AdaptConfig:
-    """Settings of one adaptation. ``eval_frames``: evenly spaced frames of each block measured every
-    ``eval_every`` steps (bounded work whatever the recording's length). The defaults were chosen on the
-    validation recordings (docs/experiments.md): batch 4 adapts as far per step as batch 8 at about half the
-    time per step; 800 steps, on 12 validation recordings over seeds (the held-out EPE falls from 400 through
-    600 and 700 to 800 steps on most of them; 800 is the most that fits the 3 minutes one recording may take on
-    a 2-core CPU: ~150 s). ``threads``: torch's CPU threads while adapting (None: ``CPU_THREADS``); the adapted
-    weights depend on it in their last bits, which compound over the steps, so the key holds the count
-    resolved (``resolved_threads``)."""
+    """Settings of one adaptation (defaults chosen on the validation recordings: docs/experiments.md).
+    ``eval_frames``: evenly spaced frames of each block measured every ``eval_every`` steps. ``threads``: torch's
+    CPU threads while adapting (None: ``CPU_THREADS``); the weights depend on it in their last bits, so the key
+    holds the count resolved (``resolved_threads``)."""
 
     steps: int = 800
     lr: float = 1e-3

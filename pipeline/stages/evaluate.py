@@ -59,9 +59,8 @@ from pipeline.stages.eval_methods import NetMethod, to_tensor
 from pipeline.stages.eval_report import MethodResult
 
 STAGE = "eval"
-VERSION = 6  # 4: the networks' maps are left-right checked and filled by default; 5: and refined first; 6:
-# qualitative.png without empty columns. Every row's key holds it too (eval_score's measure_version): a bump
-# measures the rows again.
+VERSION = 6  # bumped when the same inputs would give another table; every row's key holds it too
+# (eval_score's measure_version): a bump measures the rows again.
 DEFAULT_OUT = Path("outputs/eval")
 NET_BATCH = 8
 EVAL_JSON = "eval.json"

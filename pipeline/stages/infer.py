@@ -55,7 +55,7 @@ from pipeline.stages.adapt_bulk import side_by_side_first
 from pipeline.stages.eval_methods import network_name
 
 STAGE = "infer"
-VERSION = 7  # report.html
+VERSION = 7  # bumped when the same inputs and settings would give other files
 DEFAULT_BATCH = 8
 DEFAULT_OUT_ROOT = Path("outputs")
 #: the train stage's "latest" pointers a bare ``siamdepth infer`` reads, in order: (pointer, architecture)
