@@ -3,7 +3,9 @@ local engine (one after another) and with the Ray engine (one task per recording
 machine's cores), each from an empty cache of its own.
 
 Figures: both wall times, the Ray cluster's start-up apart, and ``ratio = local / ray`` (target >= 0.9 on 2 cores:
-Ray costs at most a tenth; above 1, its parallel tasks beat the sequential loop).
+Ray costs at most a tenth; above 1, its parallel tasks beat the sequential loop); and OpenCV's SGBM over the same
+manifest through the same infer path and local engine (``infer --method SGBM``), so that ``ratio_vs_sgbm`` (the
+network's bulk frames/s over SGBM's) says what the learned path costs against the classical one.
 """
 from __future__ import annotations
 
@@ -39,12 +41,13 @@ def _inputs(tmp: Path, frames: int, clip_size: tuple[int, int], log) -> tuple[Pa
     return manifest, make_checkpoint(tmp / "ckpt.pt", mcfg, size)
 
 
-def _timed_infer(manifest: Path, ckpt: Path, out: Path, engine) -> tuple[float, list]:
-    from pipeline.checkpoint import load_model
+def _timed_infer(manifest: Path, ckpt: Path | str, out: Path, engine) -> tuple[float, list]:
+    """Wall seconds and rows of inferring the manifest with the checkpoint ``ckpt`` (or ``"SGBM"``: the matcher)."""
+    from pipeline.checkpoint import load_matcher, load_model
     from pipeline.precision import pick_device
     from pipeline.stages import infer
 
-    lm = load_model(ckpt, pick_device(None))
+    lm = load_matcher(ckpt) if ckpt == "SGBM" else load_model(ckpt, pick_device(None))
     t0 = time.perf_counter()
     rows = infer.infer_manifest(manifest, lm, out_root=out, engine=engine, log=lambda m: None, progress=False)
     return time.perf_counter() - t0, rows
@@ -63,6 +66,9 @@ def run_bench(frames: int = 100, clip_size: tuple[int, int] = (768, 192), log=pr
             log("local engine ...")
             cache.set_cache_root(tmp / "cache-local")
             local_s, local_rows = _timed_infer(manifest, ckpt, tmp / "out-local", LocalEngine())
+            log("SGBM, local engine ...")
+            cache.set_cache_root(tmp / "cache-sgbm")
+            sgbm_s, sgbm_rows = _timed_infer(manifest, "SGBM", tmp / "out-sgbm", LocalEngine())
             log(f"ray engine ({cpus} CPUs, 1 per task) ...")
             t0 = time.perf_counter()
             ray.init(num_cpus=cpus, include_dashboard=False, logging_level=logging.WARNING)
@@ -81,7 +87,9 @@ def run_bench(frames: int = 100, clip_size: tuple[int, int] = (768, 192), log=pr
             "statuses": {"local": [r.status for r in local_rows], "ray": [r.status for r in ray_rows]},
             "local_s": local_s, "ray_s": ray_s, "ray_start_s": start_s, "ratio": local_s / ray_s,
             "ratio_with_start": local_s / (ray_s + start_s), "local_frames_per_s": frames_total / local_s,
-            "ray_frames_per_s": frames_total / ray_s, "ssim_csv_identical": same}
+            "ray_frames_per_s": frames_total / ray_s, "ssim_csv_identical": same,
+            "sgbm_s": sgbm_s, "sgbm_frames_per_s": sum(r.frames or 0 for r in sgbm_rows) / sgbm_s,
+            "ratio_vs_sgbm": (frames_total / local_s) / (sum(r.frames or 0 for r in sgbm_rows) / sgbm_s)}
 
 
 def format_table(r: dict) -> str:
@@ -93,6 +101,8 @@ def format_table(r: dict) -> str:
         f"{r['ray_start_s']:.2f} s more)",
         f"  local / ray = {r['ratio']:.3f} (target >= 0.9); with the cluster start {r['ratio_with_start']:.3f}",
         f"  ssim.csv identical: {r['ssim_csv_identical']}",
+        f"  SGBM, local    {r['sgbm_s']:7.2f} s  ({r['sgbm_frames_per_s']:.1f} frames/s); network / SGBM frames/s = "
+        f"{r['ratio_vs_sgbm']:.3f} (target >= 1)",
     ])
 
 
