@@ -320,14 +320,14 @@ def infer(video, right, layout, calib_path, rectified, checkpoint, method, out_d
         raise SiamdepthError(f"--method {method} runs a classical matcher: it takes no --checkpoint and no --adapt")
     from pipeline.stages import infer as infer_stage
 
-    infer_stage.main(video, right=right, layout=layout, calib=calib_path, rectified=rectified,
-                     checkpoint=checkpoint, out=out_dir, batch_size=batch_size, save_raw=save_raw, size=size,
-                     manifest_path=manifest_path, split=split, shard=shard, precision=precision, device=device,
-                     adapt_cfg=adapt_config(adapt_steps, precision=precision, proxy=adapt_proxy) if adapt_flag
-                     else None,
-                     overwrite=overwrite, engine=engine, max_damaged=max_damaged, fill_occlusions=fill_occlusions,
-                     refine=refine_setting(refine, refine_calls), method=method, save_frames=frames_n,
-                     log=click.echo)
+    opts = infer_stage.InferOptions(size=size, batch_size=batch_size, save_raw=save_raw, save_frames=frames_n,
+                                    device=device, precision=precision, overwrite=overwrite,
+                                    max_damaged=max_damaged, fill_occlusions=fill_occlusions,
+                                    refine=refine_setting(refine, refine_calls))
+    infer_stage.main(video, opts, right=right, layout=layout, calib=calib_path, rectified=rectified,
+                     checkpoint=checkpoint, method=method, out=out_dir, manifest_path=manifest_path, split=split,
+                     shard=shard, adapt_cfg=adapt_config(adapt_steps, precision=precision, proxy=adapt_proxy)
+                     if adapt_flag else None, engine=engine, log=click.echo)
 
 
 @cli.command("export-ply")

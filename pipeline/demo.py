@@ -58,7 +58,7 @@ def infer_test(checkpoint: Path, log: Log) -> list[Path]:
     lm = load_model(checkpoint, pick_device(), expect_arch="match")
     outs = []
     for rec in recs:
-        r = infer.infer_recording(check_files(rec), lm, overwrite=True)  # the demo's own
+        r = infer.infer_recording(check_files(rec), lm, infer.InferOptions(overwrite=True))  # the demo's own
         log(infer.describe(r))
         outs.append(r.out)
     return outs

@@ -43,9 +43,9 @@ def test_the_manifest_records_every_file_with_its_size_and_sha256():
     res, _, _ = make_stage("s")
     files = cache.read_manifest(res.folder)["files"]
     assert set(files) == {"a.bin", "sub/b.txt"}
-    for rel, rec in files.items():
+    for rel, recorded in files.items():
         data = (res.folder / rel).read_bytes()
-        assert rec == {"size": len(data), "sha256": hashlib.sha256(data).hexdigest()}
+        assert recorded == {"size": len(data), "sha256": hashlib.sha256(data).hexdigest()}
 
 
 DAMAGE = {
@@ -136,11 +136,12 @@ def test_real_ingest_and_infer_entries_are_rebuilt_when_damaged(kind, tmp_path, 
     np.testing.assert_array_equal(np.load(again / "frames.npy"), frames)
 
     lm = LoadedModel(ShiftStub(4.0), {"model": {"arch": "stub", "max_disp": 0.3}, "size": list(NET)}, None, "s4")
-    kw = dict(out=tmp_path / "out", device="cpu", precision="fp32", progress=False, refine=False)
-    first = infer.infer_recording(rec, lm, **kw)
+    opts = infer.InferOptions(device="cpu", precision="fp32", progress=False, refine=False)
+    kw = dict(out=tmp_path / "out")
+    first = infer.infer_recording(rec, lm, opts, **kw)
     csv_before = (first.cache_folder / "ssim.csv").read_bytes()
     damage(first.cache_folder / "ssim.csv")
-    second, lines = _warned(lambda: infer.infer_recording(rec, lm, **kw))
+    second, lines = _warned(lambda: infer.infer_recording(rec, lm, opts, **kw))
     assert len(lines) == 1 and problem in lines[0], lines
     assert second.status == "done" and (second.cache_folder / "ssim.csv").read_bytes() == csv_before
     assert (tmp_path / "out" / "ssim.csv").read_bytes() == csv_before
@@ -299,7 +300,7 @@ def test_an_infer_with_raw_maps_checks_the_disk_first(tmp_path, monkeypatch):
                     calibration=write_calib(tmp_path / "c.yaml"), split="test")
     lm = LoadedModel(ShiftStub(4.0), {"model": {"arch": "stub", "max_disp": 0.3}, "size": list(NET)}, None, "s4")
     with pytest.raises(SiamdepthError, match="not enough disk space for infer"):
-        infer.infer_recording(rec, lm, out=tmp_path / "o", device="cpu", progress=False, save_raw=True)
+        infer.infer_recording(rec, lm, infer.InferOptions(device="cpu", progress=False, save_raw=True), out=tmp_path / "o")
     assert not (tmp_path / "o").exists() and not list((cache.cache_root() / "infer").glob(".*tmp*"))
 
 

@@ -6,6 +6,7 @@ here with PyAV directly (packet by packet, a rejected packet skipped, frames num
 """
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import av
@@ -290,8 +291,8 @@ def test_infer_csv_keeps_source_numbers_and_the_video_its_timing(tmp_path, isola
     ref = sorted(reference_decode(bad))
     inp = Recording(id="d", layout="side-by-side", video=bad, rectified=True)
     with pytest.warns(UserWarning, match=rf"{FRAMES - len(ref)} of {FRAMES} frames"):
-        r = infer.infer_recording(inp, stub_model(), out=tmp_path / "out", progress=False,
-                                  device=torch.device("cpu"))
+        r = infer.infer_recording(inp, stub_model(), infer.InferOptions(progress=False, device=torch.device("cpu")),
+                                  out=tmp_path / "out")
     rows = list(csv.DictReader(open(r.out / "ssim.csv")))
     assert [int(x["frame"]) for x in rows] == ref  # missing frames have no row
     assert [float(x["time_s"]) for x in rows] == pytest.approx([i / 25 for i in ref])
@@ -305,8 +306,8 @@ def test_infer_csv_keeps_source_numbers_and_the_video_its_timing(tmp_path, isola
         assert np.abs(video[i].astype(int) - video[i - 1]).mean() < 2
     rows_end = damage(write_h264(tmp_path / "e.mp4"), "end")
     r = infer.infer_recording(Recording(id="e", layout="side-by-side", video=rows_end, rectified=True),
-                              stub_model(), out=tmp_path / "out-e", progress=False, device=torch.device("cpu"),
-                              max_damaged=0.5)
+                              stub_model(), infer.InferOptions(progress=False, device=torch.device("cpu"), max_damaged=0.5),
+                              out=tmp_path / "out-e")
     assert len(read_video(r.out / "disparity.mp4")) == FRAMES  # a lost tail is filled too
 
 
@@ -318,16 +319,17 @@ def test_infer_threshold_and_the_bulk_table(tmp_path, isolated_cache, run_cli):
     lost = FRAMES - len(reference_decode(bad))
     inp = Recording(id="d", layout="side-by-side", video=bad, rectified=True)
     with pytest.raises(SiamdepthError, match=rf"{lost} of {FRAMES} frames .*pass --max-damaged 0\.2"):
-        infer.infer_recording(inp, stub_model(), out=tmp_path / "out", progress=False, device=torch.device("cpu"))
+        infer.infer_recording(inp, stub_model(), infer.InferOptions(progress=False, device=torch.device("cpu")), out=tmp_path / "out")
     assert not (tmp_path / "out").exists()
     assert not list((isolated_cache / "infer").glob("*/manifest.json"))
     manifest = tmp_path / "m.toml"
     manifest.write_text(f'[[recording]]\nid = "d"\nlayout = "side-by-side"\nvideo = "{bad}"\nrectified = true\n')
-    kw = dict(out_root=tmp_path / "outs", progress=False, device=torch.device("cpu"), log=lambda s: None)
-    (row,) = infer.infer_manifest(manifest, stub_model(), **kw)
+    kw = dict(out_root=tmp_path / "outs", log=lambda s: None)
+    opts = infer.InferOptions(progress=False, device=torch.device("cpu"))
+    (row,) = infer.infer_manifest(manifest, stub_model(), opts, **kw)
     assert row.status == "failed" and "--max-damaged" in row.error
     with pytest.warns(UserWarning):
-        (row,) = infer.infer_manifest(manifest, stub_model(), max_damaged=0.25, **kw)
+        (row,) = infer.infer_manifest(manifest, stub_model(), dataclasses.replace(opts, max_damaged=0.25), **kw)
     assert row.status == "done" and row.damaged == lost and row.frames == FRAMES - lost
     table = bulk.format_table([row]).splitlines()
     assert table[0].split()[:4] == ["recording", "status", "frames", "damaged"]
@@ -368,8 +370,8 @@ def test_an_undamaged_recording_gives_the_same_bytes_as_before(tmp_path, isolate
     assert not (folder / ingest.FRAME_INDEX).exists()
     np.testing.assert_array_equal(ingest.frame_numbers(folder), np.arange(12))
     r = infer.infer_recording(Recording(id="c", layout="side-by-side", video=clip, calibration=cal),
-                              stub_model((64, 32)), out=tmp_path / "o", progress=False, device=torch.device("cpu"),
-                              refine=False)  # the pinned bytes are of the stub's own map, as it was
+                              stub_model((64, 32)), infer.InferOptions(progress=False, device=torch.device("cpu"), refine=False),
+                              out=tmp_path / "o")  # the pinned bytes are of the stub's own map, as it was
     assert sha(r.out / "ssim.csv") == BEFORE["ssim.csv"]
     assert sha(r.out / "disparity.mp4") == BEFORE["disparity.mp4"]
     assert r.summary["damaged_frames"] == {"count": 0, "expected": 12, "ranges": []}

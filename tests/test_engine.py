@@ -120,8 +120,7 @@ def _dying_once(lm, out_root: Path, flags: Path):
         if not flag.exists():
             flag.touch()
             infer_outputs.write_summary = lambda *a, **k: os._exit(1)
-        r = infer.infer_recording(rec, lm, out=out_root / rec.id,
-                                  precision="fp32", progress=False)
+        r = infer.infer_recording(rec, lm, infer.InferOptions(precision="fp32", progress=False), out=out_root / rec.id)
         return bulk.BulkRow(rec.id, r.status, r.out, r.summary["frames"], r.summary["table2"]["mean_ssim"])
 
     return run_one

@@ -346,8 +346,8 @@ def test_table2_mean_equals_infer_summary(tmp_path, arch):
 
     manifest = make_recording(tmp_path / "rec", n=5, gt=False)
     ck = make_checkpoint(tmp_path / "s.pt", arch=arch, seed=3)
-    code = infer.main(None, manifest_path=manifest, split="test", checkpoint=ck, out=tmp_path / "inf",
-                      device="cpu", progress=False, log=lambda s: None)
+    code = infer.main(None, infer.InferOptions(device="cpu", progress=False), manifest_path=manifest, split="test",
+                      checkpoint=ck, out=tmp_path / "inf", log=lambda s: None)
     assert code == 0
     summary = json.loads((tmp_path / "inf" / "tiny" / "summary.json").read_text())
     evaluate.run_eval(manifest, checkpoints=[ck], methods=["nets"], out_dir=tmp_path / "ev", device="cpu",

@@ -396,7 +396,7 @@ def test_known_disparity_end_to_end(data, tmp_path, refine):
     lm = LoadedModel(ShiftStub(TRUE_D * NET[0] / VIEW_W),
                            {"model": {"arch": "stub", "max_disp": 0.3}, "size": list(NET)}, None, "stub")
     inp = Recording(id="clip", layout="side-by-side", video=data["clip"], calibration=data["calib"])
-    r = infer.infer_recording(inp, lm, out=tmp_path / "stub", progress=False, refine=refine)
+    r = infer.infer_recording(inp, lm, infer.InferOptions(progress=False, refine=refine), out=tmp_path / "stub")
     rows = read_csv(r.out / "ssim.csv")
     assert len(rows) == FRAMES
     rect = C.compute_rectification(C.read_calibration(data["calib"]), (VIEW_W, VIEW_H), alpha=0.0)
@@ -413,7 +413,7 @@ def test_stage_clock_times_the_real_loop(data, tmp_path):
     lm = LoadedModel(ShiftStub(4.0), {"model": {"arch": "stub", "max_disp": 0.3}, "size": list(NET)}, None, "stub")
     inp = Recording(id="clip", layout="side-by-side", video=data["clip"], calibration=data["calib"])
     clock = infer_stream.StageClock()
-    infer.infer_recording(inp, lm, out=tmp_path / "timed", batch_size=4, progress=False, clock=clock)
+    infer.infer_recording(inp, lm, infer.InferOptions(batch_size=4, progress=False), out=tmp_path / "timed", clock=clock)
     assert clock.frames == dict.fromkeys(infer_stream.STAGES, FRAMES)
     assert all(v > 0 for v in clock.seconds.values()), clock.seconds
     ms = clock.ms_per_frame()
@@ -507,7 +507,8 @@ def test_a_nearly_constant_map_is_warned_about_and_recorded(data, tmp_path, run_
     rec = Recording(id="flat", layout="side-by-side", video=data["clip"], calibration=data["calib"], split="test")
     for _ in range(2):  # built, then reused
         with pytest.warns(SiamdepthWarning, match="nearly constant") as w:
-            r = infer.infer_recording(rec, lm, out=tmp_path / "flat", device="cpu", precision="fp32", progress=False)
+            r = infer.infer_recording(rec, lm, infer.InferOptions(device="cpu", precision="fp32", progress=False),
+                                      out=tmp_path / "flat")
         assert len([x for x in w if "nearly constant" in str(x.message)]) == 1
     assert r.summary["warnings"] and "nearly constant" in r.summary["warnings"][0]
 

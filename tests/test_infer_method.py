@@ -89,8 +89,8 @@ def test_a_network_far_below_sgbm_on_its_first_frames_is_warned(data, tmp_path, 
     rec = Recording(id="gap", layout="side-by-side", video=data["clip"], calibration=data["calib"], split="test")
     with warnings.catch_warnings(record=True) as w:
         warnings.simplefilter("always")
-        r = infer.infer_recording(rec, lm, out=tmp_path / "gap", device="cpu", precision="fp32", progress=False,
-                                  refine=False, fill_occlusions=False)
+        r = infer.infer_recording(rec, lm, infer.InferOptions(device="cpu", precision="fp32", progress=False, refine=False,
+                                                     fill_occlusions=False), out=tmp_path / "gap")
     lines = [str(x.message) for x in w if issubclass(x.category, SiamdepthWarning) and "far below" in str(x.message)]
     assert len(lines) == int(warned), lines
     recorded = [x for x in r.summary["warnings"] if "far below SGBM" in x]

@@ -5,8 +5,8 @@ import cv2
 import numpy as np
 import pytest
 
-from pipeline.io import calib as C
 from pipeline import to_points
+from pipeline.io import calib as C
 from pipeline.points import read_ply, write_ply
 
 
@@ -64,8 +64,7 @@ def test_ply_round_trip_and_header(tmp_path):
 def test_export_ply_of_an_infer_output(tmp_path, run_cli):
     """infer --save-raw of a clip shifted by 8 input px (focal 100 px, baseline 5 mm: Z = 62.5 mm), then
     export-ply: points at that depth, coloured by the rectified left view; bad frames / folders in one line."""
-    from tests.test_infer import FOCAL, BASELINE, TRUE_D, data as _data  # noqa: F401
-    from tests.test_infer import write_calib, write_clip
+    from tests.test_infer import BASELINE, FOCAL, TRUE_D, write_calib, write_clip  # noqa: F401
 
     clip, calib = write_clip(tmp_path / "c.mkv", frames=6), write_calib(tmp_path / "c.yaml")
     out = tmp_path / "out"

@@ -49,7 +49,8 @@ def _timed_infer(manifest: Path, ckpt: Path | str, out: Path, engine) -> tuple[f
 
     lm = load_matcher(ckpt) if ckpt == "SGBM" else load_model(ckpt, pick_device(None))
     t0 = time.perf_counter()
-    rows = infer.infer_manifest(manifest, lm, out_root=out, engine=engine, log=lambda m: None, progress=False)
+    rows = infer.infer_manifest(manifest, lm, infer.InferOptions(progress=False), out_root=out, engine=engine,
+                                log=lambda m: None)
     return time.perf_counter() - t0, rows
 
 

@@ -159,8 +159,8 @@ def _child(argv: list[str]) -> None:
     clock = StageClock()
     rec = Recording("bench", "side-by-side", Path(clip), calibration=Path(calib), split="test")
     t0 = time.perf_counter()
-    r = inf.infer_recording(rec, lm, out=out, batch_size=int(batch), device=device, precision=precision,
-                            progress=False, clock=clock)
+    r = inf.infer_recording(rec, lm, inf.InferOptions(batch_size=int(batch), device=device, precision=precision,
+                                                      progress=False), out=out, clock=clock)
     wall = time.perf_counter() - t0
     peak = peak_mb(hwm)
     print(json.dumps({"frames": r.summary["frames"], "stream_s": r.summary["seconds"], "wall_s": wall,

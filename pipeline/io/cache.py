@@ -435,7 +435,7 @@ def publish_folder(tmp: Path, out: Path) -> None:
     shutil.rmtree(old, ignore_errors=True)
 
 
-def _link_or_copy(src: str, dst: str) -> None:
+def link_or_copy(src: str, dst: str) -> None:
     """Hardlink ``src`` to ``dst``; copy it where the file system refuses (another device, no links)."""
     try:
         os.link(src, dst)
@@ -456,7 +456,7 @@ def export_folder(src: Path, out: Path, owned: Callable[[Path], bool], what: str
     tmp = out.parent / f".{out.name}.tmp-{uuid.uuid4().hex[:8]}"
     try:
         shutil.copytree(src, tmp, ignore=shutil.ignore_patterns(MANIFEST),
-                        copy_function=_link_or_copy if link else shutil.copy2)
+                        copy_function=link_or_copy if link else shutil.copy2)
         if marker is not None:
             write_json_atomic(tmp / marker, marker_body or {})
         publish_folder(tmp, out)

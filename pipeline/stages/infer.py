@@ -32,6 +32,7 @@ threads (docs/experiments.md); a user who shares the cores with other work can s
 """
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import json
 import time
@@ -276,29 +277,46 @@ def matcher_gap_warning(lm: LoadedModel, res: infer_stream.StreamResult) -> str 
             f"the matcher itself (--method {GAP_REFERENCE})")
 
 
-def infer_recording(rec: Recording, lm: LoadedModel, *, out: Path | None = None, size: tuple[int, int] | None = None,
-                    batch_size: int = DEFAULT_BATCH, save_raw: bool = False, device: torch.device | None = None,
-                    precision: str = "auto", progress: bool = True, overwrite: bool = False,
-                    max_damaged: float | None = None, fill_occlusions: bool = scoring.FILL_OCCLUSIONS,
-                    refine: bool | int = scoring.REFINE, clock: infer_stream.StageClock = infer_stream.NO_CLOCK,
-                    save_frames: int = 0) -> InferResult:
-    """Infer one recording into the cache and export it to ``out`` (default ``outputs/<name>``); ``size``: see
-    ``net_size``. An ``out`` holding our export of another key (checkpoint, settings) is refused before any
-    work unless ``overwrite``; in the default folder (``out`` None), which is the tool's own, it is replaced with a
-    warning (the earlier result stays in the cache). ``max_damaged``: the fraction of frames that may be lost to damage (default
-    ``stereo_io.DEFAULT_MAX_DAMAGED``), checked on the cached result too (``stereo_io.check_damage``).
-    ``fill_occlusions=False`` and ``refine=False``: the network's raw maps (module doc).
-    ``clock`` receives the stream's per-stage times (``bench infer``). ``save_frames``: per-frame disparity,
-    depth and confidence files (``infer_stream.StreamSettings.save_frames``). A classical matcher (``LoadedMatcher``) is
-    neither refined nor filled again: its maps are checked and filled as in Table 2."""
+@dataclass(frozen=True)
+class InferOptions:
+    """How a recording is inferred, the same for every recording of a run (``infer_recording``).
+
+    ``size``: the network size (``net_size``); ``save_raw`` / ``save_frames``: the raw maps and the per-frame files
+    (``infer_stream.StreamSettings``); ``overwrite``: replace another result in a ``--out`` the user named;
+    ``max_damaged``: the fraction of frames that may be lost to damage (None: ``stereo_io.DEFAULT_MAX_DAMAGED``),
+    checked on a cached result too; ``fill_occlusions=False`` and ``refine=False``: the network's raw maps."""
+
+    size: tuple[int, int] | str | None = None
+    batch_size: int = DEFAULT_BATCH
+    save_raw: bool = False
+    save_frames: int = 0
+    device: torch.device | str | None = None
+    precision: str = "auto"
+    progress: bool = True
+    overwrite: bool = False
+    max_damaged: float | None = None
+    fill_occlusions: bool = scoring.FILL_OCCLUSIONS
+    refine: bool | int = scoring.REFINE
+
+
+def infer_recording(rec: Recording, lm: LoadedModel, opts: InferOptions = InferOptions(), *,
+                    out: Path | None = None, clock: infer_stream.StageClock = infer_stream.NO_CLOCK) -> InferResult:
+    """Infer one recording into the cache and export it to ``out`` (default ``outputs/<name>``), as ``opts``
+    says. An ``out`` holding our export of another key (checkpoint, settings) is refused before any work unless
+    ``opts.overwrite``; in the default folder (``out`` None), which is the tool's own, it is replaced with a warning
+    (the earlier result stays in the cache). ``clock`` receives the stream's per-stage times (``bench infer``). A
+    classical matcher (``LoadedMatcher``) is neither refined nor filled again: its maps are checked and filled as
+    in Table 2."""
     from pipeline.io import stereo_io
 
-    max_damaged = stereo_io.DEFAULT_MAX_DAMAGED if max_damaged is None else max_damaged
+    max_damaged = stereo_io.DEFAULT_MAX_DAMAGED if opts.max_damaged is None else opts.max_damaged
+    fill_occlusions, refine = opts.fill_occlusions, opts.refine
     if isinstance(lm, LoadedMatcher):  # its maps are checked and filled by the matcher itself
         fill_occlusions, refine = False, False
-    device = pick_device(device)
-    if batch_size < 1:
-        raise SiamdepthError(f"batch size must be >= 1, got {batch_size}")
+    device = pick_device(opts.device)
+    progress, overwrite = opts.progress, opts.overwrite
+    if opts.batch_size < 1:
+        raise SiamdepthError(f"batch size must be >= 1, got {opts.batch_size}")
     replace_other = out is None
     out = Path(out) if out is not None else default_out(rec.id)
     if rec.calibration is None and not rec.rectified:
@@ -310,10 +328,10 @@ def infer_recording(rec: Recording, lm: LoadedModel, *, out: Path | None = None,
     try:
         rect = stereo_io.load_rectification(rec.calibration, source.view_size, rectified=rec.rectified,
                                             layout=rec.layout)
-        st = infer_stream.StreamSettings(net_size(size, lm, source.view_size, rec.video), batch_size, device,
-                                         pick_precision(device, precision), save_raw,
+        st = infer_stream.StreamSettings(net_size(opts.size, lm, source.view_size, rec.video), opts.batch_size,
+                                         device, pick_precision(device, opts.precision), opts.save_raw,
                                          None if rect is None else rect.focal_px * rect.baseline_mm,
-                                         fill_occlusions, refine, save_frames)
+                                         fill_occlusions, refine, opts.save_frames)
         stage = declare(rec, source, lm, st)
         if replace_other and not overwrite:
             other = infer_outputs.other_result(out, stage.key)
@@ -370,18 +388,12 @@ def from_twin(twin: Path, folder: Path, head: dict) -> dict:
     """Fill ``folder`` from the entry ``twin`` of the same content under another recording id: its files
     hardlinked (copied where the file system cannot), ``summary.json`` with this run's ``head`` over the twin's
     figures, ``ssim.png`` and ``report.html`` made again with this name. Returns the summary."""
-    import os
-    import shutil
-
     for p in sorted(twin.rglob("*")):
         rel = p.relative_to(twin)
         if p.is_dir() or rel.as_posix() in (*NAMED_FILES, cache.MANIFEST):
             continue
         (folder / rel).parent.mkdir(parents=True, exist_ok=True)
-        try:
-            os.link(p, folder / rel)
-        except OSError:
-            shutil.copy2(p, folder / rel)
+        cache.link_or_copy(str(p), str(folder / rel))
     summary = {**json.loads((twin / infer_outputs.SUMMARY).read_text()), **head}
     summary["created"] = time.strftime("%Y-%m-%dT%H:%M:%S")
     cache.write_json_atomic(folder / infer_outputs.SUMMARY, summary)
@@ -422,27 +434,27 @@ def describe(r: InferResult) -> str:
 # a manifest, and the command
 
 
-def infer_manifest(manifest_path: str | Path, lm: LoadedModel, *, split: str | None = None,
-                   shard: tuple[int, int] = (0, 1), out_root: Path | None = None, adapt_cfg=None,
-                   engine=None, log: Callable[[str], None] = print, **kw) -> list[bulk.BulkRow]:
-    """Infer every recording of a manifest (this shard's share) into ``out_root/<id>``; failures are reported
-    and skipped. ``adapt_cfg`` (an ``AdaptConfig``): adapt ``lm`` to each recording first. ``engine``
-    (``pipeline.engine``; default local): how the recordings are run."""
+def infer_manifest(manifest_path: str | Path, lm: LoadedModel, opts: InferOptions = InferOptions(), *,
+                   split: str | None = None, shard: tuple[int, int] = (0, 1), out_root: Path | None = None,
+                   adapt_cfg=None, engine=None, log: Callable[[str], None] = print) -> list[bulk.BulkRow]:
+    """Infer every recording of a manifest (this shard's share) into ``out_root/<id>`` as ``opts`` says;
+    failures are reported and skipped. ``adapt_cfg`` (an ``AdaptConfig``): adapt ``lm`` to each recording first.
+    ``engine`` (``pipeline.engine``; default local): how the recordings are run."""
     from pipeline.engine import LocalEngine
 
     engine = engine or LocalEngine()
-    kw["progress"] = kw.get("progress", True) and engine.inner_progress
+    opts = dataclasses.replace(opts, progress=opts.progress and engine.inner_progress)
     recs = bulk.manifest_recordings(manifest_path, split)
     mine = bulk.shard_recordings(recs, *shard)
     if shard[1] > 1:
         log(f"shard {shard[0]}/{shard[1]}: {len(mine)} of {len(recs)} recordings")
     if adapt_cfg is not None and lm.path is not None:
-        side_by_side_first(engine, mine, lm.path, adapt_cfg, kw.get("device"), progress=kw["progress"], log=log)
+        side_by_side_first(engine, mine, lm.path, adapt_cfg, opts.device, progress=opts.progress, log=log)
 
     def run_one(rec) -> bulk.BulkRow:
-        use = lm if adapt_cfg is None else adapted_model(rec, lm, adapt_cfg, kw.get("device"), log=log,
-                                                          progress=kw.get("progress", True))
-        r = infer_recording(check_files(rec), use, out=None if out_root is None else Path(out_root) / rec.id, **kw)
+        use = lm if adapt_cfg is None else adapted_model(rec, lm, adapt_cfg, opts.device, log=log,
+                                                          progress=opts.progress)
+        r = infer_recording(check_files(rec), use, opts, out=None if out_root is None else Path(out_root) / rec.id)
         return bulk.BulkRow(rec.id, r.status, r.out, r.summary["frames"], r.summary["table2"]["mean_ssim"],
                             damaged=(r.summary.get("damaged_frames") or {}).get("count", 0))
 
@@ -454,29 +466,27 @@ def infer_manifest(manifest_path: str | Path, lm: LoadedModel, *, split: str | N
     return rows
 
 
-def main(video: str | None, *, right: Path | None = None, layout: str | None = None, calib: Path | None = None,
-         rectified: bool = False, checkpoint: Path | None = None, out: Path | None = None,
-         batch_size: int = DEFAULT_BATCH, save_raw: bool = False, size: tuple[int, int] | None = None,
-         manifest_path: Path | None = None, split: str | None = None, shard: str | None = None,
-         precision: str = "auto", device: str | None = None, progress: bool = True, adapt_cfg=None,
-         overwrite: bool = False, engine=None, max_damaged: float | None = None,
-         fill_occlusions: bool = scoring.FILL_OCCLUSIONS, refine: bool | int = scoring.REFINE,
-         method: str | None = None, save_frames: int = 0, log: Callable[[str], None] = print) -> int:
+def main(video: str | None, opts: InferOptions = InferOptions(), *, right: Path | None = None,
+         layout: str | None = None, calib: Path | None = None, rectified: bool = False,
+         checkpoint: Path | None = None, method: str | None = None, out: Path | None = None,
+         manifest_path: Path | None = None, split: str | None = None, shard: str | None = None, adapt_cfg=None,
+         engine=None, log: Callable[[str], None] = print) -> int:
     """``siamdepth infer``: one recording (VIDEO) or every recording of ``manifest_path`` (the CLI has checked
-    that the options fit together); ``adapt_cfg`` (an ``AdaptConfig``): adapt the network to each recording
-    first (``siamdepth infer --adapt``); ``engine``: how a manifest's recordings are run; ``method``: a classical
-    matcher (``pipeline.baselines.CLASSICAL``) instead of a network. Returns the exit code."""
+    that the options fit together), as ``opts`` says; ``adapt_cfg`` (an ``AdaptConfig``): adapt the network to
+    each recording first (``siamdepth infer --adapt``); ``engine``: how a manifest's recordings are run;
+    ``method``: a classical matcher (``pipeline.baselines.CLASSICAL``) instead of a network. Returns the exit
+    code."""
     rec = None
     if video is not None:  # bad input and a user's --out fail before a model is loaded
         rec = resolve_input(video, right=right, layout=layout, calib=calib, rectified=rectified,
                             manifest_path=manifest_path)
         check_input(rec)
         infer_outputs.check_out(Path(out) if out is not None else default_out(rec.id))
-        if out is not None and adapt_cfg is not None and not overwrite:
+        if out is not None and adapt_cfg is not None and not opts.overwrite:
             infer_outputs.check_adapted_result(Path(out), rec.id, adapt_cfg)
     shard_kn = bulk.parse_shard(shard) if video is None else (0, 1)
-    dev = pick_device(device)
-    prec = pick_precision(dev, precision)
+    dev = pick_device(opts.device)
+    prec = pick_precision(dev, opts.precision)
     if method is not None:  # a classical matcher: its maps are checked and filled by itself (pipeline.baselines)
         lm = load_matcher(method)
         log(f"method: {method} (OpenCV / libelas, left-right checked and filled as in Table 2)")
@@ -486,21 +496,19 @@ def main(video: str | None, *, right: Path | None = None, layout: str | None = N
         cfg = lm.model_config
         log(f"checkpoint: {ckpt}{'' if why is None else f' ({why})'}: {cfg.get('arch')} width {cfg.get('width')}; "
             f"device {dev}, {prec}")
-    kw = dict(size=size, batch_size=batch_size, save_raw=save_raw, device=dev, precision=prec, progress=progress,
-              overwrite=overwrite, max_damaged=max_damaged, fill_occlusions=fill_occlusions,
-              refine=refine, save_frames=save_frames)
+    opts = dataclasses.replace(opts, device=dev, precision=prec)
     if adapt_cfg is not None:
         adapt_cfg.validate()
     if rec is not None:
-        use = lm if adapt_cfg is None else adapted_model(rec, lm, adapt_cfg, dev, log=log, progress=progress)
-        r = infer_recording(rec, use, out=out, **kw)
+        use = lm if adapt_cfg is None else adapted_model(rec, lm, adapt_cfg, dev, log=log, progress=opts.progress)
+        r = infer_recording(rec, use, opts, out=out)
         log(describe(r))
         log(str(r.out))
         return 0
-    rows = infer_manifest(manifest_path, lm, split=split, shard=shard_kn, out_root=out, adapt_cfg=adapt_cfg,
-                          engine=engine, log=log, **kw)
+    rows = infer_manifest(manifest_path, lm, opts, split=split, shard=shard_kn, out_root=out, adapt_cfg=adapt_cfg,
+                          engine=engine, log=log)
     return bulk.report(rows, manifest_path, log)
 
 
-__all__ = ["STAGE", "VERSION", "DEFAULT_OUT_ROOT", "InferResult", "declare", "infer_recording",
+__all__ = ["STAGE", "VERSION", "DEFAULT_OUT_ROOT", "InferOptions", "InferResult", "declare", "infer_recording",
            "infer_manifest", "net_size", "resolve_checkpoint", "resolve_input", "main"]
