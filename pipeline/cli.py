@@ -26,6 +26,7 @@ from pipeline.cli_options import (
     REFINE_CALLS,
     SIZE,
     SIZE_OR_AUTO,
+    SIZE_OR_NATIVE,
     adapt_config,
     engine_options,
     input_options,
@@ -263,6 +264,10 @@ def train(dataset_dir, config_name, arch, preset, width, epochs, batch_size, lr,
               help="Network input size WxH (multiples of 32), or auto: the checkpoint's training width and the "
                    "input's aspect (height rounded to 32) [default: the checkpoint's training size; a warning "
                    "says when that changes the aspect by over 10%].")
+@click.option("--output-size", "output_size", type=SIZE_OR_NATIVE, default="native", show_default=True,
+              help="Size WxH of the maps written (video, per-frame files, CSV statistics), at most the rectified "
+                   "view's; native: the rectified view's size, scaled to at most 1280 px wide. The network runs "
+                   "at --size; its maps are upsampled.")
 @click.option("--manifest", "manifest_path", type=click.Path(dir_okay=False, path_type=Path), default=None,
               help="Recording manifest (TOML): without VIDEO, infer every recording; with VIDEO = an id, that one.")
 @click.option("--split", type=click.Choice(["train", "val", "test"]), default=None,
@@ -284,7 +289,7 @@ def train(dataset_dir, config_name, arch, preset, width, epochs, batch_size, lr,
 @MAX_DAMAGED
 @engine_options
 def infer(video, right, layout, calib_path, rectified, checkpoint, method, out_dir, overwrite, batch_size, save_raw,
-          save_frames, size, manifest_path, split, shard, precision, device, adapt_flag, adapt_steps, adapt_proxy,
+          save_frames, size, output_size, manifest_path, split, shard, precision, device, adapt_flag, adapt_steps, adapt_proxy,
           fill_occlusions, refine, refine_calls, max_damaged, engine):
     """Disparity video, per-frame SSIM CSV and summary of a stereo recording (or of a whole manifest).
 
@@ -320,7 +325,8 @@ def infer(video, right, layout, calib_path, rectified, checkpoint, method, out_d
         raise SiamdepthError(f"--method {method} runs a classical matcher: it takes no --checkpoint and no --adapt")
     from pipeline.stages import infer as infer_stage
 
-    opts = infer_stage.InferOptions(size=size, batch_size=batch_size, save_raw=save_raw, save_frames=frames_n,
+    opts = infer_stage.InferOptions(size=size, output_size=output_size, batch_size=batch_size, save_raw=save_raw,
+                                    save_frames=frames_n,
                                     device=device, precision=precision, overwrite=overwrite,
                                     max_damaged=max_damaged, fill_occlusions=fill_occlusions,
                                     refine=refine_setting(refine, refine_calls))

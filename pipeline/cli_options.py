@@ -24,17 +24,17 @@ def parse_size(value: str | None) -> tuple[int, int] | None:
 
 
 class SizeType(click.ParamType):
-    """``WxH`` -> ``(w, h)``; with ``auto=True`` the word ``auto`` is also accepted (and passed on as is)."""
+    """``WxH`` -> ``(w, h)``; ``word`` (e.g. ``auto``) is also accepted and passed on as is."""
 
     name = "WxH"
 
-    def __init__(self, auto: bool = False):
-        self.auto = auto
-        if auto:
-            self.name = "WxH|auto"
+    def __init__(self, word: str | None = None):
+        self.word = word
+        if word:
+            self.name = f"WxH|{word}"
 
     def convert(self, value, param, ctx):
-        if isinstance(value, tuple) or (self.auto and value == "auto"):
+        if isinstance(value, tuple) or (self.word and value == self.word):
             return value
         try:
             return parse_size(value)
@@ -43,7 +43,8 @@ class SizeType(click.ParamType):
 
 
 SIZE = SizeType()
-SIZE_OR_AUTO = SizeType(auto=True)
+SIZE_OR_AUTO = SizeType("auto")
+SIZE_OR_NATIVE = SizeType("native")
 
 
 def engine_options(command):

@@ -370,8 +370,9 @@ def test_an_undamaged_recording_gives_the_same_bytes_as_before(tmp_path, isolate
     assert not (folder / ingest.FRAME_INDEX).exists()
     np.testing.assert_array_equal(ingest.frame_numbers(folder), np.arange(12))
     r = infer.infer_recording(Recording(id="c", layout="side-by-side", video=clip, calibration=cal),
-                              stub_model((64, 32)), infer.InferOptions(progress=False, device=torch.device("cpu"), refine=False),
-                              out=tmp_path / "o")  # the pinned bytes are of the stub's own map, as it was
+                              stub_model((64, 32)), infer.InferOptions(progress=False, device=torch.device("cpu"), refine=False,
+                                                                       output_size=(64, 32)),
+                              out=tmp_path / "o")  # the pinned bytes are of the stub's own map, at its own size, as it was
     assert sha(r.out / "ssim.csv") == BEFORE["ssim.csv"]
     assert sha(r.out / "disparity.mp4") == BEFORE["disparity.mp4"]
     assert r.summary["damaged_frames"] == {"count": 0, "expected": 12, "ranges": []}

@@ -183,6 +183,10 @@ def test_preview_colour_bar_is_in_input_pixels(tmp_path, monkeypatch):
     res = infer_stream.StreamResult(1, 1.0, values, (2.0, 6.0), [], [])
     outputs.write_plots(tmp_path, "rec", res, {"disp_scale_to_input_px": 2.5, "table2": {"mean_ssim": 0.5}})
     assert bars == [(5.0, 15.0, "disparity (input px), bright = near")]
+    # maps at an output size: the colours are in output pixels
+    outputs.write_plots(tmp_path, "rec", res, {"disp_scale_to_input_px": 2.5, "disp_scale_output_to_input_px": 1.25,
+                                               "table2": {"mean_ssim": 0.5}})
+    assert bars[-1] == (2.5, 7.5, "disparity (input px), bright = near")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -343,10 +347,11 @@ def test_infer_outputs(data, tmp_path, run_cli):
     assert r.exit_code == 0, r.output
     assert str(out) in r.output and "SSIM mean" in r.output
     assert {p.name for p in out.iterdir()} == {*outputs.OUTPUT_FILES, outputs.MARKER, outputs.RAW_DIR}
-    # the video: as many frames as the input, same fps, left view | colour-mapped disparity
+    # the video: as many frames as the input, same fps, left view | colour-mapped disparity, at the output size
+    # (native: the rectified view's)
     src, vid = probe(data["clip"]), probe(out / "disparity.mp4")
     assert count_frames(out / "disparity.mp4") == FRAMES == count_frames(data["clip"])
-    assert (vid.width, vid.height) == (2 * NET[0], NET[1]) and vid.fps == pytest.approx(src.fps)
+    assert (vid.width, vid.height) == (2 * VIEW_W, VIEW_H) and vid.fps == pytest.approx(src.fps)
     # the CSV: every column, one row per frame
     rows = read_csv(out / "ssim.csv")
     assert list(rows[0]) == [*outputs.CSV_COLUMNS, outputs.DEPTH_COLUMN]
@@ -890,6 +895,20 @@ def test_bench_infer_figures_are_consistent(tmp_path):
     # the stricter reference is the best of shorter stretches: never slower than the window reference
     assert r["network_fps_best_short"] >= r["network_fps"] * 0.999
     assert "end-to-end fps / network fps" in bench_infer.format_table([r])
+
+
+def test_bench_infer_post_processing_ratio_is_against_the_same_model_at_the_network_size():
+    from pipeline.bench import infer as bench_infer
+
+    def row(model, net, out, post):
+        return {"model_config": model, "network_size": list(net), "output_size": list(out), "post_ms": post}
+
+    rows = bench_infer.with_post_ratios([row({"arch": "match"}, (192, 96), (640, 512), 30.0),
+                                         row({"arch": "match"}, (192, 96), (192, 96), 20.0),
+                                         row({"arch": "match"}, (384, 192), (640, 512), 50.0),
+                                         row({"method": "SGBM"}, (192, 96), (640, 512), 10.0)])
+    assert [r["post_ratio_native_vs_network"] for r in rows] == [1.5, None, None, None]
+
 
 
 def test_infer_no_fill_no_refine_give_the_raw_maps(data, tmp_path, run_cli):

@@ -122,7 +122,9 @@ def test_an_adapt_run_refuses_a_foreign_result_in_out_before_adapting(data, tmp_
 
 def test_save_frames_writes_the_fields_formats_and_load_frame_reads_them(data, tmp_path, run_cli):
     """--save-frames 2: two evenly spaced frames (the first and the last), each as a 16-bit KITTI PNG (x256), a
-    float32 TIFF of depth in mm and an 8-bit confidence PNG, equal to the raw maps; load_frame reads them back."""
+    float32 TIFF of depth in mm and an 8-bit confidence PNG at the output size (native: the 128x64 rectified view;
+    the network runs at 64x32): the PNG is the raw map upsampled bilinearly (cv2.resize's INTER_LINEAR, values x2),
+    the TIFF is focal * baseline / that disparity; load_frame reads them back."""
     import cv2
 
     from tests.test_infer import BASELINE, FOCAL, FRAMES, TRUE_D
@@ -134,23 +136,75 @@ def test_save_frames_writes_the_fields_formats_and_load_frame_reads_them(data, t
     names = sorted(p.name for p in (out / "disparity").iterdir())
     assert names == ["000000.png", f"{FRAMES - 1:06d}.png"]
     raw = {int(f): d for c in infer_outputs.load_raw(out) for f, d in zip(c["frames"], c["disp_left"], strict=True)}
+    assert raw[0].shape == (NET[1], NET[0])  # the raw maps stay at the network size
+    view = (128, 64)
+    up = cv2.resize(raw[0].astype(np.float32), view, interpolation=cv2.INTER_LINEAR) * (view[0] / NET[0])
     png = cv2.imread(str(out / "disparity" / "000000.png"), cv2.IMREAD_UNCHANGED)
-    assert png.dtype == np.uint16 and png.shape == (NET[1], NET[0])
-    np.testing.assert_array_equal(png, np.round(raw[0].astype(np.float32) * 256).astype(np.uint16))
+    assert png.dtype == np.uint16 and png.shape == (view[1], view[0])
+    np.testing.assert_allclose(png.astype(np.float64), np.round(up.astype(np.float64) * 256), atol=1)
     got = infer_outputs.load_frame(out, 0)
-    np.testing.assert_allclose(got["disparity"], raw[0].astype(np.float32), atol=1 / 512)
-    scale = 128 / NET[0]
+    np.testing.assert_allclose(got["disparity"], up, atol=1 / 256)
     valid = np.isfinite(got["depth_mm"])
     np.testing.assert_allclose(np.median(got["depth_mm"][valid]), FOCAL * BASELINE / TRUE_D, rtol=0.02)
-    np.testing.assert_allclose(got["depth_mm"][valid], FOCAL * BASELINE / (got["disparity"][valid] * scale), rtol=1e-3)
+    np.testing.assert_allclose(got["depth_mm"][valid], FOCAL * BASELINE / got["disparity"][valid], rtol=1e-3)
     conf = got["confidence"]
-    assert conf.shape == (NET[1], NET[0]) and 0 <= conf.min() and conf.max() <= 1 and np.median(conf) > 0.5
+    assert conf.shape == (view[1], view[0]) and 0 <= conf.min() and conf.max() <= 1 and np.median(conf) > 0.5
     summary = json.loads((out / "summary.json").read_text())
     assert {"disparity", "confidence", "depth"} <= set(summary["files"]) and summary["params"]["save_frames"] == 2
+    assert summary["output_size"] == list(view) and summary["network_size"] == list(NET)
     r = run_cli("infer", str(data["clip"]), "--calib", str(data["calib"]), "--method", "SGBM", "--save-frames", "0")
     assert r.exit_code == 1 and "--save-frames takes a number of frames (>= 1) or 'all', got '0'" in r.output
     with pytest.raises(infer.SiamdepthError, match="no per-frame files of frame 3"):
         infer_outputs.load_frame(out, 3)
+
+
+def test_output_size_at_the_network_size_writes_the_raw_maps_and_bad_sizes_are_refused(data, tmp_path, run_cli):
+    """--output-size WxH: the maps at that size (at the network's own, the raw map itself, and the video's frames
+    that size); a size larger than the rectified view or not WxH: one line, exit 1, nothing written."""
+    import cv2
+
+    from tests.test_damaged import read_video
+
+    out = tmp_path / "n"
+    args = ("infer", str(data["clip"]), "--calib", str(data["calib"]), "--method", "SGBM", "--size", f"{NET[0]}x{NET[1]}")
+    r = run_cli(*args, "--output-size", f"{NET[0]}x{NET[1]}", "--save-raw", "--save-frames", "1", "--out", str(out))
+    assert r.exit_code == 0, r.output
+    raw = next(iter(infer_outputs.load_raw(out)))["disp_left"][0].astype(np.float32)
+    png = cv2.imread(str(out / "disparity" / "000000.png"), cv2.IMREAD_UNCHANGED)
+    np.testing.assert_array_equal(png, np.round(raw * 256).astype(np.uint16))
+    assert read_video(out / "disparity.mp4")[0].shape == (NET[1], 2 * NET[0], 3)  # left view | disparity
+    r = run_cli(*args, "--output-size", "96x48", "--out", str(tmp_path / "m"))
+    assert r.exit_code == 0, r.output
+    assert read_video(tmp_path / "m" / "disparity.mp4")[0].shape == (48, 192, 3)
+    for bad, why in (("256x64", "--output-size 256x64 is larger than the rectified view (128x64)"),
+                     ("big", "'big' is not WIDTHxHEIGHT")):
+        r = run_cli(*args, "--output-size", bad, "--out", str(tmp_path / bad))
+        assert r.exit_code != 0 and why in r.output.splitlines()[-1], r.output
+        assert "Traceback" not in r.output and not (tmp_path / bad).exists()
+
+
+def test_native_output_size_is_the_view_capped_in_width():
+    assert infer_outputs.output_size("native", (640, 512)) == (640, 512)
+    assert infer_outputs.output_size("native", (1920, 1080)) == (1280, 720)
+    assert infer_outputs.output_size("native", (2560, 1023)) == (1280, 512)
+    assert infer_outputs.output_size((320, 256), (640, 512)) == (320, 256)
+    with pytest.raises(infer.SiamdepthError, match="larger than the rectified view"):
+        infer_outputs.output_size((641, 512), (640, 512))
+
+
+def test_upsample_disparity_matches_cv2_resize_and_scales_the_values():
+    import cv2
+
+    rng = np.random.default_rng(0)
+    d = rng.uniform(0, 10, (2, 1, 12, 20)).astype(np.float32)
+    up = infer_stream.upsample_disparity(torch.from_numpy(d), (50, 30)).numpy()
+    for i in range(2):
+        ref = cv2.resize(d[i, 0], (50, 30), interpolation=cv2.INTER_LINEAR) * (50 / 20)
+        np.testing.assert_allclose(up[i, 0], ref, atol=1e-4)
+    same = torch.from_numpy(d)
+    assert infer_stream.upsample_disparity(same, (20, 12)) is same
+    flat = infer_stream.upsample_disparity(torch.full((1, 1, 4, 8), 3.0), (32, 16))
+    torch.testing.assert_close(flat, torch.full((1, 1, 16, 32), 12.0))
 
 
 def test_confidence_is_zero_where_the_views_disagree():

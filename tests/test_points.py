@@ -63,7 +63,8 @@ def test_ply_round_trip_and_header(tmp_path):
 
 def test_export_ply_of_an_infer_output(tmp_path, run_cli):
     """infer --save-raw of a clip shifted by 8 input px (focal 100 px, baseline 5 mm: Z = 62.5 mm), then
-    export-ply: points at that depth, coloured by the rectified left view; bad frames / folders in one line."""
+    export-ply: points at that depth, one per pixel of the output size (native: the 128x64 view; the network's
+    64x32 maps upsampled), coloured by the rectified left view; bad frames / folders in one line."""
     from tests.test_infer import BASELINE, FOCAL, TRUE_D, write_calib, write_clip  # noqa: F401
 
     clip, calib = write_clip(tmp_path / "c.mkv", frames=6), write_calib(tmp_path / "c.yaml")
@@ -75,7 +76,7 @@ def test_export_ply_of_an_infer_output(tmp_path, run_cli):
     assert r.exit_code == 0, r.output
     for f in (0, 5):
         xyz, rgb = read_ply(out / "points" / f"{f:06d}.ply")
-        assert len(xyz) > 0.5 * 64 * 32
+        assert 64 * 32 < len(xyz) <= 128 * 64 and len(xyz) > 0.5 * 128 * 64
         assert np.median(xyz[:, 2]) == pytest.approx(FOCAL * BASELINE / TRUE_D, rel=0.02)
         assert rgb.std() > 5  # the texture's colours, not a constant
     # the folder stays an infer output of ours: the same infer again reuses and leaves it, another replaces it

@@ -5,7 +5,11 @@ For four networks and one matcher, in one run on the same machine: the ``cpu-def
 network at 192x96 and at 384x192, random-initialised weights (the speed does not depend on them), saved as a
 checkpoint so that the real ``infer`` path loads it; and OpenCV's SGBM at both sizes through the same ``infer``
 path (``infer --method SGBM``), so that each network row's ``ratio_vs_sgbm`` (end-to-end frames/s over SGBM's at
-its size; target >= 1) is measured in the same run. Input: generated side-by-side
+its size; target >= 1) is measured in the same run. Every row writes its maps at infer's default output size
+(``--output-size native``: the 640x512 rectified view of the default clip); one more row runs ``cpu-match`` with
+its maps written at the network size (``--output-size 192x96``), and ``post_ratio_native_vs_network`` is the
+post-processing time (``refine_fill + warp_ssim + encode_csv``) at native output over that row's (target
+<= 1.5). Input: generated side-by-side
 H.264 clips (``bench.clips.write_clip``: a moving texture, 1280x512 by default, with a calibration so that the
 remap runs) of ``--frames`` frames and of 4x as many.
 
@@ -20,9 +24,10 @@ clip's run:
   precision), main thread (on CUDA the device is synchronised before the time is read);
 * ``refine_fill``: the refinement of both maps, the left-right check and occlusion fill
   (``models.scoring.postprocess``, infer's defaults), refine thread;
-* ``warp_ssim``: ``models.scoring.reconstruction_ssim`` + the disparity statistics + the copy to the CPU,
-  encode thread;
-* ``encode_csv``: ``OutputWriter.write`` (colour map, H.264 of left | disparity, CSV rows) + close, encode thread.
+* ``warp_ssim``: ``models.scoring.reconstruction_ssim`` + the maps upsampled to the output size + the disparity
+  statistics + the copy to the CPU, encode thread;
+* ``encode_csv``: ``OutputWriter.write`` (colour map, H.264 of left | disparity at the output size, CSV rows) +
+  close, encode thread.
 
 The threads overlap and share the cores, so a stage's time includes the waits for a core the others hold, and
 the sum of stages exceeds the end-to-end time when the overlap wins (``ratio_vs_stage_sum`` > 1); target
@@ -65,11 +70,14 @@ from pipeline.stages import infer as inf
 from pipeline.stages.infer_stream import STAGES, StageClock
 
 CLIP_SIZE = (1280, 512)
+#: the post-processing stages (after the network)
+POST = ("refine_fill", "warp_ssim", "encode_csv")
 
 
-def model_configs() -> list[tuple[str, dict, tuple[int, int]]]:
-    """``[(name, model config dict, network size)]``: cpu-default, the same at width 1.0, and the two-view
-    ``cpu-match`` network at its training size and at twice it."""
+def model_configs() -> list[tuple[str, dict, tuple[int, int], str]]:
+    """``[(name, model config dict, network size, output size)]``: cpu-default, the same at width 1.0, and the
+    two-view ``cpu-match`` network at its training size (output native and at the network size) and at twice it;
+    SGBM at both sizes."""
     from pipeline.config import load_config
 
     cfg = load_config("cpu-default")
@@ -78,9 +86,13 @@ def model_configs() -> list[tuple[str, dict, tuple[int, int]]]:
     match = load_config("cpu-match")
     mm, ms = asdict(match.model), tuple(match.size)
     big = (2 * ms[0], 2 * ms[1])
-    return [(f"cpu-default (width {m['width']:g})", m, size), ("width 1.0", {**m, "width": 1.0}, size),
-            (f"cpu-match {ms[0]}x{ms[1]}", mm, ms), (f"cpu-match {big[0]}x{big[1]}", mm, big),
-            (f"SGBM {size[0]}x{size[1]}", {"method": "SGBM"}, size), (f"SGBM {big[0]}x{big[1]}", {"method": "SGBM"}, big)]
+    n = "native"
+    return [(f"cpu-default (width {m['width']:g})", m, size, n), ("width 1.0", {**m, "width": 1.0}, size, n),
+            (f"cpu-match {ms[0]}x{ms[1]}", mm, ms, n),
+            (f"cpu-match {ms[0]}x{ms[1]}, output {ms[0]}x{ms[1]}", mm, ms, f"{ms[0]}x{ms[1]}"),
+            (f"cpu-match {big[0]}x{big[1]}", mm, big, n),
+            (f"SGBM {size[0]}x{size[1]}", {"method": "SGBM"}, size, n),
+            (f"SGBM {big[0]}x{big[1]}", {"method": "SGBM"}, big, n)]
 
 
 def make_checkpoint(path: Path, model_cfg: dict, size: tuple[int, int]) -> Path | str:
@@ -100,9 +112,10 @@ def make_checkpoint(path: Path, model_cfg: dict, size: tuple[int, int]) -> Path 
 # one infer run, in a subprocess
 
 
-def run_child(clip: Path, calib: Path, ckpt: Path, workdir: Path, batch_size: int, net_frames: int) -> dict:
+def run_child(clip: Path, calib: Path, ckpt: Path, workdir: Path, batch_size: int, net_frames: int,
+              output: str = "native") -> dict:
     out = subprocess.run([sys.executable, "-m", "pipeline.bench.infer", "--child", str(clip), str(calib), str(ckpt),
-                          str(workdir), str(batch_size), str(net_frames)], capture_output=True, text=True,
+                          str(workdir), str(batch_size), str(net_frames), output], capture_output=True, text=True,
                          check=False)
     if out.returncode != 0:
         raise RuntimeError(f"infer subprocess failed:\n{out.stderr[-3000:]}")
@@ -138,9 +151,11 @@ def _network_alone(lm, batch: int, net_frames: int, device: torch.device, precis
 
 
 def _child(argv: list[str]) -> None:
-    """``python -m pipeline.bench.infer --child CLIP CALIB CKPT WORKDIR BATCH NET_FRAMES``: the network alone over
-    NET_FRAMES frames, then infer with a ``StageClock``; print timings + peak RSS."""
-    clip, calib, ckpt, workdir, batch, net_frames = argv
+    """``python -m pipeline.bench.infer --child CLIP CALIB CKPT WORKDIR BATCH NET_FRAMES OUTPUT``: the network alone
+    over NET_FRAMES frames, then infer (maps written at OUTPUT: native or WxH) with a ``StageClock``; print timings +
+    peak RSS."""
+    clip, calib, ckpt, workdir, batch, net_frames, output = argv
+    output_size = output if output == "native" else tuple(int(v) for v in output.split("x"))
     workdir = Path(workdir)
     cache.set_cache_root(Path(tempfile.mkdtemp(prefix="cache-", dir=workdir)))
     device = pick_device()
@@ -160,14 +175,14 @@ def _child(argv: list[str]) -> None:
     rec = Recording("bench", "side-by-side", Path(clip), calibration=Path(calib), split="test")
     t0 = time.perf_counter()
     r = inf.infer_recording(rec, lm, inf.InferOptions(batch_size=int(batch), device=device, precision=precision,
-                                                      progress=False), out=out, clock=clock)
+                                                      progress=False, output_size=output_size), out=out, clock=clock)
     wall = time.perf_counter() - t0
     peak = peak_mb(hwm)
     print(json.dumps({"frames": r.summary["frames"], "stream_s": r.summary["seconds"], "wall_s": wall,
                       "stage_ms": clock.ms_per_frame(), "network_ms": net_window * 1000.0,
                       "network_ms_best_short": net_short * 1000.0,
                       "method_ms": method_window * 1000.0, "peak_rss_mb": peak, "before_rss_mb": imports,
-                      "device": str(device), "precision": precision}))
+                      "device": str(device), "precision": precision, "output_size": r.summary["output_size"]}))
 
 
 # ----------------------------------------------------------------------------------------------
@@ -184,7 +199,8 @@ def _figures(name: str, mcfg: dict, size, rs: dict, rl: dict) -> dict:
     net_fps_short = 1000.0 / min(rs["network_ms_best_short"], rl["network_ms_best_short"])
     method_fps = 1000.0 / min(rs["method_ms"], rl["method_ms"])
     return {
-        "model": name, "model_config": mcfg, "network_size": list(size), "device": rs["device"],
+        "model": name, "model_config": mcfg, "network_size": list(size), "output_size": rs["output_size"],
+        "post_ms": sum(stages[k] for k in POST), "device": rs["device"],
         "precision": rs["precision"], "frames_short": rs["frames"], "frames_long": rl["frames"],
         "network_fps": net_fps, "end_to_end_fps": 1000.0 / e2e, "stage_ms": stages,
         "stage_sum_ms": stage_sum, "end_to_end_ms": e2e,
@@ -215,21 +231,36 @@ def run_bench(frames: int = 200, batch_size: int = inf.DEFAULT_BATCH, clip_size:
         rows = model_configs()
         if not wide:  # cpu-default and SGBM at its size
             rows = [rows[0], *(r for r in rows if r[1].get("method") == "SGBM" and r[2] == rows[0][2])]
-        for i, (name, mcfg, size) in enumerate(rows):
+        for i, (name, mcfg, size, output) in enumerate(rows):
             ckpt = make_checkpoint(tmp / f"model{i}.pt", mcfg, size)
             log(f"{name}: end to end, {frames} frames ...")
-            rs = run_child(short, calib, ckpt, tmp, batch_size, frames)
+            rs = run_child(short, calib, ckpt, tmp, batch_size, frames, output)
             log(f"{name}: end to end, {4 * frames} frames ...")
-            rl = run_child(long, calib, ckpt, tmp, batch_size, frames)
+            rl = run_child(long, calib, ckpt, tmp, batch_size, frames, output)
             results.append({**_figures(name, mcfg, size, rs, rl), "batch_size": batch_size,
                             "clip_size": list(clip_size), "torch_threads": torch.get_num_threads()})
-    return with_sgbm_ratios(results)
+    return with_post_ratios(with_sgbm_ratios(results))
+
+
+def with_post_ratios(results: list[dict]) -> list[dict]:
+    """Each row's ``post_ratio_native_vs_network``: its post-processing ms per frame over that of the row of the
+    same model config and network size whose maps are written at the network size (None where there is none, and
+    for that row itself)."""
+    at_net = {(json.dumps(r["model_config"], sort_keys=True), tuple(r["network_size"])): r["post_ms"]
+              for r in results if tuple(r["output_size"]) == tuple(r["network_size"])}
+    out = []
+    for r in results:
+        ref = at_net.get((json.dumps(r["model_config"], sort_keys=True), tuple(r["network_size"])))
+        own = tuple(r["output_size"]) == tuple(r["network_size"])
+        out.append({**r, "post_ratio_native_vs_network": None if ref is None or own else r["post_ms"] / ref})
+    return out
 
 
 def with_sgbm_ratios(results: list[dict]) -> list[dict]:
     """Each row's ``ratio_vs_sgbm``: its end-to-end frames/s over SGBM's at the same network size, in this run
     (None where no SGBM row has that size)."""
-    sgbm = {tuple(r["network_size"]): r["end_to_end_fps"] for r in results if r["model_config"].get("method") == "SGBM"}
+    sgbm = {tuple(r["network_size"]): r["end_to_end_fps"] for r in results
+            if r["model_config"].get("method") == "SGBM" and tuple(r["output_size"]) != tuple(r["network_size"])}
     return [{**r, "ratio_vs_sgbm": (r["end_to_end_fps"] / sgbm[tuple(r["network_size"])]
                                     if tuple(r["network_size"]) in sgbm else None)} for r in results]
 
@@ -237,7 +268,8 @@ def with_sgbm_ratios(results: list[dict]) -> list[dict]:
 def format_table(results: list[dict]) -> str:
     lines = []
     for r in results:
-        lines.append(f"{r['model']}: network {r['network_size'][0]}x{r['network_size'][1]}, {r['device']} "
+        lines.append(f"{r['model']}: network {r['network_size'][0]}x{r['network_size'][1]}, output "
+                     f"{r['output_size'][0]}x{r['output_size'][1]}, {r['device']} "
                      f"{r['precision']}, batch {r['batch_size']}, {r['torch_threads']} torch threads, clip "
                      f"{r['clip_size'][0]}x{r['clip_size'][1]}")
         for k in STAGES:
@@ -260,6 +292,9 @@ def format_table(results: list[dict]) -> str:
             *([f"  end-to-end fps / SGBM's end-to-end fps at {r['network_size'][0]}x{r['network_size'][1]} = "
                f"{r['ratio_vs_sgbm']:.3f} (target >= 1)"] if r.get("ratio_vs_sgbm") is not None
               and r["model_config"].get("method") is None else []),
+            *([f"  post-processing ({' + '.join(POST)}) {r['post_ms']:.2f} ms/frame = "
+               f"{r['post_ratio_native_vs_network']:.3f} x that with the maps at the network size (target <= 1.5)"]
+              if r.get("post_ratio_native_vs_network") is not None else []),
             f"  peak RSS {r['frames_short']} frames {r['peak_rss_mb_short']:.0f} MiB, {r['frames_long']} frames "
             f"{r['peak_rss_mb_long']:.0f} MiB: ratio {r['peak_rss_mb_long'] / r['peak_rss_mb_short']:.3f} "
             f"(target within 10%; resident before streaming {r['rss_before_mb']:.0f} MiB)",

@@ -2,22 +2,25 @@
 
 Files of one recording (a cache entry ``cache_root()/infer/<key>/``, exported to ``--out``)
 ------------------------------------------------------------------------------------------
+Every map is written at the OUTPUT SIZE (``output_size``: ``--output-size native``, the default, is the rectified
+view's size, at most ``MAX_OUTPUT_WIDTH`` wide; or WxH): the network runs at its own size and its left map is
+upsampled to the output size (``infer_stream.upsample_disparity``), disparities in output pixels.
 - ``disparity.mp4``: H.264, the input's frame rate and frame count, frame k showing source frame
   ``frame_range start + k``, so it stays in sync with the input: a source frame that could not be decoded
   (a damaged recording, see ``summary.json``'s ``damaged_frames``) repeats the previous output frame, and one
   before the first decoded frame is black. Each frame = the rectified left view at the
-  network resolution | its colour-mapped left disparity (``magma``, bright = high disparity = near, as the
+  output size | its colour-mapped left disparity (``magma``, bright = high disparity = near, as the
   paper's Fig. 2). ONE colour scale for the whole video, chosen from the first frame
   (``plots.auto_disparity_range``: its 1st..99th percentile widened by ``COLOUR_MARGIN`` of the span on each
   side, clipped to the model's range) and frozen; ``summary.json`` records it (``colour_scale``). The encoder is
-  single-threaded: its frames are small, and its bytes are then identical across machines.
+  single-threaded: its bytes are then identical across machines.
 - ``ssim.csv``: one row per decoded frame: ``frame`` (index in the source video, frame_range included; a frame
   that could not be decoded has no row), ``time_s``
   (= frame / fps), ``ssim_left`` (I_l vs I_l*), ``ssim_right`` (I_r vs I_r*), ``ssim_mean``,
   ``disp_mean_px``, ``disp_p5_px``, ``disp_p95_px`` (of D_l; nearest-rank percentiles), ``lr_consistency_px``
   and, when a calibration gives focal length and baseline, ``depth_median_mm`` (median of f B / d over the left
-  map). Disparities are in pixels of the RECTIFIED INPUT resolution (network pixels x ``in_w / net_w``); SSIM is
-  computed at the network resolution, as in the paper (192x96).
+  map), all of the map at the output size. Disparities are in pixels of the RECTIFIED INPUT resolution (output
+  pixels x ``in_w / out_w``); SSIM is computed at the network resolution, as in the paper (192x96).
 - ``summary.json``: frames, mean/std of each CSV column, and ``table2``: the recording's mean SSIM as the
   paper's Table 2 pools it (``metrics.pooled_ssim``: mean and population std over all 2N per-image SSIMs, the N
   left and N right ones together); ``damaged_frames`` (``pipeline.io.damage.Damage.to_json()``: ``count``, ``expected``
@@ -25,13 +28,15 @@ Files of one recording (a cache entry ``cache_root()/infer/<key>/``, exported to
   + sha256, model config, input identity, colour scale, the cache ``key``.
 - ``report.html``: one self-contained page of all of it (``pipeline.io.report``).
 - ``ssim.png`` (SSIM over time, the legend beside the axes), ``preview.png`` (a few frames: input, disparity,
-  reconstruction, error; its colour bar in rectified-input pixels, as the CSV and ``colour_scale.*_input_px``).
+  reconstruction, error, at the output size; its colour bar in rectified-input pixels, as the CSV and
+  ``colour_scale.*_input_px``).
 - with ``--save-frames N|all`` (N frames evenly spaced, or every frame), per frame ``NNNNNN`` (source frame number),
-  at the network resolution: ``disparity/NNNNNN.png`` 16-bit, left disparity in the PNG's pixels x 256 (0 =
+  at the output size: ``disparity/NNNNNN.png`` 16-bit, left disparity in the PNG's pixels x 256 (0 =
   invalid: KITTI / Middlebury), ``depth/NNNNNN.tiff`` float32 depth in mm (0 = invalid: SCARED; only with a
   calibration), ``confidence/NNNNNN.png`` 8-bit, 255 x (passes the left-right check) x max(0, 1 - |I_l - I_l*| /
-  ``CONFIDENCE_ERROR``) (0 = occluded or unreliable). ``load_frame`` reads them back.
-- with ``--save-raw``: ``disparity_raw/chunk_NNNNN.npz`` (``frames`` int64 (n,), ``disp_left``,
+  ``CONFIDENCE_ERROR``) (0 = occluded or unreliable; computed at the network size, resized bilinearly).
+  ``load_frame`` reads them back.
+- with ``--save-raw``, the network's own maps at the NETWORK size: ``disparity_raw/chunk_NNNNN.npz (``frames`` int64 (n,), ``disp_left``,
   ``disp_right`` float16 (n, h, w) in NETWORK pixels, ``depth_mm`` float32 (n, h, w) when calibrated) and
   ``disparity_raw/index.json`` documenting the scale (``disp_scale_to_input_px``: multiply to get
   rectified-input pixels; ``depth_mm = focal_px * baseline_mm / (disp * scale)``). ``load_raw`` reads them.
@@ -70,6 +75,8 @@ PNG_DISPARITY_SCALE = 256.0
 #: channel-mean |I_l - I_l*| (intensities in [0, 1]) at which a pixel's confidence reaches 0
 CONFIDENCE_ERROR = 0.1
 REPORT_HTML = "report.html"  # pipeline.io.report
+#: ``--output-size native``: the rectified view's size, scaled down (aspect kept) to at most this width
+MAX_OUTPUT_WIDTH = 1280
 OUTPUT_FILES = (VIDEO, CSV_NAME, SUMMARY, SSIM_PNG, PREVIEW_PNG, REPORT_HTML)
 CSV_COLUMNS = ("frame", "time_s", "ssim_left", "ssim_right", "ssim_mean", "disp_mean_px", "disp_p5_px",
                "disp_p95_px", "lr_consistency_px")
@@ -78,17 +85,39 @@ RAW_CHUNK = 128  # frames per raw npz chunk
 COLOUR_MARGIN = 0.5  # the first frame's 1..99th percentile span, widened by this fraction on each side
 
 
-def size_estimate(frames: int, size: tuple[int, int], save_raw: bool, save_frames: int, calibrated: bool) -> int:
-    """Bytes an infer entry of ``frames`` frames at the network ``size`` writes, about (the disk-space check):
-    the video (~1/20 of its raw RGB), the raw maps (two float16 maps, float32 depth) and the per-frame files."""
+def output_size(spec, view_size: tuple[int, int], where=None) -> tuple[int, int]:
+    """The size ``(W, H)`` the maps are written at, for ``--output-size``: ``"native"`` (or None) the rectified
+    view's ``view_size``, scaled down to ``MAX_OUTPUT_WIDTH`` wide (the height in proportion, rounded, at least
+    1) where it is wider; or ``(W, H)`` as given, which may not be larger than the view (``SiamdepthError``)."""
+    vw, vh = int(view_size[0]), int(view_size[1])
+    if spec is None or spec == "native":
+        if vw <= MAX_OUTPUT_WIDTH:
+            return vw, vh
+        return MAX_OUTPUT_WIDTH, max(1, round(vh * MAX_OUTPUT_WIDTH / vw))
+    w, h = int(spec[0]), int(spec[1])
+    if w < 1 or h < 1:
+        raise SiamdepthError(f"--output-size {w}x{h}: width and height must be positive", where)
+    if w > vw or h > vh:
+        raise SiamdepthError(f"--output-size {w}x{h} is larger than the rectified view ({vw}x{vh}); give at most "
+                             "that, or native", where)
+    return w, h
+
+
+def size_estimate(frames: int, size: tuple[int, int], save_raw: bool, save_frames: int, calibrated: bool,
+                  out_size: tuple[int, int] | None = None) -> int:
+    """Bytes an infer entry of ``frames`` frames at the network ``size`` and the output size ``out_size``
+    (default: ``size``) writes, about (the disk-space check): the video (~1/20 of its raw RGB), the raw maps
+    (two float16 maps, float32 depth, at the network size) and the per-frame files (at the output size)."""
     px = size[0] * size[1]
+    out_px = px if out_size is None else out_size[0] * out_size[1]
     n_frames = frames if save_frames < 0 else min(save_frames, frames)
-    return (frames * 2 * px * 3 // 20 + (frames * px * (4 + (4 if calibrated else 0)) if save_raw else 0)
-            + n_frames * px * (3 + (4 if calibrated else 0)))
+    return (frames * 2 * out_px * 3 // 20 + (frames * px * (4 + (4 if calibrated else 0)) if save_raw else 0)
+            + n_frames * out_px * (3 + (4 if calibrated else 0)))
 
 
 def depth_mm(disp_net: np.ndarray, disp_scale: float, focal_baseline: float) -> np.ndarray:
-    """Depth (mm) of network-size disparities: ``f B / (d * disp_scale)``; inf where d <= 0."""
+    """Depth (mm) of a map's disparities: ``f B / (d * disp_scale)`` (``disp_scale``: its pixels -> input pixels,
+    ``f B`` of the input resolution); inf where d <= 0."""
     d = np.asarray(disp_net, np.float32) * np.float32(disp_scale)
     with np.errstate(divide="ignore"):
         return np.where(d > 0, np.float32(focal_baseline) / np.maximum(d, 1e-12), np.inf).astype(np.float32)
@@ -146,6 +175,14 @@ class WriteItem:
     recon_left: np.ndarray | None  # (n, h, w, 3) uint8, only for batches holding a preview frame
     stats: dict[str, np.ndarray]
     numbers: np.ndarray  # (n,) int64: the source frame number of each frame
+    views: np.ndarray | None = None  # (n, H, W, 3) uint8 left views at the output size (None: the network size)
+    out_left: np.ndarray | None = None  # (n, H, W) float32 left maps at the output size, output px (with views)
+
+    def shown(self) -> tuple[np.ndarray, np.ndarray]:
+        """The left views and left maps at the output size: ``(n, H, W, 3)`` uint8, ``(n, H, W)`` output px."""
+        if self.out_left is None:
+            return self.frames[:, 0], self.disp_left
+        return self.views, self.out_left
 
 
 class OutputWriter:
@@ -154,7 +191,7 @@ class OutputWriter:
 
     def __init__(self, folder: Path, *, fps: float, frame_offset: int, columns: tuple[str, ...],
                  colour_limit: tuple[float, float] | None, preview_at: list[int], save_raw: bool,
-                 disp_scale: float, focal_baseline: float | None, frames_at=None):
+                 disp_scale: float, focal_baseline: float | None, frames_at=None, raw_scale: float | None = None):
         from pipeline.io.video import VideoWriter
 
         self.folder = folder
@@ -163,7 +200,9 @@ class OutputWriter:
         self.colour: tuple[float, float] | None = None
         self.preview_at = set(preview_at)
         self.previews: list[tuple[int, list[np.ndarray]]] = []
+        # disp_scale: output px -> input px (the video's, the per-frame files'); raw_scale: network px -> input px
         self.save_raw, self.disp_scale, self.fb = save_raw, disp_scale, focal_baseline
+        self.raw_scale = disp_scale if raw_scale is None else raw_scale
         # per-frame values for the summary's mean/std and ssim.png: 8 bytes per value (~80 bytes per frame)
         self.values: dict[str, array.array] = {c: array.array("d") for c in columns}
         self.frames = 0
@@ -187,12 +226,13 @@ class OutputWriter:
     def write(self, item: WriteItem) -> None:
         from pipeline.plots import auto_disparity_range, colorize_disparity, side_by_side
 
+        views, maps = item.shown()
         if self.colour is None:  # frozen from the first frame for the whole video
-            self.colour = auto_disparity_range(item.disp_left[0], margin=COLOUR_MARGIN, limit=self.colour_limit)
-        colour = colorize_disparity(item.disp_left, *self.colour)  # (n, h, w, 3)
+            self.colour = auto_disparity_range(maps[0], margin=COLOUR_MARGIN, limit=self.colour_limit)
+        colour = colorize_disparity(maps, *self.colour)  # (n, H, W, 3)
         n = item.frames.shape[0]
         for i in range(n):
-            shown = side_by_side(item.frames[i, 0], colour[i])
+            shown = side_by_side(views[i], colour[i])
             self._fill(int(item.numbers[i]), np.zeros_like(shown) if self._shown is None else self._shown)
             self.video.write(shown)
             self._shown, self._next = shown, int(item.numbers[i]) + 1
@@ -224,21 +264,28 @@ class OutputWriter:
             self.values[c].append(row[c])
         if k in self.preview_at and item.recon_left is not None:
             left = item.frames[i, 0]
-            err = np.abs(left.astype(np.int16) - item.recon_left[i]).astype(np.uint16) * 4
-            self.previews.append((frame, [left.copy(), colour.copy(), item.recon_left[i].copy(),
-                                          np.clip(err, 0, 255).astype(np.uint8)]))
+            err = np.clip(np.abs(left.astype(np.int16) - item.recon_left[i]).astype(np.uint16) * 4, 0, 255)
+            panels = [item.recon_left[i], err.astype(np.uint8)]
+            view = item.shown()[0][i]
+            if view.shape != left.shape:  # the network-size reconstruction and error shown at the output size
+                import cv2
+
+                panels = [cv2.resize(p, view.shape[1::-1], interpolation=cv2.INTER_LINEAR) for p in panels]
+            self.previews.append((frame, [view.copy(), colour.copy(), *panels]))
 
     def _frame_files(self, item: WriteItem, i: int) -> None:
         import cv2
 
         name = f"{int(item.numbers[i]):06d}"
-        d_l, d_r = item.disp_left[i], item.disp_right[i]
-        png = np.clip(np.round(d_l * PNG_DISPARITY_SCALE), 0, 65535).astype(np.uint16)
+        d_out = item.shown()[1][i]
+        png = np.clip(np.round(d_out * PNG_DISPARITY_SCALE), 0, 65535).astype(np.uint16)
         cv2.imwrite(str(self.folder / DISPARITY_DIR / f"{name}.png"), png)
-        conf = confidence(item.frames[i, 0], item.frames[i, 1], d_l, d_r)
+        conf = confidence(item.frames[i, 0], item.frames[i, 1], item.disp_left[i], item.disp_right[i])
+        if conf.shape != d_out.shape:  # computed at the network size, shown at the output size
+            conf = cv2.resize(conf, d_out.shape[::-1], interpolation=cv2.INTER_LINEAR)
         cv2.imwrite(str(self.folder / CONFIDENCE_DIR / f"{name}.png"), np.round(conf * 255).astype(np.uint8))
         if self.fb is not None:
-            depth = depth_mm(d_l, self.disp_scale, self.fb)
+            depth = depth_mm(d_out, self.disp_scale, self.fb)
             cv2.imwrite(str(self.folder / DEPTH_DIR / f"{name}.tiff"), np.where(np.isfinite(depth), depth, 0)
                         .astype(np.float32))
 
@@ -247,7 +294,7 @@ class OutputWriter:
             return
         arrays = {k: np.concatenate(v) for k, v in self._raw.items()}
         if self.fb is not None:
-            arrays["depth_mm"] = depth_mm(arrays["disp_left"], self.disp_scale, self.fb)
+            arrays["depth_mm"] = depth_mm(arrays["disp_left"], self.raw_scale, self.fb)
         name = f"chunk_{len(self.raw_chunks):05d}.npz"
         np.savez_compressed(self.folder / RAW_DIR / name, **arrays)
         self.raw_chunks.append({"file": name, "first_frame": int(arrays["frames"][0]),
@@ -273,6 +320,12 @@ class OutputWriter:
 
 # ----------------------------------------------------------------------------------------------
 # summary, raw index, plots
+
+
+def output_scale(summary: dict) -> float:
+    """Output pixels -> rectified-input pixels of a summary (or its head): ``view width / output width`` (a summary
+    of maps at the network size has only ``disp_scale_to_input_px``)."""
+    return summary.get("disp_scale_output_to_input_px", summary["disp_scale_to_input_px"])
 
 
 def column_stats(values) -> dict:
@@ -307,7 +360,7 @@ def write_summary(folder: Path, head: dict, res, warnings: tuple[str, ...] = ())
     from pipeline.io.damage import Damage
     from pipeline.metrics import pooled_ssim
 
-    scale = head["disp_scale_to_input_px"]
+    scale = output_scale(head)
     vmin, vmax = res.colour
     left, right = np.frombuffer(res.values["ssim_left"]), np.frombuffer(res.values["ssim_right"])
     mean, std = pooled_ssim(left, right)
@@ -319,21 +372,22 @@ def write_summary(folder: Path, head: dict, res, warnings: tuple[str, ...] = ())
         **{c: column_stats(res.values[c]) for c in res.values if c not in ("frame", "time_s")},
         "seconds": res.seconds, "frames_per_s": res.frames / res.seconds if res.seconds > 0 else None,
         "colour_scale": {"colormap": "magma", "high": "near (large disparity = bright)",
-                         "vmin_px": vmin, "vmax_px": vmax, "units": "network pixels (video resolution)",
+                         "vmin_px": vmin, "vmax_px": vmax, "units": "output pixels (video resolution)",
                          "vmin_input_px": vmin * scale, "vmax_input_px": vmax * scale,
                          "chosen": f"1st..99th percentile of the first frame's left disparity, widened by "
                                    f"{COLOUR_MARGIN:.0%} of its span on each side (clipped to 0..max_disp * W), "
                                    "then fixed for the whole video"},
-        "video_layout": "rectified left view | colour-mapped left disparity, at the network resolution",
+        "video_layout": "rectified left view | colour-mapped left disparity, at the output size",
         "files": list(OUTPUT_FILES) + ([RAW_DIR] if res.raw_chunks else []) + list(res.frame_dirs),
-        "csv_units": "disparities in pixels of the rectified input resolution; depth_median_mm = median of "
-                     "focal_px * baseline_mm / disparity",
+        "csv_units": "disparities of the maps at the output size, in pixels of the rectified input resolution; "
+                     "depth_median_mm = median of focal_px * baseline_mm / disparity; SSIM at the network size",
         "created": time.strftime("%Y-%m-%dT%H:%M:%S"),
         "warnings": [w for w in (flat_map_warning(res.values), *warnings) if w],
     }
     if res.raw_chunks:
         _write_raw_index(folder, summary, res)
-        summary["raw"] = {"folder": RAW_DIR, "chunks": len(res.raw_chunks), "disp_scale_to_input_px": scale}
+        summary["raw"] = {"folder": RAW_DIR, "chunks": len(res.raw_chunks),
+                          "disp_scale_to_input_px": head["disp_scale_to_input_px"]}
     cache.write_json_atomic(folder / SUMMARY, summary)
     return summary
 
@@ -375,7 +429,7 @@ def write_plots(folder: Path, name: str, res, summary: dict) -> None:
 
     plot_ssim(folder, name, res.values)
     rows = [imgs for _, imgs in res.previews] or [[np.zeros((32, 32, 3), np.uint8)]]
-    scale = summary["disp_scale_to_input_px"]  # the bar in the CSV's and summary's unit
+    scale = output_scale(summary)  # the bar in the CSV's and summary's unit
     vmin, vmax = res.colour
     save_preview_grid(folder / PREVIEW_PNG, rows,
                       ["rectified left I_l", "left disparity D_l", "reconstruction I_l*", "|I_l - I_l*| x4"],
@@ -499,4 +553,4 @@ def clean_leftovers(out: Path) -> None:
 __all__ = ["OUTPUT_FILES", "CSV_COLUMNS", "DEPTH_COLUMN", "RAW_DIR", "MARKER", "WriteItem", "OutputWriter",
            "write_summary", "write_plots", "load_raw", "load_frame", "confidence", "owned", "check_out", "check_same_result", "check_adapted_result",
            "holds_export",
-           "depth_mm"]
+           "depth_mm", "output_size", "output_scale", "MAX_OUTPUT_WIDTH", "size_estimate"]

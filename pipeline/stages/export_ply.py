@@ -1,10 +1,11 @@
 """``siamdepth export-ply OUT_DIR --frames 0,150,299``: coloured point clouds (binary PLY, mm) of frames of an infer
 output written with ``--save-raw``.
 
-For each frame: its left map from ``disparity_raw/`` (network pixels), the rectified left view at the network size
-decoded again from the input ``summary.json`` names (the same decode -> rectify -> resize as infer's), the points
-of the rectified left camera (``pipeline.points.to_points`` with the calibration's ``Q``), leaving out the pixels
-the left-right check rejects (``models.occlusion.lr_check`` of the two raw maps: occluded or unreliable). Writes
+For each frame: its left map from ``disparity_raw/`` (network pixels) upsampled to the output's size as infer's
+maps are (``infer_stream.upsample_disparity``), the rectified left view at that size decoded again from the input
+``summary.json`` names (the same decode -> rectify -> resize as infer's), the points of the rectified left camera
+(``pipeline.points.to_points`` with the calibration's ``Q``), leaving out the pixels the left-right check rejects
+(``models.occlusion.lr_check`` of the two raw maps, at the network size: occluded or unreliable). Writes
 ``OUT_DIR/points/NNNNNN.ply`` (the source frame number).
 """
 from __future__ import annotations
@@ -38,8 +39,8 @@ def raw_maps(out_dir: Path, frames: list[int]) -> dict[int, tuple[np.ndarray, np
 
 
 def left_views(summary: dict, frames: list[int], size: tuple[int, int]) -> tuple[dict[int, np.ndarray], object]:
-    """``({source frame: (h, w, 3) uint8 rectified left view at the network size}, rectification)``, decoded again
-    from the input the summary names."""
+    """``({source frame: (h, w, 3) uint8 rectified left view at ``size``}, rectification)``, decoded again from the
+    input the summary names."""
     inp = summary["input"]
     if inp.get("calibration") is None:
         raise SiamdepthError("point clouds need the calibration (focal length and baseline): this output was made "
@@ -49,10 +50,11 @@ def left_views(summary: dict, frames: list[int], size: tuple[int, int]) -> tuple
     try:
         rect = stereo_io.load_rectification(Path(inp["calibration"]), source.view_size, layout=inp["layout"])
         want, views = set(frames), {}
-        for batch, numbers in infer_stream.indexed_batches(source, rect, size, 8):
-            for b, n in zip(batch, numbers, strict=True):
+        net = tuple(summary["network_size"])
+        for pairs, numbers, left in infer_stream.sized_batches(source, rect, net, 8, size):
+            for b, n in zip(pairs[:, 0] if left is None else left, numbers, strict=True):
                 if int(n) in want:
-                    views[int(n)] = np.array(b[0])
+                    views[int(n)] = np.array(b)
             if len(views) == len(want) or (len(numbers) and int(numbers[-1]) >= max(want)):
                 break
     finally:
@@ -70,19 +72,21 @@ def export_ply(out_dir: str | Path, frames: list[int], log=print) -> list[Path]:
     if not frames:
         raise SiamdepthError("no frames asked for (--frames 0,150,299)")
     maps = raw_maps(out_dir, frames)
-    w, h = summary["network_size"]
-    views, rect = left_views(summary, frames, (w, h))
+    size = tuple(summary.get("output_size", summary["network_size"]))
+    views, rect = left_views(summary, frames, size)
     folder = out_dir / POINTS_DIR
     folder.mkdir(exist_ok=True)
     written = []
     for f in sorted(set(frames)):
         if f not in views:
             raise SiamdepthError(f"frame {f} could not be decoded again from {summary['input']['video']}", out_dir)
-        d_l, d_r = maps[f]
-        ok, _ = lr_check(torch.from_numpy(d_l), torch.from_numpy(d_r))
-        xyz, rgb = points.to_points(d_l, views[f], rect, valid=ok.numpy())
+        d_l, d_r = (torch.from_numpy(m) for m in maps[f])
+        ok, _ = lr_check(d_l, d_r)
+        d_out = infer_stream.upsample_disparity(d_l[None, None], size)[0, 0].numpy()
+        ok_out = torch.nn.functional.interpolate(ok[None, None].float(), size=size[::-1], mode="nearest")[0, 0] > 0.5
+        xyz, rgb = points.to_points(d_out, views[f], rect, valid=ok_out.numpy())
         written.append(points.write_ply(folder / f"{f:06d}.ply", xyz, rgb))
-        log(f"{written[-1]}: {len(xyz)} points (of {d_l.size}; the rest failed the left-right check)")
+        log(f"{written[-1]}: {len(xyz)} points (of {d_out.size}; the rest failed the left-right check)")
     return written
 
 

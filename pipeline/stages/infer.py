@@ -2,7 +2,8 @@
 
 One recording is one stage run (``pipeline.io.cache.run_stage``): its declaration (``declare``) holds
 
-- params: the recording's name (it titles the plots and the summary), the network size, the resolved precision
+- params: the recording's name (it titles the plots and the summary), the network size, the output size (the
+  maps written, ``infer_outputs.output_size``), the resolved precision
   (bf16 / fp32 change the numbers slightly), the device type, ``save_raw``, ``save_frames`` (when set), ``refine``
   (the maps refined on the pair, ``models.refine``) and ``fill_occlusions`` (then left-right checked and
   background filled as the matchers' are, ``models.scoring``; both default on);
@@ -56,7 +57,7 @@ from pipeline.stages.adapt_bulk import side_by_side_first
 from pipeline.stages.eval_methods import network_name
 
 STAGE = "infer"
-VERSION = 7  # bumped when the same inputs and settings would give other files
+VERSION = 8  # bumped when the same inputs and settings would give other files
 DEFAULT_BATCH = 8
 DEFAULT_OUT_ROOT = Path("outputs")
 #: the train stage's "latest" pointers a bare ``siamdepth infer`` reads, in order: (pointer, architecture)
@@ -218,7 +219,8 @@ class InferResult:
 
 def declare(rec: Recording, source, lm: LoadedModel, st: infer_stream.StreamSettings) -> cache.Stage:
     """The stage declaration of one recording (module doc): params, deps, outs."""
-    params = {"recording": rec.id, "size": list(st.size), "precision": st.precision, "device": st.device.type,
+    params = {"recording": rec.id, "size": list(st.size), "output_size": list(st.out_size),
+              "precision": st.precision, "device": st.device.type,
               "save_raw": bool(st.save_raw), "fill_occlusions": bool(st.fill_occlusions),
               "refine": refine_settings(st.refine)}
     deps = {"input": source.identity, "rectified": rec.rectified,
@@ -228,7 +230,8 @@ def declare(rec: Recording, source, lm: LoadedModel, st: infer_stream.StreamSett
         params["save_frames"] = "all" if st.save_frames < 0 else int(st.save_frames)
     outs = infer_outputs.OUTPUT_FILES + ((infer_outputs.RAW_DIR,) if st.save_raw else ())
     return cache.Stage(STAGE, VERSION, params, deps, outs, size_hint=infer_outputs.size_estimate(
-        max(int(source.num_frames or 0), 0), st.size, st.save_raw, st.save_frames, st.focal_baseline is not None))
+        max(int(source.num_frames or 0), 0), st.size, st.save_raw, st.save_frames, st.focal_baseline is not None,
+        st.out_size))
 
 
 def _summary_head(stage: cache.Stage, rec: Recording, source, rect, lm: LoadedModel,
@@ -245,6 +248,7 @@ def _summary_head(stage: cache.Stage, rec: Recording, source, rect, lm: LoadedMo
                   "calibration": None if rec.calibration is None else str(Path(rec.calibration).resolve()),
                   "rectified": rec.rectified, "view_size": list(source.view_size), "identity": stage.deps},
         "network_size": list(st.size), "disp_scale_to_input_px": source.view_size[0] / st.size[0],
+        "output_size": list(st.out_size), "disp_scale_output_to_input_px": source.view_size[0] / st.out_size[0],
         "focal_px": None if rect is None else rect.focal_px,
         "baseline_mm": None if rect is None else rect.baseline_mm,
         "params": stage.params, "device": str(st.device), "batch_size": st.batch_size,
@@ -281,12 +285,14 @@ def matcher_gap_warning(lm: LoadedModel, res: infer_stream.StreamResult) -> str 
 class InferOptions:
     """How a recording is inferred, the same for every recording of a run (``infer_recording``).
 
-    ``size``: the network size (``net_size``); ``save_raw`` / ``save_frames``: the raw maps and the per-frame files
+    ``size``: the network size (``net_size``); ``output_size``: the size of the maps written, ``"native"`` or
+    ``(W, H)`` (``infer_outputs.output_size``); ``save_raw`` / ``save_frames``: the raw maps and the per-frame files
     (``infer_stream.StreamSettings``); ``overwrite``: replace another result in a ``--out`` the user named;
     ``max_damaged``: the fraction of frames that may be lost to damage (None: ``stereo_io.DEFAULT_MAX_DAMAGED``),
     checked on a cached result too; ``fill_occlusions=False`` and ``refine=False``: the network's raw maps."""
 
     size: tuple[int, int] | str | None = None
+    output_size: tuple[int, int] | str = "native"
     batch_size: int = DEFAULT_BATCH
     save_raw: bool = False
     save_frames: int = 0
@@ -331,7 +337,8 @@ def infer_recording(rec: Recording, lm: LoadedModel, opts: InferOptions = InferO
         st = infer_stream.StreamSettings(net_size(opts.size, lm, source.view_size, rec.video), opts.batch_size,
                                          device, pick_precision(device, opts.precision), opts.save_raw,
                                          None if rect is None else rect.focal_px * rect.baseline_mm,
-                                         fill_occlusions, refine, opts.save_frames)
+                                         fill_occlusions, refine, opts.save_frames,
+                                         infer_outputs.output_size(opts.output_size, source.view_size, rec.video))
         stage = declare(rec, source, lm, st)
         if replace_other and not overwrite:
             other = infer_outputs.other_result(out, stage.key)

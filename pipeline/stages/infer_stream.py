@@ -2,12 +2,14 @@
 
 Pipeline (streamed, memory bounded whatever the recording's length)::
 
-    decode -> split -> rectify -> resize   (decode thread, bounded queue of batches)
+    decode -> split -> rectify -> resize   (decode thread, bounded queue of batches; with an output size
+                                            other than the network's, also the left view at that size)
       -> network forward, both views       (main thread: ``models.scoring.predict_disparity``)
       -> both maps refined on the pair, then left-right checked and background filled
          (``models.scoring.postprocess``, each unless off)      (refine thread, bounded queue)
       -> I_l* = I_r(x - D_l), I_r* = I_l(x + D_r) and their SSIM (``models.scoring.reconstruction_ssim``),
-         per-frame disparity statistics, then colour map + H.264 + CSV rows   (encode thread, bounded queue)
+         then the maps upsampled to the output size (``upsample_disparity``), their per-frame statistics, then
+         colour map + H.264 + CSV rows   (encode thread, bounded queue)
 
 The network runs under the precision ``pipeline.precision.pick_precision`` resolves; warps and SSIM run in
 float32 (the one rule of ``models.scoring``, which train's evaluation and eval follow too). The main thread only
@@ -88,6 +90,7 @@ class BatchResult:
     disp_right: torch.Tensor  # (B, 1, h, w) float32, network pixels
     stats: dict[str, torch.Tensor]  # name -> (B,) float32 (CSV columns without frame/time)
     recon_left: torch.Tensor | None = None  # (B, 3, h, w) float32 in [0, 1]: I_l* = I_r(x - D_l), when asked
+    out_left: torch.Tensor | None = None  # (B, 1, H, W) float32: D_l at the output size, output pixels
 
 
 def disparity_stats(d_l: torch.Tensor, d_r: torch.Tensor, *, disp_scale: float = 1.0,
@@ -109,16 +112,33 @@ def disparity_stats(d_l: torch.Tensor, d_r: torch.Tensor, *, disp_scale: float =
     return stats
 
 
+def upsample_disparity(disp: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
+    """A disparity map at another size ``size = (W, H)``: bilinear (pixel centres, ``align_corners=False``, as
+    ``cv2.resize``'s ``INTER_LINEAR``), values scaled to the new pixels (``x W / w``). (B, 1, h, w) -> (B, 1, H, W)
+    float32; the same tensor when the size is its own. (An edge-aware guided filter and the refinement at the output
+    size were measured no better on the validation recordings: docs/experiments.md, "Output size".)"""
+    w, h = int(size[0]), int(size[1])
+    if tuple(disp.shape[-2:]) == (h, w):
+        return disp
+    with torch.autocast(device_type=disp.device.type, enabled=False):
+        up = torch.nn.functional.interpolate(disp.float(), size=(h, w), mode="bilinear", align_corners=False)
+    return up * (w / disp.shape[-1])
+
+
 def score_batch(left: torch.Tensor, right: torch.Tensor, d_l: torch.Tensor, d_r: torch.Tensor, *,
-                disp_scale: float = 1.0, focal_baseline: float | None = None, with_recon: bool = False
-                ) -> BatchResult:
-    """Per-frame SSIM of both reconstructions (``models.scoring.reconstruction_ssim``) and disparity statistics
-    (``disparity_stats``); ``with_recon``: also I_l* (``models.scoring.reconstruct``), for previews."""
+                disp_scale: float = 1.0, focal_baseline: float | None = None, with_recon: bool = False,
+                output_size: tuple[int, int] | None = None) -> BatchResult:
+    """Per-frame SSIM of both reconstructions (``models.scoring.reconstruction_ssim``, at the network size) and
+    disparity statistics (``disparity_stats``, of the maps at ``output_size`` when given: ``upsample_disparity``;
+    ``disp_scale`` then maps output pixels to input ones); ``with_recon``: also I_l* (``models.scoring.reconstruct``),
+    for previews. The result's maps are the network-size ones."""
     s_l, s_r = scoring.reconstruction_ssim(left, right, d_l, d_r)
+    o_l, o_r = (d_l, d_r) if output_size is None else (upsample_disparity(d_l, output_size),
+                                                      upsample_disparity(d_r, output_size))
     stats = {"ssim_left": s_l, "ssim_right": s_r, "ssim_mean": 0.5 * (s_l + s_r),
-             **disparity_stats(d_l, d_r, disp_scale=disp_scale, focal_baseline=focal_baseline)}
+             **disparity_stats(o_l, o_r, disp_scale=disp_scale, focal_baseline=focal_baseline)}
     recon = scoring.reconstruct(left, right, d_l, d_r)[0] if with_recon else None
-    return BatchResult(d_l, d_r, stats, recon)
+    return BatchResult(d_l, d_r, stats, recon, o_l)
 
 
 def infer_batch(model: torch.nn.Module, left: torch.Tensor, right: torch.Tensor, *, precision: str = "fp32",
@@ -147,14 +167,20 @@ def frames_to_tensors(frames: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]
     return x[0], x[1]
 
 
-def to_item(res: BatchResult, frames: np.ndarray, first: int, numbers: np.ndarray) -> WriteItem:
+def to_item(res: BatchResult, frames: np.ndarray, first: int, numbers: np.ndarray, views: np.ndarray | None = None
+            ) -> WriteItem:
     """Move a batch's results to the CPU for the writer (the reconstruction as uint8 when it was computed);
-    ``numbers``: the source frame number of each frame."""
+    ``numbers``: the source frame number of each frame; ``views``: (n, H, W, 3) uint8 left views at the output
+    size when it is not the network's (the maps at that size go with them)."""
     recon = None
     if res.recon_left is not None:
         recon = (res.recon_left.clamp(0, 1) * 255 + 0.5).to(torch.uint8).permute(0, 2, 3, 1).cpu().numpy()
+    out_left = None
+    if views is not None and res.out_left is not None and res.out_left is not res.disp_left:
+        out_left = res.out_left[:, 0].cpu().numpy()
     return WriteItem(first, frames, res.disp_left[:, 0].cpu().numpy(), res.disp_right[:, 0].cpu().numpy(), recon,
-                     {k: v.float().cpu().numpy() for k, v in res.stats.items()}, numbers)
+                     {k: v.float().cpu().numpy() for k, v in res.stats.items()}, numbers,
+                     views if out_left is not None else None, out_left)
 
 
 def decode_batches(source, rect, size: tuple[int, int], batch_size: int, clock: StageClock = NO_CLOCK
@@ -170,11 +196,22 @@ def decode_batches(source, rect, size: tuple[int, int], batch_size: int, clock: 
 def indexed_batches(source, rect, size: tuple[int, int], batch_size: int, clock: StageClock = NO_CLOCK
                     ) -> Iterator[tuple[np.ndarray, np.ndarray]]:
     """``decode_batches`` with the source frame number of each frame: ``(frames, numbers int64 (n,))``."""
+    for frames, numbers, _ in sized_batches(source, rect, size, batch_size, None, clock):
+        yield frames, numbers
+
+
+def sized_batches(source, rect, size: tuple[int, int], batch_size: int, output_size: tuple[int, int] | None,
+                  clock: StageClock = NO_CLOCK) -> Iterator[tuple[np.ndarray, np.ndarray, np.ndarray | None]]:
+    """``indexed_batches`` plus the rectified LEFT views at ``output_size`` ((n, H, W, 3) uint8, the same
+    rectification at that size; None when ``output_size`` is None or the network size)."""
     from pipeline.stages.ingest import PairProcessor
 
     proc = PairProcessor(rect, source.view_size, size)
+    out = None if output_size is None or tuple(output_size) == tuple(size) else tuple(output_size)
+    proc_out = PairProcessor(rect, source.view_size, out) if out else None
     w, h = size
     buf, numbers = np.empty((batch_size, 2, h, w, 3), np.uint8), np.empty(batch_size, np.int64)
+    views = np.empty((batch_size, out[1], out[0], 3), np.uint8) if out else None
     n = 0
     pairs = source.indexed()
     while True:
@@ -185,14 +222,17 @@ def indexed_batches(source, rect, size: tuple[int, int], batch_size: int, clock:
             break
         numbers[n] = pair[0]
         proc(pair[1], pair[2], buf[n])
+        if proc_out is not None:
+            proc_out.view(0, pair[1], views[n])
         clock.add("decode", t1 - t0, 1)
         clock.add("rectify_resize", time.perf_counter() - t1, 1)
         n += 1
         if n == batch_size:
-            yield buf, numbers
+            yield buf, numbers, views
             buf, numbers, n = np.empty_like(buf), np.empty_like(numbers), 0
+            views = None if views is None else np.empty_like(views)
     if n:
-        yield buf[:n], numbers[:n]
+        yield buf[:n], numbers[:n], None if views is None else views[:n]
 
 
 # ----------------------------------------------------------------------------------------------
@@ -225,6 +265,12 @@ class StreamSettings:
     fill_occlusions: bool = scoring.FILL_OCCLUSIONS
     refine: bool | int = scoring.REFINE  # True, False or the refinement's solver calls (models.refine.calls)
     save_frames: int = 0  # per-frame files (infer_outputs): 0 none, -1 every frame, N frames evenly spaced
+    output_size: tuple[int, int] | None = None  # (W, H) of the maps written (None: the network size)
+
+    @property
+    def out_size(self) -> tuple[int, int]:
+        """The size of the maps written: ``output_size``, else the network size."""
+        return tuple(self.output_size or self.size)
 
 
 def preview_frames(total: int, n: int = PREVIEW_FRAMES) -> list[int]:
@@ -250,13 +296,13 @@ def saved_frames(total: int, save_frames: int):
 
 
 def _writer(source, lm, folder: Path, st: StreamSettings, preview_at: list[int]) -> OutputWriter:
-    net_w = st.size[0]
+    out_w = st.out_size[0]
     columns = CSV_COLUMNS + ((DEPTH_COLUMN,) if st.focal_baseline is not None else ())
     max_disp = lm.max_disp
     return OutputWriter(folder, fps=source.fps, frame_offset=(source.frame_range or (0, 0))[0], columns=columns,
-                        colour_limit=(0.0, max_disp * net_w) if max_disp else None, preview_at=preview_at,
-                        save_raw=st.save_raw, disp_scale=source.view_size[0] / net_w,
-                        focal_baseline=st.focal_baseline,
+                        colour_limit=(0.0, max_disp * out_w) if max_disp else None, preview_at=preview_at,
+                        save_raw=st.save_raw, disp_scale=source.view_size[0] / out_w,
+                        raw_scale=source.view_size[0] / st.size[0], focal_baseline=st.focal_baseline,
                         frames_at=saved_frames(max(int(source.num_frames or 0), 0), st.save_frames))
 
 
@@ -268,15 +314,16 @@ def stream(source, rect, lm, folder: Path, st: StreamSettings, *, progress: bool
     total = max(int(source.num_frames or 0), 0)
     preview_at = preview_frames(total)
     writer = _writer(source, lm, folder, st, preview_at)
-    disp_scale = source.view_size[0] / st.size[0]
+    out_size = None if st.out_size == tuple(st.size) else st.out_size
+    disp_scale = source.view_size[0] / st.out_size[0]
 
     def score_and_write(job: tuple) -> None:  # the encode thread
-        left, right, d_l, d_r, frames, first, numbers, with_recon = job
+        left, right, d_l, d_r, frames, first, numbers, with_recon, views = job
         t0 = time.perf_counter()
         with torch.inference_mode():
             res = score_batch(left, right, d_l, d_r, disp_scale=disp_scale, focal_baseline=st.focal_baseline,
-                              with_recon=with_recon)
-            item = to_item(res, frames, first, numbers)
+                              with_recon=with_recon, output_size=out_size)
+            item = to_item(res, frames, first, numbers, views)
         t1 = time.perf_counter()
         writer.write(item)
         clock.add("warp_ssim", t1 - t0, len(frames))
@@ -295,14 +342,14 @@ def stream(source, rect, lm, folder: Path, st: StreamSettings, *, progress: bool
     worker = Worker(refine_and_fill, QUEUE_DEPTH, "siamdepth-infer-refine")
     bar = tqdm(total=total or None, desc=desc, unit="frame", file=sys.stderr, disable=not progress,
                dynamic_ncols=True, leave=False)
-    batches = prefetch(indexed_batches(source, rect, st.size, st.batch_size, clock), QUEUE_DEPTH,
+    batches = prefetch(sized_batches(source, rect, st.size, st.batch_size, out_size, clock), QUEUE_DEPTH,
                        "siamdepth-infer-decode")
     cuda = st.device.type == "cuda"
     t_start = time.perf_counter()
     done, ok, head = 0, False, None
     try:
         with torch.inference_mode():
-            for frames, numbers in batches:
+            for frames, numbers, views in batches:
                 n = frames.shape[0]
                 if head is None:
                     head = frames[:HEAD_FRAMES].copy()
@@ -314,7 +361,7 @@ def stream(source, rect, lm, folder: Path, st: StreamSettings, *, progress: bool
                     torch.cuda.synchronize(st.device)
                 clock.add("network", time.perf_counter() - t0, n)
                 worker.put((left, right, d_l, d_r, frames, done, numbers,
-                            any(done <= k < done + n for k in preview_at)))
+                            any(done <= k < done + n for k in preview_at), views))
                 done += n
                 bar.update(n)
         worker.close()
@@ -336,5 +383,5 @@ def stream(source, rect, lm, folder: Path, st: StreamSettings, *, progress: bool
                         writer.raw_chunks, source.damage, head, writer.frame_dirs)
 
 
-__all__ = ["StageClock", "NO_CLOCK", "STAGES", "BatchResult", "disparity_stats", "score_batch", "infer_batch",
-           "frames_to_tensors", "decode_batches", "indexed_batches", "StreamSettings", "StreamResult", "stream"]
+__all__ = ["StageClock", "NO_CLOCK", "STAGES", "BatchResult", "disparity_stats", "upsample_disparity", "score_batch",
+           "infer_batch", "frames_to_tensors", "decode_batches", "indexed_batches", "sized_batches", "StreamSettings", "StreamResult", "stream"]

@@ -234,16 +234,23 @@ class PairProcessor:
             out = np.empty((2, h, w, 3), np.uint8)
         elif out.shape != (2, h, w, 3):
             raise ValueError(f"out has shape {out.shape}, expected {(2, h, w, 3)}")
-        vw, vh = self.view_size
         for i, im in enumerate((left, right)):
-            if im.shape[:2] != (vh, vw):
-                raise ValueError(f"view {i} has shape {im.shape}, expected ({vh}, {vw}, 3)")
-            if self.maps is not None:
-                im = cv2.remap(im, self.maps[2 * i], self.maps[2 * i + 1], cv2.INTER_LINEAR)
-            if im.shape[:2] == (h, w):
-                out[i] = im
-            else:
-                cv2.resize(im, (w, h), dst=out[i], interpolation=cv2.INTER_AREA)
+            self.view(i, im, out[i])
+        return out
+
+    def view(self, i: int, im: np.ndarray, out: np.ndarray) -> np.ndarray:
+        """One raw view (``i`` 0 left, 1 right; ``(h, w, 3)`` uint8) rectified and resized into ``out``
+        ``(H, W, 3)``."""
+        vw, vh = self.view_size
+        w, h = self.size
+        if im.shape[:2] != (vh, vw):
+            raise ValueError(f"view {i} has shape {im.shape}, expected ({vh}, {vw}, 3)")
+        if self.maps is not None:
+            im = cv2.remap(im, self.maps[2 * i], self.maps[2 * i + 1], cv2.INTER_LINEAR)
+        if im.shape[:2] == (h, w):
+            out[...] = im
+        else:
+            cv2.resize(im, (w, h), dst=out, interpolation=cv2.INTER_AREA)
         return out
 
 
