@@ -265,7 +265,7 @@ def train(dataset_dir, config_name, arch, preset, width, epochs, batch_size, lr,
                    "input's aspect (height rounded to 32) [default: the checkpoint's training size; a warning "
                    "says when that changes the aspect by over 10%].")
 @click.option("--output-size", "output_size", type=SIZE_OR_NATIVE, default="native", show_default=True,
-              help="Size WxH of the maps written (video, per-frame files, CSV statistics), at most the rectified "
+              help="Size WxH of the maps written (video, previews, per-frame files, point clouds), at most the rectified "
                    "view's; native: the rectified view's size, scaled to at most 1280 px wide. The network runs "
                    "at --size; its maps are upsampled.")
 @click.option("--manifest", "manifest_path", type=click.Path(dir_okay=False, path_type=Path), default=None,

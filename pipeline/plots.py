@@ -39,12 +39,20 @@ def colorize_disparity(disp, vmin: float, vmax: float, cmap: str = DEFAULT_CMAP)
     """
     if not vmax > vmin:
         raise ValueError(f"colour scale needs vmax > vmin, got vmin={vmin}, vmax={vmax}")
-    d = np.asarray(disp, dtype=np.float32)
-    t = (d - np.float32(vmin)) * np.float32(255.0 / (vmax - vmin))
+    import cv2
+
+    t = np.asarray(disp, dtype=np.float32) - np.float32(vmin)  # a new array: scaled in place below
+    t *= np.float32(255.0 / (vmax - vmin))
+    t += np.float32(0.5)
     nan = np.isnan(t)
-    idx = np.clip(np.nan_to_num(t, nan=0.0) + 0.5, 0, 255).astype(np.uint8)
-    out = colormap_lut(cmap)[idx]
-    if nan.any():
+    any_nan = bool(nan.any())
+    if any_nan:
+        t[nan] = 0.0
+    np.clip(t, 0, 255, out=t)
+    idx = t.astype(np.uint8)
+    flat = idx.reshape(-1, idx.shape[-1]) if idx.ndim > 1 else idx.reshape(1, -1)
+    out = cv2.LUT(cv2.merge([flat, flat, flat]), colormap_lut(cmap).reshape(256, 1, 3)).reshape(idx.shape + (3,))
+    if any_nan:
         out[nan] = NAN_COLOUR
     return out
 

@@ -19,8 +19,8 @@ upsampled to the output size (``infer_stream.upsample_disparity``), disparities 
   (= frame / fps), ``ssim_left`` (I_l vs I_l*), ``ssim_right`` (I_r vs I_r*), ``ssim_mean``,
   ``disp_mean_px``, ``disp_p5_px``, ``disp_p95_px`` (of D_l; nearest-rank percentiles), ``lr_consistency_px``
   and, when a calibration gives focal length and baseline, ``depth_median_mm`` (median of f B / d over the left
-  map), all of the map at the output size. Disparities are in pixels of the RECTIFIED INPUT resolution (output
-  pixels x ``in_w / out_w``); SSIM is computed at the network resolution, as in the paper (192x96).
+  map). Disparities are in pixels of the RECTIFIED INPUT resolution (network pixels x ``in_w / net_w``); SSIM and
+  the statistics are computed at the network resolution, as in the paper (192x96).
 - ``summary.json``: frames, mean/std of each CSV column, and ``table2``: the recording's mean SSIM as the
   paper's Table 2 pools it (``metrics.pooled_ssim``: mean and population std over all 2N per-image SSIMs, the N
   left and N right ones together); ``damaged_frames`` (``pipeline.io.damage.Damage.to_json()``: ``count``, ``expected``
@@ -379,8 +379,8 @@ def write_summary(folder: Path, head: dict, res, warnings: tuple[str, ...] = ())
                                    "then fixed for the whole video"},
         "video_layout": "rectified left view | colour-mapped left disparity, at the output size",
         "files": list(OUTPUT_FILES) + ([RAW_DIR] if res.raw_chunks else []) + list(res.frame_dirs),
-        "csv_units": "disparities of the maps at the output size, in pixels of the rectified input resolution; "
-                     "depth_median_mm = median of focal_px * baseline_mm / disparity; SSIM at the network size",
+        "csv_units": "disparities in pixels of the rectified input resolution; depth_median_mm = median of "
+                     "focal_px * baseline_mm / disparity; SSIM and the statistics of the network-size maps",
         "created": time.strftime("%Y-%m-%dT%H:%M:%S"),
         "warnings": [w for w in (flat_map_warning(res.values), *warnings) if w],
     }

@@ -8,8 +8,8 @@ Pipeline (streamed, memory bounded whatever the recording's length)::
       -> both maps refined on the pair, then left-right checked and background filled
          (``models.scoring.postprocess``, each unless off)      (refine thread, bounded queue)
       -> I_l* = I_r(x - D_l), I_r* = I_l(x + D_r) and their SSIM (``models.scoring.reconstruction_ssim``),
-         then the maps upsampled to the output size (``upsample_disparity``), their per-frame statistics, then
-         colour map + H.264 + CSV rows   (encode thread, bounded queue)
+         per-frame disparity statistics, then the left map upsampled to the output size
+         (``upsample_disparity``), colour map + H.264 + CSV rows   (encode thread, bounded queue)
 
 The network runs under the precision ``pipeline.precision.pick_precision`` resolves; warps and SSIM run in
 float32 (the one rule of ``models.scoring``, which train's evaluation and eval follow too). The main thread only
@@ -128,17 +128,16 @@ def upsample_disparity(disp: torch.Tensor, size: tuple[int, int]) -> torch.Tenso
 def score_batch(left: torch.Tensor, right: torch.Tensor, d_l: torch.Tensor, d_r: torch.Tensor, *,
                 disp_scale: float = 1.0, focal_baseline: float | None = None, with_recon: bool = False,
                 output_size: tuple[int, int] | None = None) -> BatchResult:
-    """Per-frame SSIM of both reconstructions (``models.scoring.reconstruction_ssim``, at the network size) and
-    disparity statistics (``disparity_stats``, of the maps at ``output_size`` when given: ``upsample_disparity``;
-    ``disp_scale`` then maps output pixels to input ones); ``with_recon``: also I_l* (``models.scoring.reconstruct``),
-    for previews. The result's maps are the network-size ones."""
+    """Per-frame SSIM of both reconstructions (``models.scoring.reconstruction_ssim``) and disparity statistics
+    (``disparity_stats``), both of the network-size maps (``disp_scale``: network pixels -> input pixels);
+    ``with_recon``: also I_l* (``models.scoring.reconstruct``), for previews; ``output_size``: also the left map at
+    that size (``upsample_disparity``, ``BatchResult.out_left``)."""
     s_l, s_r = scoring.reconstruction_ssim(left, right, d_l, d_r)
-    o_l, o_r = (d_l, d_r) if output_size is None else (upsample_disparity(d_l, output_size),
-                                                      upsample_disparity(d_r, output_size))
     stats = {"ssim_left": s_l, "ssim_right": s_r, "ssim_mean": 0.5 * (s_l + s_r),
-             **disparity_stats(o_l, o_r, disp_scale=disp_scale, focal_baseline=focal_baseline)}
+             **disparity_stats(d_l, d_r, disp_scale=disp_scale, focal_baseline=focal_baseline)}
     recon = scoring.reconstruct(left, right, d_l, d_r)[0] if with_recon else None
-    return BatchResult(d_l, d_r, stats, recon, o_l)
+    out_left = d_l if output_size is None else upsample_disparity(d_l, output_size)
+    return BatchResult(d_l, d_r, stats, recon, out_left)
 
 
 def infer_batch(model: torch.nn.Module, left: torch.Tensor, right: torch.Tensor, *, precision: str = "fp32",
@@ -315,7 +314,7 @@ def stream(source, rect, lm, folder: Path, st: StreamSettings, *, progress: bool
     preview_at = preview_frames(total)
     writer = _writer(source, lm, folder, st, preview_at)
     out_size = None if st.out_size == tuple(st.size) else st.out_size
-    disp_scale = source.view_size[0] / st.out_size[0]
+    disp_scale = source.view_size[0] / st.size[0]
 
     def score_and_write(job: tuple) -> None:  # the encode thread
         left, right, d_l, d_r, frames, first, numbers, with_recon, views = job
