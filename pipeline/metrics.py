@@ -16,7 +16,9 @@ of the same image size as the disparity.
 * ``bad_pct``: % of valid-GT pixels with ``|d - gt| > threshold`` px (bad-1, bad-3).
 * ``depth_errors``: abs-rel ``mean(|Z - Z_gt| / Z_gt)`` and RMSE ``sqrt(mean((Z - Z_gt)^2))`` (mm) over
   valid-GT pixels with positive GT disparity; predicted disparities are clamped to ``MIN_DISP`` first (a zero
-  disparity would be an infinite depth).
+  disparity would be an infinite depth). ``GTAccumulator``'s depth figures (abs-rel, RMSE and
+  ``δ < 1.25``: % of pixels with ``max(Z / Z_gt, Z_gt / Z) < 1.25``) are over the pixels whose GT depth is at most
+  ``DEPTH_CAP_MM`` (SCARED's evaluation cap, 150 mm).
 * ``density``: fraction of valid-GT pixels where the method had an estimate of its own (before filling).
 * ``pooled_ssim``: the paper's pooling, mean and std over ALL per-image SSIMs, both views together.
 
@@ -30,6 +32,8 @@ from dataclasses import dataclass
 import numpy as np
 
 MIN_DISP = 1.0 / 16  # px; predicted disparities are clamped to this before depth = f * b / d (SGBM's step)
+DEPTH_CAP_MM = 150.0  # GT depths beyond this are left out of the depth figures (SCARED's convention)
+DELTA = 1.25  # the depth-ratio threshold of the delta accuracy
 
 
 def _valid_gt(gt: np.ndarray, valid: np.ndarray | None = None) -> np.ndarray:
@@ -119,6 +123,7 @@ class FrameGT:
     rmse_mm: float
     density_pct: float
     n_valid: int
+    delta125_pct: float = float("nan")  # % of capped-depth pixels with max(Z / Z_gt, Z_gt / Z) < DELTA
 
 
 class GTAccumulator:
@@ -134,6 +139,7 @@ class GTAccumulator:
         self.bad3 = 0
         self.absrel = 0.0
         self.sq_depth = 0.0
+        self.delta = 0
         self.dense = 0
 
     def add(self, pred: np.ndarray, gt: np.ndarray, pred_valid: np.ndarray | None = None,
@@ -150,22 +156,26 @@ class GTAccumulator:
         self.bad1 += int((err > 1).sum())
         self.bad3 += int((err > 3).sum())
         self.dense += int(dens.sum())
-        absrel = rmse = float("nan")
+        absrel = rmse = delta = float("nan")
         if focal_px is not None and baseline_mm is not None:
             md = m & (np.nan_to_num(gt, nan=0.0) > 0)
-            nd = int(md.sum())
+            zg = focal_px * baseline_mm / gt[md]
+            keep = zg <= DEPTH_CAP_MM
+            zg = zg[keep]
+            nd = int(zg.size)
             if nd:
-                z = disparity_to_depth(pred[md], focal_px, baseline_mm)
-                zg = focal_px * baseline_mm / gt[md]
+                z = disparity_to_depth(pred[md][keep], focal_px, baseline_mm)
                 rel, sq = np.abs(z - zg) / zg, (z - zg) ** 2
+                good = int((np.maximum(z / zg, zg / z) < DELTA).sum())
                 self.n_depth += nd
                 self.absrel += float(rel.sum())
                 self.sq_depth += float(sq.sum())
-                absrel, rmse = float(rel.mean()), float(np.sqrt(sq.mean()))
+                self.delta += good
+                absrel, rmse, delta = float(rel.mean()), float(np.sqrt(sq.mean())), 100.0 * good / nd
         if n == 0:
             return FrameGT(*(float("nan"),) * 7, 0)
         return FrameGT(float(err.mean()), float(err_s.mean()), 100.0 * float((err > 1).mean()), 100.0 * float((err > 3).mean()),
-                       absrel, rmse, 100.0 * float(dens.mean()), n)
+                       absrel, rmse, 100.0 * float(dens.mean()), n, delta)
 
     def totals(self) -> FrameGT:
         nan = float("nan")
@@ -173,8 +183,9 @@ class GTAccumulator:
             return FrameGT(nan, nan, nan, nan, nan, nan, nan, 0)
         absrel = self.absrel / self.n_depth if self.n_depth else nan
         rmse = float(np.sqrt(self.sq_depth / self.n_depth)) if self.n_depth else nan
+        delta = 100.0 * self.delta / self.n_depth if self.n_depth else nan
         return FrameGT(self.abs_err / self.n, self.abs_err_scaled / self.n, 100.0 * self.bad1 / self.n, 100.0 * self.bad3 / self.n,
-                       absrel, rmse, 100.0 * self.dense / self.n, self.n)
+                       absrel, rmse, 100.0 * self.dense / self.n, self.n, delta)
 
 
 def pooled_ssim(ssim_left: np.ndarray, ssim_right: np.ndarray) -> tuple[float, float]:
@@ -186,5 +197,5 @@ def pooled_ssim(ssim_left: np.ndarray, ssim_right: np.ndarray) -> tuple[float, f
     return float(v.mean()), float(v.std())
 
 
-__all__ = ["MIN_DISP", "epe", "epe_scaled", "median_scale", "bad_pct", "disparity_to_depth", "depth_errors",
+__all__ = ["MIN_DISP", "DEPTH_CAP_MM", "DELTA", "epe", "epe_scaled", "median_scale", "bad_pct", "disparity_to_depth", "depth_errors",
            "density", "FrameGT", "GTAccumulator", "pooled_ssim"]

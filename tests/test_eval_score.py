@@ -54,7 +54,7 @@ def test_matchers_differ_by_class_and_the_code_version_is_in_the_key(tmp_path):
 
 
 def test_a_result_saved_and_loaded_is_the_same(tmp_path):
-    gt = metrics.FrameGT(0.25, 0.24, 3.0, 1.0, 0.03, 7.5, 95.0, 1200)
+    gt = metrics.FrameGT(0.25, 0.24, 3.0, 1.0, 0.03, 7.5, 95.0, 1200, 91.5)
     res = eval_report.MethodResult("SGBM", frames=[{"recording": "r", "frame": 0, "ssim_left": 0.9, "epe_px": math.nan}],
                                    ssim_left=np.array([0.9, 0.8]), ssim_right=np.array([0.7, 0.6]), gt=gt, gt_frames=2,
                                    density_all_pct=88.5, fps=120.0, seconds=0.5,

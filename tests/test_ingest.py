@@ -168,6 +168,43 @@ def test_ground_truth_resized_nearest_and_scaled(tmp_path, monkeypatch):
     assert cache.read_manifest(folder)["has_gt"] is True
 
 
+def test_depth_ground_truth_folder_becomes_disparity_f_b_over_z(tmp_path, isolated_cache):
+    """A SCARED-style ground truth (a folder of per-frame float32 depth TIFFs in mm, or (H, W, 3) point maps):
+    gt.npz's left map is f B / Z of the rectification at the view size, resized nearest with the values scaled;
+    invalid (0, NaN) depth is NaN; the right map is all NaN."""
+    view, size, n = (96, 48), (32, 16), 6
+    rec = sbs_rec(tmp_path, frames=n, view=view, rid="d")
+    rect = calib.compute_rectification(calib.load_calibration(rec.calibration), view, alpha=ingest.ALPHA)
+    fb = rect.focal_px * rect.baseline_mm
+    rng = np.random.default_rng(2)
+    folder = tmp_path / "depth"
+    folder.mkdir()
+    depth = rng.uniform(40, 200, (n, view[1], view[0])).astype(np.float32)
+    depth[rng.random(depth.shape) < 0.1] = 0
+    for k in range(n):
+        z = depth[k] if k % 2 else np.dstack([np.zeros_like(depth[k]), np.zeros_like(depth[k]), depth[k]])
+        assert cv2.imwrite(str(folder / f"{k:06d}.tiff"), z)
+    entry = ingest.ingest_recording(replace(rec, ground_truth=folder), size, progress=False)
+    with np.load(entry / "gt.npz") as z:
+        src = depth[:, 1::3, 1::3]
+        with np.errstate(divide="ignore"):
+            exp = np.where(src > 0, fb / src * (32 / 96), np.nan).astype(np.float32)
+        np.testing.assert_allclose(z["left"], exp, rtol=1e-5)
+        assert np.isnan(z["right"]).all() and not z["occ_left"].any()
+    assert cache.read_manifest(entry)["gt_kind"] == "depth"
+    # too few files, and a file of another size: one error naming the folder / file, no entry
+    (folder / "000005.tiff").unlink()
+    with pytest.raises(SiamdepthError, match="holds 5 depth files") as e:
+        ingest.ingest_recording(replace(rec, ground_truth=folder), (16, 8), progress=False)
+    assert str(folder) in str(e.value)
+    assert cv2.imwrite(str(folder / "000005.tiff"), np.zeros((4, 4), np.float32))
+    assert cv2.imwrite(str(folder / "000000.tiff"), np.zeros((4, 4), np.float32))
+    with pytest.raises(SiamdepthError, match="at the views' size 96x48") as e:
+        ingest.ingest_recording(replace(rec, ground_truth=folder), (16, 8), progress=False)
+    assert str(folder / "000000.tiff") in str(e.value)
+    assert len(done_entries(isolated_cache)) == 1 and len(leftovers(isolated_cache)) == 1
+
+
 def test_separate_layout_and_cache_keys(tmp_path, isolated_cache):
     frames = smooth_frames(8)
     left = write_frames(tmp_path / "l.mkv", [f[:, :64] for f in frames])

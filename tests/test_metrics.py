@@ -83,6 +83,30 @@ def test_accumulator_pools_pixels_and_reports_frames():
     assert math.isnan(metrics.GTAccumulator().totals().epe_px)
 
 
+def test_delta_accuracy_and_the_depth_cap_against_a_direct_count():
+    """delta < 1.25: the % of pixels with max(Z / Z_gt, Z_gt / Z) < 1.25, and every depth figure only over GT
+    depths up to DEPTH_CAP_MM (SCARED's 150 mm): checked against numpy on the depths themselves."""
+    rng = np.random.default_rng(3)
+    f, b = 500.0, 5.0  # Z = 2500 / d: d = 10 -> 250 mm (beyond the cap), d = 25 -> 100 mm
+    gt = rng.uniform(10, 60, (20, 30))
+    gt[0, :5] = np.nan
+    pred = gt * rng.uniform(0.7, 1.4, gt.shape)
+    acc = metrics.GTAccumulator()
+    fr = acc.add(pred, gt, None, f, b)
+    zg, z = f * b / gt, f * b / pred
+    keep = np.isfinite(zg) & (zg <= metrics.DEPTH_CAP_MM)
+    assert 0 < keep.sum() < np.isfinite(zg).sum()  # the cap leaves some pixels out
+    ratio = np.maximum(z / zg, zg / z)[keep]
+    assert fr.delta125_pct == pytest.approx(100.0 * (ratio < 1.25).mean())
+    assert fr.absrel == pytest.approx((np.abs(z - zg) / zg)[keep].mean())
+    assert fr.rmse_mm == pytest.approx(np.sqrt(((z - zg) ** 2)[keep].mean()))
+    assert 0 < fr.delta125_pct < 100
+    acc.add(gt, gt, None, f, b)  # a perfect frame: every pooled pixel within the ratio
+    n = keep.sum()
+    assert acc.totals().delta125_pct == pytest.approx(100.0 * ((ratio < 1.25).sum() + n) / (2 * n))
+    assert math.isnan(metrics.GTAccumulator().add(gt, gt).delta125_pct)  # no calibration: no depth
+
+
 def test_median_scaled_epe_removes_the_global_scale_only():
     gt = np.array([[4.0, 6.0, np.nan], [8.0, 10.0, 12.0]])
     assert metrics.median_scale(1.5 * gt, gt) == pytest.approx(1 / 1.5)

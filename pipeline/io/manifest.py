@@ -11,7 +11,8 @@ Format (paths are relative to the manifest file)::
     rectified = false              # ... or rectified = true (then no calibration)
     split = "train"                # train | val | test
     frame_range = [0, 300]         # optional [start, stop) in frames
-    ground_truth = "gt.npz"        # optional: rectified GT disparity (see pipeline/synth)
+    ground_truth = "gt.npz"        # optional: rectified GT disparity (see pipeline/synth), or a folder of
+                                   # per-frame depth TIFFs in mm, SCARED-style (pipeline.stages.ingest)
 
 Splits: ``train`` recordings are sampled into the training shards; ``val`` recordings give the validation
 pairs (model selection on unseen scenes; without any, frames of the training recordings are held out);

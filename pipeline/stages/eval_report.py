@@ -4,7 +4,8 @@ Pure rendering of ``MethodResult``s (``pipeline.stages.evaluate`` measures them)
 
     table2.md, table2.csv   one row per method: mean_ssim, std_ssim (the paper's measure, both views pooled:
                             ``metrics.pooled_ssim``), epe_px, epe_scaled_px, bad1_pct, bad3_pct, absrel,
-                            rmse_mm, density_pct (where GT exists), fps, frames, source ("measured", or
+                            rmse_mm, delta125_pct (depths up to ``metrics.DEPTH_CAP_MM``), density_pct (where GT
+                            exists), fps, frames, source ("measured", or
                             "reference" for the ground truth's own row), note; then the methods
                             that could not run, SPS (not run) and the paper's own Table 2 figures (source "paper")
     frames_<method>.csv     per frame: ssim_left, ssim_right and the GT metrics
@@ -32,9 +33,9 @@ PAPER_NOTE = "Ye et al. Table 2, their in-vivo nephrectomy test video (3000 pair
 SPS_NOTE = "SPS (Yamaguchi et al. 2014) has no maintained Python package; not run here (the paper's figure is below)"
 
 COLUMNS = ("method", "mean_ssim", "std_ssim", "epe_px", "epe_scaled_px", "bad1_pct", "bad3_pct", "absrel",
-           "rmse_mm", "density_pct", "fps", "frames", "source", "note")
+           "rmse_mm", "delta125_pct", "density_pct", "fps", "frames", "source", "note")
 FRAME_COLUMNS = ("recording", "frame", "ssim_left", "ssim_right", "epe_px", "epe_scaled_px", "bad1_pct", "bad3_pct",
-                 "absrel", "rmse_mm", "density_pct")
+                 "absrel", "rmse_mm", "delta125_pct", "density_pct")
 TABLE_MD, TABLE_CSV, SSIM_BOX, QUALITATIVE = "table2.md", "table2.csv", "ssim_box.png", "qualitative.png"
 
 
@@ -77,7 +78,7 @@ def summary_rows(results: list[MethodResult], unavailable: list[tuple[str, str]]
                      "epe_px": gt.epe_px if gt else _nan(),
                      "epe_scaled_px": gt.epe_scaled_px if gt else _nan(), "bad1_pct": gt.bad1_pct if gt else _nan(),
                      "bad3_pct": gt.bad3_pct if gt else _nan(), "absrel": gt.absrel if gt else _nan(),
-                     "rmse_mm": gt.rmse_mm if gt else _nan(),
+                     "rmse_mm": gt.rmse_mm if gt else _nan(), "delta125_pct": gt.delta125_pct if gt else _nan(),
                      "density_pct": gt.density_pct if gt else r.density_all_pct,
                      "fps": r.fps, "frames": len(r.frames), "source": r.source, "note": r.note})
     for name, why in unavailable or []:
@@ -101,7 +102,7 @@ def _fmt(v, digits: int) -> str:
 
 
 _DIGITS = {"mean_ssim": 3, "std_ssim": 3, "epe_px": 2, "epe_scaled_px": 2, "bad1_pct": 1, "bad3_pct": 1, "absrel": 3,
-           "rmse_mm": 2, "density_pct": 1, "fps": 1}
+           "rmse_mm": 2, "delta125_pct": 1, "density_pct": 1, "fps": 1}
 
 
 def _csv_cell(v) -> str:
@@ -128,13 +129,15 @@ def format_markdown(rows: list[dict], meta: dict) -> str:
     """Table 2 as markdown: measured rows first, then the paper's, with a header saying what was run."""
     w, h = meta["size"]
     head = ["Method", "Mean SSIM", "Std SSIM", f"EPE (px @ {w}x{h})", "EPE median-scaled", "bad-1 %", "bad-3 %", "abs-rel",
-            "RMSE (mm)", "density %", "frames/s", "source"]
+            "RMSE (mm)", "δ<1.25 %", "density %", "frames/s", "source"]
     keys = ["method", "mean_ssim", "std_ssim", "epe_px", "epe_scaled_px", "bad1_pct", "bad3_pct", "absrel", "rmse_mm",
-            "density_pct", "fps", "source"]
+            "delta125_pct", "density_pct", "fps", "source"]
     lines = [f"# Table 2: SSIM of reconstructions from estimated disparity ({meta['split']} split)", "",
              f"Data: {meta['frames']} frames of {', '.join(meta['recordings'])} from `{meta['manifest']}`, "
              f"rectified and resized to {w}x{h} (the evaluation size); GT metrics (left view, pixel-pooled, "
-             f"in {w}x{h} pixels) on {meta['gt_frames']} frames with ground truth. Device: {meta['device']}.",
+             f"in {w}x{h} pixels) on {meta['gt_frames']} frames with ground truth; the depth figures (abs-rel, "
+             f"RMSE, δ<1.25) over ground-truth depths up to {metrics.DEPTH_CAP_MM:g} mm (SCARED's cap). Device: "
+             f"{meta['device']}.",
              "", "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in rows:
         cells = []

@@ -59,7 +59,7 @@ from pipeline.stages.eval_methods import NetMethod, to_tensor
 from pipeline.stages.eval_report import MethodResult
 
 STAGE = "eval"
-VERSION = 6  # bumped when the same inputs would give another table; every row's key holds it too
+VERSION = 7  # bumped when the same inputs would give another table; every row's key holds it too
 # (eval_score's measure_version): a bump measures the rows again.
 DEFAULT_OUT = Path("outputs/eval")
 NET_BATCH = 8
@@ -196,7 +196,8 @@ def frame_row(rec: TestRecording, frame: int, out: BatchOutput, j: int, acc: met
         return {**row, "density_pct": 100.0 * (float(valid.mean()) if valid is not None else 1.0)}
     f = acc.add(out.disp_left[j], rec.gt_left[frame], valid, rec.focal_px, rec.baseline_mm)
     return {**row, "epe_px": f.epe_px, "epe_scaled_px": f.epe_scaled_px, "bad1_pct": f.bad1_pct,
-            "bad3_pct": f.bad3_pct, "absrel": f.absrel, "rmse_mm": f.rmse_mm, "density_pct": f.density_pct}
+            "bad3_pct": f.bad3_pct, "absrel": f.absrel, "rmse_mm": f.rmse_mm, "delta125_pct": f.delta125_pct,
+            "density_pct": f.density_pct}
 
 
 def evaluate_method(method, test_set: list[TestRecording], device: torch.device, batch_size: int = NET_BATCH,

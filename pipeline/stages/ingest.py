@@ -11,7 +11,11 @@
                          rois) plus the full-size originals under "full" (see ``scale_rectification``)
     gt.npz               only when the recording has ground truth: ``left``, ``right`` float32 (F, H, W)
                          disparity in output-size pixels (NaN = invalid), ``occ_left``, ``occ_right`` bool,
-                         row k the ground truth of source frame ``frame_numbers(folder)[k]``
+                         row k the ground truth of source frame ``frame_numbers(folder)[k]``. The manifest's
+                         ``ground_truth`` is an npz of disparity (``_check_gt``), or a FOLDER of per-frame
+                         depth maps in mm, SCARED's convention (``depth_gt_files``): the left view's depth
+                         ``Z`` as disparity ``f B / Z`` of the rectification (``right`` all NaN, no occlusion
+                         masks); the manifest then says ``"gt_kind": "depth"``
     manifest.json        written last (``cache.run_stage``): the declaration (params, deps), frame count,
                          ``damaged_frames`` (``pipeline.io.damage.Damage.to_json()``: count, expected, ranges)
 
@@ -338,7 +342,7 @@ def declare(rec, size: tuple[int, int], source: stereo_io.StereoSource) -> cache
     calib, gt = rec.calibration, rec.ground_truth
     if calib is not None and not Path(calib).exists():
         raise SiamdepthError("calibration file not found", calib)
-    if gt is not None and not Path(gt).is_file():
+    if gt is not None and not Path(gt).exists():
         raise SiamdepthError("ground-truth file not found", gt)
     deps = {"source": source.identity,
             "calibration": None if rec.rectified or calib is None else cache.file_identity(calib),
@@ -425,6 +429,62 @@ def _write_gt(src: Path, dst: Path, frames: np.ndarray, size: tuple[int, int], s
                 fo.close()
 
 
+#: per-frame depth files of a SCARED-style ground-truth folder
+DEPTH_GT_SUFFIXES = (".tiff", ".tif")
+
+
+def depth_gt_files(folder: Path, view_size: tuple[int, int], need: int) -> list[Path]:
+    """The per-frame depth files of a ground-truth folder, sorted by name (file k: source frame k): TIFFs of
+    ``(H, W)`` depth or ``(H, W, 3)`` points (Z the third channel), float, mm, 0 or NaN invalid, at the views'
+    size. Checks the count and the first file's shape (``SiamdepthError`` naming the folder or file)."""
+    files = sorted(p for p in Path(folder).iterdir() if p.suffix.lower() in DEPTH_GT_SUFFIXES)
+    if len(files) < need:
+        raise SiamdepthError(f"ground-truth folder holds {len(files)} depth files ({'/'.join(DEPTH_GT_SUFFIXES)}), "
+                             f"the recording needs {need}", folder)
+    read_depth_gt(files[0], view_size)
+    return files
+
+
+def read_depth_gt(path: Path, view_size: tuple[int, int]) -> np.ndarray:
+    """One depth file (``depth_gt_files``) -> ``(H, W)`` float32 depth in mm, NaN = invalid."""
+    z = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    w, h = view_size
+    if z is None:
+        raise SiamdepthError("cannot be read as a depth image (TIFF)", path)
+    if z.ndim == 3 and z.shape[2] >= 3:
+        z = z[..., 2]
+    if z.ndim != 2 or z.shape != (h, w) or not np.issubdtype(z.dtype, np.floating):
+        raise SiamdepthError(f"depth ground truth must be float (H, W) or (H, W, 3) at the views' size {w}x{h}, got "
+                             f"{z.dtype} {z.shape}", path)
+    z = z.astype(np.float32)
+    z[~(np.isfinite(z) & (z > 0))] = np.nan
+    return z
+
+
+def _write_depth_gt(files: list[Path], dst: Path, frames: np.ndarray, size: tuple[int, int],
+                    view_size: tuple[int, int], focal_baseline: float) -> None:
+    """gt.npz of the source frames ``frames`` from per-frame depth files: ``left`` = ``f B / Z`` at the view's
+    size, resized to ``size`` as ``resize_disparity`` does (nearest, values x ``W / w``); ``right`` all NaN."""
+    w, h = size
+    n = len(frames)
+    with zipfile.ZipFile(dst, "w", zipfile.ZIP_STORED, allowZip64=True) as zout:
+        fo = _npz_member_writer(zout, "left", (n, h, w), np.float32)
+        for f in frames:
+            d = np.float32(focal_baseline) / read_depth_gt(files[int(f)], view_size)
+            d = cv2.resize(d, (w, h), interpolation=cv2.INTER_NEAREST_EXACT) * np.float32(w / view_size[0])
+            fo.write(np.ascontiguousarray(d, np.float32).data)
+        fo.close()
+        fo = _npz_member_writer(zout, "right", (n, h, w), np.float32)
+        for _ in range(n):
+            fo.write(np.full((h, w), np.nan, np.float32).data)
+        fo.close()
+        for key in ("occ_left", "occ_right"):
+            fo = _npz_member_writer(zout, key, (n, h, w), np.bool_)
+            for _ in range(n):
+                fo.write(np.zeros((h, w), bool).data)
+            fo.close()
+
+
 def ingest_recording(rec, size=DEFAULT_SIZE, *, threads: int = 0, progress: bool = True,
                      log: Log | None = None, max_damaged: float = stereo_io.DEFAULT_MAX_DAMAGED) -> Path:
     """Decode, rectify and resize one manifest ``Recording`` into its cache folder (see module doc).
@@ -451,9 +511,15 @@ def _write_entry(folder: Path, manifest: dict, rec, src: stereo_io.StereoSource,
     rect = stereo_io.load_rectification(rec, src.view_size, rec.rectified)
     start = rec.frame_range[0] if rec.frame_range else 0
     gt_info = None
+    depth_gt = rec.ground_truth is not None and Path(rec.ground_truth).is_dir()
+    if depth_gt and rect is None:
+        raise SiamdepthError("depth ground truth needs a calibration (focal length and baseline) to become "
+                             "disparity; this recording is --rectified without one", rec.ground_truth)
     if rec.ground_truth is not None:
         # frame count checked exactly after decoding; here allow the container's one-frame slack
-        gt_info = _check_gt(Path(rec.ground_truth), src.view_size, start + max(src.num_frames - 1, 1))
+        need = start + max(src.num_frames - 1, 1)
+        gt_info = ({"files": depth_gt_files(Path(rec.ground_truth), src.view_size, need)} if depth_gt else
+                   _check_gt(Path(rec.ground_truth), src.view_size, need))
     numbers = array.array("q")
     manifest.update({"recording": rec.id, "view_size_in": list(src.view_size), "size": list(size),
                      "fps": src.fps, "frame_start": start})
@@ -474,10 +540,15 @@ def _write_entry(folder: Path, manifest: dict, rec, src: stereo_io.StereoSource,
         np.save(folder / FRAME_INDEX, frames)
     (folder / "rectification.json").write_text(
         json.dumps(scale_rectification(rect, src.view_size, size), indent=2, sort_keys=True))
-    if gt_info is not None:
+    if depth_gt:
+        files = depth_gt_files(Path(rec.ground_truth), src.view_size, int(frames[-1]) + 1)
+        _write_depth_gt(files, folder / "gt.npz", frames, size, src.view_size, rect.focal_px * rect.baseline_mm)
+    elif gt_info is not None:
         _check_gt(Path(rec.ground_truth), src.view_size, int(frames[-1]) + 1)
         _write_gt(Path(rec.ground_truth), folder / "gt.npz", frames, size, gt_info["scale"])
     manifest.update({"frames": n, "has_gt": gt_info is not None, "damaged_frames": src.damage.to_json()})
+    if gt_info is not None:
+        manifest["gt_kind"] = "depth" if depth_gt else "disparity"
 
 
 def read_ingest(folder: str | Path) -> dict:
