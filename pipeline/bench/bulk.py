@@ -37,7 +37,7 @@ def _inputs(tmp: Path, frames: int, clip_size: tuple[int, int], log) -> tuple[Pa
                        f'calibration = "{calib}"\nsplit = "test"\n')
     manifest = tmp / "bulk.toml"
     manifest.write_text("\n".join(entries))
-    _, mcfg, size = model_configs()[0]
+    _, mcfg, size, _ = model_configs()[0]
     return manifest, make_checkpoint(tmp / "ckpt.pt", mcfg, size)
 
 
