@@ -98,8 +98,14 @@ def gc(keep_latest: bool, keep: tuple[str, ...], older_than: float | None, dry_r
     if unknown:
         raise SiamdepthError(f"--keep {unknown[0]}: no such cache entry (siamdepth cache ls lists them)")
     plan = ca.gc_plan(keep_latest=keep_latest, keep=keep, older_than_days=older_than)
+    gone = []
     for e in plan:
-        click.echo(f"{'would remove' if dry_run else 'removed'} {e.stage}/{e.key} ({ca.human(e.size)})")
-        if not dry_run:
-            ca.remove(e)
-    click.echo(f"{'would free' if dry_run else 'freed'} {ca.human(sum(e.size for e in plan))} in {len(plan)} entries")
+        if dry_run:
+            click.echo(f"would remove {e.stage}/{e.key} ({ca.human(e.size)})")
+        elif ca.remove(e):
+            click.echo(f"removed {e.stage}/{e.key} ({ca.human(e.size)})")
+            gone.append(e)
+        else:
+            click.echo(f"kept {e.stage}/{e.key}: a running stage holds it")
+    freed = plan if dry_run else gone
+    click.echo(f"{'would free' if dry_run else 'freed'} {ca.human(sum(e.size for e in freed))} in {len(freed)} entries")

@@ -206,6 +206,21 @@ def test_gc_older_than_and_hidden_folders(isolated_cache, run_cli, monkeypatch):
     assert r.exit_code == 0 and not res.folder.exists() and work.is_dir() and (isolated_cache / "s" / ".abc.lock").exists()
 
 
+def test_gc_leaves_an_entry_whose_stage_lock_is_held(isolated_cache, run_cli):
+    """An entry a running stage holds (its lock taken: being checked, reused or built) is not removed by gc; once
+    the lock is free, it is."""
+    import fcntl
+
+    res, _, _ = make_stage("s")
+    with open(cache.entry_lock(res.folder), "a+") as fh:  # another holder (flock: per open file)
+        fcntl.flock(fh, fcntl.LOCK_EX)
+        r = run_cli("cache", "gc", "--older-than", "0")
+        assert r.exit_code == 0 and f"kept s/{res.folder.name}: a running stage holds it" in r.output, r.output
+        assert "freed 0 B in 0 entries" in r.output and res.folder.is_dir()
+    r = run_cli("cache", "gc", "--older-than", "0")
+    assert r.exit_code == 0 and f"removed s/{res.folder.name}" in r.output and not res.folder.exists()
+
+
 def test_a_stage_stops_before_writing_when_the_disk_is_too_full(isolated_cache, monkeypatch):
     monkeypatch.setattr(cache, "free_bytes", lambda p: 100 << 20)
     stage = cache.Stage("big", 1, {}, {}, (), size_hint=50 << 20)  # 50 MiB + the 64 MiB margin > 100 MiB

@@ -249,6 +249,28 @@ def file_lock(lock_path: Path, waiting: str | None = None) -> Iterator[None]:
             fcntl.flock(fh, fcntl.LOCK_UN)
 
 
+@contextlib.contextmanager
+def try_lock(lock_path: Path) -> Iterator[bool]:
+    """The lock of ``file_lock`` if it is free now: yields True holding it, False (holding nothing) when another
+    process holds it."""
+    lock_path.parent.mkdir(parents=True, exist_ok=True)
+    with open(lock_path, "a+") as fh:
+        try:
+            fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            yield False
+            return
+        try:
+            yield True
+        finally:
+            fcntl.flock(fh, fcntl.LOCK_UN)
+
+
+def entry_lock(folder: Path) -> Path:
+    """The lock file ``run_stage`` holds while it checks, reuses or builds the entry ``folder``."""
+    return folder.parent / f".{folder.name}.lock"
+
+
 # ----------------------------------------------------------------------------------------------
 # the stage protocol: a declaration and one runner for every stage
 
@@ -320,7 +342,7 @@ def run_stage(stage: Stage, work: Callable[[Path, dict], None], *, resume: bool 
         stage.work_folder.mkdir(exist_ok=True)
         work(stage.work_folder, manifest)
         return StageResult(final, manifest, False)
-    with file_lock(final.parent / f".{final.name}.lock",
+    with file_lock(entry_lock(final),
                    waiting=f"waiting for another run of {stage.name} {final.name} (it holds the lock)"):
         if usable(final):
             result = StageResult(final, read_manifest(final), True)

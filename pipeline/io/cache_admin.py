@@ -167,11 +167,17 @@ def gc_plan(root: Path | None = None, *, keep_latest: bool = True, keep: Iterabl
             and (older_than_days is None or now - e.mtime > older_than_days * 86400)]
 
 
-def remove(entry: Entry) -> None:
-    """Delete an entry: renamed to a hidden name first (no reader sees a half-deleted entry), then removed."""
-    gone = entry.folder.parent / f".{entry.folder.name}.gc"
-    entry.folder.rename(gone)
+def remove(entry: Entry) -> bool:
+    """Delete an entry: renamed to a hidden name first (no reader sees a half-deleted entry), then removed, under
+    the entry's stage lock; False (nothing removed) while a running stage holds that lock (it is checking, reusing
+    or building the entry)."""
+    with cache.try_lock(cache.entry_lock(entry.folder)) as free:
+        if not free:
+            return False
+        gone = entry.folder.parent / f".{entry.folder.name}.gc"
+        entry.folder.rename(gone)
     shutil.rmtree(gone, ignore_errors=True)
+    return True
 
 
 def human(n: int) -> str:
