@@ -499,15 +499,18 @@ def eval_cmd(manifest_path: Path | None, split: str, checkpoints: tuple[Path, ..
         from pipeline.stages.infer import latest_checkpoints
 
         checkpoints = tuple(latest_checkpoints())
-    kw = dict(split=split, methods=eval_methods.parse_methods(methods), max_frames=max_frames, stride=stride,
-              size=size, out_dir=out_dir, device=device, batch_size=batch_size, log=lambda s: click.echo(s, err=True),
-              adapt_cfg=adapt_config(adapt_steps, proxy=adapt_proxy) if adapt_flag else None, fill=fill_occlusions,
-              refine=refine_setting(refine, refine_calls))
+    opts = evaluate.EvalOptions(split=split, max_frames=max_frames, stride=stride, size=size, device=device,
+                                batch_size=batch_size, fill=fill_occlusions, refine=refine_setting(refine, refine_calls),
+                                adapt_cfg=adapt_config(adapt_steps, proxy=adapt_proxy) if adapt_flag else None)
+    methods = eval_methods.parse_methods(methods)
+    log = lambda s: click.echo(s, err=True)  # noqa: E731
     if seeds is not None or adapt_seeds is not None or configs or pairs or train_manifest is not None:
-        report = eval_seeds.run_cli(manifest_path, seeds, configs, pairs, checkpoints, adapt_seeds=adapt_seeds,
-                                    train_manifest=train_manifest, **kw)  # refuses the options without --seeds
+        report = eval_seeds.run_cli(manifest_path, seeds, configs, pairs, checkpoints, methods, opts,
+                                    adapt_seeds=adapt_seeds, train_manifest=train_manifest, out_dir=out_dir,
+                                    log=log)  # refuses the options without --seeds
     else:
-        report = evaluate.run_eval(manifest_path or DEFAULT_MANIFEST, checkpoints=list(checkpoints), **kw)
+        report = evaluate.run_eval(manifest_path or DEFAULT_MANIFEST, list(checkpoints), methods, opts,
+                                   out_dir=out_dir, log=log)
     click.echo(report.markdown)
     click.echo(str(report.out_dir))
 

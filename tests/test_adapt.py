@@ -362,8 +362,8 @@ def test_eval_adapt_adds_the_adapted_and_held_out_rows(rec, base_ckpt, tmp_path)
     manifest.write_text(f'[[recording]]\nid = "shift3"\nlayout = "side-by-side"\nvideo = "{rec.video}"\n'
                         f'rectified = true\nsplit = "test"\nground_truth = "{rec.ground_truth}"\n')
     cfg = replace(CFG, steps=20)
-    report = evaluate.run_eval(manifest, "test", [base_ckpt], methods=["nets"], out_dir=tmp_path / "eval",
-                               adapt_cfg=cfg, progress=False)
+    report = evaluate.run_eval(manifest, [base_ckpt], ["nets"], evaluate.EvalOptions(adapt_cfg=cfg, progress=False),
+                               out_dir=tmp_path / "eval")
     rows = {r["method"]: r for r in report.rows if r["source"] == "measured"}
     base = next(n for n in rows if "adapt" not in n)
     assert set(rows) == {base, f"{base}+adapt", f"{base}+adapt (held-out block)"}
@@ -376,8 +376,8 @@ def test_eval_adapt_adds_the_adapted_and_held_out_rows(rec, base_ckpt, tmp_path)
     done = [p for p in (cache.cache_root() / "adapt").iterdir() if cache.is_done(p)]
     holdouts = sorted(adapt.read_config(p)["adapt"]["holdout"] for p in done)
     assert holdouts == [0.0, evaluate.HELDOUT]
-    again = evaluate.run_eval(manifest, "test", [base_ckpt], methods=["nets"], out_dir=tmp_path / "eval",
-                              adapt_cfg=cfg, progress=False)
+    again = evaluate.run_eval(manifest, [base_ckpt], ["nets"], evaluate.EvalOptions(adapt_cfg=cfg, progress=False),
+                              out_dir=tmp_path / "eval")
     assert again.reused and again.rows == report.rows
 
 
@@ -386,8 +386,8 @@ def test_eval_adapts_only_networks_it_evaluates(base_ckpt, tmp_path):
     from pipeline.stages import evaluate
 
     with pytest.raises(SiamdepthError, match="other.pt.*not among the evaluated checkpoints"):
-        evaluate.run_eval(tmp_path / "m.toml", "test", [base_ckpt], methods=["nets"], out_dir=tmp_path / "eval",
-                          adapt_cfg=CFG, adapt_checkpoints=[tmp_path / "other.pt"], progress=False)
+        evaluate.run_eval(tmp_path / "m.toml", [base_ckpt], ["nets"], evaluate.EvalOptions(adapt_cfg=CFG, progress=False),
+                          out_dir=tmp_path / "eval", adapt_checkpoints=[tmp_path / "other.pt"])
     assert not (tmp_path / "eval").exists()
 
 def test_bench_times_the_chunk_after_the_warm_up(tmp_path):
@@ -565,8 +565,8 @@ def test_adapt_proxy_reaches_the_adaptation_of_infer_and_eval(run_cli, monkeypat
     seen = {}
 
     def capture(name):
-        def stop(*args, **kwargs):
-            seen[name] = kwargs["adapt_cfg"]
+        def stop(*args, **kwargs):  # eval: the options are run_eval's 4th argument; infer: main's adapt_cfg
+            seen[name] = args[3].adapt_cfg if name == "eval" else kwargs["adapt_cfg"]
             raise SiamdepthError("stopped here")
         return stop
 

@@ -182,7 +182,8 @@ def seeded(tmp_path_factory):
         config.write_text(json.dumps(tiny_config(epochs=1, steps_per_epoch=2, batch_size=4,
                                                    eval=EvalConfig(val_max_pairs=2, test_max_frames=2)).to_dict()))
         out = tmp / "out"
-        report = eval_seeds.run_seeds(manifest, SEEDS, [str(config)], pairs=PAIRS, out_dir=out, progress=False)
+        report = eval_seeds.run_seeds(manifest, SEEDS, [str(config)], evaluate.EvalOptions(progress=False), pairs=PAIRS,
+                                      out_dir=out)
     finally:
         mp.undo()
         cache.set_cache_root(None)
@@ -335,8 +336,8 @@ def test_adapt_adds_each_networks_adapted_rows(seeded, tmp_path):
     tiny = {k: v for k, v in json.loads(seeded.config.read_text()).items() if k != "name"}
     basic.write_text(json.dumps({**tiny, "model": {"arch": "basic"}}))
     cfg = dataclasses.replace(AdaptConfig(), steps=1, batch_size=4, eval_frames=4)
-    rep = eval_seeds.run_seeds(seeded.manifest, [0], [str(basic)], pairs=PAIRS, matchers=[], out_dir=tmp_path / "o",
-                               adapt_cfg=cfg, progress=False)
+    rep = eval_seeds.run_seeds(seeded.manifest, [0], [str(basic)], evaluate.EvalOptions(adapt_cfg=cfg, progress=False),
+                               pairs=PAIRS, matchers=[], out_dir=tmp_path / "o")
     assert rep.runs[0] == [seeded.report.runs[0][1]]
     assert [(r["method"], r["seeds"]) for r in rep.rows] == [
         ("Basic-w0.125", "0"), ("Basic-w0.125+adapt", "0"), ("Basic-w0.125+adapt (held-out block)", "0")]
@@ -362,8 +363,8 @@ def test_adapt_seeds_repeat_the_adaptations_and_only_them(seeded, tmp_path):
     # enough steps at a high rate that best.pt is past the base (step 0 is a candidate of best.pt)
     cfg = dataclasses.replace(AdaptConfig(), steps=4, eval_every=4, lr=1e-2, batch_size=4, eval_frames=4)
     out = tmp_path / "o"
-    rep = eval_seeds.run_seeds(seeded.manifest, [0], [str(basic)], pairs=PAIRS, matchers=[], out_dir=out,
-                               adapt_cfg=cfg, adapt_seeds=[0, 1], progress=False)
+    rep = eval_seeds.run_seeds(seeded.manifest, [0], [str(basic)], evaluate.EvalOptions(adapt_cfg=cfg, progress=False),
+                               pairs=PAIRS, matchers=[], out_dir=out, adapt_seeds=[0, 1])
     assert [(r["method"], r["seeds"]) for r in rep.rows] == [
         ("Basic-w0.125", "0"), ("Basic-w0.125+adapt", "0/a0,0/a1"),
         ("Basic-w0.125+adapt (held-out block)", "0/a0,0/a1")]
@@ -372,8 +373,9 @@ def test_adapt_seeds_repeat_the_adaptations_and_only_them(seeded, tmp_path):
     assert adapted[0]["mean_ssim"] != adapted[1]["mean_ssim"]  # two frame draws, two networks
     assert sorted(p.name for p in out.iterdir() if p.is_dir()) == ["seed0-a0", "seed0-a1"]
     assert "adaptation seeds 0, 1" in rep.markdown
-    one = evaluate.run_eval(seeded.manifest, checkpoints=[rep.runs[0][0] / "best.pt"], methods=["nets"],
-                            adapt_cfg=dataclasses.replace(cfg, seed=1), out_dir=tmp_path / "one", progress=False)
+    one = evaluate.run_eval(seeded.manifest, [rep.runs[0][0] / "best.pt"], ["nets"],
+                            evaluate.EvalOptions(adapt_cfg=dataclasses.replace(cfg, seed=1), progress=False),
+                            out_dir=tmp_path / "one")
     (mine,) = [r for r in eval_seeds.recording_rows(one, evaluate.load_test_set(
         seeded.manifest, "test", (64, 32), 1, None, progress=False)) if r["method"] == "Basic-w0.125+adapt"]
     assert mine["mean_ssim"] == adapted[1]["mean_ssim"]
@@ -382,9 +384,11 @@ def test_adapt_seeds_repeat_the_adaptations_and_only_them(seeded, tmp_path):
 
     # the same networks given as a checkpoint: no training seed, the network's own row deterministic
     with pytest.raises(ValueError, match="adaptation seed"):
-        eval_seeds.run_adapt_seeds(seeded.manifest, [rep.runs[0][0] / "best.pt"], [], cfg, out_dir=tmp_path / "x")
-    rep2 = eval_seeds.run_adapt_seeds(seeded.manifest, [rep.runs[0][0] / "best.pt"], [0, 1], cfg, matchers=["SGBM"],
-                                      out_dir=tmp_path / "c", progress=False)
+        eval_seeds.run_adapt_seeds(seeded.manifest, [rep.runs[0][0] / "best.pt"], [], evaluate.EvalOptions(adapt_cfg=cfg),
+                                   out_dir=tmp_path / "x")
+    rep2 = eval_seeds.run_adapt_seeds(seeded.manifest, [rep.runs[0][0] / "best.pt"], [0, 1],
+                                      evaluate.EvalOptions(adapt_cfg=cfg, progress=False), matchers=["SGBM"],
+                                      out_dir=tmp_path / "c")
     rows = {r["method"]: r for r in rep2.rows}
     assert [r["method"] for r in rep2.rows][:1] == ["SGBM"]
     assert rows["Basic-w0.125"]["seeds"] == "-" and rows["Basic-w0.125"]["mean_ssim_std"] == 0.0

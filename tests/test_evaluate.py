@@ -236,10 +236,9 @@ def test_eval_key_follows_inputs_not_batch_size(tmp_path):
     manifest = make_recording(tmp_path / "rec", n=2, gt=False)
     ck = make_checkpoint(tmp_path / "s.pt")
 
-    def setup(batch_size=8, **kw):
-        args = dict(split="test", checkpoints=[ck], methods=["BM", "nets"], max_frames=None, stride=1, size=None,
-                    device="cpu", batch_size=batch_size, n_qualitative=3, progress=False, log=lambda s: None)
-        return evaluate.prepare(manifest, **{**args, **kw})
+    def setup(batch_size=8, checkpoints=(ck,), methods=("BM", "nets"), **kw):
+        opts = evaluate.EvalOptions(device="cpu", batch_size=batch_size, n_qualitative=3, progress=False, **kw)
+        return evaluate.prepare(manifest, list(checkpoints), list(methods), opts, log=lambda s: None)
 
     a = setup().stage()
     assert a.name == "eval" and a.version == evaluate.VERSION
@@ -262,7 +261,7 @@ def test_eval_failure_leaves_no_output(tmp_path, monkeypatch, isolated_cache):
 
     monkeypatch.setattr(eval_report, "plot_qualitative", boom)
     with pytest.raises(RuntimeError, match="plot failed"):
-        evaluate.run_eval(manifest, methods=["BM"], size=(64, 32), out_dir=out, progress=False)
+        evaluate.run_eval(manifest, (), ["BM"], evaluate.EvalOptions(size=(64, 32), progress=False), out_dir=out)
     assert not out.exists() and not list(tmp_path.glob(".eval*"))
     assert not [p for p in (isolated_cache / "eval").iterdir() if p.is_dir()]  # no entry, no temporary folder
 
@@ -290,8 +289,8 @@ def test_scores_come_from_models_scoring(tmp_path):
     through ``scoring.reconstruction_ssim``; Table 2 pools the per-image SSIMs of both views."""
     manifest = make_recording(tmp_path / "rec", n=3, gt=False)
     ck = make_checkpoint(tmp_path / "s.pt")
-    rep = evaluate.run_eval(manifest, checkpoints=[ck], methods=["SGBM", "nets"], out_dir=tmp_path / "o",
-                            device="cpu", batch_size=2, progress=False)
+    rep = evaluate.run_eval(manifest, [ck], ["SGBM", "nets"], evaluate.EvalOptions(device="cpu", batch_size=2,
+                                                                                  progress=False), out_dir=tmp_path / "o")
     dev = torch.device("cpu")
     (rec,) = evaluate.load_test_set(manifest, "test", (W, H), progress=False)
     pair = np.asarray(rec.frames[rec.indices])
@@ -350,8 +349,8 @@ def test_table2_mean_equals_infer_summary(tmp_path, arch):
                       checkpoint=ck, out=tmp_path / "inf", log=lambda s: None)
     assert code == 0
     summary = json.loads((tmp_path / "inf" / "tiny" / "summary.json").read_text())
-    evaluate.run_eval(manifest, checkpoints=[ck], methods=["nets"], out_dir=tmp_path / "ev", device="cpu",
-                      progress=False)
+    evaluate.run_eval(manifest, [ck], ["nets"], evaluate.EvalOptions(device="cpu", progress=False),
+                      out_dir=tmp_path / "ev")
     (row,) = [r for r in read_csv(tmp_path / "ev" / "table2.csv") if r["source"] == "measured"]
     assert summary["frames"] == int(row["frames"]) == 5
     assert float(row["mean_ssim"]) == pytest.approx(summary["table2"]["mean_ssim"], abs=1e-4)
@@ -431,8 +430,8 @@ def test_networks_maps_are_refined_and_filled_by_default(tmp_path, monkeypatch):
     for fill, ref, out in ((True, True, "both"), (False, True, "refined"), (True, False, "filled"),
                            (False, False, "raw")):
         kw = ({} if fill else {"fill": False}) | ({} if ref else {"refine": False})
-        rep = evaluate.run_eval(manifest, checkpoints=[ck], methods=["nets"], out_dir=tmp_path / out, device="cpu",
-                                batch_size=2, progress=False, **kw)
+        rep = evaluate.run_eval(manifest, [ck], ["nets"], evaluate.EvalOptions(device="cpu", batch_size=2,
+                                                                              progress=False, **kw), out_dir=tmp_path / out)
         folders.add(rep.folder)
         _, _, s_l, _ = scoring.score_network(lm.model, left, right, pick_precision(dev, "auto"), fill, ref)
         frames = read_csv(tmp_path / out / "frames_Siamese-w0.125.csv")
@@ -445,8 +444,8 @@ def test_networks_maps_are_refined_and_filled_by_default(tmp_path, monkeypatch):
         assert meta["refine"] == (refine.WARPS if ref else 0)  # the solver calls
         assert meta["methods"]["Siamese-w0.125"]["settings"]["refine"] == (refine.settings() if ref else False)
     assert len(folders) == 4
-    two = evaluate.run_eval(manifest, checkpoints=[ck], methods=["nets"], out_dir=tmp_path / "two", device="cpu",
-                            batch_size=2, progress=False, refine=2)  # --refine-calls 2
+    two = evaluate.run_eval(manifest, [ck], ["nets"], evaluate.EvalOptions(device="cpu", batch_size=2, progress=False,
+                                                                          refine=2), out_dir=tmp_path / "two")  # --refine-calls 2
     _, _, s_l, _ = scoring.score_network(lm.model, left, right, pick_precision(dev, "auto"), True, 2)
     frames = read_csv(tmp_path / "two" / "frames_Siamese-w0.125.csv")
     np.testing.assert_allclose([float(f["ssim_left"]) for f in frames], s_l.double().numpy(), atol=1e-5)
@@ -454,12 +453,12 @@ def test_networks_maps_are_refined_and_filled_by_default(tmp_path, monkeypatch):
     assert meta["methods"]["Siamese-w0.125"]["settings"]["refine"]["warps"] == meta["refine"] == 2
     default = read_csv(tmp_path / "both" / "frames_Siamese-w0.125.csv")
     assert max(abs(float(a["ssim_left"]) - float(b["ssim_left"])) for a, b in zip(frames, default, strict=True)) > 1e-4
-    six = evaluate.run_eval(manifest, checkpoints=[ck], methods=["nets"], out_dir=tmp_path / "six", device="cpu",
-                            batch_size=2, progress=False, refine=refine.WARPS)
+    six = evaluate.run_eval(manifest, [ck], ["nets"], evaluate.EvalOptions(device="cpu", batch_size=2, progress=False,
+                                                                          refine=refine.WARPS), out_dir=tmp_path / "six")
     assert two.folder not in folders and six.folder in folders  # the default's count is the default's entry
     monkeypatch.setattr(evaluate, "refine_settings", lambda *a: {**refine.settings(), "warps": 99})
-    rep = evaluate.run_eval(manifest, checkpoints=[ck], methods=["nets"], out_dir=tmp_path / "w99", device="cpu",
-                            batch_size=2, progress=False)
+    rep = evaluate.run_eval(manifest, [ck], ["nets"], evaluate.EvalOptions(device="cpu", batch_size=2, progress=False),
+                            out_dir=tmp_path / "w99")
     assert rep.folder not in folders  # the refinement's settings are in the key
     raw, filled, refined = (read_csv(tmp_path / o / "frames_Siamese-w0.125.csv") for o in ("raw", "filled", "refined"))
     for other in (filled, refined):  # each step did something

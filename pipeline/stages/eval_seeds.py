@@ -315,19 +315,18 @@ def network_of(method: str, names: list[str]) -> int:
 
 
 def score_networks(manifest_path: Path, ckpts: list[Path], config_names: list[str], names: list[str],
-                   seed: int | str, out: Path, test_set: list[evaluate.TestRecording], *, adapt_cfg=None,
-                   adapt_seeds: list[int] | None = None, fill: bool, refine: bool | int, common: dict
-                   ) -> tuple[list[dict], list[str]]:
+                   seed: int | str, out: Path, test_set: list[evaluate.TestRecording], opts: evaluate.EvalOptions,
+                   *, adapt_seeds: list[int] | None = None, log: Log) -> tuple[list[dict], list[str]]:
     """The per-seed rows of one set of networks (``ckpts``, Table 2 names ``names``; training seed ``seed`` or
-    ``NO_SEED``): one ``evaluate.run_eval`` of them, or one per adaptation seed (``adapt_seeds``, which needs
-    ``adapt_cfg``; the networks' own rows from the first), and the eval folders written."""
+    ``NO_SEED``): one ``evaluate.run_eval`` of them as ``opts`` says, or one per adaptation seed (``adapt_seeds``,
+    which needs ``opts.adapt_cfg``; the networks' own rows from the first), and the eval folders written."""
     rows, folders = [], []
     draws: list[int | None] = list(adapt_seeds) if adapt_seeds else [None]
     for k, a in enumerate(draws):
-        acfg = adapt_cfg if a is None else dataclasses.replace(adapt_cfg, seed=a)
+        acfg = opts.adapt_cfg if a is None else dataclasses.replace(opts.adapt_cfg, seed=a)
         folders.append(eval_folder(seed, a))
-        rep = evaluate.run_eval(manifest_path, checkpoints=ckpts, methods=["nets"], adapt_cfg=acfg,
-                                out_dir=out / folders[-1], fill=fill, refine=refine, **common)
+        rep = evaluate.run_eval(manifest_path, ckpts, ["nets"], dataclasses.replace(opts, adapt_cfg=acfg),
+                                out_dir=out / folders[-1], log=log)
         for r in recording_rows(rep, test_set):
             i = network_of(r["method"], names)
             adapted = r["method"] != names[i]
@@ -339,11 +338,13 @@ def score_networks(manifest_path: Path, ckpts: list[Path], config_names: list[st
     return rows, folders
 
 
-def _matcher_rows(manifest_path: Path, matchers: Sequence[str], size, out: Path, test_set, common: dict
-                  ) -> list[dict]:
+def _matcher_rows(manifest_path: Path, matchers: Sequence[str], out: Path, test_set, opts: evaluate.EvalOptions,
+                  log: Log) -> list[dict]:
     if not matchers:
         return []
-    rep = evaluate.run_eval(manifest_path, methods=list(matchers), size=size, out_dir=out / MATCHERS_DIR, **common)
+    # the matchers' eval does not depend on the networks' post-processing nor on an adaptation
+    opts = dataclasses.replace(opts, fill=scoring.FILL_OCCLUSIONS, refine=scoring.REFINE, adapt_cfg=None)
+    rep = evaluate.run_eval(manifest_path, (), list(matchers), opts, out_dir=out / MATCHERS_DIR, log=log)
     return [{**r, "seed": NO_SEED, "adapt_seed": NO_SEED, "run": NO_SEED, "config": "", "checkpoint": ""}
             for r in recording_rows(rep, test_set)]
 
@@ -361,20 +362,18 @@ def _finish(out: Path, per_seed: list[dict], folders: list[str], over: str, netw
     return rows, md
 
 
-def run_seeds(manifest_path: str | Path, seeds: list[int], configs: Sequence[str] = DEFAULT_CONFIGS, *,
-              pairs: int = sample.DEFAULT_PAIRS, matchers: Sequence[str] = ("ELAS", "SGBM", "BM", "GT"),
-              split: str = "test", max_frames: int | None = None, stride: int = 1, device=None,
-              batch_size: int = evaluate.NET_BATCH, adapt_cfg=None, adapt_seeds: list[int] | None = None,
-              size: tuple[int, int] | None = None, out_dir: str | Path | None = None,
-              missing_hint: str | None = None, progress: bool = True, fill: bool = scoring.FILL_OCCLUSIONS,
-              refine: bool | int = scoring.REFINE, log: Log | None = None,
+def run_seeds(manifest_path: str | Path, seeds: list[int], configs: Sequence[str] = DEFAULT_CONFIGS,
+              opts: evaluate.EvalOptions = evaluate.EvalOptions(), *, pairs: int = sample.DEFAULT_PAIRS,
+              matchers: Sequence[str] = ("ELAS", "SGBM", "BM", "GT"), adapt_seeds: list[int] | None = None,
+              out_dir: str | Path | None = None, missing_hint: str | None = None, log: Log | None = None,
               train_manifest: str | Path | None = None) -> SeedsReport:
-    """Train or reuse one run per seed and config, evaluate each seed's runs (adapted once per ``adapt_seeds``
-    with ``adapt_cfg``) and the matchers, write the tables (module doc). ``matchers``: the classical methods to
-    score once ([] for none); ``size``: None or the configs' training size; ``train_manifest``: the manifest
-    whose recordings the runs are trained on (default: ``manifest_path``, whose ``split`` recordings are
-    scored)."""
-    if adapt_seeds and adapt_cfg is None:
+    """Train or reuse one run per seed and config, evaluate each seed's runs as ``opts`` says (adapted once per
+    ``adapt_seeds`` with ``opts.adapt_cfg``) and the matchers, write the tables (module doc). ``matchers``: the
+    classical methods to score once ([] for none); ``opts.size``: None or the configs' training size;
+    ``train_manifest``: the manifest whose recordings the runs are trained on (default: ``manifest_path``, whose
+    ``opts.split`` recordings are scored)."""
+    split, size, progress = opts.split, opts.size, opts.progress
+    if adapt_seeds and opts.adapt_cfg is None:
         raise ValueError("adapt_seeds needs an adapt_cfg (the adaptation they repeat)")
     log = log or (lambda s: None)
     manifest_path = Path(manifest_path)
@@ -385,9 +384,10 @@ def run_seeds(manifest_path: str | Path, seeds: list[int], configs: Sequence[str
         raise SiamdepthError(f"--size {size[0]}x{size[1]} differs from the configs' training size "
                              f"{cfgs[0].size[0]}x{cfgs[0].size[1]}")
     size = tuple(cfgs[0].size)
+    opts = dataclasses.replace(opts, size=size)
 
     def load_test_set():
-        return evaluate.load_test_set(manifest_path, split, size, stride, max_frames, progress=False)
+        return evaluate.load_test_set(manifest_path, split, size, opts.stride, opts.max_frames, progress=False)
 
     # another training manifest: the recordings to score are checked before any training; one manifest: the
     # dataset build checks its files first (with the missing-file hint)
@@ -395,16 +395,13 @@ def run_seeds(manifest_path: str | Path, seeds: list[int], configs: Sequence[str
     runs = train_seeds(Path(train_manifest) if train_manifest is not None else manifest_path, cfgs, seeds, pairs,
                        missing_hint=missing_hint, progress=progress, log=log)
     test_set = test_set if test_set is not None else load_test_set()
-    common = dict(split=split, max_frames=max_frames, stride=stride, device=device, batch_size=batch_size,
-                  progress=progress, log=log)  # the matchers' eval does not depend on ``fill``, ``refine``
     names = eval_methods.unique_names([eval_methods.network_name(c.to_dict()) for c in cfgs])
-    per_seed = _matcher_rows(manifest_path, matchers, size, out, test_set, common)
+    per_seed = _matcher_rows(manifest_path, matchers, out, test_set, opts, log)
     folders: list[str] = []
     for seed in seeds:
         log(f"== eval seed {seed}: {', '.join(str(r) for r in runs[seed])}")
         rows, written = score_networks(manifest_path, [r / "best.pt" for r in runs[seed]], [c.name for c in cfgs],
-                                       names, seed, out, test_set, adapt_cfg=adapt_cfg, adapt_seeds=adapt_seeds,
-                                       fill=fill, refine=refine, common=common)
+                                       names, seed, out, test_set, opts, adapt_seeds=adapt_seeds, log=log)
         per_seed += rows
         folders += written
     rows, md = _finish(out, per_seed, folders, describe_seeds(seeds, adapt_seeds),
@@ -414,17 +411,15 @@ def run_seeds(manifest_path: str | Path, seeds: list[int], configs: Sequence[str
 
 
 def run_adapt_seeds(manifest_path: str | Path, checkpoints: Sequence[str | Path], adapt_seeds: list[int],
-                    adapt_cfg, *, matchers: Sequence[str] = ("ELAS", "SGBM", "BM", "GT"), split: str = "test",
-                    max_frames: int | None = None, stride: int = 1, device=None,
-                    batch_size: int = evaluate.NET_BATCH, size: tuple[int, int] | None = None,
-                    out_dir: str | Path | None = None, progress: bool = True,
-                    fill: bool = scoring.FILL_OCCLUSIONS, refine: bool | int = scoring.REFINE,
-                    log: Log | None = None) -> SeedsReport:
-    """Given networks, each adapted once per adaptation seed: the networks' own rows and the matchers once, the
-    adapted rows as mean and std over ``adapt_seeds`` (module doc). Nothing is trained."""
+                    opts: evaluate.EvalOptions, *, matchers: Sequence[str] = ("ELAS", "SGBM", "BM", "GT"),
+                    out_dir: str | Path | None = None, log: Log | None = None) -> SeedsReport:
+    """Given networks, each adapted once per adaptation seed (``opts.adapt_cfg`` with each of ``adapt_seeds``):
+    the networks' own rows and the matchers once, the adapted rows as mean and std over ``adapt_seeds`` (module
+    doc). Nothing is trained."""
     import torch
 
-    if adapt_cfg is None or not adapt_seeds:
+    split = opts.split
+    if opts.adapt_cfg is None or not adapt_seeds:
         raise ValueError("run_adapt_seeds needs an adapt_cfg and at least one adaptation seed")
     log = log or (lambda s: None)
     manifest_path = Path(manifest_path)
@@ -432,14 +427,13 @@ def run_adapt_seeds(manifest_path: str | Path, checkpoints: Sequence[str | Path]
     cache.check_replaceable(out, _owned, WHAT)
     ckpts = [Path(c) for c in checkpoints]
     nets = eval_methods.load_networks(ckpts, torch.device("cpu"))  # a bad checkpoint: one line, no work
-    size = eval_methods.resolve_size(nets, size)
-    common = dict(split=split, max_frames=max_frames, stride=stride, device=device, batch_size=batch_size,
-                  progress=progress, log=log)
-    test_set = evaluate.load_test_set(manifest_path, split, size, stride, max_frames, progress=False)
-    per_seed = _matcher_rows(manifest_path, matchers, size, out, test_set, common)
+    size = eval_methods.resolve_size(nets, opts.size)
+    opts = dataclasses.replace(opts, size=size)
+    test_set = evaluate.load_test_set(manifest_path, split, size, opts.stride, opts.max_frames, progress=False)
+    per_seed = _matcher_rows(manifest_path, matchers, out, test_set, opts, log)
     rows, folders = score_networks(manifest_path, ckpts, [n.config.get("name", "") for n in nets],
-                                   [n.name for n in nets], NO_SEED, out, test_set, adapt_cfg=adapt_cfg,
-                                   adapt_seeds=adapt_seeds, fill=fill, refine=refine, common=common)
+                                   [n.name for n in nets], NO_SEED, out, test_set, opts, adapt_seeds=adapt_seeds,
+                                   log=log)
     per_seed += rows
     rows, md = _finish(out, per_seed, folders, describe_seeds(None, adapt_seeds),
                        f"Checkpoints: {', '.join(map(str, ckpts))}", split,
@@ -448,18 +442,19 @@ def run_adapt_seeds(manifest_path: str | Path, checkpoints: Sequence[str | Path]
 
 
 def run_cli(manifest_path: Path | None, seeds: str | None, configs: Sequence[str], pairs: int | None,
-            checkpoints: Sequence[Path], *, methods: list[str], adapt_seeds: str | None = None,
-            train_manifest: Path | None = None, **kw) -> SeedsReport:
+            checkpoints: Sequence[Path], methods: list[str], opts: evaluate.EvalOptions, *,
+            adapt_seeds: str | None = None, train_manifest: Path | None = None, out_dir: Path | None = None,
+            log: Log | None = None) -> SeedsReport:
     """``siamdepth eval --seeds`` / ``--adapt-seeds``: the options checked (a bad one is one ``SiamdepthError``
     line before any work), then ``run_seeds`` (training seeds) or ``run_adapt_seeds`` (given checkpoints, no
-    ``--seeds``) on the default manifest unless one is given; ``kw``: their settings."""
+    ``--seeds``) on the default manifest unless one is given, as ``opts`` says."""
     from pipeline.io.manifest import DEFAULT_MANIFEST
 
     seed_list = parse_seeds(seeds) if seeds is not None else None
     adapt_list = parse_seeds(adapt_seeds, "--adapt-seeds") if adapt_seeds is not None else None
     if seed_list is None and (configs or pairs or train_manifest is not None):
         raise SiamdepthError("--config, --pairs and --train-manifest go with --seeds (the runs it trains)")
-    if adapt_list is not None and kw.get("adapt_cfg") is None:
+    if adapt_list is not None and opts.adapt_cfg is None:
         raise SiamdepthError("--adapt-seeds goes with --adapt (the adaptations it repeats)")
     if "nets" not in methods:
         raise SiamdepthError(f"{'--seeds' if seed_list is not None else '--adapt-seeds'} scores networks: "
@@ -468,16 +463,16 @@ def run_cli(manifest_path: Path | None, seeds: str | None, configs: Sequence[str
     if seed_list is None:
         if not checkpoints:
             raise SiamdepthError("--adapt-seeds without --seeds adapts given networks: name them with --checkpoint")
-        return run_adapt_seeds(manifest_path or DEFAULT_MANIFEST, checkpoints, adapt_list, kw.pop("adapt_cfg"),
-                               matchers=matchers, **kw)
+        return run_adapt_seeds(manifest_path or DEFAULT_MANIFEST, checkpoints, adapt_list, opts,
+                               matchers=matchers, out_dir=out_dir, log=log)
     if checkpoints:
         raise SiamdepthError("--seeds trains the runs it evaluates; leave out --checkpoint")
     train_from = train_manifest if train_manifest is not None else manifest_path
     hint = ("run `make synth` first to generate the synthetic recordings"
             if train_from is None or Path(train_from) == DEFAULT_MANIFEST else None)
-    return run_seeds(manifest_path or DEFAULT_MANIFEST, seed_list, configs or DEFAULT_CONFIGS,
+    return run_seeds(manifest_path or DEFAULT_MANIFEST, seed_list, configs or DEFAULT_CONFIGS, opts,
                      pairs=pairs or sample.DEFAULT_PAIRS, matchers=matchers, adapt_seeds=adapt_list,
-                     missing_hint=hint, train_manifest=train_manifest, **kw)
+                     missing_hint=hint, train_manifest=train_manifest, out_dir=out_dir, log=log)
 
 
 __all__ = ["run_cli", "network_of", "run_seeds", "run_adapt_seeds", "score_networks", "parse_seeds",

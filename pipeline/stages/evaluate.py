@@ -285,6 +285,28 @@ class EvalSetup:
         return cache.Stage(STAGE, VERSION, params, deps, OUTS)
 
 
+@dataclass(frozen=True)
+class EvalOptions:
+    """How an eval measures, the same for every method of a run (``run_eval``): the manifest's ``split``, the
+    frames (at most ``max_frames`` per recording, every ``stride``-th), the evaluation ``size`` (None: the
+    networks' training size, else 192x96), ``device`` and network ``batch_size``, ``n_qualitative`` frames for
+    qualitative.png, ``progress`` bars, the networks' post-processing (``fill``: left-right check and background
+    fill, ``refine``: the refinement's solver calls, ``models.scoring``) and ``adapt_cfg`` (an ``AdaptConfig``: the
+    networks' adapted rows too; None: none)."""
+
+    split: str = "test"
+    max_frames: int | None = None
+    stride: int = 1
+    size: tuple[int, int] | None = None
+    device: str | torch.device | None = None
+    batch_size: int = NET_BATCH
+    n_qualitative: int = eval_report.QUALITATIVE_FRAMES
+    progress: bool = True
+    fill: bool = scoring.FILL_OCCLUSIONS
+    refine: bool | int = scoring.REFINE
+    adapt_cfg: object | None = None
+
+
 @dataclass
 class EvalReport:
     """A finished eval: the exported folder, the cache entry, table2.csv's rows (strings, as read back),
@@ -313,20 +335,18 @@ def holds_export(out: Path, entry: Path) -> bool:
         return False
 
 
-def prepare(manifest_path: Path, *, split: str, checkpoints: list[Path], methods: list[str],
-            max_frames: int | None, stride: int, size: tuple[int, int] | None, device, batch_size: int,
-            n_qualitative: int, progress: bool, log: Log, adapt_cfg=None,
-            adapt_checkpoints: list[Path] | None = None, fill: bool = scoring.FILL_OCCLUSIONS,
-            refine: bool | int = scoring.REFINE) -> EvalSetup:
-    """Load the networks, resolve size, device and precision, ingest the test set, build the matchers.
-    ``adapt_cfg`` adds the adapted rows of each network in ``adapt_checkpoints`` (default: every one);
-    ``fill``: the networks' maps left-right checked and background filled, ``refine``: refined on the pair first
-    (``models.scoring``)."""
+def prepare(manifest_path: Path, checkpoints: list[Path], methods: list[str], opts: EvalOptions, *, log: Log,
+            adapt_checkpoints: list[Path] | None = None) -> EvalSetup:
+    """Load the networks, resolve size, device and precision, ingest the test set, build the matchers, as
+    ``opts`` says; its ``adapt_cfg`` adds the adapted rows of each network in ``adapt_checkpoints`` (default:
+    every one)."""
+    split, max_frames, stride, size = opts.split, opts.max_frames, opts.stride, opts.size
+    progress, adapt_cfg, fill, refine = opts.progress, opts.adapt_cfg, opts.fill, opts.refine
     adapt_these = set(checkpoints if adapt_checkpoints is None else adapt_checkpoints)
     if adapt_cfg is not None and not adapt_these <= set(checkpoints):
         raise SiamdepthError(f"adapt_checkpoints {sorted(map(str, adapt_these - set(checkpoints)))} are not "
                              "among the evaluated checkpoints")
-    dev = pick_device(device)
+    dev = pick_device(opts.device)
     precision = pick_precision(dev, "auto")
     if "nets" in methods and not checkpoints:
         if [m for m in methods if m != "GT"] != [m for m in eval_methods.DEFAULT_METHODS if m != "GT"]:
@@ -335,7 +355,7 @@ def prepare(manifest_path: Path, *, split: str, checkpoints: list[Path], methods
     nets = eval_methods.load_networks(checkpoints, dev, precision, fill, refine) if "nets" in methods else []
     eval_size = eval_methods.resolve_size(nets, size)
     test_set = load_test_set(manifest_path, split, eval_size, stride, max_frames, progress, log)
-    qual = eval_report.qualitative_frames(sum(len(r.indices) for r in test_set), n_qualitative)
+    qual = eval_report.qualitative_frames(sum(len(r.indices) for r in test_set), opts.n_qualitative)
     adapted = [net for c, net in zip(checkpoints, nets, strict=True) if c in adapt_these] if nets else []
     runnable, unavailable = [], []
     for m in methods:
@@ -363,7 +383,7 @@ def prepare(manifest_path: Path, *, split: str, checkpoints: list[Path], methods
     else:
         adapt = None
     return EvalSetup(manifest_path, split, methods, runnable, unavailable, nets, eval_size, test_set, stride,
-                     max_frames, qual, dev, precision, batch_size, adapt, fill, refine)
+                     max_frames, qual, dev, precision, opts.batch_size, adapt, fill, refine)
 
 
 HELDOUT = 0.25  # the (held-out block) row: the network adapted on all but the last quarter, measured on it
@@ -430,33 +450,24 @@ def write_eval(setup: EvalSetup, folder: Path, key: str, progress: bool) -> list
     return results
 
 
-def run_eval(manifest_path: str | Path, split: str = "test", checkpoints: list[str | Path] = (),
-             methods: list[str] | None = None, max_frames: int | None = None, stride: int = 1,
-             size: tuple[int, int] | None = None, out_dir: str | Path | None = None,
-             device: str | torch.device | None = None, batch_size: int = NET_BATCH,
-             n_qualitative: int = eval_report.QUALITATIVE_FRAMES, progress: bool = True, log: Log | None = None,
-             adapt_cfg=None, adapt_checkpoints: list[str | Path] | None = None,
-             fill: bool = scoring.FILL_OCCLUSIONS, refine: bool | int = scoring.REFINE) -> EvalReport:
-    """Evaluate every method on the same held-out frames (cached stage) and export the Table 2 folder to
-    ``out_dir`` (default ``default_out(manifest_path)``); see the module docstring. With ``adapt_cfg``, the
-    networks of ``adapt_checkpoints`` (default: all) also get their adapted rows; ``fill=False`` and
-    ``refine=False``: the networks' raw maps (default: refined on the pair, then left-right checked and
-    background filled, as the matchers' are)."""
+def run_eval(manifest_path: str | Path, checkpoints: list[str | Path] = (), methods: list[str] | None = None,
+             opts: EvalOptions = EvalOptions(), *, out_dir: str | Path | None = None, log: Log | None = None,
+             adapt_checkpoints: list[str | Path] | None = None) -> EvalReport:
+    """Evaluate every method on the same held-out frames (cached stage), as ``opts`` says, and export the Table 2
+    folder to ``out_dir`` (default ``default_out(manifest_path)``); see the module docstring. With
+    ``opts.adapt_cfg``, the networks of ``adapt_checkpoints`` (default: all) also get their adapted rows."""
     log = log or (lambda s: None)
     manifest_path = Path(manifest_path)
     out = Path(out_dir) if out_dir is not None else default_out(manifest_path)
     methods = list(methods) if methods is not None else list(eval_methods.DEFAULT_METHODS)
     cache.check_replaceable(out, _owned, WHAT)  # fail before the work, not after
-    setup = prepare(manifest_path, split=split, checkpoints=[Path(c) for c in checkpoints], methods=methods,
-                    max_frames=max_frames, stride=stride, size=size, device=device, batch_size=batch_size,
-                    n_qualitative=n_qualitative, progress=progress, log=log, adapt_cfg=adapt_cfg,
-                    adapt_checkpoints=None if adapt_checkpoints is None else [Path(c) for c in adapt_checkpoints],
-                    fill=fill, refine=refine)
+    setup = prepare(manifest_path, [Path(c) for c in checkpoints], methods, opts, log=log,
+                    adapt_checkpoints=None if adapt_checkpoints is None else [Path(c) for c in adapt_checkpoints])
     stage = setup.stage()
     results: list[MethodResult] = []
 
     def work(folder: Path, manifest: dict) -> None:
-        results.extend(write_eval(setup, folder, stage.key, progress))
+        results.extend(write_eval(setup, folder, stage.key, opts.progress))
 
     done = cache.run_stage(stage, work)
     if done.reused:
@@ -474,5 +485,5 @@ def _device_desc(dev: torch.device) -> str:
     return f"cpu ({environment.cpu_label()}, {torch.get_num_threads()} threads)"
 
 
-__all__ = ["run_eval", "EvalReport", "EvalSetup", "default_out", "prepare", "evaluate_method", "run_batch",
+__all__ = ["run_eval", "EvalOptions", "EvalReport", "EvalSetup", "default_out", "prepare", "evaluate_method", "run_batch",
            "frame_row", "select_frames", "load_test_set", "TestRecording", "VERSION", "STAGE"]
