@@ -161,14 +161,13 @@ def dataset(manifest_path: Path | None, pairs: int, size: tuple[int, int], seed:
     from pipeline.io.manifest import DEFAULT_MANIFEST
     from pipeline.stages import sample
 
-    hint = None
     if manifest_path is None:
         manifest_path = DEFAULT_MANIFEST
-        hint = "run `make synth` first to generate the synthetic recordings"
         if not manifest_path.is_file():
-            raise SiamdepthError(f"default manifest not found ({hint}, or pass --manifest)", manifest_path)
+            raise SiamdepthError(f"default manifest not found ({sample.SYNTH_HINT}, or pass --manifest)",
+                                 manifest_path)
     folder = sample.build_dataset(manifest_path, pairs=pairs, size=size, seed=seed, val_pairs=val_pairs,
-                                  log=click.echo, missing_hint=hint, max_damaged=max_damaged, engine=engine)
+                                  log=click.echo, max_damaged=max_damaged, engine=engine)
     click.echo(str(folder))
 
 
@@ -330,10 +329,10 @@ def infer(video, right, layout, calib_path, rectified, checkpoint, method, out_d
                                     device=device, precision=precision, overwrite=overwrite,
                                     max_damaged=max_damaged, fill_occlusions=fill_occlusions,
                                     refine=refine_setting(refine, refine_calls))
-    infer_stage.main(video, opts, right=right, layout=layout, calib=calib_path, rectified=rectified,
-                     checkpoint=checkpoint, method=method, out=out_dir, manifest_path=manifest_path, split=split,
-                     shard=shard, adapt_cfg=adapt_config(adapt_steps, precision=precision, proxy=adapt_proxy)
-                     if adapt_flag else None, engine=engine, log=click.echo)
+    inp = infer_stage.InferInput(video, right, layout, calib_path, rectified, manifest_path, split, shard)
+    infer_stage.main(inp, opts, checkpoint=checkpoint, method=method, out=out_dir,
+                     adapt_cfg=adapt_config(adapt_steps, precision=precision, proxy=adapt_proxy) if adapt_flag else None,
+                     engine=engine, log=click.echo)
 
 
 @cli.command("export-ply")
@@ -505,8 +504,8 @@ def eval_cmd(manifest_path: Path | None, split: str, checkpoints: tuple[Path, ..
     methods = eval_methods.parse_methods(methods)
     log = lambda s: click.echo(s, err=True)  # noqa: E731
     if seeds is not None or adapt_seeds is not None or configs or pairs or train_manifest is not None:
-        report = eval_seeds.run_cli(manifest_path, seeds, configs, pairs, checkpoints, methods, opts,
-                                    adapt_seeds=adapt_seeds, train_manifest=train_manifest, out_dir=out_dir,
+        req = eval_seeds.SeedsRequest(seeds, adapt_seeds, tuple(configs), pairs, train_manifest)
+        report = eval_seeds.run_cli(manifest_path, checkpoints, methods, opts, req, out_dir=out_dir,
                                     log=log)  # refuses the options without --seeds
     else:
         report = evaluate.run_eval(manifest_path or DEFAULT_MANIFEST, list(checkpoints), methods, opts,

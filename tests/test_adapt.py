@@ -484,12 +484,11 @@ def test_proxy_labels_are_the_matchers_confident_shift_and_are_written_once(tmp_
 def _one_step(net, batch, proxy_weight, lr=1.0):
     """One plain-SGD step of ``train_one_epoch`` on ``batch``; the weights after it."""
     from pipeline.config import AugmentConfig
-    from pipeline.stages.train_loop import train_one_epoch
+    from pipeline.stages.train_loop import StepSettings, train_one_epoch
 
     opt = torch.optim.SGD(net.parameters(), lr=lr)
-    stats = train_one_epoch(net, [batch], opt, CFG.loss_config(), torch.device("cpu"), epoch=0, arch="siamese",
-                            augment_cfg=AugmentConfig(flip=False, colour=False), seed=0, progress=False,
-                            proxy_weight=proxy_weight)
+    st = StepSettings(CFG.loss_config(), "siamese", AugmentConfig(flip=False, colour=False), 0, proxy_weight=proxy_weight)
+    stats = train_one_epoch(net, [batch], opt, torch.device("cpu"), st, epoch=0, progress=False)
     return stats, [p.detach().clone() for p in net.parameters()]
 
 
@@ -546,12 +545,12 @@ def test_bad_proxy_settings_fail_cleanly(rec, base_ckpt):
         with pytest.raises(SiamdepthError, match=msg):
             adapt.adapt_recording(rec, base_ckpt, bad, progress=False, log=lambda m: None)
     from pipeline.config import AugmentConfig
-    from pipeline.stages.train_loop import train_one_epoch
+    from pipeline.stages.train_loop import StepSettings, train_one_epoch
 
     net = StereoNet(StereoNetConfig(width=0.125))
     with pytest.raises(ValueError, match="flip"):
-        train_one_epoch(net, [], torch.optim.Adam(net.parameters()), None, torch.device("cpu"), epoch=0,
-                        arch="siamese", augment_cfg=AugmentConfig(flip=True), seed=0, proxy_weight=1.0,
+        train_one_epoch(net, [], torch.optim.Adam(net.parameters()), torch.device("cpu"),
+                        StepSettings(None, "siamese", AugmentConfig(flip=True), 0, proxy_weight=1.0), epoch=0,
                         progress=False)
 
 

@@ -106,9 +106,8 @@ def test_training_sees_the_augmentations_only_where_asked(step):
         cfg = AugmentConfig(flip=False, colour=False, views=step == "views", p_views=1.0, shift=step == "shift",
                             p_shift=1.0, shift_range=0.5)
         net = Net()
-        train_loop.train_one_epoch(net, loader, torch.optim.SGD(net.parameters(), lr=0.0), None,
-                                   torch.device("cpu"), epoch=0, arch="siamese", augment_cfg=cfg, seed=0,
-                                   progress=False)
+        train_loop.train_one_epoch(net, loader, torch.optim.SGD(net.parameters(), lr=0.0), torch.device("cpu"),
+                                   train_loop.StepSettings(None, "siamese", cfg, 0), epoch=0, progress=False)
     finally:
         monkey.undo()
     (nl, nr), (ll, lr) = seen["net"], seen["loss"]

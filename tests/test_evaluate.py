@@ -345,8 +345,9 @@ def test_table2_mean_equals_infer_summary(tmp_path, arch):
 
     manifest = make_recording(tmp_path / "rec", n=5, gt=False)
     ck = make_checkpoint(tmp_path / "s.pt", arch=arch, seed=3)
-    code = infer.main(None, infer.InferOptions(device="cpu", progress=False), manifest_path=manifest, split="test",
-                      checkpoint=ck, out=tmp_path / "inf", log=lambda s: None)
+    code = infer.main(infer.InferInput(manifest_path=manifest, split="test"),
+                      infer.InferOptions(device="cpu", progress=False), checkpoint=ck, out=tmp_path / "inf",
+                      log=lambda s: None)
     assert code == 0
     summary = json.loads((tmp_path / "inf" / "tiny" / "summary.json").read_text())
     evaluate.run_eval(manifest, [ck], ["nets"], evaluate.EvalOptions(device="cpu", progress=False),

@@ -93,9 +93,8 @@ def model_only(cfg: TrainConfig, device: torch.device, steps: int, model, opt) -
 def loop(cfg: TrainConfig, device: torch.device, steps: int, model, opt, loader, sampler, epoch: int) -> float:
     """Pairs/s of the real training loop (``train_loop.train_one_epoch``) for ``steps`` steps."""
     sampler.set_epoch(epoch)
-    stats = train_loop.train_one_epoch(model, loader, opt, cfg.loss, device, epoch=epoch,
-                                  arch=cfg.model.arch, augment_cfg=cfg.augment, seed=cfg.seed,
-                                  amp=_amp(cfg, device), max_steps=steps, progress=False)
+    st = train_loop.StepSettings(cfg.loss, cfg.model.arch, cfg.augment, cfg.seed, amp=_amp(cfg, device), max_steps=steps)
+    stats = train_loop.train_one_epoch(model, loader, opt, device, st, epoch=epoch, progress=False)
     return stats.pairs_per_s
 
 

@@ -189,12 +189,14 @@ class OutputWriter:
     """Consumes model results: video frames, CSV rows, raw chunks, preview frames. ``frame_offset``: the source
     frame number of the video's first frame (the range's start); gaps in the numbers are filled (module doc)."""
 
-    def __init__(self, folder: Path, *, fps: float, frame_offset: int, columns: tuple[str, ...],
-                 colour_limit: tuple[float, float] | None, preview_at: list[int], save_raw: bool,
-                 disp_scale: float, focal_baseline: float | None, frames_at=None, raw_scale: float | None = None):
+    def __init__(self, folder: Path, *, fps: float, frame_offset: int, colour_limit: tuple[float, float] | None,
+                 preview_at: list[int], save_raw: bool, disp_scale: float, focal_baseline: float | None,
+                 frames_at=None, raw_scale: float | None = None):
         from pipeline.io.video import VideoWriter
 
         self.folder = folder
+        # the CSV's columns: the depth column only with a calibration's focal length and baseline
+        columns = CSV_COLUMNS + ((DEPTH_COLUMN,) if focal_baseline is not None else ())
         self.fps, self.columns = fps, columns
         self.colour_limit = colour_limit
         self.colour: tuple[float, float] | None = None

@@ -388,7 +388,7 @@ def run_adaptation(inp: AdaptInput, cfg: AdaptConfig, work: Path, manifest: dict
                    log: Callable[[str], None] = print) -> None:
     """The stage's work: adapt, measuring every ``eval_every`` steps, checkpointing into ``work``."""
     from pipeline.config import AugmentConfig
-    from pipeline.stages.train import train_one_epoch
+    from pipeline.stages.train import StepSettings, train_one_epoch
 
     lm = load_model(inp.checkpoint, inp.device)
     model, arch = lm.model, lm.arch
@@ -445,9 +445,9 @@ def run_adaptation(inp: AdaptInput, cfg: AdaptConfig, work: Path, manifest: dict
             group["lr"] = lr_at_chunk(cfg, chunk)
         reader = FrameBatches(inp.frames, chunk_batches(chunk), proxy)
         with Prefetched(reader, PREFETCH_BATCHES, "siamdepth-adapt-batches") as batches:
-            stats = train_one_epoch(model, batches, optimizer, loss_cfg, inp.device, epoch=chunk, arch=arch,
-                                    augment_cfg=no_aug, seed=cfg.seed, amp=amp, max_steps=steps, progress=progress,
-                                    proxy_weight=cfg.proxy_weight if proxy is not None else 0.0, bar=bar)
+            st = StepSettings(loss_cfg, arch, no_aug, cfg.seed, amp=amp, max_steps=steps,
+                              proxy_weight=cfg.proxy_weight if proxy is not None else 0.0)
+            stats = train_one_epoch(model, batches, optimizer, inp.device, st, epoch=chunk, progress=progress, bar=bar)
         done = chunk * cfg.eval_every + steps
         rows.append(measure_row(done, stats))
         best = max(rows, key=lambda r: -1.0 if r["adapted_ssim"] is None else r["adapted_ssim"])

@@ -159,12 +159,12 @@ class SeedsReport:
 
 
 def train_seeds(manifest_path: Path, configs: list[TrainConfig], seeds: list[int], pairs: int, *,
-                missing_hint: str | None, progress: bool, log: Log) -> dict[int, list[Path]]:
+                progress: bool, log: Log) -> dict[int, list[Path]]:
     """The dataset (built or reused), then one run per seed and config (trained or reused). Neither moves a
     ``latest`` pointer: after an evaluation, ``siamdepth train`` / ``infer`` / ``adapt`` still default to what
     was last trained or sampled by hand (or by ``make demo``)."""
     dataset = sample.build_dataset(manifest_path, pairs=pairs, size=tuple(configs[0].size), progress=progress,
-                                   log=log, missing_hint=missing_hint, set_latest=False)
+                                   log=log, set_latest=False)
     log(f"dataset: {dataset}")
     runs: dict[int, list[Path]] = {s: [] for s in seeds}
     with tqdm(total=len(seeds) * len(configs), desc="eval --seeds: runs", unit="run", disable=not progress) as bar:
@@ -365,7 +365,7 @@ def _finish(out: Path, per_seed: list[dict], folders: list[str], over: str, netw
 def run_seeds(manifest_path: str | Path, seeds: list[int], configs: Sequence[str] = DEFAULT_CONFIGS,
               opts: evaluate.EvalOptions = evaluate.EvalOptions(), *, pairs: int = sample.DEFAULT_PAIRS,
               matchers: Sequence[str] = ("ELAS", "SGBM", "BM", "GT"), adapt_seeds: list[int] | None = None,
-              out_dir: str | Path | None = None, missing_hint: str | None = None, log: Log | None = None,
+              out_dir: str | Path | None = None, log: Log | None = None,
               train_manifest: str | Path | None = None) -> SeedsReport:
     """Train or reuse one run per seed and config, evaluate each seed's runs as ``opts`` says (adapted once per
     ``adapt_seeds`` with ``opts.adapt_cfg``) and the matchers, write the tables (module doc). ``matchers``: the
@@ -393,7 +393,7 @@ def run_seeds(manifest_path: str | Path, seeds: list[int], configs: Sequence[str
     # dataset build checks its files first (with the missing-file hint)
     test_set = load_test_set() if train_manifest is not None else None
     runs = train_seeds(Path(train_manifest) if train_manifest is not None else manifest_path, cfgs, seeds, pairs,
-                       missing_hint=missing_hint, progress=progress, log=log)
+                       progress=progress, log=log)
     test_set = test_set if test_set is not None else load_test_set()
     names = eval_methods.unique_names([eval_methods.network_name(c.to_dict()) for c in cfgs])
     per_seed = _matcher_rows(manifest_path, matchers, out, test_set, opts, log)
@@ -441,14 +441,27 @@ def run_adapt_seeds(manifest_path: str | Path, checkpoints: Sequence[str | Path]
     return SeedsReport(out, rows, per_seed, md, {})
 
 
-def run_cli(manifest_path: Path | None, seeds: str | None, configs: Sequence[str], pairs: int | None,
-            checkpoints: Sequence[Path], methods: list[str], opts: evaluate.EvalOptions, *,
-            adapt_seeds: str | None = None, train_manifest: Path | None = None, out_dir: Path | None = None,
-            log: Log | None = None) -> SeedsReport:
+@dataclass(frozen=True)
+class SeedsRequest:
+    """``eval``'s options of the runs over seeds, as given: ``--seeds`` and ``--adapt-seeds`` (comma lists, None:
+    not given) and, with ``--seeds``, the ``--config`` names, ``--pairs`` and ``--train-manifest``."""
+
+    seeds: str | None = None
+    adapt_seeds: str | None = None
+    configs: Sequence[str] = ()
+    pairs: int | None = None
+    train_manifest: Path | None = None
+
+
+def run_cli(manifest_path: Path | None, checkpoints: Sequence[Path], methods: list[str], opts: evaluate.EvalOptions,
+            req: SeedsRequest, *, out_dir: Path | None = None, log: Log | None = None) -> SeedsReport:
     """``siamdepth eval --seeds`` / ``--adapt-seeds``: the options checked (a bad one is one ``SiamdepthError``
     line before any work), then ``run_seeds`` (training seeds) or ``run_adapt_seeds`` (given checkpoints, no
     ``--seeds``) on the default manifest unless one is given, as ``opts`` says."""
     from pipeline.io.manifest import DEFAULT_MANIFEST
+
+    seeds, adapt_seeds, configs, pairs, train_manifest = (req.seeds, req.adapt_seeds, req.configs, req.pairs,
+                                                          req.train_manifest)
 
     seed_list = parse_seeds(seeds) if seeds is not None else None
     adapt_list = parse_seeds(adapt_seeds, "--adapt-seeds") if adapt_seeds is not None else None
@@ -467,14 +480,11 @@ def run_cli(manifest_path: Path | None, seeds: str | None, configs: Sequence[str
                                matchers=matchers, out_dir=out_dir, log=log)
     if checkpoints:
         raise SiamdepthError("--seeds trains the runs it evaluates; leave out --checkpoint")
-    train_from = train_manifest if train_manifest is not None else manifest_path
-    hint = ("run `make synth` first to generate the synthetic recordings"
-            if train_from is None or Path(train_from) == DEFAULT_MANIFEST else None)
     return run_seeds(manifest_path or DEFAULT_MANIFEST, seed_list, configs or DEFAULT_CONFIGS, opts,
                      pairs=pairs or sample.DEFAULT_PAIRS, matchers=matchers, adapt_seeds=adapt_list,
-                     missing_hint=hint, train_manifest=train_manifest, out_dir=out_dir, log=log)
+                     train_manifest=train_manifest, out_dir=out_dir, log=log)
 
 
-__all__ = ["run_cli", "network_of", "run_seeds", "run_adapt_seeds", "score_networks", "parse_seeds",
+__all__ = ["run_cli", "SeedsRequest", "network_of", "run_seeds", "run_adapt_seeds", "score_networks", "parse_seeds",
            "resolve_configs", "default_out", "summarise", "recording_rows", "recording_figures", "run_label",
            "eval_folder", "describe_seeds", "SeedsReport", "DEFAULT_CONFIGS", "SEEDS_COLUMNS", "PER_SEED_COLUMNS"]

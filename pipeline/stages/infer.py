@@ -473,25 +473,40 @@ def infer_manifest(manifest_path: str | Path, lm: LoadedModel, opts: InferOption
     return rows
 
 
-def main(video: str | None, opts: InferOptions = InferOptions(), *, right: Path | None = None,
-         layout: str | None = None, calib: Path | None = None, rectified: bool = False,
-         checkpoint: Path | None = None, method: str | None = None, out: Path | None = None,
-         manifest_path: Path | None = None, split: str | None = None, shard: str | None = None, adapt_cfg=None,
-         engine=None, log: Callable[[str], None] = print) -> int:
-    """``siamdepth infer``: one recording (VIDEO) or every recording of ``manifest_path`` (the CLI has checked
-    that the options fit together), as ``opts`` says; ``adapt_cfg`` (an ``AdaptConfig``): adapt the network to
-    each recording first (``siamdepth infer --adapt``); ``engine``: how a manifest's recordings are run;
-    ``method``: a classical matcher (``pipeline.baselines.CLASSICAL``) instead of a network. Returns the exit
+@dataclass(frozen=True)
+class InferInput:
+    """What ``siamdepth infer`` reads: ``video`` (a file, or a recording id of ``manifest_path``) with ``right``,
+    ``layout``, ``calib`` / ``rectified`` (``resolve_input``); or, with no ``video``, every recording of
+    ``manifest_path`` (only ``split``'s, only this ``shard`` "K/N": ``bulk.parse_shard``)."""
+
+    video: str | None = None
+    right: Path | None = None
+    layout: str | None = None
+    calib: Path | None = None
+    rectified: bool = False
+    manifest_path: Path | None = None
+    split: str | None = None
+    shard: str | None = None
+
+
+def main(inp: InferInput, opts: InferOptions = InferOptions(), *, checkpoint: Path | None = None,
+         method: str | None = None, out: Path | None = None, adapt_cfg=None, engine=None,
+         log: Callable[[str], None] = print) -> int:
+    """``siamdepth infer``: one recording (``inp.video``) or every recording of ``inp.manifest_path`` (the CLI
+    has checked that the options fit together), as ``opts`` says; ``adapt_cfg`` (an ``AdaptConfig``): adapt the
+    network to each recording first (``siamdepth infer --adapt``); ``engine``: how a manifest's recordings are
+    run; ``method``: a classical matcher (``pipeline.baselines.CLASSICAL``) instead of a network. Returns the exit
     code."""
+    video, manifest_path = inp.video, inp.manifest_path
     rec = None
     if video is not None:  # bad input and a user's --out fail before a model is loaded
-        rec = resolve_input(video, right=right, layout=layout, calib=calib, rectified=rectified,
+        rec = resolve_input(video, right=inp.right, layout=inp.layout, calib=inp.calib, rectified=inp.rectified,
                             manifest_path=manifest_path)
         check_input(rec)
         infer_outputs.check_out(Path(out) if out is not None else default_out(rec.id))
         if out is not None and adapt_cfg is not None and not opts.overwrite:
             infer_outputs.check_adapted_result(Path(out), rec.id, adapt_cfg)
-    shard_kn = bulk.parse_shard(shard) if video is None else (0, 1)
+    shard_kn = bulk.parse_shard(inp.shard) if video is None else (0, 1)
     dev = pick_device(opts.device)
     prec = pick_precision(dev, opts.precision)
     if method is not None:  # a classical matcher: its maps are checked and filled by itself (pipeline.baselines)
@@ -512,10 +527,10 @@ def main(video: str | None, opts: InferOptions = InferOptions(), *, right: Path 
         log(describe(r))
         log(str(r.out))
         return 0
-    rows = infer_manifest(manifest_path, lm, opts, split=split, shard=shard_kn, out_root=out, adapt_cfg=adapt_cfg,
-                          engine=engine, log=log)
+    rows = infer_manifest(manifest_path, lm, opts, split=inp.split, shard=shard_kn, out_root=out,
+                          adapt_cfg=adapt_cfg, engine=engine, log=log)
     return bulk.report(rows, manifest_path, log)
 
 
-__all__ = ["STAGE", "VERSION", "DEFAULT_OUT_ROOT", "InferOptions", "InferResult", "declare", "infer_recording",
+__all__ = ["STAGE", "VERSION", "DEFAULT_OUT_ROOT", "InferInput", "InferOptions", "InferResult", "declare", "infer_recording",
            "infer_manifest", "net_size", "resolve_checkpoint", "resolve_input", "main"]

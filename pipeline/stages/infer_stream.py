@@ -34,7 +34,7 @@ import torch
 
 from models import scoring
 from pipeline.io.damage import Damage
-from pipeline.io.infer_outputs import CSV_COLUMNS, DEPTH_COLUMN, OutputWriter, WriteItem
+from pipeline.io.infer_outputs import DEPTH_COLUMN, OutputWriter, WriteItem
 from pipeline.io.threads import Worker, prefetch
 
 QUEUE_DEPTH = 3  # batches in flight between decode -> model and model -> encode
@@ -296,9 +296,8 @@ def saved_frames(total: int, save_frames: int):
 
 def _writer(source, lm, folder: Path, st: StreamSettings, preview_at: list[int]) -> OutputWriter:
     out_w = st.out_size[0]
-    columns = CSV_COLUMNS + ((DEPTH_COLUMN,) if st.focal_baseline is not None else ())
     max_disp = lm.max_disp
-    return OutputWriter(folder, fps=source.fps, frame_offset=(source.frame_range or (0, 0))[0], columns=columns,
+    return OutputWriter(folder, fps=source.fps, frame_offset=(source.frame_range or (0, 0))[0],
                         colour_limit=(0.0, max_disp * out_w) if max_disp else None, preview_at=preview_at,
                         save_raw=st.save_raw, disp_scale=source.view_size[0] / out_w,
                         raw_scale=source.view_size[0] / st.size[0], focal_baseline=st.focal_baseline,

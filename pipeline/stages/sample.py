@@ -48,7 +48,7 @@ from tqdm import tqdm
 
 from pipeline.errors import SiamdepthError, warn
 from pipeline.io import cache, stereo_io
-from pipeline.io.manifest import Recording, check_files, load_manifest
+from pipeline.io.manifest import DEFAULT_MANIFEST, Recording, check_files, load_manifest
 from pipeline.stages import bulk, ingest
 
 STAGE = "dataset"
@@ -184,14 +184,23 @@ def _warn_repetition(pairs: int, n_val: int, usable: int, size: tuple[int, int],
          f"train on it (or lower --pairs)", manifest_path)
 
 
+#: the hint a missing file of the default (synthetic) manifest gets
+SYNTH_HINT = "run `make synth` first to generate the synthetic recordings"
+
+
+def missing_hint(manifest_path: str | Path) -> str | None:
+    """``SYNTH_HINT`` for the default manifest (its files are made by ``make synth``), else None."""
+    return SYNTH_HINT if Path(manifest_path).resolve() == DEFAULT_MANIFEST.resolve() else None
+
+
 def build_dataset(manifest_path: str | Path, pairs: int = DEFAULT_PAIRS, size=ingest.DEFAULT_SIZE,
                   seed: int = DEFAULT_SEED, val_pairs: int | None = None, *, progress: bool = True,
-                  log: ingest.Log | None = None, missing_hint: str | None = None,
+                  log: ingest.Log | None = None,
                   max_damaged: float = stereo_io.DEFAULT_MAX_DAMAGED, engine=None, set_latest: bool = True) -> Path:
     """Ingest every recording of ``manifest_path`` and sample the training shards (see module doc).
 
-    ``missing_hint`` is appended to the error when a listed file is missing (the CLI says to run
-    ``make synth`` for the default manifest); ``max_damaged``: the fraction of a recording's frames that
+    A listed file that is missing is one error (of the default manifest: saying to run ``make synth``, ``SYNTH_HINT``);
+    ``max_damaged``: the fraction of a recording's frames that
     may be lost to damage (``ingest.ingest_recording``); ``engine`` (``pipeline.engine``; default local): how
     the recordings are ingested, the first failure stopping the dataset. Returns the done dataset folder.
     """
@@ -206,7 +215,7 @@ def build_dataset(manifest_path: str | Path, pairs: int = DEFAULT_PAIRS, size=in
     if not train_recs:
         raise SiamdepthError("no recording has split = \"train\": nothing to sample", manifest_path)
     for r in recs:
-        check_files(r, missing_hint)
+        check_files(r, missing_hint(manifest_path))
 
     ingested = _ingest_all(recs, size, engine, progress, log, max_damaged)
     val_recs = [r for r in recs if r.split == "val"]

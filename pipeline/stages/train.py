@@ -75,6 +75,7 @@ from pipeline.precision import pick_device, pick_precision
 from pipeline.stages.train_loop import (
     LOSS_TERMS,
     EpochStats,
+    StepSettings,
     collapse_message,
     evaluate_sets,
     load_eval_sets,
@@ -317,11 +318,10 @@ def _one_epoch(run: Run, state: RunState, loader, sampler, epoch: int, evalsets,
     cfg = run.cfg
     sampler.set_epoch(epoch)
     try:
-        stats = train_one_epoch(state.model, loader, state.optimizer, cfg.loss, run.device, epoch=epoch,
-                                arch=cfg.model.arch, augment_cfg=cfg.augment, seed=cfg.seed, amp=run.amp,
-                                max_steps=cfg.steps_per_epoch, world_size=run.info.world_size,
-                                progress=run.progress and run.info.is_main, desc=f"epoch {epoch + 1}/{cfg.epochs}",
-                                clip_grad_norm=cfg.optim.clip_grad_norm)
+        st = StepSettings(cfg.loss, cfg.model.arch, cfg.augment, cfg.seed, amp=run.amp, max_steps=cfg.steps_per_epoch,
+                          world_size=run.info.world_size, clip_grad_norm=cfg.optim.clip_grad_norm)
+        stats = train_one_epoch(state.model, loader, state.optimizer, run.device, st, epoch=epoch,
+                                progress=run.progress and run.info.is_main, desc=f"epoch {epoch + 1}/{cfg.epochs}")
     except SiamdepthError as e:
         last = folder / "last.pt"
         kept = f"the last good checkpoint (epoch {epoch}) is kept: {last}" if last.exists() else \

@@ -146,12 +146,28 @@ def _terms_vector(terms, total: torch.Tensor, proxy: torch.Tensor) -> torch.Tens
     return torch.stack(vals)
 
 
-def train_one_epoch(model: nn.Module, loader, optimizer, loss_cfg, device: torch.device, *, epoch: int,
-                    arch: str, augment_cfg, seed: int, amp: bool = False, max_steps: int | None = None,
-                    world_size: int = 1, progress: bool = True, desc: str = "",
-                    proxy_weight: float = 0.0, clip_grad_norm: float | None = None, bar=None) -> EpochStats:
-    """One pass over ``loader`` (at most ``max_steps`` steps), in the model's float dtype, the network under
-    bf16 autocast when ``amp``, the losses in float32. ``epoch`` is 0-based (messages say ``epoch+1``). A
+@dataclass(frozen=True)
+class StepSettings:
+    """How each optimiser step of ``train_one_epoch`` runs, the same for every epoch of a run: the loss
+    (``loss_cfg``, a ``LossConfig``; ``arch`` picks its form), the augmentation (``augment_cfg``, drawn from
+    ``seed``), bf16 autocast (``amp``), at most ``max_steps`` steps per epoch, the DDP ``world_size``, the proxy
+    term's weight and the gradient-norm clip (module doc of ``train_one_epoch``)."""
+
+    loss_cfg: object
+    arch: str
+    augment_cfg: object
+    seed: int
+    amp: bool = False
+    max_steps: int | None = None
+    world_size: int = 1
+    proxy_weight: float = 0.0
+    clip_grad_norm: float | None = None
+
+
+def train_one_epoch(model: nn.Module, loader, optimizer, device: torch.device, st: StepSettings, *, epoch: int,
+                    progress: bool = True, desc: str = "", bar=None) -> EpochStats:
+    """One pass over ``loader`` (at most ``st.max_steps`` steps), in the model's float dtype, the network under
+    bf16 autocast when ``st.amp``, the losses in float32. ``epoch`` is 0-based (messages say ``epoch+1``). A
     non-finite loss raises SiamdepthError naming the epoch and step, BEFORE the optimiser step (the weights
     stay those of the last good step). ``proxy_weight > 0``: the loader's batches are ``(idx, left, right,
     proxy)`` with proxy labels (``models.losses.proxy_loss``; (B, 2, H, W) px, NaN unlabelled), and the total
@@ -162,6 +178,8 @@ def train_one_epoch(model: nn.Module, loader, optimizer, loss_cfg, device: torch
     from models.losses import proxy_loss, stereo_loss
     from models.stereo import TWO_MAPS, StereoOutput
 
+    loss_cfg, arch, augment_cfg, seed, amp = st.loss_cfg, st.arch, st.augment_cfg, st.seed, st.amp
+    max_steps, world_size, proxy_weight, clip_grad_norm = st.max_steps, st.world_size, st.proxy_weight, st.clip_grad_norm
     model.train()
     dtype = next(model.parameters()).dtype
     n_steps = len(loader) if max_steps is None else min(len(loader), max_steps)

@@ -1,0 +1,41 @@
+"""The code's shape: entry points take a config object, not long argument lists (issue 35's rule)."""
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+MAX_PARAMS = 10
+
+
+def _is_click_command(node: ast.FunctionDef) -> bool:
+    """A click command or an option wrapper: its options are its parameters (it builds the config)."""
+    return any(any(w in ast.unparse(d) for w in ("click", "cli.", "option")) for d in node.decorator_list)
+
+
+def wide_functions(root: Path = ROOT / "pipeline") -> list[str]:
+    out = []
+    for path in sorted(root.rglob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text())):
+            if not isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)) or _is_click_command(node):
+                continue
+            a = node.args
+            n = len(a.posonlyargs) + len(a.args) + len(a.kwonlyargs) + bool(a.vararg) + bool(a.kwarg)
+            n -= bool(a.args) and a.args[0].arg in ("self", "cls")
+            if n > MAX_PARAMS:
+                out.append(f"{path.relative_to(root.parent)}:{node.lineno} {node.name} ({n} parameters)")
+    return out
+
+
+def test_no_function_in_pipeline_takes_more_than_ten_parameters():
+    assert wide_functions() == []
+
+
+def test_the_check_sees_a_wide_function_and_leaves_methods_self_and_click_commands(tmp_path):
+    pkg = tmp_path / "pkg"
+    pkg.mkdir()
+    (pkg / "m.py").write_text("import click\n"
+                              "def wide(a, b, c, d, e, f, g, h, i, j, *, k):\n    pass\n"
+                              "class C:\n    def ok(self, a, b, c, d, e, f, g, h, i, j):\n        pass\n"
+                              "@click.command()\ndef cmd(a, b, c, d, e, f, g, h, i, j, k, l):\n    pass\n")
+    assert wide_functions(pkg) == ["pkg/m.py:2 wide (11 parameters)"]
