@@ -134,6 +134,7 @@ test-fast: $(STAMP)
 
 lint: $(STAMP)
 	$(BIN)/ruff check pipeline models tests
+	$(BIN)/lint-imports
 
 # ./cache only: a $SIAMDEPTH_CACHE elsewhere (a shared one?) is named and left to its owner
 clean:

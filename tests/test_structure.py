@@ -39,3 +39,28 @@ def test_the_check_sees_a_wide_function_and_leaves_methods_self_and_click_comman
                               "class C:\n    def ok(self, a, b, c, d, e, f, g, h, i, j):\n        pass\n"
                               "@click.command()\ndef cmd(a, b, c, d, e, f, g, h, i, j, k, l):\n    pass\n")
     assert wide_functions(pkg) == ["pkg/m.py:2 wide (11 parameters)"]
+
+
+def _lint_imports(*args: str):
+    import shutil
+    import subprocess
+    import sys
+
+    exe = shutil.which("lint-imports") or str(Path(sys.executable).with_name("lint-imports"))
+    return subprocess.run([exe, *args], cwd=ROOT, capture_output=True, text=True, check=False)
+
+
+def test_the_import_layers_hold():
+    """pyproject.toml's import-linter contracts: models knows nothing of pipeline, pipeline.io imports no
+    stage, no stage imports the command line."""
+    r = _lint_imports()
+    assert r.returncode == 0 and "3 kept, 0 broken" in r.stdout, r.stdout + r.stderr
+
+
+def test_the_import_linter_sees_a_broken_layer(tmp_path):
+    cfg = tmp_path / "contracts.toml"
+    cfg.write_text('[tool.importlinter]\nroot_packages = ["pipeline"]\n\n[[tool.importlinter.contracts]]\n'
+                   'name = "no stage reads the cache"\ntype = "forbidden"\nsource_modules = ["pipeline.stages"]\n'
+                   'forbidden_modules = ["pipeline.io.cache"]\n')
+    r = _lint_imports("--config", str(cfg))
+    assert r.returncode != 0 and "BROKEN" in r.stdout, r.stdout + r.stderr

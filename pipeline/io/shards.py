@@ -17,6 +17,7 @@
 from __future__ import annotations
 
 import bisect
+import csv
 import json
 import os
 from dataclasses import dataclass
@@ -28,6 +29,7 @@ from torch.utils.data import Dataset
 
 from pipeline.errors import SiamdepthError
 from pipeline.io import cache
+from pipeline.io.ingest_entry import frame_numbers
 
 SPLITS = ("train", "val")
 
@@ -215,10 +217,6 @@ def load_val_gt(dataset_dir: str | Path, rows: np.ndarray) -> torch.Tensor | Non
     """Left ground truth of the val pairs ``rows`` (rows of ``val.npy``): float32 ``(N, H, W)`` output-size
     pixels, NaN = invalid; ``None`` unless the pairs come from validation recordings that all have ground truth
     (``val_source = "recordings"``). Each pair is found through ``index.csv`` (recording, source frame number)."""
-    import csv
-
-    from pipeline.stages import ingest
-
     d = Path(dataset_dir)
     m = read_dataset(d)
     recs = {e["id"]: e for e in m.get("val_recordings", [])}
@@ -233,7 +231,7 @@ def load_val_gt(dataset_dir: str | Path, rows: np.ndarray) -> torch.Tensor | Non
             folder = _ingest_dir(recs[rec], d)
             with np.load(folder / "gt.npz") as z:
                 gts[rec] = z["left"]
-            numbers[rec] = ingest.frame_numbers(folder)
+            numbers[rec] = frame_numbers(folder)
         row = int(np.searchsorted(numbers[rec], frame))
         out.append(np.asarray(gts[rec][row], np.float32))
     return torch.from_numpy(np.stack(out)) if out else None

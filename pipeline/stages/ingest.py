@@ -55,6 +55,7 @@ from tqdm import tqdm
 from pipeline.errors import SiamdepthError
 from pipeline.io import cache, stereo_io
 from pipeline.io.calib import Rectification
+from pipeline.io.ingest_entry import FRAME_INDEX, frame_numbers, open_frames, read_ingest  # noqa: F401 (public here too)
 from pipeline.io.threads import prefetch
 
 STAGE = "ingest"
@@ -329,7 +330,6 @@ def resize_mask(mask: np.ndarray, size: tuple[int, int]) -> np.ndarray:
 # the stage
 
 OUTS = ("frames.npy", "rectification.json")
-FRAME_INDEX = "frame_index.npy"
 
 
 def declare(rec, size: tuple[int, int], source: stereo_io.StereoSource) -> cache.Stage:
@@ -551,29 +551,6 @@ def _write_entry(folder: Path, manifest: dict, rec, src: stereo_io.StereoSource,
         manifest["gt_kind"] = "depth" if depth_gt else "disparity"
 
 
-def read_ingest(folder: str | Path) -> dict:
-    """The manifest of a done ingest folder (raises ``SiamdepthError`` when it is not done)."""
-    folder = Path(folder)
-    if not cache.usable(folder):
-        raise SiamdepthError("not a finished, undamaged ingest folder; run the stage that reads it again (it "
-                             "ingests the recording again)", folder)
-    return cache.read_manifest(folder)
-
-
 def damage_of(manifest: dict) -> stereo_io.Damage:
     """The ``stereo_io.Damage`` an ingest manifest records (none for entries written before it was)."""
     return stereo_io.Damage.from_json(manifest.get("damaged_frames"), manifest["frames"])
-
-
-def frame_numbers(folder: str | Path) -> np.ndarray:
-    """int64 (F,): the source frame number of each row of ``frames.npy`` (module doc)."""
-    folder = Path(folder)
-    if (folder / FRAME_INDEX).exists():
-        return np.load(folder / FRAME_INDEX)
-    m = read_ingest(folder)
-    return np.arange(m["frame_start"], m["frame_start"] + m["frames"], dtype=np.int64)
-
-
-def open_frames(folder: str | Path) -> np.ndarray:
-    """``frames.npy`` of an ingest folder, memory-mapped read-only: uint8 (F, 2, H, W, 3)."""
-    return np.load(Path(folder) / "frames.npy", mmap_mode="r")
