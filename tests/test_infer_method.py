@@ -362,3 +362,37 @@ def test_a_twin_with_other_content_of_the_same_size_is_not_shared(data, tmp_path
     assert r.exit_code == 0 and "differs from its recorded sha256" in r.output, r.output
     assert (tmp_path / "again" / "ssim.csv").read_bytes() == good
     assert not (cache.cache_root() / "infer" / key).exists()  # quarantined
+
+
+def test_a_disparity_beyond_the_png_format_is_written_invalid_not_clipped(tmp_path):
+    """KITTI's 16-bit PNG holds disparities below 256 px (x256); a larger one (a near tool at 1280 px wide) is
+    written 0 (invalid) rather than saturated at 255.996 px; load_frame reads it as NaN."""
+    import cv2
+
+    from pipeline.io.infer_outputs import OutputWriter, WriteItem
+
+    d = np.array([[10.0, 255.5, 300.0, 0.0]] * 2, np.float32)[None]  # (1, 2, 4)
+    frames = np.zeros((1, 2, 2, 4, 3), np.uint8)
+    w = OutputWriter(tmp_path, fps=25.0, frame_offset=0, colour_limit=(0.0, 400.0), preview_at=[], save_raw=False,
+                     disp_scale=1.0, focal_baseline=None, frames_at={0})
+    w.write(WriteItem(0, frames, d, d, None, {c: np.zeros(1, np.float32) for c in infer_outputs.CSV_COLUMNS[2:]},
+                      np.array([0])))
+    w.close()
+    png = cv2.imread(str(tmp_path / "disparity" / "000000.png"), cv2.IMREAD_UNCHANGED)
+    assert png.tolist() == [[2560, 65408, 0, 0]] * 2
+    got = infer_outputs.load_frame(tmp_path, 0)["disparity"]
+    assert got[0, 0] == 10.0 and got[0, 1] == 255.5 and np.isnan(got[0, 2:]).all()
+
+
+def test_the_ground_truth_row_needs_both_views():
+    """Depth ground truth (SCARED-style) is of the left view only: its right map is NaN, and the GT row, whose
+    SSIM needs both maps, is refused in one line (eval then notes it and goes on without the row)."""
+    from types import SimpleNamespace
+
+    from pipeline.stages.eval_methods import GroundTruthMethod
+
+    left = np.ones((2, 3, 4), np.float32)
+    rec = SimpleNamespace(id="scared1", gt_left=left, gt_right=np.full_like(left, np.nan))
+    with pytest.raises(infer.SiamdepthError, match="no right-view ground truth for scared1"):
+        GroundTruthMethod([rec])
+    assert GroundTruthMethod([SimpleNamespace(id="s", gt_left=left, gt_right=left)]).by_id

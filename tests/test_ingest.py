@@ -169,9 +169,11 @@ def test_ground_truth_resized_nearest_and_scaled(tmp_path, monkeypatch):
 
 
 def test_depth_ground_truth_folder_becomes_disparity_f_b_over_z(tmp_path, isolated_cache):
-    """A SCARED-style ground truth (a folder of per-frame float32 depth TIFFs in mm, or (H, W, 3) point maps):
-    gt.npz's left map is f B / Z of the rectification at the view size, resized nearest with the values scaled;
-    invalid (0, NaN) depth is NaN; the right map is all NaN."""
+    """A SCARED-style ground truth (a folder of per-frame float32 depth TIFFs in mm, or (H, W, 3) point maps X, Y,
+    Z as tifffile stores them): gt.npz's left map is f B / Z of the rectification at the view size, resized nearest
+    with the values scaled; invalid (0, NaN) depth is NaN; the right map is all NaN."""
+    import tifffile
+
     view, size, n = (96, 48), (32, 16), 6
     rec = sbs_rec(tmp_path, frames=n, view=view, rid="d")
     rect = calib.compute_rectification(calib.load_calibration(rec.calibration), view, alpha=ingest.ALPHA)
@@ -182,8 +184,8 @@ def test_depth_ground_truth_folder_becomes_disparity_f_b_over_z(tmp_path, isolat
     depth = rng.uniform(40, 200, (n, view[1], view[0])).astype(np.float32)
     depth[rng.random(depth.shape) < 0.1] = 0
     for k in range(n):
-        z = depth[k] if k % 2 else np.dstack([np.zeros_like(depth[k]), np.zeros_like(depth[k]), depth[k]])
-        assert cv2.imwrite(str(folder / f"{k:06d}.tiff"), z)
+        xy = np.full_like(depth[k], 7.0)  # X, Y: anything but the depth
+        tifffile.imwrite(folder / f"{k:06d}.tiff", depth[k] if k % 2 else np.dstack([xy, -xy, depth[k]]))
     entry = ingest.ingest_recording(replace(rec, ground_truth=folder), size, progress=False)
     with np.load(entry / "gt.npz") as z:
         src = depth[:, 1::3, 1::3]
@@ -197,8 +199,8 @@ def test_depth_ground_truth_folder_becomes_disparity_f_b_over_z(tmp_path, isolat
     with pytest.raises(SiamdepthError, match="holds 5 depth files") as e:
         ingest.ingest_recording(replace(rec, ground_truth=folder), (16, 8), progress=False)
     assert str(folder) in str(e.value)
-    assert cv2.imwrite(str(folder / "000005.tiff"), np.zeros((4, 4), np.float32))
-    assert cv2.imwrite(str(folder / "000000.tiff"), np.zeros((4, 4), np.float32))
+    tifffile.imwrite(folder / "000005.tiff", np.zeros((4, 4), np.float32))
+    tifffile.imwrite(folder / "000000.tiff", np.zeros((4, 4), np.float32))
     with pytest.raises(SiamdepthError, match="at the views' size 96x48") as e:
         ingest.ingest_recording(replace(rec, ground_truth=folder), (16, 8), progress=False)
     assert str(folder / "000000.tiff") in str(e.value)

@@ -32,7 +32,7 @@ upsampled to the output size (``infer_stream.upsample_disparity``), disparities 
   ``colour_scale.*_input_px``).
 - with ``--save-frames N|all`` (N frames evenly spaced, or every frame), per frame ``NNNNNN`` (source frame number),
   at the output size: ``disparity/NNNNNN.png`` 16-bit, left disparity in the PNG's pixels x 256 (0 =
-  invalid: KITTI / Middlebury), ``depth/NNNNNN.tiff`` float32 depth in mm (0 = invalid: SCARED; only with a
+  invalid: KITTI / Middlebury; a disparity of 256 px or more, beyond the format, is written 0), ``depth/NNNNNN.tiff`` float32 depth in mm (0 = invalid: SCARED; only with a
   calibration), ``confidence/NNNNNN.png`` 8-bit, 255 x (passes the left-right check) x max(0, 1 - |I_l - I_l*| /
   ``CONFIDENCE_ERROR``) (0 = occluded or unreliable; computed at the network size, resized bilinearly).
   ``load_frame`` reads them back.
@@ -280,7 +280,8 @@ class OutputWriter:
 
         name = f"{int(item.numbers[i]):06d}"
         d_out = item.shown()[1][i]
-        png = np.clip(np.round(d_out * PNG_DISPARITY_SCALE), 0, 65535).astype(np.uint16)
+        png = np.round(d_out * PNG_DISPARITY_SCALE)
+        png = np.where(png <= 65535, np.maximum(png, 0), 0).astype(np.uint16)  # >= 256 px: not storable, invalid
         cv2.imwrite(str(self.folder / DISPARITY_DIR / f"{name}.png"), png)
         conf = confidence(item.frames[i, 0], item.frames[i, 1], item.disp_left[i], item.disp_right[i])
         if conf.shape != d_out.shape:  # computed at the network size, shown at the output size

@@ -168,6 +168,11 @@ class GroundTruthMethod:
         missing = [r.id for r in test_set if r.gt_left is None or r.gt_right is None]
         if missing:
             raise SiamdepthError(f"no ground truth for {', '.join(missing)}")
+        # depth ground truth (SCARED-style) gives the left view's map only: its right map is NaN throughout
+        left_only = [r.id for r in test_set if len(r.gt_right) and not np.isfinite(r.gt_right[0]).any()]
+        if left_only:
+            raise SiamdepthError(f"no right-view ground truth for {', '.join(left_only)} (depth ground truth is "
+                                 "of the left view only)")
         self.current = test_set[0] if test_set else None
 
     def for_recording(self, rec_id: str, indices: list[int]) -> list[int]:

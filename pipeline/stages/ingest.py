@@ -50,6 +50,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+import tifffile
 from tqdm import tqdm
 
 from pipeline.errors import SiamdepthError
@@ -446,11 +447,13 @@ def depth_gt_files(folder: Path, view_size: tuple[int, int], need: int) -> list[
 
 
 def read_depth_gt(path: Path, view_size: tuple[int, int]) -> np.ndarray:
-    """One depth file (``depth_gt_files``) -> ``(H, W)`` float32 depth in mm, NaN = invalid."""
-    z = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    """One depth file (``depth_gt_files``) -> ``(H, W)`` float32 depth in mm, NaN = invalid. Read by tifffile
+    (scikit-image's reader), which keeps the stored channel order (OpenCV would give a point map's as BGR)."""
+    try:
+        z = tifffile.imread(path)
+    except Exception as e:  # noqa: BLE001 - any unreadable file is one line naming it
+        raise SiamdepthError(f"cannot be read as a depth image (TIFF): {e}", path) from None
     w, h = view_size
-    if z is None:
-        raise SiamdepthError("cannot be read as a depth image (TIFF)", path)
     if z.ndim == 3 and z.shape[2] >= 3:
         z = z[..., 2]
     if z.ndim != 2 or z.shape != (h, w) or not np.issubdtype(z.dtype, np.floating):
