@@ -232,34 +232,21 @@ def write_csv_atomic(path: Path, rows: list[dict], fields: tuple[str, ...]) -> N
 
 
 @contextlib.contextmanager
-def file_lock(lock_path: Path, waiting: str | None = None) -> Iterator[None]:
+def file_lock(lock_path: Path, waiting: str | None = None, *, block: bool = True) -> Iterator[bool]:
     """Exclusive advisory lock (blocks until the other holder is done or dead); ``waiting``: a line printed to
-    stderr when another holder makes it wait."""
+    stderr when another holder makes it wait. ``block=False``: yields False at once, holding nothing, when
+    another process holds it (True otherwise, holding it)."""
     lock_path.parent.mkdir(parents=True, exist_ok=True)
     with open(lock_path, "a+") as fh:
         try:
             fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
+            if not block:
+                yield False
+                return
             if waiting:
                 print(waiting, file=sys.stderr, flush=True)
             fcntl.flock(fh, fcntl.LOCK_EX)
-        try:
-            yield
-        finally:
-            fcntl.flock(fh, fcntl.LOCK_UN)
-
-
-@contextlib.contextmanager
-def try_lock(lock_path: Path) -> Iterator[bool]:
-    """The lock of ``file_lock`` if it is free now: yields True holding it, False (holding nothing) when another
-    process holds it."""
-    lock_path.parent.mkdir(parents=True, exist_ok=True)
-    with open(lock_path, "a+") as fh:
-        try:
-            fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            yield False
-            return
         try:
             yield True
         finally:

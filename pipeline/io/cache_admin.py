@@ -171,7 +171,7 @@ def remove(entry: Entry) -> bool:
     """Delete an entry: renamed to a hidden name first (no reader sees a half-deleted entry), then removed, under
     the entry's stage lock; False (nothing removed) while a running stage holds that lock (it is checking, reusing
     or building the entry)."""
-    with cache.try_lock(cache.entry_lock(entry.folder)) as free:
+    with cache.file_lock(cache.entry_lock(entry.folder), block=False) as free:
         if not free:
             return False
         gone = entry.folder.parent / f".{entry.folder.name}.gc"

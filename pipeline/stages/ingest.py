@@ -396,6 +396,13 @@ def _check_gt(path: Path, view_size: tuple[int, int], need: int) -> dict:
     return {"scale": scale, "arrays": shapes}
 
 
+def _fill_member(fo, n: int, frame: np.ndarray) -> None:
+    """Write ``frame`` ``n`` times into the npz member ``fo`` (``_npz_member_writer``), then close it."""
+    for _ in range(n):
+        fo.write(frame.data)
+    fo.close()
+
+
 def _write_gt(src: Path, dst: Path, frames: np.ndarray, size: tuple[int, int], scale: float,
               chunk_bytes: int | None = None) -> None:
     """Stream the GT of source frames ``frames`` (sorted, int64) from ``src`` into ``dst`` at the output size,
@@ -409,9 +416,7 @@ def _write_gt(src: Path, dst: Path, frames: np.ndarray, size: tuple[int, int], s
             out_dtype = np.float32 if is_disp else np.bool_
             fo = _npz_member_writer(zout, key, (n, h, w), out_dtype)
             if key not in names:  # occlusion unknown: nothing marked occluded
-                for _ in range(n):
-                    fo.write(np.zeros((h, w), bool).data)
-                fo.close()
+                _fill_member(fo, n, np.zeros((h, w), bool))
                 continue
             fi, shape, dtype = _npz_member_reader(src, zin, key)
             chunk = max(1, (chunk_bytes or GT_CHUNK_BYTES) // (int(np.prod(shape[1:])) * dtype.itemsize))
@@ -477,15 +482,9 @@ def _write_depth_gt(files: list[Path], dst: Path, frames: np.ndarray, size: tupl
             d = cv2.resize(d, (w, h), interpolation=cv2.INTER_NEAREST_EXACT) * np.float32(w / view_size[0])
             fo.write(np.ascontiguousarray(d, np.float32).data)
         fo.close()
-        fo = _npz_member_writer(zout, "right", (n, h, w), np.float32)
-        for _ in range(n):
-            fo.write(np.full((h, w), np.nan, np.float32).data)
-        fo.close()
+        _fill_member(_npz_member_writer(zout, "right", (n, h, w), np.float32), n, np.full((h, w), np.nan, np.float32))
         for key in ("occ_left", "occ_right"):
-            fo = _npz_member_writer(zout, key, (n, h, w), np.bool_)
-            for _ in range(n):
-                fo.write(np.zeros((h, w), bool).data)
-            fo.close()
+            _fill_member(_npz_member_writer(zout, key, (n, h, w), np.bool_), n, np.zeros((h, w), bool))
 
 
 def ingest_recording(rec, size=DEFAULT_SIZE, *, threads: int = 0, progress: bool = True,
