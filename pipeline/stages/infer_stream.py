@@ -174,12 +174,9 @@ def to_item(res: BatchResult, frames: np.ndarray, first: int, numbers: np.ndarra
     recon = None
     if res.recon_left is not None:
         recon = (res.recon_left.clamp(0, 1) * 255 + 0.5).to(torch.uint8).permute(0, 2, 3, 1).cpu().numpy()
-    out_left = None
-    if views is not None and res.out_left is not None and res.out_left is not res.disp_left:
-        out_left = res.out_left[:, 0].cpu().numpy()
+    out_left = None if views is None else res.out_left[:, 0].cpu().numpy()
     return WriteItem(first, frames, res.disp_left[:, 0].cpu().numpy(), res.disp_right[:, 0].cpu().numpy(), recon,
-                     {k: v.float().cpu().numpy() for k, v in res.stats.items()}, numbers,
-                     views if out_left is not None else None, out_left)
+                     {k: v.float().cpu().numpy() for k, v in res.stats.items()}, numbers, views, out_left)
 
 
 def decode_batches(source, rect, size: tuple[int, int], batch_size: int, clock: StageClock = NO_CLOCK
