@@ -90,15 +90,22 @@ def disparity_to_depth(disp: np.ndarray, focal_px: float, baseline_mm: float,
     return focal_px * baseline_mm / np.maximum(d, min_disp)
 
 
+def _depths(pred: np.ndarray, gt: np.ndarray, m: np.ndarray, focal_px: float, baseline_mm: float,
+            cap_mm: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """``(Z, Z_gt)`` (mm) over the pixels ``m`` with positive GT disparity (and GT depth <= ``cap_mm``)."""
+    md = m & (np.nan_to_num(gt, nan=0.0) > 0)
+    zg = focal_px * baseline_mm / gt[md]
+    keep = slice(None) if cap_mm is None else zg <= cap_mm
+    return disparity_to_depth(pred[md][keep], focal_px, baseline_mm), zg[keep]
+
+
 def depth_errors(pred: np.ndarray, gt: np.ndarray, focal_px: float, baseline_mm: float,
                  valid: np.ndarray | None = None) -> tuple[float, float]:
     """(abs-rel, RMSE in mm) of the depths of ``pred`` vs those of ``gt`` over valid-GT pixels (gt > 0)."""
     pred, gt = _check(pred, gt)
-    m = _valid_gt(gt, valid) & (np.nan_to_num(gt, nan=0.0) > 0)
-    if not m.any():
+    z, zg = _depths(pred, gt, _valid_gt(gt, valid), focal_px, baseline_mm)
+    if not zg.size:
         return float("nan"), float("nan")
-    z = disparity_to_depth(pred[m], focal_px, baseline_mm)
-    zg = focal_px * baseline_mm / gt[m]
     return float((np.abs(z - zg) / zg).mean()), float(np.sqrt(((z - zg) ** 2).mean()))
 
 
@@ -158,13 +165,9 @@ class GTAccumulator:
         self.dense += int(dens.sum())
         absrel = rmse = delta = float("nan")
         if focal_px is not None and baseline_mm is not None:
-            md = m & (np.nan_to_num(gt, nan=0.0) > 0)
-            zg = focal_px * baseline_mm / gt[md]
-            keep = zg <= DEPTH_CAP_MM
-            zg = zg[keep]
+            z, zg = _depths(pred, gt, m, focal_px, baseline_mm, DEPTH_CAP_MM)
             nd = int(zg.size)
             if nd:
-                z = disparity_to_depth(pred[md][keep], focal_px, baseline_mm)
                 rel, sq = np.abs(z - zg) / zg, (z - zg) ** 2
                 good = int((np.maximum(z / zg, zg / z) < DELTA).sum())
                 self.n_depth += nd
