@@ -162,9 +162,42 @@ def shift_disparity(left: torch.Tensor, right: torch.Tensor, indices, epoch: int
     if not cfg.shift:
         return left, right
     b, _, h, w = right.shape
-    u = np.stack([np.random.default_rng((seed, epoch, int(i), 2)).random(2) for i in indices])  # (B, 2)
-    s = np.where(u[:, 0] < cfg.p_shift, np.floor(u[:, 1] * (cfg.shift_range * w + 1)), 0.0)
+    s = shifts(indices, epoch, seed, cfg, w)
     if not s.any():
         return left, right
     disp = torch.from_numpy(s).to(right.device, right.dtype).view(b, 1, 1, 1).expand(b, 1, h, w)
     return left, warp_horizontal(right, disp, +1)
+
+
+def shifts(indices, epoch: int, seed: int, cfg: AugmentConfig, width: int) -> np.ndarray:
+    """``shift_disparity``'s per-pair shifts (B,) float64 px for images ``width`` px wide (0 where not shifted)."""
+    u = np.stack([np.random.default_rng((seed, epoch, int(i), 2)).random(2) for i in indices])  # (B, 2)
+    return np.where(u[:, 0] < cfg.p_shift, np.floor(u[:, 1] * (cfg.shift_range * width + 1)), 0.0)
+
+
+def augment_labels(labels: torch.Tensor, indices, epoch: int, seed: int, cfg: AugmentConfig) -> torch.Tensor:
+    """Disparity labels (B, 2, H, W) px of the stored pairs (channel 0 the left view's, 1 the right view's; NaN
+    = no label) as they are for the pairs ``augment_batch`` and then ``shift_disparity`` make of them: a
+    flipped pair's left labels are its right labels mirrored and the other way round; a shift by ``s`` adds
+    ``s`` to both views' labels and moves the right view's labels as ``shift_disparity`` moves the right image
+    (whole pixels), NaN where the repeated border column stands and where a left label's match leaves the
+    view. Colour and the views' jitter leave the labels as they are."""
+    if labels.ndim != 4 or labels.shape[1] != 2:
+        raise ValueError(f"labels must be (B, 2, H, W), got {tuple(labels.shape)}")
+    b, _, h, w = labels.shape
+    if cfg.flip:
+        m = sample_params(indices, epoch, seed, cfg).flip.to(labels.device).view(b, 1, 1, 1)
+        labels = torch.where(m, labels.flip(1).flip(-1), labels)
+    if cfg.shift:
+        s = shifts(indices, epoch, seed, cfg, w).astype(np.int64)
+        cols = torch.arange(w).view(1, w) + torch.from_numpy(s).view(b, 1)  # right'(x) = right(x + s)
+        beyond = (cols > w - 1).to(labels.device).view(b, 1, w).expand(b, h, w)
+        cols = cols.clamp(max=w - 1).to(labels.device).view(b, 1, w).expand(b, h, w)
+        right = torch.gather(labels[:, 1], 2, cols).masked_fill(beyond, float("nan"))
+        add = torch.from_numpy(s).to(labels.device, labels.dtype).view(b, 1, 1, 1)
+        labels = torch.cat([labels[:, :1], right[:, None]], dim=1) + add
+        x = torch.arange(w, device=labels.device, dtype=labels.dtype).view(1, 1, 1, w)
+        out = torch.zeros_like(labels, dtype=torch.bool)
+        out[:, :1] = x - labels[:, :1] < 0  # the left pixel's match left of the shifted right view
+        labels = labels.masked_fill(out, float("nan"))
+    return labels

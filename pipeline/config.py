@@ -47,6 +47,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -56,6 +57,7 @@ from models.losses import LossConfig
 from models.stereo import StereoNetConfig
 from pipeline.errors import SiamdepthError
 from pipeline.precision import PRECISIONS
+from pipeline.proxy import PROXIES
 
 CONFIG_DIR = Path(__file__).parent / "configs"
 #: the preset a config file without ``"base"`` is read on top of.
@@ -175,6 +177,10 @@ class TrainConfig:
     # "auto": bf16 autocast for the network where the device has bf16 (CUDA; CPUs with AVX512-BF16/AMX), else
     # float32 ("bf16" / "fp32" force it; see pipeline/precision.py). Losses are always float32.
     precision: str = "auto"
+    # proxy labels ("none" or a classical matcher of ``pipeline.proxy.PROXIES``): its confident disparities of
+    # the train pairs, computed once per run, as an extra L1 term of weight ``proxy_weight`` (Tonioni et al. 2017)
+    proxy: str = "none"
+    proxy_weight: float = 1.0
 
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)
@@ -189,7 +195,12 @@ class TrainConfig:
         d.pop("name")
         if not d["loss"].get("occlusion_mask"):
             d["loss"].pop("occlusion_mask", None)
+        if not self.uses_proxy():
+            d.pop("proxy"), d.pop("proxy_weight")
         return d
+
+    def uses_proxy(self) -> bool:
+        return self.proxy != "none" and self.proxy_weight > 0
 
     def validate(self) -> TrainConfig:
         checks = [
@@ -197,6 +208,9 @@ class TrainConfig:
             (self.batch_size >= 2, f"batch_size must be >= 2 (batch norm), got {self.batch_size}"),
             (self.optim.lr > 0, f"lr must be positive, got {self.optim.lr}"),
             (self.precision in PRECISIONS, f"precision must be one of {', '.join(PRECISIONS)}, got {self.precision!r}"),
+            (self.proxy in PROXIES, f"proxy must be one of {', '.join(PROXIES)}, got {self.proxy!r}"),
+            (isinstance(self.proxy_weight, (int, float)) and math.isfinite(self.proxy_weight)
+             and self.proxy_weight >= 0, f"proxy_weight must be finite and >= 0, got {self.proxy_weight}"),
             (self.optim.lr_step >= 1, f"lr_step must be >= 1, got {self.optim.lr_step}"),
             (self.eval.select_window >= 1, f"eval.select_window must be >= 1, got {self.eval.select_window}"),
             (self.steps_per_epoch is None or self.steps_per_epoch >= 1,

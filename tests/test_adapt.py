@@ -544,14 +544,6 @@ def test_bad_proxy_settings_fail_cleanly(rec, base_ckpt):
                      (replace(CFG, proxy="SGBM", proxy_weight=float("inf")), "finite")):
         with pytest.raises(SiamdepthError, match=msg):
             adapt.adapt_recording(rec, base_ckpt, bad, progress=False, log=lambda m: None)
-    from pipeline.config import AugmentConfig
-    from pipeline.stages.train_loop import StepSettings, train_one_epoch
-
-    net = StereoNet(StereoNetConfig(width=0.125))
-    with pytest.raises(ValueError, match="flip"):
-        train_one_epoch(net, [], torch.optim.Adam(net.parameters()), torch.device("cpu"),
-                        StepSettings(None, "siamese", AugmentConfig(flip=True), 0, proxy_weight=1.0), epoch=0,
-                        progress=False)
 
 
 def test_adapt_proxy_reaches_the_adaptation_of_infer_and_eval(run_cli, monkeypatch, tmp_path):

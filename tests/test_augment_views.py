@@ -119,3 +119,43 @@ def test_training_sees_the_augmentations_only_where_asked(step):
     else:
         assert not torch.equal(lr, clean_r)
         torch.testing.assert_close(nr, lr)
+
+
+def _labels_hold(left, right, labels):
+    """Every finite label matches by hand: left(x) = right(x - L(x)), right(x) = left(x + R(x)); the count."""
+    n = 0
+    for b in range(left.shape[0]):
+        for view, (ref, tgt, sign) in enumerate(((left, right, -1), (right, left, +1))):
+            lab = labels[b, view]
+            ys, xs = torch.nonzero(torch.isfinite(lab), as_tuple=True)
+            cols = xs + sign * lab[ys, xs].round().long()
+            assert lab[ys, xs].eq(lab[ys, xs].round()).all() and ((cols >= 0) & (cols < lab.shape[1])).all()
+            assert torch.equal(ref[b][:, ys, xs], tgt[b][:, ys, cols])
+            n += len(xs)
+    return n
+
+
+def test_proxy_labels_follow_the_flip_and_the_shift_of_their_pairs():
+    b, h, w = 8, 4, 40
+    tex = torch.rand(b, 3, h, w + 12)
+    d = torch.arange(3, 3 + b)  # pair k has disparity d[k]: left(x) = tex(x) = right(x - d)
+    left = tex[..., :w].clone()
+    right = torch.stack([tex[k, :, :, d[k]:d[k] + w] for k in range(b)])
+    x = torch.arange(w).view(1, w).expand(h, w)
+    labels = torch.stack([torch.stack([torch.where(x - d[k] >= 0, d[k] * 1.0, torch.nan),
+                                       torch.where(x + d[k] <= w - 1, d[k] * 1.0, torch.nan)]) for k in range(b)])
+    assert _labels_hold(left, right, labels) > 0
+    cfg = AugmentConfig(flip=True, colour=False, shift=True, p_shift=1.0, shift_range=0.2)
+    idx = list(range(b))
+    flipped = augment.sample_params(idx, 0, 3, cfg).flip
+    assert 0 < int(flipped.sum()) < b  # both cases present
+    l2, r2 = augment.augment_batch(left, right, idx, 0, 3, cfg)
+    l2, r2 = augment.shift_disparity(l2, r2, idx, 0, 3, cfg)
+    lab2 = augment.augment_labels(labels, idx, 0, 3, cfg)
+    assert _labels_hold(l2, r2, lab2) > 0.8 * torch.isfinite(labels).sum()  # the border lost, the rest kept
+    s = torch.from_numpy(augment.shifts(idx, 0, 3, cfg, w))
+    assert s.gt(0).sum() >= b // 2
+    assert torch.equal(torch.nanmean(lab2[:, 0].flatten(1), 1), d + s.float())  # every disparity grew by s
+    assert augment.augment_labels(labels, idx, 0, 3, AugmentConfig(flip=False)) is labels
+    with pytest.raises(ValueError, match="labels must be"):
+        augment.augment_labels(labels[:, :1], idx, 0, 3, cfg)

@@ -635,3 +635,38 @@ def test_cpu_long_is_cpu_default_for_longer():
     assert dataclasses.replace(long_, name=d.name, epochs=d.epochs, steps_per_epoch=d.steps_per_epoch,
                                optim=d.optim) == d
     assert dataclasses.replace(longb, name="cpu-long", model=long_.model) == long_ and longb.model.arch == "basic"
+
+
+def test_proxy_labels_train_a_run_of_its_own_and_leave_no_work_files(tiny_ds, monkeypatch):
+    """``proxy = "SGBM"``: the matcher's confident labels of every train pair (each pair's known shift, as
+    augmented) reach the loss; the term is logged, the run keyed apart from the plain one, the labels removed."""
+    from models import losses
+
+    seen = []
+    real = losses.proxy_loss
+
+    def spy(d_l, d_r, proxy):
+        seen.append(proxy.clone())
+        return real(d_l, d_r, proxy)
+
+    monkeypatch.setattr(losses, "proxy_loss", spy)
+    plain = tiny_config(epochs=1)
+    cfg = dataclasses.replace(plain, proxy="SGBM", proxy_weight=2.0)
+    assert train.declare(cfg, tiny_ds).key != train.declare(plain, tiny_ds).key
+    assert train.declare(dataclasses.replace(cfg, proxy_weight=0.0), tiny_ds).key == train.declare(plain, tiny_ds).key
+    folder = train.main(cfg, tiny_ds, progress=False)
+    assert len(seen) == cfg.steps_per_epoch and all(p.shape == (8, 2, H, W) for p in seen)
+    lab = torch.cat(seen)
+    finite = lab[torch.isfinite(lab)]
+    assert finite.numel() > 0.3 * lab.numel()
+    # the pairs are shifts of 1..5 px (flip keeps them): SGBM's confident labels are those whole numbers
+    whole = ((finite - finite.round()).abs() < 0.3) & (finite > 0.5) & (finite < 5.5)
+    assert whole.float().mean() > 0.9, whole.float().mean()
+    rows = read_metrics(folder)
+    assert float(rows[1]["proxy"]) > 0
+    assert not (folder / "proxy.npy").exists() and not (folder / "proxy_rows.npy").exists()
+    assert cache.read_manifest(folder)["params"]["proxy"] == "SGBM"
+    with pytest.raises(SiamdepthError, match="proxy must be one of"):
+        dataclasses.replace(plain, proxy="ELAS9").validate()
+    with pytest.raises(SiamdepthError, match="proxy_weight must be finite"):
+        dataclasses.replace(plain, proxy="SGBM", proxy_weight=float("nan")).validate()

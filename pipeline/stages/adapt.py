@@ -45,18 +45,14 @@ from pipeline.errors import SiamdepthError
 from pipeline.io import cache
 from pipeline.io.threads import Prefetched
 from pipeline.precision import pick_device, pick_precision
+from pipeline.proxy import PROXIES, PROXY_FILE, PROXY_ROWS_FILE, proxy_labels
 
 STAGE = "adapt"
 VERSION = 2  # bumped when the same inputs and settings would give other weights
 LOSS_PRESETS = ("plus", "paper")
-#: where proxy labels come from: "none", or a classical matcher of ``pipeline.baselines`` (always available)
-PROXIES = ("none", "SGBM")
 OUTS = ("config.json", "metrics.csv", "loss.png", "best.pt", "last.pt")
 METRIC_FIELDS = ("step", "loss", "l_l", "l_r", "l_c", "smooth", "proxy", "lr", "seconds", "adapted_ssim",
                  "adapted_epe_px", "heldout_ssim", "heldout_epe_px")
-#: the proxy labels of a run in progress and the recording rows they are of, in its work folder (removed when the
-#: run is done)
-PROXY_FILE, PROXY_ROWS_FILE = "proxy.npy", "proxy_rows.npy"
 MAX_HOLDOUT = 0.5
 #: batches read ahead of the optimiser by a background thread (bounded: ~0.44 MB each at 192x96, batch 4; ~1 MB
 #: with proxy labels).
@@ -193,41 +189,6 @@ class FrameBatches:
                     raise ValueError(f"no proxy labels for rows {sorted(set(rows.tolist()) - set(have.tolist()))}")
                 lab = np.stack([np.asarray(labels[i], np.float32) for i in at])
                 yield torch.from_numpy(rows.copy()), both[0], both[1], torch.from_numpy(lab)
-
-
-def proxy_labels(frames: np.ndarray, rows: np.ndarray, matcher_name: str, folder: Path, *, progress: bool = True,
-                 desc: str = "proxy labels") -> tuple[np.ndarray, np.ndarray]:
-    """The classical matcher ``matcher_name``'s confident disparities (``Matcher.confident``: matched, left-right
-    checked, not filled) of the recording rows ``rows`` of ``frames`` (F, 2, H, W, 3) uint8: ``(sorted unique
-    rows (N,) int64, labels (N, 2, H, W) float16 px)``, channel 0 the left view's, 1 the right view's, NaN where
-    the matcher gave no label; the labels memory-mapped from ``folder / PROXY_FILE``. The rows are written
-    first, the labels to a temporary file renamed last, so existing files of the same rows are complete and are
-    reused (a resumed run); others are replaced."""
-    from tqdm import tqdm
-
-    from pipeline import baselines
-
-    rows = np.unique(np.asarray(rows, np.int64))
-    _, _, h, w, _ = frames.shape
-    lab_path, rows_path = folder / PROXY_FILE, folder / PROXY_ROWS_FILE
-    if lab_path.is_file() and rows_path.is_file():
-        labels = np.load(lab_path, mmap_mode="r")
-        if np.array_equal(np.load(rows_path), rows) and labels.shape == (len(rows), 2, h, w):
-            return rows, labels
-        del labels
-    lab_path.unlink(missing_ok=True)
-    np.save(rows_path, rows)
-    matcher = baselines.make_matcher(matcher_name, (w, h))
-    tmp = lab_path.with_name(lab_path.name + ".tmp")
-    out = np.lib.format.open_memmap(tmp, mode="w+", dtype=np.float16, shape=(len(rows), 2, h, w))
-    for i, r in enumerate(tqdm(rows, desc=desc, unit="frame", disable=not progress, leave=False)):
-        d_l, v_l, d_r, v_r = matcher.confident(np.asarray(frames[r, 0]), np.asarray(frames[r, 1]))
-        out[i, 0] = np.where(v_l, d_l, np.nan)
-        out[i, 1] = np.where(v_r, d_r, np.nan)
-    out.flush()
-    del out
-    tmp.replace(lab_path)
-    return rows, np.load(lab_path, mmap_mode="r")
 
 
 def cv2_threads(n: int | None):

@@ -5,7 +5,7 @@
 <the dataset's key>})`` run through ``cache.run_stage``, at ``cache_root()/train/<key>/``::
 
     config.json    the TrainConfig (load it back with ``config.load_config(path)``)
-    metrics.csv    one row per epoch: epoch, loss, l_l, l_r, l_c, smooth, lr, val_ssim, val_ssim_smooth (the
+    metrics.csv    one row per epoch: epoch, loss, l_l, l_r, l_c, smooth, (proxy: with proxy labels), lr, val_ssim, val_ssim_smooth (the
                    mean over ``eval.select_window`` epochs that picks best.pt), test_ssim, val_epe_px,
                    test_epe_px (EPE of D_l where the recordings have ground truth: reported, never used to
                    choose), val_disp_std_px, test_disp_std_px (mean spatial std of D_l: ~0 = a constant map),
@@ -72,6 +72,7 @@ from pipeline.distributed import (
 from pipeline.errors import SiamdepthError, warn
 from pipeline.io import cache
 from pipeline.precision import pick_device, pick_precision
+from pipeline.proxy import PROXY_FILE, PROXY_ROWS_FILE, StoredPairs, proxy_labels
 from pipeline.stages.train_loop import (
     LOSS_TERMS,
     EpochStats,
@@ -236,9 +237,10 @@ def _train(run: Run, resume: bool, folder: Path, manifest: dict) -> RunState:
 
     cfg, info = run.cfg, run.info
     _check_size(run)
-    loader, sampler = make_loader(shards.PairDataset(run.dataset_dir, split="train"), cfg, info, run.device)
+    ckpt = _start(folder, resume, info)  # (empties the work folder of a run without a checkpoint)
+    pairs = shards.PairDataset(run.dataset_dir, split="train")
+    loader, sampler = make_loader(pairs, cfg, info, run.device, _labels(run, pairs, folder))
     evalsets = load_eval_sets(run.dataset_dir, cfg) if info.is_main else (None, None)
-    ckpt = _start(folder, resume, info)
     state = _build_state(run, ckpt)
     if info.is_main and ckpt is not None:
         print(f"resuming {folder} after epoch {state.epochs_done}/{cfg.epochs}")
@@ -257,9 +259,23 @@ def _train(run: Run, resume: bool, folder: Path, manifest: dict) -> RunState:
         raise
     barrier(info)
     if info.is_main:
+        for name in (PROXY_FILE, PROXY_ROWS_FILE):  # work files, made again from the dataset if ever needed
+            (folder / name).unlink(missing_ok=True)
         manifest.update(_summary(run, state.rows))
         state.collapse = collapse_message(state.rows)
     return state
+
+
+def _labels(run: Run, pairs, folder: Path) -> np.ndarray | None:
+    """The proxy labels of every train pair (``cfg.proxy``'s confident disparities, (N, 2, H, W) px, NaN
+    unlabelled) in the work folder, made once by rank 0 (a resumed run reuses them); None without proxy."""
+    if not run.cfg.uses_proxy():
+        return None
+    rows = np.arange(len(pairs))
+    if run.info.is_main:
+        proxy_labels(StoredPairs(pairs), rows, run.cfg.proxy, folder, progress=run.progress)
+    barrier(run.info)
+    return proxy_labels(StoredPairs(pairs), rows, run.cfg.proxy, folder, progress=False)[1]
 
 
 def _check_size(run: Run) -> None:
@@ -319,7 +335,8 @@ def _one_epoch(run: Run, state: RunState, loader, sampler, epoch: int, evalsets,
     sampler.set_epoch(epoch)
     try:
         st = StepSettings(cfg.loss, cfg.model.arch, cfg.augment, cfg.seed, amp=run.amp, max_steps=cfg.steps_per_epoch,
-                          world_size=run.info.world_size, clip_grad_norm=cfg.optim.clip_grad_norm)
+                          world_size=run.info.world_size, clip_grad_norm=cfg.optim.clip_grad_norm,
+                          proxy_weight=cfg.proxy_weight if cfg.uses_proxy() else 0.0)
         stats = train_one_epoch(state.model, loader, state.optimizer, run.device, st, epoch=epoch,
                                 progress=run.progress and run.info.is_main, desc=f"epoch {epoch + 1}/{cfg.epochs}")
     except SiamdepthError as e:
@@ -351,7 +368,7 @@ def _record_epoch(run: Run, state: RunState, stats: EpochStats, evalsets, folder
         tmp = folder / ".best.pt.tmp"
         shutil.copyfile(last, tmp)
         os.replace(tmp, folder / "best.pt")
-    write_metrics_csv(folder / "metrics.csv", state.rows)
+    write_metrics_csv(folder / "metrics.csv", state.rows, cfg.uses_proxy())
     plot_curves(folder / "loss.png", state.rows, title=f"{cfg.name}: {cfg.model.arch}, width {cfg.model.width}")
     tqdm.write(f"epoch {state.epochs_done}/{cfg.epochs}: loss {stats.loss:.4f}  val_ssim {_fmt(row['val_ssim'])}  "
                f"(smoothed {_fmt(row['val_ssim_smooth'])})  val_epe {_fmt(row['val_epe_px'])}  "
@@ -388,8 +405,11 @@ def _summary(run: Run, rows: list[dict]) -> dict:
 # outputs
 
 
-def write_metrics_csv(path: Path, rows: list[dict]) -> None:
-    cache.write_csv_atomic(path, rows, METRIC_FIELDS)
+def write_metrics_csv(path: Path, rows: list[dict], proxy: bool = False) -> None:
+    """``metrics.csv``: ``METRIC_FIELDS``, with the proxy term after the loss terms where the run has one."""
+    fields = (*METRIC_FIELDS[:1 + len(LOSS_TERMS)], "proxy", *METRIC_FIELDS[1 + len(LOSS_TERMS):]) if proxy \
+        else METRIC_FIELDS
+    cache.write_csv_atomic(path, rows, fields)
 
 
 def plot_curves(path: Path, rows: list[dict], title: str = "") -> None:

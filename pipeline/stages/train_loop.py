@@ -38,26 +38,31 @@ COLLAPSE_STD_PX = 0.05
 
 
 class IndexedPairs(Dataset):
-    """``(index, left, right)`` items of a pair dataset (the index keys the augmentation)."""
+    """``(index, left, right)`` items of a pair dataset (the index keys the augmentation); with ``labels``
+    ((N, 2, H, W) px, NaN unlabelled: ``pipeline.proxy.proxy_labels`` of every pair) ``(index, left, right,
+    labels[index])``, the labels a float32 tensor."""
 
-    def __init__(self, base):
-        self.base = base
+    def __init__(self, base, labels: np.ndarray | None = None):
+        self.base, self.labels = base, labels
 
     def __len__(self) -> int:
         return len(self.base)
 
     def __getitem__(self, i: int):
         left, right = self.base[i]
-        return i, left, right
+        if self.labels is None:
+            return i, left, right
+        return i, left, right, torch.from_numpy(np.asarray(self.labels[i], np.float32))
 
 
-def make_loader(dataset, cfg: TrainConfig, info: DistInfo, device: torch.device):
-    """DataLoader of uint8 ``(idx, left, right)`` batches of ``batch_size // world_size`` pairs per rank,
-    ordered by ``distributed.make_sampler`` seeded with ``cfg.seed`` (call ``sampler.set_epoch``)."""
+def make_loader(dataset, cfg: TrainConfig, info: DistInfo, device: torch.device, labels: np.ndarray | None = None):
+    """DataLoader of uint8 ``(idx, left, right)`` batches of ``batch_size // world_size`` pairs per rank (with
+    ``labels``, also their proxy labels: ``IndexedPairs``), ordered by ``distributed.make_sampler`` seeded with
+    ``cfg.seed`` (call ``sampler.set_epoch``)."""
     if cfg.batch_size % info.world_size:
         raise SiamdepthError(f"batch_size {cfg.batch_size} is not divisible by the {info.world_size} ranks")
     per_rank = cfg.batch_size // info.world_size
-    ds = IndexedPairs(dataset)
+    ds = IndexedPairs(dataset, labels)
     if len(ds) < cfg.batch_size:
         raise SiamdepthError(f"the train split has {len(ds)} pairs, fewer than one batch ({cfg.batch_size})")
     sampler = make_sampler(ds, info, cfg.seed)
@@ -170,8 +175,9 @@ def train_one_epoch(model: nn.Module, loader, optimizer, device: torch.device, s
     bf16 autocast when ``st.amp``, the losses in float32. ``epoch`` is 0-based (messages say ``epoch+1``). A
     non-finite loss raises SiamdepthError naming the epoch and step, BEFORE the optimiser step (the weights
     stay those of the last good step). ``proxy_weight > 0``: the loader's batches are ``(idx, left, right,
-    proxy)`` with proxy labels (``models.losses.proxy_loss``; (B, 2, H, W) px, NaN unlabelled), and the total
-    gains ``proxy_weight * proxy_loss`` (no flip augmentation then: the labels are not flipped). ``clip_grad_norm``:
+    proxy)`` with proxy labels of the stored pairs (``models.losses.proxy_loss``; (B, 2, H, W) px, NaN
+    unlabelled), augmented as the pairs are (``augment.augment_labels``), and the total gains ``proxy_weight *
+    proxy_loss``. ``clip_grad_norm``:
     the gradient's global norm clipped to it before each step (``torch.nn.utils.clip_grad_norm_``; None: not).
     ``bar``: a tqdm bar of the caller's (one over several calls, e.g. adapt's) that each step advances, instead
     of a bar of this epoch's own."""
@@ -183,8 +189,6 @@ def train_one_epoch(model: nn.Module, loader, optimizer, device: torch.device, s
     model.train()
     dtype = next(model.parameters()).dtype
     n_steps = len(loader) if max_steps is None else min(len(loader), max_steps)
-    if proxy_weight > 0 and augment_cfg.flip:
-        raise ValueError("proxy labels with flip augmentation: the labels would not match the flipped pairs")
     sums = torch.zeros(len(STEP_TERMS), dtype=torch.float64)
     lr = optimizer.param_groups[0]["lr"]
     pairs = 0
@@ -207,8 +211,8 @@ def train_one_epoch(model: nn.Module, loader, optimizer, device: torch.device, s
         terms = stereo_loss(left, right, out, loss_cfg, arch)
         total, proxy = terms.total, terms.total.new_zeros(())
         if proxy_weight > 0:
-            proxy = proxy_loss(out.disp_left, out.disp_right if arch in TWO_MAPS else None,
-                               batch[3].to(device, non_blocking=True))
+            labels = aug.augment_labels(batch[3].to(device, non_blocking=True), idx, epoch, seed, augment_cfg)
+            proxy = proxy_loss(out.disp_left, out.disp_right if arch in TWO_MAPS else None, labels)
             total = total + proxy_weight * proxy
         vec = all_reduce_mean(_terms_vector(terms, total, proxy), world_size).cpu().double()
         if not torch.isfinite(vec).all():
