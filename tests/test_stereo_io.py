@@ -310,3 +310,26 @@ def test_written_videos_carry_no_library_version(tmp_path, lossless):
     assert data == paths[1].read_bytes()
     with open_source(paths[0], "side-by-side") as src:  # still a readable video of every frame
         assert sum(1 for _ in src) == len(frames)
+
+
+def test_large_frames_are_encoded_with_their_own_fixed_thread_count(tmp_path):
+    """``large_threads``: frames of at least ``LARGE_FRAME_PX`` pixels get that many encoder threads, smaller ones
+    ``threads``; a fixed count writes the same bytes every time, and every frame lands in the file."""
+    from pipeline.io import video
+
+    rng = np.random.default_rng(0)
+    big = [cv2.GaussianBlur(rng.integers(0, 255, (512, 1280, 3), np.uint8), (0, 0), 3) for _ in range(6)]
+    small = [f[:64, :128].copy() for f in big]
+    seen = []
+    for frames, name in ((big, "b"), (big, "b2"), (small, "s")):
+        with VideoWriter(tmp_path / f"{name}.mp4", 25, threads=1, large_threads=2) as w:
+            for f in frames:
+                w.write(f)
+            seen.append(w._s.codec_context.thread_count)
+    assert 512 * 1280 >= video.LARGE_FRAME_PX > 64 * 128 and seen == [2, 2, 1]
+    assert (tmp_path / "b.mp4").read_bytes() == (tmp_path / "b2.mp4").read_bytes()
+    import av
+
+    with av.open(str(tmp_path / "b.mp4")) as c:
+        decoded = [f.to_ndarray(format="rgb24") for f in c.decode(video=0)]
+    assert len(decoded) == 6 and np.abs(decoded[3].astype(int) - big[3]).mean() < 3

@@ -208,7 +208,7 @@ class OutputWriter:
         # per-frame values for the summary's mean/std and ssim.png: 8 bytes per value (~80 bytes per frame)
         self.values: dict[str, array.array] = {c: array.array("d") for c in columns}
         self.frames = 0
-        self.video = VideoWriter(folder / VIDEO, fps, threads=1)
+        self.video = VideoWriter(folder / VIDEO, fps, threads=1, large_threads=2)
         self._shown: np.ndarray | None = None  # the video's last frame
         self._next = frame_offset  # the source frame number the video's next frame shows
         self._csv_fh = open(folder / CSV_NAME, "w", newline="")

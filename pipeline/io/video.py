@@ -159,6 +159,11 @@ def _flag_value(name: str) -> int:
 _BITEXACT = _flag_value("bitexact")
 
 
+#: frames of at least this many pixels are "large" for ``VideoWriter(large_threads=...)``: from 1280x512 (a 640x512
+#: view beside its map), libx264 with 2 frame threads encodes 2560x1024 frames in 26 ms instead of 39
+LARGE_FRAME_PX = 1280 * 512
+
+
 class VideoWriter:
     """Encode RGB frames to a file. ``lossless=True`` uses FFV1 (for ``.mkv``), else H.264 (libx264).
 
@@ -167,11 +172,12 @@ class VideoWriter:
     """
 
     def __init__(self, path: str | Path, fps: float, lossless: bool = False, crf: int = 18,
-                 preset: str = "veryfast", threads: int = 0):
+                 preset: str = "veryfast", threads: int = 0, large_threads: int | None = None):
         self.path = Path(path)
         # threads=0: FFmpeg picks (output then depends on the CPU count); a fixed count such as 1
-        # makes libx264's output byte-identical across machines.
-        self.threads = threads
+        # makes libx264's output byte-identical across machines. ``large_threads``: the count instead for frames
+        # of at least ``LARGE_FRAME_PX`` pixels (a fixed count keeps the bytes the same on every machine).
+        self.threads, self.large_threads = threads, large_threads
         self.fps = Fraction(fps).limit_denominator(1001)
         self.lossless, self.crf, self.preset = lossless, crf, preset
         self._c = av.open(str(self.path), mode="w")
@@ -192,8 +198,9 @@ class VideoWriter:
             s.options = {"crf": str(self.crf), "preset": self.preset}
         s.width, s.height = w, h
         s.thread_type = "AUTO"
-        if self.threads:
-            s.thread_count = self.threads
+        threads = self.large_threads if self.large_threads is not None and w * h >= LARGE_FRAME_PX else self.threads
+        if threads:
+            s.thread_count = threads
         self._s = s
 
     def write(self, frame: np.ndarray) -> None:

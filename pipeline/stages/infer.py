@@ -57,7 +57,7 @@ from pipeline.stages.adapt_bulk import side_by_side_first
 from pipeline.stages.eval_methods import network_name
 
 STAGE = "infer"
-VERSION = 8  # bumped when the same inputs and settings would give other files
+VERSION = 9  # bumped when the same inputs and settings would give other files
 DEFAULT_BATCH = 8
 DEFAULT_OUT_ROOT = Path("outputs")
 #: the train stage's "latest" pointers a bare ``siamdepth infer`` reads, in order: (pointer, architecture)
