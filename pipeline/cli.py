@@ -403,21 +403,22 @@ def adapt(video, right, layout, calib_path, rectified, manifest_path, split, che
                              "recording of it")
     if video is not None and split is not None:
         raise SiamdepthError("--split applies to whole-manifest runs (no VIDEO)")
+    from pipeline import inputs
     from pipeline.stages import adapt as adapt_stage
     from pipeline.stages import adapt_bulk, bulk
     from pipeline.stages import infer as infer_stage
 
     if video is None:
-        ckpt, why, _ = infer_stage.resolve_checkpoint(checkpoint)
+        ckpt, why, _ = inputs.resolve_checkpoint(checkpoint)
         click.echo(f"checkpoint: {ckpt}{'' if why is None else f' ({why})'}")
         rows = adapt_bulk.adapt_manifest(manifest_path, ckpt, cfg, split=split, device=device, engine=engine,
                                           log=click.echo)
         bulk.report(rows, manifest_path, click.echo)
         return
-    rec = infer_stage.resolve_input(video, right=right, layout=layout, calib=calib_path, rectified=rectified,
-                                    manifest_path=manifest_path)
+    rec = inputs.resolve_input(video, right=right, layout=layout, calib=calib_path, rectified=rectified,
+                               manifest_path=manifest_path)
     infer_stage.check_input(rec)
-    ckpt, why, _ = infer_stage.resolve_checkpoint(checkpoint)
+    ckpt, why, _ = inputs.resolve_checkpoint(checkpoint)
     if why is not None:
         click.echo(f"checkpoint: {ckpt} ({why})")
     res = adapt_stage.adapt_recording(rec, ckpt, cfg, device=device, log=click.echo)
@@ -495,7 +496,7 @@ def eval_cmd(manifest_path: Path | None, split: str, checkpoints: tuple[Path, ..
     if use_latest:
         if checkpoints or seeds is not None:
             raise click.UsageError("--latest picks the checkpoints: drop --checkpoint and --seeds")
-        from pipeline.stages.infer import latest_checkpoints
+        from pipeline.inputs import latest_checkpoints
 
         checkpoints = tuple(latest_checkpoints())
     opts = evaluate.EvalOptions(split=split, max_frames=max_frames, stride=stride, size=size, device=device,

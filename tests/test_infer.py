@@ -647,7 +647,7 @@ def test_default_checkpoint_is_the_latest_match_then_siamese_then_basic_run(data
 
 def test_latest_checkpoints_are_basic_then_siamese_and_eval_latest_takes_them(data, tmp_path, run_cli,
                                                                                 isolated_cache):
-    from pipeline.stages.infer import latest_checkpoints
+    from pipeline.inputs import latest_checkpoints
 
     with pytest.raises(SiamdepthError, match="no trained model found"):
         latest_checkpoints()

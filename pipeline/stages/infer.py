@@ -48,8 +48,9 @@ from models import scoring
 from models.refine import settings as refine_settings
 from pipeline.checkpoint import LoadedMatcher, LoadedModel, load_matcher, load_model
 from pipeline.errors import SiamdepthError, warn
+from pipeline.inputs import RECTIFIED_CHECK_FRAMES, resolve_checkpoint, resolve_input
 from pipeline.io import cache, infer_outputs, report
-from pipeline.io.manifest import DEFAULT_MANIFEST, Recording, check_files, load_manifest
+from pipeline.io.manifest import Recording, check_files
 from pipeline.precision import pick_device, pick_precision
 from pipeline.stages import bulk, infer_stream
 from pipeline.stages.adapt import adapted_model
@@ -60,65 +61,12 @@ STAGE = "infer"
 VERSION = 9  # bumped when the same inputs and settings would give other files
 DEFAULT_BATCH = 8
 DEFAULT_OUT_ROOT = Path("outputs")
-#: the train stage's "latest" pointers a bare ``siamdepth infer`` reads, in order: (pointer, architecture)
-LATEST = (("latest-match", "match"), ("latest-siamese", "siamese"), ("latest-basic", "basic"))
 #: a network size whose aspect differs from the input's by more than this fraction is warned about
 ASPECT_TOLERANCE = 0.10
-#: frames of a ``--rectified`` input whose feature matches are checked for a vertical offset
-RECTIFIED_CHECK_FRAMES = 5
 
 
 # ----------------------------------------------------------------------------------------------
-# which checkpoint, which input
-
-
-def _latest_best(pointer: str, arch: str) -> Path | None:
-    """``best.pt`` of the training run the pointer names, None without one; a run whose manifest says
-    ``"collapsed": true`` is refused, naming ``--checkpoint`` as the way to pick another."""
-    run = cache.read_latest("train", pointer)
-    if run is None:
-        return None
-    where = cache.latest_file("train", pointer)
-    if cache.read_manifest(run).get("collapsed"):
-        raise SiamdepthError(f"the latest {arch} training run (pointer {where}) collapsed to a constant "
-                             "disparity map (its manifest.json says \"collapsed\": true); not using it: pass "
-                             "--checkpoint FILE to pick another run's best.pt", run)
-    best = run / "best.pt"
-    if not best.is_file():
-        raise SiamdepthError("the latest training run has no best.pt (pass --checkpoint FILE)", run)
-    return best
-
-
-def _no_model() -> SiamdepthError:
-    names = " or ".join(f"{p}.json" for p, _ in LATEST)
-    return SiamdepthError(f"no trained model found (no {names} pointer in the cache root "
-                          f"{cache.cache_root().resolve()}: run `make train` there, point --cache-dir or "
-                          f"${cache.ENV_CACHE} at the cache that holds your training runs, or pass --checkpoint FILE)",
-                          cache.cache_root().resolve() / "train")
-
-
-def resolve_checkpoint(path: str | Path | None) -> tuple[Path, str | None, str | None]:
-    """``(checkpoint, why, arch)``: ``path`` as given (``why``, ``arch`` None), or the ``best.pt`` of the latest
-    two-view (match) training run (else Siamese, else Basic) with the reason and its architecture. A latest run whose
-    manifest says ``"collapsed": true`` is refused, naming ``--checkpoint`` as the way to pick another."""
-    if path is not None:
-        return Path(path), None, None
-    for i, (pointer, arch) in enumerate(LATEST):
-        best = _latest_best(pointer, arch)
-        if best is None:
-            continue
-        fallback = f", as there is no {' or '.join(a for _, a in LATEST[:i])} run" if i else ""
-        return best, f"the latest {arch} training run, pointer {cache.latest_file('train', pointer)}{fallback}", arch
-    raise _no_model()
-
-
-def latest_checkpoints() -> list[Path]:
-    """``best.pt`` of the latest Basic, Siamese and match training runs, those that exist (in that order, as
-    Table 2 lists them); ``SiamdepthError`` when there is neither (or one collapsed)."""
-    found = [b for p, a in reversed(LATEST) if (b := _latest_best(p, a)) is not None]
-    if not found:
-        raise _no_model()
-    return found
+# the network size, the input's check
 
 
 def net_size(size, lm: LoadedModel, view_size: tuple[int, int], where=None) -> tuple[int, int]:
@@ -148,34 +96,6 @@ def check_net_size(size, where, problem) -> tuple[int, int]:
     if why:
         raise SiamdepthError(f"network input size {w}x{h}: {why}", where)
     return w, h
-
-
-def resolve_input(video: str, *, right: Path | None, layout: str | None, calib: Path | None,
-                  rectified: bool, manifest_path: Path | None) -> Recording:
-    """The ``Recording`` to infer: VIDEO as a file (id: its stem, split "test", layout/calibration from the
-    options) or a recording id of ``manifest_path`` (or of the default manifest when VIDEO is no file; a missing
-    file is named with the recording's id)."""
-    path = Path(video)
-    if manifest_path is not None or (not path.exists() and DEFAULT_MANIFEST.is_file() and "/" not in video):
-        mpath = manifest_path or DEFAULT_MANIFEST
-        recs = {r.id: r for r in load_manifest(mpath)}
-        if video in recs:
-            if layout is not None or calib is not None or rectified or right is not None:
-                raise SiamdepthError(f"'{video}' is a recording of the manifest, which gives its layout and "
-                                     "calibration: drop --layout/--right/--calib/--rectified", mpath)
-            return check_files(recs[video])
-        if not path.exists():
-            ids = sorted(recs)
-            raise SiamdepthError(f"no such file (nor a recording id of the manifest {mpath}: "
-                                 f"{', '.join(ids[:6]) + (', ...' if len(ids) > 6 else '') or 'it has none'})", path)
-    if not path.exists():
-        raise SiamdepthError("file not found", path)
-    if rectified == (calib is not None):
-        raise SiamdepthError("give exactly one of --calib FILE and --rectified", path)
-    if layout is None:
-        layout = "side-by-side" if right is None else ("frames" if Path(right).is_dir() else "separate")
-    return Recording(id=path.stem if path.is_file() else path.name, layout=layout, video=path, right=right,
-                     calibration=calib, rectified=rectified, split="test")
 
 
 def check_input(rec: Recording) -> None:

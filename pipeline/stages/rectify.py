@@ -26,6 +26,7 @@ import cv2
 import numpy as np
 
 from pipeline.errors import SiamdepthError
+from pipeline.inputs import RECTIFIED_CHECK_FRAMES
 from pipeline.io import cache
 from pipeline.io.calib import Rectification, scale_intrinsics
 
@@ -157,7 +158,6 @@ def run_rectify(video: str | Path, right: str | Path | None, layout: str, calib_
     rect = load_rectification(calib_path, src.view_size, rectified=rectified, layout=layout)
     if rectified:  # a cheap look at a few frames: is it really? (the check infer makes too)
         from pipeline.io.calib import check_rectified
-        from pipeline.stages.infer import RECTIFIED_CHECK_FRAMES
 
         with open_source(video, layout, right=right, frame_range=frame_range) as probe:
             check_rectified(itertools.islice(probe, RECTIFIED_CHECK_FRAMES), video)
