@@ -403,9 +403,9 @@ def adapt(video, right, layout, calib_path, rectified, manifest_path, split, che
                              "recording of it")
     if video is not None and split is not None:
         raise SiamdepthError("--split applies to whole-manifest runs (no VIDEO)")
-    from pipeline import inputs
+    from pipeline import bulk, inputs
     from pipeline.stages import adapt as adapt_stage
-    from pipeline.stages import adapt_bulk, bulk
+    from pipeline.stages import adapt_bulk
     from pipeline.stages import infer as infer_stage
 
     if video is None:

@@ -24,9 +24,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Protocol
 
+from pipeline import bulk
 from pipeline.errors import SiamdepthError, install_warning_format
 from pipeline.io import cache
-from pipeline.stages import bulk
 
 ENGINES = ("local", "ray")
 INSTALL_RAY = "pip install 'siamdepth[ray]' (or pip install ray)"

@@ -313,7 +313,8 @@ def test_infer_csv_keeps_source_numbers_and_the_video_its_timing(tmp_path, isola
 
 @pytest.mark.slow
 def test_infer_threshold_and_the_bulk_table(tmp_path, isolated_cache, run_cli):
-    from pipeline.stages import bulk, infer
+    from pipeline import bulk
+    from pipeline.stages import infer
 
     bad = damage(write_h264(tmp_path / "v.mp4"), "start")
     lost = FRAMES - len(reference_decode(bad))

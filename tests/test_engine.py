@@ -16,11 +16,11 @@ import torch
 from helpers import write_clip
 
 from models.stereo import StereoNetConfig
-from pipeline import engine
+from pipeline import bulk, engine
 from pipeline.bench.infer import make_checkpoint
 from pipeline.checkpoint import load_model
 from pipeline.io import cache
-from pipeline.stages import bulk, infer
+from pipeline.stages import infer
 
 VIEW = (128, 64)
 

@@ -19,6 +19,7 @@ import torch
 from torch import nn
 
 from models.stereo import StereoNet, StereoNetConfig, StereoOutput
+from pipeline import bulk
 from pipeline.checkpoint import LoadedModel, save_checkpoint
 from pipeline.errors import SiamdepthError, SiamdepthWarning
 from pipeline.io import cache
@@ -27,7 +28,7 @@ from pipeline.io import infer_outputs as outputs
 from pipeline.io.manifest import Recording
 from pipeline.io.video import VideoWriter, iter_frames, probe
 from pipeline.plots import auto_disparity_range, colorize_disparity, colormap_lut
-from pipeline.stages import bulk, infer, infer_stream
+from pipeline.stages import infer, infer_stream
 
 VIEW_W, VIEW_H, NET = 128, 64, (64, 32)
 TRUE_D = 8  # input pixels (4 network pixels)

@@ -306,8 +306,8 @@ def test_report_renders_in_a_real_browser(data, tmp_path, run_cli):
     assert img is not None and img.shape[:2] == (1800, 1100)
     coloured = (img.max(axis=2).astype(int) - img.min(axis=2)) > 40  # the plots' colours, not text on white
     assert coloured.mean() > 0.01, coloured.mean()
+    from pipeline.bulk import BulkRow
     from pipeline.io import report
-    from pipeline.stages.bulk import BulkRow
 
     index = report.write_index(tmp_path, [BulkRow("r", "done", out, 14, 0.9), BulkRow("x", "failed", error="no")])
     dom = subprocess.run([*flags, "--dump-dom", index.resolve().as_uri()], capture_output=True, text=True,

@@ -52,9 +52,10 @@ def _lint_imports(*args: str):
 
 def test_the_import_layers_hold():
     """pyproject.toml's import-linter contracts: models knows nothing of pipeline, pipeline.io imports no
-    stage, no stage imports the command line."""
+    stage, no stage imports the command line, the engine / bulk table / input choice / proxy labels import no
+    stage (so the stages import them at the top, without a loop)."""
     r = _lint_imports()
-    assert r.returncode == 0 and "3 kept, 0 broken" in r.stdout, r.stdout + r.stderr
+    assert r.returncode == 0 and "4 kept, 0 broken" in r.stdout, r.stdout + r.stderr
 
 
 def test_the_import_linter_sees_a_broken_layer(tmp_path):

@@ -9,6 +9,8 @@ from __future__ import annotations
 from collections.abc import Callable
 from pathlib import Path
 
+from pipeline import bulk
+from pipeline.engine import LocalEngine
 from pipeline.io import cache
 from pipeline.precision import pick_device
 from pipeline.stages.adapt import AdaptConfig, adapt_recording, declare, read_base, resolved_threads
@@ -89,8 +91,6 @@ def side_by_side_first(engine, recs: list, checkpoint: str | Path, cfg: AdaptCon
     """Before a bulk run on the local engine (this machine's cores), ``adapt_in_parallel`` of every recording
     (failures left to the bulk table); nothing for another engine, whose tasks spread the work themselves.
     Returns the cache folders adapted here."""
-    from pipeline.engine import LocalEngine
-
     if not isinstance(engine, LocalEngine):
         return set()
     return adapt_in_parallel([(r, cfg) for r in recs], checkpoint, device, keep_going=True, progress=progress,
@@ -102,9 +102,6 @@ def adapt_manifest(manifest_path: str | Path, checkpoint: str | Path, cfg: Adapt
     """Adapt ``checkpoint`` to every recording of a manifest (of ``split``): one ``bulk.BulkRow`` each, its SSIM
     the best on the adapted frames; a failure is reported and the others go on. ``engine`` (``pipeline.engine``;
     default local): how the recordings are run."""
-    from pipeline.engine import LocalEngine
-    from pipeline.stages import bulk
-
     engine = engine or LocalEngine()
     recs = bulk.manifest_recordings(manifest_path, split)
     here = side_by_side_first(engine, recs, checkpoint, cfg, device, log=log)

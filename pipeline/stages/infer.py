@@ -46,13 +46,15 @@ import torch
 
 from models import scoring
 from models.refine import settings as refine_settings
+from pipeline import bulk
 from pipeline.checkpoint import LoadedMatcher, LoadedModel, load_matcher, load_model
+from pipeline.engine import LocalEngine
 from pipeline.errors import SiamdepthError, warn
 from pipeline.inputs import RECTIFIED_CHECK_FRAMES, resolve_checkpoint, resolve_input
 from pipeline.io import cache, infer_outputs, report
 from pipeline.io.manifest import Recording, check_files
 from pipeline.precision import pick_device, pick_precision
-from pipeline.stages import bulk, infer_stream
+from pipeline.stages import infer_stream
 from pipeline.stages.adapt import adapted_model
 from pipeline.stages.adapt_bulk import side_by_side_first
 from pipeline.stages.eval_methods import network_name
@@ -367,8 +369,6 @@ def infer_manifest(manifest_path: str | Path, lm: LoadedModel, opts: InferOption
     """Infer every recording of a manifest (this shard's share) into ``out_root/<id>`` as ``opts`` says;
     failures are reported and skipped. ``adapt_cfg`` (an ``AdaptConfig``): adapt ``lm`` to each recording first.
     ``engine`` (``pipeline.engine``; default local): how the recordings are run."""
-    from pipeline.engine import LocalEngine
-
     engine = engine or LocalEngine()
     opts = dataclasses.replace(opts, progress=opts.progress and engine.inner_progress)
     recs = bulk.manifest_recordings(manifest_path, split)

@@ -46,10 +46,12 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from pipeline import bulk
+from pipeline.engine import LocalEngine
 from pipeline.errors import SiamdepthError, warn
 from pipeline.io import cache, stereo_io
 from pipeline.io.manifest import DEFAULT_MANIFEST, Recording, check_files, load_manifest
-from pipeline.stages import bulk, ingest
+from pipeline.stages import ingest
 
 STAGE = "dataset"
 VERSION = 1
@@ -249,8 +251,6 @@ def build_dataset(manifest_path: str | Path, pairs: int = DEFAULT_PAIRS, size=in
 def _ingest_all(recs: list[Recording], size, engine, progress: bool, log, max_damaged: float) -> dict:
     """Every recording ingested at ``size`` through ``engine`` (default local; the first failure stops):
     id -> (ingest folder, its manifest)."""
-    from pipeline.engine import LocalEngine
-
     engine = engine or LocalEngine()
 
     def ingest_one(r: Recording) -> bulk.BulkRow:
