@@ -17,6 +17,7 @@ from pathlib import Path
 
 from pipeline import config, synth
 from pipeline.checkpoint import load_model
+from pipeline.io import cache
 from pipeline.io.manifest import DEFAULT_MANIFEST, check_files, load_manifest, select
 from pipeline.precision import pick_device
 from pipeline.stages import evaluate, infer, sample, train
@@ -27,6 +28,7 @@ BASIC, SIAMESE, MATCH = "cpu-default-basic", "cpu-default", "cpu-match"
 TRAIN_CONFIGS = (BASIC, SIAMESE, MATCH)  # training order
 EVAL_CONFIGS = (MATCH, SIAMESE, BASIC)  # Table 2's network rows, in this order
 ADAPT: AdaptConfig | None = None  # an AdaptConfig: the match network adapted to each test recording too
+DEMO_POINTER = "latest-demo-{arch}"  # the train stage's pointer to the demo's run of each architecture
 
 Log = Callable[[str], None]
 
@@ -42,11 +44,15 @@ class DemoResult:
 
 
 def train_runs(dataset: Path, log: Log) -> dict[str, Path]:
-    """Train (or reuse) each of ``TRAIN_CONFIGS`` on ``dataset``; config name -> run folder."""
+    """Train (or reuse) each of ``TRAIN_CONFIGS`` on ``dataset``; config name -> run folder. Each run is also the
+    target of the demo's own pointer ``latest-demo-<arch>`` (``DEMO_POINTER``), which a later ``make train`` with
+    other settings leaves alone: ``cache gc --keep-latest`` keeps what the demo needs."""
     runs: dict[str, Path] = {}
     for i, name in enumerate(TRAIN_CONFIGS):
         log(f"== 3/5 train ({i + 1}/{len(TRAIN_CONFIGS)}): {name}")
-        runs[name] = train.main(config.load_config(name), dataset, resume=True)  # a killed demo continues
+        cfg = config.load_config(name)
+        runs[name] = train.main(cfg, dataset, resume=True)  # a killed demo continues
+        cache.write_latest(train.STAGE, runs[name], DEMO_POINTER.format(arch=cfg.model.arch))
         log(str(runs[name]))
     return runs
 

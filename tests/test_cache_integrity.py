@@ -329,3 +329,35 @@ def test_a_damaged_folder_outside_the_cache_is_never_moved(tmp_path):
     with pytest.warns(SiamdepthWarning, match="damaged .*a.bin has 5 bytes.*not used"):
         assert not cache.usable(mine)
     assert mine.is_dir() and not (tmp_path / ".quarantine").exists()
+
+
+def test_gc_after_the_demo_and_two_more_trainings_keeps_the_demo_runs(isolated_cache, run_cli, monkeypatch):
+    """``make demo`` points ``latest-demo-<arch>`` at its runs; two later trainings with other settings move
+    ``latest-siamese``: gc --keep-latest frees the first of them (and its adaptation), keeps the demo's runs and
+    the latest, and the demo's training step then reuses its runs without work."""
+    from pipeline import demo
+    from pipeline.stages import train
+
+    ds, _, _ = make_stage("dataset", {"recordings": []}, latest="latest")
+    made = {}
+
+    def fake_main(cfg, dataset, resume=False, **kw):  # a training entry per config, the stage's own pointer set
+        res, calls, _ = make_stage("train", {"dataset": ds.folder.name, "config": cfg.name},
+                                   {"best.pt": cfg.name.encode()}, latest=train.latest_name(cfg.model.arch))
+        made[cfg.name] = calls
+        return res.folder
+
+    monkeypatch.setattr(train, "main", fake_main)
+    runs = demo.train_runs(ds.folder, log=lambda m: None)
+    assert cache.read_latest("train", "latest-demo-siamese") == runs[demo.SIAMESE]
+    assert cache.read_latest("train", "latest-demo-match") == runs[demo.MATCH]
+    older, _, _ = make_stage("train", {"dataset": ds.folder.name, "lr": 3e-4}, {"best.pt": b"older"},
+                             latest="latest-siamese")
+    older_a, _, _ = make_stage("adapt", {"checkpoint": hashlib.sha256(b"older").hexdigest()})
+    newest, _, _ = make_stage("train", {"dataset": ds.folder.name, "lr": 1e-4}, {"best.pt": b"newest"},
+                              latest="latest-siamese")
+    r = run_cli("cache", "gc", "--keep-latest")
+    assert r.exit_code == 0 and "in 2 entries" in r.output, r.output
+    assert not older.folder.exists() and not older_a.folder.exists() and newest.folder.exists()
+    assert all(f.exists() for f in runs.values())
+    assert demo.train_runs(ds.folder, log=lambda m: None) == runs and all(made[n] == [] for n in made)
