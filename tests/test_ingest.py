@@ -77,6 +77,55 @@ def test_npy_stream_writer_bytes_equal_np_save(tmp_path):
     assert np.load(tmp_path / "e.npy").shape == (0, 2, 3)
 
 
+def test_npy_stream_writer_hashes_while_writing_when_the_row_count_was_known(tmp_path, monkeypatch):
+    """With the right ``expected_rows`` the header never changes: the digest computed while writing is the file's
+    sha256 and ``cache.record_files`` takes it without reading the file; with a wrong count (or a failed write)
+    nothing is noted and the file is read. The bytes equal ``np.save``'s either way."""
+    import hashlib
+
+    from pipeline.io import cache
+
+    a = np.random.default_rng(1).integers(0, 256, (6, 2, 4, 3), dtype=np.uint8)
+    ref = io.BytesIO()
+    np.save(ref, a)
+    for rows, noted in ((6, True), (4, False), (0, False)):
+        d = tmp_path / f"e{rows}"
+        d.mkdir()
+        with ingest.NpyStreamWriter(d / "a.npy", a.shape[1:], expected_rows=rows) as w:
+            w.append(a[:2])
+            w.append(a[2:])
+        assert (d / "a.npy").read_bytes() == ref.getvalue()
+        reads = []
+        real = cache.sha256_file
+        monkeypatch.setattr(cache, "sha256_file", lambda p, reads=reads, real=real: reads.append(p) or real(p))
+        assert cache.record_files(d) == {"a.npy": {"size": len(ref.getvalue()),
+                                                   "sha256": hashlib.sha256(ref.getvalue()).hexdigest()}}
+        assert (reads == []) is noted, rows
+        monkeypatch.undo()
+    d = tmp_path / "failed"
+    d.mkdir()
+    with pytest.raises(RuntimeError), ingest.NpyStreamWriter(d / "a.npy", a.shape[1:], expected_rows=6) as w:
+        w.append(a)
+        raise RuntimeError("disk full")
+    assert str((d / "a.npy").resolve()) not in cache._WRITTEN
+
+
+def test_ingest_records_the_frames_digest_it_computed_while_writing(tmp_path, monkeypatch):
+    import hashlib
+
+    from pipeline.io import cache
+
+    frames = [texture_frame(i, (2 * VIEW[0], VIEW[1])) for i in range(8)]
+    rec = Recording(id="h", layout="side-by-side", video=write_frames(tmp_path / "h.mkv", frames), rectified=True)
+    reads = []
+    real = cache.sha256_file
+    monkeypatch.setattr(cache, "sha256_file", lambda p: reads.append(Path(p).name) or real(p))
+    folder = ingest.ingest_recording(rec, (32, 16), progress=False)
+    assert "frames.npy" not in reads
+    recorded = cache.read_manifest(folder)["files"]["frames.npy"]
+    assert recorded["sha256"] == hashlib.sha256((folder / "frames.npy").read_bytes()).hexdigest()
+
+
 def test_rectified_recording_is_area_resized_exactly(tmp_path):
     frames = [texture_frame(i, (2 * VIEW[0], VIEW[1])) for i in range(12)]
     rec = Recording(id="r", layout="side-by-side", video=write_frames(tmp_path / "r.mkv", frames),

@@ -120,12 +120,35 @@ def sha256_file(path: Path) -> str:
     return h.hexdigest()
 
 
+#: sha256 digests computed while a file was written (``note_written``), by resolved path: (size, mtime_ns, digest)
+_WRITTEN: dict[str, tuple[int, int, str]] = {}
+
+
+def note_written(path: Path, digest: str) -> None:
+    """Record the sha256 ``digest`` a writer computed of ``path`` as it wrote it (the file now closed), so that
+    ``record_files`` takes it instead of reading the file again; valid while the size and mtime stay as now."""
+    st = Path(path).stat()
+    _WRITTEN[str(Path(path).resolve())] = (st.st_size, st.st_mtime_ns, digest)
+
+
+def _digest(p: Path, st) -> str:
+    known = _WRITTEN.pop(str(p.resolve()), None)
+    if known is not None and known[:2] == (st.st_size, st.st_mtime_ns):
+        return known[2]
+    return sha256_file(p)
+
+
 def record_files(folder: Path) -> dict[str, dict]:
     """``{relative path: {"size", "sha256"}}`` of every file under ``folder`` but its manifest (what
-    ``manifest.json`` records as ``files``)."""
+    ``manifest.json`` records as ``files``); the digest noted while writing (``note_written``) where the file is
+    unchanged since, else read."""
     folder = Path(folder)
-    return {p.relative_to(folder).as_posix(): {"size": p.stat().st_size, "sha256": sha256_file(p)}
-            for p in sorted(folder.rglob("*")) if p.is_file() and p.relative_to(folder).as_posix() != MANIFEST}
+    out = {}
+    for p in sorted(folder.rglob("*")):
+        if p.is_file() and p.relative_to(folder).as_posix() != MANIFEST:
+            st = p.stat()
+            out[p.relative_to(folder).as_posix()] = {"size": st.st_size, "sha256": _digest(p, st)}
+    return out
 
 
 def entry_problem(folder: Path, *, full: bool = False) -> str | None:

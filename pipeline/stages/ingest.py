@@ -41,6 +41,7 @@ frame numbering existed (no ``frame_index.npy``), hence the unchanged ``VERSION`
 from __future__ import annotations
 
 import array
+import hashlib
 import io
 import json
 import zipfile
@@ -77,25 +78,32 @@ Log = Callable[[str], None]
 class NpyStreamWriter:
     """Append rows to a ``.npy`` file whose leading dimension is only known at the end.
 
-    The header is written with a leading dimension of 0 and rewritten on ``close()`` with the number of
-    rows appended; numpy pads headers so that the leading dimension can grow in place, so the bytes are
-    exactly what ``np.save`` would write for the same array. Memory: one appended chunk.
+    The header is written with a leading dimension of ``expected_rows`` (0 when not known) and rewritten on
+    ``close()`` with the number of rows appended where that differs; numpy pads headers so that the leading
+    dimension can grow in place, so the bytes are exactly what ``np.save`` would write for the same array. The
+    file's sha256 is computed as it is written and handed to ``cache.note_written`` (the cache then need not read
+    it again) when the header did not have to change. Memory: one appended chunk.
     """
 
-    def __init__(self, path: str | Path, row_shape: tuple[int, ...], dtype=np.uint8):
+    def __init__(self, path: str | Path, row_shape: tuple[int, ...], dtype=np.uint8, expected_rows: int = 0):
         self.path = Path(path)
         self.row_shape = tuple(int(x) for x in row_shape)
         self.dtype = np.dtype(dtype)
-        self.rows = 0
+        self.rows, self._header_rows = 0, int(expected_rows)
         self._fh = open(self.path, "wb")
-        self._header_len = self._write_header()
+        self._sha = hashlib.sha256()
+        self._header_len = self._write_header(self._header_rows)
 
-    def _write_header(self) -> int:
-        self._fh.seek(0)
-        np.lib.format.write_array_header_1_0(self._fh, {
+    def _write_header(self, rows: int) -> int:
+        buf = io.BytesIO()
+        np.lib.format.write_array_header_1_0(buf, {
             "descr": np.lib.format.dtype_to_descr(self.dtype), "fortran_order": False,
-            "shape": (self.rows, *self.row_shape)})
-        return self._fh.tell()
+            "shape": (rows, *self.row_shape)})
+        self._fh.seek(0)
+        self._fh.write(buf.getvalue())
+        if self._sha is not None and rows == self._header_rows:
+            self._sha.update(buf.getvalue())
+        return len(buf.getvalue())
 
     def append(self, rows: np.ndarray) -> None:
         """Append ``rows``: one row of ``row_shape`` or a chunk ``(n, *row_shape)``."""
@@ -105,24 +113,32 @@ class NpyStreamWriter:
         if rows.shape[1:] != self.row_shape or rows.dtype != self.dtype:
             raise ValueError(f"rows of shape {rows.shape[1:]} {rows.dtype}, writer expects "
                              f"{self.row_shape} {self.dtype}")
-        self._fh.write(np.ascontiguousarray(rows).data)
+        data = np.ascontiguousarray(rows).data
+        self._fh.write(data)
+        self._sha.update(data)
         self.rows += rows.shape[0]
 
-    def close(self) -> None:
+    def close(self, failed: bool = False) -> None:
+        """Finish the file (``failed``: a write went wrong; the file is closed and its digest not noted)."""
         if self._fh is None:
             return
-        end = self._fh.tell()
-        if self._write_header() != self._header_len:  # pragma: no cover - numpy reserves the digits
-            raise RuntimeError(f"{self.path}: .npy header changed length")
-        self._fh.seek(end)
+        if failed:
+            self._sha = None
+        if self.rows != self._header_rows:  # the header rewritten: the running digest is not the file's
+            end, self._sha = self._fh.tell(), None
+            if self._write_header(self.rows) != self._header_len:  # pragma: no cover - numpy reserves the digits
+                raise RuntimeError(f"{self.path}: .npy header changed length")
+            self._fh.seek(end)
         self._fh.close()
         self._fh = None
+        if self._sha is not None:
+            cache.note_written(self.path, self._sha.hexdigest())
 
     def __enter__(self) -> NpyStreamWriter:
         return self
 
     def __exit__(self, *exc) -> None:
-        self.close()
+        self.close(failed=exc[0] is not None)
 
 
 def _npz_member_writer(zf: zipfile.ZipFile, name: str, shape: tuple[int, ...], dtype):
@@ -530,7 +546,7 @@ def _write_entry(folder: Path, manifest: dict, rec, src: stereo_io.StereoSource,
     buf = np.empty((2, h, w, 3), np.uint8)
     bar = tqdm(total=src.num_frames or None, desc=f"ingest {rec.id}", unit="frame", disable=not progress,
                leave=False)
-    with bar, NpyStreamWriter(folder / "frames.npy", (2, h, w, 3)) as writer:
+    with bar, NpyStreamWriter(folder / "frames.npy", (2, h, w, 3), expected_rows=src.num_frames or 0) as writer:
         for index, left, right in prefetch(src.indexed(), PREFETCH, "siamdepth-decode"):
             writer.append(proc(left, right, out=buf))
             numbers.append(index)

@@ -142,7 +142,7 @@ def shard_name(i: int) -> str:
 
 def _write_split(dst: Path, plan: np.ndarray, frames: list[np.ndarray], size: tuple[int, int], bar: tqdm) -> None:
     w, h = size
-    with ingest.NpyStreamWriter(dst, (2, h, w, 3)) as writer:
+    with ingest.NpyStreamWriter(dst, (2, h, w, 3), expected_rows=len(plan)) as writer:
         for i in range(0, len(plan), CHUNK):
             block = plan[i: i + CHUNK]
             writer.append(np.stack([frames[r][f] for r, f in block]) if len(block) else
