@@ -41,6 +41,9 @@ plus (what successors found to help; each switch is a config field, 0 / 1 turns 
       other view cannot see, by the maps themselves (detached): their match falls outside the image, or the
       left-right check fails (``models.occlusion.lr_check``, 1 px); means over the pixels kept. At the smaller
       scales a pixel is kept where all of its full-resolution pixels are.
+    - ``census`` (0 in both presets): that share of the appearance term is the soft census distance of the target
+      and the reconstruction (``census_distance``; UnFlow), which a gain, an offset or a gamma of one view
+      leaves nearly as it is.
 
 Everything is computed in float32 with autocast disabled (variances and pixel disparities in bf16 are too coarse).
 """
@@ -74,6 +77,7 @@ class LossConfig:
     lr_symmetric: bool = False
     lc_units: str = "width"
     occlusion_mask: bool = False
+    census: float = 0.0
 
     def __post_init__(self):
         if self.lc_units not in LC_UNITS:
@@ -83,6 +87,8 @@ class LossConfig:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         if not 0 <= self.ssim_alpha <= 1:
             raise ValueError(f"ssim_alpha must be in [0, 1], got {self.ssim_alpha}")
+        if not 0 <= self.census <= 1:
+            raise ValueError(f"census must be in [0, 1], got {self.census}")
         if isinstance(self.scales, bool) or int(self.scales) != self.scales or self.scales < 1:
             raise ValueError(f"scales must be an integer >= 1, got {self.scales}")
         self.scales = int(self.scales)
@@ -169,19 +175,49 @@ def ssim_dissimilarity(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
     return ((1 - num / den) / 2).clamp(0, 1)
 
 
+#: the census transform's window radius (7x7) and the soft ternary's and the distance's constants (UnFlow)
+CENSUS_RADIUS = 3
+CENSUS_EPS, CENSUS_DIST_EPS = 0.81, 0.1
+
+
+def census_transform(image: torch.Tensor, radius: int = CENSUS_RADIUS) -> torch.Tensor:
+    """Soft ternary census transform (Meister et al., UnFlow, AAAI 2018): for the grey value g (ITU-R 601 weights,
+    0-255) of each pixel and of each pixel q of its (2 r + 1)^2 window (border replicated), ``t = (g_q - g) /
+    sqrt(0.81 + (g_q - g)^2)``. (B, 3, H, W) in [0, 1] -> (B, (2 r + 1)^2, H, W), window row-major."""
+    if image.ndim != 4 or image.shape[1] != 3:
+        raise ValueError(f"image must be (B, 3, H, W), got {tuple(image.shape)}")
+    b, _, h, w = image.shape
+    k = 2 * radius + 1
+    wts = image.new_tensor([0.299, 0.587, 0.114]).view(1, 3, 1, 1)
+    grey = (image * wts).sum(dim=1, keepdim=True) * 255.0
+    patches = F.unfold(F.pad(grey, (radius,) * 4, mode="replicate"), k).view(b, k * k, h, w)
+    diff = patches - grey
+    return diff / torch.sqrt(CENSUS_EPS + diff * diff)
+
+
+def census_distance(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+    """Soft Hamming distance of the two images' census transforms, per pixel: mean over the window of ``d / (0.1 +
+    d)``, ``d`` the squared difference of the ternaries. (B, 3, H, W) x2 -> (B, 1, H, W) in [0, 1); 0 where the
+    grey patterns agree, whatever a gain or an offset of one image (up to the soft ternary's saturation)."""
+    d = (census_transform(x) - census_transform(y)) ** 2
+    return (d / (CENSUS_DIST_EPS + d)).mean(dim=1, keepdim=True)
+
+
 def appearance_loss(target: torch.Tensor, recon: torch.Tensor, ssim_alpha: float = 0.0,
-                    mask: torch.Tensor | None = None) -> torch.Tensor:
-    """mean |target - recon| (Eq. 1) when ssim_alpha = 0, else ssim_alpha * mean SSIM term + (1 - ssim_alpha) * L1.
-    target, recon: (B, C, H, W) -> scalar; ``mask`` (B, 1, H, W) float in {0, 1}: means over the kept pixels only."""
+                    mask: torch.Tensor | None = None, census: float = 0.0) -> torch.Tensor:
+    """mean |target - recon| (Eq. 1) when ssim_alpha = 0, else ssim_alpha * mean SSIM term + (1 - ssim_alpha) * L1;
+    ``census`` > 0: ``census * mean census_distance + (1 - census) *`` that. target, recon: (B, C, H, W) -> scalar;
+    ``mask`` (B, 1, H, W) float in {0, 1}: means over the kept pixels only."""
     def mean(x: torch.Tensor) -> torch.Tensor:
         if mask is None:
             return x.mean()
         return (x * mask).sum() / (mask.sum() * x.shape[1]).clamp_min(1.0)
 
     l1 = mean((target - recon).abs())
-    if ssim_alpha == 0:
-        return l1
-    return ssim_alpha * mean(ssim_dissimilarity(target, recon)) + (1 - ssim_alpha) * l1
+    loss = l1 if ssim_alpha == 0 else ssim_alpha * mean(ssim_dissimilarity(target, recon)) + (1 - ssim_alpha) * l1
+    if census > 0:
+        loss = census * mean(census_distance(target, recon)) + (1 - census) * loss
+    return loss
 
 
 def visible_masks(disp_left: torch.Tensor, disp_right: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -285,14 +321,14 @@ def stereo_loss(
             else:
                 il, ir, dl, dr = left, right, d_l, d_r
                 m_l, m_r = masks
-            l_l = l_l + appearance_loss(il, reconstruct_left(ir, dl), cfg.ssim_alpha, m_l)
+            l_l = l_l + appearance_loss(il, reconstruct_left(ir, dl), cfg.ssim_alpha, m_l, cfg.census)
             if cfg.smooth_weight > 0:
                 sm = edge_aware_smoothness(dl, il)
                 if siamese:
                     sm = 0.5 * (sm + edge_aware_smoothness(dr, ir))
                 smooth = smooth + sm / f
             if siamese:
-                l_r = l_r + appearance_loss(ir, reconstruct_right(il, dr), cfg.ssim_alpha, m_r)
+                l_r = l_r + appearance_loss(ir, reconstruct_right(il, dr), cfg.ssim_alpha, m_r, cfg.census)
                 lc = lr_consistency(dl, dr)
                 if cfg.lr_symmetric:
                     lc = 0.5 * (lc + lr_consistency_right(dl, dr))
@@ -310,6 +346,6 @@ def stereo_loss(
 
 
 __all__ = [
-    "LossConfig", "LossTerms", "stereo_loss", "appearance_loss", "visible_masks", "ssim_dissimilarity", "box_mean3", "lr_consistency",
+    "LossConfig", "LossTerms", "stereo_loss", "appearance_loss", "census_transform", "census_distance", "visible_masks", "ssim_dissimilarity", "box_mean3", "lr_consistency",
     "lr_consistency_right", "edge_aware_smoothness", "proxy_loss",
 ]

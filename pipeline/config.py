@@ -193,8 +193,9 @@ class TrainConfig:
         d = self.to_dict()
         d.pop("num_workers")
         d.pop("name")
-        if not d["loss"].get("occlusion_mask"):
-            d["loss"].pop("occlusion_mask", None)
+        for switch in ("occlusion_mask", "census"):  # added later: out of the key while off
+            if not d["loss"].get(switch):
+                d["loss"].pop(switch, None)
         if not self.uses_proxy():
             d.pop("proxy"), d.pop("proxy_weight")
         return d

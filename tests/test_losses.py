@@ -314,3 +314,43 @@ def test_the_mask_switch_changes_no_training_key_while_off():
     assert "occlusion_mask" not in load_config("cpu-match").key_params()["loss"]
     on = load_config("cpu-match", sets={"loss.occlusion_mask": True}).key_params()["loss"]
     assert on["occlusion_mask"] is True
+
+
+def test_census_transform_against_a_direct_loop_and_its_distance():
+    from models.losses import census_distance, census_transform
+
+    rng = np.random.default_rng(0)
+    img = torch.from_numpy(rng.random((1, 3, 6, 7))).float()
+    t = census_transform(img, radius=1).numpy()[0]
+    grey = (0.299 * img[0, 0] + 0.587 * img[0, 1] + 0.114 * img[0, 2]).numpy() * 255
+    pad = np.pad(grey, 1, mode="edge")
+    for y in range(6):
+        for x in range(7):
+            for k, (dy, dx) in enumerate((i, j) for i in range(3) for j in range(3)):
+                d = pad[y + dy, x + dx] - grey[y, x]
+                assert t[k, y, x] == pytest.approx(d / np.sqrt(0.81 + d * d), rel=1e-4, abs=1e-5)
+    big = torch.from_numpy(rng.random((2, 3, 16, 20))).float()
+    assert census_distance(big, big).abs().max() == 0
+    shifted = (big * 0.8 + 0.1).clamp(0, 1)  # a gain and an offset of one view: nearly the same pattern ...
+    other = torch.from_numpy(rng.random((2, 3, 16, 20))).float()  # ... unlike another texture
+    assert census_distance(big, shifted).mean() < 0.2 * census_distance(big, other).mean()
+    assert census_distance(big, other).shape == (2, 1, 16, 20)
+
+
+def test_census_share_of_the_appearance_term_and_the_key():
+    import dataclasses
+
+    from models.losses import appearance_loss, census_distance
+    from pipeline.config import load_config
+
+    rng = np.random.default_rng(1)
+    a, b = (torch.from_numpy(rng.random((1, 3, 8, 8))).float() for _ in range(2))
+    base = appearance_loss(a, b, 0.85)
+    mixed = appearance_loss(a, b, 0.85, census=0.25)
+    assert mixed.item() == pytest.approx(0.25 * census_distance(a, b).mean().item() + 0.75 * base.item(), rel=1e-6)
+    with pytest.raises(ValueError, match="census"):
+        LossConfig(census=1.5)
+    cfg = load_config("cpu-match")
+    assert "census" not in cfg.key_params()["loss"]  # off: the runs made before it keep their keys
+    on = dataclasses.replace(cfg, loss=dataclasses.replace(cfg.loss, census=0.5))
+    assert on.key_params()["loss"]["census"] == 0.5
