@@ -91,7 +91,7 @@ eval: $(STAMP)
 SEEDS ?= 0,1,2
 SEEDS_CONFIGS ?= cpu-match cpu-default
 eval-seeds: $(STAMP) $(NEEDS_SYNTH)
-	$(SD) eval $(MANIFEST_OPT) --split test --seeds $(SEEDS) $(foreach c,$(SEEDS_CONFIGS),--config $(c)) \
+	$(SD) eval-seeds $(MANIFEST_OPT) --split test --seeds $(SEEDS) $(foreach c,$(SEEDS_CONFIGS),--config $(c)) \
 	  --pairs $(PAIRS) $(ADAPT_OPT) $(ADAPT_SEEDS_OPT) $(REFINE_OPT)
 
 # the networks (CHECKPOINT, default the latest runs), each adapted to it, and the matchers on a real stereo clip

@@ -76,6 +76,7 @@ def cli(ctx: click.Context, cache_dir: Path | None, debug: bool) -> None:
       infer       disparity video, per-frame SSIM CSV and summary for recordings
       export-ply  point clouds (PLY, mm) of frames of an infer output
       eval        the paper's Table 2 against ELAS / SGBM / BM on held-out recordings
+      eval-seeds  Table 2 over training seeds: mean and std of runs trained per seed
       middlebury  a real stereo clip with ground truth, for eval
       bench       speed and memory figures of a stage
       cache       list, size, verify and prune the cache
@@ -425,58 +426,72 @@ def adapt(video, right, layout, calib_path, rectified, manifest_path, split, che
     click.echo(str(res.folder))
 
 
-# --- eval -------------------------------------------------------------------------------------
+# --- eval, eval-seeds ---------------------------------------------------------------------------
+def _eval_options(f):
+    """The options ``eval`` and ``eval-seeds`` share: where, what, how, the adaptation and the post-processing."""
+    for opt in reversed([
+        click.option("--manifest", "manifest_path", type=click.Path(dir_okay=False, path_type=Path), default=None,
+                     help="Recording manifest (TOML). Default: data_manifests/synthetic.toml (made by `make synth`)."),
+        click.option("--split", type=click.Choice(["test", "val", "train"]), default="test", show_default=True,
+                     help="Which recordings of the manifest to evaluate on."),
+        click.option("--methods", default="ELAS,SGBM,BM,nets,GT", show_default=True,
+                     help="Comma-separated methods: ELAS, SGBM, BM, nets (= every network), GT (the ground truth "
+                          "itself as a reference row, where every test recording has it)."),
+        click.option("--max-frames", type=click.IntRange(min=1), default=None,
+                     help="Evaluate at most N frames in total (after --stride) [default: all]."),
+        click.option("--stride", type=click.IntRange(min=1), default=1, show_default=True,
+                     help="Use frames 0, S, 2S, ... of each recording."),
+        click.option("--size", type=SIZE, default=None,
+                     help="Evaluation size WxH [default: the checkpoints' training size, else 192x96]."),
+        click.option("--device", default=None,
+                     help="torch device for the networks and SSIM [default: cuda if available]."),
+        click.option("--batch-size", type=click.IntRange(min=1), default=8, show_default=True,
+                     help="Pairs per network batch (speed is measured with it)."),
+        click.option("--out", "out_dir", type=click.Path(file_okay=False, path_type=Path), default=None,
+                     help="Output folder (replaced atomically; never one holding other files) [default: "
+                          "outputs/eval for the default manifest, outputs/eval-<manifest stem> for any other; "
+                          "eval-seeds: that + -seeds; --adapt-seeds: that + -adapt-seeds]."),
+        click.option("--adapt", "adapt_flag", is_flag=True,
+                     help="Add per network a '+adapt' row (each test recording adapted to itself, `siamdepth "
+                          "adapt`) and a '+adapt (held-out block)' row (adapted without its last quarter, measured "
+                          "on it)."),
+        click.option("--adapt-steps", type=int, default=None,
+                     help="Adaptation steps with --adapt [default: adapt's]."),
+        click.option("--adapt-seeds", metavar="S,S,...",
+                     help="With --adapt: adapt each network once per seed (its frame draw) and report the adapted "
+                          "rows as mean, std over the runs [default: one adaptation, adapt's seed]."),
+        ADAPT_PROXY, FILL_OCCLUSIONS, REFINE, REFINE_CALLS,
+    ]):
+        f = opt(f)
+    return f
+
+
+def _eval_opts(o: dict):
+    """``evaluate.EvalOptions`` and the parsed methods of the shared options ``o``."""
+    from pipeline.stages import eval_methods, evaluate
+
+    opts = evaluate.EvalOptions(split=o["split"], max_frames=o["max_frames"], stride=o["stride"], size=o["size"],
+                                device=o["device"], batch_size=o["batch_size"], fill=o["fill_occlusions"],
+                                refine=refine_setting(o["refine"], o["refine_calls"]),
+                                adapt_cfg=adapt_config(o["adapt_steps"], proxy=o["adapt_proxy"]) if o["adapt_flag"]
+                                else None)
+    return opts, eval_methods.parse_methods(o["methods"])
+
+
+def _print_report(report) -> None:
+    click.echo(report.markdown)
+    click.echo(str(report.out_dir))
+
+
 @cli.command("eval")
-@click.option("--manifest", "manifest_path", type=click.Path(dir_okay=False, path_type=Path), default=None,
-              help="Recording manifest (TOML). Default: data_manifests/synthetic.toml (made by `make synth`).")
-@click.option("--split", type=click.Choice(["test", "val", "train"]), default="test", show_default=True,
-              help="Which recordings of the manifest to evaluate on.")
 @click.option("--checkpoint", "checkpoints", multiple=True, type=click.Path(dir_okay=False, path_type=Path),
               help="A trained network (best.pt / last.pt); repeat for several (Basic, Siamese, variants).")
-@click.option("--methods", default="ELAS,SGBM,BM,nets,GT", show_default=True,
-              help="Comma-separated methods: ELAS, SGBM, BM, nets (= every --checkpoint), GT (the ground truth "
-                   "itself as a reference row, where every test recording has it).")
-@click.option("--max-frames", type=click.IntRange(min=1), default=None,
-              help="Evaluate at most N frames in total (after --stride) [default: all].")
-@click.option("--stride", type=click.IntRange(min=1), default=1, show_default=True,
-              help="Use frames 0, S, 2S, ... of each recording.")
-@click.option("--size", type=SIZE, default=None,
-              help="Evaluation size WxH [default: the checkpoints' training size, else 192x96].")
-@click.option("--device", default=None, help="torch device for the networks and SSIM [default: cuda if available].")
-@click.option("--batch-size", type=click.IntRange(min=1), default=8, show_default=True,
-              help="Pairs per network batch (speed is measured with it).")
-@click.option("--out", "out_dir", type=click.Path(file_okay=False, path_type=Path), default=None,
-              help="Output folder (replaced atomically; never one holding other files) [default: outputs/eval "
-                   "for the default manifest, outputs/eval-<manifest stem> for any other; --seeds: that + -seeds; "
-                   "--adapt-seeds without --seeds: that + -adapt-seeds].")
 @click.option("--latest", "use_latest", is_flag=True,
               help="The latest Basic, Siamese and match training runs' best.pt as the checkpoints (instead of "
                    "--checkpoint).")
-@click.option("--adapt", "adapt_flag", is_flag=True,
-              help="Add per network a '+adapt' row (each test recording adapted to itself, `siamdepth adapt`) and "
-                   "a '+adapt (held-out block)' row (adapted without its last quarter, measured on it).")
-@click.option("--adapt-steps", type=int, default=None, help="Adaptation steps with --adapt [default: adapt's].")
-@click.option("--seeds", metavar="S,S,...", help="Train or reuse a run per seed (0,1,2) and --config: mean, std over seeds.")
-@click.option("--config", "configs", multiple=True, help="With --seeds: a training config (repeatable; a Siamese "
-              "one brings its Basic twin) [default: cpu-match, cpu-default, cpu-default-basic].")
-@click.option("--pairs", type=click.IntRange(min=1), help="With --seeds: the dataset's pairs [default: 4000].")
-@click.option("--train-manifest", type=click.Path(dir_okay=False, path_type=Path), default=None,
-              help="With --seeds: the manifest whose recordings the runs are trained on [default: --manifest], "
-                   "e.g. data_manifests/synthetic.toml to score the synthetic runs on your own test recordings.")
-@click.option("--adapt-seeds", metavar="S,S,...",
-              help="With --adapt: adapt each network once per seed (its frame draw) and report the adapted rows "
-                   "as mean, std over the runs; with --checkpoint (no --seeds) for the given networks [default: "
-                   "one adaptation, adapt's seed].")
-@ADAPT_PROXY
-@FILL_OCCLUSIONS
-@REFINE
-@REFINE_CALLS
-def eval_cmd(manifest_path: Path | None, split: str, checkpoints: tuple[Path, ...], methods: str,
-             max_frames: int | None, stride: int, size: tuple[int, int] | None, device: str | None,
-             batch_size: int, out_dir: Path | None, use_latest: bool, adapt_flag: bool, adapt_steps: int | None,
-             seeds: str | None, configs: tuple[str, ...], pairs: int | None, train_manifest: Path | None,
-             adapt_seeds: str | None,
-             adapt_proxy: str | None, fill_occlusions: bool, refine: bool, refine_calls: int | None) -> None:
+@click.option("--seeds", hidden=True, help="Moved: `siamdepth eval-seeds --seeds S,S,...`.")
+@_eval_options
+def eval_cmd(checkpoints: tuple[Path, ...], use_latest: bool, seeds: str | None, **o) -> None:
     """The paper's Table 2 on held-out recordings: networks vs ELAS / SGBM / BM.
 
     \b
@@ -484,35 +499,62 @@ def eval_cmd(manifest_path: Path | None, split: str, checkpoints: tuple[Path, ..
     where ground truth exists; frames/s), frames_<method>.csv, ssim_box.png, qualitative.png and eval.json
     into --out (by default outputs/eval for data_manifests/synthetic.toml, outputs/eval-mine for
     --manifest mine.toml). The result is cached: the same recordings, checkpoints and settings again
-    measure nothing. Prints the table, then the output folder as the last line.
+    measure nothing. Prints the table, then the output folder as the last line. Over training seeds:
+    `siamdepth eval-seeds`.
     Examples:
       siamdepth eval --checkpoint basic/best.pt --checkpoint siamese/best.pt
-      siamdepth eval --seeds 0,1,2                 # over training seeds: outputs/eval-seeds
       siamdepth eval --checkpoint siamese/best.pt --methods nets --adapt --adapt-seeds 0,1,2
     """
     from pipeline.io.manifest import DEFAULT_MANIFEST
-    from pipeline.stages import eval_methods, eval_seeds, evaluate
+    from pipeline.stages import eval_seeds, evaluate
 
+    if seeds is not None:
+        raise click.UsageError("training seeds are their own command now: siamdepth eval-seeds --seeds "
+                               f"{seeds} [--config NAME ...]")
     if use_latest:
-        if checkpoints or seeds is not None:
-            raise click.UsageError("--latest picks the checkpoints: drop --checkpoint and --seeds")
+        if checkpoints:
+            raise click.UsageError("--latest picks the checkpoints: drop --checkpoint")
         from pipeline.inputs import latest_checkpoints
 
         checkpoints = tuple(latest_checkpoints())
-    opts = evaluate.EvalOptions(split=split, max_frames=max_frames, stride=stride, size=size, device=device,
-                                batch_size=batch_size, fill=fill_occlusions, refine=refine_setting(refine, refine_calls),
-                                adapt_cfg=adapt_config(adapt_steps, proxy=adapt_proxy) if adapt_flag else None)
-    methods = eval_methods.parse_methods(methods)
+    opts, methods = _eval_opts(o)
     log = lambda s: click.echo(s, err=True)  # noqa: E731
-    if seeds is not None or adapt_seeds is not None or configs or pairs or train_manifest is not None:
-        req = eval_seeds.SeedsRequest(seeds, adapt_seeds, tuple(configs), pairs, train_manifest)
-        report = eval_seeds.run_cli(manifest_path, checkpoints, methods, opts, req, out_dir=out_dir,
-                                    log=log)  # refuses the options without --seeds
+    if o["adapt_seeds"] is not None:
+        req = eval_seeds.SeedsRequest(None, o["adapt_seeds"])
+        report = eval_seeds.run_cli(o["manifest_path"], checkpoints, methods, opts, req, out_dir=o["out_dir"],
+                                    log=log)
     else:
-        report = evaluate.run_eval(manifest_path or DEFAULT_MANIFEST, list(checkpoints), methods, opts,
-                                   out_dir=out_dir, log=log)
-    click.echo(report.markdown)
-    click.echo(str(report.out_dir))
+        report = evaluate.run_eval(o["manifest_path"] or DEFAULT_MANIFEST, list(checkpoints), methods, opts,
+                                   out_dir=o["out_dir"], log=log)
+    _print_report(report)
+
+
+@cli.command("eval-seeds")
+@click.option("--seeds", required=True, metavar="S,S,...",
+              help="Train or reuse a run per seed (0,1,2) and --config: mean, std over seeds.")
+@click.option("--config", "configs", multiple=True, help="A training config (repeatable; a Siamese one brings its "
+              "Basic twin) [default: cpu-match, cpu-default, cpu-default-basic].")
+@click.option("--pairs", type=click.IntRange(min=1), help="The dataset's pairs [default: 4000].")
+@click.option("--train-manifest", type=click.Path(dir_okay=False, path_type=Path), default=None,
+              help="The manifest whose recordings the runs are trained on [default: --manifest], e.g. "
+                   "data_manifests/synthetic.toml to score the synthetic runs on your own test recordings.")
+@_eval_options
+def eval_seeds_cmd(seeds: str, configs: tuple[str, ...], pairs: int | None, train_manifest: Path | None, **o) -> None:
+    """Table 2 over training seeds: a run per seed of each --config (trained or reused), each scored by eval;
+    mean and std per method and recording into --out (default outputs/eval-seeds). Prints the table, then the
+    output folder.
+
+    \b
+    Examples:
+      siamdepth eval-seeds --seeds 0,1,2
+      siamdepth eval-seeds --seeds 0,1,2 --config cpu-match --methods SGBM,nets --adapt
+    """
+    from pipeline.stages import eval_seeds
+
+    opts, methods = _eval_opts(o)
+    req = eval_seeds.SeedsRequest(seeds, o["adapt_seeds"], tuple(configs), pairs, train_manifest)
+    _print_report(eval_seeds.run_cli(o["manifest_path"], (), methods, opts, req, out_dir=o["out_dir"],
+                                     log=lambda s: click.echo(s, err=True)))
 
 
 # --- demo -------------------------------------------------------------------------------------

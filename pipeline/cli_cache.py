@@ -79,7 +79,7 @@ def verify(stage: str | None, fix: bool) -> None:
 @click.option("--keep-latest/--no-keep-latest", default=True, show_default=True,
               help="Keep what the latest pointers name (the networks, dataset ... later commands take by default), "
                    "what they depend on and what was built on them alone (their infer, adapt, eval results). "
-                   "Other training runs, e.g. eval --seeds' ones, go unless kept with --keep.")
+                   "Other training runs, e.g. eval-seeds' ones, go unless kept with --keep.")
 @click.option("--keep", "keep", multiple=True, metavar="KEY", help="Also keep this entry and what it depends on "
                                                                     "(repeatable).")
 @click.option("--older-than", "older_than", type=click.FloatRange(min=0), default=None, metavar="DAYS",

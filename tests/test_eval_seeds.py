@@ -1,4 +1,4 @@
-"""``siamdepth eval --seeds``: Table 2 over training seeds. The rules (seed parsing, config twins, per-recording
+"""``siamdepth eval-seeds``: Table 2 over training seeds. The rules (seed parsing, config twins, per-recording
 pooling, mean and std) on hand-made data; end to end on a tiny synthetic set (two recordings of 64x32, one
 held out) with a tiny training (one epoch of two steps) for two seeds: the files, a seed's row against
 ``eval --checkpoint``, the matchers once, and a rerun that trains and scores nothing."""
@@ -49,26 +49,25 @@ def test_parse_seeds(text, seeds):
 def test_bad_seeds_are_one_line_exit_1(text, why, run_cli, isolated_cache):
     with pytest.raises(SiamdepthError, match=why):
         eval_seeds.parse_seeds(text)
-    r = run_cli("eval", "--seeds", text)
+    r = run_cli("eval-seeds", "--seeds", text)
     lines = [ln for ln in r.output.splitlines() if ln.strip()]
     assert r.exit_code == 1 and len(lines) == 1 and lines[0].startswith("error: --seeds") and why in lines[0]
     assert not (isolated_cache / "train").exists()  # refused before any work
 
 
 def test_seeds_options_that_do_not_go_together(run_cli, tmp_path):
-    r = run_cli("eval", "--config", "cpu-default")
-    assert r.exit_code == 1 and "--config, --pairs and --train-manifest go with --seeds" in r.output
-    r = run_cli("eval", "--train-manifest", str(tmp_path / "m.toml"))
-    assert r.exit_code == 1 and "--train-manifest go with --seeds" in r.output
-    r = run_cli("eval", "--pairs", "10", "--methods", "SGBM")
+    """The training runs' options are eval-seeds' alone; eval names the command they moved to."""
+    for opt in (("--config", "cpu-default"), ("--train-manifest", str(tmp_path / "m.toml")), ("--pairs", "10")):
+        r = run_cli("eval", *opt)
+        assert r.exit_code == 1 and "No such option" in r.output, opt
+    r = run_cli("eval", "--seeds", "0,1", "--methods", "SGBM")
     lines = [ln for ln in r.output.splitlines() if ln.strip()]
-    assert r.exit_code == 1 and len(lines) == 1 and "--train-manifest go with --seeds" in lines[0]
-    r = run_cli("eval", "--adapt", "--adapt-seeds", "0", "--checkpoint", str(tmp_path / "x.pt"),
-                "--train-manifest", str(tmp_path / "m.toml"))
-    assert r.exit_code == 1 and "--train-manifest go with --seeds" in r.output
-    r = run_cli("eval", "--seeds", "0", "--checkpoint", str(tmp_path / "x.pt"))
-    assert r.exit_code == 1 and "leave out --checkpoint" in r.output
-    r = run_cli("eval", "--seeds", "0", "--methods", "SGBM")
+    assert r.exit_code == 1 and len(lines) == 1 and "siamdepth eval-seeds --seeds 0,1" in lines[0]
+    r = run_cli("eval-seeds", "--checkpoint", str(tmp_path / "x.pt"), "--seeds", "0")
+    assert r.exit_code == 1 and "No such option" in r.output
+    r = run_cli("eval-seeds", "--methods", "SGBM")
+    assert r.exit_code == 1 and "Missing option '--seeds'" in r.output
+    r = run_cli("eval-seeds", "--seeds", "0", "--methods", "SGBM")
     assert r.exit_code == 1 and "--methods must include nets" in r.output
 
 
@@ -279,7 +278,7 @@ def test_a_rerun_trains_and_scores_nothing(seeded, run_cli, monkeypatch):
     monkeypatch.setattr(train, "_train", counting("train", train._train))
     monkeypatch.setattr(evaluate, "write_eval", counting("eval", evaluate.write_eval))
     before = (seeded.out / "table2_seeds.csv").read_bytes()
-    r = run_cli("eval", "--seeds", "0,1", "--manifest", str(seeded.manifest), "--config", str(seeded.config),
+    r = run_cli("eval-seeds", "--seeds", "0,1", "--manifest", str(seeded.manifest), "--config", str(seeded.config),
                 "--pairs", str(PAIRS), "--out", str(seeded.out))
     assert r.exit_code == 0, r.output
     assert calls == {"train": 0, "eval": 0}
@@ -306,7 +305,7 @@ def test_train_manifest_scores_the_same_runs_on_another_manifest(seeded, run_cli
     real = train._train
     monkeypatch.setattr(train, "_train", counting)
     out = seeded.out.with_name("out-test-only")
-    r = run_cli("eval", "--seeds", "0,1", "--manifest", str(test_only), "--train-manifest", str(seeded.manifest),
+    r = run_cli("eval-seeds", "--seeds", "0,1", "--manifest", str(test_only), "--train-manifest", str(seeded.manifest),
                 "--config", str(seeded.config), "--pairs", str(PAIRS), "--methods", "nets", "--out", str(out))
     assert r.exit_code == 0, r.output
     assert calls["train"] == 0  # the runs trained on the set are reused
@@ -317,12 +316,12 @@ def test_train_manifest_scores_the_same_runs_on_another_manifest(seeded, run_cli
     assert all(mine[k]["mean_ssim"] == ref[k]["mean_ssim"] and mine[k]["checkpoint"] == ref[k]["checkpoint"]
                for k in mine)
     # without it the test manifest is also the training one, and it has no training recordings
-    r = run_cli("eval", "--seeds", "0", "--manifest", str(test_only), "--config", str(seeded.config),
+    r = run_cli("eval-seeds", "--seeds", "0", "--manifest", str(test_only), "--config", str(seeded.config),
                 "--pairs", str(PAIRS), "--methods", "nets", "--out", str(out.with_name("out-x")))
     assert r.exit_code == 1 and "Traceback" not in r.output and calls["train"] == 0
     assert 'no recording has split = "train"' in r.output and str(test_only) in r.output
     # a missing --manifest is named first, before the training manifest is read (this one would fail too)
-    r = run_cli("eval", "--seeds", "0", "--manifest", str(test_only.with_name("nope.toml")), "--train-manifest",
+    r = run_cli("eval-seeds", "--seeds", "0", "--manifest", str(test_only.with_name("nope.toml")), "--train-manifest",
                 str(test_only), "--config", str(seeded.config), "--pairs", str(PAIRS), "--out",
                 str(out.with_name("out-y")))
     assert r.exit_code == 1 and "nope.toml" in r.output and "split = " not in r.output

@@ -1,4 +1,4 @@
-"""``siamdepth eval --seeds 0,1,2`` (and ``--adapt --adapt-seeds``): Table 2 over seeds, per test recording.
+"""``siamdepth eval-seeds --seeds 0,1,2`` (and ``eval --adapt --adapt-seeds``): Table 2 over seeds, per test recording.
 
 One seed's Table 2 cannot say whether Siamese beats Basic when seeds spread as wide as the gap between them;
 this reports every network's figures as mean and std over seeds. ``run_seeds(...) -> SeedsReport``:
@@ -71,7 +71,7 @@ PER_SEED_COLUMNS = ("method", "recording", "seed", "config", "mean_ssim", "epe_p
                     "checkpoint", "adapt_seed")
 MATCHERS_DIR = "matchers"
 NO_SEED = "-"  # the seed cell of a deterministic row: a matcher's, or given networks' own
-WHAT = "a siamdepth eval --seeds / --adapt-seeds output"
+WHAT = "a siamdepth eval-seeds / eval --adapt-seeds output"
 
 Log = Callable[[str], None]
 
@@ -167,7 +167,7 @@ def train_seeds(manifest_path: Path, configs: list[TrainConfig], seeds: list[int
                                    log=log, set_latest=False)
     log(f"dataset: {dataset}")
     runs: dict[int, list[Path]] = {s: [] for s in seeds}
-    with tqdm(total=len(seeds) * len(configs), desc="eval --seeds: runs", unit="run", disable=not progress) as bar:
+    with tqdm(total=len(seeds) * len(configs), desc="eval-seeds: runs", unit="run", disable=not progress) as bar:
         for seed in seeds:
             for cfg in configs:
                 bar.set_postfix_str(f"{cfg.name} seed {seed}")
@@ -455,7 +455,7 @@ class SeedsRequest:
 
 def run_cli(manifest_path: Path | None, checkpoints: Sequence[Path], methods: list[str], opts: evaluate.EvalOptions,
             req: SeedsRequest, *, out_dir: Path | None = None, log: Log | None = None) -> SeedsReport:
-    """``siamdepth eval --seeds`` / ``--adapt-seeds``: the options checked (a bad one is one ``SiamdepthError``
+    """``siamdepth eval-seeds`` / ``eval --adapt-seeds``: the options checked (a bad one is one ``SiamdepthError``
     line before any work), then ``run_seeds`` (training seeds) or ``run_adapt_seeds`` (given checkpoints, no
     ``--seeds``) on the default manifest unless one is given, as ``opts`` says."""
     from pipeline.io.manifest import DEFAULT_MANIFEST

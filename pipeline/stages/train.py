@@ -23,7 +23,7 @@ see ``augment.py``) do not depend on any RNG stream, so a resumed run ends with 
 uninterrupted one (bitwise on CPU).
 
 "Latest": every run (built or reused) sets the pointer ``latest-<arch>`` (``cache.read_latest("train",
-"latest-siamese")``), which a bare ``siamdepth infer`` reads; the runs an evaluation trains (``eval --seeds``)
+"latest-siamese")``), which a bare ``siamdepth infer`` reads; the runs an evaluation trains (``eval-seeds``)
 leave it where it was (``set_latest=False``).
 
 Evaluation = the paper's measure: mean SSIM of I_l vs I_l* and I_r vs I_r*, pooled, through ``models.scoring``
@@ -205,7 +205,7 @@ def main(cfg: TrainConfig, dataset_dir: str | Path, resume: bool = False, *, pro
          set_latest: bool = True) -> Path:
     """Train (or find already trained) and return the run folder. ``resume``: continue an unfinished run of
     this configuration from its ``last.pt`` (without it, such a run is an error). ``set_latest=False``: leave
-    the ``latest-<arch>`` pointer as it is (the runs ``eval --seeds`` trains). See the module docstring."""
+    the ``latest-<arch>`` pointer as it is (the runs ``eval-seeds`` trains). See the module docstring."""
     cfg = cfg.validate()
     dataset_dir = Path(dataset_dir)
     info, owned = init_distributed()
