@@ -18,7 +18,6 @@ from pipeline.cli_calibrate import calibrate as calibrate_command
 from pipeline.cli_data import middlebury as middlebury_command
 from pipeline.cli_data import synth as synth_command
 from pipeline.cli_options import (
-    ADAPT_PROXY,
     FILL_OCCLUSIONS,
     LAYOUTS,
     MAX_DAMAGED,
@@ -27,7 +26,8 @@ from pipeline.cli_options import (
     SIZE,
     SIZE_OR_AUTO,
     SIZE_OR_NATIVE,
-    adapt_config,
+    adapt_config_of,
+    adapt_options,
     engine_options,
     input_options,
     refine_setting,
@@ -281,16 +281,15 @@ def train(dataset_dir, config_name, arch, preset, width, epochs, batch_size, lr,
 @click.option("--adapt", "adapt_flag", is_flag=True,
               help="First adapt the network to each recording by the self-supervised loss (siamdepth adapt, "
                    "cached), then infer with the adapted weights.")
-@click.option("--adapt-steps", type=int, default=None, help="Adaptation steps with --adapt [default: adapt's].")
-@ADAPT_PROXY
+@adapt_options()
 @FILL_OCCLUSIONS
 @REFINE
 @REFINE_CALLS
 @MAX_DAMAGED
 @engine_options
 def infer(video, right, layout, calib_path, rectified, checkpoint, method, out_dir, overwrite, batch_size, save_raw,
-          save_frames, size, output_size, manifest_path, split, shard, precision, device, adapt_flag, adapt_steps, adapt_proxy,
-          fill_occlusions, refine, refine_calls, max_damaged, engine):
+          save_frames, size, output_size, manifest_path, split, shard, precision, device, adapt_flag,
+          fill_occlusions, refine, refine_calls, max_damaged, engine, **adapt_kw):
     """Disparity video, per-frame SSIM CSV and summary of a stereo recording (or of a whole manifest).
 
     \b
@@ -332,7 +331,7 @@ def infer(video, right, layout, calib_path, rectified, checkpoint, method, out_d
                                     refine=refine_setting(refine, refine_calls))
     inp = infer_stage.InferInput(video, right, layout, calib_path, rectified, manifest_path, split, shard)
     infer_stage.main(inp, opts, checkpoint=checkpoint, method=method, out=out_dir,
-                     adapt_cfg=adapt_config(adapt_steps, precision=precision, proxy=adapt_proxy) if adapt_flag else None,
+                     adapt_cfg=adapt_config_of(adapt_kw, precision=precision) if adapt_flag else None,
                      engine=engine, log=click.echo)
 
 
@@ -363,28 +362,16 @@ def export_ply(out_dir, frames):
               help="With --manifest and no VIDEO: only the recordings of this split.")
 @click.option("--checkpoint", type=click.Path(path_type=Path), default=None,
               help="Base network [default: the latest match training run, else Siamese, else Basic].")
-@click.option("--steps", type=int, default=None, help="Optimiser steps [default: 800].")
-@click.option("--lr", type=float, default=None, help="Adam learning rate [default: 1e-3].")
-@click.option("--lr-schedule", "schedule", type=click.Choice(["constant", "cosine"]), default=None,
-              help="constant, or a half cosine from --lr to 0 over the steps [default: constant].")
-@click.option("--loss", type=click.Choice(["plus", "paper"]), default=None,
-              help="Loss preset [default: plus = SSIM + L1, edge-aware smoothness, 4 scales].")
+@adapt_options("")
 @click.option("--holdout", type=float, default=None,
               help="Keep the trailing fraction F in (0, 0.5] of the frames out of adaptation, for measurement "
                    "only [default: 0, adapt on every frame].")
-@click.option("--batch-size", type=int, default=None, help="Pairs per step [default: 4].")
-@click.option("--seed", type=int, default=None, help="Seed of the frame draw [default: 0].")
-@click.option("--proxy", type=click.Choice(["none", "SGBM"]), default=None,
-              help="Proxy labels: also pull the maps towards this classical matcher's left-right-checked "
-                   "disparities, with --proxy-weight [default: adapt's].")
-@click.option("--proxy-weight", type=float, default=None,
-              help="Weight of the proxy term (L1 as a fraction of the width) [default: adapt's].")
 @click.option("--precision", type=click.Choice(["auto", "bf16", "fp32"]), default=None,
               help="Network precision [default: auto].")
 @click.option("--device", default=None, help="torch device [default: cuda if available, else cpu].")
 @engine_options
-def adapt(video, right, layout, calib_path, rectified, manifest_path, split, checkpoint, steps, lr, schedule, loss,
-          holdout, batch_size, seed, proxy, proxy_weight, precision, device, engine):
+def adapt(video, right, layout, calib_path, rectified, manifest_path, split, checkpoint, holdout, precision, device,
+          engine, **adapt_kw):
     """Fine-tune a trained network on one recording by the paper's self-supervised loss (no labels).
 
     \b
@@ -396,8 +383,7 @@ def adapt(video, right, layout, calib_path, rectified, manifest_path, split, che
     last.pt) and prints it as the last line; `siamdepth infer VIDEO --adapt` adapts, then infers.
     Identical reruns reuse it; a killed run resumes.
     """
-    cfg = adapt_config(steps, lr=lr, schedule=schedule, loss=loss, holdout=holdout, batch_size=batch_size,
-                       seed=seed, proxy=proxy, proxy_weight=proxy_weight, precision=precision)
+    cfg = adapt_config_of(adapt_kw, holdout=holdout, precision=precision)
     if video is None and (manifest_path is None or any(x is not None for x in (right, layout, calib_path))
                           or rectified):
         raise SiamdepthError("give a VIDEO (file or recording id), or --manifest FILE alone to adapt to every "
@@ -455,12 +441,10 @@ def _eval_options(f):
                      help="Add per network a '+adapt' row (each test recording adapted to itself, `siamdepth "
                           "adapt`) and a '+adapt (held-out block)' row (adapted without its last quarter, measured "
                           "on it)."),
-        click.option("--adapt-steps", type=int, default=None,
-                     help="Adaptation steps with --adapt [default: adapt's]."),
         click.option("--adapt-seeds", metavar="S,S,...",
                      help="With --adapt: adapt each network once per seed (its frame draw) and report the adapted "
                           "rows as mean, std over the runs [default: one adaptation, adapt's seed]."),
-        ADAPT_PROXY, FILL_OCCLUSIONS, REFINE, REFINE_CALLS,
+        adapt_options(), FILL_OCCLUSIONS, REFINE, REFINE_CALLS,
     ]):
         f = opt(f)
     return f
@@ -473,8 +457,7 @@ def _eval_opts(o: dict):
     opts = evaluate.EvalOptions(split=o["split"], max_frames=o["max_frames"], stride=o["stride"], size=o["size"],
                                 device=o["device"], batch_size=o["batch_size"], fill=o["fill_occlusions"],
                                 refine=refine_setting(o["refine"], o["refine_calls"]),
-                                adapt_cfg=adapt_config(o["adapt_steps"], proxy=o["adapt_proxy"]) if o["adapt_flag"]
-                                else None)
+                                adapt_cfg=adapt_config_of(o) if o["adapt_flag"] else None)
     return opts, eval_methods.parse_methods(o["methods"])
 
 

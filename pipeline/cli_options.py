@@ -115,9 +115,45 @@ def refine_setting(refine: bool, refine_calls: int | None):
     return refine_calls
 
 
-ADAPT_PROXY = click.option(
-    "--adapt-proxy", "adapt_proxy", type=click.Choice(["none", "SGBM"]), default=None,
-    help="With --adapt: the adaptation's proxy labels (siamdepth adapt --proxy) [default: adapt's].")
+#: the adaptation's settings every command that adapts takes (``adapt_options``): option name, type, help. The
+#: defaults are written out (the CLI does not import the stage); a test checks them against ``AdaptConfig``.
+ADAPT_SETTINGS = (
+    ("steps", int, "Optimiser steps [default: 800]."),
+    ("lr", float, "Adam learning rate [default: 1e-3]."),
+    ("lr-schedule", click.Choice(["constant", "cosine"]),
+     "constant, or a half cosine from the learning rate to 0 over the steps [default: constant]."),
+    ("loss", click.Choice(["plus", "paper"]), "Loss preset [default: plus = SSIM + L1, edge-aware smoothness, 4 scales]."),
+    ("batch-size", int, "Pairs per step [default: 4]."),
+    ("seed", int, "Seed of the frame draw [default: 0]."),
+    ("proxy", click.Choice(["none", "SGBM"]),
+     "Proxy labels: also pull the maps towards this classical matcher's left-right-checked disparities, with the "
+     "proxy weight [default: none]."),
+    ("proxy-weight", float, "Weight of the proxy term (L1 as a fraction of the width) [default: 1.0]."),
+)
+#: AdaptConfig's field of each setting whose option name is not the field's
+_ADAPT_FIELD = {"lr-schedule": "schedule"}
+
+
+def adapt_options(prefix: str = "adapt-"):
+    """The adaptation's settings (``ADAPT_SETTINGS``) as options ``--<prefix><name>`` (``adapt``: no prefix;
+    ``infer`` and ``eval``: ``--adapt-steps``, ``--adapt-lr``, ...), each passed as ``adapt_<field>``; build the
+    config with ``adapt_config_of``."""
+    def decorate(command):
+        for name, kind, text in reversed(ADAPT_SETTINGS):
+            field = _ADAPT_FIELD.get(name, name.replace("-", "_"))
+            text = text if not prefix else f"With --adapt. {text}"
+            command = click.option(f"--{prefix}{name}", f"adapt_{field}", type=kind, default=None, help=text)(command)
+        return command
+    return decorate
+
+
+def adapt_config_of(kw: dict, **extra):
+    """The ``AdaptConfig`` of the ``adapt_<field>`` options in ``kw`` (taken out of it) and ``extra`` fields; unset
+    options keep the stage's defaults."""
+    names = [_ADAPT_FIELD.get(name, name.replace("-", "_")) for name, _, _ in ADAPT_SETTINGS]
+    fields = {f: kw.pop(f"adapt_{f}") for f in names if f"adapt_{f}" in kw}
+    steps = fields.pop("steps", None)
+    return adapt_config(steps, **fields, **extra)
 
 
 def input_options(command):

@@ -547,9 +547,8 @@ def test_bad_proxy_settings_fail_cleanly(rec, base_ckpt):
 
 
 def test_adapt_proxy_reaches_the_adaptation_of_infer_and_eval(run_cli, monkeypatch, tmp_path):
-    import click
 
-    from pipeline import cli, cli_options
+    from pipeline import cli
     from pipeline.stages import evaluate
     from pipeline.stages import infer as infer_stage
 
@@ -567,9 +566,41 @@ def test_adapt_proxy_reaches_the_adaptation_of_infer_and_eval(run_cli, monkeypat
     assert run_cli("infer", "x.mp4", "--rectified", "--adapt", "--adapt-proxy", "SGBM").exit_code == 1
     assert seen["eval"].proxy == seen["infer"].proxy == "SGBM"
     assert run_cli("eval", "--adapt").exit_code == 1 and seen["eval"].proxy == "none"  # adapt's default
-    choices = [p.type.choices for c in (cli.cli.commands["adapt"],) for p in c.params if p.name == "proxy"]
-    probe = click.command()(cli_options.ADAPT_PROXY(lambda adapt_proxy: None))
-    assert list(choices[0]) == list(probe.params[0].type.choices) == list(adapt.PROXIES)
+    choices = [list(p.type.choices) for c in ("adapt", "infer", "eval") for p in cli.cli.commands[c].params
+               if p.name == "adapt_proxy"]
+    assert choices == [list(adapt.PROXIES)] * 3
+
+
+def test_infer_eval_and_adapt_take_the_same_adaptation_settings(run_cli, monkeypatch):
+    """One option group (``cli_options.adapt_options``): ``adapt --lr X`` and ``infer / eval --adapt --adapt-lr X``
+    give the same AdaptConfig, every setting of the group on all three commands."""
+    from pipeline import cli, cli_options
+    from pipeline.stages import evaluate
+    from pipeline.stages import infer as infer_stage
+
+    names = {c: {p.opts[0] for p in cli.cli.commands[c].params if p.name.startswith("adapt_")}
+             for c in ("adapt", "infer", "eval")}
+    group = {f"--{name}" for name, _, _ in cli_options.ADAPT_SETTINGS}
+    assert group <= names["adapt"] and {f"--adapt-{n[2:]}" for n in group} <= names["infer"] & names["eval"]
+    seen = {}
+
+    def capture(name):
+        def stop(*args, **kwargs):
+            seen[name] = args[3].adapt_cfg if name == "eval" else kwargs["adapt_cfg"]
+            raise SiamdepthError("stopped here")
+        return stop
+
+    monkeypatch.setattr(evaluate, "run_eval", capture("eval"))
+    monkeypatch.setattr(infer_stage, "main", capture("infer"))
+    given = ("lr", "3e-4", "steps", "120", "batch-size", "2", "seed", "5", "lr-schedule", "cosine", "loss", "paper",
+             "proxy", "SGBM", "proxy-weight", "0.5")
+    prefixed = [f"--adapt-{v}" if i % 2 == 0 else v for i, v in enumerate(given)]
+    assert run_cli("eval", "--adapt", *prefixed).exit_code == 1
+    assert run_cli("infer", "x.mp4", "--rectified", "--adapt", *prefixed).exit_code == 1
+    for cfg in (seen["eval"], seen["infer"]):
+        assert (cfg.lr, cfg.steps, cfg.batch_size, cfg.seed, cfg.schedule, cfg.loss, cfg.proxy, cfg.proxy_weight) \
+            == (3e-4, 120, 2, 5, "cosine", "paper", "SGBM", 0.5)
+    assert run_cli("eval", "--adapt").exit_code == 1 and seen["eval"] == adapt.AdaptConfig()
 
 
 def test_adapt_help_states_the_stage_defaults():
@@ -582,7 +613,8 @@ def test_adapt_help_states_the_stage_defaults():
     text = " ".join(CliRunner().invoke(cli, ["adapt", "--help"], terminal_width=200).output.split())
     d = AdaptConfig()
     for option, value in (("--steps", d.steps), ("--lr", d.lr), ("--batch-size", d.batch_size),
-                          ("--seed", d.seed), ("--lr-schedule", d.schedule), ("--loss", d.loss)):
+                          ("--seed", d.seed), ("--lr-schedule", d.schedule), ("--loss", d.loss),
+                          ("--proxy", d.proxy), ("--proxy-weight", d.proxy_weight)):
         said = text.split(option + " ", 1)[1].split("[default: ", 1)[1].split("]", 1)[0]
         said = said.split(" ", 1)[0].rstrip(",")
         assert (float(said) == value) if isinstance(value, float) else said == str(value), (option, said)
