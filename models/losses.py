@@ -55,6 +55,7 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 
+from models.occlusion import lr_check
 from models.stereo import ARCHS, TWO_MAPS, StereoOutput
 from models.warp import reconstruct_left, reconstruct_right, warp_horizontal
 
@@ -223,8 +224,6 @@ def appearance_loss(target: torch.Tensor, recon: torch.Tensor, ssim_alpha: float
 def visible_masks(disp_left: torch.Tensor, disp_right: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """(B, 1, H, W) float {0, 1} masks of the pixels each view's match is seen in the other (``occlusion_mask``):
     in the image and confirmed by the other map (``models.occlusion.lr_check``); computed without gradient."""
-    from models.occlusion import lr_check
-
     with torch.no_grad():
         ok_l, ok_r = lr_check(disp_left, disp_right)  # its landing pixel in view, and the two maps agree
     return ok_l.to(disp_left.dtype), ok_r.to(disp_left.dtype)

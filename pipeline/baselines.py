@@ -39,6 +39,7 @@ import numpy as np
 import torch
 
 from models import occlusion
+from models.stereo import StereoOutput
 
 MAX_DISP_FRACTION = 0.3  # the networks' default bound (models.stereo.StereoNetConfig.max_disp)
 LR_TOLERANCE = occlusion.LR_TOLERANCE  # px
@@ -327,8 +328,6 @@ class MatcherNet(torch.nn.Module):
         return self._matchers[size]
 
     def predict(self, left: torch.Tensor, right: torch.Tensor):
-        from models.stereo import StereoOutput
-
         h, w = left.shape[-2:]
         m = self.matcher((w, h))
         res = [m.compute(a, b) for a, b in zip(to_uint8(left), to_uint8(right), strict=True)]

@@ -13,6 +13,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from pipeline.errors import SiamdepthError
+from pipeline.io.manifest import load_manifest, select
 
 
 def parse_shard(spec: str | None, env: dict | None = None) -> tuple[int, int]:
@@ -46,8 +47,6 @@ def shard_recordings(recs: list, k: int, n: int) -> list:
 
 def manifest_recordings(manifest_path: str | Path, split: str | None = None) -> list:
     """The recordings of a manifest (of ``split``); none is an error."""
-    from pipeline.io.manifest import load_manifest, select
-
     recs = select(load_manifest(manifest_path), split)
     if not recs:
         raise SiamdepthError(f"no recordings{'' if split is None else f' in split {split!r}'}", manifest_path)

@@ -21,7 +21,10 @@ from typing import Any
 import numpy as np
 import torch
 
+from models.stereo import StereoNet, StereoNetConfig, divisor, size_problem
+from pipeline import baselines
 from pipeline.errors import SiamdepthError
+from pipeline.io.cache import file_identity, hash_obj
 
 FORMAT = "siamdepth-checkpoint-1"
 
@@ -125,14 +128,10 @@ class LoadedModel:
     @property
     def divisor(self) -> int:
         """The multiple its input sides must be (``models.stereo.divisor``)."""
-        from models.stereo import divisor
-
         return divisor(self.arch)
 
     def size_problem(self, width: int, height: int) -> str | None:
         """Why it cannot take ``width x height`` inputs, None when it can (``models.stereo.size_problem``)."""
-        from models.stereo import size_problem
-
         return size_problem(self.arch, self.max_disp or 0.3, width, height)
 
     @property
@@ -168,9 +167,6 @@ MIN_MATCHER_SIDE = 32
 def load_matcher(name: str, size: tuple[int, int] = (192, 96)) -> LoadedMatcher:
     """``"SGBM" | "ELAS" | "BM"`` as a ``LoadedMatcher`` whose default size is ``size`` (eval's); ELAS without
     pyelas: ``SiamdepthError`` naming the install line."""
-    from pipeline import baselines
-    from pipeline.io.cache import hash_obj
-
     if name == "ELAS" and (why := baselines.elas_status()):
         raise SiamdepthError(f"--method ELAS: {why}")
     config = {"name": name, "method": "classical", "model": {"arch": name, "max_disp": baselines.MAX_DISP_FRACTION},
@@ -186,9 +182,6 @@ def load_model(path: str | Path, device: str | torch.device = "cpu", expect_arch
     A file that is not a siamdepth checkpoint, a checkpoint of another architecture than ``expect_arch``, or
     weights that do not fit the network its config describes raise ``SiamdepthError`` naming the file.
     """
-    from models.stereo import StereoNet, StereoNetConfig
-    from pipeline.io.cache import file_identity
-
     path = Path(path)
     ckpt = load_checkpoint(path, device="cpu")
     config = ckpt["config"]

@@ -12,7 +12,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from pipeline.errors import SiamdepthError
+from pipeline.errors import SiamdepthError, warn
 
 
 @dataclass(frozen=True)
@@ -383,8 +383,6 @@ def fit_to_size(calib: StereoCalibration, view_size: tuple[int, int], path: str 
     under ``layout``), or is the size of both views together. Either way the principal points are checked
     against the declared size (``check_principal_points``).
     """
-    from pipeline.errors import warn
-
     vw, vh = view_size
     if calib.image_size is None:
         check_principal_points(calib, (vw, vh), path)
@@ -421,8 +419,6 @@ def check_principal_points(calib: StereoCalibration, size: tuple[int, int], path
     """Warn (one line) when a camera's principal point lies further than ``CENTRE_TOL`` of the image size from
     the centre of the ``size`` images the calibration declares: its intrinsics were then most likely made at
     another size (rescaling them to the video would give nonsense)."""
-    from pipeline.errors import warn
-
     w, h = size
     for name, K in (("left", calib.K1), ("right", calib.K2)):
         cx, cy = float(K[0, 2]), float(K[1, 2])
@@ -472,8 +468,6 @@ def check_rectified(pairs, path: str | Path | None = None) -> float | None:
     """The median vertical offset (px) of the feature matches (``vertical_offsets``) over ``pairs`` (``(left, right)`` views; a handful of
     frames), warning in one line when it exceeds ``RECTIFIED_TOL_PX``: the input said to be rectified is not.
     None, and no warning, when fewer than ``MIN_MATCHES`` matches are found."""
-    from pipeline.errors import warn
-
     offsets = [o for left, right in pairs for o in vertical_offsets(left, right)]
     if len(offsets) < MIN_MATCHES:
         return None

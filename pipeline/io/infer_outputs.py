@@ -52,13 +52,19 @@ import json
 import shutil
 import time
 from collections.abc import Iterator
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
 
+from models.occlusion import lr_check
+from models.warp import reconstruct_left
+from pipeline import plots
 from pipeline.errors import SiamdepthError
 from pipeline.io import cache
+from pipeline.io.damage import Damage
+from pipeline.io.video import VideoWriter
+from pipeline.metrics import pooled_ssim
 
 MARKER = ".siamdepth-infer.json"
 WHAT = "a siamdepth infer output"
@@ -129,8 +135,6 @@ def confidence(left: np.ndarray, right: np.ndarray, disp_left: np.ndarray, disp_
     ``|I_l - I_r(x - D_l)|``. left, right: (h, w, 3) uint8; disparities (h, w) float px. Returns (h, w) float32."""
     import torch
 
-    from models.occlusion import lr_check
-    from models.warp import reconstruct_left
 
     d_l, d_r = torch.from_numpy(np.asarray(disp_left, np.float32)), torch.from_numpy(np.asarray(disp_right, np.float32))
     ok, _ = lr_check(d_l, d_r)
@@ -192,8 +196,6 @@ class OutputWriter:
     def __init__(self, folder: Path, *, fps: float, frame_offset: int, colour_limit: tuple[float, float] | None,
                  preview_at: list[int], save_raw: bool, disp_scale: float, focal_baseline: float | None,
                  frames_at=None, raw_scale: float | None = None):
-        from pipeline.io.video import VideoWriter
-
         self.folder = folder
         # the CSV's columns: the depth column only with a calibration's focal length and baseline
         columns = CSV_COLUMNS + ((DEPTH_COLUMN,) if focal_baseline is not None else ())
@@ -226,15 +228,13 @@ class OutputWriter:
                 (folder / d).mkdir()
 
     def write(self, item: WriteItem) -> None:
-        from pipeline.plots import auto_disparity_range, colorize_disparity, side_by_side
-
         views, maps = item.shown()
         if self.colour is None:  # frozen from the first frame for the whole video
-            self.colour = auto_disparity_range(maps[0], margin=COLOUR_MARGIN, limit=self.colour_limit)
-        colour = colorize_disparity(maps, *self.colour)  # (n, H, W, 3)
+            self.colour = plots.auto_disparity_range(maps[0], margin=COLOUR_MARGIN, limit=self.colour_limit)
+        colour = plots.colorize_disparity(maps, *self.colour)  # (n, H, W, 3)
         n = item.frames.shape[0]
         for i in range(n):
-            shown = side_by_side(views[i], colour[i])
+            shown = plots.side_by_side(views[i], colour[i])
             self._fill(int(item.numbers[i]), np.zeros_like(shown) if self._shown is None else self._shown)
             self.video.write(shown)
             self._shown, self._next = shown, int(item.numbers[i]) + 1
@@ -360,9 +360,6 @@ def flat_map_warning(values: dict) -> str | None:
 def write_summary(folder: Path, head: dict, res, warnings: tuple[str, ...] = ()) -> dict:
     """``summary.json`` = ``head`` (what was run on what) + the stream's figures (``res``: a ``StreamResult``);
     ``warnings``: said on every run of it besides the flat-map one (``flat_map_warning``)."""
-    from pipeline.io.damage import Damage
-    from pipeline.metrics import pooled_ssim
-
     scale = output_scale(head)
     vmin, vmax = res.colour
     left, right = np.frombuffer(res.values["ssim_left"]), np.frombuffer(res.values["ssim_right"])
@@ -411,9 +408,7 @@ def _write_raw_index(folder: Path, summary: dict, res) -> None:
 
 def plot_ssim(folder: Path, name: str, values: dict) -> None:
     """``ssim.png`` from the per-frame columns ``values`` (``time_s``, ``ssim_left``, ``ssim_right``, ``ssim_mean``)."""
-    from pipeline.plots import plot_ssim_over_time
-
-    plot_ssim_over_time(folder / SSIM_PNG, values["time_s"],
+    plots.plot_ssim_over_time(folder / SSIM_PNG, values["time_s"],
                         {"left": values["ssim_left"], "right": values["ssim_right"], "mean": values["ssim_mean"]},
                         title=f"{name}: SSIM of reconstructions (I_l vs I_l*, I_r vs I_r*)")
 
@@ -428,13 +423,11 @@ def read_columns(folder: Path) -> dict[str, np.ndarray]:
 def write_plots(folder: Path, name: str, res, summary: dict) -> None:
     """``ssim.png`` and ``preview.png`` of a stream (``res``: a ``StreamResult``); the preview does not name the
     recording (the same video under another id shares it: ``pipeline.stages.infer``)."""
-    from pipeline.plots import save_preview_grid
-
     plot_ssim(folder, name, res.values)
     rows = [imgs for _, imgs in res.previews] or [[np.zeros((32, 32, 3), np.uint8)]]
     scale = output_scale(summary)  # the bar in the CSV's and summary's unit
     vmin, vmax = res.colour
-    save_preview_grid(folder / PREVIEW_PNG, rows,
+    plots.save_preview_grid(folder / PREVIEW_PNG, rows,
                       ["rectified left I_l", "left disparity D_l", "reconstruction I_l*", "|I_l - I_l*| x4"],
                       row_titles=[f"frame {f}" for f, _ in res.previews],
                       title=f"SSIM mean {summary['table2']['mean_ssim']:.3f}",
@@ -518,8 +511,6 @@ def check_adapted_result(out: Path, recording: str, adapt_cfg) -> None:
     reproduce, i.e. one not adapted to ``recording`` with these adaptation settings (``adapt_cfg``, an
     ``AdaptConfig``). The same adaptation of another base network is left to ``check_same_result`` once the
     adapted network's hash is known."""
-    from dataclasses import asdict
-
     if not out.is_dir() or read_marker(out) is None:
         return
     try:

@@ -12,7 +12,9 @@ import html
 from pathlib import Path
 from urllib.parse import quote
 
+from pipeline.errors import warn
 from pipeline.io import cache
+from pipeline.plots import auto_disparity_range, colorize_disparity
 
 REPORT = "report.html"
 INDEX = "index.html"
@@ -34,7 +36,6 @@ def _disparity_png_uri(path: Path) -> str:
     import cv2
     import numpy as np
 
-    from pipeline.plots import auto_disparity_range, colorize_disparity
 
     d = cv2.imread(str(path), cv2.IMREAD_UNCHANGED).astype(np.float32) / 256.0
     rgb = colorize_disparity(d[None], *auto_disparity_range(d, limit=(0.0, np.inf)))[0]
@@ -129,8 +130,6 @@ def bulk_index(root: Path, rows: list) -> str:
 def write_index(root: Path, rows: list, name: str = INDEX) -> Path | None:
     """``root/<name>`` (``index.html``) of ``bulk_index`` (atomic); such a file there that siamdepth did not write is
     left as it is (None, with a warning)."""
-    from pipeline.errors import warn
-
     path = Path(root) / name
     if path.exists() and MARK not in path.read_text(errors="replace")[:200]:
         warn("not replaced: this index.html was not written by siamdepth", path)

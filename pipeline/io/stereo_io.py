@@ -51,8 +51,9 @@ import numpy as np
 
 from pipeline.errors import SiamdepthError, SiamdepthWarning
 from pipeline.io import cache
+from pipeline.io import calib as calib_mod
 from pipeline.io.damage import DEFAULT_MAX_DAMAGED, Damage, check_damage, refuse_damage
-from pipeline.io.manifest import LAYOUTS
+from pipeline.io.manifest import LAYOUTS, check_files
 from pipeline.io.video import DecodeTally, decode_indexed
 
 IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".ppm", ".pgm")
@@ -450,8 +451,6 @@ def open_source(video: str | Path, layout: str, right: str | Path | None = None,
 def open_recording(rec, threads: int = 0) -> StereoSource:
     """Open a manifest ``Recording`` (``pipeline.io.manifest.Recording``); a missing file is named with its
     recording id (``manifest.check_files``)."""
-    from pipeline.io.manifest import check_files
-
     check_files(rec)
     return open_source(rec.video, rec.layout, right=rec.right, frame_range=rec.frame_range, threads=threads)
 
@@ -473,8 +472,6 @@ def load_rectification(rec_or_calib_path, view_size: tuple[int, int], rectified:
     a ``SiamdepthWarning``; see ``calib.fit_to_size``, whose size-mismatch hint names the other stacked layout:
     ``layout`` is the one the views were split by, a ``Recording``'s own by default).
     """
-    from pipeline.io import calib as calib_mod
-
     if hasattr(rec_or_calib_path, "layout") and hasattr(rec_or_calib_path, "rectified"):
         rec = rec_or_calib_path
         rectified = rec.rectified

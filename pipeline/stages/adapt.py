@@ -31,6 +31,7 @@ import contextlib
 import json
 import math
 import sys
+import zipfile
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -40,12 +41,17 @@ import torch
 from torch.utils.data import RandomSampler
 from tqdm import tqdm
 
+from models.losses import LossConfig
+from models.scoring import score_network
 from pipeline.checkpoint import load_checkpoint, load_model, save_checkpoint, set_rng_state
+from pipeline.config import AugmentConfig
 from pipeline.errors import SiamdepthError
 from pipeline.io import cache
 from pipeline.io.threads import Prefetched
+from pipeline.plots import save_figure
 from pipeline.precision import pick_device, pick_precision
 from pipeline.proxy import PROXIES, PROXY_FILE, PROXY_ROWS_FILE, proxy_labels
+from pipeline.stages import ingest, train
 
 STAGE = "adapt"
 VERSION = 2  # bumped when the same inputs and settings would give other weights
@@ -115,8 +121,6 @@ class AdaptConfig:
 
     def loss_config(self):
         """The ``models.losses.LossConfig`` of the ``loss`` preset."""
-        from models.losses import LossConfig
-
         return getattr(LossConfig, self.loss)()
 
 
@@ -203,8 +207,6 @@ def measure(model: torch.nn.Module, frames: np.ndarray, rows: np.ndarray, gt: np
             device: torch.device, precision: str, batch_size: int = 8) -> dict:
     """Pooled SSIM of both reconstructions (``models.scoring``) over ``rows``, and the EPE (px) of D_l against
     ``gt`` (F, H, W) float32 px (NaN invalid) where given. ``{"ssim": nan, "epe_px": nan}`` for no rows."""
-    from models.scoring import score_network
-
     if len(rows) == 0:
         return {"ssim": float("nan"), "epe_px": float("nan")}
     was = model.training
@@ -232,8 +234,6 @@ def measure(model: torch.nn.Module, frames: np.ndarray, rows: np.ndarray, gt: np
 def open_gt_left(path: Path) -> np.ndarray:
     """The ``left`` ground-truth array of an ingest ``gt.npz`` memory-mapped read-only, (F, H, W) float32 px:
     ingest stores its members uncompressed, so each ``.npy`` is a contiguous run of the file."""
-    import zipfile
-
     with zipfile.ZipFile(path) as zf:
         info = zf.getinfo("left.npy")
         if info.compress_type != zipfile.ZIP_STORED:
@@ -290,7 +290,6 @@ def plot_adaptation(path: Path, rows: list[dict], title: str) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from pipeline.plots import save_figure
 
     fig, (a1, a2) = plt.subplots(1, 2, figsize=(10, 4))
     pts = [(r["step"], r["loss"]) for r in rows if r.get("loss") is not None]
@@ -348,9 +347,6 @@ def _resume_state(work: Path, model, optimizer) -> tuple[int, list[dict]]:
 def run_adaptation(inp: AdaptInput, cfg: AdaptConfig, work: Path, manifest: dict, *, progress: bool = True,
                    log: Callable[[str], None] = print) -> None:
     """The stage's work: adapt, measuring every ``eval_every`` steps, checkpointing into ``work``."""
-    from pipeline.config import AugmentConfig
-    from pipeline.stages.train import StepSettings, train_one_epoch
-
     lm = load_model(inp.checkpoint, inp.device)
     model, arch = lm.model, lm.arch
     loss_cfg = cfg.loss_config()
@@ -406,9 +402,9 @@ def run_adaptation(inp: AdaptInput, cfg: AdaptConfig, work: Path, manifest: dict
             group["lr"] = lr_at_chunk(cfg, chunk)
         reader = FrameBatches(inp.frames, chunk_batches(chunk), proxy)
         with Prefetched(reader, PREFETCH_BATCHES, "siamdepth-adapt-batches") as batches:
-            st = StepSettings(loss_cfg, arch, no_aug, cfg.seed, amp=amp, max_steps=steps,
+            st = train.StepSettings(loss_cfg, arch, no_aug, cfg.seed, amp=amp, max_steps=steps,
                               proxy_weight=cfg.proxy_weight if proxy is not None else 0.0)
-            stats = train_one_epoch(model, batches, optimizer, inp.device, st, epoch=chunk, progress=progress, bar=bar)
+            stats = train.train_one_epoch(model, batches, optimizer, inp.device, st, epoch=chunk, progress=progress, bar=bar)
         done = chunk * cfg.eval_every + steps
         rows.append(measure_row(done, stats))
         best = max(rows, key=lambda r: -1.0 if r["adapted_ssim"] is None else r["adapted_ssim"])
@@ -430,8 +426,6 @@ def run_adaptation(inp: AdaptInput, cfg: AdaptConfig, work: Path, manifest: dict
 
 def read_base(checkpoint: str | Path) -> tuple[Path, tuple[int, int], str]:
     """The base checkpoint's path, training size and sha256 (refuses non-checkpoints and pickle payloads)."""
-    from pipeline.stages import ingest
-
     checkpoint = Path(checkpoint)
     ck = load_checkpoint(checkpoint)
     size = tuple(int(v) for v in ck["config"].get("size") or ingest.DEFAULT_SIZE)
@@ -442,8 +436,6 @@ def declare(rec, base: tuple[Path, tuple[int, int], str], cfg: AdaptConfig, dev:
              log: Callable[[str], None]) -> tuple[cache.Stage, Path, str]:
     """The stage declaration of adapting ``base`` (``read_base``) to ``rec`` (ingested first, cached), the ingest
     folder and the resolved precision."""
-    from pipeline.stages import ingest
-
     cfg.validate(rec.video)
     prec = pick_precision(dev, cfg.precision)
     folder = ingest.ingest_recording(rec, base[1], progress=progress, log=log)
@@ -453,8 +445,6 @@ def declare(rec, base: tuple[Path, tuple[int, int], str], cfg: AdaptConfig, dev:
 def _prepare(rec, checkpoint: str | Path, cfg: AdaptConfig, device, progress: bool, log: Callable[[str], None]
              ) -> tuple[cache.Stage, AdaptInput]:
     """The stage declaration and inputs of adapting ``checkpoint`` to ``rec``."""
-    from pipeline.stages import ingest
-
     cfg.validate(rec.video)
     base = read_base(checkpoint)  # before any work
     dev = pick_device(device)

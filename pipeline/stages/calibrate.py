@@ -42,6 +42,7 @@ from pipeline.io import cache
 from pipeline.io import calib as calib_io
 from pipeline.io.checkerboard import Board, align_order, detect, edge_width, pose_descriptor, select_views
 from pipeline.io.stereo_io import IMAGE_EXTS, check_image_pairs, list_images, open_source, read_image
+from pipeline.stages.rectify import draw_preview
 
 NAME, VERSION = "calibrate", 1
 CALIB_FILE, REPORT_FILE, PREVIEW_FILE = "calib.yaml", "calibration_report.json", "calibration_preview.png"
@@ -320,8 +321,6 @@ def build_report(views: Views, fit: Fit, kept: list[int], rect: calib_io.Rectifi
 
 def draw_calibration_preview(views: Views, rect: calib_io.Rectification, board: Board) -> np.ndarray:
     """``(2H, 2W, 3)`` RGB: the preview pair with its detected corners (top), rectified with lines (bottom)."""
-    from pipeline.stages.rectify import draw_preview
-
     left, right, cl, cr = views.preview
     top = []
     for im, c in ((left, cl), (right, cr)):

@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from pipeline import metrics
+from pipeline.plots import DEFAULT_CMAP, auto_disparity_range
 
 QUALITATIVE_FRAMES = 3
 
@@ -253,7 +254,6 @@ def plot_qualitative(test_set: list, results: list[MethodResult], frames: tuple[
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from pipeline.plots import DEFAULT_CMAP, auto_disparity_range
 
     flat = [(rec, i) for rec in test_set for i in rec.indices]
     frames = tuple(f for f in frames if f < len(flat))

@@ -60,6 +60,7 @@ from pipeline import plots
 from pipeline.config import TrainConfig
 from pipeline.errors import SiamdepthError
 from pipeline.io import cache
+from pipeline.io.manifest import DEFAULT_MANIFEST
 from pipeline.stages import eval_methods, eval_report, evaluate, sample, train
 
 DEFAULT_CONFIGS = ("cpu-match", "cpu-default", "cpu-default-basic")  # the demo's networks, Table 2's order
@@ -458,8 +459,6 @@ def run_cli(manifest_path: Path | None, checkpoints: Sequence[Path], methods: li
     """``siamdepth eval-seeds`` / ``eval --adapt-seeds``: the options checked (a bad one is one ``SiamdepthError``
     line before any work), then ``run_seeds`` (training seeds) or ``run_adapt_seeds`` (given checkpoints, no
     ``--seeds``) on the default manifest unless one is given, as ``opts`` says."""
-    from pipeline.io.manifest import DEFAULT_MANIFEST
-
     seeds, adapt_seeds, configs, pairs, train_manifest = (req.seeds, req.adapt_seeds, req.configs, req.pairs,
                                                           req.train_manifest)
 

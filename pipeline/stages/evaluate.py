@@ -52,9 +52,10 @@ from models.refine import settings as refine_settings
 from pipeline import baselines, metrics
 from pipeline.errors import SiamdepthError
 from pipeline.io import cache, environment
-from pipeline.io.manifest import DEFAULT_MANIFEST
+from pipeline.io.manifest import DEFAULT_MANIFEST, load_manifest, select
 from pipeline.precision import pick_device, pick_precision
-from pipeline.stages import eval_methods, eval_report, eval_score
+from pipeline.stages import adapt, adapt_bulk, eval_methods, eval_report, eval_score, ingest
+from pipeline.stages.adapt import resolved_threads
 from pipeline.stages.eval_methods import NetMethod, to_tensor
 from pipeline.stages.eval_report import MethodResult
 
@@ -117,9 +118,6 @@ def load_test_set(manifest_path: Path, split: str, size: tuple[int, int], stride
                   max_frames: int | None = None, progress: bool = True, log: Log | None = None
                   ) -> list[TestRecording]:
     """Ingest (cached) the manifest's recordings of ``split`` at ``size`` and open their frames and GT."""
-    from pipeline.io.manifest import load_manifest, select
-    from pipeline.stages import ingest
-
     recs = select(load_manifest(manifest_path), split)
     if not recs:
         raise SiamdepthError(f"no recordings with split = '{split}'", manifest_path)
@@ -376,8 +374,6 @@ def prepare(manifest_path: Path, checkpoints: list[Path], methods: list[str], op
             log(f"note: {m}: not available ({e})")
             unavailable.append((m, str(e)))
     if adapt_cfg is not None:
-        from pipeline.stages.adapt import resolved_threads
-
         adapt = {**adapt_cfg.key_params(), "threads": resolved_threads(adapt_cfg, dev), "heldout_row": HELDOUT,
                  "networks": [n.loaded.sha256 for n in adapted]}
     else:
@@ -395,8 +391,6 @@ def adapted_methods(net: NetMethod, test_set: list[TestRecording], adapt_cfg, de
     """``<net>+adapt`` (each recording adapted to itself on all its frames) and ``<net>+adapt (held-out block)``
     (adapted with the trailing ``HELDOUT`` kept out, measured on that block only); [] without ``adapt_cfg``. On a
     CPU the missing adaptations run side by side first (``adapt_bulk.adapt_in_parallel``)."""
-    from pipeline.stages import adapt, adapt_bulk
-
     if adapt_cfg is None:
         return []
     adapt_bulk.adapt_in_parallel([(r.recording, dataclasses.replace(adapt_cfg, holdout=h)) for h, _ in ADAPT_VARIANTS

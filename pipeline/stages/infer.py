@@ -47,11 +47,12 @@ import torch
 from models import scoring
 from models.refine import settings as refine_settings
 from pipeline import bulk
+from pipeline.baselines import MatcherNet
 from pipeline.checkpoint import LoadedMatcher, LoadedModel, load_matcher, load_model
 from pipeline.engine import LocalEngine
 from pipeline.errors import SiamdepthError, warn
 from pipeline.inputs import RECTIFIED_CHECK_FRAMES, resolve_checkpoint, resolve_input
-from pipeline.io import cache, infer_outputs, report
+from pipeline.io import cache, calib, infer_outputs, report, stereo_io
 from pipeline.io.manifest import Recording, check_files
 from pipeline.precision import pick_device, pick_precision
 from pipeline.stages import infer_stream
@@ -105,8 +106,6 @@ def check_input(rec: Recording) -> None:
     layout for the frame size, a calibration of another image size, ...); a layout whose two views do not show one
     scene while the other packing's do (``stereo_io.layout_hint``) and a ``--rectified`` input whose first frames'
     feature matches are vertically offset (``calib.check_rectified``) are warned about."""
-    from pipeline.io import calib, stereo_io
-
     if rec.calibration is None and not rec.rectified:
         raise SiamdepthError("no calibration given and the input is not marked rectified", rec.video)
     with stereo_io.open_source(rec.video, rec.layout, right=rec.right, frame_range=rec.frame_range) as src:
@@ -184,8 +183,6 @@ GAP_REFERENCE, SSIM_GAP = "SGBM", 0.05
 def matcher_gap_warning(lm: LoadedModel, res: infer_stream.StreamResult) -> str | None:
     """The warning for a network whose mean SSIM on the stream's first frames (``res.head``) is more than
     ``SSIM_GAP`` below ``GAP_REFERENCE``'s on the same frames (None otherwise, and for a classical method)."""
-    from pipeline.baselines import MatcherNet
-
     if isinstance(lm, LoadedMatcher) or res.head is None or not len(res.head):
         return None
     n = len(res.head)
@@ -235,8 +232,6 @@ def infer_recording(rec: Recording, lm: LoadedModel, opts: InferOptions = InferO
     (the earlier result stays in the cache). ``clock`` receives the stream's per-stage times (``bench infer``). A
     classical matcher (``LoadedMatcher``) is neither refined nor filled again: its maps are checked and filled as
     in Table 2."""
-    from pipeline.io import stereo_io
-
     max_damaged = stereo_io.DEFAULT_MAX_DAMAGED if opts.max_damaged is None else opts.max_damaged
     fill_occlusions, refine = opts.fill_occlusions, opts.refine
     if isinstance(lm, LoadedMatcher):  # its maps are checked and filled by the matcher itself

@@ -33,9 +33,11 @@ import numpy as np
 import torch
 
 from models import scoring
+from models.warp import warp_horizontal
 from pipeline.io.damage import Damage
 from pipeline.io.infer_outputs import DEPTH_COLUMN, OutputWriter, WriteItem
 from pipeline.io.threads import Worker, prefetch
+from pipeline.stages.ingest import PairProcessor
 
 QUEUE_DEPTH = 3  # batches in flight between decode -> model and model -> encode
 PREVIEW_FRAMES = 4
@@ -98,8 +100,6 @@ def disparity_stats(d_l: torch.Tensor, d_r: torch.Tensor, *, disp_scale: float =
     """Per-frame statistics of D_l (B, 1, h, w) network pixels, in rectified-input pixels: mean, nearest-rank
     5th / 95th percentiles, left-right consistency mean |D_l(x) - D_r(x - D_l(x))| (Eq. 3 in ``models.warp``'s
     sign convention) and, with ``focal_baseline`` (f B of the input resolution), the median depth (mm)."""
-    from models.warp import warp_horizontal
-
     lr = (d_l - warp_horizontal(d_r, d_l, -1)).abs().mean(dim=(1, 2, 3))
     flat = d_l.flatten(1)
     n = flat.shape[1]
@@ -200,8 +200,6 @@ def sized_batches(source, rect, size: tuple[int, int], batch_size: int, output_s
                   clock: StageClock = NO_CLOCK) -> Iterator[tuple[np.ndarray, np.ndarray, np.ndarray | None]]:
     """``indexed_batches`` plus the rectified LEFT views at ``output_size`` ((n, H, W, 3) uint8, the same
     rectification at that size; None when ``output_size`` is None or the network size)."""
-    from pipeline.stages.ingest import PairProcessor
-
     proc = PairProcessor(rect, source.view_size, size)
     out = None if output_size is None or tuple(output_size) == tuple(size) else tuple(output_size)
     proc_out = PairProcessor(rect, source.view_size, out) if out else None

@@ -28,7 +28,9 @@ import numpy as np
 from pipeline.errors import SiamdepthError
 from pipeline.inputs import RECTIFIED_CHECK_FRAMES
 from pipeline.io import cache
-from pipeline.io.calib import Rectification, scale_intrinsics
+from pipeline.io.calib import Rectification, check_rectified, rectify_pair, scale_intrinsics
+from pipeline.io.stereo_io import load_rectification, open_source
+from pipeline.io.video import VideoWriter
 
 OUTPUT_FILES = ("left.mkv", "right.mkv", "rectification.json", "preview.png")
 LINE_STEP = 20
@@ -144,8 +146,6 @@ def run_rectify(video: str | Path, right: str | Path | None, layout: str, calib_
     """Rectify every frame of a recording into ``out_dir`` (see the module doc). Returns ``out_dir``."""
     from tqdm import tqdm
 
-    from pipeline.io.stereo_io import load_rectification, open_source
-    from pipeline.io.video import VideoWriter
 
     out = Path(out_dir)
     if rectified and calib_path is not None:
@@ -157,7 +157,6 @@ def run_rectify(video: str | Path, right: str | Path | None, layout: str, calib_
     src = open_source(video, layout, right=right, frame_range=frame_range)
     rect = load_rectification(calib_path, src.view_size, rectified=rectified, layout=layout)
     if rectified:  # a cheap look at a few frames: is it really? (the check infer makes too)
-        from pipeline.io.calib import check_rectified
 
         with open_source(video, layout, right=right, frame_range=frame_range) as probe:
             check_rectified(itertools.islice(probe, RECTIFIED_CHECK_FRAMES), video)
@@ -176,8 +175,6 @@ def run_rectify(video: str | Path, right: str | Path | None, layout: str, calib_
                        leave=False)
             for left, right_ in bar:
                 if rect is not None:
-                    from pipeline.io.calib import rectify_pair
-
                     left, right_ = rectify_pair(left, right_, rect)
                 left, right_ = resize_pair(left, right_, out_size)
                 wl.write(left)

@@ -59,6 +59,7 @@ import torch
 from torch import nn
 from tqdm import tqdm
 
+from models.stereo import StereoNet
 from pipeline.checkpoint import load_checkpoint, save_checkpoint, set_rng_state
 from pipeline.config import TrainConfig
 from pipeline.distributed import (
@@ -70,7 +71,8 @@ from pipeline.distributed import (
     wrap_model,
 )
 from pipeline.errors import SiamdepthError, warn
-from pipeline.io import cache
+from pipeline.io import cache, shards
+from pipeline.plots import save_figure
 from pipeline.precision import pick_device, pick_precision
 from pipeline.proxy import PROXY_FILE, PROXY_ROWS_FILE, StoredPairs, proxy_labels
 from pipeline.stages.train_loop import (
@@ -143,8 +145,6 @@ def seed_everything(seed: int) -> None:
 
 def build_model(cfg: TrainConfig) -> nn.Module:
     """The untrained network of ``cfg.model`` (its initialisation draws from torch's RNG: seed it first)."""
-    from models.stereo import StereoNet
-
     return StereoNet(cfg.model)
 
 
@@ -233,8 +233,6 @@ def main(cfg: TrainConfig, dataset_dir: str | Path, resume: bool = False, *, pro
 def _train(run: Run, resume: bool, folder: Path, manifest: dict) -> RunState:
     """The stage's work, on every rank: data, model, the (resumed) state, the epochs. Rank 0 writes the outs
     into ``folder`` (the stage's work folder) and the summary into ``manifest``."""
-    from pipeline.io import shards
-
     cfg, info = run.cfg, run.info
     _check_size(run)
     ckpt = _start(folder, resume, info)  # (empties the work folder of a run without a checkpoint)
@@ -418,7 +416,6 @@ def plot_curves(path: Path, rows: list[dict], title: str = "") -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from pipeline.plots import save_figure
 
     fig, (a1, a2) = plt.subplots(1, 2, figsize=(10, 4))
     trained = [r for r in rows if r["epoch"] > 0]

@@ -20,11 +20,15 @@ from torch import nn
 from torch.utils.data import DataLoader, Dataset
 from tqdm import tqdm
 
+from models import losses
 from models.scoring import predict_disparity, reconstruction_ssim
+from models.stereo import TWO_MAPS, StereoOutput
 from pipeline import augment as aug
 from pipeline.config import TrainConfig
 from pipeline.distributed import DistInfo, all_reduce_mean, make_sampler, unwrap
 from pipeline.errors import SiamdepthError
+from pipeline.io import shards
+from pipeline.metrics import GTAccumulator
 
 LOSS_TERMS = ("loss", "l_l", "l_r", "l_c", "smooth")
 #: the terms averaged over an epoch's steps: the loss terms and the proxy-label term (0 without labels)
@@ -96,8 +100,6 @@ class EvalSet:
 def load_eval_sets(dataset_dir: Path, cfg: TrainConfig) -> tuple[EvalSet | None, EvalSet | None]:
     """The val pairs and the test slice as ``EvalSet`` (with ground truth where every recording of the set has
     it), or None where absent."""
-    from pipeline.io import shards
-
     val = None
     try:
         ds = shards.PairDataset(dataset_dir, split="val")
@@ -181,9 +183,6 @@ def train_one_epoch(model: nn.Module, loader, optimizer, device: torch.device, s
     the gradient's global norm clipped to it before each step (``torch.nn.utils.clip_grad_norm_``; None: not).
     ``bar``: a tqdm bar of the caller's (one over several calls, e.g. adapt's) that each step advances, instead
     of a bar of this epoch's own."""
-    from models.losses import proxy_loss, stereo_loss
-    from models.stereo import TWO_MAPS, StereoOutput
-
     loss_cfg, arch, augment_cfg, seed, amp = st.loss_cfg, st.arch, st.augment_cfg, st.seed, st.amp
     max_steps, world_size, proxy_weight, clip_grad_norm = st.max_steps, st.world_size, st.proxy_weight, st.clip_grad_norm
     model.train()
@@ -208,11 +207,11 @@ def train_one_epoch(model: nn.Module, loader, optimizer, device: torch.device, s
         with torch.autocast(device.type, dtype=torch.bfloat16, enabled=amp):
             out = model(net_left, net_right)
         out = StereoOutput(out.disp_left.to(dtype), None if out.disp_right is None else out.disp_right.to(dtype))
-        terms = stereo_loss(left, right, out, loss_cfg, arch)
+        terms = losses.stereo_loss(left, right, out, loss_cfg, arch)
         total, proxy = terms.total, terms.total.new_zeros(())
         if proxy_weight > 0:
             labels = aug.augment_labels(batch[3].to(device, non_blocking=True), idx, epoch, seed, augment_cfg)
-            proxy = proxy_loss(out.disp_left, out.disp_right if arch in TWO_MAPS else None, labels)
+            proxy = losses.proxy_loss(out.disp_left, out.disp_right if arch in TWO_MAPS else None, labels)
             total = total + proxy_weight * proxy
         vec = all_reduce_mean(_terms_vector(terms, total, proxy), world_size).cpu().double()
         if not torch.isfinite(vec).all():
@@ -260,8 +259,6 @@ def evaluate(model: nn.Module, left: torch.Tensor, right: torch.Tensor, device: 
     ``gt_left`` (float32 (N, H, W) px, NaN = invalid), the pixel-pooled EPE of D_l (``metrics.GTAccumulator``,
     as ``eval`` computes it). Both disparity maps from ``models.scoring.predict_disparity`` in eval mode under
     ``precision`` ("bf16" | "fp32"), SSIM by ``reconstruction_ssim``. left, right: uint8 (N, 3, H, W)."""
-    from pipeline.metrics import GTAccumulator
-
     net = unwrap(model)
     dtype = next(net.parameters()).dtype
     was_training = net.training
