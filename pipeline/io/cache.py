@@ -401,7 +401,10 @@ def latest_file(stage_name: str, name: str = "latest") -> Path:
 
 
 def write_latest(stage_name: str, folder: Path, name: str = "latest") -> None:
-    write_json_atomic(latest_file(stage_name, name), {"key": Path(folder).name})
+    """Point ``<root>/<stage_name>/<name>.json`` at ``folder`` (the stage's folder made where it is not yet)."""
+    path = latest_file(stage_name, name)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    write_json_atomic(path, {"key": Path(folder).name})
 
 
 def read_latest(stage_name: str, name: str = "latest") -> Path | None:
