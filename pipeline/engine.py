@@ -24,6 +24,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Protocol
 
+from tqdm import tqdm
+
 from pipeline import bulk
 from pipeline.errors import SiamdepthError, install_warning_format
 from pipeline.io import cache
@@ -168,8 +170,6 @@ class RayEngine:
 
     def _run(self, ray, recs: list, run_one: RunOne, ctx: TaskContext, log: Callable[[str], None]
              ) -> list[bulk.BulkRow]:
-        from tqdm import tqdm
-
         task = ray.remote(_task).options(num_cpus=self.cpus_per_task, num_gpus=self.gpus_per_task,
                                          max_retries=self.max_retries, retry_exceptions=False)
         fn = ray.put(run_one)

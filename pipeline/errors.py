@@ -5,6 +5,8 @@ Programming errors (bugs) are left as ordinary exceptions.
 """
 from __future__ import annotations
 
+import sys
+import warnings
 from pathlib import Path
 
 
@@ -22,17 +24,12 @@ class SiamdepthWarning(UserWarning):
 
 def warn(message: str, path: str | Path | None = None) -> None:
     """Emit a ``SiamdepthWarning`` reading ``<path>: <message>`` (Python's warnings machinery)."""
-    import warnings
-
     warnings.warn(SiamdepthWarning(f"{path}: {message}" if path is not None else message), stacklevel=2)
 
 
 def install_warning_format() -> None:
     """Print ``SiamdepthWarning`` as one line ``warning: <file>: <problem>`` on stderr, without the source line
     Python's default adds (other warnings unchanged); idempotent. The CLI calls it, and so does a Ray worker."""
-    import sys
-    import warnings
-
     if getattr(warnings.showwarning, "_siamdepth", False):
         return
     default = warnings.showwarning

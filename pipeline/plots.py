@@ -12,9 +12,11 @@ helpers are safe to call from worker threads and never open a window.
 from __future__ import annotations
 
 import functools
+import os
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 DEFAULT_CMAP = "magma"
@@ -39,7 +41,6 @@ def colorize_disparity(disp, vmin: float, vmax: float, cmap: str = DEFAULT_CMAP)
     """
     if not vmax > vmin:
         raise ValueError(f"colour scale needs vmax > vmin, got vmin={vmin}, vmax={vmax}")
-    import cv2
 
     t = np.asarray(disp, dtype=np.float32) - np.float32(vmin)  # a new array: scaled in place below
     t *= np.float32(255.0 / (vmax - vmin))
@@ -103,8 +104,6 @@ def _figure(w_in: float, h_in: float):
 def save_figure(fig, path: str | Path, dpi: int = 90) -> None:
     """Save a matplotlib figure to ``path`` atomically (a temporary file beside it, then ``os.replace``) and close
     it: a reader never sees a half-written picture."""
-    import os
-
     import matplotlib.pyplot as plt
 
     path = Path(path)

@@ -55,7 +55,9 @@ from collections.abc import Iterator
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
+import cv2
 import numpy as np
+import torch
 
 from models.occlusion import lr_check
 from models.warp import reconstruct_left
@@ -133,9 +135,6 @@ def confidence(left: np.ndarray, right: np.ndarray, disp_left: np.ndarray, disp_
     """Per-pixel confidence in [0, 1] of a left map (module doc): the left-right check
     (``models.occlusion.lr_check``) times ``max(0, 1 - e / CONFIDENCE_ERROR)``, ``e`` the channel mean of
     ``|I_l - I_r(x - D_l)|``. left, right: (h, w, 3) uint8; disparities (h, w) float px. Returns (h, w) float32."""
-    import torch
-
-
     d_l, d_r = torch.from_numpy(np.asarray(disp_left, np.float32)), torch.from_numpy(np.asarray(disp_right, np.float32))
     ok, _ = lr_check(d_l, d_r)
     i_l, i_r = (torch.from_numpy(np.asarray(x, np.float32) / 255.0).permute(2, 0, 1)[None] for x in (left, right))
@@ -147,8 +146,6 @@ def load_frame(out_dir: str | Path, frame: int) -> dict[str, np.ndarray]:
     """The ``--save-frames`` files of source frame ``frame`` of an infer output: ``disparity`` (h, w) float32 px of
     the files' size (NaN = invalid), ``confidence`` (h, w) float32 in [0, 1], ``depth_mm`` (h, w) float32 (NaN =
     invalid) where written."""
-    import cv2
-
     out_dir, name = Path(out_dir), f"{int(frame):06d}"
     png = out_dir / DISPARITY_DIR / f"{name}.png"
     if not png.is_file():
@@ -270,14 +267,10 @@ class OutputWriter:
             panels = [item.recon_left[i], err.astype(np.uint8)]
             view = item.shown()[0][i]
             if view.shape != left.shape:  # the network-size reconstruction and error shown at the output size
-                import cv2
-
                 panels = [cv2.resize(p, view.shape[1::-1], interpolation=cv2.INTER_LINEAR) for p in panels]
             self.previews.append((frame, [view.copy(), colour.copy(), *panels]))
 
     def _frame_files(self, item: WriteItem, i: int) -> None:
-        import cv2
-
         name = f"{int(item.numbers[i]):06d}"
         d_out = item.shown()[1][i]
         png = np.round(d_out * PNG_DISPARITY_SCALE)

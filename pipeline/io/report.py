@@ -12,6 +12,9 @@ import html
 from pathlib import Path
 from urllib.parse import quote
 
+import cv2
+import numpy as np
+
 from pipeline.errors import warn
 from pipeline.io import cache
 from pipeline.plots import auto_disparity_range, colorize_disparity
@@ -33,10 +36,6 @@ def _data_uri(path: Path, mime: str) -> str:
 
 def _disparity_png_uri(path: Path) -> str:
     """A 16-bit disparity PNG (x256) as a colour-mapped 8-bit PNG data URI (browsers show 16-bit grey as dark)."""
-    import cv2
-    import numpy as np
-
-
     d = cv2.imread(str(path), cv2.IMREAD_UNCHANGED).astype(np.float32) / 256.0
     rgb = colorize_disparity(d[None], *auto_disparity_range(d, limit=(0.0, np.inf)))[0]
     ok, buf = cv2.imencode(".png", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))

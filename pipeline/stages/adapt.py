@@ -36,6 +36,7 @@ from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
+import cv2
 import numpy as np
 import torch
 from torch.utils.data import RandomSampler
@@ -197,8 +198,6 @@ class FrameBatches:
 
 def cv2_threads(n: int | None):
     """``with cv2_threads(n):`` OpenCV's threads set to ``n`` (None: left alone), restored after."""
-    import cv2
-
     return _threads(cv2.getNumThreads, cv2.setNumThreads, n)
 
 

@@ -6,8 +6,13 @@ them; ``adapt_manifest`` is ``siamdepth adapt --manifest``: every recording, the
 """
 from __future__ import annotations
 
+import multiprocessing as mp
+import os
 from collections.abc import Callable
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
+
+from tqdm import tqdm
 
 from pipeline import bulk
 from pipeline.engine import LocalEngine
@@ -32,12 +37,6 @@ def adapt_in_parallel(jobs: list[tuple[object, AdaptConfig]], checkpoint: str | 
     pending job; otherwise nothing runs here (``adapt_recording`` then adapts one after another). ``keep_going``
     (bulk runs): a job that fails is logged and left to that sequential pass, which reports it, instead of
     raising. Returns the cache folders adapted here."""
-    import multiprocessing as mp
-    import os
-    from concurrent.futures import ProcessPoolExecutor, as_completed
-
-    from tqdm import tqdm
-
     dev = pick_device(device)
     if dev.type != "cpu":
         return set()

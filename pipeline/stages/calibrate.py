@@ -36,6 +36,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+from tqdm import tqdm
 
 from pipeline.errors import SiamdepthError
 from pipeline.io import cache
@@ -171,8 +172,6 @@ def _label(source, i: int) -> str:
 
 def scan(source, board: Board, every: int | None, progress: bool = True) -> Views:
     """Look for ``board`` in every ``every``-th pair of ``source`` (left view first), with a tqdm bar."""
-    from tqdm import tqdm
-
     n = source.num_frames
     every = every or max(1, -(-n // MAX_EXAMINED) if n else 1)
     views = Views(tuple(source.view_size))

@@ -52,6 +52,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import torch
 from tqdm import tqdm
 
 from models import scoring
@@ -417,8 +418,6 @@ def run_adapt_seeds(manifest_path: str | Path, checkpoints: Sequence[str | Path]
     """Given networks, each adapted once per adaptation seed (``opts.adapt_cfg`` with each of ``adapt_seeds``):
     the networks' own rows and the matchers once, the adapted rows as mean and std over ``adapt_seeds`` (module
     doc). Nothing is trained."""
-    import torch
-
     split = opts.split
     if opts.adapt_cfg is None or not adapt_seeds:
         raise ValueError("run_adapt_seeds needs an adapt_cfg and at least one adaptation seed")

@@ -31,6 +31,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from tqdm import tqdm
 
 from models import scoring
 from models.warp import warp_horizontal
@@ -302,8 +303,6 @@ def _writer(source, lm, folder: Path, st: StreamSettings, preview_at: list[int])
 def stream(source, rect, lm, folder: Path, st: StreamSettings, *, progress: bool = True, desc: str = "infer",
            clock: StageClock = NO_CLOCK) -> StreamResult:
     """Run the whole recording through decode -> model -> encode threads, writing into ``folder``."""
-    from tqdm import tqdm
-
     total = max(int(source.num_frames or 0), 0)
     preview_at = preview_frames(total)
     writer = _writer(source, lm, folder, st, preview_at)

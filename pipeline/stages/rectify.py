@@ -24,6 +24,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+from tqdm import tqdm
 
 from pipeline.errors import SiamdepthError
 from pipeline.inputs import RECTIFIED_CHECK_FRAMES
@@ -144,8 +145,6 @@ def run_rectify(video: str | Path, right: str | Path | None, layout: str, calib_
                 rectified: bool, size: tuple[int, int] | None, out_dir: str | Path,
                 frame_range: tuple[int, int] | None = None, progress: bool = True) -> Path:
     """Rectify every frame of a recording into ``out_dir`` (see the module doc). Returns ``out_dir``."""
-    from tqdm import tqdm
-
 
     out = Path(out_dir)
     if rectified and calib_path is not None:

@@ -17,9 +17,12 @@ from __future__ import annotations
 import hashlib
 import io
 import json
+import multiprocessing as mp
 import os
+import queue as queue_mod
 import shutil
 import zipfile
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import asdict
 from pathlib import Path
 
@@ -230,10 +233,6 @@ def _worker(cfg: SynthConfig, spec: RecordingSpec, root: str, queue) -> Recordin
 
 def _render_parallel(cfg: SynthConfig, todo: list, jobs: int, bar, on_done) -> None:
     """Render ``todo`` in ``jobs`` spawned processes; ``on_done(spec)`` in this process as each finishes."""
-    import multiprocessing as mp
-    import queue as queue_mod
-    from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
-
     ctx = mp.get_context("spawn")
     root = str(cache.cache_root())
     with ctx.Manager() as manager, ProcessPoolExecutor(jobs, mp_context=ctx) as pool:
