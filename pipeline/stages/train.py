@@ -269,11 +269,10 @@ def _labels(run: Run, pairs, folder: Path) -> np.ndarray | None:
     unlabelled) in the work folder, made once by rank 0 (a resumed run reuses them); None without proxy."""
     if not run.cfg.uses_proxy():
         return None
-    rows = np.arange(len(pairs))
-    if run.info.is_main:
-        proxy_labels(StoredPairs(pairs), rows, run.cfg.proxy, folder, progress=run.progress)
-    barrier(run.info)
-    return proxy_labels(StoredPairs(pairs), rows, run.cfg.proxy, folder, progress=False)[1]
+    rows, stored = np.arange(len(pairs)), StoredPairs(pairs)
+    made = proxy_labels(stored, rows, run.cfg.proxy, folder, progress=run.progress) if run.info.is_main else None
+    barrier(run.info)  # the other ranks read what rank 0 wrote
+    return (made or proxy_labels(stored, rows, run.cfg.proxy, folder, progress=False))[1]
 
 
 def _check_size(run: Run) -> None:
