@@ -14,6 +14,9 @@ DataLoader workers, the number of DDP ranks, or whether the run was resumed.
 * shift (probability ``p_shift``, ``shift_disparity``): the right view moved left by a random whole number of
   pixels s (``right'(x) = right(x + s)``, the border column repeated), so every disparity of the pair grows by s:
   a left pixel x seen at x - d in the right view is seen at x - d - s in the shifted one.
+* zoom (probability ``p_zoom``, ``zoom``): both views cropped to the same random window of 1/s of their size and
+  resized back (bilinear), s in ``zoom_range``: every disparity grows by s (a left pixel x seen at x - d is, in
+  the zoomed pair, at s (x - x0) seen at s (x - x0) - s d) and the texture grows coarser.
 * views (probability ``p_views``, ``jitter_views``): each view its OWN gain, gamma, colour balance, vignette,
   noise and blur, as the two cameras of a stereo endoscope differ. Applied to the network's input only: the
   losses compare the pair as it was, so the network learns to match views that do not look alike.
@@ -167,6 +170,41 @@ def shift_disparity(left: torch.Tensor, right: torch.Tensor, indices, epoch: int
         return left, right
     disp = torch.from_numpy(s).to(right.device, right.dtype).view(b, 1, 1, 1).expand(b, 1, h, w)
     return left, warp_horizontal(right, disp, +1)
+
+
+def zoom(left: torch.Tensor, right: torch.Tensor, indices, epoch: int, seed: int, cfg: AugmentConfig
+         ) -> tuple[torch.Tensor, torch.Tensor]:
+    """Both views of each pair (probability ``p_zoom``) cropped to one window ``(W / s, H / s)`` at a random
+    origin and resized back to ``(W, H)`` bilinearly, s uniform in ``zoom_range``, a pure function of ``(seed,
+    epoch, index)``: every disparity grows by s. (B, 3, H, W) each; the inputs as they are when ``cfg.zoom`` is
+    off."""
+    if not cfg.zoom:
+        return left, right
+    s, ox, oy = zooms(indices, epoch, seed, cfg)
+    if not (s > 1).any():
+        return left, right
+    b = left.shape[0]
+    theta = torch.zeros(b, 2, 3, dtype=torch.float64)
+    theta[:, 0, 0] = torch.from_numpy(1 / s)
+    theta[:, 1, 1] = torch.from_numpy(1 / s)
+    theta[:, 0, 2] = torch.from_numpy(ox * (1 - 1 / s))  # the window's centre in [-1, 1] coordinates
+    theta[:, 1, 2] = torch.from_numpy(oy * (1 - 1 / s))
+    theta = theta.to(left.device, left.dtype)
+    grid = torch.nn.functional.affine_grid(theta, list(left.shape), align_corners=False)
+
+    def sample(x):
+        return torch.nn.functional.grid_sample(x, grid, mode="bilinear", padding_mode="border", align_corners=False)
+
+    return sample(left), sample(right)
+
+
+def zooms(indices, epoch: int, seed: int, cfg: AugmentConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``zoom``'s per-pair factors s (B,) (1 where not zoomed) and window centres ``ox, oy`` (B,) in [-1, 1]
+    (the window's centre at ``o * (1 - 1 / s)`` in grid coordinates, so it stays inside the image)."""
+    u = np.stack([np.random.default_rng((seed, epoch, int(i), 3)).random(4) for i in indices])  # (B, 4)
+    lo, hi = cfg.zoom_range
+    s = np.where(u[:, 0] < cfg.p_zoom, lo + (hi - lo) * u[:, 1], 1.0)
+    return s, 2 * u[:, 2] - 1, 2 * u[:, 3] - 1
 
 
 def shifts(indices, epoch: int, seed: int, cfg: AugmentConfig, width: int) -> np.ndarray:

@@ -131,6 +131,12 @@ class AugmentConfig:
     vignette: float = 0.3
     noise: float = 0.02
     blur: float = 0.8
+    # ``zoom`` (probability ``p_zoom``): both views cropped to a random window 1/s of their size and resized back
+    # (bilinear), s uniform in ``zoom_range``: every disparity grows by s and the texture grows coarser, as a
+    # closer camera sees the scene (both the network's input and the losses see the zoomed pair).
+    zoom: bool = False
+    p_zoom: float = 0.5
+    zoom_range: tuple[float, float] = (1.0, 2.0)
 
 
 @dataclass(frozen=True)
@@ -196,6 +202,9 @@ class TrainConfig:
         for switch in ("occlusion_mask", "census"):  # added later: out of the key while off
             if not d["loss"].get(switch):
                 d["loss"].pop(switch, None)
+        if not self.augment.zoom:  # added later: out of the key while off
+            for f in ("zoom", "p_zoom", "zoom_range"):
+                d["augment"].pop(f)
         if not self.uses_proxy():
             d.pop("proxy"), d.pop("proxy_weight")
         return d
@@ -210,6 +219,9 @@ class TrainConfig:
             (self.optim.lr > 0, f"lr must be positive, got {self.optim.lr}"),
             (self.precision in PRECISIONS, f"precision must be one of {', '.join(PRECISIONS)}, got {self.precision!r}"),
             (self.proxy in PROXIES, f"proxy must be one of {', '.join(PROXIES)}, got {self.proxy!r}"),
+            (not (self.augment.zoom and self.uses_proxy()), "augment.zoom cannot be combined with proxy labels"),
+            (len(self.augment.zoom_range) == 2 and 1.0 <= self.augment.zoom_range[0] <= self.augment.zoom_range[1],
+             f"augment.zoom_range must be (lo, hi) with 1 <= lo <= hi, got {self.augment.zoom_range}"),
             (isinstance(self.proxy_weight, (int, float)) and math.isfinite(self.proxy_weight)
              and self.proxy_weight >= 0, f"proxy_weight must be finite and >= 0, got {self.proxy_weight}"),
             (self.optim.lr_step >= 1, f"lr_step must be >= 1, got {self.optim.lr_step}"),

@@ -159,3 +159,43 @@ def test_proxy_labels_follow_the_flip_and_the_shift_of_their_pairs():
     assert augment.augment_labels(labels, idx, 0, 3, AugmentConfig(flip=False)) is labels
     with pytest.raises(ValueError, match="labels must be"):
         augment.augment_labels(labels[:, :1], idx, 0, 3, cfg)
+
+
+def test_zoom_crops_one_window_of_both_views_and_scales_every_disparity():
+    w, h, d = 64, 32, 4
+    noise = np.random.default_rng(0).random((h, w + 16, 3)).astype(np.float32)
+    tex = torch.from_numpy(cv2.GaussianBlur(noise, (0, 0), 2.0)).permute(2, 0, 1)[None]  # smooth: bilinear is exact
+    left, right = tex[..., 0:w], tex[..., d:d + w]  # right(x - d) = left(x)
+    cfg = AugmentConfig(zoom=True, p_zoom=1.0, zoom_range=(1.5, 2.0))
+    l2, r2 = augment.zoom(left, right, [3], 1, 0, cfg)
+    s, ox, oy = (float(a[0]) for a in augment.zooms([3], 1, 0, cfg))
+    assert 1.5 <= s <= 2.0
+    # independent reference: OpenCV's inverse affine map, output pixel u -> input (u + 0.5) / s + x0 - 0.5
+    x0 = w / 2 * (1 + ox * (1 - 1 / s)) - w / (2 * s)
+    y0 = h / 2 * (1 + oy * (1 - 1 / s)) - h / (2 * s)
+    m = np.array([[1 / s, 0, 0.5 / s + x0 - 0.5], [0, 1 / s, 0.5 / s + y0 - 0.5]])
+    ref = cv2.warpAffine(left[0].permute(1, 2, 0).numpy(), m, (w, h), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                         borderMode=cv2.BORDER_REPLICATE)
+    assert np.abs(l2[0].permute(1, 2, 0).numpy() - ref).max() < 0.01
+    # the zoomed pair's disparity is s * d: the right view warped by it gives the left view back
+    from models.warp import reconstruct_left
+    inner = (..., slice(4, -4), slice(int(s * d) + 4, -4))
+
+    def err(disp):
+        return (reconstruct_left(r2, torch.full((1, 1, h, w), float(disp))) - l2)[inner].abs().mean().item()
+
+    assert err(s * d) < 0.1 * err(d) and err(s * d) < 2e-3
+
+
+def test_zoom_is_off_by_default_out_of_the_training_key_and_not_with_proxy_labels():
+    from pipeline.config import TrainConfig
+    from pipeline.errors import SiamdepthError
+    left, right = torch.rand(2, 3, 8, 16), torch.rand(2, 3, 8, 16)
+    assert augment.zoom(left, right, [0, 1], 0, 0, AugmentConfig())[0] is left
+    assert "zoom" not in TrainConfig().key_params()["augment"]
+    on = TrainConfig(augment=AugmentConfig(zoom=True))
+    assert on.key_params()["augment"]["zoom_range"] == [1.0, 2.0]
+    with pytest.raises(SiamdepthError, match="proxy"):
+        TrainConfig(augment=AugmentConfig(zoom=True), proxy="SGBM").validate()
+    with pytest.raises(SiamdepthError, match="zoom_range"):
+        TrainConfig(augment=AugmentConfig(zoom=True, zoom_range=(0.5, 2.0))).validate()

@@ -202,6 +202,7 @@ def train_one_epoch(model: nn.Module, loader, optimizer, device: torch.device, s
         idx, left_u8, right_u8 = batch[:3]
         left, right = to_float(left_u8, device, dtype, amp), to_float(right_u8, device, dtype, amp)
         left, right = aug.augment_batch(left, right, idx, epoch, seed, augment_cfg)
+        left, right = aug.zoom(left, right, idx, epoch, seed, augment_cfg)
         left, right = aug.shift_disparity(left, right, idx, epoch, seed, augment_cfg)
         net_left, net_right = aug.jitter_views(left, right, idx, epoch, seed, augment_cfg)
         with torch.autocast(device.type, dtype=torch.bfloat16, enabled=amp):
