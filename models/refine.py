@@ -6,8 +6,8 @@ SOR) is started from a network's map and moves it towards the images' photometri
 a match far from where it starts, so the network's map decides which surface a pixel belongs to. One call
 linearises once and goes only part of the way, so the solver is called ``WARPS`` times, each re-warping by the
 flow so far (``FIXED_POINT_ITERATIONS`` each); the vertical flow is estimated throughout and dropped at the end.
-``settings()`` is what the infer and eval cache keys hold of it. Callers say ``refine`` as True (``WARPS`` calls),
-False (none) or a number of calls (``calls``).
+``settings()`` is what the infer and eval cache keys hold of it (callers set it through
+``models.scoring.PostprocessConfig``).
 
 After the solver, one pass of neighbour propagation (``propagate``, PatchMatch's spatial step): every pixel
 takes, of its own and its 8 neighbours' disparities, the one whose 3x3-averaged photometric error is smallest,
@@ -39,26 +39,11 @@ from models.warp import warp_horizontal
 WARPS = 6
 FIXED_POINT_ITERATIONS = 10
 MAX_WARPS = 50
-#: infer's and eval's default for the networks' maps (``models.scoring``).
-REFINE = True
 #: the neighbour propagation after the solver (``propagate``): candidates from a (2 r + 1)^2 neighbourhood, the
 #: photometric error averaged over a ``PROPAGATE_WINDOW``^2 window; chosen on the validation recordings
 #: (docs/experiments.md, "Neighbour propagation").
 PROPAGATE_RADIUS = 1
 PROPAGATE_WINDOW = 3
-
-
-def calls(refine: bool | int) -> int:
-    """The solver calls a ``refine`` setting means: False none, True ``WARPS`` (the default), an int N that
-    many (0 none)."""
-    if isinstance(refine, bool):
-        return WARPS if refine else 0
-    if not isinstance(refine, (int, np.integer)):
-        raise ValueError(f"refinement calls must be a whole number, got {refine!r}")
-    n = int(refine)
-    if not 0 <= n <= MAX_WARPS:
-        raise ValueError(f"refinement calls must be in [0, {MAX_WARPS}], got {refine}")
-    return n
 
 
 def grey_u8(images: torch.Tensor) -> np.ndarray:
@@ -70,10 +55,9 @@ def grey_u8(images: torch.Tensor) -> np.ndarray:
     return np.stack([cv2.cvtColor(np.ascontiguousarray(im), cv2.COLOR_RGB2GRAY) for im in u8])
 
 
-def settings(refine: bool | int = True, iterations: int = FIXED_POINT_ITERATIONS) -> dict | bool:
-    """The refinement's settings for a ``refine`` setting (``calls``), for cache keys and reports (OpenCV's
-    weights read from the solver); False where it asks for no refinement."""
-    warps = calls(refine)
+def settings(warps: int = WARPS, iterations: int = FIXED_POINT_ITERATIONS) -> dict | bool:
+    """The refinement's settings of ``warps`` solver calls, for cache keys and reports (OpenCV's weights read
+    from the solver); False for 0 calls."""
     if not warps:
         return False
     v = _solver(iterations)
@@ -146,8 +130,10 @@ def propagate(disp: torch.Tensor, src: torch.Tensor, ref: torch.Tensor, sign: in
 
 
 def refine_maps(left: torch.Tensor, right: torch.Tensor, disp_left: torch.Tensor, disp_right: torch.Tensor,
-                warps: int = WARPS, iterations: int = FIXED_POINT_ITERATIONS) -> tuple[torch.Tensor, torch.Tensor]:
-    """Both maps refined on their images (module doc); disparities kept >= 0.
+                warps: int = WARPS, iterations: int = FIXED_POINT_ITERATIONS, *, propagation: bool = True
+                ) -> tuple[torch.Tensor, torch.Tensor]:
+    """Both maps refined on their images (module doc), then (``propagation``) the neighbour propagation (``propagate``);
+    disparities kept >= 0.
 
     Args:
         left, right: (B, 3, H, W) float images in [0, 1].
@@ -178,9 +164,11 @@ def refine_maps(left: torch.Tensor, right: torch.Tensor, disp_left: torch.Tensor
         return torch.from_numpy(np.maximum(a, 0.0)[:, None]).to(device=like.device, dtype=like.dtype)
 
     ref_l, ref_r = back(out_l, disp_left), back(out_r, disp_right)
+    if not propagation:
+        return ref_l, ref_r
     imgs = left.to(ref_l.device), right.to(ref_l.device)
     return propagate(ref_l, imgs[0], imgs[1], -1), propagate(ref_r, imgs[1], imgs[0], +1)
 
 
-__all__ = ["WARPS", "FIXED_POINT_ITERATIONS", "MAX_WARPS", "REFINE", "PROPAGATE_RADIUS", "PROPAGATE_WINDOW", "calls",
+__all__ = ["WARPS", "FIXED_POINT_ITERATIONS", "MAX_WARPS", "PROPAGATE_RADIUS", "PROPAGATE_WINDOW",
            "settings", "grey_u8", "refine_flow", "refine_maps", "propagate"]

@@ -11,27 +11,59 @@ Which precision a device gets is decided by ``pipeline.precision.pick_precision`
 hardware has it natively). Reconstructions follow ``models.warp``'s convention: ``I_l* = I_r(x - D_l)``,
 ``I_r* = I_l(x + D_r)``; border sampling keeps them within the inputs' range, so no clamp is needed.
 
-``fill=True`` post-processes both maps as the matchers' are (``models.occlusion.fill_occlusions``: left-right
-check, occluded pixels given the background's disparity). ``infer`` and ``eval`` do it by default
-(``FILL_OCCLUSIONS``; ``--no-fill-occlusions`` for the raw maps); training's per-epoch evaluation and the adapt
-stage's ``metrics.csv`` score the raw network, which is what their model selection is about.
-
-``refine=True`` first moves both maps to the photometric optimum next to them (``models.refine``: OpenCV's
-variational refinement on the pair itself, on the CPU), then fills; infer and eval do it by default too
-(``REFINE``; ``--no-refine`` for the network's own maps).
+A ``PostprocessConfig`` says what happens to both maps after the network: ``refine_calls`` solver calls of the
+variational refinement on the pair itself (``models.refine``, on the CPU; 0: none), then, with ``propagate``,
+one pass of neighbour propagation, then with ``fill`` the matchers' left-right check and background fill
+(``models.occlusion.fill_occlusions``). ``infer`` and ``eval`` use ``POSTPROCESS`` (all three) by default;
+training's per-epoch evaluation and the adapt stage's ``metrics.csv`` score the raw network (``RAW``), which is
+what their model selection is about.
 """
 from __future__ import annotations
+
+from dataclasses import dataclass
 
 import torch
 
 from models.occlusion import fill_occlusions
-from models.refine import REFINE, calls, refine_maps
+from models.refine import MAX_WARPS, WARPS, refine_maps, settings
 from models.ssim import ssim
 from models.warp import reconstruct_left, reconstruct_right
 
 PRECISIONS = ("bf16", "fp32")
-#: infer's and eval's default for the networks' maps (module docstring).
-FILL_OCCLUSIONS = True
+
+
+@dataclass(frozen=True)
+class PostprocessConfig:
+    """What follows the network (module doc): ``refine_calls`` solver calls (0 to ``models.refine.MAX_WARPS``),
+    ``propagate`` the neighbour propagation after them (only where the maps are refined), ``fill`` the left-right
+    check and background fill."""
+
+    refine_calls: int = WARPS
+    propagate: bool = True
+    fill: bool = True
+
+    def __post_init__(self):
+        n = self.refine_calls
+        if isinstance(n, bool) or not isinstance(n, int) or not 0 <= n <= MAX_WARPS:
+            raise ValueError(f"refinement calls must be a whole number in [0, {MAX_WARPS}], got {n!r}")
+        if n == 0:  # the propagation is a step of the refinement: off with it
+            object.__setattr__(self, "propagate", False)
+
+    @property
+    def refines(self) -> bool:
+        return self.refine_calls > 0
+
+    def refine_settings(self) -> dict | bool:
+        """The refinement's settings for cache keys and reports (``models.refine.settings``), False when off."""
+        out = settings(self.refine_calls)
+        if out and not self.propagate:
+            out["propagate"] = False
+        return out
+
+
+#: infer's and eval's default (refined, propagated, filled) and the network's own maps.
+POSTPROCESS = PostprocessConfig()
+RAW = PostprocessConfig(refine_calls=0, propagate=False, fill=False)
 
 
 def _check_pair(left: torch.Tensor, right: torch.Tensor) -> None:
@@ -48,14 +80,13 @@ def autocast(device: torch.device, precision: str):
 
 
 def predict_disparity(model: torch.nn.Module, left: torch.Tensor, right: torch.Tensor, precision: str = "fp32",
-                      fill: bool = False, refine: bool | int = False) -> tuple[torch.Tensor, torch.Tensor]:
+                      post: PostprocessConfig = RAW) -> tuple[torch.Tensor, torch.Tensor]:
     """Both disparity maps of an eval-mode network (``model.predict``).
 
     Args:
         left, right: (B, 3, H, W) float in [0, 1], rectified, on the model's device.
         precision: "bf16" | "fp32" (module doc).
-        fill: left-right check and background fill of both maps (``postprocess``).
-        refine: both maps refined on the pair first (``postprocess``; True, or the solver calls: ``refine.calls``).
+        post: what follows the network (``postprocess``; ``RAW``: the network's own maps).
     Returns:
         ``D_l, D_r``: (B, 1, H, W) contiguous, positive pixels; float32 (float64 for a float64 model).
     """
@@ -64,22 +95,21 @@ def predict_disparity(model: torch.nn.Module, left: torch.Tensor, right: torch.T
         out = model.predict(left.contiguous(memory_format=torch.channels_last),
                             right.contiguous(memory_format=torch.channels_last))
     dtype = torch.float64 if left.dtype == torch.float64 else torch.float32
-    return postprocess(out.disp_left.to(dtype).contiguous(), out.disp_right.to(dtype).contiguous(), fill,
-                       (left, right) if refine else None, refine)
+    return postprocess(out.disp_left.to(dtype).contiguous(), out.disp_right.to(dtype).contiguous(), (left, right),
+                       post)
 
 
-def postprocess(disp_left: torch.Tensor, disp_right: torch.Tensor, fill: bool,
-                images: tuple[torch.Tensor, torch.Tensor] | None = None, refine: bool | int = REFINE
-                ) -> tuple[torch.Tensor, torch.Tensor]:
-    """The maps as they are, or post-processed (autocast off): with ``images = (left, right)`` ((B, 3, H, W)
-    float in [0, 1]) first refined on them (``models.refine.refine_maps``) with the solver calls ``refine``
-    asks for (``models.refine.calls``: True the default count, N that many, False or 0 none), then with ``fill``
-    left-right checked and background filled (``models.occlusion.fill_occlusions``). (B, 1, H, W) each."""
-    warps = calls(refine) if images is not None else 0
+def postprocess(disp_left: torch.Tensor, disp_right: torch.Tensor, images: tuple[torch.Tensor, torch.Tensor],
+                post: PostprocessConfig = POSTPROCESS) -> tuple[torch.Tensor, torch.Tensor]:
+    """Both maps (B, 1, H, W) after ``post`` (autocast off): refined on ``images = (left, right)`` ((B, 3, H, W)
+    float in [0, 1]; ``models.refine.refine_maps``) with ``post.refine_calls`` solver calls and, with
+    ``post.propagate``, the propagation, then with ``post.fill`` left-right checked and background filled
+    (``models.occlusion.fill_occlusions``)."""
     with torch.autocast(device_type=disp_left.device.type, enabled=False):
-        if warps:
-            disp_left, disp_right = refine_maps(images[0], images[1], disp_left, disp_right, warps)
-        if fill:
+        if post.refines:
+            disp_left, disp_right = refine_maps(images[0], images[1], disp_left, disp_right, post.refine_calls,
+                                                propagation=post.propagate)
+        if post.fill:
             disp_left, disp_right = fill_occlusions(disp_left, disp_right)
     return disp_left, disp_right
 
@@ -110,13 +140,12 @@ def reconstruction_ssim(left: torch.Tensor, right: torch.Tensor, disp_left: torc
 
 
 def score_network(model: torch.nn.Module, left: torch.Tensor, right: torch.Tensor, precision: str = "fp32",
-                  fill: bool = False, refine: bool | int = False
-                  ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+                  post: PostprocessConfig = RAW) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """``predict_disparity`` then ``reconstruction_ssim``: ``(D_l, D_r, ssim_left, ssim_right)``, shapes
     (B, 1, H, W), (B, 1, H, W), (B,), (B,)."""
-    d_l, d_r = predict_disparity(model, left, right, precision, fill, refine)
+    d_l, d_r = predict_disparity(model, left, right, precision, post)
     s_l, s_r = reconstruction_ssim(left, right, d_l, d_r)
     return d_l, d_r, s_l, s_r
 
 
-__all__ = ["PRECISIONS", "FILL_OCCLUSIONS", "REFINE", "autocast", "predict_disparity", "postprocess", "reconstruct", "reconstruction_ssim", "score_network"]
+__all__ = ["PRECISIONS", "PostprocessConfig", "POSTPROCESS", "RAW", "autocast", "predict_disparity", "postprocess", "reconstruct", "reconstruction_ssim", "score_network"]

@@ -20,11 +20,8 @@ from pipeline.cli_data import synth as synth_command
 from pipeline.cli_eval import eval_cmd as eval_command
 from pipeline.cli_eval import eval_seeds_cmd as eval_seeds_command
 from pipeline.cli_options import (
-    FILL_OCCLUSIONS,
     LAYOUTS,
     MAX_DAMAGED,
-    REFINE,
-    REFINE_CALLS,
     SIZE,
     SIZE_OR_AUTO,
     SIZE_OR_NATIVE,
@@ -32,7 +29,8 @@ from pipeline.cli_options import (
     adapt_options,
     engine_options,
     input_options,
-    refine_setting,
+    postprocess_config_of,
+    postprocess_options,
 )
 from pipeline.errors import SiamdepthError, install_warning_format
 
@@ -284,14 +282,12 @@ def train(dataset_dir, config_name, arch, preset, width, epochs, batch_size, lr,
               help="First adapt the network to each recording by the self-supervised loss (siamdepth adapt, "
                    "cached), then infer with the adapted weights.")
 @adapt_options()
-@FILL_OCCLUSIONS
-@REFINE
-@REFINE_CALLS
+@postprocess_options
 @MAX_DAMAGED
 @engine_options
 def infer(video, right, layout, calib_path, rectified, checkpoint, method, out_dir, overwrite, batch_size, save_raw,
           save_frames, size, output_size, manifest_path, split, shard, precision, device, adapt_flag,
-          fill_occlusions, refine, refine_calls, max_damaged, engine, **adapt_kw):
+          max_damaged, engine, **kw):
     """Disparity video, per-frame SSIM CSV and summary of a stereo recording (or of a whole manifest).
 
     \b
@@ -329,11 +325,10 @@ def infer(video, right, layout, calib_path, rectified, checkpoint, method, out_d
     opts = infer_stage.InferOptions(size=size, output_size=output_size, batch_size=batch_size, save_raw=save_raw,
                                     save_frames=frames_n,
                                     device=device, precision=precision, overwrite=overwrite,
-                                    max_damaged=max_damaged, fill_occlusions=fill_occlusions,
-                                    refine=refine_setting(refine, refine_calls))
+                                    max_damaged=max_damaged, post=postprocess_config_of(kw))
     inp = infer_stage.InferInput(video, right, layout, calib_path, rectified, manifest_path, split, shard)
     infer_stage.main(inp, opts, checkpoint=checkpoint, method=method, out=out_dir,
-                     adapt_cfg=adapt_config_of(adapt_kw, precision=precision) if adapt_flag else None,
+                     adapt_cfg=adapt_config_of(kw, precision=precision) if adapt_flag else None,
                      engine=engine, log=click.echo)
 
 

@@ -7,13 +7,11 @@ from pathlib import Path
 import click
 
 from pipeline.cli_options import (
-    FILL_OCCLUSIONS,
-    REFINE,
-    REFINE_CALLS,
     SIZE,
     adapt_config_of,
     adapt_options,
-    refine_setting,
+    postprocess_config_of,
+    postprocess_options,
 )
 
 
@@ -48,7 +46,7 @@ def _eval_options(f):
         click.option("--adapt-seeds", metavar="S,S,...",
                      help="With --adapt: adapt each network once per seed (its frame draw) and report the adapted "
                           "rows as mean, std over the runs [default: one adaptation, adapt's seed]."),
-        adapt_options(), FILL_OCCLUSIONS, REFINE, REFINE_CALLS,
+        adapt_options(), postprocess_options,
     ]):
         f = opt(f)
     return f
@@ -59,8 +57,7 @@ def _eval_opts(o: dict):
     from pipeline.stages import eval_methods, evaluate
 
     opts = evaluate.EvalOptions(split=o["split"], max_frames=o["max_frames"], stride=o["stride"], size=o["size"],
-                                device=o["device"], batch_size=o["batch_size"], fill=o["fill_occlusions"],
-                                refine=refine_setting(o["refine"], o["refine_calls"]),
+                                device=o["device"], batch_size=o["batch_size"], post=postprocess_config_of(o),
                                 adapt_cfg=adapt_config_of(o) if o["adapt_flag"] else None)
     return opts, eval_methods.parse_methods(o["methods"])
 

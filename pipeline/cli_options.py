@@ -83,36 +83,44 @@ MAX_DAMAGED = click.option(
          "above it the recording is refused.")
 
 
-FILL_OCCLUSIONS = click.option(
-    "--fill-occlusions/--no-fill-occlusions", "fill_occlusions", default=True, show_default=True,
-    help="Left-right check the network's two maps and give the pixels one view cannot see (occlusions) the "
-         "background's disparity, as the classical matchers' maps are; --no-fill-occlusions: the raw maps.")
+def postprocess_options(command):
+    """``--fill-occlusions``, ``--refine``, ``--refine-calls``, ``--propagate``: what follows the network (infer,
+    eval); build the config with ``postprocess_config_of``."""
+    for option in reversed((
+        click.option("--fill-occlusions/--no-fill-occlusions", "fill_occlusions", default=True, show_default=True,
+                     help="Left-right check the network's two maps and give the pixels one view cannot see "
+                          "(occlusions) the background's disparity, as the classical matchers' maps are; "
+                          "--no-fill-occlusions: the raw maps."),
+        click.option("--refine/--no-refine", "refine", default=True, show_default=True,
+                     help="Refine the network's two maps on the image pair itself (OpenCV's variational "
+                          "refinement, started from the network's map, then one pass of neighbour propagation) "
+                          "before the occlusion fill; --no-refine: the network's own maps."),
+        click.option("--refine-calls", "refine_calls", type=int, default=None,
+                     help="Solver calls of the refinement (each re-warps by the flow so far) [default: "
+                          "models.refine.WARPS, 6]: fewer are faster and a little less exact (3: about twice "
+                          "infer's speed on a CPU)."),
+        click.option("--propagate/--no-propagate", "propagate", default=True, show_default=True,
+                     help="The neighbour propagation after the refinement's solver (each pixel takes the "
+                          "photometrically best of its neighbours' disparities)."))):
+        command = option(command)
+    return command
 
 
-REFINE = click.option(
-    "--refine/--no-refine", "refine", default=True, show_default=True,
-    help="Refine the network's two maps on the image pair itself (OpenCV's variational refinement, started "
-         "from the network's map, then one pass of neighbour propagation) before the occlusion fill; "
-         "--no-refine: the network's own maps.")
+def postprocess_config_of(kw: dict):
+    """The ``models.scoring.PostprocessConfig`` of ``postprocess_options``' values in ``kw`` (taken out of it)."""
+    # models.scoring loads torch (~1 s): only when a command that scores runs
+    from models.refine import MAX_WARPS, WARPS
+    from models.scoring import PostprocessConfig
 
-
-REFINE_CALLS = click.option(
-    "--refine-calls", "refine_calls", type=int, default=None,
-    help="Solver calls of the refinement (each re-warps by the flow so far) [default: models.refine.WARPS, 6]: "
-         "fewer are faster and a little less exact (3: about twice infer's speed on a CPU).")
-
-
-def refine_setting(refine: bool, refine_calls: int | None):
-    """``--refine/--no-refine`` with ``--refine-calls N``: False, True (the default calls) or N."""
-    from models.refine import MAX_WARPS
-
-    if refine_calls is None:
-        return refine
-    if not refine:
+    fill, refine, calls, propagate = (kw.pop(k) for k in ("fill_occlusions", "refine", "refine_calls", "propagate"))
+    if calls is not None and not refine:
         raise click.UsageError("--refine-calls asks for a refinement that --no-refine turns off")
-    if not 1 <= refine_calls <= MAX_WARPS:
-        raise click.BadParameter(f"must be in [1, {MAX_WARPS}], got {refine_calls}", param_hint="'--refine-calls'")
-    return refine_calls
+    if calls is not None and not 1 <= calls <= MAX_WARPS:
+        raise click.BadParameter(f"must be in [1, {MAX_WARPS}], got {calls}", param_hint="'--refine-calls'")
+    if not propagate and not refine:
+        raise click.UsageError("--no-propagate leaves out a step of the refinement that --no-refine turns off")
+    return PostprocessConfig(refine_calls=(WARPS if calls is None else calls) if refine else 0,
+                             propagate=propagate and refine, fill=fill)
 
 
 #: the adaptation's settings every command that adapts takes (``adapt_options``): option name, type, help. The

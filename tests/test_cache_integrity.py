@@ -11,9 +11,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from models.scoring import PostprocessConfig
 from pipeline.errors import SiamdepthError, SiamdepthWarning
 from pipeline.io import cache, cache_admin, shards
 from tests.test_adapt import base_ckpt, rec  # noqa: F401 (fixtures)
+
+NO_REFINE = PostprocessConfig(refine_calls=0)  # filled, not refined
 
 
 def make_stage(name: str, deps: dict | None = None, files: dict[str, bytes] | None = None, latest=None):
@@ -136,7 +139,7 @@ def test_real_ingest_and_infer_entries_are_rebuilt_when_damaged(kind, tmp_path, 
     np.testing.assert_array_equal(np.load(again / "frames.npy"), frames)
 
     lm = LoadedModel(ShiftStub(4.0), {"model": {"arch": "stub", "max_disp": 0.3}, "size": list(NET)}, None, "s4")
-    opts = infer.InferOptions(device="cpu", precision="fp32", progress=False, refine=False)
+    opts = infer.InferOptions(device="cpu", precision="fp32", progress=False, post=NO_REFINE)
     kw = dict(out=tmp_path / "out")
     first = infer.infer_recording(rec, lm, opts, **kw)
     csv_before = (first.cache_folder / "ssim.csv").read_bytes()

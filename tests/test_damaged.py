@@ -15,9 +15,12 @@ import pytest
 import torch
 from helpers import texture_frame
 
+from models.scoring import PostprocessConfig
 from pipeline.errors import SiamdepthError
 from pipeline.io.manifest import Recording
 from pipeline.io.stereo_io import open_source
+
+NO_REFINE = PostprocessConfig(refine_calls=0)  # filled, not refined
 
 GOP = 8
 FRAMES = 40
@@ -371,7 +374,7 @@ def test_an_undamaged_recording_gives_the_same_bytes_as_before(tmp_path, isolate
     assert not (folder / ingest.FRAME_INDEX).exists()
     np.testing.assert_array_equal(ingest.frame_numbers(folder), np.arange(12))
     r = infer.infer_recording(Recording(id="c", layout="side-by-side", video=clip, calibration=cal),
-                              stub_model((64, 32)), infer.InferOptions(progress=False, device=torch.device("cpu"), refine=False,
+                              stub_model((64, 32)), infer.InferOptions(progress=False, device=torch.device("cpu"), post=NO_REFINE,
                                                                        output_size=(64, 32)),
                               out=tmp_path / "o")  # the pinned bytes are of the stub's own map, at its own size, as it was
     assert sha(r.out / "ssim.csv") == BEFORE["ssim.csv"]

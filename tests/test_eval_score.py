@@ -7,9 +7,12 @@ import math
 import numpy as np
 from test_evaluate import make_checkpoint, make_recording
 
+from models.scoring import PostprocessConfig
 from pipeline import metrics
 from pipeline.io import cache, environment
 from pipeline.stages import eval_report, eval_score, evaluate
+
+NO_REFINE = PostprocessConfig(refine_calls=0)  # filled, not refined
 
 
 class _Net:
@@ -104,7 +107,7 @@ def test_evals_share_their_rows_and_measure_only_new_ones(tmp_path, monkeypatch)
                                                                                         "Siamese-w0.125"}
     table(["SGBM"], stride=2)  # other frames: measured again
     assert measured[-1] == "SGBM" and len(measured) == 4
-    table(["nets"], refine=False)  # other post-processing of the network's maps: measured again
+    table(["nets"], post=NO_REFINE)  # other post-processing of the network's maps: measured again
     assert measured[-1] == "Siamese-w0.125" and len(measured) == 5
     other = make_checkpoint(tmp_path / "t.pt", seed=3)
     evaluate.run_eval(manifest, [other], ["nets"], evaluate.EvalOptions(progress=False), out_dir=tmp_path / "out")

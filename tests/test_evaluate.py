@@ -297,7 +297,7 @@ def test_scores_come_from_models_scoring(tmp_path):
     left, right = eval_methods.to_tensor(pair[:, 0], dev), eval_methods.to_tensor(pair[:, 1], dev)
     lm = load_model(ck, dev)
     _, _, s_l, s_r = scoring.score_network(lm.model, left, right, pick_precision(dev, "auto"),
-                                           scoring.FILL_OCCLUSIONS, scoring.REFINE)  # eval's defaults
+                                           scoring.POSTPROCESS)  # eval's defaults
     sgbm = baselines.make_matcher("SGBM", (W, H))
     maps = [sgbm.compute(a, b) for a, b in zip(pair[:, 0], pair[:, 1], strict=True)]
     d_l = torch.from_numpy(np.stack([m.disp_left for m in maps]))[:, None]
@@ -404,8 +404,8 @@ def test_demo_trains_three_networks_infers_with_match_and_prints_table2(tmp_path
 
 
 def test_networks_maps_are_refined_and_filled_by_default(tmp_path, monkeypatch):
-    """eval refines the networks' maps and fills their occlusions (``scoring.REFINE``,
-    ``scoring.FILL_OCCLUSIONS``); ``fill=False`` / ``refine=False`` leave that step out: each equals
+    """eval refines the networks' maps and fills their occlusions (``scoring.POSTPROCESS``); ``fill=False`` /
+    ``refine_calls=0`` leave that step out: each equals
     ``scoring.score_network`` with those settings, and they are different stage entries."""
     from models.stereo import StereoNet, StereoNetConfig
 
@@ -430,11 +430,11 @@ def test_networks_maps_are_refined_and_filled_by_default(tmp_path, monkeypatch):
     folders = set()
     for fill, ref, out in ((True, True, "both"), (False, True, "refined"), (True, False, "filled"),
                            (False, False, "raw")):
-        kw = ({} if fill else {"fill": False}) | ({} if ref else {"refine": False})
+        post = scoring.PostprocessConfig(refine_calls=refine.WARPS if ref else 0, fill=fill)
         rep = evaluate.run_eval(manifest, [ck], ["nets"], evaluate.EvalOptions(device="cpu", batch_size=2,
-                                                                              progress=False, **kw), out_dir=tmp_path / out)
+                                                                              progress=False, post=post), out_dir=tmp_path / out)
         folders.add(rep.folder)
-        _, _, s_l, _ = scoring.score_network(lm.model, left, right, pick_precision(dev, "auto"), fill, ref)
+        _, _, s_l, _ = scoring.score_network(lm.model, left, right, pick_precision(dev, "auto"), post)
         frames = read_csv(tmp_path / out / "frames_Siamese-w0.125.csv")
         np.testing.assert_allclose([float(f["ssim_left"]) for f in frames], s_l.double().numpy(), atol=1e-5)
         (row,) = [r for r in rep.rows if r["method"] == "Siamese-w0.125"]
@@ -446,8 +446,8 @@ def test_networks_maps_are_refined_and_filled_by_default(tmp_path, monkeypatch):
         assert meta["methods"]["Siamese-w0.125"]["settings"]["refine"] == (refine.settings() if ref else False)
     assert len(folders) == 4
     two = evaluate.run_eval(manifest, [ck], ["nets"], evaluate.EvalOptions(device="cpu", batch_size=2, progress=False,
-                                                                          refine=2), out_dir=tmp_path / "two")  # --refine-calls 2
-    _, _, s_l, _ = scoring.score_network(lm.model, left, right, pick_precision(dev, "auto"), True, 2)
+                                                                          post=scoring.PostprocessConfig(2)), out_dir=tmp_path / "two")  # --refine-calls 2
+    _, _, s_l, _ = scoring.score_network(lm.model, left, right, pick_precision(dev, "auto"), scoring.PostprocessConfig(2))
     frames = read_csv(tmp_path / "two" / "frames_Siamese-w0.125.csv")
     np.testing.assert_allclose([float(f["ssim_left"]) for f in frames], s_l.double().numpy(), atol=1e-5)
     meta = json.loads((tmp_path / "two" / "eval.json").read_text())
@@ -455,9 +455,9 @@ def test_networks_maps_are_refined_and_filled_by_default(tmp_path, monkeypatch):
     default = read_csv(tmp_path / "both" / "frames_Siamese-w0.125.csv")
     assert max(abs(float(a["ssim_left"]) - float(b["ssim_left"])) for a, b in zip(frames, default, strict=True)) > 1e-4
     six = evaluate.run_eval(manifest, [ck], ["nets"], evaluate.EvalOptions(device="cpu", batch_size=2, progress=False,
-                                                                          refine=refine.WARPS), out_dir=tmp_path / "six")
+                                                                          post=scoring.PostprocessConfig(refine.WARPS)), out_dir=tmp_path / "six")
     assert two.folder not in folders and six.folder in folders  # the default's count is the default's entry
-    monkeypatch.setattr(evaluate, "refine_settings", lambda *a: {**refine.settings(), "warps": 99})
+    monkeypatch.setattr(scoring, "settings", lambda *a: {**refine.settings(), "warps": 99})
     rep = evaluate.run_eval(manifest, [ck], ["nets"], evaluate.EvalOptions(device="cpu", batch_size=2, progress=False),
                             out_dir=tmp_path / "w99")
     assert rep.folder not in folders  # the refinement's settings are in the key

@@ -18,6 +18,8 @@ import pytest
 import torch
 from torch import nn
 
+from models import scoring
+from models.scoring import PostprocessConfig
 from models.stereo import StereoNet, StereoNetConfig, StereoOutput
 from pipeline import bulk
 from pipeline.checkpoint import LoadedModel, save_checkpoint
@@ -338,7 +340,8 @@ def scoring_core_pooled(data, fill: bool = True, refine: bool = True) -> float:
         frames = np.concatenate(list(infer_stream.decode_batches(src, rect, NET, batch_size=8)))
     left, right = infer_stream.frames_to_tensors(torch.from_numpy(frames))
     with torch.inference_mode():
-        _, _, s_l, s_r = score_network(load_model(data["ckpt"]).model, left, right, "fp32", fill, refine)
+        _, _, s_l, s_r = score_network(load_model(data["ckpt"]).model, left, right, "fp32",
+                                       PostprocessConfig(refine_calls=6 if refine else 0, fill=fill))
     return pooled_ssim(s_l.numpy(), s_r.numpy())[0]
 
 
@@ -402,7 +405,8 @@ def test_known_disparity_end_to_end(data, tmp_path, refine):
     lm = LoadedModel(ShiftStub(TRUE_D * NET[0] / VIEW_W),
                            {"model": {"arch": "stub", "max_disp": 0.3}, "size": list(NET)}, None, "stub")
     inp = Recording(id="clip", layout="side-by-side", video=data["clip"], calibration=data["calib"])
-    r = infer.infer_recording(inp, lm, infer.InferOptions(progress=False, refine=refine), out=tmp_path / "stub")
+    r = infer.infer_recording(inp, lm, infer.InferOptions(progress=False, post=PostprocessConfig(6 if refine else 0)),
+                              out=tmp_path / "stub")
     rows = read_csv(r.out / "ssim.csv")
     assert len(rows) == FRAMES
     rect = C.compute_rectification(C.read_calibration(data["calib"]), (VIEW_W, VIEW_H), alpha=0.0)
@@ -536,11 +540,12 @@ def test_stage_declaration(data, monkeypatch):
         base = key()
         assert key(batch_size=3) == base
         others = [key(size=(32, 32)), key(precision="bf16"), key(device=torch.device("cuda")), key(save_raw=True),
-                  key(refine=False), key(fill_occlusions=False),
+                  key(post=PostprocessConfig(0)), key(post=PostprocessConfig(fill=False)),
+                  key(post=PostprocessConfig(propagate=False)),
                   key(inp=Recording("other", "side-by-side", data["clip"], calibration=data["calib"])),
                   key(inp=Recording("clip", "side-by-side", data["clip"], rectified=True))]
         assert len({base, *others}) == 1 + len(others)
-        monkeypatch.setattr(infer, "refine_settings", lambda *a: {"method": "x", "warps": 99})
+        monkeypatch.setattr(scoring, "settings", lambda *a: {"method": "x", "warps": 99})
         assert key() != base  # the refinement's settings are in the key
         monkeypatch.undo()
         stage = infer.declare(inp, src, lm, infer_stream.StreamSettings(NET, 8, cpu, "fp32"))
@@ -556,12 +561,12 @@ def test_a_refine_thread_failure_fails_the_run(data, tmp_path, run_cli, monkeypa
     calls = []
     real = scoring.postprocess
 
-    def fail_midway(d_l, d_r, fill, images=None, warps=None):
-        if images is not None:  # the refine thread's call (the network's own one passes no images)
+    def fail_midway(d_l, d_r, images, post=scoring.POSTPROCESS):
+        if post.refines:  # the refine thread's call (the network's own one is RAW)
             calls.append(1)
             if len(calls) == 2:
                 raise RuntimeError("refinement failed (test)")
-        return real(d_l, d_r, fill, images, warps)
+        return real(d_l, d_r, images, post)
 
     monkeypatch.setattr(scoring, "postprocess", fail_midway)
     out = tmp_path / "out"

@@ -49,7 +49,7 @@ def test_infer_method_sgbm_gives_evals_sgbm_maps(data, tmp_path, run_cli):
     np.testing.assert_allclose([float(x["ssim_left"]) for x in rows], s_l.numpy(), atol=1e-6)
     np.testing.assert_allclose([float(x["ssim_right"]) for x in rows], s_r.numpy(), atol=1e-6)
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["method"] == "SGBM" and summary["params"]["refine"] == infer.refine_settings(False)
+    assert summary["method"] == "SGBM" and summary["params"]["refine"] is False and summary["params"]["fill_occlusions"] is False
     assert summary["table2"]["mean_ssim"] > 0.9  # the clip is a plain shift: SGBM finds it
     # another matcher is another result: refused in a folder the user named, unless --overwrite
     r = run_cli("infer", str(data["clip"]), "--calib", str(data["calib"]), "--method", "BM", "--size",
@@ -89,8 +89,8 @@ def test_a_network_far_below_sgbm_on_its_first_frames_is_warned(data, tmp_path, 
     rec = Recording(id="gap", layout="side-by-side", video=data["clip"], calibration=data["calib"], split="test")
     with warnings.catch_warnings(record=True) as w:
         warnings.simplefilter("always")
-        r = infer.infer_recording(rec, lm, infer.InferOptions(device="cpu", precision="fp32", progress=False, refine=False,
-                                                     fill_occlusions=False), out=tmp_path / "gap")
+        r = infer.infer_recording(rec, lm, infer.InferOptions(device="cpu", precision="fp32", progress=False,
+                                                     post=scoring.RAW), out=tmp_path / "gap")
     lines = [str(x.message) for x in w if issubclass(x.category, SiamdepthWarning) and "far below" in str(x.message)]
     assert len(lines) == int(warned), lines
     recorded = [x for x in r.summary["warnings"] if "far below SGBM" in x]

@@ -184,28 +184,34 @@ def test_bad_shapes_are_refused():
         refine.refine_flow(g, g[:, :-1], np.zeros((H, W), np.float32))
 
 
-def test_postprocess_refines_then_fills():
-    """``scoring.postprocess`` with the images: the refined maps, then the fill of ``fill=True`` on them."""
+def test_postprocess_refines_then_propagates_then_fills():
+    """``scoring.postprocess``: the refined (and propagated) maps, then the fill of ``fill=True`` on them; without
+    the propagation the solver's own maps; 0 calls: the maps as they were."""
     left, right = _pair()
     start = torch.full((1, 1, H, W), TRUE - 0.5)
     want_l, want_r = refine.refine_maps(left, right, start, start.clone())
-    got_l, got_r = scoring.postprocess(start, start.clone(), False, (left, right))
+    got_l, got_r = scoring.postprocess(start, start.clone(), (left, right), scoring.PostprocessConfig(fill=False))
     assert torch.equal(got_l, want_l) and torch.equal(got_r, want_r)
     from models.occlusion import fill_occlusions
     f_l, f_r = fill_occlusions(want_l, want_r)
-    got_l, got_r = scoring.postprocess(start, start.clone(), True, (left, right))
+    got_l, got_r = scoring.postprocess(start, start.clone(), (left, right), scoring.POSTPROCESS)
     assert torch.equal(got_l, f_l) and torch.equal(got_r, f_r)
-    same_l, _ = scoring.postprocess(start, start.clone(), False)  # no images: no refinement
+    solver_l, _ = refine.refine_maps(left, right, start, start.clone(), propagation=False)
+    no_prop = scoring.PostprocessConfig(propagate=False, fill=False)
+    assert torch.equal(scoring.postprocess(start, start.clone(), (left, right), no_prop)[0], solver_l)
+    same_l, _ = scoring.postprocess(start, start.clone(), (left, right), scoring.RAW)
     assert torch.equal(same_l, start)
 
 
-def test_calls_of_a_refine_setting():
-    assert refine.calls(True) == refine.WARPS and refine.calls(False) == 0
-    assert refine.calls(3) == 3 and refine.calls(0) == 0
-    for bad in (-1, refine.MAX_WARPS + 1, 2.5, "3"):
+def test_postprocess_config_checks_its_calls_and_keys_the_propagation():
+    assert scoring.PostprocessConfig(3).refine_calls == 3 and not scoring.PostprocessConfig(0).refines
+    assert scoring.PostprocessConfig(0).propagate is False  # a step of the refinement: off with it
+    for bad in (-1, refine.MAX_WARPS + 1, 2.5, "3", True):
         with pytest.raises(ValueError, match="refinement calls"):
-            refine.calls(bad)
-    assert refine.settings(refine.calls(True)) == refine.settings()  # True and the default count: one key
+            scoring.PostprocessConfig(bad)
+    assert scoring.POSTPROCESS.refine_settings() == refine.settings()  # the default count: one key
+    assert scoring.RAW.refine_settings() is False
+    assert scoring.PostprocessConfig(propagate=False).refine_settings() == {**refine.settings(), "propagate": False}
 
 
 # ----------------------------------------------------------------------------------------------
@@ -253,4 +259,4 @@ def test_propagation_refuses_bad_input():
         refine.propagate(d, img, img[..., :4], -1)
     with pytest.raises(ValueError, match="window odd"):
         refine.propagate(d, img, img, -1, window=2)
-    assert refine.settings(True)["propagate"] == {"radius": refine.PROPAGATE_RADIUS, "window": refine.PROPAGATE_WINDOW}
+    assert refine.settings()["propagate"] == {"radius": refine.PROPAGATE_RADIUS, "window": refine.PROPAGATE_WINDOW}

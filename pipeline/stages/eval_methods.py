@@ -5,20 +5,20 @@ valid_r)``: disparities (B, H, W) float32 in pixels, positive, filled (every pix
 masks of the pixels the method estimated itself before filling (a network with ``fill``: those that passed the
 left-right check; None for a network's raw maps). Networks run through
 ``models.scoring.predict_disparity`` under the precision ``pipeline.precision.pick_precision`` resolves, their
-maps refined on the pair unless ``refine`` is off (``models.refine``, ``models.scoring.REFINE``), then left-right
-checked and background filled like the matchers' unless ``fill`` is off (``models.scoring.FILL_OCCLUSIONS``);
-matchers are ``pipeline.baselines``. ``method.settings()`` is what eval.json records about it. ``GT`` (the
+maps post-processed as their ``models.scoring.PostprocessConfig`` says (refined on the pair, then left-right
+checked and background filled like the matchers' by default); matchers are ``pipeline.baselines``. ``method.settings()`` is what eval.json records about it. ``GT`` (the
 ``GroundTruthMethod``) is the recordings' ground-truth disparity itself, a reference row: what the exact geometry
 scores on the photometric measure.
 """
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from models import occlusion, refine, scoring
+from models import occlusion, scoring
 from pipeline import baselines
 from pipeline.checkpoint import LoadedModel, load_model
 from pipeline.errors import SiamdepthError
@@ -82,13 +82,11 @@ def to_tensor(images: np.ndarray, device: torch.device) -> torch.Tensor:
 
 class NetMethod:
     """A trained StereoNet as a method: ``predict(left, right)`` on uint8 batches ``(B, H, W, 3)``, through
-    ``models.scoring.predict_disparity`` under ``precision``; ``refine``: maps refined on the pair, ``fill``:
-    occlusions filled (module doc)."""
+    ``models.scoring.predict_disparity`` under ``precision``, post-processed by ``post`` (module doc)."""
 
     def __init__(self, name: str, loaded: LoadedModel, device: torch.device, precision: str,
-                 fill: bool = scoring.FILL_OCCLUSIONS, refine: bool | int = scoring.REFINE):
-        self.name, self.loaded, self.device, self.precision = name, loaded, device, precision
-        self.fill, self.refine = fill, refine
+                 post: scoring.PostprocessConfig = scoring.POSTPROCESS):
+        self.name, self.loaded, self.device, self.precision, self.post = name, loaded, device, precision, post
 
     @property
     def config(self) -> dict:
@@ -101,8 +99,9 @@ class NetMethod:
     def predict(self, left: np.ndarray, right: np.ndarray):
         """Both maps; with ``fill`` also the pixels that passed the left-right check (what density counts)."""
         lt, rt = to_tensor(left, self.device), to_tensor(right, self.device)
-        d_l, d_r = scoring.predict_disparity(self.loaded.model, lt, rt, self.precision, refine=self.refine)
-        if not self.fill:
+        d_l, d_r = scoring.predict_disparity(self.loaded.model, lt, rt, self.precision,
+                                             dataclasses.replace(self.post, fill=False))
+        if not self.post.fill:
             return d_l[:, 0].cpu().numpy(), d_r[:, 0].cpu().numpy(), None, None
         d_l, d_r, v_l, v_r = occlusion.check_and_fill(d_l, d_r)  # = scoring.postprocess(fill=True), with masks
         return (d_l[:, 0].cpu().numpy(), d_r[:, 0].cpu().numpy(), v_l[:, 0].cpu().numpy(),
@@ -112,8 +111,8 @@ class NetMethod:
         c = self.config
         return {"checkpoint": str(self.checkpoint), "sha256": self.loaded.sha256, "model": c.get("model"),
                 "loss_preset": (c.get("loss") or {}).get("preset"), "size": c.get("size"),
-                "epoch": self.loaded.epoch, "precision": self.precision, "fill_occlusions": self.fill,
-                "refine": refine.settings(self.refine)}
+                "epoch": self.loaded.epoch, "precision": self.precision, "fill_occlusions": self.post.fill,
+                "refine": self.post.refine_settings()}
 
 
 class MatcherMethod:
@@ -194,11 +193,11 @@ class GroundTruthMethod:
 
 
 def load_networks(checkpoints: list[Path], device: torch.device, precision: str = "fp32",
-                  fill: bool = scoring.FILL_OCCLUSIONS, refine: bool | int = scoring.REFINE) -> list[NetMethod]:
+                  post: scoring.PostprocessConfig = scoring.POSTPROCESS) -> list[NetMethod]:
     """Each checkpoint through ``checkpoint.load_model``, named by ``network_name`` (made unique)."""
     loaded = [load_model(p, device) for p in checkpoints]
     names = unique_names(distinct_names([lm.config for lm in loaded]))
-    return [NetMethod(n, lm, device, precision, fill, refine) for n, lm in zip(names, loaded, strict=True)]
+    return [NetMethod(n, lm, device, precision, post) for n, lm in zip(names, loaded, strict=True)]
 
 
 def resolve_size(nets: list[NetMethod], size: tuple[int, int] | None) -> tuple[int, int]:

@@ -345,7 +345,7 @@ def _matcher_rows(manifest_path: Path, matchers: Sequence[str], out: Path, test_
     if not matchers:
         return []
     # the matchers' eval does not depend on the networks' post-processing nor on an adaptation
-    opts = dataclasses.replace(opts, fill=scoring.FILL_OCCLUSIONS, refine=scoring.REFINE, adapt_cfg=None)
+    opts = dataclasses.replace(opts, post=scoring.POSTPROCESS, adapt_cfg=None)
     rep = evaluate.run_eval(manifest_path, (), list(matchers), opts, out_dir=out / MATCHERS_DIR, log=log)
     return [{**r, "seed": NO_SEED, "adapt_seed": NO_SEED, "run": NO_SEED, "config": "", "checkpoint": ""}
             for r in recording_rows(rep, test_set)]

@@ -22,9 +22,9 @@ that gains a method); a reused row keeps the speed measured with it.
 Measures: every method's disparities go through ``models.scoring.reconstruction_ssim`` (the one warp and
 SSIM: I_l vs I_l* = I_r(x - D_l), I_r vs I_r* = I_l(x + D_r)); the networks' disparities come from
 ``models.scoring.predict_disparity`` under ``pipeline.precision.pick_precision(device, "auto")``, the rule
-train and infer use, refined on the pair (``refine``, ``models.refine``) and left-right checked and background
-filled as the matchers' are (``fill``; both infer's defaults too; ``refine=False, fill=False`` gives the raw
-maps, which training's per-epoch evaluation scores), so Table 2's mean SSIM
+train and infer use, post-processed as ``EvalOptions.post`` says (``models.scoring.PostprocessConfig``; by
+default refined on the pair and left-right checked and background filled as the matchers' are, as infer does;
+``models.scoring.RAW`` gives the raw maps, which training's per-epoch evaluation scores), so Table 2's mean SSIM
 of a checkpoint equals infer's ``summary.json`` on the same frames. Table 2 pools all per-image SSIMs of both views (``metrics.pooled_ssim``, the paper: "SSIs are
 calculated between every pair of I_l and I_l*, and I_r and I_r*"). Ground-truth metrics are on the left
 view, pixel-pooled over the frames that have GT, in pixels of the evaluation resolution. Speed: frames/s of
@@ -47,8 +47,6 @@ import torch
 from tqdm import tqdm
 
 from models import scoring
-from models.refine import calls as refine_calls
-from models.refine import settings as refine_settings
 from pipeline import baselines, metrics
 from pipeline.errors import SiamdepthError
 from pipeline.io import cache, environment
@@ -267,8 +265,7 @@ class EvalSetup:
     precision: str
     batch_size: int
     adapt: dict | None = None  # AdaptConfig as a dict (and the held-out fraction) when --adapt
-    fill: bool = scoring.FILL_OCCLUSIONS  # the networks' maps left-right checked and filled
-    refine: bool | int = scoring.REFINE  # the networks' maps refined on the pair first (models.refine.calls)
+    post: scoring.PostprocessConfig = scoring.POSTPROCESS  # what follows the networks (refine, propagate, fill)
 
     def stage(self) -> cache.Stage:
         params = {"manifest": str(self.manifest), "split": self.split, "methods": self.methods,
@@ -276,8 +273,8 @@ class EvalSetup:
                   "recordings": [r.id for r in self.test_set], "stride": self.stride,
                   "max_frames": self.max_frames, "qualitative": list(self.qualitative),
                   "precision": self.precision, "device": self.device.type, "adapt": self.adapt,
-                  "fill_occlusions": self.fill,
-                  "refine": refine_settings(self.refine) if self.nets else False}
+                  "fill_occlusions": self.post.fill,
+                  "refine": self.post.refine_settings() if self.nets else False}
         deps = {"ingest": [r.folder.name for r in self.test_set],  # keys: videos, calibration, ingest params
                 "checkpoints": [n.loaded.sha256 for n in self.nets]}  # adapted weights follow from these
         return cache.Stage(STAGE, VERSION, params, deps, OUTS)
@@ -288,8 +285,8 @@ class EvalOptions:
     """How an eval measures, the same for every method of a run (``run_eval``): the manifest's ``split``, the
     frames (at most ``max_frames`` per recording, every ``stride``-th), the evaluation ``size`` (None: the
     networks' training size, else 192x96), ``device`` and network ``batch_size``, ``n_qualitative`` frames for
-    qualitative.png, ``progress`` bars, the networks' post-processing (``fill``: left-right check and background
-    fill, ``refine``: the refinement's solver calls, ``models.scoring``) and ``adapt_cfg`` (an ``AdaptConfig``: the
+    qualitative.png, ``progress`` bars, the networks' post-processing (``post``, a
+    ``models.scoring.PostprocessConfig``) and ``adapt_cfg`` (an ``AdaptConfig``: the
     networks' adapted rows too; None: none)."""
 
     split: str = "test"
@@ -300,8 +297,7 @@ class EvalOptions:
     batch_size: int = NET_BATCH
     n_qualitative: int = eval_report.QUALITATIVE_FRAMES
     progress: bool = True
-    fill: bool = scoring.FILL_OCCLUSIONS
-    refine: bool | int = scoring.REFINE
+    post: scoring.PostprocessConfig = scoring.POSTPROCESS
     adapt_cfg: object | None = None
 
 
@@ -339,7 +335,7 @@ def prepare(manifest_path: Path, checkpoints: list[Path], methods: list[str], op
     ``opts`` says; its ``adapt_cfg`` adds the adapted rows of each network in ``adapt_checkpoints`` (default:
     every one)."""
     split, max_frames, stride, size = opts.split, opts.max_frames, opts.stride, opts.size
-    progress, adapt_cfg, fill, refine = opts.progress, opts.adapt_cfg, opts.fill, opts.refine
+    progress, adapt_cfg, post = opts.progress, opts.adapt_cfg, opts.post
     adapt_these = set(checkpoints if adapt_checkpoints is None else adapt_checkpoints)
     if adapt_cfg is not None and not adapt_these <= set(checkpoints):
         raise SiamdepthError(f"adapt_checkpoints {sorted(map(str, adapt_these - set(checkpoints)))} are not "
@@ -350,7 +346,7 @@ def prepare(manifest_path: Path, checkpoints: list[Path], methods: list[str], op
         if [m for m in methods if m != "GT"] != [m for m in eval_methods.DEFAULT_METHODS if m != "GT"]:
             raise SiamdepthError("--methods asks for 'nets' but no --checkpoint was given")
         log("note: no --checkpoint given, evaluating the classical matchers only")
-    nets = eval_methods.load_networks(checkpoints, dev, precision, fill, refine) if "nets" in methods else []
+    nets = eval_methods.load_networks(checkpoints, dev, precision, post) if "nets" in methods else []
     eval_size = eval_methods.resolve_size(nets, size)
     test_set = load_test_set(manifest_path, split, eval_size, stride, max_frames, progress, log)
     qual = eval_report.qualitative_frames(sum(len(r.indices) for r in test_set), opts.n_qualitative)
@@ -379,7 +375,7 @@ def prepare(manifest_path: Path, checkpoints: list[Path], methods: list[str], op
     else:
         adapt = None
     return EvalSetup(manifest_path, split, methods, runnable, unavailable, nets, eval_size, test_set, stride,
-                     max_frames, qual, dev, precision, opts.batch_size, adapt, fill, refine)
+                     max_frames, qual, dev, precision, opts.batch_size, adapt, post)
 
 
 HELDOUT = 0.25  # the (held-out block) row: the network adapted on all but the last quarter, measured on it
@@ -400,7 +396,7 @@ def adapted_methods(net: NetMethod, test_set: list[TestRecording], adapt_cfg, de
         cfg = dataclasses.replace(adapt_cfg, holdout=holdout)
         per = {r.id: eval_methods.NetMethod(net.name, adapt.adapted_model(r.recording, net.loaded, cfg, device,
                                                                           progress=progress, log=log),
-                                            device, net.precision, net.fill, net.refine) for r in test_set}
+                                            device, net.precision, net.post) for r in test_set}
         held = None if holdout == 0 else {r.id: len(adapt.split_frames(len(r.frames), holdout)[0])
                                           for r in test_set}
         rows.append(eval_methods.AdaptedNetMethod(net.name + suffix, per, held))
@@ -431,7 +427,7 @@ def write_eval(setup: EvalSetup, folder: Path, key: str, progress: bool) -> list
             "gt_frames": sum(len(r.indices) for r in ts if r.gt_left is not None), "recordings": [r.id for r in ts],
             "device": _device_desc(setup.device), "precision": setup.precision, "batch_size": setup.batch_size,
             "stride": setup.stride, "max_frames": setup.max_frames, "best": sorted(best),
-            "fill_occlusions": setup.fill, "refine": refine_calls(setup.refine)}
+            "fill_occlusions": setup.post.fill, "refine": setup.post.refine_calls}
     eval_report.write_report(folder, results, rows, meta, ts, setup.qualitative)
     summary = {**meta, "version": VERSION, "key": key, "created": time.strftime("%Y-%m-%dT%H:%M:%S"),
                "methods": {r.name: {"settings": r.settings, "seconds": r.seconds,

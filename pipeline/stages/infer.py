@@ -4,9 +4,9 @@ One recording is one stage run (``pipeline.io.cache.run_stage``): its declaratio
 
 - params: the recording's name (it titles the plots and the summary), the network size, the output size (the
   maps written, ``infer_outputs.output_size``), the resolved precision
-  (bf16 / fp32 change the numbers slightly), the device type, ``save_raw``, ``save_frames`` (when set), ``refine``
-  (the maps refined on the pair, ``models.refine``) and ``fill_occlusions`` (then left-right checked and
-  background filled as the matchers' are, ``models.scoring``; both default on);
+  (bf16 / fp32 change the numbers slightly), the device type, ``save_raw``, ``save_frames`` (when set), and the
+  post-processing (``models.scoring.PostprocessConfig``): ``refine`` (the refinement's settings, ``models.refine``)
+  and ``fill_occlusions`` (left-right checked and background filled as the matchers' are; both default on);
 - deps: the recording's raw-input identity (file hashes, layout, frame range), the calibration file's identity
   (or ``rectified``) and the checkpoint's sha256;
 
@@ -45,7 +45,6 @@ import numpy as np
 import torch
 
 from models import scoring
-from models.refine import settings as refine_settings
 from pipeline import bulk
 from pipeline.baselines import MatcherNet
 from pipeline.checkpoint import LoadedMatcher, LoadedModel, load_matcher, load_model
@@ -142,8 +141,8 @@ def declare(rec: Recording, source, lm: LoadedModel, st: infer_stream.StreamSett
     """The stage declaration of one recording (module doc): params, deps, outs."""
     params = {"recording": rec.id, "size": list(st.size), "output_size": list(st.out_size),
               "precision": st.precision, "device": st.device.type,
-              "save_raw": bool(st.save_raw), "fill_occlusions": bool(st.fill_occlusions),
-              "refine": refine_settings(st.refine)}
+              "save_raw": bool(st.save_raw), "fill_occlusions": bool(st.post.fill),
+              "refine": st.post.refine_settings()}
     deps = {"input": source.identity, "rectified": rec.rectified,
             "calibration": None if rec.rectified else cache.file_identity(rec.calibration),
             "checkpoint": lm.sha256}
@@ -208,7 +207,7 @@ class InferOptions:
     ``(W, H)`` (``infer_outputs.output_size``); ``save_raw`` / ``save_frames``: the raw maps and the per-frame files
     (``infer_stream.StreamSettings``); ``overwrite``: replace another result in a ``--out`` the user named;
     ``max_damaged``: the fraction of frames that may be lost to damage (None: ``stereo_io.DEFAULT_MAX_DAMAGED``),
-    checked on a cached result too; ``fill_occlusions=False`` and ``refine=False``: the network's raw maps."""
+    checked on a cached result too; ``post``: what follows the network (``models.scoring.RAW``: its own maps)."""
 
     size: tuple[int, int] | str | None = None
     output_size: tuple[int, int] | str = "native"
@@ -220,8 +219,7 @@ class InferOptions:
     progress: bool = True
     overwrite: bool = False
     max_damaged: float | None = None
-    fill_occlusions: bool = scoring.FILL_OCCLUSIONS
-    refine: bool | int = scoring.REFINE
+    post: scoring.PostprocessConfig = scoring.POSTPROCESS
 
 
 def infer_recording(rec: Recording, lm: LoadedModel, opts: InferOptions = InferOptions(), *,
@@ -233,9 +231,7 @@ def infer_recording(rec: Recording, lm: LoadedModel, opts: InferOptions = InferO
     classical matcher (``LoadedMatcher``) is neither refined nor filled again: its maps are checked and filled as
     in Table 2."""
     max_damaged = stereo_io.DEFAULT_MAX_DAMAGED if opts.max_damaged is None else opts.max_damaged
-    fill_occlusions, refine = opts.fill_occlusions, opts.refine
-    if isinstance(lm, LoadedMatcher):  # its maps are checked and filled by the matcher itself
-        fill_occlusions, refine = False, False
+    post = scoring.RAW if isinstance(lm, LoadedMatcher) else opts.post  # a matcher checks and fills its own maps
     device = pick_device(opts.device)
     progress, overwrite = opts.progress, opts.overwrite
     if opts.batch_size < 1:
@@ -254,7 +250,7 @@ def infer_recording(rec: Recording, lm: LoadedModel, opts: InferOptions = InferO
         st = infer_stream.StreamSettings(net_size(opts.size, lm, source.view_size, rec.video), opts.batch_size,
                                          device, pick_precision(device, opts.precision), opts.save_raw,
                                          None if rect is None else rect.focal_px * rect.baseline_mm,
-                                         fill_occlusions, refine, opts.save_frames,
+                                         post, opts.save_frames,
                                          infer_outputs.output_size(opts.output_size, source.view_size, rec.video))
         stage = declare(rec, source, lm, st)
         if replace_other and not overwrite:

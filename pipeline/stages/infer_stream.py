@@ -142,7 +142,7 @@ def score_batch(left: torch.Tensor, right: torch.Tensor, d_l: torch.Tensor, d_r:
 
 
 def infer_batch(model: torch.nn.Module, left: torch.Tensor, right: torch.Tensor, *, precision: str = "fp32",
-                disp_scale: float = 1.0, focal_baseline: float | None = None, fill: bool = False) -> BatchResult:
+                disp_scale: float = 1.0, focal_baseline: float | None = None) -> BatchResult:
     """Network forward on both views -> reconstructions -> per-frame SSIM and disparity statistics.
 
     Args:
@@ -151,12 +151,11 @@ def infer_batch(model: torch.nn.Module, left: torch.Tensor, right: torch.Tensor,
         precision: "bf16" | "fp32" for the network (``models.scoring``); warp and SSIM run in float32.
         disp_scale: network pixels -> rectified-input pixels (``in_w / net_w``).
         focal_baseline: ``focal_px * baseline_mm`` of the rectified INPUT resolution, for depth (mm).
-        fill: left-right check and background fill of both maps (``models.scoring.postprocess``).
     Returns:
         ``BatchResult`` with ``recon_left``; ``stats`` holds ``ssim_left, ssim_right, ssim_mean, disp_mean_px,
         disp_p5_px, disp_p95_px, lr_consistency_px`` (+ ``depth_median_mm`` when ``focal_baseline`` is given).
     """
-    d_l, d_r = scoring.predict_disparity(model, left, right, precision, fill)
+    d_l, d_r = scoring.predict_disparity(model, left, right, precision)
     return score_batch(left, right, d_l, d_r, disp_scale=disp_scale, focal_baseline=focal_baseline,
                        with_recon=True)
 
@@ -257,8 +256,7 @@ class StreamSettings:
     precision: str
     save_raw: bool = False
     focal_baseline: float | None = None
-    fill_occlusions: bool = scoring.FILL_OCCLUSIONS
-    refine: bool | int = scoring.REFINE  # True, False or the refinement's solver calls (models.refine.calls)
+    post: scoring.PostprocessConfig = scoring.POSTPROCESS  # what follows the network (refine, propagate, fill)
     save_frames: int = 0  # per-frame files (infer_outputs): 0 none, -1 every frame, N frames evenly spaced
     output_size: tuple[int, int] | None = None  # (W, H) of the maps written (None: the network size)
 
@@ -327,7 +325,7 @@ def stream(source, rect, lm, folder: Path, st: StreamSettings, *, progress: bool
         left, right, d_l, d_r, *rest = job
         t0 = time.perf_counter()
         with torch.inference_mode():
-            d_l, d_r = scoring.postprocess(d_l, d_r, st.fill_occlusions, (left, right), st.refine)
+            d_l, d_r = scoring.postprocess(d_l, d_r, (left, right), st.post)
         clock.add("refine_fill", time.perf_counter() - t0, len(rest[0]))
         encoder.put((left, right, d_l, d_r, *rest))  # re-raises the encoder's error here
 
