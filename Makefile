@@ -136,9 +136,10 @@ lint: $(STAMP)
 	$(BIN)/ruff check pipeline models tests
 	$(BIN)/lint-imports
 
-# ./cache only: a $SIAMDEPTH_CACHE elsewhere (a shared one?) is named and left to its owner
+# the cache root siamdepth uses ($SIAMDEPTH_CACHE, else ./cache), through `siamdepth cache clear`: refused when it
+# holds a file no stage wrote; without the environment only ./cache can go
 clean:
-	@echo "make clean: removing ./cache (trained networks, datasets, every cached stage) and ./outputs; data/ stays"
-	$(if $(SIAMDEPTH_CACHE),@echo "make clean: SIAMDEPTH_CACHE=$(SIAMDEPTH_CACHE) is not removed (siamdepth cache gc prunes it)")
-	rm -rf cache outputs .pytest_cache .ruff_cache
+	@echo "make clean: removing the cache root $(or $(SIAMDEPTH_CACHE),./cache) (trained networks, datasets, every cached stage) and ./outputs; data/ stays"
+	$(if $(wildcard $(BIN)/siamdepth),$(BIN)/siamdepth cache clear,$(if $(SIAMDEPTH_CACHE),@echo "make clean: no environment to check $(SIAMDEPTH_CACHE) with: not removed",rm -rf cache))
+	rm -rf outputs .pytest_cache .ruff_cache
 	find . -name __pycache__ -type d -prune -exec rm -rf {} +

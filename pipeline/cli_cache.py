@@ -1,4 +1,4 @@
-"""``siamdepth cache ls | du | verify | gc``: look into the cache, check it, prune it (registered in
+"""``siamdepth cache ls | du | verify | gc | clear``: look into the cache, check it, prune it (registered in
 ``pipeline.cli``; the work is ``pipeline.io.cache_admin``)."""
 from __future__ import annotations
 
@@ -21,6 +21,7 @@ def cache_group() -> None:
       siamdepth cache du
       siamdepth cache verify --fix            # re-hash every file; move damaged entries aside
       siamdepth cache gc --keep-latest --dry-run
+      siamdepth cache clear                   # the whole cache root (make clean)
     """
 
 
@@ -28,6 +29,7 @@ def cache_group() -> None:
 @STAGE
 def ls(stage: str | None) -> None:
     """Entries: stage, key, size, created, the machine they were made on, and what depends on them."""
+    # lazy: a command imports what it runs only when it runs, so `siamdepth --help` and the others start quicker
     from pipeline.io import cache_admin as ca
 
     everything = ca.entries()
@@ -47,6 +49,7 @@ def ls(stage: str | None) -> None:
 @cache_group.command("du")
 def du() -> None:
     """Size per stage and in all."""
+    # lazy: a command imports what it runs only when it runs, so `siamdepth --help` and the others start quicker
     from pipeline.io import cache_admin as ca
 
     per: dict[str, list[int]] = {}
@@ -64,6 +67,7 @@ def du() -> None:
                                           "builds it again when it is next needed).")
 def verify(stage: str | None, fix: bool) -> None:
     """Re-hash every file of every entry against its manifest; exit 1 when any entry is damaged."""
+    # lazy: a command imports what it runs only when it runs, so `siamdepth --help` and the others start quicker
     from pipeline.io import cache_admin as ca
 
     n = len(ca.entries(stage=stage))
@@ -88,6 +92,7 @@ def verify(stage: str | None, fix: bool) -> None:
 def gc(keep_latest: bool, keep: tuple[str, ...], older_than: float | None, dry_run: bool) -> None:
     """Remove the entries nothing kept needs, printing each and the space freed. Never touches data/, outputs/,
     or a running stage's lock, temporary or work folder; run it while no other siamdepth command runs."""
+    # lazy: a command imports what it runs only when it runs, so `siamdepth --help` and the others start quicker
     from pipeline.io import cache_admin as ca
 
     if not keep_latest and not keep and older_than is None:
@@ -109,3 +114,15 @@ def gc(keep_latest: bool, keep: tuple[str, ...], older_than: float | None, dry_r
             click.echo(f"kept {e.stage}/{e.key}: a running stage holds it")
     freed = plan if dry_run else gone
     click.echo(f"{'would free' if dry_run else 'freed'} {ca.human(sum(e.size for e in freed))} in {len(freed)} entries")
+
+
+@cache_group.command("clear")
+def clear() -> None:
+    """Remove the whole cache root (every trained network, dataset and result in it; data/ and outputs/ stay).
+    Refused, removing nothing, when the folder holds a file no siamdepth stage wrote."""
+    # lazy: a command imports what it runs only when it runs, so `siamdepth --help` and the others start quicker
+    from pipeline.io import cache
+    from pipeline.io import cache_admin as ca
+
+    root = cache.cache_root()
+    click.echo(f"removed {root} ({ca.human(ca.clear(root))})")

@@ -364,3 +364,24 @@ def test_gc_after_the_demo_and_two_more_trainings_keeps_the_demo_runs(isolated_c
     assert not older.folder.exists() and not older_a.folder.exists() and newest.folder.exists()
     assert all(f.exists() for f in runs.values())
     assert demo.train_runs(ds.folder, log=lambda m: None) == runs and all(made[n] == [] for n in made)
+
+
+def test_cache_clear_removes_the_whole_root_and_refuses_a_folder_holding_foreign_files(isolated_cache, run_cli):
+    make_stage("s", latest="latest")
+    make_stage("t", files={"c.bin": b"c"})
+    with cache.file_lock(isolated_cache / "s" / ".x.lock"):
+        pass
+    (isolated_cache / ".quarantine").mkdir()
+    for foreign in (isolated_cache / "notes.txt", isolated_cache / "s" / "mine"):  # a stray file; a keyless folder
+        foreign.mkdir() if foreign.name == "mine" else foreign.write_text("keep me")
+        r = run_cli("cache", "clear")
+        rel = foreign.relative_to(isolated_cache).as_posix()
+        assert r.exit_code == 1 and r.output.strip().splitlines() == [
+            f"error: {isolated_cache}: not removed: it holds {rel}, which no siamdepth stage wrote (is this the cache "
+            "root?)"], r.output
+        assert foreign.exists() and cache.read_latest("s") is not None  # nothing removed
+        foreign.rmdir() if foreign.is_dir() else foreign.unlink()
+    r = run_cli("cache", "clear")
+    assert r.exit_code == 0 and r.output.startswith(f"removed {isolated_cache} (") and not isolated_cache.exists()
+    assert not any(p.name.startswith(f".{isolated_cache.name}.clear") for p in isolated_cache.parent.iterdir())
+    assert run_cli("cache", "clear").exit_code == 0  # nothing there: nothing to do

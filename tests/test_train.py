@@ -164,19 +164,19 @@ def test_make_train_knobs():
     assert "--epochs" not in line and "--set" not in line and "--width" not in line, line
 
 
-def test_make_clean_names_a_cache_root_it_leaves(monkeypatch):
-    """make clean removes ./cache; a $SIAMDEPTH_CACHE elsewhere (perhaps shared) is named, not removed."""
+def test_make_clean_clears_the_cache_root_siamdepth_uses(monkeypatch):
+    """make clean removes the cache root ($SIAMDEPTH_CACHE, else ./cache) through `siamdepth cache clear`."""
     import subprocess
     from pathlib import Path
 
     root = Path(__file__).resolve().parents[1]
     monkeypatch.setenv("SIAMDEPTH_CACHE", "/elsewhere/cache")
     r = subprocess.run(["make", "-n", "-C", str(root), "clean"], capture_output=True, text=True, timeout=60)
-    assert "SIAMDEPTH_CACHE=/elsewhere/cache is not removed" in r.stdout and "rm -rf cache outputs" in r.stdout
-    assert "rm -rf /elsewhere" not in r.stdout and 'rm -rf "/elsewhere' not in r.stdout
+    assert "the cache root /elsewhere/cache" in r.stdout and "siamdepth cache clear" in r.stdout, r.stdout
+    assert "rm -rf outputs" in r.stdout and "rm -rf cache" not in r.stdout and "rm -rf /elsewhere" not in r.stdout
     monkeypatch.delenv("SIAMDEPTH_CACHE")
     r = subprocess.run(["make", "-n", "-C", str(root), "clean"], capture_output=True, text=True, timeout=60)
-    assert "rm -rf cache outputs" in r.stdout and "is not removed" not in r.stdout, r.stdout
+    assert "the cache root ./cache" in r.stdout and "siamdepth cache clear" in r.stdout, r.stdout
 
 
 def test_partial_config_files_fill_from_their_base(tmp_path):

@@ -19,6 +19,7 @@ from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from pipeline.errors import SiamdepthError
 from pipeline.io import cache
 
 
@@ -178,6 +179,47 @@ def remove(entry: Entry) -> bool:
         entry.folder.rename(gone)
     shutil.rmtree(gone, ignore_errors=True)
     return True
+
+
+def foreign(root: Path) -> list[str]:
+    """What under ``root`` no siamdepth stage made (relative paths; [] for a cache root or an absent one): a stage
+    folder holds entries (``<key>/manifest.json``), pointers (``*.json``) and hidden names (locks, temporary and
+    work folders); the root holds stage folders and hidden names."""
+    root = Path(root)
+    if not root.exists():
+        return []
+    if not root.is_dir():
+        return ["."]
+    out = []
+    for top in sorted(root.iterdir()):
+        if top.name.startswith("."):
+            continue
+        if not top.is_dir() or top.is_symlink():
+            out.append(top.name)
+            continue
+        for p in sorted(top.iterdir()):
+            ok = (p.name.startswith(".") or (p.is_file() and p.suffix == ".json")
+                  or (p.is_dir() and not p.is_symlink() and (p / cache.MANIFEST).is_file()))
+            if not ok:
+                out.append(f"{top.name}/{p.name}")
+    return out
+
+
+def clear(root: Path) -> int:
+    """Remove the whole cache root ``root``, returning the bytes freed; ``SiamdepthError`` naming the first foreign
+    file (``foreign``) when it holds anything a stage did not make (nothing is removed then)."""
+    root = Path(root)
+    alien = foreign(root)
+    if alien:
+        raise SiamdepthError(f"not removed: it holds {alien[0]}, which no siamdepth stage wrote (is this the cache "
+                             f"root?)", root)
+    if not root.exists():
+        return 0
+    size = folder_size(root)
+    gone = root.with_name(f".{root.name}.clear-{time.strftime('%Y%m%dT%H%M%S')}")
+    root.rename(gone)  # no reader sees a half-removed cache
+    shutil.rmtree(gone, ignore_errors=True)
+    return size
 
 
 def human(n: int) -> str:
