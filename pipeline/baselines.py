@@ -228,6 +228,7 @@ class BM(Matcher):
 
 def _import_elas():
     """The ``elas`` module of ``pyelas`` (raises ImportError when it is not installed)."""
+    # lazy: pyelas is optional (no ELAS row without it)
     import elas
 
     return elas

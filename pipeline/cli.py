@@ -6,7 +6,10 @@ value: click's ``UsageError`` / ``BadParameter``) print the same way, ``error: <
 """
 from __future__ import annotations
 
+import json
+import os
 import sys
+from importlib import metadata
 from pathlib import Path
 
 import click
@@ -39,8 +42,8 @@ def _print_version(ctx: click.Context, _param, value: bool) -> None:
     """``--version``: siamdepth's version, then what its numbers depend on (``pipeline.io.environment``)."""
     if not value or ctx.resilient_parsing:
         return
-    from importlib import metadata
 
+    # lazy: a command imports what it runs only when it runs, so `siamdepth --help` and the others start quicker
     from pipeline.io import environment
 
     env = environment.environment()
@@ -82,6 +85,7 @@ def cli(ctx: click.Context, cache_dir: Path | None, debug: bool) -> None:
       cache       list, size, verify and prune the cache
       demo        the whole chain on the synthetic default
     """
+    # lazy: a command imports what it runs only when it runs, so `siamdepth --help` and the others start quicker
     from pipeline.io import cache
 
     ctx.ensure_object(dict)
@@ -124,10 +128,10 @@ def rectify(video: Path, right: Path | None, layout: str, calib_path: Path | Non
     """
     if rectified == (calib_path is not None):
         raise click.UsageError("give exactly one of --calib FILE and --rectified")
+    # lazy: a command imports what it runs only when it runs, so `siamdepth --help` and the others start quicker
     from pipeline.stages.rectify import run_rectify
 
     out = run_rectify(video, right, layout, calib_path, rectified, size, out_dir, frame_range=frame_range)
-    import json
 
     rec = json.loads((out / "rectification.json").read_text())
     geo = (f"focal {rec['focal_px']:.2f} px, baseline {rec['baseline_mm']:.3f} mm"
@@ -159,6 +163,7 @@ def dataset(manifest_path: Path | None, pairs: int, size: tuple[int, int], seed:
 
     Prints the dataset folder as the last line. Identical reruns reuse the cache.
     """
+    # lazy: a command imports what it runs only when it runs, so `siamdepth --help` and the others start quicker
     from pipeline.io.manifest import DEFAULT_MANIFEST
     from pipeline.stages import sample
 
@@ -216,8 +221,8 @@ def train(dataset_dir, config_name, arch, preset, width, epochs, batch_size, lr,
     precision (see pipeline/config.py). A run's config.json is a complete config.
     The same without a file: --config cpu-default --set epochs=1 --set steps_per_epoch=20.
     """
-    import os
 
+    # lazy: a command imports what it runs only when it runs, so `siamdepth --help` and the others start quicker
     from pipeline.config import load_config, parse_sets
     from pipeline.stages import train as train_stage
 
@@ -320,6 +325,7 @@ def infer(video, right, layout, calib_path, rectified, checkpoint, method, out_d
             raise SiamdepthError(f"--save-frames takes a number of frames (>= 1) or 'all', got {save_frames!r}")
     if method is not None and (checkpoint is not None or adapt_flag):
         raise SiamdepthError(f"--method {method} runs a classical matcher: it takes no --checkpoint and no --adapt")
+    # lazy: a command imports what it runs only when it runs, so `siamdepth --help` and the others start quicker
     from pipeline.stages import infer as infer_stage
 
     opts = infer_stage.InferOptions(size=size, output_size=output_size, batch_size=batch_size, save_raw=save_raw,
@@ -340,6 +346,7 @@ def export_ply(out_dir, frames):
     """Coloured point clouds (binary PLY, mm, rectified left camera) of frames of an infer output made with
     --save-raw and a calibration: OUT_DIR/points/NNNNNN.ply, the pixels failing the left-right check left out.
     They open in MeshLab, Open3D or CloudCompare."""
+    # lazy: a command imports what it runs only when it runs, so `siamdepth --help` and the others start quicker
     from pipeline.stages.export_ply import export_ply as run
 
     try:
@@ -387,6 +394,7 @@ def adapt(video, right, layout, calib_path, rectified, manifest_path, split, che
                              "recording of it")
     if video is not None and split is not None:
         raise SiamdepthError("--split applies to whole-manifest runs (no VIDEO)")
+    # lazy: a command imports what it runs only when it runs, so `siamdepth --help` and the others start quicker
     from pipeline import bulk, inputs
     from pipeline.stages import adapt as adapt_stage
     from pipeline.stages import adapt_bulk
@@ -425,6 +433,7 @@ def demo(pairs: int | None) -> None:
     on the held-out recordings with the match best.pt -> eval (Table 2, printed). Every stage is cached: a
     second run only prints the results.
     """
+    # lazy: a command imports what it runs only when it runs, so `siamdepth --help` and the others start quicker
     from pipeline import demo as demo_stage
 
     res = demo_stage.run(pairs=pairs or demo_stage.DEFAULT_PAIRS, log=lambda s: click.echo(s, err=True))

@@ -62,6 +62,7 @@ def calibrate(video: Path | None, layout: str | None, right: Path | None, left: 
                                  param_hint="'--out'")
     if min_pairs > max_pairs:
         raise click.BadParameter(f"{min_pairs} is more than --max-pairs {max_pairs}", param_hint="'--min-pairs'")
+    # lazy: a command imports what it runs only when it runs, so `siamdepth --help` and the others start quicker
     from pipeline.io.checkerboard import Board
     from pipeline.stages import calibrate as calibrate_stage
 

@@ -44,6 +44,7 @@ def synth(out: Path | None, use_default: bool, recordings: int | None, frames: i
     hardlinks to it; a complete set with the same settings is left
     as it is, and a changed setting renders only the recordings it changes.
     """
+    # lazy: a command imports what it runs only when it runs, so `siamdepth --help` and the others start quicker
     from pipeline import synth as synth_stage
 
     given = {k: v for k, v in (("--recordings", recordings), ("--frames", frames), ("--train-frames", train_frames),
@@ -83,6 +84,7 @@ def middlebury(out: Path | None, frames: int | None) -> None:
     their adaptation and the matchers on it with
     `siamdepth eval --manifest data/middlebury/middlebury.toml --adapt` (`make eval-middlebury`).
     """
+    # lazy: a command imports what it runs only when it runs, so `siamdepth --help` and the others start quicker
     from pipeline import middlebury as mb
 
     path, made = mb.generate(out or mb.DEFAULT_OUT, frames or mb.FRAMES)

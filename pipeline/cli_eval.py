@@ -54,6 +54,7 @@ def _eval_options(f):
 
 def _eval_opts(o: dict):
     """``evaluate.EvalOptions`` and the parsed methods of the shared options ``o``."""
+    # lazy: a command imports what it runs only when it runs, so `siamdepth --help` and the others start quicker
     from pipeline.stages import eval_methods, evaluate
 
     opts = evaluate.EvalOptions(split=o["split"], max_frames=o["max_frames"], stride=o["stride"], size=o["size"],
@@ -89,6 +90,7 @@ def eval_cmd(checkpoints: tuple[Path, ...], use_latest: bool, seeds: str | None,
       siamdepth eval --checkpoint basic/best.pt --checkpoint siamese/best.pt
       siamdepth eval --checkpoint siamese/best.pt --methods nets --adapt --adapt-seeds 0,1,2
     """
+    # lazy: a command imports what it runs only when it runs, so `siamdepth --help` and the others start quicker
     from pipeline.io.manifest import DEFAULT_MANIFEST
     from pipeline.stages import eval_seeds, evaluate
 
@@ -133,6 +135,7 @@ def eval_seeds_cmd(seeds: str, configs: tuple[str, ...], pairs: int | None, trai
       siamdepth eval-seeds --seeds 0,1,2
       siamdepth eval-seeds --seeds 0,1,2 --config cpu-match --methods SGBM,nets --adapt
     """
+    # lazy: a command imports what it runs only when it runs, so `siamdepth --help` and the others start quicker
     from pipeline.stages import eval_seeds
 
     opts, methods = _eval_opts(o)

@@ -1,6 +1,8 @@
 """Option types and option groups shared by several ``siamdepth`` commands (``pipeline/cli.py``)."""
 from __future__ import annotations
 
+import functools
+from dataclasses import replace
 from pathlib import Path
 
 import click
@@ -50,10 +52,10 @@ SIZE_OR_NATIVE = SizeType("native")
 def engine_options(command):
     """``--engine``, ``--address``, ``--cpus-per-task`` and ``--gpus-per-task`` of a command's --manifest run,
     handed to ``command`` as one ``engine`` (``pipeline.engine.make_engine``)."""
-    import functools
 
     @functools.wraps(command)
     def run(*args, engine, address, cpus_per_task, gpus_per_task, **kw):
+        # lazy: a command imports what it runs only when it runs, so `siamdepth --help` and the others start quicker
         from pipeline.engine import make_engine
 
         if engine != "local" and kw.get("video") is not None:
@@ -108,7 +110,7 @@ def postprocess_options(command):
 
 def postprocess_config_of(kw: dict):
     """The ``models.scoring.PostprocessConfig`` of ``postprocess_options``' values in ``kw`` (taken out of it)."""
-    # models.scoring loads torch (~1 s): only when a command that scores runs
+    # lazy: models.scoring loads torch, only when a command that scores runs
     from models.refine import MAX_WARPS, WARPS
     from models.scoring import PostprocessConfig
 
@@ -180,8 +182,8 @@ def input_options(command):
 
 def adapt_config(steps: int | None = None, **kw):
     """The ``AdaptConfig`` of the command's options (None: the stage's default)."""
-    from dataclasses import replace
 
+    # lazy: a command imports what it runs only when it runs, so `siamdepth --help` and the others start quicker
     from pipeline.stages.adapt import AdaptConfig
 
     given = {k: v for k, v in (("steps", steps), *kw.items()) if v is not None}

@@ -16,6 +16,7 @@ from dataclasses import dataclass
 import torch
 import torch.distributed as dist
 from torch import nn
+from torch.nn.parallel import DistributedDataParallel as DDP
 from torch.utils.data import Dataset
 from torch.utils.data.distributed import DistributedSampler
 
@@ -175,7 +176,6 @@ def wrap_model(model: nn.Module, device: torch.device, info: DistInfo, *, sync_b
     if device.type == "cuda" or channels_last:
         model = to_channels_last(model)
     if info.enabled:
-        from torch.nn.parallel import DistributedDataParallel as DDP
 
         # with synchronised BN every rank holds the same BN statistics: no per-forward buffer broadcast
         sync = {("forward_sync_buffers" if "forward_sync_buffers" in inspect.signature(DDP).parameters

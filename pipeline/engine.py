@@ -62,6 +62,7 @@ class LocalEngine:
 def import_ray():
     """The ``ray`` module, or a ``SiamdepthError`` saying how to install it."""
     try:
+        # lazy: Ray is an optional extra, loaded only by the Ray engine
         import ray
     except ImportError as e:
         raise SiamdepthError(f"--engine ray needs Ray, which is not installed here ({e}): {INSTALL_RAY}") from None

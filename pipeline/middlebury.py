@@ -51,6 +51,7 @@ SOURCES = ("motorcycle_left.png", "motorcycle_right.png", "motorcycle_disp.npz")
 def source_pair() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``(left, right, disp_left)``: (500, 741, 3) uint8 RGB x2 and (500, 741) float32 px, NaN = no ground
     truth (scikit-image's inf)."""
+    # lazy: scikit-image's reader loads only when the clip is built from its source images
     from skimage import data
 
     left, right, disp = data.stereo_motorcycle()
@@ -60,6 +61,7 @@ def source_pair() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 def source_files() -> list[Path]:
     """The three files ``source_pair`` reads (scikit-image's data folder)."""
+    # lazy: scikit-image's reader loads only when the clip is built from its source images
     from skimage import data
 
     root = Path(data.__file__).parent

@@ -26,6 +26,7 @@ NAN_COLOUR = (0, 0, 0)
 @functools.lru_cache(maxsize=8)
 def colormap_lut(name: str = DEFAULT_CMAP) -> np.ndarray:
     """The 256-entry RGB look-up table of a matplotlib colour map: ``(256, 3) uint8`` (read-only)."""
+    # lazy: matplotlib takes about a second to import; loaded only when a figure is drawn
     from matplotlib import colormaps
 
     lut = (colormaps[name](np.linspace(0.0, 1.0, 256))[:, :3] * 255.0 + 0.5).astype(np.uint8)
@@ -93,6 +94,7 @@ def side_by_side(*images: np.ndarray) -> np.ndarray:
 
 
 def _figure(w_in: float, h_in: float):
+    # lazy: matplotlib takes about a second to import; loaded only when a figure is drawn
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
@@ -104,6 +106,7 @@ def _figure(w_in: float, h_in: float):
 def save_figure(fig, path: str | Path, dpi: int = 90) -> None:
     """Save a matplotlib figure to ``path`` atomically (a temporary file beside it, then ``os.replace``) and close
     it: a reader never sees a half-written picture."""
+    # lazy: matplotlib takes about a second to import; loaded only when a figure is drawn
     import matplotlib.pyplot as plt
 
     path = Path(path)
@@ -199,6 +202,7 @@ def save_preview_grid(path: str | Path, rows: Sequence[Sequence[np.ndarray]], co
         fig.suptitle(title, fontsize=10)
     fig.tight_layout()
     if colorbar is not None:
+        # lazy: matplotlib takes about a second to import; loaded only when a figure is drawn
         from matplotlib.cm import ScalarMappable
         from matplotlib.colors import Normalize
 

@@ -1,7 +1,11 @@
-"""The code's shape: entry points take a config object, not long argument lists (issue 35's rule)."""
+"""The code's shape: entry points take a config object, not long argument lists; the import layers hold; an
+import inside a function says why it is there."""
 from __future__ import annotations
 
 import ast
+import shutil
+import subprocess
+import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -41,11 +45,31 @@ def test_the_check_sees_a_wide_function_and_leaves_methods_self_and_click_comman
     assert wide_functions(pkg) == ["pkg/m.py:2 wide (11 parameters)"]
 
 
-def _lint_imports(*args: str):
-    import shutil
-    import subprocess
-    import sys
+def unexplained_lazy_imports(roots: tuple[Path, ...] = (ROOT / "pipeline", ROOT / "models")) -> list[str]:
+    """Imports inside a function with no ``# lazy: <reason>`` comment line above them in that function."""
+    out = []
+    for root in roots:
+        for path in sorted(root.rglob("*.py")):
+            lines = path.read_text().split("\n")
+            for fn in ast.walk(ast.parse("\n".join(lines))):
+                if not isinstance(fn, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                    continue
+                for n in ast.walk(fn):
+                    if not isinstance(n, (ast.Import, ast.ImportFrom)):
+                        continue
+                    if not any(ln.strip().startswith("# lazy:") for ln in lines[fn.lineno:n.lineno - 1]):
+                        out.append(f"{path.relative_to(root.parent)}:{n.lineno} in {fn.name}")
+    return out
 
+
+def test_every_import_inside_a_function_states_its_cost_reason(tmp_path):
+    assert unexplained_lazy_imports() == []
+    (tmp_path / "m.py").write_text("def f():\n    import json\n\n"
+                                   "def g():\n    # lazy: a reason\n    import json\n    import os\n")
+    assert unexplained_lazy_imports((tmp_path,)) == [f"{tmp_path.name}/m.py:2 in f"]
+
+
+def _lint_imports(*args: str):
     exe = shutil.which("lint-imports") or str(Path(sys.executable).with_name("lint-imports"))
     return subprocess.run([exe, *args], cwd=ROOT, capture_output=True, text=True, check=False)
 

@@ -24,28 +24,31 @@ import sys
 import tempfile
 from pathlib import Path
 
+import click
 import torch
 
+from pipeline.bench import train as bench_train
 from pipeline.bench.clips import demo_calibration, write_clip
 from pipeline.bench.procmem import peak_mb, reset_peak, vm_mb
+from pipeline.checkpoint import save_checkpoint
+from pipeline.config import load_config
 from pipeline.io import cache
 from pipeline.io.calib import write_calibration_yaml
+from pipeline.io.manifest import Recording
 from pipeline.precision import pick_device
 from pipeline.stages import adapt
+from pipeline.stages.adapt import AdaptConfig
+from pipeline.stages.train import build_model
 
 STEPS = 20
 
 
 def _recording(video: Path, calib: Path):
-    from pipeline.io.manifest import Recording
 
     return Recording(id=video.stem, layout="side-by-side", video=video, calibration=calib, split="test")
 
 
 def _base_checkpoint(path: Path, config: str) -> tuple[Path, object]:
-    from pipeline.checkpoint import save_checkpoint
-    from pipeline.config import load_config
-    from pipeline.stages.train import build_model
 
     cfg = load_config(config)
     torch.manual_seed(0)
@@ -57,7 +60,6 @@ def _base_checkpoint(path: Path, config: str) -> tuple[Path, object]:
 
 def adapt_cfg(steps: int = STEPS):
     """The adapt defaults but two chunks of ``steps`` (warm-up, timed) and 8 measured frames."""
-    from pipeline.stages.adapt import AdaptConfig
 
     return AdaptConfig(steps=2 * steps, eval_every=steps, eval_frames=8)
 
@@ -73,8 +75,6 @@ def loop_steps_per_s(folder: Path) -> float:
 
 
 def model_only_steps_per_s(train_cfg, ad, steps: int) -> float:
-    from pipeline.bench import train as bench_train
-    from pipeline.precision import pick_device
 
     cfg = dataclasses.replace(train_cfg, batch_size=ad.batch_size, loss=ad.loss_config())
     device = pick_device()
@@ -123,7 +123,6 @@ def format_table(r: dict) -> str:
 
 
 def main(frames: int = 120, json_path: Path | None = None) -> dict:
-    import click
 
     r = run_bench(frames, log=lambda m: click.echo(m, err=True))
     click.echo(format_table(r))

@@ -16,16 +16,22 @@ import tempfile
 import time
 from pathlib import Path
 
+import click
+
+from pipeline.bench.clips import demo_calibration, write_clip
+from pipeline.bench.infer import make_checkpoint, model_configs
+from pipeline.checkpoint import load_matcher, load_model
+from pipeline.engine import LocalEngine, RayEngine, import_ray
 from pipeline.io import cache
+from pipeline.io.calib import write_calibration_yaml
+from pipeline.precision import pick_device
+from pipeline.stages import infer
 
 RECORDINGS = 4
 
 
 def _inputs(tmp: Path, frames: int, clip_size: tuple[int, int], log) -> tuple[Path, Path]:
     """A manifest of ``RECORDINGS`` generated clips (one calibration) and a cpu-default checkpoint."""
-    from pipeline.bench.clips import demo_calibration, write_clip
-    from pipeline.bench.infer import make_checkpoint, model_configs
-    from pipeline.io.calib import write_calibration_yaml
 
     log(f"generating {RECORDINGS} clips of {frames} frames, {clip_size[0]}x{clip_size[1]} side-by-side")
     calib = tmp / "calib.yaml"
@@ -43,9 +49,6 @@ def _inputs(tmp: Path, frames: int, clip_size: tuple[int, int], log) -> tuple[Pa
 
 def _timed_infer(manifest: Path, ckpt: Path | str, out: Path, engine) -> tuple[float, list]:
     """Wall seconds and rows of inferring the manifest with the checkpoint ``ckpt`` (or ``"SGBM"``: the matcher)."""
-    from pipeline.checkpoint import load_matcher, load_model
-    from pipeline.precision import pick_device
-    from pipeline.stages import infer
 
     lm = load_matcher(ckpt) if ckpt == "SGBM" else load_model(ckpt, pick_device(None))
     t0 = time.perf_counter()
@@ -55,9 +58,9 @@ def _timed_infer(manifest: Path, ckpt: Path | str, out: Path, engine) -> tuple[f
 
 
 def run_bench(frames: int = 100, clip_size: tuple[int, int] = (768, 192), log=print) -> dict:
+    # lazy: Ray is an optional extra, loaded only by the Ray engine
     import ray
 
-    from pipeline.engine import LocalEngine, RayEngine
 
     cpus = len(os.sched_getaffinity(0))
     with tempfile.TemporaryDirectory(prefix="siamdepth-bench-bulk-") as tmp:
@@ -108,9 +111,7 @@ def format_table(r: dict) -> str:
 
 
 def main(frames: int = 100, clip_size: tuple[int, int] = (768, 192), json_path: Path | None = None) -> dict:
-    import click
 
-    from pipeline.engine import import_ray
 
     import_ray()
     r = run_bench(frames, clip_size, log=lambda m: click.echo(m, err=True))

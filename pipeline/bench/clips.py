@@ -8,6 +8,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 from pipeline.io.calib import StereoCalibration
@@ -49,7 +50,6 @@ def camera_frames(frames: int, frame_size: tuple[int, int], shift: int = 6, seed
     texture's exact one-pixel translation, which H.264 predicts perfectly, this costs about as many bits
     per pixel as real endoscope video (~0.15 at the encoder's CRF 18), so decoding it costs what decoding
     a real recording does."""
-    import cv2
 
     w, h = frame_size
     vw = w // 2
@@ -87,7 +87,6 @@ def demo_calibration(view_size: tuple[int, int], baseline_mm: float = 5.0, angle
                      k1: float = -0.05) -> StereoCalibration:
     """A plausible endoscope-like calibration for ``view_size``: f = 0.9 W, a small rotation about y and
     x, mild radial distortion, the right camera ``baseline_mm`` to the right (``T[0] < 0``)."""
-    import cv2
 
     w, h = view_size
     f = 0.9 * w

@@ -28,6 +28,7 @@ def bench_ingest_cmd(frames: int, size: tuple[int, int], clip_size: tuple[int, i
                      json_path: Path | None) -> None:
     """Bare PyAV decode vs ingest frames/s, and peak memory for a clip and a 4x longer one."""
 
+    # lazy: a command imports what it runs only when it runs, so `siamdepth --help` and the others start quicker
     from pipeline.bench import ingest as bench_ingest
 
     bench_ingest.main(frames=frames, size=size, clip_size=clip_size, json_path=json_path)
@@ -39,6 +40,7 @@ def bench_ingest_cmd(frames: int, size: tuple[int, int], clip_size: tuple[int, i
 @JSON_OPTION
 def bench_adapt_cmd(frames: int, json_path: Path | None) -> None:
     """Adapt loop steps/s vs model-only fwd+bwd (ratio), peak memory for a clip and a 4x longer one."""
+    # lazy: a command imports what it runs only when it runs, so `siamdepth --help` and the others start quicker
     from pipeline.bench import adapt as bench_adapt
 
     bench_adapt.main(frames=frames, json_path=json_path)
@@ -58,6 +60,7 @@ def bench_adapt_cmd(frames: int, json_path: Path | None) -> None:
 @JSON_OPTION
 def bench_train_cmd(config_name, dataset_dir, steps, wide_steps, trials, json_path) -> None:
     """Model-only step vs the real training loop, pairs/s and their ratio (target >= 0.9)."""
+    # lazy: a command imports what it runs only when it runs, so `siamdepth --help` and the others start quicker
     from pipeline.bench import train as bench_train
 
     bench_train.main(config=config_name, dataset_dir=dataset_dir, steps=steps, wide_steps=wide_steps,
@@ -70,6 +73,7 @@ def bench_train_cmd(config_name, dataset_dir, steps, wide_steps, trials, json_pa
 @JSON_OPTION
 def bench_bulk_cmd(frames: int, json_path: Path | None) -> None:
     """infer of 4 recordings with the local and the Ray engine: both wall times and their ratio (Ray's overhead)."""
+    # lazy: a command imports what it runs only when it runs, so `siamdepth --help` and the others start quicker
     from pipeline.bench import bulk as bench_bulk
 
     bench_bulk.main(frames=frames, json_path=json_path)
@@ -87,6 +91,7 @@ def bench_bulk_cmd(frames: int, json_path: Path | None) -> None:
 def bench_infer_cmd(frames: int, batch_size: int, clip_size: tuple[int, int], json_path: Path | None) -> None:
     """Per-stage and end-to-end ms/frame of infer, network-only fps, peak memory (cpu-default, width 1.0, cpu-match
     at 192x96 and 384x192), and SGBM through the same path at both sizes (each network's ratio to it)."""
+    # lazy: a command imports what it runs only when it runs, so `siamdepth --help` and the others start quicker
     from pipeline.bench import infer as bench_infer
 
     bench_infer.main(frames=frames, batch_size=batch_size, clip_size=clip_size, json_path=json_path)

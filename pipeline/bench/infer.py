@@ -57,13 +57,18 @@ import time
 from dataclasses import asdict
 from pathlib import Path
 
+import click
 import torch
 
 from models.refine import refine_maps
 from models.scoring import predict_disparity
+from models.stereo import StereoNet, StereoNetConfig
+from pipeline.bench.clips import demo_calibration, write_clip
 from pipeline.bench.procmem import peak_mb, reset_peak, vm_mb
-from pipeline.checkpoint import load_matcher, load_model
+from pipeline.checkpoint import load_matcher, load_model, save_checkpoint
+from pipeline.config import load_config
 from pipeline.io import cache
+from pipeline.io.calib import write_calibration_yaml
 from pipeline.io.manifest import Recording
 from pipeline.precision import pick_device, pick_precision
 from pipeline.stages import infer as inf
@@ -78,7 +83,6 @@ def model_configs() -> list[tuple[str, dict, tuple[int, int], str]]:
     """``[(name, model config dict, network size, output size)]``: cpu-default, the same at width 1.0, and the
     two-view ``cpu-match`` network at its training size (output native and at the network size) and at twice it;
     SGBM at both sizes."""
-    from pipeline.config import load_config
 
     cfg = load_config("cpu-default")
     m = asdict(cfg.model)
@@ -98,8 +102,6 @@ def model_configs() -> list[tuple[str, dict, tuple[int, int], str]]:
 def make_checkpoint(path: Path, model_cfg: dict, size: tuple[int, int]) -> Path | str:
     """A random-initialised checkpoint of ``model_cfg`` at ``size``; for a classical row (``{"method": M}``) the
     string ``method:M:WxH`` the child loads as ``checkpoint.load_matcher``."""
-    from models.stereo import StereoNet, StereoNetConfig
-    from pipeline.checkpoint import save_checkpoint
 
     if "method" in model_cfg:
         return f"method:{model_cfg['method']}:{size[0]}x{size[1]}"
@@ -217,8 +219,6 @@ def _figures(name: str, mcfg: dict, size, rs: dict, rl: dict) -> dict:
 def run_bench(frames: int = 200, batch_size: int = inf.DEFAULT_BATCH, clip_size: tuple[int, int] = CLIP_SIZE,
               log=print, wide: bool = True) -> list[dict]:
     """The figures of every model (``wide=False``: cpu-default and SGBM only, for a quick check)."""
-    from pipeline.bench.clips import demo_calibration, write_clip
-    from pipeline.io.calib import write_calibration_yaml
 
     results = []
     with tempfile.TemporaryDirectory(prefix="siamdepth-bench-infer-") as tmp:
@@ -304,7 +304,6 @@ def format_table(results: list[dict]) -> str:
 
 def main(frames: int = 200, batch_size: int = inf.DEFAULT_BATCH, clip_size: tuple[int, int] = CLIP_SIZE,
          json_path: Path | None = None) -> list[dict]:
-    import click
 
     results = run_bench(frames, batch_size, clip_size, log=lambda m: click.echo(m, err=True))
     click.echo(format_table(results))

@@ -33,11 +33,14 @@ import time
 from pathlib import Path
 
 import av
+import click
 
 from pipeline.bench.clips import demo_calibration, write_clip
 from pipeline.bench.procmem import peak_mb, reset_peak, vm_mb
 from pipeline.io import cache
 from pipeline.io.calib import write_calibration_yaml
+from pipeline.io.manifest import Recording
+from pipeline.stages import ingest
 
 ROUNDS = 3  # decode / ingest passes, alternated; the best of each is reported
 
@@ -60,7 +63,6 @@ def decode_fps(video: Path) -> tuple[float, int, float]:
 
 
 def _recording(video: Path, calib: Path):
-    from pipeline.io.manifest import Recording
 
     return Recording(id="bench", layout="side-by-side", video=video, calibration=calib)
 
@@ -68,7 +70,6 @@ def _recording(video: Path, calib: Path):
 def ingest_fps(video: Path, calib: Path, size: tuple[int, int], cache_dir: Path) -> tuple[float, int, float]:
     """``ingest_recording`` into a fresh cache folder.
     Returns (frames/s, frames, CPU ms per frame over all threads)."""
-    from pipeline.stages import ingest
 
     cache.set_cache_root(cache_dir)
     try:
@@ -140,7 +141,6 @@ def format_table(r: dict) -> str:
 
 def main(frames: int = 200, size: tuple[int, int] = (192, 96), clip_size: tuple[int, int] = (1280, 512),
          json_path: Path | None = None) -> dict:
-    import click
 
     r = run_bench(frames, size, clip_size)
     click.echo(format_table(r))
@@ -151,7 +151,6 @@ def main(frames: int = 200, size: tuple[int, int] = (192, 96), clip_size: tuple[
 
 def _child(argv: list[str]) -> None:
     """``python -m pipeline.bench.ingest --child VIDEO CALIB WxH CACHE``: ingest, print peak RSS."""
-    from pipeline.stages import ingest
 
     video, calib, size, cache_dir = argv
     w, h = (int(x) for x in size.split("x"))

@@ -25,8 +25,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from models.losses import stereo_loss
 from pipeline.config import TrainConfig, load_config
 from pipeline.distributed import DistInfo, wrap_model
+from pipeline.io import shards
 from pipeline.precision import pick_device
 from pipeline.stages import train, train_loop
 
@@ -65,7 +67,6 @@ def _setup(cfg: TrainConfig, device: torch.device):
 
 def model_only(cfg: TrainConfig, device: torch.device, steps: int, model, opt) -> float:
     """Pairs/s of forward + loss + backward + Adam on random device tensors."""
-    from models.losses import stereo_loss
 
     w, h = cfg.size
     b = cfg.batch_size
@@ -100,7 +101,6 @@ def loop(cfg: TrainConfig, device: torch.device, steps: int, model, opt, loader,
 
 def bench_one(label: str, cfg: TrainConfig, dataset_dir: Path, device: torch.device, steps: int,
               trials: int) -> dict:
-    from pipeline.io import shards
 
     model, opt = _setup(cfg, device)
     loader, sampler = train_loop.make_loader(shards.PairDataset(dataset_dir, "train"), cfg, DistInfo(), device)

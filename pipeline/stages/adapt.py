@@ -284,6 +284,7 @@ def write_metrics(path: Path, rows: list[dict]) -> None:
 
 def plot_adaptation(path: Path, rows: list[dict], title: str) -> None:
     """loss.png: the loss over steps (left); SSIM and, where measured, EPE of both blocks (right)."""
+    # lazy: matplotlib takes about a second to import; loaded only when a figure is drawn
     import matplotlib
 
     matplotlib.use("Agg")

@@ -215,6 +215,7 @@ def write_report(folder: Path, results: list[MethodResult], rows: list[dict], me
 
 def plot_ssim_box(results: list[MethodResult], path: Path) -> None:
     """Box plot of the pooled per-image SSIMs per method; the paper's mean +- std as grey markers."""
+    # lazy: matplotlib takes about a second to import; loaded only when a figure is drawn
     import matplotlib
 
     matplotlib.use("Agg")
@@ -249,6 +250,7 @@ def plot_qualitative(test_set: list, results: list[MethodResult], frames: tuple[
     """The paper's Fig. 2 on this data: per chosen frame, the left input, the GT (where present) and each
     measured method's D_l, all disparities on ONE colour scale (brighter = larger disparity = nearer). ``test_set``:
     ``evaluate.TestRecording``s; ``frames``: global frame numbers (recordings' selected frames in order)."""
+    # lazy: matplotlib takes about a second to import; loaded only when a figure is drawn
     import matplotlib
 
     matplotlib.use("Agg")

@@ -410,6 +410,7 @@ def write_metrics_csv(path: Path, rows: list[dict], proxy: bool = False) -> None
 
 
 def plot_curves(path: Path, rows: list[dict], title: str = "") -> None:
+    # lazy: matplotlib takes about a second to import; loaded only when a figure is drawn
     import matplotlib
 
     matplotlib.use("Agg")
