@@ -30,6 +30,7 @@ from pipeline.cli_options import (
     SIZE_OR_NATIVE,
     adapt_config_of,
     adapt_options,
+    command_cache,
     engine_options,
     input_options,
     postprocess_config_of,
@@ -90,8 +91,7 @@ def cli(ctx: click.Context, cache_dir: Path | None, debug: bool) -> None:
 
     ctx.ensure_object(dict)
     ctx.obj["debug"] = debug
-    if cache_dir is not None:
-        cache.set_cache_root(cache_dir)
+    ctx.obj["cache"] = cache.Cache.resolve(cache_dir)
 
 
 # --- synth, middlebury (pipeline/cli_data.py) ------------------------------------------------
@@ -172,8 +172,8 @@ def dataset(manifest_path: Path | None, pairs: int, size: tuple[int, int], seed:
         if not manifest_path.is_file():
             raise SiamdepthError(f"default manifest not found ({sample.SYNTH_HINT}, or pass --manifest)",
                                  manifest_path)
-    folder = sample.build_dataset(manifest_path, pairs=pairs, size=size, seed=seed, val_pairs=val_pairs,
-                                  log=click.echo, max_damaged=max_damaged, engine=engine)
+    cfg = sample.DatasetConfig(manifest_path, pairs, size, seed, val_pairs, max_damaged)
+    folder = sample.run(cfg, command_cache(), log=click.echo, engine=engine)
     click.echo(str(folder))
 
 
@@ -230,13 +230,13 @@ def train(dataset_dir, config_name, arch, preset, width, epochs, batch_size, lr,
                       batch_size=batch_size, lr=lr, steps_per_epoch=steps_per_epoch, seed=seed,
                       precision=precision, num_workers=num_workers)
     if dataset_dir is None:
-        dataset_dir = train_stage.latest_dataset()
+        dataset_dir = train_stage.latest_dataset(command_cache())
         if dataset_dir is None:
-            root = train_stage.cache.cache_root().resolve()
+            root = command_cache().root.resolve()
             raise SiamdepthError(f"no dataset found in the cache root {root} (run `siamdepth dataset` there, point "
                                  f"--cache-dir or ${train_stage.cache.ENV_CACHE} at the cache that holds it, or "
                                  "pass --dataset DIR)", root / "dataset")
-    folder = train_stage.main(cfg, dataset_dir, resume=resume)
+    folder = train_stage.main(cfg, dataset_dir, resume=resume, store=command_cache())
     if int(os.environ.get("RANK", "0")) == 0:
         click.echo(str(folder))
 
@@ -335,7 +335,7 @@ def infer(video, right, layout, calib_path, rectified, checkpoint, method, out_d
     inp = infer_stage.InferInput(video, right, layout, calib_path, rectified, manifest_path, split, shard)
     infer_stage.main(inp, opts, checkpoint=checkpoint, method=method, out=out_dir,
                      adapt_cfg=adapt_config_of(kw, precision=precision) if adapt_flag else None,
-                     engine=engine, log=click.echo)
+                     engine=engine, log=click.echo, store=command_cache())
 
 
 @cli.command("export-ply")
@@ -401,19 +401,19 @@ def adapt(video, right, layout, calib_path, rectified, manifest_path, split, che
     from pipeline.stages import infer as infer_stage
 
     if video is None:
-        ckpt, why, _ = inputs.resolve_checkpoint(checkpoint)
+        ckpt, why, _ = inputs.resolve_checkpoint(checkpoint, command_cache())
         click.echo(f"checkpoint: {ckpt}{'' if why is None else f' ({why})'}")
         rows = adapt_bulk.adapt_manifest(manifest_path, ckpt, cfg, split=split, device=device, engine=engine,
-                                          log=click.echo)
+                                          log=click.echo, store=command_cache())
         bulk.report(rows, manifest_path, click.echo)
         return
     rec = inputs.resolve_input(video, right=right, layout=layout, calib=calib_path, rectified=rectified,
                                manifest_path=manifest_path)
     infer_stage.check_input(rec)
-    ckpt, why, _ = inputs.resolve_checkpoint(checkpoint)
+    ckpt, why, _ = inputs.resolve_checkpoint(checkpoint, command_cache())
     if why is not None:
         click.echo(f"checkpoint: {ckpt} ({why})")
-    res = adapt_stage.adapt_recording(rec, ckpt, cfg, device=device, log=click.echo)
+    res = adapt_stage.adapt_recording(rec, ckpt, cfg, device=device, log=click.echo, store=command_cache())
     click.echo(str(res.folder))
 
 
@@ -436,7 +436,8 @@ def demo(pairs: int | None) -> None:
     # lazy: a command imports what it runs only when it runs, so `siamdepth --help` and the others start quicker
     from pipeline import demo as demo_stage
 
-    res = demo_stage.run(pairs=pairs or demo_stage.DEFAULT_PAIRS, log=lambda s: click.echo(s, err=True))
+    res = demo_stage.run(pairs=pairs or demo_stage.DEFAULT_PAIRS, log=lambda s: click.echo(s, err=True),
+                         store=command_cache())
     click.echo(res.table)
     click.echo(f"dataset:         {res.dataset}")
     for name, folder in res.runs.items():

@@ -6,6 +6,7 @@ import sys
 
 import click
 
+from pipeline.cli_options import command_cache
 from pipeline.errors import SiamdepthError
 
 STAGE = click.option("--stage", default=None, help="Only the entries of this stage (ingest, dataset, train, ...).")
@@ -32,9 +33,9 @@ def ls(stage: str | None) -> None:
     # lazy: a command imports what it runs only when it runs, so `siamdepth --help` and the others start quicker
     from pipeline.io import cache_admin as ca
 
-    everything = ca.entries()
+    everything = ca.entries(command_cache().root)
     used_by = ca.dependents(everything)
-    latest = {k: p for p, k in ca.latest_keys().items()}
+    latest = {k: p for p, k in ca.latest_keys(command_cache().root).items()}
     shown = [e for e in everything if stage is None or e.stage == stage]
     click.echo(f"{'stage':<10} {'key':<20} {'size':>10}  {'created':<19}  {'made on':<28} used by")
     for e in shown:
@@ -53,7 +54,7 @@ def du() -> None:
     from pipeline.io import cache_admin as ca
 
     per: dict[str, list[int]] = {}
-    for e in ca.entries():
+    for e in ca.entries(command_cache().root):
         per.setdefault(e.stage, []).append(e.size)
     for s, sizes in sorted(per.items()):
         click.echo(f"{s:<12} {len(sizes):5d} entries {ca.human(sum(sizes)):>12}")
@@ -70,8 +71,8 @@ def verify(stage: str | None, fix: bool) -> None:
     # lazy: a command imports what it runs only when it runs, so `siamdepth --help` and the others start quicker
     from pipeline.io import cache_admin as ca
 
-    n = len(ca.entries(stage=stage))
-    bad = ca.verify(stage=stage, fix=fix)
+    n = len(ca.entries(command_cache().root, stage=stage))
+    bad = ca.verify(command_cache().root, stage=stage, fix=fix)
     for e, problem in bad:
         click.echo(f"damaged: {e.stage}/{e.key}: {problem}" + ("" if fix else " (--fix moves it aside)"))
     click.echo(f"{n} entries verified, {len(bad)} damaged")
@@ -98,11 +99,11 @@ def gc(keep_latest: bool, keep: tuple[str, ...], older_than: float | None, dry_r
     if not keep_latest and not keep and older_than is None:
         raise SiamdepthError("--no-keep-latest without --keep KEY or --older-than DAYS would remove every entry; "
                              "say what to keep or how old an entry must be")
-    known = {e.key for e in ca.entries()}
+    known = {e.key for e in ca.entries(command_cache().root)}
     unknown = [k for k in keep if k not in known]
     if unknown:
         raise SiamdepthError(f"--keep {unknown[0]}: no such cache entry (siamdepth cache ls lists them)")
-    plan = ca.gc_plan(keep_latest=keep_latest, keep=keep, older_than_days=older_than)
+    plan = ca.gc_plan(command_cache().root, keep_latest=keep_latest, keep=keep, older_than_days=older_than)
     gone = []
     for e in plan:
         if dry_run:
@@ -121,8 +122,7 @@ def clear() -> None:
     """Remove the whole cache root (every trained network, dataset and result in it; data/ and outputs/ stay).
     Refused, removing nothing, when the folder holds a file no siamdepth stage wrote."""
     # lazy: a command imports what it runs only when it runs, so `siamdepth --help` and the others start quicker
-    from pipeline.io import cache
     from pipeline.io import cache_admin as ca
 
-    root = cache.cache_root()
+    root = command_cache().root
     click.echo(f"removed {root} ({ca.human(ca.clear(root))})")

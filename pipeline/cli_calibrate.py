@@ -6,7 +6,7 @@ from pathlib import Path
 
 import click
 
-from pipeline.cli_options import LAYOUTS, SIZE
+from pipeline.cli_options import LAYOUTS, SIZE, command_cache
 
 _DISTORTION_MODELS = ("standard", "no-k3", "radial", "rational")  # = pipeline.stages.calibrate.DISTORTION_MODELS
 
@@ -72,7 +72,8 @@ def calibrate(video: Path | None, layout: str | None, right: Path | None, left: 
         raise click.BadParameter(str(e), param_hint="'--board'") from None
     cfg = calibrate_stage.CalibrateConfig(b, every=every, max_pairs=max_pairs, min_pairs=min_pairs,
                                           distortion=distortion, refine_intrinsics=intrinsics == "refine")
-    res = calibrate_stage.run_calibrate(cfg, out, video, layout=layout, right=right, left=left)
+    res = calibrate_stage.run_calibrate(cfg, out, video, layout=layout, right=right, left=left,
+                                        store=command_cache())
     if res.reused:
         click.echo(f"reused the calibration of the same input and settings ({res.entry})", err=True)
     r = res.report

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import click
 
-from pipeline.cli_options import SIZE
+from pipeline.cli_options import SIZE, command_cache
 
 
 # --- synth ------------------------------------------------------------------------------------
@@ -64,7 +64,7 @@ def synth(out: Path | None, use_default: bool, recordings: int | None, frames: i
     except ValueError as e:
         hint = "'--val-recordings'" if "validation" in str(e) else "'--size'"
         raise click.BadParameter(str(e), param_hint=hint) from None
-    path, made = synth_stage.generate(cfg, out, jobs=jobs or synth_stage.default_jobs())
+    path, made = synth_stage.generate(cfg, out, jobs=jobs or synth_stage.default_jobs(), store=command_cache())
     if not made:
         click.echo(f"synthetic set already complete in {out} ({cfg.recordings} recordings); nothing to do")
     click.echo(str(path))
@@ -87,7 +87,7 @@ def middlebury(out: Path | None, frames: int | None) -> None:
     # lazy: a command imports what it runs only when it runs, so `siamdepth --help` and the others start quicker
     from pipeline import middlebury as mb
 
-    path, made = mb.generate(out or mb.DEFAULT_OUT, frames or mb.FRAMES)
+    path, made = mb.generate(out or mb.DEFAULT_OUT, frames or mb.FRAMES, store=command_cache())
     if not made:
         click.echo(f"clip already complete in {path.parent}; nothing to do")
     click.echo(str(path))

@@ -10,6 +10,7 @@ from pipeline.cli_options import (
     SIZE,
     adapt_config_of,
     adapt_options,
+    command_cache,
     postprocess_config_of,
     postprocess_options,
 )
@@ -102,16 +103,16 @@ def eval_cmd(checkpoints: tuple[Path, ...], use_latest: bool, seeds: str | None,
             raise click.UsageError("--latest picks the checkpoints: drop --checkpoint")
         from pipeline.inputs import latest_checkpoints
 
-        checkpoints = tuple(latest_checkpoints())
+        checkpoints = tuple(latest_checkpoints(command_cache()))
     opts, methods = _eval_opts(o)
     log = lambda s: click.echo(s, err=True)  # noqa: E731
     if o["adapt_seeds"] is not None:
         req = eval_seeds.SeedsRequest(None, o["adapt_seeds"])
         report = eval_seeds.run_cli(o["manifest_path"], checkpoints, methods, opts, req, out_dir=o["out_dir"],
-                                    log=log)
+                                    log=log, store=command_cache())
     else:
         report = evaluate.run_eval(o["manifest_path"] or DEFAULT_MANIFEST, list(checkpoints), methods, opts,
-                                   out_dir=o["out_dir"], log=log)
+                                   out_dir=o["out_dir"], log=log, store=command_cache())
     _print_report(report)
 
 
@@ -141,4 +142,4 @@ def eval_seeds_cmd(seeds: str, configs: tuple[str, ...], pairs: int | None, trai
     opts, methods = _eval_opts(o)
     req = eval_seeds.SeedsRequest(seeds, o["adapt_seeds"], tuple(configs), pairs, train_manifest)
     _print_report(eval_seeds.run_cli(o["manifest_path"], (), methods, opts, req, out_dir=o["out_dir"],
-                                     log=lambda s: click.echo(s, err=True)))
+                                     log=lambda s: click.echo(s, err=True), store=command_cache()))

@@ -85,6 +85,18 @@ MAX_DAMAGED = click.option(
          "above it the recording is refused.")
 
 
+def command_cache():
+    """The ``pipeline.io.cache.Cache`` this command runs with (made once by the ``siamdepth`` group from
+    ``--cache-dir``, ``$SIAMDEPTH_CACHE`` or ``./cache``)."""
+    ctx = click.get_current_context().find_root()
+    if not isinstance(ctx.obj, dict) or "cache" not in ctx.obj:
+        # lazy: a command imports what it runs only when it runs, so `siamdepth --help` and the others start quicker
+        from pipeline.io.cache import Cache
+
+        return Cache.resolve()
+    return ctx.obj["cache"]
+
+
 def postprocess_options(command):
     """``--fill-occlusions``, ``--refine``, ``--refine-calls``, ``--propagate``: what follows the network (infer,
     eval); build the config with ``postprocess_config_of``."""

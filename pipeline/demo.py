@@ -43,7 +43,7 @@ class DemoResult:
     seconds: float
 
 
-def train_runs(dataset: Path, log: Log) -> dict[str, Path]:
+def train_runs(dataset: Path, log: Log, store: cache.Cache) -> dict[str, Path]:
     """Train (or reuse) each of ``TRAIN_CONFIGS`` on ``dataset``; config name -> run folder. Each run is also the
     target of the demo's own pointer ``latest-demo-<arch>`` (``DEMO_POINTER``), which a later ``make train`` with
     other settings leaves alone: ``cache gc --keep-latest`` keeps what the demo needs."""
@@ -51,40 +51,44 @@ def train_runs(dataset: Path, log: Log) -> dict[str, Path]:
     for i, name in enumerate(TRAIN_CONFIGS):
         log(f"== 3/5 train ({i + 1}/{len(TRAIN_CONFIGS)}): {name}")
         cfg = config.load_config(name)
-        runs[name] = train.main(cfg, dataset, resume=True)  # a killed demo continues
-        cache.write_latest(train.STAGE, runs[name], DEMO_POINTER.format(arch=cfg.model.arch))
+        runs[name] = train.main(cfg, dataset, resume=True, store=store)  # a killed demo continues
+        store.write_latest(train.STAGE, runs[name], DEMO_POINTER.format(arch=cfg.model.arch))
         log(str(runs[name]))
     return runs
 
 
-def infer_test(checkpoint: Path, log: Log) -> list[Path]:
+def infer_test(checkpoint: Path, log: Log, store: cache.Cache) -> list[Path]:
     """Infer every held-out (split "test") recording of the default manifest with ``checkpoint``."""
     recs = select(load_manifest(DEFAULT_MANIFEST), "test")
     log(f"== 4/5 infer: {', '.join(r.id for r in recs)} with {checkpoint}")
     lm = load_model(checkpoint, pick_device(), expect_arch="match")
     outs = []
     for rec in recs:
-        r = infer.infer_recording(check_files(rec), lm, infer.InferOptions(overwrite=True))  # the demo's own
+        r = infer.infer_recording(check_files(rec), lm, infer.InferOptions(overwrite=True),  # the demo's own
+                                  store=store)
         log(infer.describe(r))
         outs.append(r.out)
     return outs
 
 
-def run(pairs: int = DEFAULT_PAIRS, seed: int = 0, log: Log = print) -> DemoResult:
+def run(pairs: int = DEFAULT_PAIRS, seed: int = 0, log: Log = print, store: cache.Cache | None = None) -> DemoResult:
+    """The whole chain on the embedded synthetic recordings, every stage through the cache ``store`` (None:
+    ``Cache.resolve()``)."""
     t0 = time.time()
+    store = store or cache.Cache.resolve()
     log("== 1/5 synth: synthetic stereo surgical recordings")
-    manifest_path, made = synth.generate(synth.DEFAULT, synth.DEFAULT_OUT, jobs=synth.default_jobs())
+    manifest_path, made = synth.generate(synth.DEFAULT, synth.DEFAULT_OUT, jobs=synth.default_jobs(), store=store)
     log(f"{'generated' if made else 'reused'} {manifest_path.parent}")
 
     log("== 2/5 dataset: ingest (decode, rectify, resize) + random pairs into shards")
-    dataset = sample.build_dataset(DEFAULT_MANIFEST, pairs=pairs, seed=seed, log=log)
+    dataset = sample.build_dataset(DEFAULT_MANIFEST, pairs=pairs, seed=seed, log=log, store=store)
     log(str(dataset))
 
-    runs = train_runs(dataset, log)
-    infer_outs = infer_test(runs[MATCH] / "best.pt", log)
+    runs = train_runs(dataset, log, store)
+    infer_outs = infer_test(runs[MATCH] / "best.pt", log, store)
 
     log("== 5/5 eval: Table 2 on the held-out recordings")
     report = evaluate.run_eval(DEFAULT_MANIFEST, [runs[n] / "best.pt" for n in EVAL_CONFIGS], None,
                                evaluate.EvalOptions(adapt_cfg=ADAPT), log=log,
-                               adapt_checkpoints=[runs[MATCH] / "best.pt"] if ADAPT else None)
+                               adapt_checkpoints=[runs[MATCH] / "best.pt"] if ADAPT else None, store=store)
     return DemoResult(dataset, runs, infer_outs, report.out_dir, report.markdown, time.time() - t0)

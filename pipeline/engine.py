@@ -6,8 +6,8 @@
   the object store), that is the same stage code under the same stage protocol (``cache.run_stage``: key, lock,
   temporary folder, manifest last, rename), so what a worker writes is byte for byte what the local engine writes.
 
-A Ray task runs in the driver's working directory with the driver's cache root (absolute), so the cache and the
-outputs must be on a filesystem every node shares, at the same path. The driver writes a marker file into the cache
+A Ray task runs in the driver's working directory with the driver's cache (``run_one`` carries its ``Cache``), so
+the cache and the outputs must be on a filesystem every node shares, at the same path. The driver writes a marker file into the cache
 root; a task that cannot read it fails its recording with a line naming the cache root instead of writing a cache
 nobody else sees. A task whose worker process dies is retried (``max_retries``): a killed run leaves only a
 temporary folder, which the retry's ``run_stage`` deletes. A recording whose stage raises becomes a ``failed`` row
@@ -40,10 +40,11 @@ class Engine(Protocol):
     #: whether a recording's own progress bars belong on this terminal (the Ray engine shows one bar over recordings)
     inner_progress: bool
 
-    def run(self, recs: list, run_one: RunOne, log: Callable[[str], None] = print, *,
+    def run(self, recs: list, run_one: RunOne, log: Callable[[str], None] = print, *, store: cache.Cache,
             stop_on_failure: bool = False) -> list[bulk.BulkRow]:
-        """``run_one(rec)`` for every recording. ``stop_on_failure`` (a stage that needs every recording, e.g. the
-        dataset): the first failure raises instead of becoming a row."""
+        """``run_one(rec)`` for every recording, ``run_one`` writing into the cache ``store`` (it carries it).
+        ``stop_on_failure`` (a stage that needs every recording, e.g. the dataset): the first failure raises instead
+        of becoming a row."""
 
 
 @dataclass(frozen=True)
@@ -52,7 +53,7 @@ class LocalEngine:
 
     inner_progress = True
 
-    def run(self, recs: list, run_one: RunOne, log: Callable[[str], None] = print, *,
+    def run(self, recs: list, run_one: RunOne, log: Callable[[str], None] = print, *, store: cache.Cache,
             stop_on_failure: bool = False) -> list[bulk.BulkRow]:
         if stop_on_failure:
             return [run_one(rec) for rec in recs]  # the stage's own exception, traceback and all
@@ -102,7 +103,6 @@ def _task(run_one: RunOne, rec, ctx: TaskContext) -> bulk.BulkRow:
     if why is not None:
         return bulk.BulkRow(rec.id, "failed", error=why)
     os.chdir(ctx.cwd)  # relative paths (outputs/, a manifest's) mean on the worker what they mean on the driver
-    cache.set_cache_root(ctx.cache_root)
     return bulk.run_row(rec, run_one)
 
 
@@ -147,11 +147,11 @@ class RayEngine:
                 raise SiamdepthError(f"--address {self.address}: cannot join the Ray cluster: {e}") from None
         return True
 
-    def run(self, recs: list, run_one: RunOne, log: Callable[[str], None] = print, *,
+    def run(self, recs: list, run_one: RunOne, log: Callable[[str], None] = print, *, store: cache.Cache,
             stop_on_failure: bool = False) -> list[bulk.BulkRow]:
         ray = import_ray()
         started = self.connect(ray)
-        root = cache.cache_root().resolve()
+        root = store.root.resolve()
         root.mkdir(parents=True, exist_ok=True)
         ctx = TaskContext(str(Path.cwd()), str(root), f"{MARKER_PREFIX}{uuid.uuid4().hex[:12]}", uuid.uuid4().hex)
         marker = root / ctx.marker

@@ -15,13 +15,13 @@ LATEST = (("latest-match", "match"), ("latest-siamese", "siamese"), ("latest-bas
 RECTIFIED_CHECK_FRAMES = 5
 
 
-def _latest_best(pointer: str, arch: str) -> Path | None:
+def _latest_best(pointer: str, arch: str, store: cache.Cache) -> Path | None:
     """``best.pt`` of the training run the pointer names, None without one; a run whose manifest says
     ``"collapsed": true`` is refused, naming ``--checkpoint`` as the way to pick another."""
-    run = cache.read_latest("train", pointer)
+    run = store.read_latest("train", pointer)
     if run is None:
         return None
-    where = cache.latest_file("train", pointer)
+    where = store.latest_file("train", pointer)
     if cache.read_manifest(run).get("collapsed"):
         raise SiamdepthError(f"the latest {arch} training run (pointer {where}) collapsed to a constant "
                              "disparity map (its manifest.json says \"collapsed\": true); not using it: pass "
@@ -32,35 +32,35 @@ def _latest_best(pointer: str, arch: str) -> Path | None:
     return best
 
 
-def _no_model() -> SiamdepthError:
+def _no_model(store: cache.Cache) -> SiamdepthError:
     names = " or ".join(f"{p}.json" for p, _ in LATEST)
     return SiamdepthError(f"no trained model found (no {names} pointer in the cache root "
-                          f"{cache.cache_root().resolve()}: run `make train` there, point --cache-dir or "
+                          f"{store.root.resolve()}: run `make train` there, point --cache-dir or "
                           f"${cache.ENV_CACHE} at the cache that holds your training runs, or pass --checkpoint FILE)",
-                          cache.cache_root().resolve() / "train")
+                          store.root.resolve() / "train")
 
 
-def resolve_checkpoint(path: str | Path | None) -> tuple[Path, str | None, str | None]:
+def resolve_checkpoint(path: str | Path | None, store: cache.Cache) -> tuple[Path, str | None, str | None]:
     """``(checkpoint, why, arch)``: ``path`` as given (``why``, ``arch`` None), or the ``best.pt`` of the latest
     two-view (match) training run (else Siamese, else Basic) with the reason and its architecture. A latest run whose
     manifest says ``"collapsed": true`` is refused, naming ``--checkpoint`` as the way to pick another."""
     if path is not None:
         return Path(path), None, None
     for i, (pointer, arch) in enumerate(LATEST):
-        best = _latest_best(pointer, arch)
+        best = _latest_best(pointer, arch, store)
         if best is None:
             continue
         fallback = f", as there is no {' or '.join(a for _, a in LATEST[:i])} run" if i else ""
-        return best, f"the latest {arch} training run, pointer {cache.latest_file('train', pointer)}{fallback}", arch
-    raise _no_model()
+        return best, f"the latest {arch} training run, pointer {store.latest_file('train', pointer)}{fallback}", arch
+    raise _no_model(store)
 
 
-def latest_checkpoints() -> list[Path]:
+def latest_checkpoints(store: cache.Cache) -> list[Path]:
     """``best.pt`` of the latest Basic, Siamese and match training runs, those that exist (in that order, as
     Table 2 lists them); ``SiamdepthError`` when there is neither (or one collapsed)."""
-    found = [b for p, a in reversed(LATEST) if (b := _latest_best(p, a)) is not None]
+    found = [b for p, a in reversed(LATEST) if (b := _latest_best(p, a, store)) is not None]
     if not found:
-        raise _no_model()
+        raise _no_model(store)
     return found
 
 

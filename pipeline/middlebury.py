@@ -167,7 +167,7 @@ def write_clip(folder: Path, frames: int = FRAMES) -> None:
     save_npz(folder / "gt_disparity.npz", {**gt, "scale": np.array(GT_SCALE, np.int32)})
 
 
-def clip_stage(frames: int = FRAMES) -> cache.Stage:
+def clip_stage(frames: int = FRAMES, store: cache.Cache | None = None) -> cache.Stage:
     """The clip's cache entry: params the frames and the crop, deps the source files' identities (refused,
     naming the file, where this scikit-image install lacks one)."""
     files = source_files()
@@ -177,7 +177,7 @@ def clip_stage(frames: int = FRAMES) -> cache.Stage:
                                  "version of scikit-image does not ship it)", p)
     deps = {p.name: cache.file_identity(p) for p in files}
     return cache.Stage(STAGE, VERSION, {"frames": int(frames), "crop": list(CROP)}, deps,
-                       ("left", "right", "gt_disparity.npz"))
+                       ("left", "right", "gt_disparity.npz"), cache=store)
 
 
 def manifest_text(frames: int) -> str:
@@ -189,12 +189,14 @@ def manifest_text(frames: int) -> str:
     return manifest.dump_manifest([entry], header=head)
 
 
-def generate(out: str | Path = DEFAULT_OUT, frames: int = FRAMES) -> tuple[Path, bool]:
-    """Write the clip into ``out`` (module doc): returns ``(manifest path, made)``; ``made`` is False when
-    ``out`` already held it with these settings. One run at a time per ``out`` (a lock, as ``synth``'s)."""
+def generate(out: str | Path = DEFAULT_OUT, frames: int = FRAMES, store: cache.Cache | None = None
+             ) -> tuple[Path, bool]:
+    """Write the clip into ``out`` through the cache ``store`` (None: ``Cache.resolve()``; module doc): returns
+    ``(manifest path, made)``; ``made`` is False when ``out`` already held it with these settings. One run at a
+    time per ``out`` (a lock, as ``synth``'s)."""
     if frames < 1:
         raise ValueError(f"frames must be >= 1, got {frames}")
-    stage = clip_stage(frames)
+    stage = clip_stage(frames, store or cache.Cache.resolve())
     text = manifest_text(frames)
     out = cache.output_folder(out)
     mpath, rec = out / MANIFEST_NAME, out / RECORDING

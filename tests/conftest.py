@@ -12,9 +12,7 @@ from pipeline.io import cache
 def isolated_cache(tmp_path, monkeypatch):
     root = tmp_path / "cache"
     monkeypatch.setenv(cache.ENV_CACHE, str(root))
-    cache.set_cache_root(None)
-    yield root
-    cache.set_cache_root(None)
+    return root
 
 
 class Result:

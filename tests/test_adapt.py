@@ -9,6 +9,7 @@ from __future__ import annotations
 import contextlib
 import csv
 import json
+import os
 import threading
 import time
 from dataclasses import asdict, replace
@@ -272,7 +273,7 @@ def test_killed_run_resumes_where_it_stopped(rec, base_ckpt, monkeypatch, capsys
     monkeypatch.setattr(adapt, "write_metrics", dies_after_first_chunk)
     with pytest.raises(KeyboardInterrupt):
         adapt.adapt_recording(rec, base_ckpt, cfg, progress=False, log=lambda m: None)
-    stage_dir = cache.cache_root() / "adapt"
+    stage_dir = cache.Cache.resolve().root / "adapt"
     assert not [p for p in stage_dir.iterdir() if cache.is_done(p)]  # nothing looks finished
     monkeypatch.setattr(adapt, "write_metrics", real)
     capsys.readouterr()
@@ -300,8 +301,8 @@ def test_bad_settings_and_inputs_fail_cleanly(rec, base_ckpt, tmp_path):
     fake.write_bytes(b"not a checkpoint")
     with pytest.raises(SiamdepthError, match="fake.pt"):
         adapt.adapt_recording(rec, fake, CFG, progress=False, log=lambda m: None)
-    assert not (cache.cache_root() / "adapt").exists() or not any(
-        cache.is_done(p) for p in (cache.cache_root() / "adapt").iterdir())
+    assert not (cache.Cache.resolve().root / "adapt").exists() or not any(
+        cache.is_done(p) for p in (cache.Cache.resolve().root / "adapt").iterdir())
 
 
 @pytest.mark.slow  # end to end: ingest, adapt (and infer / eval)
@@ -312,7 +313,7 @@ def test_infer_adapt_uses_the_adapted_weights_and_names_both(rec, base_ckpt, tmp
     r = run_cli(*args)
     assert r.exit_code == 0, r.output
     summary = json.loads((out / "summary.json").read_text())
-    runs = [p for p in (cache.cache_root() / "adapt").iterdir() if cache.is_done(p)]
+    runs = [p for p in (cache.Cache.resolve().root / "adapt").iterdir() if cache.is_done(p)]
     assert len(runs) == 1
     adapted = runs[0] / "best.pt"
     assert summary["checkpoint"]["sha256"] == cache.file_identity(adapted)["sha256"]
@@ -373,7 +374,7 @@ def test_eval_adapt_adds_the_adapted_and_held_out_rows(rec, base_ckpt, tmp_path)
     assert float(rows[f"{base}+adapt (held-out block)"]["epe_px"]) < 0.6 * float(rows[base]["epe_px"])
     held = list(csv.DictReader(open(next((tmp_path / "eval").glob("frames_*held-out*.csv")))))
     assert sorted(int(r["frame"]) for r in held) == list(range(18, 24))  # only frames never adapted on
-    done = [p for p in (cache.cache_root() / "adapt").iterdir() if cache.is_done(p)]
+    done = [p for p in (cache.Cache.resolve().root / "adapt").iterdir() if cache.is_done(p)]
     holdouts = sorted(adapt.read_config(p)["adapt"]["holdout"] for p in done)
     assert holdouts == [0.0, evaluate.HELDOUT]
     again = evaluate.run_eval(manifest, [base_ckpt], ["nets"], evaluate.EvalOptions(adapt_cfg=cfg, progress=False),
@@ -424,12 +425,12 @@ def test_side_by_side_adaptations_write_what_one_by_one_does(rec, base_ckpt, tmp
     cfg = replace(CFG, steps=20)
     jobs = [(rec, cfg), (rec, replace(cfg, holdout=0.25))]
     quiet = {"progress": False, "log": lambda s: None}
-    cache.set_cache_root(tmp_path / "side-by-side")
+    os.environ[cache.ENV_CACHE] = str(tmp_path / "side-by-side")
     here = adapt_bulk.adapt_in_parallel(jobs, base_ckpt, "cpu", workers=2, **quiet)
     par = [adapt.adapt_recording(r, base_ckpt, c, device="cpu", **quiet) for r, c in jobs]
     assert all(p.reused for p in par) and here == {p.folder for p in par}
     assert adapt_bulk.adapt_in_parallel(jobs, base_ckpt, "cpu", workers=2, **quiet) == set()  # all cached
-    cache.set_cache_root(tmp_path / "one-by-one")
+    os.environ[cache.ENV_CACHE] = str(tmp_path / "one-by-one")
     assert adapt_bulk.adapt_in_parallel(jobs[:1], base_ckpt, "cpu", workers=2, **quiet) == set()  # one job: not here
     torch.set_num_threads(2)  # the config's thread count applies while adapting, then this one is back
     seq = [adapt.adapt_recording(r, base_ckpt, c, device="cpu", **quiet) for r, c in jobs]

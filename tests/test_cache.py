@@ -13,12 +13,20 @@ from pipeline.io import cache
 
 def test_cache_root_precedence(tmp_path, monkeypatch):
     monkeypatch.setenv(cache.ENV_CACHE, str(tmp_path / "env"))
-    assert cache.cache_root() == tmp_path / "env"
-    cache.set_cache_root(tmp_path / "flag")
-    assert cache.cache_root() == tmp_path / "flag"
-    cache.set_cache_root(None)
+    assert cache.Cache.resolve().root == tmp_path / "env"
+    assert cache.Cache.resolve(tmp_path / "flag").root == tmp_path / "flag"  # --cache-dir first
     monkeypatch.delenv(cache.ENV_CACHE)
-    assert cache.cache_root() == cache.DEFAULT_CACHE
+    assert cache.Cache.resolve().root == cache.DEFAULT_CACHE
+
+
+def test_a_stage_without_its_cache_has_a_key_and_no_folder():
+    s = cache.Stage("toy", 1, {"n": 3}, {"src": "abc"})
+    assert s.key == cache.stage_key("toy", 1, {"n": 3}, {"src": "abc"})
+    with pytest.raises(TypeError, match="without its cache"):
+        _ = s.folder
+    with pytest.raises(TypeError, match="without its cache"):
+        cache.run_stage(s, lambda folder, manifest: None)
+    assert cache.Stage("toy", 1, {}, {}, cache=cache.Cache("a")) == cache.Stage("toy", 1, {}, {}, cache=cache.Cache("b"))
 
 
 def test_stage_key_changes_with_every_part():
@@ -51,7 +59,8 @@ def test_file_identity_is_content_not_mtime(tmp_path):
 
 
 def _stage(**kw) -> cache.Stage:
-    base = dict(name="toy", version=1, params={"n": 3}, deps={"src": "abc"}, outs=("out.txt",))
+    base = dict(name="toy", version=1, params={"n": 3}, deps={"src": "abc"}, outs=("out.txt",),
+                cache=cache.Cache.resolve())
     base.update(kw)
     return cache.Stage(**base)
 
@@ -68,7 +77,7 @@ def _writer(calls: list):
 def test_stage_key_is_the_hash_of_its_declaration():
     s = _stage()
     assert s.key == cache.stage_key("toy", 1, {"n": 3}, {"src": "abc"})
-    assert s.folder == cache.cache_root() / "toy" / s.key
+    assert s.folder == cache.Cache.resolve().root / "toy" / s.key
     assert len({s.key, _stage(version=2).key, _stage(params={"n": 4}).key, _stage(deps={"src": "abd"}).key,
                 _stage(name="toy2").key}) == 5
     assert _stage(outs=("other.txt",)).key == s.key  # outs are what it writes, not what decides reuse
@@ -134,18 +143,18 @@ def test_run_stage_removes_leftovers_of_killed_runs():
 
 
 def test_latest_pointer_names_the_last_built_or_reused_entry():
-    assert cache.read_latest("toy") is None
+    assert cache.Cache.resolve().read_latest("toy") is None
     a, b = _stage(), _stage(params={"n": 9})
     cache.run_stage(a, _writer([]), latest="latest")
     cache.run_stage(b, _writer([]), latest="latest")
-    assert cache.read_latest("toy") == b.folder
+    assert cache.Cache.resolve().read_latest("toy") == b.folder
     cache.run_stage(a, _writer([]), latest="latest")  # reused: the pointer still moves
-    assert cache.read_latest("toy") == a.folder
-    assert json.loads(cache.latest_file("toy").read_text()) == {"key": a.key}
-    assert cache.read_latest("toy", "latest-other") is None
+    assert cache.Cache.resolve().read_latest("toy") == a.folder
+    assert json.loads(cache.Cache.resolve().latest_file("toy").read_text()) == {"key": a.key}
+    assert cache.Cache.resolve().read_latest("toy", "latest-other") is None
     import shutil
     shutil.rmtree(a.folder)  # the entry it names is gone: no pointer
-    assert cache.read_latest("toy") is None
+    assert cache.Cache.resolve().read_latest("toy") is None
 
 
 def test_run_stage_non_lead_works_beside_the_lead_and_publishes_nothing():

@@ -30,7 +30,7 @@ def make_stage(name: str, deps: dict | None = None, files: dict[str, bytes] | No
             (folder / rel).parent.mkdir(parents=True, exist_ok=True)
             (folder / rel).write_bytes(data)
 
-    stage = cache.Stage(name, 1, {"p": 1}, deps or {}, tuple(files))
+    stage = cache.Stage(name, 1, {"p": 1}, deps or {}, tuple(files), cache=cache.Cache.resolve())
     return cache.run_stage(stage, work, latest=latest), calls, (stage, work)
 
 
@@ -96,10 +96,10 @@ def test_a_one_byte_change_passes_the_cheap_check_and_verify_finds_it(isolated_c
 
 def test_a_damaged_latest_entry_is_not_served(isolated_cache):
     res, _, _ = make_stage("dataset", latest="latest")
-    assert cache.read_latest("dataset") == res.folder
+    assert cache.Cache.resolve().read_latest("dataset") == res.folder
     (res.folder / "a.bin").unlink()
     with pytest.warns(SiamdepthWarning, match="damaged cache entry"):
-        assert cache.read_latest("dataset") is None
+        assert cache.Cache.resolve().read_latest("dataset") is None
     assert not res.folder.exists()
 
 
@@ -226,11 +226,11 @@ def test_gc_leaves_an_entry_whose_stage_lock_is_held(isolated_cache, run_cli):
 
 def test_a_stage_stops_before_writing_when_the_disk_is_too_full(isolated_cache, monkeypatch):
     monkeypatch.setattr(cache, "free_bytes", lambda p: 100 << 20)
-    stage = cache.Stage("big", 1, {}, {}, (), size_hint=50 << 20)  # 50 MiB + the 64 MiB margin > 100 MiB
+    stage = cache.Stage("big", 1, {}, {}, (), size_hint=50 << 20, cache=cache.Cache.resolve())  # 50 MiB + the 64 MiB margin > 100 MiB
     with pytest.raises(SiamdepthError, match=r"not enough disk space for big .*: about 50 MiB needed, 100 MiB free"):
         cache.run_stage(stage, lambda f, m: pytest.fail("the work ran"))
     assert [p.name for p in (isolated_cache / "big").iterdir() if not p.name.endswith(".lock")] == []
-    ok = cache.Stage("big", 1, {"small": True}, {}, (), size_hint=1 << 20)
+    ok = cache.Stage("big", 1, {"small": True}, {}, (), size_hint=1 << 20, cache=cache.Cache.resolve())
     assert not cache.run_stage(ok, lambda f, m: None).reused
 
 
@@ -295,7 +295,7 @@ def test_a_damaged_score_entry_is_measured_again(tmp_path, run_cli):
     manifest = make_recording(tmp_path / "rec", n=4)
     args = ("eval", "--manifest", str(manifest), "--size", "64x32")
     assert run_cli(*args, "--methods", "SGBM", "--out", str(tmp_path / "e1")).exit_code == 0
-    score = next(p for p in (cache.cache_root() / "score").iterdir()
+    score = next(p for p in (cache.Cache.resolve().root / "score").iterdir()
                  if '"SGBM"' in (p / cache.MANIFEST).read_text())  # SGBM's row (not the ground truth's)
     victim = max((p for p in score.iterdir() if p.name != cache.MANIFEST), key=lambda p: p.stat().st_size)
     _truncate(victim, 1)
@@ -319,7 +319,7 @@ def test_an_infer_with_raw_maps_checks_the_disk_first(tmp_path, monkeypatch):
     lm = LoadedModel(ShiftStub(4.0), {"model": {"arch": "stub", "max_disp": 0.3}, "size": list(NET)}, None, "s4")
     with pytest.raises(SiamdepthError, match="not enough disk space for infer"):
         infer.infer_recording(rec, lm, infer.InferOptions(device="cpu", progress=False, save_raw=True), out=tmp_path / "o")
-    assert not (tmp_path / "o").exists() and not list((cache.cache_root() / "infer").glob(".*tmp*"))
+    assert not (tmp_path / "o").exists() and not list((cache.Cache.resolve().root / "infer").glob(".*tmp*"))
 
 
 def test_a_damaged_folder_outside_the_cache_is_never_moved(tmp_path):
@@ -351,9 +351,9 @@ def test_gc_after_the_demo_and_two_more_trainings_keeps_the_demo_runs(isolated_c
         return res.folder
 
     monkeypatch.setattr(train, "main", fake_main)
-    runs = demo.train_runs(ds.folder, log=lambda m: None)
-    assert cache.read_latest("train", "latest-demo-siamese") == runs[demo.SIAMESE]
-    assert cache.read_latest("train", "latest-demo-match") == runs[demo.MATCH]
+    runs = demo.train_runs(ds.folder, lambda m: None, cache.Cache.resolve())
+    assert cache.Cache.resolve().read_latest("train", "latest-demo-siamese") == runs[demo.SIAMESE]
+    assert cache.Cache.resolve().read_latest("train", "latest-demo-match") == runs[demo.MATCH]
     older, _, _ = make_stage("train", {"dataset": ds.folder.name, "lr": 3e-4}, {"best.pt": b"older"},
                              latest="latest-siamese")
     older_a, _, _ = make_stage("adapt", {"checkpoint": hashlib.sha256(b"older").hexdigest()})
@@ -363,7 +363,7 @@ def test_gc_after_the_demo_and_two_more_trainings_keeps_the_demo_runs(isolated_c
     assert r.exit_code == 0 and "in 2 entries" in r.output, r.output
     assert not older.folder.exists() and not older_a.folder.exists() and newest.folder.exists()
     assert all(f.exists() for f in runs.values())
-    assert demo.train_runs(ds.folder, log=lambda m: None) == runs and all(made[n] == [] for n in made)
+    assert demo.train_runs(ds.folder, lambda m: None, cache.Cache.resolve()) == runs and all(made[n] == [] for n in made)
 
 
 def test_cache_clear_removes_the_whole_root_and_refuses_a_folder_holding_foreign_files(isolated_cache, run_cli):
@@ -379,7 +379,7 @@ def test_cache_clear_removes_the_whole_root_and_refuses_a_folder_holding_foreign
         assert r.exit_code == 1 and r.output.strip().splitlines() == [
             f"error: {isolated_cache}: not removed: it holds {rel}, which no siamdepth stage wrote (is this the cache "
             "root?)"], r.output
-        assert foreign.exists() and cache.read_latest("s") is not None  # nothing removed
+        assert foreign.exists() and cache.Cache.resolve().read_latest("s") is not None  # nothing removed
         foreign.rmdir() if foreign.is_dir() else foreign.unlink()
     r = run_cli("cache", "clear")
     assert r.exit_code == 0 and r.output.startswith(f"removed {isolated_cache} (") and not isolated_cache.exists()

@@ -12,6 +12,7 @@ through a patched ``train.build_model`` that makes it float64 (and keeps it, to 
 """
 from __future__ import annotations
 
+import os
 import socket
 
 import pytest
@@ -59,7 +60,7 @@ def _worker(rank: int, world: int, port: int, cfg, ds, cache_dir, out_dir) -> No
     os.environ.update({"RANK": str(rank), "LOCAL_RANK": str(rank), "WORLD_SIZE": str(world),
                        "MASTER_ADDR": "127.0.0.1", "MASTER_PORT": str(port)})
     torch.set_num_threads(1)
-    cache.set_cache_root(cache_dir)
+    os.environ[cache.ENV_CACHE] = str(cache_dir)
     built = float64_networks()  # a spawned process of its own: the patch dies with it
     folder = train.main(cfg, ds, progress=False)
     torch.save({k: v.detach().cpu() for k, v in built[0].state_dict().items()}, out_dir / f"rank{rank}.pt")
@@ -93,7 +94,7 @@ def test_two_ranks_equal_one_process(tmp_path, monkeypatch, arch):
     n = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
-        cache.set_cache_root(tmp_path / "single-cache")
+        os.environ[cache.ENV_CACHE] = str(tmp_path / "single-cache")
         built = float64_networks(monkeypatch.setattr)
         single = train.main(cfg, ds, progress=False)
     finally:

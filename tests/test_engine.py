@@ -109,7 +109,7 @@ def test_ray_engine_writes_what_the_local_engine_writes(data, tmp_path, run_cli,
     assert again.exit_code == 1 and table(again.stdout) == {"good1": "reused", "broken": "failed", "good2": "reused"}
 
 
-def _dying_once(lm, out_root: Path, flags: Path):
+def _dying_once(lm, out_root: Path, flags: Path, store: cache.Cache):
     """An infer ``run_one`` whose worker process dies once per recording, after the stream wrote its files into
     the entry's temporary folder and before the summary (the retry runs in a fresh worker)."""
 
@@ -120,7 +120,8 @@ def _dying_once(lm, out_root: Path, flags: Path):
         if not flag.exists():
             flag.touch()
             infer_outputs.write_summary = lambda *a, **k: os._exit(1)
-        r = infer.infer_recording(rec, lm, infer.InferOptions(precision="fp32", progress=False), out=out_root / rec.id)
+        r = infer.infer_recording(rec, lm, infer.InferOptions(precision="fp32", progress=False), out=out_root / rec.id,
+                                  store=store)
         return bulk.BulkRow(rec.id, r.status, r.out, r.summary["frames"], r.summary["table2"]["mean_ssim"])
 
     return run_one
@@ -135,13 +136,14 @@ def test_a_worker_killed_mid_recording_is_retried_and_leaves_no_partial_output(d
     recs = [r for r in load_manifest(data["manifest"]) if r.id != "broken"]
     (tmp_path / "flags").mkdir()
     lm = load_model(data["ckpt"], torch.device("cpu"))
-    rows = engine.RayEngine(max_retries=2).run(recs, _dying_once(lm, tmp_path / "ray", tmp_path / "flags"),
-                                               log=lambda m: None)
+    store = cache.Cache.resolve()
+    rows = engine.RayEngine(max_retries=2).run(recs, _dying_once(lm, tmp_path / "ray", tmp_path / "flags", store),
+                                               log=lambda m: None, store=store)
     assert [(r.name, r.status) for r in rows] == [("good1", "done"), ("good2", "done")]
     assert sorted(p.name for p in (tmp_path / "flags").iterdir()) == ["good1", "good2"]  # each died once
     leftovers = [p.name for p in (isolated_cache / "infer").iterdir() if ".tmp-" in p.name or p.name.endswith(".work")]
     assert leftovers == []
-    cache.set_cache_root(tmp_path / "local-cache")
+    os.environ[cache.ENV_CACHE] = str(tmp_path / "local-cache")
     local = run_cli(*infer_args(data, tmp_path / "local"))
     assert local.exit_code == 1
     for rec in ("good1", "good2"):
@@ -256,7 +258,7 @@ def test_adapt_a_whole_manifest_locally_side_by_side(data, tmp_path, run_cli):
     r = run_cli(*args)
     assert r.exit_code == 1 and "1 of 3 recordings failed" in r.output, r.output
     assert table(r.stdout) == {"good1": "done", "broken": "failed", "good2": "done"}, r.output
-    done = [p for p in (cache.cache_root() / "adapt").iterdir() if cache.is_done(p)]
+    done = [p for p in (cache.Cache.resolve().root / "adapt").iterdir() if cache.is_done(p)]
     assert len(done) == 2 and {adapt.read_config(p)["threads"] for p in done} == {adapt.CPU_THREADS}
     again = run_cli(*args)
     assert table(again.stdout) == {"good1": "reused", "broken": "failed", "good2": "reused"}, again.output

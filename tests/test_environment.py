@@ -42,7 +42,7 @@ def test_package_versions_are_the_imported_libraries():
 
 
 def test_every_manifest_records_the_environment_outside_the_key(monkeypatch):
-    stage = cache.Stage("toy", 1, {"n": 1}, {}, ("out.txt",))
+    stage = cache.Stage("toy", 1, {"n": 1}, {}, ("out.txt",), cache=cache.Cache.resolve())
 
     def work(folder, manifest):
         (folder / "out.txt").write_text("1")
@@ -55,7 +55,7 @@ def test_every_manifest_records_the_environment_outside_the_key(monkeypatch):
     monkeypatch.setattr(cache, "environment", lambda: other)
     again = cache.run_stage(stage, work)  # another machine: the same key, the entry reused as it is
     assert again.reused and again.folder == r.folder and again.manifest["environment"] == env
-    rebuilt = cache.run_stage(cache.Stage("toy", 1, {"n": 2}, {}, ("out.txt",)), work)
+    rebuilt = cache.run_stage(cache.Stage("toy", 1, {"n": 2}, {}, ("out.txt",), cache=cache.Cache.resolve()), work)
     assert rebuilt.manifest["environment"] == other
 
 

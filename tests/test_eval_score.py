@@ -102,7 +102,7 @@ def test_evals_share_their_rows_and_measure_only_new_ones(tmp_path, monkeypatch)
     assert rows2["SGBM"]["cpu"] == environment.cpu()["model"]
     for name in ("SGBM", "Siamese-w0.125"):
         assert second[name] == first[name]  # the same figures, the speed of the run that measured them
-    entries = [p for p in (cache.cache_root() / eval_score.STAGE).iterdir() if cache.is_done(p)]
+    entries = [p for p in (cache.Cache.resolve().root / eval_score.STAGE).iterdir() if cache.is_done(p)]
     assert len(entries) == 3 and {cache.read_manifest(p)["method"] for p in entries} == {"BM", "SGBM",
                                                                                         "Siamese-w0.125"}
     table(["SGBM"], stride=2)  # other frames: measured again

@@ -7,6 +7,7 @@ from __future__ import annotations
 import csv
 import dataclasses
 import json
+import os
 from types import SimpleNamespace
 
 import numpy as np
@@ -173,7 +174,6 @@ def seeded(tmp_path_factory):
     root = tmp / "cache"
     mp = pytest.MonkeyPatch()
     mp.setenv(cache.ENV_CACHE, str(root))
-    cache.set_cache_root(None)
     try:
         manifest, _ = synth.generate(synth.SynthConfig(recordings=2, frames=12, size=(64, 32), seed=3), tmp / "set",
                                      progress=False)
@@ -181,11 +181,10 @@ def seeded(tmp_path_factory):
         config.write_text(json.dumps(tiny_config(epochs=1, steps_per_epoch=2, batch_size=4,
                                                    eval=EvalConfig(val_max_pairs=2, test_max_frames=2)).to_dict()))
         out = tmp / "out"
-        report = eval_seeds.run_seeds(manifest, SEEDS, [str(config)], evaluate.EvalOptions(progress=False), pairs=PAIRS,
+        report = eval_seeds.run_seeds(manifest, SEEDS, [str(config)], evaluate.EvalOptions(progress=False), training=eval_seeds.Training(PAIRS),
                                       out_dir=out)
     finally:
         mp.undo()
-        cache.set_cache_root(None)
     return SimpleNamespace(root=root, manifest=manifest, config=config, out=out, report=report)
 
 
@@ -220,11 +219,11 @@ def test_the_tables_their_columns_and_the_matchers_once(seeded):
 def test_the_runs_an_evaluation_trains_move_no_latest_pointer(seeded):
     """``infer`` / ``adapt`` / ``train`` default to the latest run or dataset: an evaluation that trains
     seeds 0 and 1 of a config leaves those pointers alone (here: none was ever set in this cache root)."""
-    cache.set_cache_root(seeded.root)
+    os.environ[cache.ENV_CACHE] = str(seeded.root)
     assert cache.is_done(next(p for ps in seeded.report.runs.values() for p in ps))  # runs were trained here
     for arch in ("siamese", "basic"):
-        assert cache.read_latest("train", train.latest_name(arch)) is None
-    assert cache.read_latest("dataset") is None
+        assert cache.Cache.resolve().read_latest("train", train.latest_name(arch)) is None
+    assert cache.Cache.resolve().read_latest("dataset") is None
 
 
 @pytest.mark.slow
@@ -249,7 +248,7 @@ def test_mean_and_std_agree_with_numpy_over_the_per_seed_table(seeded):
 
 @pytest.mark.slow
 def test_a_seeds_row_is_what_eval_checkpoint_prints(seeded, run_cli, tmp_path):
-    cache.set_cache_root(seeded.root)
+    os.environ[cache.ENV_CACHE] = str(seeded.root)
     ckpt = seeded.report.runs[1][0] / "best.pt"  # seed 1's Siamese run
     r = run_cli("eval", "--manifest", str(seeded.manifest), "--checkpoint", str(ckpt), "--out", str(tmp_path / "e"))
     assert r.exit_code == 0, r.output
@@ -266,7 +265,7 @@ def test_a_seeds_row_is_what_eval_checkpoint_prints(seeded, run_cli, tmp_path):
 
 @pytest.mark.slow
 def test_a_rerun_trains_and_scores_nothing(seeded, run_cli, monkeypatch):
-    cache.set_cache_root(seeded.root)
+    os.environ[cache.ENV_CACHE] = str(seeded.root)
     calls = {"train": 0, "eval": 0}
 
     def counting(name, real):
@@ -295,7 +294,7 @@ def test_train_manifest_scores_the_same_runs_on_another_manifest(seeded, run_cli
     test_only = seeded.manifest.with_name("test_only.toml")
     test_only.write_text(head + "".join("[[recording]]" + e for e in entries if 'split = "test"' in e))
     assert sum('split = "test"' in e for e in entries) == 1 and len(entries) > 1
-    cache.set_cache_root(seeded.root)
+    os.environ[cache.ENV_CACHE] = str(seeded.root)
     calls = {"train": 0}
 
     def counting(*a, **kw):
@@ -330,13 +329,13 @@ def test_train_manifest_scores_the_same_runs_on_another_manifest(seeded, run_cli
 @pytest.mark.slow
 def test_adapt_adds_each_networks_adapted_rows(seeded, tmp_path):
     """A Basic config alone (its seed-0 run is the twin's, reused) with --adapt: the +adapt rows belong to it."""
-    cache.set_cache_root(seeded.root)
+    os.environ[cache.ENV_CACHE] = str(seeded.root)
     basic = tmp_path / "basic.json"
     tiny = {k: v for k, v in json.loads(seeded.config.read_text()).items() if k != "name"}
     basic.write_text(json.dumps({**tiny, "model": {"arch": "basic"}}))
     cfg = dataclasses.replace(AdaptConfig(), steps=1, batch_size=4, eval_frames=4)
     rep = eval_seeds.run_seeds(seeded.manifest, [0], [str(basic)], evaluate.EvalOptions(adapt_cfg=cfg, progress=False),
-                               pairs=PAIRS, matchers=[], out_dir=tmp_path / "o")
+                               training=eval_seeds.Training(PAIRS), matchers=[], out_dir=tmp_path / "o")
     assert rep.runs[0] == [seeded.report.runs[0][1]]
     assert [(r["method"], r["seeds"]) for r in rep.rows] == [
         ("Basic-w0.125", "0"), ("Basic-w0.125+adapt", "0"), ("Basic-w0.125+adapt (held-out block)", "0")]
@@ -355,7 +354,7 @@ def test_an_adapted_row_belongs_to_its_network():
 def test_adapt_seeds_repeat_the_adaptations_and_only_them(seeded, tmp_path):
     """Training seed 0 (reused), adaptation seeds 0 and 1: the network's own row once, each adapted row over
     both adaptations; the adapted row of adaptation seed 1 is what one eval with that seed gives."""
-    cache.set_cache_root(seeded.root)
+    os.environ[cache.ENV_CACHE] = str(seeded.root)
     basic = tmp_path / "basic.json"
     tiny = {k: v for k, v in json.loads(seeded.config.read_text()).items() if k != "name"}
     basic.write_text(json.dumps({**tiny, "model": {"arch": "basic"}}))
@@ -363,7 +362,7 @@ def test_adapt_seeds_repeat_the_adaptations_and_only_them(seeded, tmp_path):
     cfg = dataclasses.replace(AdaptConfig(), steps=4, eval_every=4, lr=1e-2, batch_size=4, eval_frames=4)
     out = tmp_path / "o"
     rep = eval_seeds.run_seeds(seeded.manifest, [0], [str(basic)], evaluate.EvalOptions(adapt_cfg=cfg, progress=False),
-                               pairs=PAIRS, matchers=[], out_dir=out, adapt_seeds=[0, 1])
+                               training=eval_seeds.Training(PAIRS), matchers=[], out_dir=out, adapt_seeds=[0, 1])
     assert [(r["method"], r["seeds"]) for r in rep.rows] == [
         ("Basic-w0.125", "0"), ("Basic-w0.125+adapt", "0/a0,0/a1"),
         ("Basic-w0.125+adapt (held-out block)", "0/a0,0/a1")]

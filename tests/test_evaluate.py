@@ -238,7 +238,8 @@ def test_eval_key_follows_inputs_not_batch_size(tmp_path):
 
     def setup(batch_size=8, checkpoints=(ck,), methods=("BM", "nets"), **kw):
         opts = evaluate.EvalOptions(device="cpu", batch_size=batch_size, n_qualitative=3, progress=False, **kw)
-        return evaluate.prepare(manifest, list(checkpoints), list(methods), opts, log=lambda s: None)
+        return evaluate.prepare(manifest, list(checkpoints), list(methods), opts, log=lambda s: None,
+                                store=cache.Cache.resolve())
 
     a = setup().stage()
     assert a.name == "eval" and a.version == evaluate.VERSION
@@ -370,10 +371,10 @@ def test_demo_trains_three_networks_infers_with_match_and_prints_table2(tmp_path
     monkeypatch.setattr(demo, "DEFAULT_MANIFEST", manifest)
     monkeypatch.setattr(evaluate, "DEFAULT_MANIFEST", manifest)  # the demo's Table 2 goes to outputs/eval
     monkeypatch.setattr(demo.synth, "generate", lambda *a, **k: (manifest, False))
-    monkeypatch.setattr(demo.sample, "build_dataset", lambda m, pairs, seed, log: tmp_path / "dataset")
+    monkeypatch.setattr(demo.sample, "build_dataset", lambda m, pairs, seed, log, store: tmp_path / "dataset")
     trained = []
 
-    def fake_train(cfg, dataset, resume=False):
+    def fake_train(cfg, dataset, resume=False, store=None):
         assert dataset == tmp_path / "dataset" and resume
         trained.append(cfg.model.arch)
         run = tmp_path / "runs" / cfg.name

@@ -611,7 +611,7 @@ def fake_train_run(root: Path, key: str, ckpt: Path, *, arch: str, collapsed: bo
     run.mkdir(parents=True)
     (run / "best.pt").write_bytes(ckpt.read_bytes())
     (run / "manifest.json").write_text(json.dumps({"stage": "train", "arch": arch, "collapsed": collapsed}))
-    cache.write_latest("train", run, f"latest-{arch}")
+    cache.Cache.resolve().write_latest("train", run, f"latest-{arch}")
     return run
 
 
@@ -656,17 +656,17 @@ def test_latest_checkpoints_are_basic_then_siamese_and_eval_latest_takes_them(da
     from pipeline.inputs import latest_checkpoints
 
     with pytest.raises(SiamdepthError, match="no trained model found"):
-        latest_checkpoints()
+        latest_checkpoints(cache.Cache.resolve())
     s = fake_train_run(isolated_cache, "siamkey", data["ckpt"], arch="siamese")
-    assert latest_checkpoints() == [s / "best.pt"]  # the one there is
+    assert latest_checkpoints(cache.Cache.resolve()) == [s / "best.pt"]  # the one there is
     basic = write_ckpt(tmp_path / "basic.pt", StereoNet(StereoNetConfig(arch="basic", width=0.125)).eval())
     b = fake_train_run(isolated_cache, "basickey", basic, arch="basic")
-    assert latest_checkpoints() == [b / "best.pt", s / "best.pt"]
+    assert latest_checkpoints(cache.Cache.resolve()) == [b / "best.pt", s / "best.pt"]
     r = run_cli("eval", "--latest", "--checkpoint", str(data["ckpt"]))
     assert r.exit_code == 1 and "--latest picks the checkpoints" in one_error_line(r.output)
     fake_train_run(isolated_cache, "collapsedkey", data["ckpt"], arch="basic", collapsed=True)
     with pytest.raises(SiamdepthError, match="collapsed"):
-        latest_checkpoints()
+        latest_checkpoints(cache.Cache.resolve())
 
 
 def test_refuses_foreign_output_folder(data, tmp_path, run_cli):

@@ -354,14 +354,14 @@ def test_a_twin_with_other_content_of_the_same_size_is_not_shared(data, tmp_path
     assert run_cli("infer", "first", *base, "--out", str(tmp_path / "first")).exit_code == 0
     good = (tmp_path / "first" / "ssim.csv").read_bytes()
     key = json.loads((tmp_path / "first" / "summary.json").read_text())["key"]
-    twin_csv = cache.cache_root() / "infer" / key / "ssim.csv"
+    twin_csv = cache.Cache.resolve().root / "infer" / key / "ssim.csv"
     bad = bytearray(good)
     bad[-3] = ord("1") if bad[-3] != ord("1") else ord("2")
     twin_csv.write_bytes(bytes(bad))
     r = run_cli("infer", "again", *base, "--out", str(tmp_path / "again"))
     assert r.exit_code == 0 and "differs from its recorded sha256" in r.output, r.output
     assert (tmp_path / "again" / "ssim.csv").read_bytes() == good
-    assert not (cache.cache_root() / "infer" / key).exists()  # quarantined
+    assert not (cache.Cache.resolve().root / "infer" / key).exists()  # quarantined
 
 
 def test_a_disparity_beyond_the_png_format_is_written_invalid_not_clipped(tmp_path):

@@ -79,11 +79,7 @@ def test_offsets_stay_inside_the_pair_and_error_paths():
 def clip(tmp_path_factory):
     out = tmp_path_factory.mktemp("mb") / "clip"
     root = tmp_path_factory.mktemp("mbcache")
-    cache.set_cache_root(root)
-    try:
-        path, made = mb.generate(out, frames=3)
-    finally:
-        cache.set_cache_root(None)
+    path, made = mb.generate(out, frames=3, store=cache.Cache(root))
     assert made
     return out, path
 
@@ -136,7 +132,7 @@ def test_generate_writes_a_test_recording_and_a_rerun_does_nothing(clip, tmp_pat
     with pytest.raises(SiamdepthError, match="refusing"):
         mb.generate(stranger, frames=2)
     assert (stranger / "notes.txt").read_text() == "mine"
-    assert not mb.clip_stage(2).folder.exists()  # refused before any work
+    assert not mb.clip_stage(2, cache.Cache.resolve()).folder.exists()  # refused before any work
     afile = tmp_path / "afile"
     afile.write_text("x")
     with pytest.raises(SiamdepthError, match="cannot create the output folder"):
@@ -146,7 +142,7 @@ def test_generate_writes_a_test_recording_and_a_rerun_does_nothing(clip, tmp_pat
 def test_a_killed_export_is_cleaned_up_and_the_clip_reused(tmp_path, isolated_cache):
     out = tmp_path / "mb"
     path, made = mb.generate(out, frames=2)
-    entry = mb.clip_stage(2).folder
+    entry = mb.clip_stage(2, cache.Cache.resolve()).folder
     stamp = (entry / "gt_disparity.npz").stat().st_mtime_ns
     # killed after the export, before the manifest; and an export's leftover beside it
     path.unlink()
@@ -179,7 +175,7 @@ def test_cli_writes_the_clip_and_eval_scores_its_ground_truth(run_cli, tmp_path,
     save_checkpoint(run / "best.pt", model=net, epoch=1, config={"name": "tiny", "model": asdict(net.cfg),
                                                                   "size": [64, 32]})
     (run / "manifest.json").write_text(json.dumps({"stage": "train", "arch": "siamese"}))
-    cache.write_latest("train", run, "latest-siamese")
+    cache.Cache.resolve().write_latest("train", run, "latest-siamese")
     r = run_cli("eval", "--manifest", str(out / mb.MANIFEST_NAME), "--latest", "--methods", "nets",
                 "--out", str(tmp_path / "ev2"))
     assert r.exit_code == 0, r.output

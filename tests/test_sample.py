@@ -172,9 +172,9 @@ def test_dataset_cache_reuse_and_new_keys(built, monkeypatch):
     seed1 = sample.build_dataset(m, pairs=40, size=SIZE, seed=1, progress=False)
     assert not np.array_equal(a, np.load(seed1 / "train-0000.npy"))
     # the latest dataset is the one the last call returned, reused or not
-    assert shards.latest_dataset() == seed1
+    assert shards.latest_dataset(cache.Cache.resolve()) == seed1
     assert sample.build_dataset(m, pairs=40, size=SIZE, seed=0, progress=False) == folder
-    assert shards.latest_dataset() == folder
+    assert shards.latest_dataset(cache.Cache.resolve()) == folder
 
 
 def test_no_gt_and_bad_settings(tmp_path):

@@ -218,7 +218,7 @@ def test_set_folder_hardlinks_the_cache_entries(tmp_path, monkeypatch, isolated_
     out = tmp_path / "set"
     synth.generate(TINY, out, progress=False)
     spec = synth.recording_specs(TINY)[1]
-    entry = synth.recording_stage(TINY, spec).folder
+    entry = synth.recording_stage(TINY, spec, cache.Cache.resolve()).folder
     assert cache.read_manifest(entry)["recording"] == spec.id
     for name in synth.write.recording_files(spec):
         linked, cached = (out / spec.id / name).stat(), (entry / name).stat()

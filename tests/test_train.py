@@ -10,6 +10,7 @@ from __future__ import annotations
 import csv
 import dataclasses
 import json
+import os
 import shutil
 
 import numpy as np
@@ -133,7 +134,7 @@ def test_set_overrides_any_field_on_top_of_the_config(tmp_path):
 
 def test_cli_train_set_and_its_errors(tiny_ds, run_cli, monkeypatch):
     seen = []
-    monkeypatch.setattr(train, "main", lambda cfg, ds, resume=False: seen.append(cfg) or ds)
+    monkeypatch.setattr(train, "main", lambda cfg, ds, resume=False, store=None: seen.append(cfg) or ds)
     r = run_cli("train", "--dataset", str(tiny_ds), "--set", "epochs=1", "--set", "optim.lr=3e-4",
                 "--set", "model.width=0.25")
     assert r.exit_code == 0, r.output
@@ -303,8 +304,8 @@ def test_tiny_run_outputs_cache_and_rerun(tiny_ds, monkeypatch, capsys):
     # the tiny pairs ARE uniform shifts, so the trained map is constant and the run says so
     with pytest.warns(SiamdepthWarning, match="spatially constant"):
         folder = train.main(cfg, tiny_ds, progress=False)
-    stage = train.declare(cfg, tiny_ds)
-    assert folder == stage.folder and folder.parent == cache.cache_root() / "train" and cache.is_done(folder)
+    stage = train.declare(cfg, tiny_ds, store=cache.Cache.resolve())
+    assert folder == stage.folder and folder.parent == cache.Cache.resolve().root / "train" and cache.is_done(folder)
     for name in ("config.json", "metrics.csv", "loss.png", "best.pt", "last.pt", "manifest.json"):
         assert (folder / name).is_file(), name
     assert not stage.work_folder.exists() and not list(folder.parent.glob(".*.tmp-*"))
@@ -337,7 +338,7 @@ def test_tiny_run_outputs_cache_and_rerun(tiny_ds, monkeypatch, capsys):
     assert m["key"] == folder.name and m["deps"] == {"dataset": "tinyds0"} and m["params"]["epochs"] == 3
     assert m["best_epoch"] == best["epoch"] and m["best_val_ssim_smooth"] == pytest.approx(max(smooth))
     assert m["best_val_ssim"] == pytest.approx(vals[best["epoch"] - 1])
-    assert cache.read_latest("train", "latest-siamese") == folder
+    assert cache.Cache.resolve().read_latest("train", "latest-siamese") == folder
 
     # same command again: "already trained", no work
     capsys.readouterr()
@@ -351,8 +352,8 @@ def test_tiny_run_outputs_cache_and_rerun(tiny_ds, monkeypatch, capsys):
     assert f"already trained: {folder}" in capsys.readouterr().out
     assert (folder / "last.pt").stat().st_mtime_ns == mtime
     # a changed parameter is a different run
-    assert train.declare(dataclasses.replace(cfg, seed=1), tiny_ds).folder != folder
-    assert train.declare(dataclasses.replace(cfg, num_workers=2), tiny_ds).folder == folder
+    assert train.declare(dataclasses.replace(cfg, seed=1), tiny_ds, store=cache.Cache.resolve()).folder != folder
+    assert train.declare(dataclasses.replace(cfg, num_workers=2), tiny_ds, store=cache.Cache.resolve()).folder == folder
 
 
 def test_latest_pointer_per_architecture(tiny_ds):
@@ -361,13 +362,13 @@ def test_latest_pointer_per_architecture(tiny_ds):
     basic_cfg = tiny_config(epochs=1, steps_per_epoch=1, model=dataclasses.replace(tiny_config().model,
                                                                                    arch="basic"))
     basic = train.main(basic_cfg, tiny_ds, progress=False)
-    assert cache.read_latest("train", "latest-siamese") == siamese
-    assert cache.read_latest("train", "latest-basic") == basic
+    assert cache.Cache.resolve().read_latest("train", "latest-siamese") == siamese
+    assert cache.Cache.resolve().read_latest("train", "latest-basic") == basic
     other = train.main(tiny_config(epochs=1, steps_per_epoch=1, seed=1), tiny_ds, progress=False)
-    assert cache.read_latest("train", "latest-siamese") == other != siamese
+    assert cache.Cache.resolve().read_latest("train", "latest-siamese") == other != siamese
     assert train.main(tiny_config(epochs=1, steps_per_epoch=1), tiny_ds, progress=False) == siamese  # reused
-    assert cache.read_latest("train", "latest-siamese") == siamese
-    assert cache.read_latest("train", "latest-basic") == basic
+    assert cache.Cache.resolve().read_latest("train", "latest-siamese") == siamese
+    assert cache.Cache.resolve().read_latest("train", "latest-basic") == basic
 
 
 class _ConstantOrRamp(torch.nn.Module):
@@ -425,7 +426,7 @@ def test_evaluate_is_the_scoring_core(precision):
 
 def test_resume_gives_the_same_result(tiny_ds, tmp_path, monkeypatch):
     cfg = tiny_config(epochs=3, steps_per_epoch=3)
-    stage = train.declare(cfg, tiny_ds)
+    stage = train.declare(cfg, tiny_ds, store=cache.Cache.resolve())
     # killed in epoch 2: nothing published, the work folder keeps last.pt of epoch 1
     with monkeypatch.context() as m:
         kill_in_epoch(m, 1)
@@ -439,7 +440,7 @@ def test_resume_gives_the_same_result(tiny_ds, tmp_path, monkeypatch):
     resumed = train.main(cfg, tiny_ds, resume=True, progress=False)
     assert resumed == stage.folder and cache.is_done(resumed) and not stage.work_folder.exists()
     # the same run uninterrupted, in another cache
-    cache.set_cache_root(tmp_path / "other-cache")
+    os.environ[cache.ENV_CACHE] = str(tmp_path / "other-cache")
     straight = train.main(cfg, tiny_ds, progress=False)
     a, b = load_checkpoint(resumed / "last.pt"), load_checkpoint(straight / "last.pt")
     for k in a["model"]:
@@ -453,7 +454,7 @@ def test_resume_gives_the_same_result(tiny_ds, tmp_path, monkeypatch):
 
 def test_a_run_killed_before_its_first_checkpoint_starts_over(tiny_ds, monkeypatch):
     cfg = tiny_config(epochs=1, steps_per_epoch=1)
-    stage = train.declare(cfg, tiny_ds)
+    stage = train.declare(cfg, tiny_ds, store=cache.Cache.resolve())
     with monkeypatch.context() as m:
         kill_in_epoch(m, 0)
         with pytest.raises(Killed):
@@ -479,7 +480,7 @@ def test_precision_is_resolved_recorded_and_part_of_the_key(tiny_ds):
     assert runs["fp32"] != runs["bf16"]
     loss = {p: float(read_metrics(f)[1]["loss"]) for p, f in runs.items()}
     assert loss["bf16"] == pytest.approx(loss["fp32"], rel=0.05), loss
-    auto = train.declare(tiny_config(epochs=1), tiny_ds).folder
+    auto = train.declare(tiny_config(epochs=1), tiny_ds, store=cache.Cache.resolve()).folder
     assert auto == runs[pick_precision(torch.device("cpu"))]  # the same settings, the same key
 
 
@@ -500,12 +501,12 @@ def test_nan_loss_stops_naming_epoch_and_step(tiny_ds, monkeypatch):
         train.main(cfg, tiny_ds, progress=False)
     msg = str(e.value)
     assert "non-finite loss" in msg and "epoch 2, step 3" in msg and "\n" not in msg
-    work = train.declare(cfg, tiny_ds).work_folder
+    work = train.declare(cfg, tiny_ds, store=cache.Cache.resolve()).work_folder
     assert str(work) in msg
     good = load_checkpoint(work / "last.pt")  # the last good checkpoint survives
     assert good["epoch"] == 1
     assert all(torch.isfinite(v).all() for v in good["model"].values() if v.is_floating_point())
-    assert not cache.is_done(train.declare(cfg, tiny_ds).folder)
+    assert not cache.is_done(train.declare(cfg, tiny_ds, store=cache.Cache.resolve()).folder)
 
 
 def test_dataset_size_mismatch(tiny_ds):
@@ -524,17 +525,17 @@ def test_cli_train(tiny_ds, tmp_path, run_cli, monkeypatch):
     r = run_cli(*args, "--resume")
     assert r.exit_code == 0, r.output
     folder = type(tiny_ds)(r.stdout.splitlines()[-1])  # the run folder: stdout's last line
-    assert folder.parent == cache.cache_root() / "train" and cache.is_done(folder)
+    assert folder.parent == cache.Cache.resolve().root / "train" and cache.is_done(folder)
     assert json.loads((folder / "config.json").read_text())["optim"]["lr"] == 5e-4
     r = run_cli(*args)
     assert r.exit_code == 0 and "already trained" in r.output
     # without --dataset: the dataset the latest-dataset pointer names
     r = run_cli("train", "--config", str(cfg_file))
     assert r.exit_code == 1 and "no dataset found" in r.output and r.output.count("\n") == 1
-    latest = cache.cache_root() / "dataset" / "tinyds0"
+    latest = cache.Cache.resolve().root / "dataset" / "tinyds0"
     shutil.copytree(tiny_ds, latest)
-    cache.write_latest("dataset", latest)
-    assert train.latest_dataset() == latest
+    cache.Cache.resolve().write_latest("dataset", latest)
+    assert train.latest_dataset(cache.Cache.resolve()) == latest
     r = run_cli("train", "--config", str(cfg_file), "--lr", "5e-4")
     assert r.exit_code == 0 and str(folder) in r.output.splitlines()  # same dataset key, same run
     # user errors: one line
@@ -652,8 +653,8 @@ def test_proxy_labels_train_a_run_of_its_own_and_leave_no_work_files(tiny_ds, mo
     monkeypatch.setattr(losses, "proxy_loss", spy)
     plain = tiny_config(epochs=1)
     cfg = dataclasses.replace(plain, proxy="SGBM", proxy_weight=2.0)
-    assert train.declare(cfg, tiny_ds).key != train.declare(plain, tiny_ds).key
-    assert train.declare(dataclasses.replace(cfg, proxy_weight=0.0), tiny_ds).key == train.declare(plain, tiny_ds).key
+    assert train.declare(cfg, tiny_ds, store=cache.Cache.resolve()).key != train.declare(plain, tiny_ds, store=cache.Cache.resolve()).key
+    assert train.declare(dataclasses.replace(cfg, proxy_weight=0.0), tiny_ds, store=cache.Cache.resolve()).key == train.declare(plain, tiny_ds, store=cache.Cache.resolve()).key
     folder = train.main(cfg, tiny_ds, progress=False)
     assert len(seen) == cfg.steps_per_epoch and all(p.shape == (8, 2, H, W) for p in seen)
     lab = torch.cat(seen)

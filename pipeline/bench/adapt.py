@@ -44,12 +44,10 @@ STEPS = 20
 
 
 def _recording(video: Path, calib: Path):
-
     return Recording(id=video.stem, layout="side-by-side", video=video, calibration=calib, split="test")
 
 
 def _base_checkpoint(path: Path, config: str) -> tuple[Path, object]:
-
     cfg = load_config(config)
     torch.manual_seed(0)
     model = build_model(cfg)
@@ -75,7 +73,6 @@ def loop_steps_per_s(folder: Path) -> float:
 
 
 def model_only_steps_per_s(train_cfg, ad, steps: int) -> float:
-
     cfg = dataclasses.replace(train_cfg, batch_size=ad.batch_size, loss=ad.loss_config())
     device = pick_device()
     model, opt = bench_train._setup(cfg, device)
@@ -123,7 +120,6 @@ def format_table(r: dict) -> str:
 
 
 def main(frames: int = 120, json_path: Path | None = None) -> dict:
-
     r = run_bench(frames, log=lambda m: click.echo(m, err=True))
     click.echo(format_table(r))
     if json_path is not None:
@@ -135,11 +131,11 @@ def _child(argv: list[str]) -> None:
     """``python -m pipeline.bench.adapt --child VIDEO CALIB CKPT CACHE``: ingest and adapt (both streaming from
     disk), print the peak RSS and the loop's steps/s."""
     video, calib, ckpt, cache_dir = argv
-    cache.set_cache_root(cache_dir)
     rec = _recording(Path(video), Path(calib))
     before = vm_mb("VmRSS")
     hwm = reset_peak()
-    res = adapt.adapt_recording(rec, Path(ckpt), adapt_cfg(), progress=False, log=lambda m: None)
+    res = adapt.adapt_recording(rec, Path(ckpt), adapt_cfg(), progress=False, log=lambda m: None,
+                                store=cache.Cache(cache_dir))
     print(json.dumps({"peak_rss_mb": peak_mb(hwm), "imports_rss_mb": before,
                       "steps_per_s": loop_steps_per_s(res.folder)}))
 

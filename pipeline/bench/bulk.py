@@ -47,13 +47,14 @@ def _inputs(tmp: Path, frames: int, clip_size: tuple[int, int], log) -> tuple[Pa
     return manifest, make_checkpoint(tmp / "ckpt.pt", mcfg, size)
 
 
-def _timed_infer(manifest: Path, ckpt: Path | str, out: Path, engine) -> tuple[float, list]:
-    """Wall seconds and rows of inferring the manifest with the checkpoint ``ckpt`` (or ``"SGBM"``: the matcher)."""
+def _timed_infer(manifest: Path, ckpt: Path | str, out: Path, engine, store: cache.Cache) -> tuple[float, list]:
+    """Wall seconds and rows of inferring the manifest with the checkpoint ``ckpt`` (or ``"SGBM"``: the matcher)
+    into the cache ``store``."""
 
     lm = load_matcher(ckpt) if ckpt == "SGBM" else load_model(ckpt, pick_device(None))
     t0 = time.perf_counter()
     rows = infer.infer_manifest(manifest, lm, infer.InferOptions(progress=False), out_root=out, engine=engine,
-                                log=lambda m: None)
+                                log=lambda m: None, store=store)
     return time.perf_counter() - t0, rows
 
 
@@ -66,24 +67,20 @@ def run_bench(frames: int = 100, clip_size: tuple[int, int] = (768, 192), log=pr
     with tempfile.TemporaryDirectory(prefix="siamdepth-bench-bulk-") as tmp:
         tmp = Path(tmp)
         manifest, ckpt = _inputs(tmp, frames, clip_size, log)
+        log("local engine ...")
+        local_s, local_rows = _timed_infer(manifest, ckpt, tmp / "out-local", LocalEngine(),
+                                           cache.Cache(tmp / "cache-local"))
+        log("SGBM, local engine ...")
+        sgbm_s, sgbm_rows = _timed_infer(manifest, "SGBM", tmp / "out-sgbm", LocalEngine(),
+                                         cache.Cache(tmp / "cache-sgbm"))
+        log(f"ray engine ({cpus} CPUs, 1 per task) ...")
+        t0 = time.perf_counter()
+        ray.init(num_cpus=cpus, include_dashboard=False, logging_level=logging.WARNING)
+        start_s = time.perf_counter() - t0
         try:
-            log("local engine ...")
-            cache.set_cache_root(tmp / "cache-local")
-            local_s, local_rows = _timed_infer(manifest, ckpt, tmp / "out-local", LocalEngine())
-            log("SGBM, local engine ...")
-            cache.set_cache_root(tmp / "cache-sgbm")
-            sgbm_s, sgbm_rows = _timed_infer(manifest, "SGBM", tmp / "out-sgbm", LocalEngine())
-            log(f"ray engine ({cpus} CPUs, 1 per task) ...")
-            t0 = time.perf_counter()
-            ray.init(num_cpus=cpus, include_dashboard=False, logging_level=logging.WARNING)
-            start_s = time.perf_counter() - t0
-            try:
-                cache.set_cache_root(tmp / "cache-ray")
-                ray_s, ray_rows = _timed_infer(manifest, ckpt, tmp / "out-ray", RayEngine())
-            finally:
-                ray.shutdown()
+            ray_s, ray_rows = _timed_infer(manifest, ckpt, tmp / "out-ray", RayEngine(), cache.Cache(tmp / "cache-ray"))
         finally:
-            cache.set_cache_root(None)
+            ray.shutdown()
         same = all((tmp / "out-local" / r.name / "ssim.csv").read_bytes() == (tmp / "out-ray" / r.name / "ssim.csv")
                    .read_bytes() for r in local_rows)
     frames_total = sum(r.frames or 0 for r in local_rows)

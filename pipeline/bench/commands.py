@@ -5,7 +5,7 @@ from pathlib import Path
 
 import click
 
-from pipeline.cli_options import SIZE
+from pipeline.cli_options import SIZE, command_cache
 
 #: every bench command's ``--json FILE``
 JSON_OPTION = click.option("--json", "json_path", type=click.Path(dir_okay=False, path_type=Path), default=None,
@@ -64,7 +64,7 @@ def bench_train_cmd(config_name, dataset_dir, steps, wide_steps, trials, json_pa
     from pipeline.bench import train as bench_train
 
     bench_train.main(config=config_name, dataset_dir=dataset_dir, steps=steps, wide_steps=wide_steps,
-                     trials=trials, json_path=json_path)
+                     trials=trials, json_path=json_path, store=command_cache())
 
 
 @bench.command("bulk")

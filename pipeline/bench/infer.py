@@ -159,7 +159,7 @@ def _child(argv: list[str]) -> None:
     clip, calib, ckpt, workdir, batch, net_frames, output = argv
     output_size = output if output == "native" else tuple(int(v) for v in output.split("x"))
     workdir = Path(workdir)
-    cache.set_cache_root(Path(tempfile.mkdtemp(prefix="cache-", dir=workdir)))
+    store = cache.Cache(Path(tempfile.mkdtemp(prefix="cache-", dir=workdir)))
     device = pick_device()
     precision = pick_precision(device)
     classical = ckpt.startswith("method:")
@@ -177,7 +177,8 @@ def _child(argv: list[str]) -> None:
     rec = Recording("bench", "side-by-side", Path(clip), calibration=Path(calib), split="test")
     t0 = time.perf_counter()
     r = inf.infer_recording(rec, lm, inf.InferOptions(batch_size=int(batch), device=device, precision=precision,
-                                                      progress=False, output_size=output_size), out=out, clock=clock)
+                                                      progress=False, output_size=output_size), out=out, clock=clock,
+                            store=store)
     wall = time.perf_counter() - t0
     peak = peak_mb(hwm)
     print(json.dumps({"frames": r.summary["frames"], "stream_s": r.summary["seconds"], "wall_s": wall,

@@ -63,7 +63,6 @@ def decode_fps(video: Path) -> tuple[float, int, float]:
 
 
 def _recording(video: Path, calib: Path):
-
     return Recording(id="bench", layout="side-by-side", video=video, calibration=calib)
 
 
@@ -71,14 +70,10 @@ def ingest_fps(video: Path, calib: Path, size: tuple[int, int], cache_dir: Path)
     """``ingest_recording`` into a fresh cache folder.
     Returns (frames/s, frames, CPU ms per frame over all threads)."""
 
-    cache.set_cache_root(cache_dir)
-    try:
-        t0, c0 = time.perf_counter(), time.process_time()
-        folder = ingest.ingest_recording(_recording(video, calib), size, progress=False)
-        dt, dc = time.perf_counter() - t0, time.process_time() - c0
-        n = ingest.read_ingest(folder)["frames"]
-    finally:
-        cache.set_cache_root(None)
+    t0, c0 = time.perf_counter(), time.process_time()
+    folder = ingest.ingest_recording(_recording(video, calib), size, progress=False, store=cache.Cache(cache_dir))
+    dt, dc = time.perf_counter() - t0, time.process_time() - c0
+    n = ingest.read_ingest(folder)["frames"]
     return n / dt, n, dc * 1e3 / n
 
 
@@ -154,10 +149,9 @@ def _child(argv: list[str]) -> None:
 
     video, calib, size, cache_dir = argv
     w, h = (int(x) for x in size.split("x"))
-    cache.set_cache_root(cache_dir)
     before = vm_mb("VmRSS")  # the interpreter and libraries
     hwm = reset_peak()  # so that the peak (VmHWM) covers the ingest only
-    ingest.ingest_recording(_recording(Path(video), Path(calib)), (w, h), progress=False)
+    ingest.ingest_recording(_recording(Path(video), Path(calib)), (w, h), progress=False, store=cache.Cache(cache_dir))
     peak = peak_mb(hwm)
     print(json.dumps({"peak_rss_mb": peak, "imports_rss_mb": before}))
 

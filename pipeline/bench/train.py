@@ -28,7 +28,7 @@ import torch
 from models.losses import stereo_loss
 from pipeline.config import TrainConfig, load_config
 from pipeline.distributed import DistInfo, wrap_model
-from pipeline.io import shards
+from pipeline.io import cache, shards
 from pipeline.precision import pick_device
 from pipeline.stages import train, train_loop
 
@@ -121,7 +121,7 @@ def bench_one(label: str, cfg: TrainConfig, dataset_dir: Path, device: torch.dev
 
 
 def main(config: str = "cpu-default", dataset_dir: Path | None = None, steps: int = 10, wide_steps: int = 3,
-         trials: int = 2, json_path: Path | None = None) -> list[dict]:
+         trials: int = 2, json_path: Path | None = None, store: cache.Cache | None = None) -> list[dict]:
     cfg = load_config(config)
     device = pick_device()
     wide = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, width=1.0))
@@ -130,7 +130,7 @@ def main(config: str = "cpu-default", dataset_dir: Path | None = None, steps: in
     with tempfile.TemporaryDirectory(prefix="siamdepth-bench-") as tmp:
         ds = dataset_dir
         if ds is None:
-            latest = train.latest_dataset()
+            latest = train.latest_dataset(store or cache.Cache.resolve())
             if latest is not None and tuple(json.loads((latest / "manifest.json").read_text())["size"]) == cfg.size:
                 ds = latest
         if ds is None:

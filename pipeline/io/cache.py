@@ -8,14 +8,15 @@ place: a folder without ``manifest.json`` is never considered done. A file lock 
 the same stage key; the second one waits and then reuses the first one's result.
 
 Every stage declares itself as a ``Stage`` (name, version, params, deps, outs) and runs through ``run_stage``;
-"latest" is a pointer file a stage writes at publish time (``read_latest``), never guessed from timestamps.
+"latest" is a pointer file a stage writes at publish time (``Cache.read_latest``), never guessed from timestamps.
+A ``Cache`` (its root) is made once where a run starts and handed to every ``Stage``; nothing reads a global.
 ``manifest.json`` also records the machine and library versions the entry was made with
 (``pipeline.io.environment``); they are not part of the key.
 
 ``manifest.json`` records every file of the entry (``files``: relative path -> size and sha256). An entry is only
 served after a cheap check (``entry_problem``: the manifest reads, every recorded file exists with its recorded
 size); a damaged one is moved aside into ``<cache_root>/.quarantine/<stage>/<key>-<time>/`` with one warning line
-and the stage builds it again (``usable``). ``siamdepth cache verify`` re-hashes (``pipeline.io.cache_admin``).
+and the stage builds it again (``Cache.usable``). ``siamdepth cache verify`` re-hashes (``pipeline.io.cache_admin``).
 A stage that declares ``size_hint`` (bytes it is about to write) stops with one line when the disk has less free.
 """
 from __future__ import annotations
@@ -43,21 +44,74 @@ ENV_CACHE = "SIAMDEPTH_CACHE"
 DEFAULT_CACHE = Path("cache")
 MANIFEST = "manifest.json"
 
-_cache_override: Path | None = None
 
 
-def set_cache_root(path: str | Path | None) -> None:
-    """Set the cache root for this process (the CLI's ``--cache-dir``)."""
-    global _cache_override
-    _cache_override = None if path is None else Path(path)
+@dataclass(frozen=True)
+class Cache:
+    """A cache root: every stage's entries ``<root>/<stage>/<key>/``, its latest pointers and its locks.
+
+    Made once where a run starts (``Cache.resolve``: the CLI's ``--cache-dir``, else ``$SIAMDEPTH_CACHE``, else
+    ``./cache``), handed to each ``Stage`` and carried in worker payloads as it is (it pickles)."""
+
+    root: Path
+
+    def __post_init__(self):
+        object.__setattr__(self, "root", Path(self.root))
+
+    @classmethod
+    def resolve(cls, path: str | Path | None = None) -> Cache:
+        """``path`` (``--cache-dir``), else ``$SIAMDEPTH_CACHE``, else ``./cache``."""
+        if path is not None:
+            return cls(Path(path))
+        env = os.environ.get(ENV_CACHE)
+        return cls(Path(env) if env else DEFAULT_CACHE)
+
+    def stage_dir(self, stage_name: str) -> Path:
+        return self.root / stage_name
+
+    def holds(self, folder: Path) -> bool:
+        """Whether ``folder`` lies in this cache root (an entry the cache may quarantine)."""
+        return Path(folder).resolve().is_relative_to(self.root.resolve())
+
+    def latest_file(self, stage_name: str, name: str = "latest") -> Path:
+        """``<root>/<stage>/<name>.json``: the pointer ``run_stage(..., latest=name)`` writes."""
+        return self.root / stage_name / f"{name}.json"
+
+    def write_latest(self, stage_name: str, folder: Path, name: str = "latest") -> None:
+        """Point ``<root>/<stage_name>/<name>.json`` at ``folder`` (the stage's folder made where it is not yet)."""
+        path = self.latest_file(stage_name, name)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        write_json_atomic(path, {"key": Path(folder).name})
+
+    def read_latest(self, stage_name: str, name: str = "latest") -> Path | None:
+        """The done folder the pointer ``name`` of ``stage_name`` names, else None (no pointer, or its entry is
+        gone, unfinished or damaged: ``usable``)."""
+        try:
+            key = json.loads(self.latest_file(stage_name, name).read_text())["key"]
+        except (OSError, ValueError, KeyError, TypeError):
+            return None
+        folder = self.root / stage_name / str(key)
+        return folder if self.usable(folder) else None
+
+    def usable(self, folder: Path) -> bool:
+        """``usable(folder, self)``: a damaged entry in this root is quarantined."""
+        return usable(folder, self)
 
 
-def cache_root() -> Path:
-    """The cache root: ``--cache-dir``, else ``$SIAMDEPTH_CACHE``, else ``./cache``."""
-    if _cache_override is not None:
-        return _cache_override
-    env = os.environ.get(ENV_CACHE)
-    return Path(env) if env else DEFAULT_CACHE
+def usable(folder: Path, store: Cache | None = None) -> bool:
+    """Whether ``folder`` is a done entry that passes the cheap check (``entry_problem``); a damaged one is
+    quarantined (``quarantine``) when it lies in ``store``'s root, else only warned about (a folder the user named
+    is never moved), and is not usable."""
+    if not is_done(folder):
+        return False
+    problem = entry_problem(folder)
+    if problem is None:
+        return True
+    if store is not None and store.holds(folder):
+        quarantine(folder, problem)
+    else:
+        warn(f"damaged ({problem}): not used", folder)
+    return False
 
 
 def canonical_json(obj: Any) -> str:
@@ -194,22 +248,6 @@ def quarantine(folder: Path, problem: str) -> Path | None:
     return dest
 
 
-def usable(folder: Path) -> bool:
-    """Whether ``folder`` is a done entry that passes the cheap check (``entry_problem``); a damaged one is
-    quarantined (``quarantine``) when it lies in the cache root, else only warned about (a folder the user
-    named is never moved), and is not usable."""
-    if not is_done(folder):
-        return False
-    problem = entry_problem(folder)
-    if problem is None:
-        return True
-    if Path(folder).resolve().is_relative_to(cache_root().resolve()):
-        quarantine(folder, problem)
-    else:
-        warn(f"damaged ({problem}): not used", folder)
-    return False
-
-
 def free_bytes(path: Path) -> int:
     """Free bytes on the file system of ``path`` (its nearest existing parent)."""
     path = Path(path)
@@ -293,7 +331,8 @@ class Stage:
     the meaning of its outputs, ``params`` are the settings that change the result, ``deps`` the identities of
     what it reads (raw files: ``file_identity``; upstream stages: their keys), ``outs`` the files the work must
     leave in its folder; ``size_hint`` the bytes it is about to write (checked against the free space, not
-    hashed). The cache key hashes name, version, params and deps; nothing else decides reuse.
+    hashed), ``cache`` the ``Cache`` it lives in (None: a declaration for its key only). The cache key hashes
+    name, version, params and deps; nothing else decides reuse.
     """
 
     name: str
@@ -302,6 +341,12 @@ class Stage:
     deps: dict
     outs: tuple[str, ...] = ()
     size_hint: int = field(default=0, compare=False)  # bytes the work is about to write (0: not estimated)
+    cache: Cache | None = field(default=None, compare=False, kw_only=True)  # where it lives (not hashed)
+
+    def _root(self) -> Path:
+        if self.cache is None:
+            raise TypeError(f"stage {self.name} was declared without its cache (cache=): it has a key, no folder")
+        return self.cache.root
 
     @property
     def key(self) -> str:
@@ -309,13 +354,13 @@ class Stage:
 
     @property
     def folder(self) -> Path:
-        """``<cache_root>/<name>/<key>``: where the finished output lives."""
-        return cache_root() / self.name / self.key
+        """``<cache root>/<name>/<key>``: where the finished output lives."""
+        return self._root() / self.name / self.key
 
     @property
     def work_folder(self) -> Path:
-        """``<cache_root>/<name>/.<key>.work``: where a resumable stage keeps its work in progress."""
-        return cache_root() / self.name / f".{self.key}.work"
+        """``<cache root>/<name>/.<key>.work``: where a resumable stage keeps its work in progress."""
+        return self._root() / self.name / f".{self.key}.work"
 
     def manifest(self) -> dict:
         return {"stage": self.name, "version": self.version, "key": self.key, "params": self.params,
@@ -354,12 +399,12 @@ def run_stage(stage: Stage, work: Callable[[Path, dict], None], *, resume: bool 
         return StageResult(final, manifest, False)
     with file_lock(entry_lock(final),
                    waiting=f"waiting for another run of {stage.name} {final.name} (it holds the lock)"):
-        if usable(final):
+        if stage.cache.usable(final):
             result = StageResult(final, read_manifest(final), True)
         else:
             result = _build(stage, work, resume)
         if latest is not None:
-            write_latest(stage.name, final, latest)
+            stage.cache.write_latest(stage.name, final, latest)
     return result
 
 
@@ -394,29 +439,6 @@ def _build(stage: Stage, work: Callable[[Path, dict], None], resume: bool) -> St
         raise
     return StageResult(final, manifest, False)
 
-
-def latest_file(stage_name: str, name: str = "latest") -> Path:
-    """``<cache_root>/<stage>/<name>.json``: the pointer ``run_stage(..., latest=name)`` writes."""
-    return cache_root() / stage_name / f"{name}.json"
-
-
-def write_latest(stage_name: str, folder: Path, name: str = "latest") -> None:
-    """Point ``<root>/<stage_name>/<name>.json`` at ``folder`` (the stage's folder made where it is not yet)."""
-    path = latest_file(stage_name, name)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    write_json_atomic(path, {"key": Path(folder).name})
-
-
-def read_latest(stage_name: str, name: str = "latest") -> Path | None:
-    """The done folder the pointer ``name`` of ``stage_name`` names, else None (no pointer, or its entry is
-    gone, unfinished or damaged: ``usable``)."""
-    f = latest_file(stage_name, name)
-    try:
-        key = json.loads(f.read_text())["key"]
-    except (OSError, ValueError, KeyError, TypeError):
-        return None
-    folder = cache_root() / stage_name / str(key)
-    return folder if usable(folder) else None
 
 
 # ----------------------------------------------------------------------------------------------

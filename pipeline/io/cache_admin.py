@@ -59,9 +59,9 @@ def _strings(obj) -> Iterator[str]:
 
 
 def entries(root: Path | None = None, stage: str | None = None) -> list[Entry]:
-    """Every entry under ``root`` (default ``cache.cache_root()``; ``stage``: of that stage only), sorted by stage
+    """Every entry under ``root`` (default ``cache.Cache.resolve().root``; ``stage``: of that stage only), sorted by stage
     and creation, with ``depends_on`` resolved over all entries (a dependency can live in another stage)."""
-    root = Path(root or cache.cache_root())
+    root = Path(root or cache.Cache.resolve().root)
     found: list[Entry] = []
     for stage_dir in sorted(p for p in root.iterdir() if p.is_dir() and not p.name.startswith(".")) \
             if root.is_dir() else []:
@@ -99,7 +99,7 @@ def _file_hashes(e: Entry) -> list[str]:
 
 def latest_keys(root: Path | None = None) -> dict[str, str]:
     """``{pointer file (stage/name.json): key}`` of every latest pointer under ``root``."""
-    root = Path(root or cache.cache_root())
+    root = Path(root or cache.Cache.resolve().root)
     out = {}
     for f in sorted(root.glob("*/latest*.json")):
         try:

@@ -1,6 +1,6 @@
 """What the infer stage writes, and how an infer output folder is recognised as ours.
 
-Files of one recording (a cache entry ``cache_root()/infer/<key>/``, exported to ``--out``)
+Files of one recording (a cache entry ``<cache root>/infer/<key>/``, exported to ``--out``)
 ------------------------------------------------------------------------------------------
 Every map is written at the OUTPUT SIZE (``output_size``: ``--output-size native``, the default, is the rectified
 view's size, at most ``MAX_OUTPUT_WIDTH`` wide; or WxH): the network runs at its own size and its left map is

@@ -1,4 +1,4 @@
-"""Reading a finished ingest entry (``cache_root()/ingest/<key>/``, written by ``pipeline.stages.ingest``): its
+"""Reading a finished ingest entry (``<cache root>/ingest/<key>/``, written by ``pipeline.stages.ingest``): its
 manifest, its frames and the source frame number of each row. Here, below the stages, so that the readers of
 ingested data (``pipeline.io.shards``, the stages) need not import the stage that writes it."""
 from __future__ import annotations

@@ -12,7 +12,7 @@
   invalid; ``occ_left``, ``occ_right`` bool).
 * ``test_recordings(dataset_dir)``: the test recordings' entries with their ``rectification`` (the
   output-size camera: ``depth_mm = focal_px * baseline_mm / disparity``).
-* ``latest_dataset()``: the dataset the last ``siamdepth dataset`` returned (for ``train``'s default).
+* ``latest_dataset(store)``: the dataset the last ``siamdepth dataset`` returned (for ``train``'s default).
 """
 from __future__ import annotations
 
@@ -46,10 +46,10 @@ def read_dataset(dataset_dir: str | Path) -> dict:
     return m
 
 
-def latest_dataset() -> Path | None:
+def latest_dataset(store: cache.Cache) -> Path | None:
     """The dataset folder the last ``siamdepth dataset`` returned, built or reused (the stage's ``latest``
-    pointer, ``cache_root()/dataset/latest.json``); ``None`` if there is none or it is gone."""
-    return cache.read_latest("dataset")
+    pointer, ``<cache root>/dataset/latest.json``); ``None`` if there is none or it is gone."""
+    return store.read_latest("dataset")
 
 
 def _npy_rows(path: Path) -> int:

@@ -266,12 +266,12 @@ def resolved_threads(cfg: AdaptConfig, device: torch.device) -> int | None:
 
 
 def adapt_stage(ingest_key: str, checkpoint_sha256: str, cfg: AdaptConfig, precision: str,
-                threads: int | None = None) -> cache.Stage:
+                threads: int | None = None, store: cache.Cache | None = None) -> cache.Stage:
     """The stage declaration of adapting the checkpoint ``checkpoint_sha256`` to the ingest entry ``ingest_key``
     (``precision``: the resolved "bf16" | "fp32"; ``threads``: ``resolved_threads``)."""
     params = {**cfg.key_params(), "precision": precision, "threads": threads}
     deps = {"ingest": ingest_key, "checkpoint": checkpoint_sha256}
-    return cache.Stage(STAGE, VERSION, params, deps, OUTS)
+    return cache.Stage(STAGE, VERSION, params, deps, OUTS, cache=store)
 
 
 def _nan_to_none(row: dict) -> dict:
@@ -433,31 +433,33 @@ def read_base(checkpoint: str | Path) -> tuple[Path, tuple[int, int], str]:
 
 
 def declare(rec, base: tuple[Path, tuple[int, int], str], cfg: AdaptConfig, dev: torch.device, progress: bool,
-             log: Callable[[str], None]) -> tuple[cache.Stage, Path, str]:
-    """The stage declaration of adapting ``base`` (``read_base``) to ``rec`` (ingested first, cached), the ingest
-    folder and the resolved precision."""
+             log: Callable[[str], None], store: cache.Cache) -> tuple[cache.Stage, Path, str]:
+    """The stage declaration of adapting ``base`` (``read_base``) to ``rec`` (ingested first, cached) in ``store``,
+    the ingest folder and the resolved precision."""
     cfg.validate(rec.video)
     prec = pick_precision(dev, cfg.precision)
-    folder = ingest.ingest_recording(rec, base[1], progress=progress, log=log)
-    return adapt_stage(folder.name, base[2], cfg, prec, resolved_threads(cfg, dev)), folder, prec
+    folder = ingest.ingest_recording(rec, base[1], progress=progress, log=log, store=store)
+    return adapt_stage(folder.name, base[2], cfg, prec, resolved_threads(cfg, dev), store), folder, prec
 
 
-def _prepare(rec, checkpoint: str | Path, cfg: AdaptConfig, device, progress: bool, log: Callable[[str], None]
-             ) -> tuple[cache.Stage, AdaptInput]:
+def _prepare(rec, checkpoint: str | Path, cfg: AdaptConfig, device, progress: bool, log: Callable[[str], None],
+             store: cache.Cache) -> tuple[cache.Stage, AdaptInput]:
     """The stage declaration and inputs of adapting ``checkpoint`` to ``rec``."""
     cfg.validate(rec.video)
     base = read_base(checkpoint)  # before any work
     dev = pick_device(device)
-    stage, folder, prec = declare(rec, base, cfg, dev, progress, log)
+    stage, folder, prec = declare(rec, base, cfg, dev, progress, log, store)
     gt = open_gt_left(folder / "gt.npz") if (folder / "gt.npz").is_file() else None
     return stage, AdaptInput(ingest.open_frames(folder), gt, base[0], dev, prec, rec.id)
 
 
 def adapt_recording(rec, checkpoint: str | Path, cfg: AdaptConfig = AdaptConfig(), *, device=None,
-                    progress: bool = True, log: Callable[[str], None] = print) -> cache.StageResult:
+                    progress: bool = True, log: Callable[[str], None] = print,
+                    store: cache.Cache | None = None) -> cache.StageResult:
     """Adapt ``checkpoint`` to the manifest ``Recording`` ``rec`` (ingested at the checkpoint's training size
-    first, cached). Returns the stage result; ``result.folder / "best.pt"`` is the adapted network."""
-    stage, inp = _prepare(rec, checkpoint, cfg, device, progress, log)
+    first, cached) in the cache ``store`` (None: ``Cache.resolve()``). Returns the stage result; ``result.folder /
+    "best.pt"`` is the adapted network."""
+    stage, inp = _prepare(rec, checkpoint, cfg, device, progress, log, store or cache.Cache.resolve())
     with torch_threads(resolved_threads(cfg, inp.device)):
         res = cache.run_stage(stage, lambda work, m: run_adaptation(inp, cfg, work, m, progress=progress, log=log),
                               resume=True)
@@ -486,12 +488,12 @@ def _threads(get: Callable[[], int], set_to: Callable[[int], None], n: int | Non
 
 
 def adapted_model(rec, base, cfg: AdaptConfig, device: torch.device, *, progress: bool = True,
-                  log: Callable[[str], None] = print):
+                  log: Callable[[str], None] = print, store: cache.Cache | None = None):
     """``base`` (a ``LoadedModel`` of a checkpoint file) adapted to ``rec``: the adapted ``best.pt`` loaded
     (its config's ``adapted_from`` names the base checkpoint)."""
     if base.path is None:
         raise SiamdepthError("adaptation needs a base checkpoint file")
-    res = adapt_recording(rec, base.path, cfg, device=device, progress=progress, log=log)
+    res = adapt_recording(rec, base.path, cfg, device=device, progress=progress, log=log, store=store)
     return load_model(res.folder / "best.pt", device, expect_arch=base.arch)
 
 

@@ -21,22 +21,22 @@ from pipeline.precision import pick_device
 from pipeline.stages.adapt import AdaptConfig, adapt_recording, declare, read_base, resolved_threads
 
 
-def _adapt_in_worker(rec, checkpoint: str, cfg: AdaptConfig, root: str) -> None:
-    """One adaptation in a spawned process: the parent's cache root, no output."""
-    cache.set_cache_root(root)  # a spawned process does not inherit --cache-dir
-    adapt_recording(rec, checkpoint, cfg, device="cpu", progress=False, log=lambda s: None)
+def _adapt_in_worker(rec, checkpoint: str, cfg: AdaptConfig, store: cache.Cache) -> None:
+    """One adaptation in a spawned process, into the parent's cache ``store``, no output."""
+    adapt_recording(rec, checkpoint, cfg, device="cpu", progress=False, log=lambda s: None, store=store)
 
 
 def adapt_in_parallel(jobs: list[tuple[object, AdaptConfig]], checkpoint: str | Path, device=None, *,
                       workers: int | None = None, keep_going: bool = False, progress: bool = True,
-                      log: Callable[[str], None] = print) -> set[Path]:
+                      log: Callable[[str], None] = print, store: cache.Cache | None = None) -> set[Path]:
     """Run the adaptations of ``jobs`` (``(recording, AdaptConfig)`` pairs, one base ``checkpoint``) that the cache
     does not hold yet side by side in spawned processes, ``workers`` at a time (default: as many as the cores
     hold at ``CPU_THREADS`` each, at most one per job). Each runs exactly what ``adapt_recording`` runs here, with
     the same key (the thread count is the config's, not the process's). Only on a CPU and with more than one
     pending job; otherwise nothing runs here (``adapt_recording`` then adapts one after another). ``keep_going``
     (bulk runs): a job that fails is logged and left to that sequential pass, which reports it, instead of
-    raising. Returns the cache folders adapted here."""
+    raising. ``store``: the cache (None: ``Cache.resolve()``). Returns the cache folders adapted here."""
+    store = store or cache.Cache.resolve()
     dev = pick_device(device)
     if dev.type != "cpu":
         return set()
@@ -49,24 +49,23 @@ def adapt_in_parallel(jobs: list[tuple[object, AdaptConfig]], checkpoint: str | 
         return set()
     for rec, cfg in jobs:
         try:
-            folder = declare(rec, base, cfg, dev, progress, lambda m: None)[0].folder
+            folder = declare(rec, base, cfg, dev, progress, lambda m: None, store)[0].folder
         except Exception:  # noqa: BLE001 -- the sequential pass reports it (its own error, its own row)
             if not keep_going:
                 raise
             continue
-        if not cache.usable(folder):
+        if not store.usable(folder):
             pending.append((rec, cfg, folder))
     threads = max(resolved_threads(cfg, dev) for _, cfg, _ in pending) if pending else 1
     n = min(len(pending), workers or max(1, (os.cpu_count() or 1) // threads))
     if n < 2:
         return set()
     log(f"adapt: {len(pending)} adaptations, {n} at a time")
-    root = str(cache.cache_root())
     done: set[Path] = set()
     pool = ProcessPoolExecutor(n, mp_context=mp.get_context("spawn"))
     try:
         with tqdm(total=len(pending), desc="adapt", unit="recording", disable=not progress, leave=False) as bar:
-            futures = {pool.submit(_adapt_in_worker, rec, str(checkpoint), cfg, root): (rec, folder)
+            futures = {pool.submit(_adapt_in_worker, rec, str(checkpoint), cfg, store): (rec, folder)
                        for rec, cfg, folder in pending}
             for fut in as_completed(futures):
                 rec, folder = futures[fut]
@@ -86,31 +85,35 @@ def adapt_in_parallel(jobs: list[tuple[object, AdaptConfig]], checkpoint: str | 
 
 
 def side_by_side_first(engine, recs: list, checkpoint: str | Path, cfg: AdaptConfig, device=None, *,
-                       progress: bool = True, log: Callable[[str], None] = print) -> set[Path]:
+                       progress: bool = True, log: Callable[[str], None] = print,
+                       store: cache.Cache | None = None) -> set[Path]:
     """Before a bulk run on the local engine (this machine's cores), ``adapt_in_parallel`` of every recording
     (failures left to the bulk table); nothing for another engine, whose tasks spread the work themselves.
     Returns the cache folders adapted here."""
     if not isinstance(engine, LocalEngine):
         return set()
     return adapt_in_parallel([(r, cfg) for r in recs], checkpoint, device, keep_going=True, progress=progress,
-                             log=log)
+                             log=log, store=store)
 
 
 def adapt_manifest(manifest_path: str | Path, checkpoint: str | Path, cfg: AdaptConfig = AdaptConfig(), *,
-                   split: str | None = None, device=None, engine=None, log: Callable[[str], None] = print) -> list:
+                   split: str | None = None, device=None, engine=None, log: Callable[[str], None] = print,
+                   store: cache.Cache | None = None) -> list:
     """Adapt ``checkpoint`` to every recording of a manifest (of ``split``): one ``bulk.BulkRow`` each, its SSIM
     the best on the adapted frames; a failure is reported and the others go on. ``engine`` (``pipeline.engine``;
     default local): how the recordings are run."""
     engine = engine or LocalEngine()
+    store = store or cache.Cache.resolve()
     recs = bulk.manifest_recordings(manifest_path, split)
-    here = side_by_side_first(engine, recs, checkpoint, cfg, device, log=log)
+    here = side_by_side_first(engine, recs, checkpoint, cfg, device, log=log, store=store)
 
     def run_one(rec) -> bulk.BulkRow:
-        res = adapt_recording(rec, checkpoint, cfg, device=device, progress=engine.inner_progress, log=log)
+        res = adapt_recording(rec, checkpoint, cfg, device=device, progress=engine.inner_progress, log=log,
+                              store=store)
         return bulk.BulkRow(rec.id, "reused" if res.reused and res.folder not in here else "done", res.folder,
                             ssim=res.manifest["best"].get("adapted_ssim"))
 
-    return engine.run(recs, run_one, log)
+    return engine.run(recs, run_one, log, store=store)
 
 
 __all__ = ["adapt_in_parallel", "side_by_side_first", "adapt_manifest"]

@@ -399,12 +399,14 @@ class CalibrationResult:
 
 def run_calibrate(cfg: CalibrateConfig, out: str | Path, video: str | Path | None = None, *,
                   layout: str | None = None, right: str | Path | None = None, left: str | Path | None = None,
-                  progress: bool = True) -> CalibrationResult:
-    """Calibrate from ``video`` (or ``left`` + ``right`` images) into ``out`` (see the module doc)."""
+                  progress: bool = True, store: cache.Cache | None = None) -> CalibrationResult:
+    """Calibrate from ``video`` (or ``left`` + ``right`` images) into ``out`` through the cache ``store`` (None:
+    ``Cache.resolve()``; see the module doc)."""
     out = Path(out)
     check_out(out)
     source = open_input(video, layout, right, left)
-    stage = cache.Stage(NAME, VERSION, cfg.params(), {"input": source.identity}, OUTS)
+    stage = cache.Stage(NAME, VERSION, cfg.params(), {"input": source.identity}, OUTS,
+                        cache=store or cache.Cache.resolve())
 
     def work(tmp: Path, manifest: dict) -> None:
         views = scan(source, cfg.board, cfg.every, progress)

@@ -68,13 +68,14 @@ def test_set_identity(test_set, size: tuple[int, int], qualitative: tuple[int, .
 
 
 def declare(method, test_set, *, size: tuple[int, int], qualitative: tuple[int, ...], precision: str,
-            device_type: str, measure_version: int, settings: dict | None = None) -> cache.Stage:
+            device_type: str, measure_version: int, settings: dict | None = None,
+            store: cache.Cache | None = None) -> cache.Stage:
     """The ``score`` stage of ``method`` on ``test_set`` (module doc). ``measure_version``: the version of the
     code that measures a row (``evaluate.VERSION``), so that bumping it re-measures every row as well."""
     params = {"method": identity(method, settings), "precision": precision, "device": device_type,
               "measure_version": measure_version}
     deps = {"test_set": test_set_identity(test_set, size, qualitative)}
-    return cache.Stage(STAGE, VERSION, params, deps, OUTS)
+    return cache.Stage(STAGE, VERSION, params, deps, OUTS, cache=store)
 
 
 def _plain(value):
@@ -118,13 +119,13 @@ def provenance(done: cache.StageResult) -> dict:
 
 
 def scored(method, test_set, score, *, size: tuple[int, int], qualitative: tuple[int, ...], precision: str,
-           device_type: str, measure_version: int) -> tuple[MethodResult, dict]:
+           device_type: str, measure_version: int, store: cache.Cache) -> tuple[MethodResult, dict]:
     """``method``'s row on ``test_set``: ``score()`` (which measures it) run once through the ``score`` stage,
     else the earlier entry's. The method's settings are read once, before it runs (an adapted row's name the
     recording it starts on). Returns ``(result, provenance)``."""
     settings = method.settings()
     stage = declare(method, test_set, size=size, qualitative=qualitative, precision=precision,
-                    device_type=device_type, measure_version=measure_version, settings=settings)
+                    device_type=device_type, measure_version=measure_version, settings=settings, store=store)
 
     def work(folder: Path, manifest: dict) -> None:
         save(score(), folder)

@@ -50,6 +50,7 @@ import shutil
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -161,12 +162,12 @@ class SeedsReport:
 
 
 def train_seeds(manifest_path: Path, configs: list[TrainConfig], seeds: list[int], pairs: int, *,
-                progress: bool, log: Log) -> dict[int, list[Path]]:
+                progress: bool, log: Log, store: cache.Cache) -> dict[int, list[Path]]:
     """The dataset (built or reused), then one run per seed and config (trained or reused). Neither moves a
     ``latest`` pointer: after an evaluation, ``siamdepth train`` / ``infer`` / ``adapt`` still default to what
     was last trained or sampled by hand (or by ``make demo``)."""
     dataset = sample.build_dataset(manifest_path, pairs=pairs, size=tuple(configs[0].size), progress=progress,
-                                   log=log, set_latest=False)
+                                   log=log, set_latest=False, store=store)
     log(f"dataset: {dataset}")
     runs: dict[int, list[Path]] = {s: [] for s in seeds}
     with tqdm(total=len(seeds) * len(configs), desc="eval-seeds: runs", unit="run", disable=not progress) as bar:
@@ -174,7 +175,7 @@ def train_seeds(manifest_path: Path, configs: list[TrainConfig], seeds: list[int
             for cfg in configs:
                 bar.set_postfix_str(f"{cfg.name} seed {seed}")
                 runs[seed].append(train.main(dataclasses.replace(cfg, seed=seed), dataset, resume=True,
-                                             progress=progress, set_latest=False))
+                                             progress=progress, set_latest=False, store=store))
                 bar.update(1)
     return runs
 
@@ -316,19 +317,28 @@ def network_of(method: str, names: list[str]) -> int:
     return next(i for i, n in enumerate(names) if method == n or method.startswith(n + "+"))
 
 
-def score_networks(manifest_path: Path, ckpts: list[Path], config_names: list[str], names: list[str],
-                   seed: int | str, out: Path, test_set: list[evaluate.TestRecording], opts: evaluate.EvalOptions,
-                   *, adapt_seeds: list[int] | None = None, log: Log) -> tuple[list[dict], list[str]]:
-    """The per-seed rows of one set of networks (``ckpts``, Table 2 names ``names``; training seed ``seed`` or
-    ``NO_SEED``): one ``evaluate.run_eval`` of them as ``opts`` says, or one per adaptation seed (``adapt_seeds``,
-    which needs ``opts.adapt_cfg``; the networks' own rows from the first), and the eval folders written."""
+class Networks(NamedTuple):
+    """One set of networks scored together: their checkpoints, training config names and Table 2 names."""
+
+    ckpts: list[Path]
+    config_names: list[str]
+    names: list[str]
+
+
+def score_networks(manifest_path: Path, nets: Networks, seed: int | str, out: Path,
+                   test_set: list[evaluate.TestRecording], opts: evaluate.EvalOptions, *,
+                   adapt_seeds: list[int] | None = None, log: Log, store: cache.Cache) -> tuple[list[dict], list[str]]:
+    """The per-seed rows of one set of networks (``nets``; training seed ``seed`` or ``NO_SEED``): one
+    ``evaluate.run_eval`` of them as ``opts`` says, or one per adaptation seed (``adapt_seeds``, which needs
+    ``opts.adapt_cfg``; the networks' own rows from the first), and the eval folders written."""
+    ckpts, config_names, names = nets
     rows, folders = [], []
     draws: list[int | None] = list(adapt_seeds) if adapt_seeds else [None]
     for k, a in enumerate(draws):
         acfg = opts.adapt_cfg if a is None else dataclasses.replace(opts.adapt_cfg, seed=a)
         folders.append(eval_folder(seed, a))
         rep = evaluate.run_eval(manifest_path, ckpts, ["nets"], dataclasses.replace(opts, adapt_cfg=acfg),
-                                out_dir=out / folders[-1], log=log)
+                                out_dir=out / folders[-1], log=log, store=store)
         for r in recording_rows(rep, test_set):
             i = network_of(r["method"], names)
             adapted = r["method"] != names[i]
@@ -341,12 +351,12 @@ def score_networks(manifest_path: Path, ckpts: list[Path], config_names: list[st
 
 
 def _matcher_rows(manifest_path: Path, matchers: Sequence[str], out: Path, test_set, opts: evaluate.EvalOptions,
-                  log: Log) -> list[dict]:
+                  log: Log, store: cache.Cache) -> list[dict]:
     if not matchers:
         return []
     # the matchers' eval does not depend on the networks' post-processing nor on an adaptation
     opts = dataclasses.replace(opts, post=scoring.POSTPROCESS, adapt_cfg=None)
-    rep = evaluate.run_eval(manifest_path, (), list(matchers), opts, out_dir=out / MATCHERS_DIR, log=log)
+    rep = evaluate.run_eval(manifest_path, (), list(matchers), opts, out_dir=out / MATCHERS_DIR, log=log, store=store)
     return [{**r, "seed": NO_SEED, "adapt_seed": NO_SEED, "run": NO_SEED, "config": "", "checkpoint": ""}
             for r in recording_rows(rep, test_set)]
 
@@ -364,16 +374,26 @@ def _finish(out: Path, per_seed: list[dict], folders: list[str], over: str, netw
     return rows, md
 
 
+@dataclass(frozen=True)
+class Training:
+    """How ``run_seeds`` trains its runs: the dataset's ``pairs`` and the ``manifest`` whose recordings they are
+    trained on (None: the manifest whose recordings are scored)."""
+
+    pairs: int = sample.DEFAULT_PAIRS
+    manifest: str | Path | None = None
+
+
 def run_seeds(manifest_path: str | Path, seeds: list[int], configs: Sequence[str] = DEFAULT_CONFIGS,
-              opts: evaluate.EvalOptions = evaluate.EvalOptions(), *, pairs: int = sample.DEFAULT_PAIRS,
+              opts: evaluate.EvalOptions = evaluate.EvalOptions(), *, training: Training = Training(),
               matchers: Sequence[str] = ("ELAS", "SGBM", "BM", "GT"), adapt_seeds: list[int] | None = None,
               out_dir: str | Path | None = None, log: Log | None = None,
-              train_manifest: str | Path | None = None) -> SeedsReport:
-    """Train or reuse one run per seed and config, evaluate each seed's runs as ``opts`` says (adapted once per
-    ``adapt_seeds`` with ``opts.adapt_cfg``) and the matchers, write the tables (module doc). ``matchers``: the
-    classical methods to score once ([] for none); ``opts.size``: None or the configs' training size;
-    ``train_manifest``: the manifest whose recordings the runs are trained on (default: ``manifest_path``, whose
-    ``opts.split`` recordings are scored)."""
+              store: cache.Cache | None = None) -> SeedsReport:
+    """Train or reuse one run per seed and config (as ``training`` says), evaluate each seed's runs as ``opts``
+    says (adapted once per ``adapt_seeds`` with ``opts.adapt_cfg``) and the matchers, write the tables (module
+    doc), all through the cache ``store`` (None: ``Cache.resolve()``). ``matchers``: the classical methods to score
+    once ([] for none); ``opts.size``: None or the configs' training size."""
+    store = store or cache.Cache.resolve()
+    pairs, train_manifest = training.pairs, training.manifest
     split, size, progress = opts.split, opts.size, opts.progress
     if adapt_seeds and opts.adapt_cfg is None:
         raise ValueError("adapt_seeds needs an adapt_cfg (the adaptation they repeat)")
@@ -389,21 +409,23 @@ def run_seeds(manifest_path: str | Path, seeds: list[int], configs: Sequence[str
     opts = dataclasses.replace(opts, size=size)
 
     def load_test_set():
-        return evaluate.load_test_set(manifest_path, split, size, opts.stride, opts.max_frames, progress=False)
+        return evaluate.load_test_set(manifest_path, split, size, opts.stride, opts.max_frames, progress=False,
+                                      store=store)
 
     # another training manifest: the recordings to score are checked before any training; one manifest: the
     # dataset build checks its files first (with the missing-file hint)
     test_set = load_test_set() if train_manifest is not None else None
     runs = train_seeds(Path(train_manifest) if train_manifest is not None else manifest_path, cfgs, seeds, pairs,
-                       progress=progress, log=log)
+                       progress=progress, log=log, store=store)
     test_set = test_set if test_set is not None else load_test_set()
     names = eval_methods.unique_names([eval_methods.network_name(c.to_dict()) for c in cfgs])
-    per_seed = _matcher_rows(manifest_path, matchers, out, test_set, opts, log)
+    per_seed = _matcher_rows(manifest_path, matchers, out, test_set, opts, log, store)
     folders: list[str] = []
     for seed in seeds:
         log(f"== eval seed {seed}: {', '.join(str(r) for r in runs[seed])}")
-        rows, written = score_networks(manifest_path, [r / "best.pt" for r in runs[seed]], [c.name for c in cfgs],
-                                       names, seed, out, test_set, opts, adapt_seeds=adapt_seeds, log=log)
+        nets = Networks([r / "best.pt" for r in runs[seed]], [c.name for c in cfgs], names)
+        rows, written = score_networks(manifest_path, nets, seed, out, test_set, opts, adapt_seeds=adapt_seeds,
+                                       log=log, store=store)
         per_seed += rows
         folders += written
     rows, md = _finish(out, per_seed, folders, describe_seeds(seeds, adapt_seeds),
@@ -414,10 +436,12 @@ def run_seeds(manifest_path: str | Path, seeds: list[int], configs: Sequence[str
 
 def run_adapt_seeds(manifest_path: str | Path, checkpoints: Sequence[str | Path], adapt_seeds: list[int],
                     opts: evaluate.EvalOptions, *, matchers: Sequence[str] = ("ELAS", "SGBM", "BM", "GT"),
-                    out_dir: str | Path | None = None, log: Log | None = None) -> SeedsReport:
+                    out_dir: str | Path | None = None, log: Log | None = None,
+                    store: cache.Cache | None = None) -> SeedsReport:
     """Given networks, each adapted once per adaptation seed (``opts.adapt_cfg`` with each of ``adapt_seeds``):
     the networks' own rows and the matchers once, the adapted rows as mean and std over ``adapt_seeds`` (module
-    doc). Nothing is trained."""
+    doc). Nothing is trained. ``store``: the cache (None: ``Cache.resolve()``)."""
+    store = store or cache.Cache.resolve()
     split = opts.split
     if opts.adapt_cfg is None or not adapt_seeds:
         raise ValueError("run_adapt_seeds needs an adapt_cfg and at least one adaptation seed")
@@ -429,11 +453,12 @@ def run_adapt_seeds(manifest_path: str | Path, checkpoints: Sequence[str | Path]
     nets = eval_methods.load_networks(ckpts, torch.device("cpu"))  # a bad checkpoint: one line, no work
     size = eval_methods.resolve_size(nets, opts.size)
     opts = dataclasses.replace(opts, size=size)
-    test_set = evaluate.load_test_set(manifest_path, split, size, opts.stride, opts.max_frames, progress=False)
-    per_seed = _matcher_rows(manifest_path, matchers, out, test_set, opts, log)
-    rows, folders = score_networks(manifest_path, ckpts, [n.config.get("name", "") for n in nets],
-                                   [n.name for n in nets], NO_SEED, out, test_set, opts, adapt_seeds=adapt_seeds,
-                                   log=log)
+    test_set = evaluate.load_test_set(manifest_path, split, size, opts.stride, opts.max_frames, progress=False,
+                                      store=store)
+    per_seed = _matcher_rows(manifest_path, matchers, out, test_set, opts, log, store)
+    rows, folders = score_networks(manifest_path, Networks(ckpts, [n.config.get("name", "") for n in nets],
+                                                           [n.name for n in nets]), NO_SEED, out, test_set, opts,
+                                   adapt_seeds=adapt_seeds, log=log, store=store)
     per_seed += rows
     rows, md = _finish(out, per_seed, folders, describe_seeds(None, adapt_seeds),
                        f"Checkpoints: {', '.join(map(str, ckpts))}", split,
@@ -454,7 +479,8 @@ class SeedsRequest:
 
 
 def run_cli(manifest_path: Path | None, checkpoints: Sequence[Path], methods: list[str], opts: evaluate.EvalOptions,
-            req: SeedsRequest, *, out_dir: Path | None = None, log: Log | None = None) -> SeedsReport:
+            req: SeedsRequest, *, out_dir: Path | None = None, log: Log | None = None,
+            store: cache.Cache | None = None) -> SeedsReport:
     """``siamdepth eval-seeds`` / ``eval --adapt-seeds``: the options checked (a bad one is one ``SiamdepthError``
     line before any work), then ``run_seeds`` (training seeds) or ``run_adapt_seeds`` (given checkpoints, no
     ``--seeds``) on the default manifest unless one is given, as ``opts`` says."""
@@ -475,14 +501,14 @@ def run_cli(manifest_path: Path | None, checkpoints: Sequence[Path], methods: li
         if not checkpoints:
             raise SiamdepthError("--adapt-seeds without --seeds adapts given networks: name them with --checkpoint")
         return run_adapt_seeds(manifest_path or DEFAULT_MANIFEST, checkpoints, adapt_list, opts,
-                               matchers=matchers, out_dir=out_dir, log=log)
+                               matchers=matchers, out_dir=out_dir, log=log, store=store)
     if checkpoints:
         raise SiamdepthError("--seeds trains the runs it evaluates; leave out --checkpoint")
     return run_seeds(manifest_path or DEFAULT_MANIFEST, seed_list, configs or DEFAULT_CONFIGS, opts,
-                     pairs=pairs or sample.DEFAULT_PAIRS, matchers=matchers, adapt_seeds=adapt_list,
-                     train_manifest=train_manifest, out_dir=out_dir, log=log)
+                     training=Training(pairs or sample.DEFAULT_PAIRS, train_manifest), matchers=matchers,
+                     adapt_seeds=adapt_list, out_dir=out_dir, log=log, store=store)
 
 
-__all__ = ["run_cli", "SeedsRequest", "network_of", "run_seeds", "run_adapt_seeds", "score_networks", "parse_seeds",
+__all__ = ["run_cli", "SeedsRequest", "Training", "Networks", "network_of", "run_seeds", "run_adapt_seeds", "score_networks", "parse_seeds",
            "resolve_configs", "default_out", "summarise", "recording_rows", "recording_figures", "run_label",
            "eval_folder", "describe_seeds", "SeedsReport", "DEFAULT_CONFIGS", "SEEDS_COLUMNS", "PER_SEED_COLUMNS"]

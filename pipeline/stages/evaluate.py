@@ -2,7 +2,7 @@
 
 ``run_eval(...) -> EvalReport`` reads the test recordings of a manifest through the ingest stage's cache
 (``ingest.ingest_recording(rec, size)``: rectified, resized to the training size), runs every method on the
-same frames and writes the stage's cache entry ``<cache_root>/eval/<key>/`` through ``cache.run_stage``, then
+same frames and writes the stage's cache entry ``<cache root>/eval/<key>/`` through ``cache.run_stage``, then
 exports it into ``out_dir`` unless it holds that entry already (``cache.export_folder``: a folder holding files
 that eval did not write is never replaced). ``out_dir`` defaults to ``default_out(manifest)``: ``outputs/eval`` for the default synthetic
 manifest, ``outputs/eval-<manifest stem>`` for any other, so that evaluating one's own recordings does not
@@ -113,13 +113,14 @@ def select_frames(counts: list[int], stride: int = 1, max_frames: int | None = N
 
 
 def load_test_set(manifest_path: Path, split: str, size: tuple[int, int], stride: int = 1,
-                  max_frames: int | None = None, progress: bool = True, log: Log | None = None
-                  ) -> list[TestRecording]:
-    """Ingest (cached) the manifest's recordings of ``split`` at ``size`` and open their frames and GT."""
+                  max_frames: int | None = None, progress: bool = True, log: Log | None = None,
+                  store: cache.Cache | None = None) -> list[TestRecording]:
+    """Ingest (cached in ``store``; None: ``Cache.resolve()``) the manifest's recordings of ``split`` at ``size``
+    and open their frames and GT."""
     recs = select(load_manifest(manifest_path), split)
     if not recs:
         raise SiamdepthError(f"no recordings with split = '{split}'", manifest_path)
-    folders = [ingest.ingest_recording(r, size, progress=progress, log=log) for r in recs]
+    folders = [ingest.ingest_recording(r, size, progress=progress, log=log, store=store) for r in recs]
     frames = [ingest.open_frames(f) for f in folders]
     picks = select_frames([len(f) for f in frames], stride, max_frames)
     out = []
@@ -266,6 +267,7 @@ class EvalSetup:
     batch_size: int
     adapt: dict | None = None  # AdaptConfig as a dict (and the held-out fraction) when --adapt
     post: scoring.PostprocessConfig = scoring.POSTPROCESS  # what follows the networks (refine, propagate, fill)
+    store: cache.Cache | None = None  # where its entries live (not part of the key)
 
     def stage(self) -> cache.Stage:
         params = {"manifest": str(self.manifest), "split": self.split, "methods": self.methods,
@@ -277,7 +279,7 @@ class EvalSetup:
                   "refine": self.post.refine_settings() if self.nets else False}
         deps = {"ingest": [r.folder.name for r in self.test_set],  # keys: videos, calibration, ingest params
                 "checkpoints": [n.loaded.sha256 for n in self.nets]}  # adapted weights follow from these
-        return cache.Stage(STAGE, VERSION, params, deps, OUTS)
+        return cache.Stage(STAGE, VERSION, params, deps, OUTS, cache=self.store)
 
 
 @dataclass(frozen=True)
@@ -330,7 +332,7 @@ def holds_export(out: Path, entry: Path) -> bool:
 
 
 def prepare(manifest_path: Path, checkpoints: list[Path], methods: list[str], opts: EvalOptions, *, log: Log,
-            adapt_checkpoints: list[Path] | None = None) -> EvalSetup:
+            adapt_checkpoints: list[Path] | None = None, store: cache.Cache) -> EvalSetup:
     """Load the networks, resolve size, device and precision, ingest the test set, build the matchers, as
     ``opts`` says; its ``adapt_cfg`` adds the adapted rows of each network in ``adapt_checkpoints`` (default:
     every one)."""
@@ -348,7 +350,7 @@ def prepare(manifest_path: Path, checkpoints: list[Path], methods: list[str], op
         log("note: no --checkpoint given, evaluating the classical matchers only")
     nets = eval_methods.load_networks(checkpoints, dev, precision, post) if "nets" in methods else []
     eval_size = eval_methods.resolve_size(nets, size)
-    test_set = load_test_set(manifest_path, split, eval_size, stride, max_frames, progress, log)
+    test_set = load_test_set(manifest_path, split, eval_size, stride, max_frames, progress, log, store)
     qual = eval_report.qualitative_frames(sum(len(r.indices) for r in test_set), opts.n_qualitative)
     adapted = [net for c, net in zip(checkpoints, nets, strict=True) if c in adapt_these] if nets else []
     runnable, unavailable = [], []
@@ -356,7 +358,7 @@ def prepare(manifest_path: Path, checkpoints: list[Path], methods: list[str], op
         if m == "nets":
             for net in nets:
                 runnable += [net, *adapted_methods(net, test_set, adapt_cfg if net in adapted else None, dev,
-                                                   progress, log)]
+                                                   progress, log, store)]
             continue
         if m == "GT":
             try:
@@ -375,7 +377,7 @@ def prepare(manifest_path: Path, checkpoints: list[Path], methods: list[str], op
     else:
         adapt = None
     return EvalSetup(manifest_path, split, methods, runnable, unavailable, nets, eval_size, test_set, stride,
-                     max_frames, qual, dev, precision, opts.batch_size, adapt, post)
+                     max_frames, qual, dev, precision, opts.batch_size, adapt, post, store)
 
 
 HELDOUT = 0.25  # the (held-out block) row: the network adapted on all but the last quarter, measured on it
@@ -383,19 +385,20 @@ ADAPT_VARIANTS = ((0.0, "+adapt"), (HELDOUT, "+adapt (held-out block)"))  # (hol
 
 
 def adapted_methods(net: NetMethod, test_set: list[TestRecording], adapt_cfg, device: torch.device,
-                    progress: bool, log: Log) -> list:
+                    progress: bool, log: Log, store: cache.Cache) -> list:
     """``<net>+adapt`` (each recording adapted to itself on all its frames) and ``<net>+adapt (held-out block)``
     (adapted with the trailing ``HELDOUT`` kept out, measured on that block only); [] without ``adapt_cfg``. On a
     CPU the missing adaptations run side by side first (``adapt_bulk.adapt_in_parallel``)."""
     if adapt_cfg is None:
         return []
     adapt_bulk.adapt_in_parallel([(r.recording, dataclasses.replace(adapt_cfg, holdout=h)) for h, _ in ADAPT_VARIANTS
-                             for r in test_set], net.loaded.path, device, progress=progress, log=log)
+                             for r in test_set], net.loaded.path, device, progress=progress, log=log,
+                                 store=store)
     rows = []
     for holdout, suffix in ADAPT_VARIANTS:
         cfg = dataclasses.replace(adapt_cfg, holdout=holdout)
         per = {r.id: eval_methods.NetMethod(net.name, adapt.adapted_model(r.recording, net.loaded, cfg, device,
-                                                                          progress=progress, log=log),
+                                                                          progress=progress, log=log, store=store),
                                             device, net.precision, net.post) for r in test_set}
         held = None if holdout == 0 else {r.id: len(adapt.split_frames(len(r.frames), holdout)[0])
                                           for r in test_set}
@@ -411,7 +414,8 @@ def score_method(method, setup: EvalSetup, progress: bool) -> tuple[MethodResult
         return evaluate_method(method, setup.test_set, setup.device, setup.batch_size, setup.qualitative, progress)
 
     return eval_score.scored(method, setup.test_set, score, size=setup.size, qualitative=setup.qualitative,
-                             precision=setup.precision, device_type=setup.device.type, measure_version=VERSION)
+                             precision=setup.precision, device_type=setup.device.type, measure_version=VERSION,
+                             store=setup.store)
 
 
 def write_eval(setup: EvalSetup, folder: Path, key: str, progress: bool) -> list[MethodResult]:
@@ -442,17 +446,20 @@ def write_eval(setup: EvalSetup, folder: Path, key: str, progress: bool) -> list
 
 def run_eval(manifest_path: str | Path, checkpoints: list[str | Path] = (), methods: list[str] | None = None,
              opts: EvalOptions = EvalOptions(), *, out_dir: str | Path | None = None, log: Log | None = None,
-             adapt_checkpoints: list[str | Path] | None = None) -> EvalReport:
-    """Evaluate every method on the same held-out frames (cached stage), as ``opts`` says, and export the Table 2
-    folder to ``out_dir`` (default ``default_out(manifest_path)``); see the module docstring. With
-    ``opts.adapt_cfg``, the networks of ``adapt_checkpoints`` (default: all) also get their adapted rows."""
+             adapt_checkpoints: list[str | Path] | None = None, store: cache.Cache | None = None) -> EvalReport:
+    """Evaluate every method on the same held-out frames (cached stage in ``store``; None: ``Cache.resolve()``), as
+    ``opts`` says, and export the Table 2 folder to ``out_dir`` (default ``default_out(manifest_path)``); see the
+    module docstring. With ``opts.adapt_cfg``, the networks of ``adapt_checkpoints`` (default: all) also get their
+    adapted rows."""
     log = log or (lambda s: None)
+    store = store or cache.Cache.resolve()
     manifest_path = Path(manifest_path)
     out = Path(out_dir) if out_dir is not None else default_out(manifest_path)
     methods = list(methods) if methods is not None else list(eval_methods.DEFAULT_METHODS)
     cache.check_replaceable(out, _owned, WHAT)  # fail before the work, not after
     setup = prepare(manifest_path, [Path(c) for c in checkpoints], methods, opts, log=log,
-                    adapt_checkpoints=None if adapt_checkpoints is None else [Path(c) for c in adapt_checkpoints])
+                    adapt_checkpoints=None if adapt_checkpoints is None else [Path(c) for c in adapt_checkpoints],
+                    store=store)
     stage = setup.stage()
     results: list[MethodResult] = []
 

@@ -13,7 +13,7 @@ One recording is one stage run (``pipeline.io.cache.run_stage``): its declaratio
 so the cache key changes exactly when the bytes would. Batch size and thread counts are not in it. The work
 streams the recording (``infer_stream``: decode -> network -> score + encode threads) into the entry's temporary
 folder and writes the files ``pipeline.io.infer_outputs`` documents; the finished entry
-``cache_root()/infer/<key>/`` is then exported into the user's ``--out`` (default ``outputs/<recording>/``;
+``<cache root>/infer/<key>/`` is then exported into the user's ``--out`` (default ``outputs/<recording>/``;
 <recording> = manifest id or the video's stem): a folder holding anything but an infer output of ours is
 refused and left untouched; our own earlier output is replaced atomically (``cache.export_folder``). An
 identical rerun computes nothing: it reuses the entry and exports only when ``--out`` does not hold it already.
@@ -137,8 +137,9 @@ class InferResult:
     exported: bool  # False: --out already held this result
 
 
-def declare(rec: Recording, source, lm: LoadedModel, st: infer_stream.StreamSettings) -> cache.Stage:
-    """The stage declaration of one recording (module doc): params, deps, outs."""
+def declare(rec: Recording, source, lm: LoadedModel, st: infer_stream.StreamSettings,
+            store: cache.Cache | None = None) -> cache.Stage:
+    """The stage declaration of one recording in ``store`` (module doc): params, deps, outs."""
     params = {"recording": rec.id, "size": list(st.size), "output_size": list(st.out_size),
               "precision": st.precision, "device": st.device.type,
               "save_raw": bool(st.save_raw), "fill_occlusions": bool(st.post.fill),
@@ -151,7 +152,7 @@ def declare(rec: Recording, source, lm: LoadedModel, st: infer_stream.StreamSett
     outs = infer_outputs.OUTPUT_FILES + ((infer_outputs.RAW_DIR,) if st.save_raw else ())
     return cache.Stage(STAGE, VERSION, params, deps, outs, size_hint=infer_outputs.size_estimate(
         max(int(source.num_frames or 0), 0), st.size, st.save_raw, st.save_frames, st.focal_baseline is not None,
-        st.out_size))
+        st.out_size), cache=store)
 
 
 def _summary_head(stage: cache.Stage, rec: Recording, source, rect, lm: LoadedModel,
@@ -223,13 +224,15 @@ class InferOptions:
 
 
 def infer_recording(rec: Recording, lm: LoadedModel, opts: InferOptions = InferOptions(), *,
-                    out: Path | None = None, clock: infer_stream.StageClock = infer_stream.NO_CLOCK) -> InferResult:
-    """Infer one recording into the cache and export it to ``out`` (default ``outputs/<name>``), as ``opts``
-    says. An ``out`` holding our export of another key (checkpoint, settings) is refused before any work unless
+                    out: Path | None = None, clock: infer_stream.StageClock = infer_stream.NO_CLOCK,
+                    store: cache.Cache | None = None) -> InferResult:
+    """Infer one recording into the cache ``store`` (None: ``Cache.resolve()``) and export it to ``out`` (default
+    ``outputs/<name>``), as ``opts`` says. An ``out`` holding our export of another key (checkpoint, settings) is refused before any work unless
     ``opts.overwrite``; in the default folder (``out`` None), which is the tool's own, it is replaced with a warning
     (the earlier result stays in the cache). ``clock`` receives the stream's per-stage times (``bench infer``). A
     classical matcher (``LoadedMatcher``) is neither refined nor filled again: its maps are checked and filled as
     in Table 2."""
+    store = store or cache.Cache.resolve()
     max_damaged = stereo_io.DEFAULT_MAX_DAMAGED if opts.max_damaged is None else opts.max_damaged
     post = scoring.RAW if isinstance(lm, LoadedMatcher) else opts.post  # a matcher checks and fills its own maps
     device = pick_device(opts.device)
@@ -252,7 +255,7 @@ def infer_recording(rec: Recording, lm: LoadedModel, opts: InferOptions = InferO
                                          None if rect is None else rect.focal_px * rect.baseline_mm,
                                          post, opts.save_frames,
                                          infer_outputs.output_size(opts.output_size, source.view_size, rec.video))
-        stage = declare(rec, source, lm, st)
+        stage = declare(rec, source, lm, st, store)
         if replace_other and not overwrite:
             other = infer_outputs.other_result(out, stage.key)
             if other:
@@ -262,7 +265,7 @@ def infer_recording(rec: Recording, lm: LoadedModel, opts: InferOptions = InferO
             infer_outputs.check_same_result(out, stage.key)
 
         content = content_key(stage)
-        twin = cache.read_latest(STAGE, f".content-{content}")
+        twin = store.read_latest(STAGE, f".content-{content}")
 
         def work(folder: Path, manifest: dict) -> None:
             manifest["content_key"] = content
@@ -289,7 +292,7 @@ def infer_recording(rec: Recording, lm: LoadedModel, opts: InferOptions = InferO
         warn(w, rec.video)
     stereo_io.check_damage(stereo_io.Damage.from_json(summary.get("damaged_frames"), summary["frames"]),
                            max_damaged, rec.video)
-    exported = export(result.folder, out, stage.key)
+    exported = export(result.folder, out, stage.key, store)
     return InferResult(rec.id, out, "reused" if result.reused else "done", summary, result.folder, exported)
 
 
@@ -322,10 +325,10 @@ def from_twin(twin: Path, folder: Path, head: dict) -> dict:
     return summary
 
 
-def export(src: Path, out: Path, key: str) -> bool:
+def export(src: Path, out: Path, key: str, store: cache.Cache) -> bool:
     """Copy the cache entry ``src`` into ``out`` unless ``out`` already holds it; True when copied. A lock per
-    ``out`` (in the cache) keeps two runs from swapping the same folder at once."""
-    lock = cache.cache_root() / STAGE / f".out-{cache.hash_obj(str(out.resolve()))[:16]}.lock"
+    ``out`` (in the cache ``store``) keeps two runs from swapping the same folder at once."""
+    lock = store.stage_dir(STAGE) / f".out-{cache.hash_obj(str(out.resolve()))[:16]}.lock"
     with cache.file_lock(lock):
         infer_outputs.clean_leftovers(out)
         if infer_outputs.holds_export(out, src, key):
@@ -356,27 +359,32 @@ def describe(r: InferResult) -> str:
 
 def infer_manifest(manifest_path: str | Path, lm: LoadedModel, opts: InferOptions = InferOptions(), *,
                    split: str | None = None, shard: tuple[int, int] = (0, 1), out_root: Path | None = None,
-                   adapt_cfg=None, engine=None, log: Callable[[str], None] = print) -> list[bulk.BulkRow]:
-    """Infer every recording of a manifest (this shard's share) into ``out_root/<id>`` as ``opts`` says;
+                   adapt_cfg=None, engine=None, log: Callable[[str], None] = print,
+                   store: cache.Cache | None = None) -> list[bulk.BulkRow]:
+    """Infer every recording of a manifest (this shard's share) into ``out_root/<id>`` and the cache ``store`` as
+    ``opts`` says;
     failures are reported and skipped. ``adapt_cfg`` (an ``AdaptConfig``): adapt ``lm`` to each recording first.
     ``engine`` (``pipeline.engine``; default local): how the recordings are run."""
     engine = engine or LocalEngine()
+    store = store or cache.Cache.resolve()
     opts = dataclasses.replace(opts, progress=opts.progress and engine.inner_progress)
     recs = bulk.manifest_recordings(manifest_path, split)
     mine = bulk.shard_recordings(recs, *shard)
     if shard[1] > 1:
         log(f"shard {shard[0]}/{shard[1]}: {len(mine)} of {len(recs)} recordings")
     if adapt_cfg is not None and lm.path is not None:
-        side_by_side_first(engine, mine, lm.path, adapt_cfg, opts.device, progress=opts.progress, log=log)
+        side_by_side_first(engine, mine, lm.path, adapt_cfg, opts.device, progress=opts.progress, log=log,
+                           store=store)
 
     def run_one(rec) -> bulk.BulkRow:
         use = lm if adapt_cfg is None else adapted_model(rec, lm, adapt_cfg, opts.device, log=log,
-                                                          progress=opts.progress)
-        r = infer_recording(check_files(rec), use, opts, out=None if out_root is None else Path(out_root) / rec.id)
+                                                          progress=opts.progress, store=store)
+        r = infer_recording(check_files(rec), use, opts, out=None if out_root is None else Path(out_root) / rec.id,
+                            store=store)
         return bulk.BulkRow(rec.id, r.status, r.out, r.summary["frames"], r.summary["table2"]["mean_ssim"],
                             damaged=(r.summary.get("damaged_frames") or {}).get("count", 0))
 
-    rows = engine.run(mine, run_one, log)
+    rows = engine.run(mine, run_one, log, store=store)
     index = report.write_index(Path(out_root) if out_root is not None else DEFAULT_OUT_ROOT, rows,
                                report.INDEX if shard[1] == 1 else f"index-{shard[0]}-of-{shard[1]}.html")
     if index is not None:
@@ -402,12 +410,13 @@ class InferInput:
 
 def main(inp: InferInput, opts: InferOptions = InferOptions(), *, checkpoint: Path | None = None,
          method: str | None = None, out: Path | None = None, adapt_cfg=None, engine=None,
-         log: Callable[[str], None] = print) -> int:
+         log: Callable[[str], None] = print, store: cache.Cache | None = None) -> int:
     """``siamdepth infer``: one recording (``inp.video``) or every recording of ``inp.manifest_path`` (the CLI
     has checked that the options fit together), as ``opts`` says; ``adapt_cfg`` (an ``AdaptConfig``): adapt the
     network to each recording first (``siamdepth infer --adapt``); ``engine``: how a manifest's recordings are
-    run; ``method``: a classical matcher (``pipeline.baselines.CLASSICAL``) instead of a network. Returns the exit
-    code."""
+    run; ``method``: a classical matcher (``pipeline.baselines.CLASSICAL``) instead of a network; ``store``: the
+    cache (None: ``Cache.resolve()``). Returns the exit code."""
+    store = store or cache.Cache.resolve()
     video, manifest_path = inp.video, inp.manifest_path
     rec = None
     if video is not None:  # bad input and a user's --out fail before a model is loaded
@@ -424,7 +433,7 @@ def main(inp: InferInput, opts: InferOptions = InferOptions(), *, checkpoint: Pa
         lm = load_matcher(method)
         log(f"method: {method} (OpenCV / libelas, left-right checked and filled as in Table 2)")
     else:
-        ckpt, why, arch = resolve_checkpoint(checkpoint)
+        ckpt, why, arch = resolve_checkpoint(checkpoint, store)
         lm = load_model(ckpt, dev, expect_arch=arch)
         cfg = lm.model_config
         log(f"checkpoint: {ckpt}{'' if why is None else f' ({why})'}: {cfg.get('arch')} width {cfg.get('width')}; "
@@ -433,13 +442,14 @@ def main(inp: InferInput, opts: InferOptions = InferOptions(), *, checkpoint: Pa
     if adapt_cfg is not None:
         adapt_cfg.validate()
     if rec is not None:
-        use = lm if adapt_cfg is None else adapted_model(rec, lm, adapt_cfg, dev, log=log, progress=opts.progress)
-        r = infer_recording(rec, use, opts, out=out)
+        use = lm if adapt_cfg is None else adapted_model(rec, lm, adapt_cfg, dev, log=log, progress=opts.progress,
+                                                          store=store)
+        r = infer_recording(rec, use, opts, out=out, store=store)
         log(describe(r))
         log(str(r.out))
         return 0
     rows = infer_manifest(manifest_path, lm, opts, split=inp.split, shard=shard_kn, out_root=out,
-                          adapt_cfg=adapt_cfg, engine=engine, log=log)
+                          adapt_cfg=adapt_cfg, engine=engine, log=log, store=store)
     return bulk.report(rows, manifest_path, log)
 
 

@@ -1,6 +1,6 @@
 """Ingest stage: decode -> split -> rectify -> resize -> ``frames.npy``, streamed and cached per recording.
 
-``ingest_recording(rec, size=(192, 96)) -> Path`` writes ``cache_root()/ingest/<key>/``::
+``ingest_recording(rec, size=(192, 96)) -> Path`` writes ``<cache root>/ingest/<key>/``::
 
     frames.npy           uint8 (F, 2, H, W, 3): [:, 0] left, [:, 1] right, rectified, resized to ``size``:
                          the source frames that could be decoded, in order
@@ -349,9 +349,10 @@ def resize_mask(mask: np.ndarray, size: tuple[int, int]) -> np.ndarray:
 OUTS = ("frames.npy", "rectification.json")
 
 
-def declare(rec, size: tuple[int, int], source: stereo_io.StereoSource) -> cache.Stage:
-    """The ingest stage of one recording: params (how it is processed) and deps (the identities of the files
-    it reads: the opened ``source``, the calibration, the ground truth)."""
+def declare(rec, size: tuple[int, int], source: stereo_io.StereoSource, store: cache.Cache | None = None
+            ) -> cache.Stage:
+    """The ingest stage of one recording in ``store``: params (how it is processed) and deps (the identities of the
+    files it reads: the opened ``source``, the calibration, the ground truth)."""
     params = {"size": list(size), "layout": rec.layout,
               "frame_range": None if rec.frame_range is None else list(rec.frame_range),
               "rectified": bool(rec.rectified), "alpha": ALPHA, "interpolation": "area",
@@ -366,7 +367,7 @@ def declare(rec, size: tuple[int, int], source: stereo_io.StereoSource) -> cache
             "ground_truth": None if gt is None else cache.file_identity(gt)}
     frames = max(int(source.num_frames or 0), 0)  # frames.npy (+ the ground truth's two uint16 maps)
     hint = frames * size[0] * size[1] * (2 * 3 + (4 if gt is not None else 0))
-    return cache.Stage(STAGE, VERSION, params, deps, OUTS, size_hint=hint)
+    return cache.Stage(STAGE, VERSION, params, deps, OUTS, size_hint=hint, cache=store)
 
 
 def ingest_key(rec, size=DEFAULT_SIZE) -> str:
@@ -504,16 +505,18 @@ def _write_depth_gt(files: list[Path], dst: Path, frames: np.ndarray, size: tupl
 
 
 def ingest_recording(rec, size=DEFAULT_SIZE, *, threads: int = 0, progress: bool = True,
-                     log: Log | None = None, max_damaged: float = stereo_io.DEFAULT_MAX_DAMAGED) -> Path:
+                     log: Log | None = None, max_damaged: float = stereo_io.DEFAULT_MAX_DAMAGED,
+                     store: cache.Cache | None = None) -> Path:
     """Decode, rectify and resize one manifest ``Recording`` into its cache folder (see module doc).
 
-    ``size = (W, H)`` of the output views. Returns the done folder. Bad input raises ``SiamdepthError``
+    ``size = (W, H)`` of the output views; ``store``: the cache (None: ``Cache.resolve()``). Returns the done
+    folder. Bad input raises ``SiamdepthError``
     naming the file, and no cache entry is left; a recording with more than ``max_damaged`` (a fraction)
     of its frames lost raises one too (module doc).
     """
     size = check_size(size)
     with stereo_io.open_recording(rec, threads=threads) as src:
-        result = cache.run_stage(declare(rec, size, src),
+        result = cache.run_stage(declare(rec, size, src, store or cache.Cache.resolve()),
                                  lambda folder, manifest: _write_entry(folder, manifest, rec, src, size, progress,
                                                                        max_damaged))
     stereo_io.check_damage(damage_of(result.manifest), max_damaged, rec.video)

@@ -1,7 +1,8 @@
 """Sample stage: random rectified pairs from the training recordings into memory-mappable shards.
 
-``build_dataset(manifest_path, pairs, size, seed, val_pairs=None) -> Path`` ingests every recording of a
-manifest (``pipeline.stages.ingest``), then writes ``cache_root()/dataset/<key>/``::
+``run(DatasetConfig(manifest, pairs, size, seed, val_pairs), store) -> Path`` (or ``build_dataset(manifest,
+store, **settings)``) ingests every recording of a manifest (``pipeline.stages.ingest``), then writes
+``<cache root>/dataset/<key>/``::
 
     train-0000.npy ...   uint8 (N, 2, H, W, 3) pairs, ``SHARD_SIZE`` per shard, in random order
     val.npy              uint8 (M, 2, H, W, 3) pairs for model selection (validation recordings, or
@@ -33,14 +34,15 @@ Sampling (as the paper's 20,000 pairs from 11 videos), a pure function of the fr
 
 ``declare`` is the stage: deps = the ingest keys (with each recording's id and split), params = pairs, size,
 seed, resolved val_pairs and shard size; it runs through ``cache.run_stage`` with the pointer ``latest``:
-``cache_root()/dataset/latest.json`` names the dataset the last call returned (built or reused), which
-``shards.latest_dataset()`` (``siamdepth train``'s default) reads (``set_latest=False``: it stays as it was).
+``<cache root>/dataset/latest.json`` names the dataset the last call returned (built or reused), which
+``shards.latest_dataset(store)`` (``siamdepth train``'s default) reads (``set_latest=False``: it stays as it was).
 """
 from __future__ import annotations
 
 import csv
 import io
 import math
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -195,23 +197,45 @@ def missing_hint(manifest_path: str | Path) -> str | None:
     return SYNTH_HINT if Path(manifest_path).resolve() == DEFAULT_MANIFEST.resolve() else None
 
 
-def build_dataset(manifest_path: str | Path, pairs: int = DEFAULT_PAIRS, size=ingest.DEFAULT_SIZE,
-                  seed: int = DEFAULT_SEED, val_pairs: int | None = None, *, progress: bool = True,
-                  log: ingest.Log | None = None,
-                  max_damaged: float = stereo_io.DEFAULT_MAX_DAMAGED, engine=None, set_latest: bool = True) -> Path:
-    """Ingest every recording of ``manifest_path`` and sample the training shards (see module doc).
+@dataclass(frozen=True)
+class DatasetConfig:
+    """What the dataset stage samples: the manifest, ``pairs`` training pairs at ``size`` (w, h) drawn with
+    ``seed``, ``val_pairs`` validation pairs (None: ``default_val_pairs``) and ``max_damaged``, the fraction
+    of a recording's frames that may be lost to damage (``ingest.ingest_recording``). Bad values fail here,
+    naming the option, before any work starts."""
 
-    A listed file that is missing is one error (of the default manifest: saying to run ``make synth``, ``SYNTH_HINT``);
-    ``max_damaged``: the fraction of a recording's frames that
-    may be lost to damage (``ingest.ingest_recording``); ``engine`` (``pipeline.engine``; default local): how
-    the recordings are ingested, the first failure stopping the dataset. Returns the done dataset folder.
+    manifest: Path = DEFAULT_MANIFEST
+    pairs: int = DEFAULT_PAIRS
+    size: tuple[int, int] = ingest.DEFAULT_SIZE
+    seed: int = DEFAULT_SEED
+    val_pairs: int | None = None
+    max_damaged: float = stereo_io.DEFAULT_MAX_DAMAGED
+
+    def __post_init__(self):
+        object.__setattr__(self, "manifest", Path(self.manifest))
+        object.__setattr__(self, "size", ingest.check_size(self.size))
+        if self.pairs < 1:
+            raise SiamdepthError(f"--pairs must be >= 1, got {self.pairs}")
+        if self.val_pairs is not None and self.val_pairs < 0:
+            raise SiamdepthError(f"--val-pairs must be >= 0, got {self.val_pairs}")
+
+
+def build_dataset(manifest_path: str | Path, store: cache.Cache | None = None, *, progress: bool = True,
+                  log: ingest.Log | None = None, engine=None, set_latest: bool = True, **settings) -> Path:
+    """``run(DatasetConfig(manifest_path, **settings), store)``; ``store`` None: ``Cache.resolve()``."""
+    return run(DatasetConfig(manifest_path, **settings), store or cache.Cache.resolve(), progress=progress,
+               log=log, engine=engine, set_latest=set_latest)
+
+
+def run(cfg: DatasetConfig, store: cache.Cache, *, progress: bool = True, log: ingest.Log | None = None,
+        engine=None, set_latest: bool = True) -> Path:
+    """Ingest every recording of ``cfg.manifest`` and sample the training shards (see module doc).
+
+    A listed file that is missing is one error (of the default manifest: saying to run ``make synth``,
+    ``SYNTH_HINT``); ``engine`` (``pipeline.engine``; default local): how the recordings are ingested, the
+    first failure stopping the dataset. Returns the done dataset folder.
     """
-    manifest_path = Path(manifest_path)
-    size = ingest.check_size(size)
-    if pairs < 1:
-        raise SiamdepthError(f"--pairs must be >= 1, got {pairs}")
-    if val_pairs is not None and val_pairs < 0:
-        raise SiamdepthError(f"--val-pairs must be >= 0, got {val_pairs}")
+    manifest_path, pairs, size, seed = cfg.manifest, cfg.pairs, cfg.size, cfg.seed
     recs = load_manifest(manifest_path)
     train_recs = [r for r in recs if r.split == "train"]
     if not train_recs:
@@ -219,13 +243,13 @@ def build_dataset(manifest_path: str | Path, pairs: int = DEFAULT_PAIRS, size=in
     for r in recs:
         check_files(r, missing_hint(manifest_path))
 
-    ingested = _ingest_all(recs, size, engine, progress, log, max_damaged)
+    ingested = _ingest_all(recs, size, engine, progress, log, cfg.max_damaged, store)
     val_recs = [r for r in recs if r.split == "val"]
     lengths = [ingested[r.id][1]["frames"] for r in train_recs]
     val_lengths = [ingested[r.id][1]["frames"] for r in val_recs]
-    n_val = _resolve_val_pairs(pairs, val_pairs, lengths, val_lengths, manifest_path)
+    n_val = _resolve_val_pairs(pairs, cfg.val_pairs, lengths, val_lengths, manifest_path)
     _warn_repetition(pairs, n_val, sum(lengths) - (0 if val_recs else n_val), size, manifest_path)
-    stage = declare(recs, ingested, pairs, size, seed, n_val)
+    stage = declare(recs, ingested, pairs, size, seed, n_val, store)
 
     def work(folder: Path, manifest: dict) -> None:
         manifest.update(_dataset_record(manifest_path, recs, ingested, stage, pairs, size, n_val))
@@ -248,16 +272,17 @@ def build_dataset(manifest_path: str | Path, pairs: int = DEFAULT_PAIRS, size=in
     return result.folder
 
 
-def _ingest_all(recs: list[Recording], size, engine, progress: bool, log, max_damaged: float) -> dict:
+def _ingest_all(recs: list[Recording], size, engine, progress: bool, log, max_damaged: float,
+                store: cache.Cache) -> dict:
     """Every recording ingested at ``size`` through ``engine`` (default local; the first failure stops):
     id -> (ingest folder, its manifest)."""
     engine = engine or LocalEngine()
 
     def ingest_one(r: Recording) -> bulk.BulkRow:
         return bulk.BulkRow(r.id, "done", ingest.ingest_recording(r, size, progress=progress and engine.inner_progress,
-                                                                  log=log, max_damaged=max_damaged))
+                                                                  log=log, max_damaged=max_damaged, store=store))
 
-    rows = engine.run(recs, ingest_one, log or (lambda m: None), stop_on_failure=True)
+    rows = engine.run(recs, ingest_one, log or (lambda m: None), store=store, stop_on_failure=True)
     return {row.name: (row.out, ingest.read_ingest(row.out)) for row in rows}
 
 
@@ -279,14 +304,14 @@ def _dataset_record(manifest_path: Path, recs: list[Recording], ingested: dict, 
 
 
 def declare(recs: list[Recording], ingested: dict, pairs: int, size: tuple[int, int], seed: int,
-            val_pairs: int) -> cache.Stage:
+            val_pairs: int, store: cache.Cache | None = None) -> cache.Stage:
     """The dataset stage: deps = every recording's ingest key (with its id and split); params = how the pairs
     are sampled; outs = the shards, the validation shard and the index. ``ingested``: id -> (folder, manifest)."""
     params = {"pairs": pairs, "size": list(size), "seed": seed, "val_pairs": val_pairs, "shard_size": SHARD_SIZE}
     deps = {"recordings": [{"id": r.id, "split": r.split, "ingest": ingested[r.id][0].name} for r in recs]}
     shards = tuple(shard_name(i) for i in range(math.ceil(pairs / SHARD_SIZE)))
     hint = (pairs + val_pairs) * 2 * size[0] * size[1] * 3  # the shards and the validation shard, uint8 pairs
-    return cache.Stage(STAGE, VERSION, params, deps, (*shards, "val.npy", "index.csv"), size_hint=hint)
+    return cache.Stage(STAGE, VERSION, params, deps, (*shards, "val.npy", "index.csv"), size_hint=hint, cache=store)
 
 
 def _write_pairs(folder: Path, train: np.ndarray, val: np.ndarray, frames: list, val_frames: list,

@@ -2,7 +2,7 @@
 
 ``main(cfg, dataset_dir, resume=False) -> Path`` trains and publishes a run folder, the cache entry of the stage
 ``Stage("train", VERSION, params = TrainConfig.key_params() with the resolved precision, deps = {"dataset":
-<the dataset's key>})`` run through ``cache.run_stage``, at ``cache_root()/train/<key>/``::
+<the dataset's key>})`` run through ``cache.run_stage``, at ``<cache root>/train/<key>/``::
 
     config.json    the TrainConfig (load it back with ``config.load_config(path)``)
     metrics.csv    one row per epoch: epoch, loss, l_l, l_r, l_c, smooth, (proxy: with proxy labels), lr, val_ssim, val_ssim_smooth (the
@@ -15,14 +15,14 @@
                    config: ``checkpoint.load_model`` rebuilds the network from the file alone)
     manifest.json  written last: the declaration, untrained / best / final SSIMs, ``collapsed``, timings
 
-Work in progress lives in the stage's work folder ``cache_root()/train/.<key>.work/`` (``last.pt`` written
+Work in progress lives in the stage's work folder ``<cache root>/train/.<key>.work/`` (``last.pt`` written
 after every epoch); the runner renames it into place with ``manifest.json`` inside, so a killed run never
 looks finished, and ``resume=True`` continues it from its ``last.pt``. Data order (a seeded
 ``DistributedSampler``, also with one process) and augmentation (a function of seed, epoch and sample index,
 see ``augment.py``) do not depend on any RNG stream, so a resumed run ends with the same weights as an
 uninterrupted one (bitwise on CPU).
 
-"Latest": every run (built or reused) sets the pointer ``latest-<arch>`` (``cache.read_latest("train",
+"Latest": every run (built or reused) sets the pointer ``latest-<arch>`` (``Cache.read_latest("train",
 "latest-siamese")``), which a bare ``siamdepth infer`` reads; the runs an evaluation trains (``eval-seeds``)
 leave it where it was (``set_latest=False``).
 
@@ -116,11 +116,12 @@ def resolved_precision(cfg: TrainConfig, device: torch.device | None = None) -> 
     return pick_precision(device or pick_device(), cfg.precision)
 
 
-def declare(cfg: TrainConfig, dataset_dir: str | Path, device: torch.device | None = None) -> cache.Stage:
-    """The run's stage declaration: every result-changing field, "auto" precision resolved for ``device`` (the
-    same computation has one key; the same config on a machine without bf16 another)."""
+def declare(cfg: TrainConfig, dataset_dir: str | Path, device: torch.device | None = None,
+            store: cache.Cache | None = None) -> cache.Stage:
+    """The run's stage declaration in ``store``: every result-changing field, "auto" precision resolved for
+    ``device`` (the same computation has one key; the same config on a machine without bf16 another)."""
     return cache.Stage(STAGE, VERSION, params={**cfg.key_params(), "precision": resolved_precision(cfg, device)},
-                       deps={"dataset": dataset_key(dataset_dir)}, outs=OUTS)
+                       deps={"dataset": dataset_key(dataset_dir)}, outs=OUTS, cache=store)
 
 
 def latest_name(arch: str) -> str:
@@ -128,9 +129,9 @@ def latest_name(arch: str) -> str:
     return f"latest-{arch}"
 
 
-def latest_dataset() -> Path | None:
+def latest_dataset(store: cache.Cache) -> Path | None:
     """The dataset the last ``siamdepth dataset`` returned (the dataset stage's ``latest`` pointer), else None."""
-    return cache.read_latest("dataset")
+    return store.read_latest("dataset")
 
 
 # ------------------------------------------------------------------------------------------------
@@ -202,18 +203,20 @@ class RunState:
 
 
 def main(cfg: TrainConfig, dataset_dir: str | Path, resume: bool = False, *, progress: bool = True,
-         set_latest: bool = True) -> Path:
-    """Train (or find already trained) and return the run folder. ``resume``: continue an unfinished run of
-    this configuration from its ``last.pt`` (without it, such a run is an error). ``set_latest=False``: leave
-    the ``latest-<arch>`` pointer as it is (the runs ``eval-seeds`` trains). See the module docstring."""
+         set_latest: bool = True, store: cache.Cache | None = None) -> Path:
+    """Train (or find already trained) into the cache ``store`` (None: ``Cache.resolve()``) and return the run
+    folder. ``resume``: continue an unfinished run of this configuration from its ``last.pt`` (without it, such a
+    run is an error). ``set_latest=False``: leave the ``latest-<arch>`` pointer as it is (the runs ``eval-seeds``
+    trains). See the module docstring."""
     cfg = cfg.validate()
+    store = store or cache.Cache.resolve()
     dataset_dir = Path(dataset_dir)
     info, owned = init_distributed()
     try:
         device = pick_device()
         if device.type == "cuda":
             torch.backends.cudnn.benchmark = True
-        run = Run(cfg, dataset_dir, declare(cfg, dataset_dir, device), device, resolved_precision(cfg, device),
+        run = Run(cfg, dataset_dir, declare(cfg, dataset_dir, device, store), device, resolved_precision(cfg, device),
                   info, progress)
         finished: list[RunState] = []
         result = cache.run_stage(run.stage, lambda folder, manifest: finished.append(

@@ -54,12 +54,12 @@ def recording_files(spec: RecordingSpec) -> list[str]:
     return [*spec.videos, "calib.yaml", "gt_disparity.npz", "scene.json"]
 
 
-def recording_stage(cfg: SynthConfig, spec: RecordingSpec) -> cache.Stage:
+def recording_stage(cfg: SynthConfig, spec: RecordingSpec, store: cache.Cache | None = None) -> cache.Stage:
     """The cache entry of one recording: its files depend on the set's seed, frames, size and fps and on the
     recording's spec (id, index, layout, split, instrument), and read nothing."""
     params = {"seed": cfg.seed, "frames": frames_of(cfg, spec), "size": list(cfg.size), "fps": cfg.fps,
               "spec": asdict(spec)}
-    return cache.Stage(STAGE, VERSION, params, {}, tuple(recording_files(spec)))
+    return cache.Stage(STAGE, VERSION, params, {}, tuple(recording_files(spec)), cache=store)
 
 
 _CRF = 18  # H.264 quality of recordings without phenomena (nearly lossless)
@@ -141,13 +141,13 @@ def _kbit_s(folder: Path, spec: RecordingSpec, seconds: float) -> float:
     return round(sum((folder / v).stat().st_size for v in spec.videos) * 8 / 1000 / seconds, 1)
 
 
-def render_recording(cfg: SynthConfig, spec: RecordingSpec, on_frame=None) -> cache.StageResult:
-    """The recording's cache entry: rendered (``write_recording``) through ``cache.run_stage``, or reused."""
+def render_recording(cfg: SynthConfig, spec: RecordingSpec, on_frame, store: cache.Cache) -> cache.StageResult:
+    """The recording's entry in ``store``: rendered (``write_recording``) through ``cache.run_stage``, or reused."""
     def work(folder: Path, manifest: dict) -> None:
         manifest["recording"] = spec.id
         write_recording(cfg, spec, folder, on_frame=on_frame)
 
-    return cache.run_stage(recording_stage(cfg, spec), work)
+    return cache.run_stage(recording_stage(cfg, spec, store), work)
 
 
 def _set_record(cfg: SynthConfig) -> dict:
@@ -183,19 +183,21 @@ def default_jobs() -> int:
     return max(1, min(8, os.cpu_count() or 1))
 
 
-def _export(cfg: SynthConfig, spec: RecordingSpec, out: Path) -> None:
+def _export(cfg: SynthConfig, spec: RecordingSpec, out: Path, store: cache.Cache) -> None:
     """``out/<id>`` = hardlinks of the recording's cache entry (refused where it holds other files)."""
     names = set(recording_files(spec))
-    cache.export_folder(recording_stage(cfg, spec).folder, out / spec.id, lambda p: p.name in names,
+    cache.export_folder(recording_stage(cfg, spec, store).folder, out / spec.id, lambda p: p.name in names,
                         "a siamdepth synth recording", link=True)
 
 
-def generate(cfg: SynthConfig, out: str | Path, progress: bool = True, jobs: int = 1) -> tuple[Path, bool]:
+def generate(cfg: SynthConfig, out: str | Path, progress: bool = True, jobs: int = 1,
+             store: cache.Cache | None = None) -> tuple[Path, bool]:
     """Write the set into ``out`` (see the module doc): ``out/<id>/...`` per recording, ``out/synthetic.toml``
     (paths relative to it) and, last, ``out/synth.json``. Recordings missing from the cache are rendered,
     ``jobs`` in parallel processes (the files do not depend on it), and each is exported as soon as it is done,
     so a killed run keeps what it finished. Returns ``(manifest path, made)``; ``made`` is False when the set
-    was already complete."""
+    was already complete. ``store``: the cache the recordings are rendered into (None: ``Cache.resolve()``)."""
+    store = store or cache.Cache.resolve()
     out = cache.output_folder(out)
     with cache.file_lock(out / ".synth.lock"):
         if is_complete(cfg, out):
@@ -204,19 +206,20 @@ def generate(cfg: SynthConfig, out: str | Path, progress: bool = True, jobs: int
         for stale in [*out.glob(".synth*.tmp-*"), *out.glob(".synth*.old-*")]:  # a killed export's leftovers
             shutil.rmtree(stale, ignore_errors=True)
         specs = [s for s in recording_specs(cfg) if not _recording_done(cfg, s, out)]
-        todo = [s for s in specs if not cache.usable(recording_stage(cfg, s).folder)]
+        todo = [s for s in specs if not store.usable(recording_stage(cfg, s, store).folder)]
         for spec in specs:
             if spec not in todo:
-                _export(cfg, spec, out)
+                _export(cfg, spec, out, store)
         bar = tqdm(total=sum(frames_of(cfg, s) for s in todo), desc=f"synth {len(todo)} recordings", unit="frame",
                    disable=not progress or not todo, smoothing=0.05)
         try:
             if jobs <= 1 or len(todo) <= 1:
                 for spec in todo:
-                    render_recording(cfg, spec, bar.update)
-                    _export(cfg, spec, out)
+                    render_recording(cfg, spec, bar.update, store)
+                    _export(cfg, spec, out, store)
             else:
-                _render_parallel(cfg, todo, min(jobs, len(todo)), bar, lambda spec: _export(cfg, spec, out))
+                _render_parallel(cfg, todo, min(jobs, len(todo)), bar, lambda spec: _export(cfg, spec, out, store),
+                                 store)
         finally:
             bar.close()
         cache.write_text_atomic(out / MANIFEST_NAME, manifest_text(cfg))
@@ -224,20 +227,18 @@ def generate(cfg: SynthConfig, out: str | Path, progress: bool = True, jobs: int
     return out / MANIFEST_NAME, True
 
 
-def _worker(cfg: SynthConfig, spec: RecordingSpec, root: str, queue) -> RecordingSpec:
+def _worker(cfg: SynthConfig, spec: RecordingSpec, store: cache.Cache, queue) -> RecordingSpec:
     cv2.setNumThreads(1)  # one process per core already
-    cache.set_cache_root(root)  # a spawned process does not inherit --cache-dir
-    render_recording(cfg, spec, lambda n=1: queue.put(n))
+    render_recording(cfg, spec, lambda n=1: queue.put(n), store)
     return spec
 
 
-def _render_parallel(cfg: SynthConfig, todo: list, jobs: int, bar, on_done) -> None:
-    """Render ``todo`` in ``jobs`` spawned processes; ``on_done(spec)`` in this process as each finishes."""
+def _render_parallel(cfg: SynthConfig, todo: list, jobs: int, bar, on_done, store: cache.Cache) -> None:
+    """Render ``todo`` in ``jobs`` spawned processes into ``store``; ``on_done(spec)`` here as each finishes."""
     ctx = mp.get_context("spawn")
-    root = str(cache.cache_root())
     with ctx.Manager() as manager, ProcessPoolExecutor(jobs, mp_context=ctx) as pool:
         q = manager.Queue()
-        pending = {pool.submit(_worker, cfg, spec, root, q) for spec in todo}
+        pending = {pool.submit(_worker, cfg, spec, store, q) for spec in todo}
         try:
             while pending:
                 done, pending = wait(pending, timeout=0.5, return_when=FIRST_COMPLETED)
