@@ -308,13 +308,6 @@ def infer(video, right, layout, calib_path, rectified, checkpoint, method, out_d
     Identical reruns reuse the cached result. A manifest run ends with a done/reused/failed table and
     exits non-zero if any recording failed.
     """
-    if video is None and manifest_path is None:
-        raise SiamdepthError("give a VIDEO (file or recording id) or --manifest FILE")
-    if video is not None and (shard is not None or split is not None):
-        raise SiamdepthError("--shard and --split apply to whole-manifest runs (no VIDEO)")
-    if video is None and (any(x is not None for x in (right, layout, calib_path)) or rectified):
-        raise SiamdepthError("--right/--layout/--calib/--rectified describe one VIDEO; a manifest gives them "
-                             "per recording", manifest_path)
     frames_n = 0
     if save_frames is not None:
         try:
@@ -323,19 +316,16 @@ def infer(video, right, layout, calib_path, rectified, checkpoint, method, out_d
             frames_n = 0
         if frames_n == 0 or frames_n < -1:
             raise SiamdepthError(f"--save-frames takes a number of frames (>= 1) or 'all', got {save_frames!r}")
-    if method is not None and (checkpoint is not None or adapt_flag):
-        raise SiamdepthError(f"--method {method} runs a classical matcher: it takes no --checkpoint and no --adapt")
     # lazy: a command imports what it runs only when it runs, so `siamdepth --help` and the others start quicker
     from pipeline.stages import infer as infer_stage
 
     opts = infer_stage.InferOptions(size=size, output_size=output_size, batch_size=batch_size, save_raw=save_raw,
-                                    save_frames=frames_n,
-                                    device=device, precision=precision, overwrite=overwrite,
+                                    save_frames=frames_n, device=device, precision=precision, overwrite=overwrite,
                                     max_damaged=max_damaged, post=postprocess_config_of(kw))
     inp = infer_stage.InferInput(video, right, layout, calib_path, rectified, manifest_path, split, shard)
-    infer_stage.main(inp, opts, checkpoint=checkpoint, method=method, out=out_dir,
-                     adapt_cfg=adapt_config_of(kw, precision=precision) if adapt_flag else None,
-                     engine=engine, log=click.echo, store=command_cache())
+    cfg = infer_stage.InferConfig(inp, opts, checkpoint, method, out_dir,
+                                  adapt_config_of(kw, precision=precision) if adapt_flag else None)
+    infer_stage.run(cfg, command_cache(), engine=engine, log=click.echo)
 
 
 @cli.command("export-ply")

@@ -111,8 +111,8 @@ def eval_cmd(checkpoints: tuple[Path, ...], use_latest: bool, seeds: str | None,
         report = eval_seeds.run_cli(o["manifest_path"], checkpoints, methods, opts, req, out_dir=o["out_dir"],
                                     log=log, store=command_cache())
     else:
-        report = evaluate.run_eval(o["manifest_path"] or DEFAULT_MANIFEST, list(checkpoints), methods, opts,
-                                   out_dir=o["out_dir"], log=log, store=command_cache())
+        cfg = evaluate.EvalConfig(o["manifest_path"] or DEFAULT_MANIFEST, checkpoints, methods, opts, o["out_dir"])
+        report = evaluate.run_eval(cfg, command_cache(), log=log)
     _print_report(report)
 
 

@@ -88,7 +88,8 @@ def run(pairs: int = DEFAULT_PAIRS, seed: int = 0, log: Log = print, store: cach
     infer_outs = infer_test(runs[MATCH] / "best.pt", log, store)
 
     log("== 5/5 eval: Table 2 on the held-out recordings")
-    report = evaluate.run_eval(DEFAULT_MANIFEST, [runs[n] / "best.pt" for n in EVAL_CONFIGS], None,
-                               evaluate.EvalOptions(adapt_cfg=ADAPT), log=log,
-                               adapt_checkpoints=[runs[MATCH] / "best.pt"] if ADAPT else None, store=store)
+    cfg = evaluate.EvalConfig(DEFAULT_MANIFEST, [runs[n] / "best.pt" for n in EVAL_CONFIGS], None,
+                              evaluate.EvalOptions(adapt_cfg=ADAPT),
+                              adapt_checkpoints=[runs[MATCH] / "best.pt"] if ADAPT else None)
+    report = evaluate.run_eval(cfg, store, log=log)
     return DemoResult(dataset, runs, infer_outs, report.out_dir, report.markdown, time.time() - t0)

@@ -363,8 +363,10 @@ def test_eval_adapt_adds_the_adapted_and_held_out_rows(rec, base_ckpt, tmp_path)
     manifest.write_text(f'[[recording]]\nid = "shift3"\nlayout = "side-by-side"\nvideo = "{rec.video}"\n'
                         f'rectified = true\nsplit = "test"\nground_truth = "{rec.ground_truth}"\n')
     cfg = replace(CFG, steps=20)
-    report = evaluate.run_eval(manifest, [base_ckpt], ["nets"], evaluate.EvalOptions(adapt_cfg=cfg, progress=False),
-                               out_dir=tmp_path / "eval")
+    report = evaluate.run_eval(evaluate.EvalConfig(manifest, [base_ckpt],
+                                                   ["nets"],
+                                                   evaluate.EvalOptions(adapt_cfg=cfg, progress=False),
+                                                   out=tmp_path / "eval"))
     rows = {r["method"]: r for r in report.rows if r["source"] == "measured"}
     base = next(n for n in rows if "adapt" not in n)
     assert set(rows) == {base, f"{base}+adapt", f"{base}+adapt (held-out block)"}
@@ -377,8 +379,10 @@ def test_eval_adapt_adds_the_adapted_and_held_out_rows(rec, base_ckpt, tmp_path)
     done = [p for p in (cache.Cache.resolve().root / "adapt").iterdir() if cache.is_done(p)]
     holdouts = sorted(adapt.read_config(p)["adapt"]["holdout"] for p in done)
     assert holdouts == [0.0, evaluate.HELDOUT]
-    again = evaluate.run_eval(manifest, [base_ckpt], ["nets"], evaluate.EvalOptions(adapt_cfg=cfg, progress=False),
-                              out_dir=tmp_path / "eval")
+    again = evaluate.run_eval(evaluate.EvalConfig(manifest, [base_ckpt],
+                                                  ["nets"],
+                                                  evaluate.EvalOptions(adapt_cfg=cfg, progress=False),
+                                                  out=tmp_path / "eval"))
     assert again.reused and again.rows == report.rows
 
 
@@ -387,8 +391,12 @@ def test_eval_adapts_only_networks_it_evaluates(base_ckpt, tmp_path):
     from pipeline.stages import evaluate
 
     with pytest.raises(SiamdepthError, match="other.pt.*not among the evaluated checkpoints"):
-        evaluate.run_eval(tmp_path / "m.toml", [base_ckpt], ["nets"], evaluate.EvalOptions(adapt_cfg=CFG, progress=False),
-                          out_dir=tmp_path / "eval", adapt_checkpoints=[tmp_path / "other.pt"])
+        evaluate.run_eval(evaluate.EvalConfig(tmp_path / "m.toml",
+                                              [base_ckpt],
+                                              ["nets"],
+                                              evaluate.EvalOptions(adapt_cfg=CFG, progress=False),
+                                              out=tmp_path / "eval",
+                                              adapt_checkpoints=[tmp_path / "other.pt"]))
     assert not (tmp_path / "eval").exists()
 
 def test_bench_times_the_chunk_after_the_warm_up(tmp_path):
@@ -556,13 +564,13 @@ def test_adapt_proxy_reaches_the_adaptation_of_infer_and_eval(run_cli, monkeypat
     seen = {}
 
     def capture(name):
-        def stop(*args, **kwargs):  # eval: the options are run_eval's 4th argument; infer: main's adapt_cfg
-            seen[name] = args[3].adapt_cfg if name == "eval" else kwargs["adapt_cfg"]
+        def stop(cfg, *args, **kwargs):  # run_eval's EvalConfig / infer's InferConfig
+            seen[name] = cfg.options.adapt_cfg if name == "eval" else cfg.adapt
             raise SiamdepthError("stopped here")
         return stop
 
     monkeypatch.setattr(evaluate, "run_eval", capture("eval"))
-    monkeypatch.setattr(infer_stage, "main", capture("infer"))
+    monkeypatch.setattr(infer_stage, "run", capture("infer"))
     assert run_cli("eval", "--adapt", "--adapt-proxy", "SGBM").exit_code == 1
     assert run_cli("infer", "x.mp4", "--rectified", "--adapt", "--adapt-proxy", "SGBM").exit_code == 1
     assert seen["eval"].proxy == seen["infer"].proxy == "SGBM"
@@ -586,13 +594,13 @@ def test_infer_eval_and_adapt_take_the_same_adaptation_settings(run_cli, monkeyp
     seen = {}
 
     def capture(name):
-        def stop(*args, **kwargs):
-            seen[name] = args[3].adapt_cfg if name == "eval" else kwargs["adapt_cfg"]
+        def stop(cfg, *args, **kwargs):  # run_eval's EvalConfig / infer's InferConfig
+            seen[name] = cfg.options.adapt_cfg if name == "eval" else cfg.adapt
             raise SiamdepthError("stopped here")
         return stop
 
     monkeypatch.setattr(evaluate, "run_eval", capture("eval"))
-    monkeypatch.setattr(infer_stage, "main", capture("infer"))
+    monkeypatch.setattr(infer_stage, "run", capture("infer"))
     given = ("lr", "3e-4", "steps", "120", "batch-size", "2", "seed", "5", "lr-schedule", "cosine", "loss", "paper",
              "proxy", "SGBM", "proxy-weight", "0.5")
     prefixed = [f"--adapt-{v}" if i % 2 == 0 else v for i, v in enumerate(given)]

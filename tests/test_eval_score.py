@@ -87,8 +87,9 @@ def test_evals_share_their_rows_and_measure_only_new_ones(tmp_path, monkeypatch)
     monkeypatch.setattr(evaluate, "evaluate_method", counting)
 
     def table(methods, **kw):
-        r = evaluate.run_eval(manifest, [ck], methods, evaluate.EvalOptions(progress=False, **kw),
-                              out_dir=tmp_path / "out")
+        r = evaluate.run_eval(evaluate.EvalConfig(manifest, [ck], methods,
+                                                  evaluate.EvalOptions(progress=False, **kw),
+                                                  out=tmp_path / "out"))
         return {row["method"]: row for row in r.rows if row["source"] == "measured"}
 
     first = table(["SGBM", "nets"])
@@ -110,5 +111,7 @@ def test_evals_share_their_rows_and_measure_only_new_ones(tmp_path, monkeypatch)
     table(["nets"], post=NO_REFINE)  # other post-processing of the network's maps: measured again
     assert measured[-1] == "Siamese-w0.125" and len(measured) == 5
     other = make_checkpoint(tmp_path / "t.pt", seed=3)
-    evaluate.run_eval(manifest, [other], ["nets"], evaluate.EvalOptions(progress=False), out_dir=tmp_path / "out")
+    evaluate.run_eval(evaluate.EvalConfig(manifest, [other], ["nets"],
+                                          evaluate.EvalOptions(progress=False),
+                                          out=tmp_path / "out"))
     assert len(measured) == 6  # other weights

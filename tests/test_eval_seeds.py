@@ -371,9 +371,11 @@ def test_adapt_seeds_repeat_the_adaptations_and_only_them(seeded, tmp_path):
     assert adapted[0]["mean_ssim"] != adapted[1]["mean_ssim"]  # two frame draws, two networks
     assert sorted(p.name for p in out.iterdir() if p.is_dir()) == ["seed0-a0", "seed0-a1"]
     assert "adaptation seeds 0, 1" in rep.markdown
-    one = evaluate.run_eval(seeded.manifest, [rep.runs[0][0] / "best.pt"], ["nets"],
-                            evaluate.EvalOptions(adapt_cfg=dataclasses.replace(cfg, seed=1), progress=False),
-                            out_dir=tmp_path / "one")
+    one = evaluate.run_eval(evaluate.EvalConfig(seeded.manifest,
+                                                [rep.runs[0][0] / "best.pt"],
+                                                ["nets"],
+                                                evaluate.EvalOptions(adapt_cfg=dataclasses.replace(cfg, seed=1), progress=False),
+                                                out=tmp_path / "one"))
     (mine,) = [r for r in eval_seeds.recording_rows(one, evaluate.load_test_set(
         seeded.manifest, "test", (64, 32), 1, None, progress=False)) if r["method"] == "Basic-w0.125+adapt"]
     assert mine["mean_ssim"] == adapted[1]["mean_ssim"]

@@ -238,7 +238,7 @@ def test_eval_key_follows_inputs_not_batch_size(tmp_path):
 
     def setup(batch_size=8, checkpoints=(ck,), methods=("BM", "nets"), **kw):
         opts = evaluate.EvalOptions(device="cpu", batch_size=batch_size, n_qualitative=3, progress=False, **kw)
-        return evaluate.prepare(manifest, list(checkpoints), list(methods), opts, log=lambda s: None,
+        return evaluate.prepare(evaluate.EvalConfig(manifest, checkpoints, methods, opts), log=lambda s: None,
                                 store=cache.Cache.resolve())
 
     a = setup().stage()
@@ -253,6 +253,26 @@ def test_eval_key_follows_inputs_not_batch_size(tmp_path):
     assert setup(checkpoints=[other]).stage().key != a.key
 
 
+def test_an_eval_config_checks_its_options_and_run_returns_the_table_folder(tmp_path):
+    """``EvalConfig`` fails on construction, naming the option, where its options do not fit together; ``run``
+    writes Table 2 into ``out`` and returns that folder."""
+    manifest = make_recording(tmp_path / "rec", n=2, gt=False)
+    ck = tmp_path / "s.pt"
+    with pytest.raises(SiamdepthError, match="--methods asks for 'nets' but no --checkpoint"):
+        evaluate.EvalConfig(manifest, (), ("SGBM", "nets"))
+    with pytest.raises(SiamdepthError, match="--steps"):
+        evaluate.EvalConfig(manifest, (ck,), options=evaluate.EvalOptions(adapt_cfg=AdaptConfig(steps=0)))
+    with pytest.raises(SiamdepthError, match="not among the evaluated checkpoints"):
+        evaluate.EvalConfig(manifest, (ck,), options=evaluate.EvalOptions(adapt_cfg=AdaptConfig()),
+                            adapt_checkpoints=[tmp_path / "t.pt"])
+    plain = evaluate.EvalConfig(str(manifest))
+    assert plain.methods == tuple(eval_methods.DEFAULT_METHODS) and plain.out_dir == evaluate.default_out(manifest)
+    cfg = evaluate.EvalConfig(manifest, (), ["BM"], evaluate.EvalOptions(size=(64, 32), progress=False),
+                              out=tmp_path / "o")
+    assert evaluate.run(cfg, cache.Cache.resolve()) == tmp_path / "o"
+    assert [r["method"] for r in eval_report.read_csv(tmp_path / "o" / eval_report.TABLE_CSV) if r["source"] == "measured"] == ["BM"]
+
+
 def test_eval_failure_leaves_no_output(tmp_path, monkeypatch, isolated_cache):
     manifest = make_recording(tmp_path / "rec", n=2, gt=False)
     out = tmp_path / "eval"
@@ -262,7 +282,9 @@ def test_eval_failure_leaves_no_output(tmp_path, monkeypatch, isolated_cache):
 
     monkeypatch.setattr(eval_report, "plot_qualitative", boom)
     with pytest.raises(RuntimeError, match="plot failed"):
-        evaluate.run_eval(manifest, (), ["BM"], evaluate.EvalOptions(size=(64, 32), progress=False), out_dir=out)
+        evaluate.run_eval(evaluate.EvalConfig(manifest, (), ["BM"],
+                                              evaluate.EvalOptions(size=(64, 32), progress=False),
+                                              out=out))
     assert not out.exists() and not list(tmp_path.glob(".eval*"))
     assert not [p for p in (isolated_cache / "eval").iterdir() if p.is_dir()]  # no entry, no temporary folder
 
@@ -290,8 +312,10 @@ def test_scores_come_from_models_scoring(tmp_path):
     through ``scoring.reconstruction_ssim``; Table 2 pools the per-image SSIMs of both views."""
     manifest = make_recording(tmp_path / "rec", n=3, gt=False)
     ck = make_checkpoint(tmp_path / "s.pt")
-    rep = evaluate.run_eval(manifest, [ck], ["SGBM", "nets"], evaluate.EvalOptions(device="cpu", batch_size=2,
-                                                                                  progress=False), out_dir=tmp_path / "o")
+    rep = evaluate.run_eval(evaluate.EvalConfig(manifest, [ck],
+                                                ["SGBM", "nets"],
+                                                evaluate.EvalOptions(device="cpu", batch_size=2, progress=False),
+                                                out=tmp_path / "o"))
     dev = torch.device("cpu")
     (rec,) = evaluate.load_test_set(manifest, "test", (W, H), progress=False)
     pair = np.asarray(rec.frames[rec.indices])
@@ -346,13 +370,13 @@ def test_table2_mean_equals_infer_summary(tmp_path, arch):
 
     manifest = make_recording(tmp_path / "rec", n=5, gt=False)
     ck = make_checkpoint(tmp_path / "s.pt", arch=arch, seed=3)
-    code = infer.main(infer.InferInput(manifest_path=manifest, split="test"),
-                      infer.InferOptions(device="cpu", progress=False), checkpoint=ck, out=tmp_path / "inf",
-                      log=lambda s: None)
-    assert code == 0
+    cfg = infer.InferConfig(infer.InferInput(manifest_path=manifest, split="test"),
+                            infer.InferOptions(device="cpu", progress=False), checkpoint=ck, out=tmp_path / "inf")
+    assert infer.run(cfg, cache.Cache.resolve(), log=lambda s: None) == tmp_path / "inf"
     summary = json.loads((tmp_path / "inf" / "tiny" / "summary.json").read_text())
-    evaluate.run_eval(manifest, [ck], ["nets"], evaluate.EvalOptions(device="cpu", progress=False),
-                      out_dir=tmp_path / "ev")
+    evaluate.run_eval(evaluate.EvalConfig(manifest, [ck], ["nets"],
+                                          evaluate.EvalOptions(device="cpu", progress=False),
+                                          out=tmp_path / "ev"))
     (row,) = [r for r in read_csv(tmp_path / "ev" / "table2.csv") if r["source"] == "measured"]
     assert summary["frames"] == int(row["frames"]) == 5
     assert float(row["mean_ssim"]) == pytest.approx(summary["table2"]["mean_ssim"], abs=1e-4)
@@ -432,8 +456,10 @@ def test_networks_maps_are_refined_and_filled_by_default(tmp_path, monkeypatch):
     for fill, ref, out in ((True, True, "both"), (False, True, "refined"), (True, False, "filled"),
                            (False, False, "raw")):
         post = scoring.PostprocessConfig(refine_calls=refine.WARPS if ref else 0, fill=fill)
-        rep = evaluate.run_eval(manifest, [ck], ["nets"], evaluate.EvalOptions(device="cpu", batch_size=2,
-                                                                              progress=False, post=post), out_dir=tmp_path / out)
+        rep = evaluate.run_eval(evaluate.EvalConfig(manifest, [ck],
+                                                    ["nets"],
+                                                    evaluate.EvalOptions(device="cpu", batch_size=2, progress=False, post=post),
+                                                    out=tmp_path / out))
         folders.add(rep.folder)
         _, _, s_l, _ = scoring.score_network(lm.model, left, right, pick_precision(dev, "auto"), post)
         frames = read_csv(tmp_path / out / "frames_Siamese-w0.125.csv")
@@ -446,8 +472,9 @@ def test_networks_maps_are_refined_and_filled_by_default(tmp_path, monkeypatch):
         assert meta["refine"] == (refine.WARPS if ref else 0)  # the solver calls
         assert meta["methods"]["Siamese-w0.125"]["settings"]["refine"] == (refine.settings() if ref else False)
     assert len(folders) == 4
-    two = evaluate.run_eval(manifest, [ck], ["nets"], evaluate.EvalOptions(device="cpu", batch_size=2, progress=False,
-                                                                          post=scoring.PostprocessConfig(2)), out_dir=tmp_path / "two")  # --refine-calls 2
+    two = evaluate.run_eval(evaluate.EvalConfig(manifest, [ck], ["nets"],
+                                                evaluate.EvalOptions(device="cpu", batch_size=2, progress=False, post=scoring.PostprocessConfig(2)),
+                                                out=tmp_path / "two"))  # --refine-calls 2
     _, _, s_l, _ = scoring.score_network(lm.model, left, right, pick_precision(dev, "auto"), scoring.PostprocessConfig(2))
     frames = read_csv(tmp_path / "two" / "frames_Siamese-w0.125.csv")
     np.testing.assert_allclose([float(f["ssim_left"]) for f in frames], s_l.double().numpy(), atol=1e-5)
@@ -455,12 +482,14 @@ def test_networks_maps_are_refined_and_filled_by_default(tmp_path, monkeypatch):
     assert meta["methods"]["Siamese-w0.125"]["settings"]["refine"]["warps"] == meta["refine"] == 2
     default = read_csv(tmp_path / "both" / "frames_Siamese-w0.125.csv")
     assert max(abs(float(a["ssim_left"]) - float(b["ssim_left"])) for a, b in zip(frames, default, strict=True)) > 1e-4
-    six = evaluate.run_eval(manifest, [ck], ["nets"], evaluate.EvalOptions(device="cpu", batch_size=2, progress=False,
-                                                                          post=scoring.PostprocessConfig(refine.WARPS)), out_dir=tmp_path / "six")
+    six = evaluate.run_eval(evaluate.EvalConfig(manifest, [ck], ["nets"],
+                                                evaluate.EvalOptions(device="cpu", batch_size=2, progress=False, post=scoring.PostprocessConfig(refine.WARPS)),
+                                                out=tmp_path / "six"))
     assert two.folder not in folders and six.folder in folders  # the default's count is the default's entry
     monkeypatch.setattr(scoring, "settings", lambda *a: {**refine.settings(), "warps": 99})
-    rep = evaluate.run_eval(manifest, [ck], ["nets"], evaluate.EvalOptions(device="cpu", batch_size=2, progress=False),
-                            out_dir=tmp_path / "w99")
+    rep = evaluate.run_eval(evaluate.EvalConfig(manifest, [ck], ["nets"],
+                                                evaluate.EvalOptions(device="cpu", batch_size=2, progress=False),
+                                                out=tmp_path / "w99"))
     assert rep.folder not in folders  # the refinement's settings are in the key
     raw, filled, refined = (read_csv(tmp_path / o / "frames_Siamese-w0.125.csv") for o in ("raw", "filled", "refined"))
     for other in (filled, refined):  # each step did something

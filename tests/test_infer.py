@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import csv
 import json
+import re
 import warnings
 from dataclasses import asdict
 from pathlib import Path
@@ -31,6 +32,7 @@ from pipeline.io.manifest import Recording
 from pipeline.io.video import VideoWriter, iter_frames, probe
 from pipeline.plots import auto_disparity_range, colorize_disparity, colormap_lut
 from pipeline.stages import infer, infer_stream
+from pipeline.stages.adapt import AdaptConfig
 
 VIEW_W, VIEW_H, NET = 128, 64, (64, 32)
 TRUE_D = 8  # input pixels (4 network pixels)
@@ -758,6 +760,25 @@ def test_bad_inputs_one_line_each(data, tmp_path, run_cli):
         assert needle in one_error_line(r.output), (needle, r.output)
     assert not (tmp_path / "o").exists() and not Path("outputs/clip").exists()
     assert text.read_text() == "not a video"
+
+
+def test_an_infer_config_that_does_not_fit_together_fails_before_any_work(tmp_path):
+    """``InferConfig`` checks its options on construction, each error naming the option; the good ones pass."""
+    m = tmp_path / "m.toml"
+    bad = [
+        (infer.InferInput(), {}, "give a VIDEO"),
+        (infer.InferInput(video="v.mp4", split="test"), {}, "--shard and --split"),
+        (infer.InferInput(manifest_path=m, calib=tmp_path / "c.yaml"), {}, "describe one VIDEO"),
+        (infer.InferInput(manifest_path=m, shard="2/2"), {}, "--shard 2/2"),
+        (infer.InferInput(video="v.mp4"), {"method": "SGBM", "checkpoint": tmp_path / "a.pt"}, "--method SGBM"),
+        (infer.InferInput(video="v.mp4"), {"adapt": AdaptConfig(steps=0)}, "--steps"),
+        (infer.InferInput(video="v.mp4"), {"options": infer.InferOptions(save_frames=-2)}, "--save-frames"),
+    ]
+    for inp, kw, needle in bad:
+        with pytest.raises(SiamdepthError, match=re.escape(needle)):
+            infer.InferConfig(inp, **kw)
+    assert infer.InferConfig(infer.InferInput(manifest_path=m, shard="1/2"), method="SGBM").method == "SGBM"
+    assert not list(tmp_path.iterdir())  # nothing was read or written
 
 
 # ----------------------------------------------------------------------------------------------

@@ -337,8 +337,9 @@ def score_networks(manifest_path: Path, nets: Networks, seed: int | str, out: Pa
     for k, a in enumerate(draws):
         acfg = opts.adapt_cfg if a is None else dataclasses.replace(opts.adapt_cfg, seed=a)
         folders.append(eval_folder(seed, a))
-        rep = evaluate.run_eval(manifest_path, ckpts, ["nets"], dataclasses.replace(opts, adapt_cfg=acfg),
-                                out_dir=out / folders[-1], log=log, store=store)
+        cfg = evaluate.EvalConfig(manifest_path, ckpts, ["nets"], dataclasses.replace(opts, adapt_cfg=acfg),
+                                  out=out / folders[-1])
+        rep = evaluate.run_eval(cfg, store, log=log)
         for r in recording_rows(rep, test_set):
             i = network_of(r["method"], names)
             adapted = r["method"] != names[i]
@@ -356,7 +357,8 @@ def _matcher_rows(manifest_path: Path, matchers: Sequence[str], out: Path, test_
         return []
     # the matchers' eval does not depend on the networks' post-processing nor on an adaptation
     opts = dataclasses.replace(opts, post=scoring.POSTPROCESS, adapt_cfg=None)
-    rep = evaluate.run_eval(manifest_path, (), list(matchers), opts, out_dir=out / MATCHERS_DIR, log=log, store=store)
+    rep = evaluate.run_eval(evaluate.EvalConfig(manifest_path, (), list(matchers), opts, out=out / MATCHERS_DIR),
+                            store, log=log)
     return [{**r, "seed": NO_SEED, "adapt_seed": NO_SEED, "run": NO_SEED, "config": "", "checkpoint": ""}
             for r in recording_rows(rep, test_set)]
 

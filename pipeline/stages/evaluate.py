@@ -1,10 +1,11 @@
 """Eval stage: the paper's Table 2 on held-out recordings, networks against ELAS / SGBM / BM.
 
-``run_eval(...) -> EvalReport`` reads the test recordings of a manifest through the ingest stage's cache
+``run(EvalConfig(manifest, checkpoints, methods, options), store) -> Path`` (``run_eval``: the same, returning the
+``EvalReport``) reads the test recordings of a manifest through the ingest stage's cache
 (``ingest.ingest_recording(rec, size)``: rectified, resized to the training size), runs every method on the
 same frames and writes the stage's cache entry ``<cache root>/eval/<key>/`` through ``cache.run_stage``, then
-exports it into ``out_dir`` unless it holds that entry already (``cache.export_folder``: a folder holding files
-that eval did not write is never replaced). ``out_dir`` defaults to ``default_out(manifest)``: ``outputs/eval`` for the default synthetic
+exports it into ``cfg.out`` unless it holds that entry already (``cache.export_folder``: a folder holding files
+that eval did not write is never replaced). ``out`` defaults to ``default_out(manifest)``: ``outputs/eval`` for the default synthetic
 manifest, ``outputs/eval-<manifest stem>`` for any other, so that evaluating one's own recordings does not
 replace the demo's table. The files (``pipeline.stages.eval_report``): table2.md, table2.csv,
 frames_<method>.csv, ssim_box.png, qualitative.png, and eval.json (settings, matcher parameters, device,
@@ -331,22 +332,17 @@ def holds_export(out: Path, entry: Path) -> bool:
         return False
 
 
-def prepare(manifest_path: Path, checkpoints: list[Path], methods: list[str], opts: EvalOptions, *, log: Log,
-            adapt_checkpoints: list[Path] | None = None, store: cache.Cache) -> EvalSetup:
+def prepare(cfg: EvalConfig, *, log: Log, store: cache.Cache) -> EvalSetup:
     """Load the networks, resolve size, device and precision, ingest the test set, build the matchers, as
-    ``opts`` says; its ``adapt_cfg`` adds the adapted rows of each network in ``adapt_checkpoints`` (default:
-    every one)."""
+    ``cfg`` says; its ``options.adapt_cfg`` adds the adapted rows of each network in ``cfg.adapt_checkpoints``
+    (default: every one)."""
+    opts, checkpoints, methods, manifest_path = cfg.options, list(cfg.checkpoints), list(cfg.methods), cfg.manifest
     split, max_frames, stride, size = opts.split, opts.max_frames, opts.stride, opts.size
     progress, adapt_cfg, post = opts.progress, opts.adapt_cfg, opts.post
-    adapt_these = set(checkpoints if adapt_checkpoints is None else adapt_checkpoints)
-    if adapt_cfg is not None and not adapt_these <= set(checkpoints):
-        raise SiamdepthError(f"adapt_checkpoints {sorted(map(str, adapt_these - set(checkpoints)))} are not "
-                             "among the evaluated checkpoints")
+    adapt_these = set(checkpoints if cfg.adapt_checkpoints is None else cfg.adapt_checkpoints)
     dev = pick_device(opts.device)
     precision = pick_precision(dev, "auto")
     if "nets" in methods and not checkpoints:
-        if [m for m in methods if m != "GT"] != [m for m in eval_methods.DEFAULT_METHODS if m != "GT"]:
-            raise SiamdepthError("--methods asks for 'nets' but no --checkpoint was given")
         log("note: no --checkpoint given, evaluating the classical matchers only")
     nets = eval_methods.load_networks(checkpoints, dev, precision, post) if "nets" in methods else []
     eval_size = eval_methods.resolve_size(nets, size)
@@ -444,22 +440,55 @@ def write_eval(setup: EvalSetup, folder: Path, key: str, progress: bool) -> list
     return results
 
 
-def run_eval(manifest_path: str | Path, checkpoints: list[str | Path] = (), methods: list[str] | None = None,
-             opts: EvalOptions = EvalOptions(), *, out_dir: str | Path | None = None, log: Log | None = None,
-             adapt_checkpoints: list[str | Path] | None = None, store: cache.Cache | None = None) -> EvalReport:
+@dataclass(frozen=True)
+class EvalConfig:
+    """One ``siamdepth eval`` run: the ``manifest`` whose ``options.split`` recordings are scored, the network
+    ``checkpoints`` and the ``methods`` (``eval_methods.DEFAULT_METHODS`` when None; "nets" = every checkpoint),
+    as ``options`` says (its ``adapt_cfg`` adds the adapted rows of ``adapt_checkpoints``' networks, default
+    all), exported to ``out`` (None: ``default_out(manifest)``). What does not fit together fails here, naming
+    the option, before any work starts."""
+
+    manifest: Path = DEFAULT_MANIFEST
+    checkpoints: tuple[Path, ...] = ()
+    methods: tuple[str, ...] | None = None
+    options: EvalOptions = EvalOptions()
+    out: Path | None = None
+    adapt_checkpoints: tuple[Path, ...] | None = None
+
+    def __post_init__(self):
+        methods = eval_methods.DEFAULT_METHODS if self.methods is None else self.methods
+        object.__setattr__(self, "manifest", Path(self.manifest))
+        object.__setattr__(self, "checkpoints", tuple(Path(c) for c in self.checkpoints))
+        object.__setattr__(self, "methods", tuple(methods))
+        if self.adapt_checkpoints is not None:
+            object.__setattr__(self, "adapt_checkpoints", tuple(Path(c) for c in self.adapt_checkpoints))
+            if self.options.adapt_cfg is not None and not set(self.adapt_checkpoints) <= set(self.checkpoints):
+                missing = sorted(map(str, set(self.adapt_checkpoints) - set(self.checkpoints)))
+                raise SiamdepthError(f"adapt_checkpoints {missing} are not among the evaluated checkpoints")
+        if "nets" in self.methods and not self.checkpoints and \
+                [m for m in self.methods if m != "GT"] != [m for m in eval_methods.DEFAULT_METHODS if m != "GT"]:
+            raise SiamdepthError("--methods asks for 'nets' but no --checkpoint was given")
+        if self.options.adapt_cfg is not None:
+            self.options.adapt_cfg.validate()
+
+    @property
+    def out_dir(self) -> Path:
+        return self.out if self.out is not None else default_out(self.manifest)
+
+
+def run(cfg: EvalConfig, store: cache.Cache, *, log: Log | None = None) -> Path:
+    """The eval stage: ``run_eval``'s exported Table 2 folder."""
+    return run_eval(cfg, store, log=log).out_dir
+
+
+def run_eval(cfg: EvalConfig, store: cache.Cache | None = None, *, log: Log | None = None) -> EvalReport:
     """Evaluate every method on the same held-out frames (cached stage in ``store``; None: ``Cache.resolve()``), as
-    ``opts`` says, and export the Table 2 folder to ``out_dir`` (default ``default_out(manifest_path)``); see the
-    module docstring. With ``opts.adapt_cfg``, the networks of ``adapt_checkpoints`` (default: all) also get their
-    adapted rows."""
+    ``cfg`` says, and export the Table 2 folder to ``cfg.out_dir``; see the module docstring."""
     log = log or (lambda s: None)
     store = store or cache.Cache.resolve()
-    manifest_path = Path(manifest_path)
-    out = Path(out_dir) if out_dir is not None else default_out(manifest_path)
-    methods = list(methods) if methods is not None else list(eval_methods.DEFAULT_METHODS)
+    out, opts = cfg.out_dir, cfg.options
     cache.check_replaceable(out, _owned, WHAT)  # fail before the work, not after
-    setup = prepare(manifest_path, [Path(c) for c in checkpoints], methods, opts, log=log,
-                    adapt_checkpoints=None if adapt_checkpoints is None else [Path(c) for c in adapt_checkpoints],
-                    store=store)
+    setup = prepare(cfg, log=log, store=store)
     stage = setup.stage()
     results: list[MethodResult] = []
 
@@ -482,5 +511,5 @@ def _device_desc(dev: torch.device) -> str:
     return f"cpu ({environment.cpu_label()}, {torch.get_num_threads()} threads)"
 
 
-__all__ = ["run_eval", "EvalOptions", "EvalReport", "EvalSetup", "default_out", "prepare", "evaluate_method", "run_batch",
+__all__ = ["run", "run_eval", "EvalConfig", "EvalOptions", "EvalReport", "EvalSetup", "default_out", "prepare", "evaluate_method", "run_batch",
            "frame_row", "select_frames", "load_test_set", "TestRecording", "VERSION", "STAGE"]

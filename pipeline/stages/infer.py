@@ -55,7 +55,7 @@ from pipeline.io import cache, calib, infer_outputs, report, stereo_io
 from pipeline.io.manifest import Recording, check_files
 from pipeline.precision import pick_device, pick_precision
 from pipeline.stages import infer_stream
-from pipeline.stages.adapt import adapted_model
+from pipeline.stages.adapt import AdaptConfig, adapted_model
 from pipeline.stages.adapt_bulk import side_by_side_first
 from pipeline.stages.eval_methods import network_name
 
@@ -408,15 +408,48 @@ class InferInput:
     shard: str | None = None
 
 
-def main(inp: InferInput, opts: InferOptions = InferOptions(), *, checkpoint: Path | None = None,
-         method: str | None = None, out: Path | None = None, adapt_cfg=None, engine=None,
-         log: Callable[[str], None] = print, store: cache.Cache | None = None) -> int:
-    """``siamdepth infer``: one recording (``inp.video``) or every recording of ``inp.manifest_path`` (the CLI
-    has checked that the options fit together), as ``opts`` says; ``adapt_cfg`` (an ``AdaptConfig``): adapt the
-    network to each recording first (``siamdepth infer --adapt``); ``engine``: how a manifest's recordings are
-    run; ``method``: a classical matcher (``pipeline.baselines.CLASSICAL``) instead of a network; ``store``: the
-    cache (None: ``Cache.resolve()``). Returns the exit code."""
-    store = store or cache.Cache.resolve()
+@dataclass(frozen=True)
+class InferConfig:
+    """One ``siamdepth infer`` run: what it reads (``input``), how (``options``), with which network
+    (``checkpoint``, None: the latest training run's; or ``method``, a classical matcher,
+    ``pipeline.baselines.CLASSICAL``), where it writes (``out``; None: ``outputs/<recording>``, or ``outputs/``
+    for a manifest) and ``adapt`` (an ``AdaptConfig``: adapt the network to each recording first; None: not).
+    Options that do not fit together fail here, naming the option, before any work starts."""
+
+    input: InferInput
+    options: InferOptions = InferOptions()
+    checkpoint: Path | None = None
+    method: str | None = None
+    out: Path | None = None
+    adapt: AdaptConfig | None = None
+
+    def __post_init__(self):
+        inp = self.input
+        if inp.video is None and inp.manifest_path is None:
+            raise SiamdepthError("give a VIDEO (file or recording id) or --manifest FILE")
+        if inp.video is not None and (inp.shard is not None or inp.split is not None):
+            raise SiamdepthError("--shard and --split apply to whole-manifest runs (no VIDEO)")
+        if inp.video is None and (any(x is not None for x in (inp.right, inp.layout, inp.calib)) or inp.rectified):
+            raise SiamdepthError("--right/--layout/--calib/--rectified describe one VIDEO; a manifest gives them "
+                                 "per recording", inp.manifest_path)
+        if inp.shard is not None:
+            bulk.parse_shard(inp.shard)
+        if self.options.save_frames < -1:
+            raise SiamdepthError(f"--save-frames takes a number of frames (>= 1) or 'all', got "
+                                 f"{self.options.save_frames}")
+        if self.method is not None and (self.checkpoint is not None or self.adapt is not None):
+            raise SiamdepthError(f"--method {self.method} runs a classical matcher: it takes no --checkpoint and "
+                                 "no --adapt")
+        if self.adapt is not None:
+            self.adapt.validate()
+
+
+def run(cfg: InferConfig, store: cache.Cache, *, engine=None, log: Callable[[str], None] = print) -> Path:
+    """``siamdepth infer``: one recording (``cfg.input.video``) or every recording of ``cfg.input.manifest_path``
+    (``engine``: how they are run; default local), into the cache ``store``. Returns the output folder (of a
+    manifest: the folder holding one per recording); a manifest run with a failed recording ends in a
+    ``SiamdepthError`` naming them, after the others are done."""
+    inp, opts, out, adapt_cfg = cfg.input, cfg.options, cfg.out, cfg.adapt
     video, manifest_path = inp.video, inp.manifest_path
     rec = None
     if video is not None:  # bad input and a user's --out fail before a model is loaded
@@ -429,29 +462,28 @@ def main(inp: InferInput, opts: InferOptions = InferOptions(), *, checkpoint: Pa
     shard_kn = bulk.parse_shard(inp.shard) if video is None else (0, 1)
     dev = pick_device(opts.device)
     prec = pick_precision(dev, opts.precision)
-    if method is not None:  # a classical matcher: its maps are checked and filled by itself (pipeline.baselines)
-        lm = load_matcher(method)
-        log(f"method: {method} (OpenCV / libelas, left-right checked and filled as in Table 2)")
+    if cfg.method is not None:  # a classical matcher: its maps are checked and filled by itself (pipeline.baselines)
+        lm = load_matcher(cfg.method)
+        log(f"method: {cfg.method} (OpenCV / libelas, left-right checked and filled as in Table 2)")
     else:
-        ckpt, why, arch = resolve_checkpoint(checkpoint, store)
+        ckpt, why, arch = resolve_checkpoint(cfg.checkpoint, store)
         lm = load_model(ckpt, dev, expect_arch=arch)
-        cfg = lm.model_config
-        log(f"checkpoint: {ckpt}{'' if why is None else f' ({why})'}: {cfg.get('arch')} width {cfg.get('width')}; "
+        mc = lm.model_config
+        log(f"checkpoint: {ckpt}{'' if why is None else f' ({why})'}: {mc.get('arch')} width {mc.get('width')}; "
             f"device {dev}, {prec}")
     opts = dataclasses.replace(opts, device=dev, precision=prec)
-    if adapt_cfg is not None:
-        adapt_cfg.validate()
     if rec is not None:
         use = lm if adapt_cfg is None else adapted_model(rec, lm, adapt_cfg, dev, log=log, progress=opts.progress,
                                                           store=store)
         r = infer_recording(rec, use, opts, out=out, store=store)
         log(describe(r))
         log(str(r.out))
-        return 0
+        return r.out
     rows = infer_manifest(manifest_path, lm, opts, split=inp.split, shard=shard_kn, out_root=out,
                           adapt_cfg=adapt_cfg, engine=engine, log=log, store=store)
-    return bulk.report(rows, manifest_path, log)
+    bulk.report(rows, manifest_path, log)
+    return Path(out) if out is not None else DEFAULT_OUT_ROOT
 
 
-__all__ = ["STAGE", "VERSION", "DEFAULT_OUT_ROOT", "InferInput", "InferOptions", "InferResult", "declare", "infer_recording",
-           "infer_manifest", "net_size", "resolve_checkpoint", "resolve_input", "main"]
+__all__ = ["STAGE", "VERSION", "DEFAULT_OUT_ROOT", "InferConfig", "InferInput", "InferOptions", "InferResult", "declare", "infer_recording",
+           "infer_manifest", "net_size", "resolve_checkpoint", "resolve_input", "run"]
