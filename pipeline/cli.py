@@ -229,14 +229,7 @@ def train(dataset_dir, config_name, arch, preset, width, epochs, batch_size, lr,
     cfg = load_config(config_name, sets=parse_sets(sets), arch=arch, preset=preset, width=width, epochs=epochs,
                       batch_size=batch_size, lr=lr, steps_per_epoch=steps_per_epoch, seed=seed,
                       precision=precision, num_workers=num_workers)
-    if dataset_dir is None:
-        dataset_dir = train_stage.latest_dataset(command_cache())
-        if dataset_dir is None:
-            root = command_cache().root.resolve()
-            raise SiamdepthError(f"no dataset found in the cache root {root} (run `siamdepth dataset` there, point "
-                                 f"--cache-dir or ${train_stage.cache.ENV_CACHE} at the cache that holds it, or "
-                                 "pass --dataset DIR)", root / "dataset")
-    folder = train_stage.main(cfg, dataset_dir, resume=resume, store=command_cache())
+    folder = train_stage.run(cfg, command_cache(), dataset=dataset_dir, resume=resume)
     if int(os.environ.get("RANK", "0")) == 0:
         click.echo(str(folder))
 
@@ -317,12 +310,13 @@ def infer(video, right, layout, calib_path, rectified, checkpoint, method, out_d
         if frames_n == 0 or frames_n < -1:
             raise SiamdepthError(f"--save-frames takes a number of frames (>= 1) or 'all', got {save_frames!r}")
     # lazy: a command imports what it runs only when it runs, so `siamdepth --help` and the others start quicker
+    from pipeline.inputs import RecordingInput
     from pipeline.stages import infer as infer_stage
 
     opts = infer_stage.InferOptions(size=size, output_size=output_size, batch_size=batch_size, save_raw=save_raw,
                                     save_frames=frames_n, device=device, precision=precision, overwrite=overwrite,
                                     max_damaged=max_damaged, post=postprocess_config_of(kw))
-    inp = infer_stage.InferInput(video, right, layout, calib_path, rectified, manifest_path, split, shard)
+    inp = RecordingInput(video, right, layout, calib_path, rectified, manifest_path, split, shard)
     cfg = infer_stage.InferConfig(inp, opts, checkpoint, method, out_dir,
                                   adapt_config_of(kw, precision=precision) if adapt_flag else None)
     infer_stage.run(cfg, command_cache(), engine=engine, log=click.echo)
@@ -377,34 +371,16 @@ def adapt(video, right, layout, calib_path, rectified, manifest_path, split, che
     last.pt) and prints it as the last line; `siamdepth infer VIDEO --adapt` adapts, then infers.
     Identical reruns reuse it; a killed run resumes.
     """
-    cfg = adapt_config_of(adapt_kw, holdout=holdout, precision=precision)
-    if video is None and (manifest_path is None or any(x is not None for x in (right, layout, calib_path))
-                          or rectified):
-        raise SiamdepthError("give a VIDEO (file or recording id), or --manifest FILE alone to adapt to every "
-                             "recording of it")
-    if video is not None and split is not None:
-        raise SiamdepthError("--split applies to whole-manifest runs (no VIDEO)")
     # lazy: a command imports what it runs only when it runs, so `siamdepth --help` and the others start quicker
-    from pipeline import bulk, inputs
-    from pipeline.stages import adapt as adapt_stage
+    from pipeline.inputs import RecordingInput
     from pipeline.stages import adapt_bulk
-    from pipeline.stages import infer as infer_stage
 
-    if video is None:
-        ckpt, why, _ = inputs.resolve_checkpoint(checkpoint, command_cache())
-        click.echo(f"checkpoint: {ckpt}{'' if why is None else f' ({why})'}")
-        rows = adapt_bulk.adapt_manifest(manifest_path, ckpt, cfg, split=split, device=device, engine=engine,
-                                          log=click.echo, store=command_cache())
-        bulk.report(rows, manifest_path, click.echo)
-        return
-    rec = inputs.resolve_input(video, right=right, layout=layout, calib=calib_path, rectified=rectified,
-                               manifest_path=manifest_path)
-    infer_stage.check_input(rec)
-    ckpt, why, _ = inputs.resolve_checkpoint(checkpoint, command_cache())
-    if why is not None:
-        click.echo(f"checkpoint: {ckpt} ({why})")
-    res = adapt_stage.adapt_recording(rec, ckpt, cfg, device=device, log=click.echo, store=command_cache())
-    click.echo(str(res.folder))
+    inp = RecordingInput(video, right, layout, calib_path, rectified, manifest_path, split)
+    job = adapt_bulk.AdaptJob(inp, adapt_config_of(adapt_kw, holdout=holdout, precision=precision), checkpoint,
+                              device)
+    folder = adapt_bulk.run(job, command_cache(), engine=engine, log=click.echo)
+    if video is not None:
+        click.echo(str(folder))
 
 
 # --- eval, eval-seeds (pipeline/cli_eval.py) ---------------------------------------------------

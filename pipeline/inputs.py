@@ -3,11 +3,30 @@ collapsed), a video file with its layout and calibration options or a recording 
 infer, adapt and eval commands; no stage of its own."""
 from __future__ import annotations
 
+import itertools
+from dataclasses import dataclass
 from pathlib import Path
 
-from pipeline.errors import SiamdepthError
-from pipeline.io import cache
+from pipeline.errors import SiamdepthError, warn
+from pipeline.io import cache, calib, stereo_io
 from pipeline.io.manifest import DEFAULT_MANIFEST, Recording, check_files, load_manifest
+
+
+@dataclass(frozen=True)
+class RecordingInput:
+    """What ``siamdepth infer`` / ``adapt`` read: ``video`` (a file, or a recording id of ``manifest_path``) with
+    ``right``, ``layout``, ``calib`` / ``rectified`` (``resolve_input``); or, with no ``video``, every recording of
+    ``manifest_path`` (only ``split``'s, only this ``shard`` "K/N": ``bulk.parse_shard``)."""
+
+    video: str | None = None
+    right: Path | None = None
+    layout: str | None = None
+    calib: Path | None = None
+    rectified: bool = False
+    manifest_path: Path | None = None
+    split: str | None = None
+    shard: str | None = None
+
 
 #: the train stage's "latest" pointers a bare ``siamdepth infer`` reads, in order: (pointer, architecture)
 LATEST = (("latest-match", "match"), ("latest-siamese", "siamese"), ("latest-basic", "basic"))
@@ -92,4 +111,24 @@ def resolve_input(video: str, *, right: Path | None, layout: str | None, calib: 
                      calibration=calib, rectified=rectified, split="test")
 
 
-__all__ = ["LATEST", "RECTIFIED_CHECK_FRAMES", "resolve_checkpoint", "latest_checkpoints", "resolve_input"]
+def check_input(rec: Recording) -> None:
+    """Open the recording and its calibration once (SiamdepthError for missing / non-video files, a wrong
+    layout for the frame size, a calibration of another image size, ...); a layout whose two views do not show one
+    scene while the other packing's do (``stereo_io.layout_hint``) and a ``--rectified`` input whose first frames'
+    feature matches are vertically offset (``calib.check_rectified``) are warned about."""
+    if rec.calibration is None and not rec.rectified:
+        raise SiamdepthError("no calibration given and the input is not marked rectified", rec.video)
+    with stereo_io.open_source(rec.video, rec.layout, right=rec.right, frame_range=rec.frame_range) as src:
+        frames = iter(src)
+        first = next(frames, None)
+        if first is not None and (hint := stereo_io.layout_hint(*first, rec.layout)):
+            warn(hint, rec.video)
+            return  # the calibration and rectification checks would only repeat the wrong split's symptoms
+        stereo_io.load_rectification(rec.calibration, src.view_size, rectified=rec.rectified, layout=rec.layout)
+        if rec.rectified and first is not None:  # a cheap look at a few frames: is it really?
+            calib.check_rectified(itertools.chain([first], itertools.islice(frames, RECTIFIED_CHECK_FRAMES - 1)),
+                                  rec.video)
+
+
+
+__all__ = ["check_input", "LATEST", "RECTIFIED_CHECK_FRAMES", "RecordingInput", "resolve_checkpoint", "latest_checkpoints", "resolve_input"]

@@ -548,6 +548,28 @@ def test_proxy_settings_are_in_the_key_only_where_labels_are_used():
     assert not replace(on, proxy_weight=0.0).uses_proxy() and on.uses_proxy()
 
 
+def test_an_adapt_job_checks_its_options_and_run_adapts_one_recording(rec, base_ckpt, tmp_path):
+    """``adapt_bulk.AdaptJob`` fails on construction, naming the option (and the file), where its options do not
+    fit together; ``adapt_bulk.run`` on one recording returns the adapted network's cache folder."""
+    from pipeline.inputs import RecordingInput
+    from pipeline.stages import adapt_bulk
+
+    m = tmp_path / "m.toml"
+    bad = [(RecordingInput(), {}, "give a VIDEO"),
+           (RecordingInput(manifest_path=m, calib=tmp_path / "c.yaml"), {}, "give a VIDEO"),
+           (RecordingInput(video="v.mp4", split="test"), {}, "--split applies"),
+           (RecordingInput(manifest_path=m, shard="0/2"), {}, "no --shard"),
+           (RecordingInput(video="v.mp4"), {"settings": replace(CFG, steps=0)}, "v.mp4: --steps must be at least 1")]
+    for inp, kw, needle in bad:
+        with pytest.raises(SiamdepthError, match=needle):
+            adapt_bulk.AdaptJob(inp, **kw)
+    job = adapt_bulk.AdaptJob(RecordingInput(str(rec.video), rectified=True), replace(CFG, steps=10), base_ckpt,
+                              "cpu")
+    folder = adapt_bulk.run(job, cache.Cache.resolve(), log=lambda m: None)
+    assert cache.is_done(folder) and (folder / "best.pt").is_file()
+    assert folder.parent == cache.Cache.resolve().stage_dir(adapt.STAGE)
+
+
 def test_bad_proxy_settings_fail_cleanly(rec, base_ckpt):
     for bad, msg in ((replace(CFG, proxy="ELAS9"), "unknown proxy"), (replace(CFG, proxy_weight=-1.0), "weight"),
                      (replace(CFG, proxy="SGBM", proxy_weight=float("inf")), "finite")):

@@ -15,6 +15,7 @@ from models import refine, scoring
 from pipeline import baselines, metrics
 from pipeline.checkpoint import load_model, save_checkpoint
 from pipeline.errors import SiamdepthError
+from pipeline.inputs import RecordingInput
 from pipeline.io import cache
 from pipeline.io.calib import StereoCalibration, write_calibration_yaml
 from pipeline.io.video import VideoWriter
@@ -370,7 +371,7 @@ def test_table2_mean_equals_infer_summary(tmp_path, arch):
 
     manifest = make_recording(tmp_path / "rec", n=5, gt=False)
     ck = make_checkpoint(tmp_path / "s.pt", arch=arch, seed=3)
-    cfg = infer.InferConfig(infer.InferInput(manifest_path=manifest, split="test"),
+    cfg = infer.InferConfig(RecordingInput(manifest_path=manifest, split="test"),
                             infer.InferOptions(device="cpu", progress=False), checkpoint=ck, out=tmp_path / "inf")
     assert infer.run(cfg, cache.Cache.resolve(), log=lambda s: None) == tmp_path / "inf"
     summary = json.loads((tmp_path / "inf" / "tiny" / "summary.json").read_text())

@@ -25,6 +25,7 @@ from models.stereo import StereoNet, StereoNetConfig, StereoOutput
 from pipeline import bulk
 from pipeline.checkpoint import LoadedModel, save_checkpoint
 from pipeline.errors import SiamdepthError, SiamdepthWarning
+from pipeline.inputs import RecordingInput
 from pipeline.io import cache
 from pipeline.io import calib as C
 from pipeline.io import infer_outputs as outputs
@@ -766,18 +767,18 @@ def test_an_infer_config_that_does_not_fit_together_fails_before_any_work(tmp_pa
     """``InferConfig`` checks its options on construction, each error naming the option; the good ones pass."""
     m = tmp_path / "m.toml"
     bad = [
-        (infer.InferInput(), {}, "give a VIDEO"),
-        (infer.InferInput(video="v.mp4", split="test"), {}, "--shard and --split"),
-        (infer.InferInput(manifest_path=m, calib=tmp_path / "c.yaml"), {}, "describe one VIDEO"),
-        (infer.InferInput(manifest_path=m, shard="2/2"), {}, "--shard 2/2"),
-        (infer.InferInput(video="v.mp4"), {"method": "SGBM", "checkpoint": tmp_path / "a.pt"}, "--method SGBM"),
-        (infer.InferInput(video="v.mp4"), {"adapt": AdaptConfig(steps=0)}, "--steps"),
-        (infer.InferInput(video="v.mp4"), {"options": infer.InferOptions(save_frames=-2)}, "--save-frames"),
+        (RecordingInput(), {}, "give a VIDEO"),
+        (RecordingInput(video="v.mp4", split="test"), {}, "--shard and --split"),
+        (RecordingInput(manifest_path=m, calib=tmp_path / "c.yaml"), {}, "describe one VIDEO"),
+        (RecordingInput(manifest_path=m, shard="2/2"), {}, "--shard 2/2"),
+        (RecordingInput(video="v.mp4"), {"method": "SGBM", "checkpoint": tmp_path / "a.pt"}, "--method SGBM"),
+        (RecordingInput(video="v.mp4"), {"adapt": AdaptConfig(steps=0)}, "--steps"),
+        (RecordingInput(video="v.mp4"), {"options": infer.InferOptions(save_frames=-2)}, "--save-frames"),
     ]
     for inp, kw, needle in bad:
         with pytest.raises(SiamdepthError, match=re.escape(needle)):
             infer.InferConfig(inp, **kw)
-    assert infer.InferConfig(infer.InferInput(manifest_path=m, shard="1/2"), method="SGBM").method == "SGBM"
+    assert infer.InferConfig(RecordingInput(manifest_path=m, shard="1/2"), method="SGBM").method == "SGBM"
     assert not list(tmp_path.iterdir())  # nothing was read or written
 
 

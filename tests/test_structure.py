@@ -8,6 +8,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[1]
 MAX_PARAMS = 10
 
@@ -89,3 +91,22 @@ def test_the_import_linter_sees_a_broken_layer(tmp_path):
                    'forbidden_modules = ["pipeline.io.cache"]\n')
     r = _lint_imports("--config", str(cfg))
     assert r.returncode != 0 and "BROKEN" in r.stdout, r.stdout + r.stderr
+
+
+def test_each_stage_entry_point_takes_one_frozen_config_and_the_cache():
+    """``run(cfg, store)`` of the dataset, train, infer, eval and adapt stages: the first parameter a frozen
+    dataclass (bad options fail when it is built), the second the ``Cache``; a config is immutable."""
+    import dataclasses
+    import inspect
+
+    from pipeline.config import TrainConfig
+    from pipeline.stages import adapt_bulk, evaluate, infer, sample, train
+
+    entries = {sample.run: sample.DatasetConfig, train.run: TrainConfig, infer.run: infer.InferConfig,
+               evaluate.run: evaluate.EvalConfig, adapt_bulk.run: adapt_bulk.AdaptJob}
+    for fn, cfg in entries.items():
+        first, second = list(inspect.signature(fn).parameters.values())[:2]
+        assert (first.annotation, second.name, second.annotation) == (cfg.__name__, "store", "cache.Cache"), fn
+        assert dataclasses.is_dataclass(cfg) and cfg.__dataclass_params__.frozen, cfg
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        sample.DatasetConfig().pairs = 1

@@ -1,6 +1,7 @@
-"""Many adaptations at once: side by side on this machine's cores, and a whole manifest adapted in bulk.
+"""The ``siamdepth adapt`` entry point, and many adaptations at once: side by side on this machine's cores, and a
+whole manifest adapted in bulk.
 
-``adapt_in_parallel`` runs the adaptations a command needs (``pipeline.stages.adapt``: the same stage, the same
+``run(AdaptJob, cache) -> Path`` adapts one recording or every recording of a manifest. ``adapt_in_parallel`` runs the adaptations a command needs (``pipeline.stages.adapt``: the same stage, the same
 keys) in spawned one-thread processes, as many as the cores hold, before the command's sequential pass reuses
 them; ``adapt_manifest`` is ``siamdepth adapt --manifest``: every recording, then the bulk table.
 """
@@ -10,15 +11,18 @@ import multiprocessing as mp
 import os
 from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass
 from pathlib import Path
 
 from tqdm import tqdm
 
 from pipeline import bulk
 from pipeline.engine import LocalEngine
+from pipeline.errors import SiamdepthError
+from pipeline.inputs import RecordingInput, check_input, resolve_checkpoint, resolve_input
 from pipeline.io import cache
 from pipeline.precision import pick_device
-from pipeline.stages.adapt import AdaptConfig, adapt_recording, declare, read_base, resolved_threads
+from pipeline.stages.adapt import STAGE, AdaptConfig, adapt_recording, declare, read_base, resolved_threads
 
 
 def _adapt_in_worker(rec, checkpoint: str, cfg: AdaptConfig, store: cache.Cache) -> None:
@@ -116,4 +120,49 @@ def adapt_manifest(manifest_path: str | Path, checkpoint: str | Path, cfg: Adapt
     return engine.run(recs, run_one, log, store=store)
 
 
-__all__ = ["adapt_in_parallel", "side_by_side_first", "adapt_manifest"]
+@dataclass(frozen=True)
+class AdaptJob:
+    """One ``siamdepth adapt`` run: ``input`` (one VIDEO, or every recording of a manifest's ``split``), the base
+    ``checkpoint`` (None: the latest training run's, ``inputs.resolve_checkpoint``), the adaptation ``settings`` and
+    the torch ``device``. Options that do not fit together fail here, naming the option, before any work."""
+
+    input: RecordingInput
+    settings: AdaptConfig = AdaptConfig()
+    checkpoint: Path | None = None
+    device: str | None = None
+
+    def __post_init__(self):
+        inp = self.input
+        if inp.video is None and (inp.manifest_path is None or inp.rectified
+                                  or any(x is not None for x in (inp.right, inp.layout, inp.calib))):
+            raise SiamdepthError("give a VIDEO (file or recording id), or --manifest FILE alone to adapt to every "
+                                 "recording of it")
+        if inp.video is not None and inp.split is not None:
+            raise SiamdepthError("--split applies to whole-manifest runs (no VIDEO)")
+        if inp.shard is not None:
+            raise SiamdepthError("adapt takes no --shard: with --engine ray its recordings spread over the cluster")
+        self.settings.validate(inp.video if inp.video is not None else inp.manifest_path)
+
+
+def run(job: AdaptJob, store: cache.Cache, *, engine=None, log: Callable[[str], None] = print) -> Path:
+    """``siamdepth adapt``: the adapted network's cache folder (``best.pt``) of one recording; of a manifest, every
+    recording adapted (``adapt_manifest``, then the bulk table; a failed one ends in a ``SiamdepthError`` after the
+    others) and the adapt stage's folder of the cache returned."""
+    inp = job.input
+    if inp.video is None:
+        ckpt, why, _ = resolve_checkpoint(job.checkpoint, store)
+        log(f"checkpoint: {ckpt}{'' if why is None else f' ({why})'}")
+        rows = adapt_manifest(inp.manifest_path, ckpt, job.settings, split=inp.split, device=job.device,
+                              engine=engine, log=log, store=store)
+        bulk.report(rows, inp.manifest_path, log)
+        return store.stage_dir(STAGE)
+    rec = resolve_input(inp.video, right=inp.right, layout=inp.layout, calib=inp.calib, rectified=inp.rectified,
+                        manifest_path=inp.manifest_path)
+    check_input(rec)
+    ckpt, why, _ = resolve_checkpoint(job.checkpoint, store)
+    if why is not None:
+        log(f"checkpoint: {ckpt} ({why})")
+    return adapt_recording(rec, ckpt, job.settings, device=job.device, log=log, store=store).folder
+
+
+__all__ = ["AdaptJob", "run", "adapt_in_parallel", "side_by_side_first", "adapt_manifest"]

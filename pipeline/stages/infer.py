@@ -34,7 +34,6 @@ threads (docs/experiments.md); a user who shares the cores with other work can s
 from __future__ import annotations
 
 import dataclasses
-import itertools
 import json
 import time
 from collections.abc import Callable
@@ -50,8 +49,8 @@ from pipeline.baselines import MatcherNet
 from pipeline.checkpoint import LoadedMatcher, LoadedModel, load_matcher, load_model
 from pipeline.engine import LocalEngine
 from pipeline.errors import SiamdepthError, warn
-from pipeline.inputs import RECTIFIED_CHECK_FRAMES, resolve_checkpoint, resolve_input
-from pipeline.io import cache, calib, infer_outputs, report, stereo_io
+from pipeline.inputs import RecordingInput, check_input, resolve_checkpoint, resolve_input
+from pipeline.io import cache, infer_outputs, report, stereo_io
 from pipeline.io.manifest import Recording, check_files
 from pipeline.precision import pick_device, pick_precision
 from pipeline.stages import infer_stream
@@ -98,25 +97,6 @@ def check_net_size(size, where, problem) -> tuple[int, int]:
     if why:
         raise SiamdepthError(f"network input size {w}x{h}: {why}", where)
     return w, h
-
-
-def check_input(rec: Recording) -> None:
-    """Open the recording and its calibration once (SiamdepthError for missing / non-video files, a wrong
-    layout for the frame size, a calibration of another image size, ...); a layout whose two views do not show one
-    scene while the other packing's do (``stereo_io.layout_hint``) and a ``--rectified`` input whose first frames'
-    feature matches are vertically offset (``calib.check_rectified``) are warned about."""
-    if rec.calibration is None and not rec.rectified:
-        raise SiamdepthError("no calibration given and the input is not marked rectified", rec.video)
-    with stereo_io.open_source(rec.video, rec.layout, right=rec.right, frame_range=rec.frame_range) as src:
-        frames = iter(src)
-        first = next(frames, None)
-        if first is not None and (hint := stereo_io.layout_hint(*first, rec.layout)):
-            warn(hint, rec.video)
-            return  # the calibration and rectification checks would only repeat the wrong split's symptoms
-        stereo_io.load_rectification(rec.calibration, src.view_size, rectified=rec.rectified, layout=rec.layout)
-        if rec.rectified and first is not None:  # a cheap look at a few frames: is it really?
-            calib.check_rectified(itertools.chain([first], itertools.islice(frames, RECTIFIED_CHECK_FRAMES - 1)),
-                                  rec.video)
 
 
 def default_out(name: str) -> Path:
@@ -393,22 +373,6 @@ def infer_manifest(manifest_path: str | Path, lm: LoadedModel, opts: InferOption
 
 
 @dataclass(frozen=True)
-class InferInput:
-    """What ``siamdepth infer`` reads: ``video`` (a file, or a recording id of ``manifest_path``) with ``right``,
-    ``layout``, ``calib`` / ``rectified`` (``resolve_input``); or, with no ``video``, every recording of
-    ``manifest_path`` (only ``split``'s, only this ``shard`` "K/N": ``bulk.parse_shard``)."""
-
-    video: str | None = None
-    right: Path | None = None
-    layout: str | None = None
-    calib: Path | None = None
-    rectified: bool = False
-    manifest_path: Path | None = None
-    split: str | None = None
-    shard: str | None = None
-
-
-@dataclass(frozen=True)
 class InferConfig:
     """One ``siamdepth infer`` run: what it reads (``input``), how (``options``), with which network
     (``checkpoint``, None: the latest training run's; or ``method``, a classical matcher,
@@ -416,7 +380,7 @@ class InferConfig:
     for a manifest) and ``adapt`` (an ``AdaptConfig``: adapt the network to each recording first; None: not).
     Options that do not fit together fail here, naming the option, before any work starts."""
 
-    input: InferInput
+    input: RecordingInput
     options: InferOptions = InferOptions()
     checkpoint: Path | None = None
     method: str | None = None
@@ -485,5 +449,5 @@ def run(cfg: InferConfig, store: cache.Cache, *, engine=None, log: Callable[[str
     return Path(out) if out is not None else DEFAULT_OUT_ROOT
 
 
-__all__ = ["STAGE", "VERSION", "DEFAULT_OUT_ROOT", "InferConfig", "InferInput", "InferOptions", "InferResult", "declare", "infer_recording",
+__all__ = ["STAGE", "VERSION", "DEFAULT_OUT_ROOT", "InferConfig", "InferOptions", "InferResult", "declare", "infer_recording",
            "infer_manifest", "net_size", "resolve_checkpoint", "resolve_input", "run"]

@@ -233,6 +233,19 @@ def main(cfg: TrainConfig, dataset_dir: str | Path, resume: bool = False, *, pro
         cleanup(owned)
 
 
+def run(cfg: TrainConfig, store: cache.Cache, *, dataset: str | Path | None = None, resume: bool = False) -> Path:
+    """``siamdepth train``: ``main`` on ``dataset`` (None: the latest ``siamdepth dataset`` result of ``store``, an
+    error naming the cache root when there is none). Returns the run folder."""
+    if dataset is None:
+        dataset = latest_dataset(store)
+        if dataset is None:
+            root = store.root.resolve()
+            raise SiamdepthError(f"no dataset found in the cache root {root} (run `siamdepth dataset` there, point "
+                                 f"--cache-dir or ${cache.ENV_CACHE} at the cache that holds it, or pass --dataset "
+                                 "DIR)", root / "dataset")
+    return main(cfg, dataset, resume=resume, store=store)
+
+
 def _train(run: Run, resume: bool, folder: Path, manifest: dict) -> RunState:
     """The stage's work, on every rank: data, model, the (resumed) state, the epochs. Rank 0 writes the outs
     into ``folder`` (the stage's work folder) and the summary into ``manifest``."""
