@@ -288,13 +288,25 @@ def test_committed_manifest_is_the_generators_default():
     committed = REPO / "data_manifests" / "synthetic.toml"
     assert committed.read_text() == synth.default_manifest_text()
     recs = manifest.load_manifest(committed)
-    assert [r.id for r in recs] == [f"synth{i:02d}" for i in range(13)]
-    # synth00-07 train, synth08 the clean test recording, synth10 the hard one, synth09, 11, 12 validation
-    assert [r.split for r in recs] == ["train"] * 8 + ["test", "val", "test", "val", "val"]
+    assert [r.id for r in recs] == [f"synth{i:02d}" for i in range(29)]
+    # synth00-07 and 13-28 train, synth08 the clean test recording, synth10 the hard one, synth09, 11, 12 val
+    assert [r.split for r in recs] == ["train"] * 8 + ["test", "val", "test", "val", "val"] + ["train"] * 16
     assert {r.layout for r in recs} == {"side-by-side", "top-bottom", "separate"}
     assert recs[0].video == (REPO / "data/synthetic/synth00/stereo.mp4").resolve()
     specs = synth.recording_specs(synth.DEFAULT)
     assert specs[8].instrument and specs[8].layout == "side-by-side" and specs[9].instrument
+
+
+def test_default_keeps_the_13_recording_sets_test_and_validation_recordings():
+    """The default set's test and validation recordings are those of the 13 x 300 set before it: the same
+    specs, hence the same cache keys (every earlier test figure was measured on these files)."""
+    before = synth.SynthConfig(recordings=13, val=1, splits=("train",) * 8 + ("test", "val", "test", "val", "val"),
+                               levels=("moderate",) * 8 + ("off", "moderate", "strong", "moderate", "moderate"))
+    old, new = synth.recording_specs(before), synth.recording_specs(synth.DEFAULT)
+    for i in range(8, 13):
+        assert new[i] == old[i]
+        assert synth.recording_stage(synth.DEFAULT, new[i]).key == synth.recording_stage(before, old[i]).key
+    assert synth.recording_stage(synth.DEFAULT, new[0]).key != synth.recording_stage(before, old[0]).key  # 100 frames
 
 
 def test_validation_recordings_come_last_and_leave_the_others_alone():

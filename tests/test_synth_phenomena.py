@@ -35,9 +35,12 @@ def _warp(src: np.ndarray, disp: np.ndarray, sign: float) -> np.ndarray:
 # --- the set: splits and levels ----------------------------------------------------------------------
 def test_default_splits_and_levels():
     specs = synth.recording_specs(synth.DEFAULT)
-    assert [s.id for s in specs] == [f"synth{i:02d}" for i in range(13)]
-    assert [s.split for s in specs] == ["train"] * 8 + ["test", "val", "test", "val", "val"]
-    assert [s.phenomena for s in specs] == ["moderate"] * 8 + ["off", "moderate", "strong", "moderate", "moderate"]
+    assert [s.id for s in specs] == [f"synth{i:02d}" for i in range(29)]
+    assert [s.split for s in specs] == ["train"] * 8 + ["test", "val", "test", "val", "val"] + ["train"] * 16
+    assert [s.phenomena for s in specs] == (["moderate"] * 8 + ["off", "moderate", "strong", "moderate", "moderate"]
+                                            + ["moderate"] * 16)
+    # 24 training scenes of 100 frames, the test and validation recordings 300
+    assert [synth.frames_of(synth.DEFAULT, s) for s in specs] == [100] * 8 + [300] * 5 + [100] * 16
     assert specs[8].layout == specs[10].layout == "side-by-side" and specs[10].instrument
     clean = synth.draw_scene_params(synth.DEFAULT, specs[8])
     assert clean.phenomena is None

@@ -63,6 +63,7 @@ from pipeline.synth.params import (
     SceneParams,
     SynthConfig,
     default_manifest_text,
+    frames_of,
     manifest_text,
     recording_specs,
 )
@@ -82,6 +83,6 @@ from pipeline.synth.write import (
 
 __all__ = ["DEFAULT", "DEFAULT_OUT", "DEPTH_RANGE_MM", "DONE_NAME", "FPS", "GT_SCALE", "LEVELS", "MANIFEST_NAME",
            "SPLITS", "STAGE", "TISSUE_DEPTH_MM", "VERSION", "RecordingSpec", "Scene", "SceneParams", "SynthConfig",
-           "build_scene", "default_jobs", "default_manifest_text", "draw_scene_params", "generate", "is_complete",
+           "build_scene", "default_jobs", "default_manifest_text", "draw_scene_params", "frames_of", "generate", "is_complete",
            "manifest_text", "recording_specs", "recording_stage", "render_ideal_pair", "render_observed_pair",
            "render_recording", "rig_pose", "write_recording"]

@@ -67,12 +67,15 @@ class SynthConfig:
                                  f"{self.recordings} recordings, got {values}")
 
 
-# synth00-07 train (moderate phenomena), synth08 the clean test recording, synth09, 11, 12 validation
-# (moderate), synth10 the hard test recording (phenomena at strength). Its ``val`` (unused beside ``splits``)
-# is what sets of other sizes take by default (``siamdepth synth --recordings N``).
-DEFAULT = SynthConfig(recordings=13, val=1,
-                      splits=("train",) * 8 + ("test", "val", "test", "val", "val"),
-                      levels=("moderate",) * 8 + ("off", "moderate", "strong", "moderate", "moderate"))
+# synth00-07 and synth13-28 train (moderate phenomena, 100 frames each: 24 scenes for 2,400 frames, which the
+# match network learns more from than 8 x 300, docs/experiments.md), synth08 the clean test recording, synth09,
+# 11, 12 validation (moderate), synth10 the hard test recording (phenomena at strength); test and validation
+# recordings 300 frames. Its ``val`` (unused beside ``splits``) is what sets of other sizes take by default
+# (``siamdepth synth --recordings N``).
+DEFAULT = SynthConfig(recordings=29, val=1, train_frames=100,
+                      splits=("train",) * 8 + ("test", "val", "test", "val", "val") + ("train",) * 16,
+                      levels=("moderate",) * 8 + ("off", "moderate", "strong", "moderate", "moderate")
+                      + ("moderate",) * 16)
 
 
 @dataclass(frozen=True)
