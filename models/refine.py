@@ -97,6 +97,23 @@ def refine_flow(src: np.ndarray, dst: np.ndarray, flow_x: np.ndarray, warps: int
     return u
 
 
+def box_mean(x: torch.Tensor, window: int) -> torch.Tensor:
+    """The mean of each pixel's ``window x window`` box over the pixels inside the image: (B, C, H, W) -> same.
+    Bit for bit ``F.avg_pool2d(x, window, 1, window // 2, count_include_pad=False)`` on the CPU (the same sums in
+    the same order, each divided by its box's pixel count), about four times faster there."""
+    p, (h, w) = window // 2, x.shape[-2:]
+    padded = F.pad(x, (p, p, p, p))
+    total = torch.zeros_like(x)
+    for i in range(window):
+        for j in range(window):
+            total += padded[..., i:i + h, j:j + w]
+    rows = torch.clamp(torch.minimum(torch.arange(h) + p, torch.full((h,), h - 1)) -
+                       torch.maximum(torch.arange(h) - p, torch.zeros(h, dtype=torch.long)) + 1, min=1)
+    cols = torch.clamp(torch.minimum(torch.arange(w) + p, torch.full((w,), w - 1)) -
+                       torch.maximum(torch.arange(w) - p, torch.zeros(w, dtype=torch.long)) + 1, min=1)
+    return total / (rows[:, None] * cols[None, :]).to(device=x.device, dtype=x.dtype)
+
+
 def propagate(disp: torch.Tensor, src: torch.Tensor, ref: torch.Tensor, sign: int, radius: int = PROPAGATE_RADIUS,
               window: int = PROPAGATE_WINDOW) -> torch.Tensor:
     """Neighbour propagation (PatchMatch's spatial step, once): every pixel takes, of the disparities of its
@@ -122,11 +139,18 @@ def propagate(disp: torch.Tensor, src: torch.Tensor, ref: torch.Tensor, sign: in
     k = 2 * radius + 1
     d = disp.float()
     padded = F.pad(d, (radius, radius, radius, radius), mode="replicate")
-    cands = torch.stack([padded[..., i:i + h, j:j + w] for i in range(k) for j in range(k)])  # (k^2, B, 1, H, W)
+    cands = [padded[..., i:i + h, j:j + w] for i in range(k) for j in range(k)]  # k^2 x (B, 1, H, W)
     src, ref = src.float(), ref.float()
-    costs = torch.stack([F.avg_pool2d((src - warp_horizontal(ref, c, sign)).abs().mean(1, keepdim=True), window, 1,
-                                      window // 2, count_include_pad=False) for c in cands])
-    return cands.gather(0, costs.argmin(0, keepdim=True))[0].to(disp.dtype)
+    errors = torch.cat([(src - warp_horizontal(ref, c, sign)).abs().mean(1, keepdim=True) for c in cands], dim=1)
+    costs = box_mean(errors, window)  # (B, k^2, H, W)
+    # the first smallest cost (argmin's rule, NaN counting as smallest) as a running minimum: an argmin over the
+    # candidate dimension is several times slower on the CPU
+    best, best_cost = cands[0], costs[:, :1]
+    for n in range(1, len(cands)):
+        cost = costs[:, n:n + 1]
+        better = (cost < best_cost) | (cost.isnan() & ~best_cost.isnan())
+        best_cost, best = torch.where(better, cost, best_cost), torch.where(better, cands[n], best)
+    return best.to(disp.dtype)
 
 
 def refine_maps(left: torch.Tensor, right: torch.Tensor, disp_left: torch.Tensor, disp_right: torch.Tensor,
@@ -171,4 +195,4 @@ def refine_maps(left: torch.Tensor, right: torch.Tensor, disp_left: torch.Tensor
 
 
 __all__ = ["WARPS", "FIXED_POINT_ITERATIONS", "MAX_WARPS", "PROPAGATE_RADIUS", "PROPAGATE_WINDOW",
-           "settings", "grey_u8", "refine_flow", "refine_maps", "propagate"]
+           "settings", "grey_u8", "refine_flow", "refine_maps", "propagate", "box_mean"]

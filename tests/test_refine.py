@@ -5,6 +5,7 @@ import pytest
 import torch
 
 from models import refine, scoring
+from models.warp import warp_horizontal
 
 H, W = 48, 96
 TRUE = 3.4  # px: the right view is the left one shifted left by 3.4 px (left x is seen at x - 3.4)
@@ -260,3 +261,39 @@ def test_propagation_refuses_bad_input():
     with pytest.raises(ValueError, match="window odd"):
         refine.propagate(d, img, img, -1, window=2)
     assert refine.settings()["propagate"] == {"radius": refine.PROPAGATE_RADIUS, "window": refine.PROPAGATE_WINDOW}
+
+
+def _propagate_by_argmin(d, src, ref, sign, radius=1, window=3):
+    """The propagation written directly: every candidate's box-mean cost stacked, ``argmin`` over them."""
+    h, w = d.shape[-2:]
+    k = 2 * radius + 1
+    padded = torch.nn.functional.pad(d, (radius,) * 4, mode="replicate")
+    cands = torch.stack([padded[..., i:i + h, j:j + w] for i in range(k) for j in range(k)])
+    costs = torch.stack([torch.nn.functional.avg_pool2d(
+        (src - warp_horizontal(ref, c, sign)).abs().mean(1, keepdim=True), window, 1, window // 2,
+        count_include_pad=False) for c in cands])
+    return cands.gather(0, costs.argmin(0, keepdim=True))[0]
+
+
+@pytest.mark.parametrize("radius, window", [(1, 3), (2, 5), (1, 1)])
+def test_propagation_equals_the_argmin_over_stacked_costs(radius, window):
+    """The running minimum picks what ``argmin`` picks, bit for bit: ties (quarter-pixel maps on a flat-topped
+    image give equal costs) go to the first candidate in row-major order, a NaN cost counts as the smallest."""
+    rng = np.random.default_rng(3)
+    d = torch.from_numpy(rng.integers(0, 40, (2, 1, 24, 40)).astype(np.float32) / 4)
+    img = torch.from_numpy(np.clip(rng.uniform(-0.3, 1.3, (2, 3, 24, 40)), 0, 1).astype(np.float32))
+    ref = img.roll(-2, -1)
+    d[1, 0, 5, 7] = float("nan")
+    for sign in (-1, +1):
+        want = _propagate_by_argmin(d, img, ref, sign, radius, window)
+        got = refine.propagate(d, img, ref, sign, radius, window)
+        assert torch.equal(got.nan_to_num(-1.0), want.nan_to_num(-1.0))
+    assert int(torch.isnan(refine.propagate(d, img, ref, -1, radius, window)).sum()) > 0  # the NaN won somewhere
+
+
+@pytest.mark.parametrize("window", [1, 3, 5])
+def test_box_mean_is_avg_pool_without_the_padding_bit_for_bit(window):
+    x = torch.from_numpy(np.random.default_rng(window).exponential(3.0, (2, 4, 7, 11)).astype(np.float32))
+    want = torch.nn.functional.avg_pool2d(x, window, 1, window // 2, count_include_pad=False)
+    assert torch.equal(refine.box_mean(x, window), want)
+    assert torch.equal(refine.box_mean(torch.ones(1, 1, 5, 6), window), torch.ones(1, 1, 5, 6))  # own counts
