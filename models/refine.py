@@ -35,9 +35,10 @@ import torch.nn.functional as F
 from models.warp import warp_horizontal
 
 #: solver calls (each re-warps by the flow so far) and fixed-point iterations per call (OpenCV's default: 5);
-#: chosen on the validation recordings (docs/experiments.md).
-WARPS = 6
-FIXED_POINT_ITERATIONS = 10
+#: chosen on the validation recordings (docs/experiments.md, "Refinement schedule"): many short calls reach further
+#: than few long ones for the same work.
+WARPS = 24
+FIXED_POINT_ITERATIONS = 2
 MAX_WARPS = 50
 #: the neighbour propagation after the solver (``propagate``): candidates from a (2 r + 1)^2 neighbourhood, the
 #: photometric error averaged over a ``PROPAGATE_WINDOW``^2 window; chosen on the validation recordings

@@ -111,8 +111,8 @@ def postprocess_options(command):
                           "before the occlusion fill; --no-refine: the network's own maps."),
         click.option("--refine-calls", "refine_calls", type=int, default=None,
                      help="Solver calls of the refinement (each re-warps by the flow so far) [default: "
-                          "models.refine.WARPS, 6]: fewer are faster and a little less exact (3: about twice "
-                          "infer's speed on a CPU)."),
+                          "models.refine.WARPS, 24]: fewer are faster and less exact (12: half the refinement's cost, "
+                          "about +4 % EPE on the validation recordings)."),
         click.option("--propagate/--no-propagate", "propagate", default=True, show_default=True,
                      help="The neighbour propagation after the refinement's solver (each pixel takes the "
                           "photometrically best of its neighbours' disparities)."))):

@@ -20,6 +20,7 @@ import torch
 from torch import nn
 
 from models import scoring
+from models.refine import WARPS
 from models.scoring import PostprocessConfig
 from models.stereo import StereoNet, StereoNetConfig, StereoOutput
 from pipeline import bulk
@@ -344,7 +345,7 @@ def scoring_core_pooled(data, fill: bool = True, refine: bool = True) -> float:
     left, right = infer_stream.frames_to_tensors(torch.from_numpy(frames))
     with torch.inference_mode():
         _, _, s_l, s_r = score_network(load_model(data["ckpt"]).model, left, right, "fp32",
-                                       PostprocessConfig(refine_calls=6 if refine else 0, fill=fill))
+                                       PostprocessConfig(refine_calls=WARPS if refine else 0, fill=fill))
     return pooled_ssim(s_l.numpy(), s_r.numpy())[0]
 
 
@@ -966,18 +967,18 @@ def test_infer_no_fill_no_refine_give_the_raw_maps(data, tmp_path, run_cli):
 def test_refine_calls_sets_the_solver_calls(data, tmp_path, run_cli):
     """--refine-calls N: the maps refined with N solver calls (the independent recomputation with N calls), N in
     the key and summary.json; N = the default is the default's key; with --no-refine or out of range: one line."""
-    two, six = tmp_path / "two", tmp_path / "six"
+    two, dflt = tmp_path / "two", tmp_path / "dflt"
     assert run_cli(*infer_args(data, two, "--refine-calls", "2")).exit_code == 0
-    assert run_cli(*infer_args(data, six, "--refine-calls", "6")).exit_code == 0
-    s2, s6 = (json.loads((o / "summary.json").read_text()) for o in (two, six))
-    assert s2["params"]["refine"]["warps"] == 2 and s6["params"]["refine"]["warps"] == 6
+    assert run_cli(*infer_args(data, dflt, "--refine-calls", str(WARPS))).exit_code == 0
+    s2, s6 = (json.loads((o / "summary.json").read_text()) for o in (two, dflt))
+    assert s2["params"]["refine"]["warps"] == 2 and s6["params"]["refine"]["warps"] == WARPS
     default = run_cli(*infer_args(data, tmp_path / "default"))
-    assert default.exit_code == 0 and "reused" in default.output  # 6 calls: the default's own entry
+    assert default.exit_code == 0 and "reused" in default.output  # WARPS calls: the default's own entry
     assert s2["key"] != s6["key"]
     want = independent_reference(data, 11, refine=2)
     row = read_csv(two / "ssim.csv")[11]
     assert float(row["ssim_left"]) == pytest.approx(want["ssim_left"], abs=1e-4)
-    assert abs(float(row["ssim_left"]) - float(read_csv(six / "ssim.csv")[11]["ssim_left"])) > 1e-4
+    assert abs(float(row["ssim_left"]) - float(read_csv(dflt / "ssim.csv")[11]["ssim_left"])) > 1e-4
     for extra, msg in ((["--no-refine", "--refine-calls", "2"], "--no-refine"), (["--refine-calls", "0"], "refine-calls")):
         bad = run_cli(*infer_args(data, tmp_path / "bad", *extra))
         assert bad.exit_code == 1 and msg in bad.output and "Traceback" not in bad.output

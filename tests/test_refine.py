@@ -67,9 +67,24 @@ def test_more_warps_go_further():
     """One solver call of 10 iterations linearises once and goes a quarter of the way; each further call re-warps (module doc)."""
     left, right = _pair()
     start = torch.full((1, 1, H, W), TRUE - 0.5)
-    errs = [float((_inner(refine.refine_maps(left, right, start, start.clone(), warps=k)[0]) - TRUE).abs().mean())
+    errs = [float((_inner(refine.refine_maps(left, right, start, start.clone(), warps=k, iterations=10)[0]) - TRUE)
+                  .abs().mean())
             for k in (1, 3)]
     assert 0.25 < errs[0] < 0.45 and errs[1] < 0.4 * errs[0]  # 0.37 -> 0.10 measured
+
+
+@pytest.mark.parametrize("offset", [-1.5, 1.5])
+def test_many_short_calls_go_further_than_few_long_ones(offset):
+    """The default schedule (``WARPS`` calls of ``FIXED_POINT_ITERATIONS``: 24 x 2 = 48 iterations) ends closer to
+    a hand-shifted disparity than 6 calls of 10 (60 iterations), as on the validation recordings."""
+    left, right = _pair()
+    start = torch.full((1, 1, H, W), TRUE + offset)
+
+    def err(**kw):
+        return float((_inner(refine.refine_maps(left, right, start, start.clone(), **kw)[0]) - TRUE).abs().mean())
+
+    assert refine.WARPS * refine.FIXED_POINT_ITERATIONS < 60
+    assert err() < 0.8 * err(warps=6, iterations=10)  # 0.034 / 0.051 against 0.058 / 0.076 measured
 
 
 def test_refine_flow_sign_convention_against_a_shift():
