@@ -19,9 +19,13 @@ Why this design (CPU budget: tens of frames/s on 2 cores at 192x96, trainable in
 - **Image-guided refinement at full resolution** (StereoNet's edge-aware refinement, with iResNet's photometric
   error as an input): the x2 bilinear map, the reference image and ``|I_ref - I_tgt(x - d)|`` through dilated
   3x3 convolutions give a residual that puts the map's edges on the image's edges.
-- **Right map by mirroring** (as the Basic network's ``predict``): a mirrored right view looks like a left view
-  whose match lies in the mirrored left view; the features are computed once for both images and the second
-  half of the batch is the mirrored pair, so both maps come from one batched pass.
+- **Right map by mirroring** in training (as the Basic network's ``predict``): a mirrored right view looks like a
+  left view whose match lies in the mirrored left view; the features are computed once for both images and the
+  second half of the batch is the mirrored pair, so both maps come from one batched pass (the left-right
+  consistency loss needs both). **At inference** (``predict``) the right map is made from the left one
+  (``right_from_left``: each left pixel handed to the right pixel it matches, the nearer surface winning, the
+  pixels only the right camera sees from the background): the mirrored half of the work saved, about 2.4x the
+  speed, the same SSIM and EPE on the validation recordings once refined and filled.
 
 Conventions as in ``models.warp``: disparity positive, in pixels of the input width; left pixel x matches right
 pixel x - D_l. Inputs ``(B, 3, H, W)`` float in [0, 1], H and W multiples of ``DIVISOR`` (4); outputs
@@ -38,6 +42,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from models.common import check_width_max_disp
+from models.occlusion import fill_background
 from models.warp import reconstruct_left
 
 #: the input sides must be multiples of this (two stride-2 convolutions before the volume).
@@ -152,6 +157,21 @@ def standardise(x: torch.Tensor, eps: float = 1e-3) -> torch.Tensor:
     return (x - mean) / (std + eps)
 
 
+def right_from_left(disp_left: torch.Tensor) -> torch.Tensor:
+    """The right view's map made from the left one: every left pixel x lands on the right pixel
+    ``round(x - D_l(x))`` and hands it its disparity, the largest where several land on one pixel (the nearer
+    surface hides the farther); right pixels nothing lands on (seen by the right camera only) take the
+    background's disparity (``models.occlusion.fill_background``). (B, 1, H, W) -> (B, 1, H, W) float32 px."""
+    if disp_left.ndim != 4 or disp_left.shape[1] != 1:
+        raise ValueError(f"disp_left must be (B, 1, H, W), got {tuple(disp_left.shape)}")
+    d = full(disp_left).clamp_min(0.0)
+    w = d.shape[-1]
+    x = (torch.arange(w, device=d.device, dtype=d.dtype) - d).round()
+    landed = torch.where((x >= 0) & (x <= w - 1), d, torch.full_like(d, -1.0))
+    out = torch.full_like(d, -1.0).scatter_reduce(-1, x.clamp(0, w - 1).long(), landed, reduce="amax")
+    return fill_background(out, out >= 0)
+
+
 def _conv_bn(cin: int, cout: int, stride: int = 1, dilation: int = 1) -> nn.Sequential:
     return nn.Sequential(nn.Conv2d(cin, cout, 3, stride, dilation, dilation=dilation, bias=False),
                          nn.BatchNorm2d(cout), nn.LeakyReLU(0.2, inplace=True))
@@ -261,35 +281,54 @@ class MatchNet(nn.Module):
             raise ValueError(f"images of shape {tuple(left.shape)}: {why}")
 
     def forward(self, left: torch.Tensor, right: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Both maps, the right one as the left map of the mirrored pair (module doc): what training uses."""
         self.check_input(left, right)
-        h, w = left.shape[-2:]
-        max_px = self.cfg.max_disp * w
         f2, f4 = self.features(torch.cat([left, right], dim=0))  # (2B, c2, H/2, W/2), (2B, c4, H/4, W/4)
 
         def pair(f):  # references (left, mirrored right) and their targets (right, mirrored left)
             f_l, f_r = f.chunk(2, dim=0)
             return torch.cat([f_l, f_r.flip(-1)], dim=0), torch.cat([f_r, f_l.flip(-1)], dim=0)
 
-        ref4, tgt4 = pair(f4)
-        vol = group_correlation(ref4, tgt4, levels(w, self.cfg.max_disp))  # (2B, G, D, H/4, W/4)
+        disp = self._reference_map(*pair(f4), *pair(f2), torch.cat([left, right.flip(-1)], dim=0),
+                                   torch.cat([right, left.flip(-1)], dim=0))
+        d_l, d_r_mirrored = disp.chunk(2, dim=0)
+        return d_l, d_r_mirrored.flip(-1)
+
+    def left_map(self, left: torch.Tensor, right: torch.Tensor) -> torch.Tensor:
+        """The left map alone, the same computation as ``forward``'s left half: (B, 1, H, W) pixels."""
+        self.check_input(left, right)
+        f2, f4 = self.features(torch.cat([left, right], dim=0))
+        (l2, r2), (l4, r4) = f2.chunk(2, dim=0), f4.chunk(2, dim=0)
+        return self._reference_map(l4, r4, l2, r2, left, right)
+
+    @torch.no_grad()
+    def predict(self, left: torch.Tensor, right: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Both maps for inference: the left map (``left_map``) and the right map made from it
+        (``right_from_left``), at about 2.4x ``forward``'s speed; on the validation recordings, refined and filled,
+        the same SSIM and EPE as the mirrored pass (docs/experiments.md)."""
+        d_l = self.left_map(left, right)
+        return d_l, right_from_left(d_l)
+
+    def _reference_map(self, ref4, tgt4, ref2, tgt2, img_ref, img_tgt) -> torch.Tensor:
+        """The reference views' maps from their and their targets' features at 1/4 and 1/2 and the images
+        (N, 3, H, W): volume, aggregation, soft-argmin, local update at 1/2, refinement at full size -> (N, 1, H, W)."""
+        h, w = img_ref.shape[-2:]
+        max_px = self.cfg.max_disp * w
+        vol = group_correlation(ref4, tgt4, levels(w, self.cfg.max_disp))  # (N, G, D, H/4, W/4)
         vol = vol.contiguous(memory_format=torch.channels_last_3d)
-        d4 = soft_argmin(self.aggregation(vol))  # (2B, 1, H/4, W/4), 1/4-resolution px
-        ref2, tgt2 = pair(f2)
-        with torch.autocast(device_type=left.device.type, enabled=False):
+        d4 = soft_argmin(self.aggregation(vol))  # (N, 1, H/4, W/4), 1/4-resolution px
+        with torch.autocast(device_type=img_ref.device.type, enabled=False):
             d2 = F.interpolate(d4, scale_factor=2, mode="bilinear", align_corners=False) * 2.0  # 1/2 px
             corr = local_correlation(full(ref2), full(tgt2), d2)
         d2 = (d2 + full(self.local(corr.to(ref2.dtype), ref2, d2.to(ref2.dtype), max_px / 2))).clamp_min(0.0)
-        img_ref = torch.cat([left, right.flip(-1)], dim=0)
-        img_tgt = torch.cat([right, left.flip(-1)], dim=0)
-        with torch.autocast(device_type=left.device.type, enabled=False):
+        with torch.autocast(device_type=img_ref.device.type, enabled=False):
             up = F.interpolate(d2, size=(h, w), mode="bilinear", align_corners=False) * 2.0  # full-resolution px
             error = (reconstruct_left(full(img_tgt), up) - full(img_ref)).abs().mean(dim=1, keepdim=True)
         disp = up + full(self.refinement(img_ref, up.to(img_ref.dtype), error.to(img_ref.dtype), max_px))
-        d_l, d_r_mirrored = disp.clamp(0.0, max_px).chunk(2, dim=0)
-        return d_l, d_r_mirrored.flip(-1)
+        return disp.clamp(0.0, max_px)
 
     def max_disparity_px(self, width: int) -> float:
         return self.cfg.max_disp * width
 
 
-__all__ = ["MatchNet", "MatchConfig", "group_correlation", "local_correlation", "soft_argmin", "standardise", "levels", "size_problem", "DIVISOR", "GROUPS"]
+__all__ = ["MatchNet", "MatchConfig", "group_correlation", "local_correlation", "right_from_left", "soft_argmin", "standardise", "levels", "size_problem", "DIVISOR", "GROUPS"]

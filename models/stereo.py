@@ -115,8 +115,10 @@ class StereoNet(nn.Module):
         """Both disparity maps, without gradients (call ``.eval()`` first for inference BN statistics).
 
         Siamese: same as ``forward``. Basic: ``D_l = net(I_l)`` and ``D_r = flip(net(flip(I_r)))`` (flip = mirror
-        along the width), both in one batched pass.
+        along the width), both in one batched pass. Match: ``MatchNet.predict`` (the right map made from the left).
         """
+        if self.cfg.arch == "match":
+            return StereoOutput(*self.match.predict(left, right))
         if self.cfg.arch in TWO_MAPS:
             return self.forward(left, right)
         _check_pair(left, right)

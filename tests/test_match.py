@@ -9,7 +9,16 @@ import torch
 
 from models import match
 from models.losses import LossConfig, appearance_loss, stereo_loss
-from models.match import MatchConfig, MatchNet, group_correlation, levels, local_correlation, soft_argmin
+from models.match import (
+    MatchConfig,
+    MatchNet,
+    group_correlation,
+    levels,
+    local_correlation,
+    right_from_left,
+    soft_argmin,
+)
+from models.occlusion import lr_check
 from models.stereo import StereoNet, StereoNetConfig, num_params
 from models.warp import reconstruct_left
 
@@ -102,13 +111,46 @@ def test_mirroring_gives_the_right_map_of_a_known_pair():
     vol = group_correlation(f_r.flip(-1), f_l.flip(-1), 10, groups=1)[:, 0]
     d_r = soft_argmin(vol * 10.0).flip(-1)[0, 0, :, :-12]
     assert abs(float(d_r.mean()) - d) < 0.1
-    # and the network's right map is its left map of the mirrored pair, by construction
+    # and the network's right map in training is its left map of the mirrored pair, by construction
     net = StereoNet(StereoNetConfig("match", 0.5, 0.3)).eval()
     a, b = torch.rand(2, 3, 32, 64), torch.rand(2, 3, 32, 64)
     with torch.no_grad():
-        out = net.predict(a, b)
-        mirrored = net.predict(b.flip(-1), a.flip(-1))
+        out = net(a, b)
+        mirrored = net(b.flip(-1), a.flip(-1))
     torch.testing.assert_close(out.disp_right, mirrored.disp_left.flip(-1), rtol=1e-3, atol=3e-3)
+
+
+def test_right_from_left_of_two_planes_by_hand():
+    """A background at 2 px and a foreground strip at 6 px (left columns 10-19): the strip lands on right columns
+    4-13 and hides the background there; right columns 14-17 (and the last two, whose matches lie outside the
+    left view) are seen by the right camera only and take the background's 2 px."""
+    w = 32
+    d_l = torch.full((1, 1, 3, w), 2.0)
+    d_l[..., 10:20] = 6.0
+    want = torch.full((1, 1, 3, w), 2.0)
+    want[..., 4:14] = 6.0
+    got = right_from_left(d_l)
+    assert torch.equal(got, want)
+    # consistent by construction: the left-right check fails only where the strip hides the background (left
+    # columns 6-9) and where the match falls outside the right view (columns 0, 1)
+    v_l, _ = lr_check(d_l, got)
+    x = torch.arange(w)
+    assert torch.equal(~v_l[0, 0, 0], (x < 2) | ((x >= 6) & (x < 10)))
+    sub = right_from_left(torch.full((2, 1, 4, 16), 3.25))  # sub-pixel values are handed on as they are
+    assert torch.equal(sub, torch.full_like(sub, 3.25))
+    with pytest.raises(ValueError, match="disp_left must be"):
+        right_from_left(d_l[0])
+
+
+def test_predict_is_the_left_map_and_the_right_map_made_from_it():
+    """``predict``: the left map of ``forward`` (one computation, the left half alone) and ``right_from_left`` of it."""
+    torch.manual_seed(0)
+    net = StereoNet(StereoNetConfig("match", 0.5, 0.3)).eval()
+    a, b = torch.rand(2, 3, 32, 64), torch.rand(2, 3, 32, 64)
+    with torch.no_grad():
+        out, both = net.predict(a, b), net(a, b)
+    torch.testing.assert_close(out.disp_left, both.disp_left, rtol=0, atol=1e-4)
+    assert torch.equal(out.disp_right, right_from_left(out.disp_left))
 
 
 def test_shapes_bounds_and_parameter_count():

@@ -55,7 +55,7 @@ from pipeline.proxy import PROXIES, PROXY_FILE, PROXY_ROWS_FILE, proxy_labels
 from pipeline.stages import ingest, train
 
 STAGE = "adapt"
-VERSION = 2  # bumped when the same inputs and settings would give other weights
+VERSION = 3  # bumped when the same inputs and settings would give other weights
 LOSS_PRESETS = ("plus", "paper")
 OUTS = ("config.json", "metrics.csv", "loss.png", "best.pt", "last.pt")
 METRIC_FIELDS = ("step", "loss", "l_l", "l_r", "l_c", "smooth", "proxy", "lr", "seconds", "adapted_ssim",

@@ -32,7 +32,7 @@ from pipeline.io import cache
 from pipeline.stages.eval_report import MethodResult
 
 STAGE = "score"
-VERSION = 2  # bumped when the same inputs would give another row
+VERSION = 3  # bumped when the same inputs would give another row
 RESULT, ARRAYS = "result.json", "arrays.npz"
 OUTS = (RESULT, ARRAYS)
 #: the settings' keys that name a file, not what the row measures (the sha256 beside them does)

@@ -59,7 +59,7 @@ from pipeline.stages.eval_methods import NetMethod, to_tensor
 from pipeline.stages.eval_report import MethodResult
 
 STAGE = "eval"
-VERSION = 7  # bumped when the same inputs would give another table; every row's key holds it too
+VERSION = 8  # bumped when the same inputs would give another table; every row's key holds it too
 # (eval_score's measure_version): a bump measures the rows again.
 DEFAULT_OUT = Path("outputs/eval")
 NET_BATCH = 8

@@ -59,7 +59,7 @@ from pipeline.stages.adapt_bulk import side_by_side_first
 from pipeline.stages.eval_methods import network_name
 
 STAGE = "infer"
-VERSION = 9  # bumped when the same inputs and settings would give other files
+VERSION = 10  # bumped when the same inputs and settings would give other files
 DEFAULT_BATCH = 8
 DEFAULT_OUT_ROOT = Path("outputs")
 #: a network size whose aspect differs from the input's by more than this fraction is warned about

@@ -88,7 +88,7 @@ from pipeline.stages.train_loop import (
 )
 
 STAGE = "train"
-VERSION = 3
+VERSION = 4  # 4: the match network's right map made from its left one at inference (the epochs' scores, best.pt)
 OUTS = ("config.json", "metrics.csv", "loss.png", "best.pt", "last.pt")
 METRIC_FIELDS = ("epoch", *LOSS_TERMS, "lr", "val_ssim", "val_ssim_smooth", "test_ssim", "val_epe_px", "test_epe_px",
                  "val_disp_std_px", "test_disp_std_px",
