@@ -23,7 +23,7 @@ Why this design (CPU budget: tens of frames/s on 2 cores at 192x96, trainable in
   left view whose match lies in the mirrored left view; the features are computed once for both images and the
   second half of the batch is the mirrored pair, so both maps come from one batched pass (the left-right
   consistency loss needs both). **At inference** (``predict``) the right map is made from the left one
-  (``right_from_left``: each left pixel handed to the right pixel it matches, the nearer surface winning, the
+  (``models.occlusion.right_from_left``: each left pixel handed to the right pixel it matches, the nearer surface winning, the
   pixels only the right camera sees from the background): the mirrored half of the work saved, about 2.4x the
   speed, the same SSIM and EPE on the validation recordings once refined and filled.
 
@@ -42,7 +42,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from models.common import check_width_max_disp
-from models.occlusion import fill_background
+from models.occlusion import right_from_left
 from models.warp import reconstruct_left
 
 #: the input sides must be multiples of this (two stride-2 convolutions before the volume).
@@ -155,21 +155,6 @@ def standardise(x: torch.Tensor, eps: float = 1e-3) -> torch.Tensor:
     mean = x.mean(dim=(2, 3), keepdim=True)
     std = x.std(dim=(2, 3), keepdim=True)
     return (x - mean) / (std + eps)
-
-
-def right_from_left(disp_left: torch.Tensor) -> torch.Tensor:
-    """The right view's map made from the left one: every left pixel x lands on the right pixel
-    ``round(x - D_l(x))`` and hands it its disparity, the largest where several land on one pixel (the nearer
-    surface hides the farther); right pixels nothing lands on (seen by the right camera only) take the
-    background's disparity (``models.occlusion.fill_background``). (B, 1, H, W) -> (B, 1, H, W) float32 px."""
-    if disp_left.ndim != 4 or disp_left.shape[1] != 1:
-        raise ValueError(f"disp_left must be (B, 1, H, W), got {tuple(disp_left.shape)}")
-    d = full(disp_left).clamp_min(0.0)
-    w = d.shape[-1]
-    x = (torch.arange(w, device=d.device, dtype=d.dtype) - d).round()
-    landed = torch.where((x >= 0) & (x <= w - 1), d, torch.full_like(d, -1.0))
-    out = torch.full_like(d, -1.0).scatter_reduce(-1, x.clamp(0, w - 1).long(), landed, reduce="amax")
-    return fill_background(out, out >= 0)
 
 
 def _conv_bn(cin: int, cout: int, stride: int = 1, dilation: int = 1) -> nn.Sequential:
@@ -331,4 +316,4 @@ class MatchNet(nn.Module):
         return self.cfg.max_disp * width
 
 
-__all__ = ["MatchNet", "MatchConfig", "group_correlation", "local_correlation", "right_from_left", "soft_argmin", "standardise", "levels", "size_problem", "DIVISOR", "GROUPS"]
+__all__ = ["MatchNet", "MatchConfig", "group_correlation", "local_correlation", "soft_argmin", "standardise", "levels", "size_problem", "DIVISOR", "GROUPS"]

@@ -14,6 +14,8 @@ any leading dimensions are allowed, the last two are rows and columns).
   values on its row, ``min(left neighbour, right neighbour)``, or the only one there is (an occluded pixel
   belongs to the surface behind the occluder; Hirschmueller 2008). Rows without a valid pixel are then filled
   the same way along their column; a map with no valid pixel at all becomes 0.
+- ``right_from_left``: the right view's map made from the left one (each left pixel handed to the right pixel it
+  lands on, the nearer surface winning, the rest from the background).
 
 Why the networks get it too: a network outputs some disparity at every pixel, but where a pixel is occluded
 in the other view the photometric loss has no true match and pulls the map to a wrong one; the check finds
@@ -101,6 +103,20 @@ def fill_background(disp: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
     return out.contiguous()
 
 
+def right_from_left(disp_left: torch.Tensor) -> torch.Tensor:
+    """The right view's map made from the left one: every left pixel x lands on the right pixel
+    ``round(x - D_l(x))`` (``_landing``) and hands it its disparity, the largest where several land on one pixel
+    (the nearer surface hides the farther); right pixels nothing lands on (seen by the right camera only) take the
+    background's disparity (``fill_background``). (B, 1, H, W) -> (B, 1, H, W) float32 px (float64 stays)."""
+    if disp_left.ndim != 4 or disp_left.shape[1] != 1:
+        raise ValueError(f"disp_left must be (B, 1, H, W), got {tuple(disp_left.shape)}")
+    d = disp_left.to(torch.promote_types(disp_left.dtype, torch.float32)).clamp_min(0.0)
+    x, inside = _landing(d, -1)
+    landed = torch.where(inside, d, torch.full_like(d, -1.0))
+    out = torch.full_like(d, -1.0).scatter_reduce(-1, x, landed, reduce="amax")
+    return fill_background(out, out >= 0)
+
+
 def check_and_fill(disp_left: torch.Tensor, disp_right: torch.Tensor, tol: float = LR_TOLERANCE
                    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """``lr_check`` then ``fill_background`` of both maps, keeping the check's masks.
@@ -119,4 +135,4 @@ def fill_occlusions(disp_left: torch.Tensor, disp_right: torch.Tensor, tol: floa
     return check_and_fill(disp_left, disp_right, tol)[:2]
 
 
-__all__ = ["LR_TOLERANCE", "lr_check", "fill_background", "check_and_fill", "fill_occlusions"]
+__all__ = ["LR_TOLERANCE", "lr_check", "fill_background", "right_from_left", "check_and_fill", "fill_occlusions"]

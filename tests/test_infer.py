@@ -970,11 +970,11 @@ def test_refine_calls_sets_the_solver_calls(data, tmp_path, run_cli):
     two, dflt = tmp_path / "two", tmp_path / "dflt"
     assert run_cli(*infer_args(data, two, "--refine-calls", "2")).exit_code == 0
     assert run_cli(*infer_args(data, dflt, "--refine-calls", str(WARPS))).exit_code == 0
-    s2, s6 = (json.loads((o / "summary.json").read_text()) for o in (two, dflt))
-    assert s2["params"]["refine"]["warps"] == 2 and s6["params"]["refine"]["warps"] == WARPS
+    s2, sd = (json.loads((o / "summary.json").read_text()) for o in (two, dflt))
+    assert s2["params"]["refine"]["warps"] == 2 and sd["params"]["refine"]["warps"] == WARPS
     default = run_cli(*infer_args(data, tmp_path / "default"))
     assert default.exit_code == 0 and "reused" in default.output  # WARPS calls: the default's own entry
-    assert s2["key"] != s6["key"]
+    assert s2["key"] != sd["key"]
     want = independent_reference(data, 11, refine=2)
     row = read_csv(two / "ssim.csv")[11]
     assert float(row["ssim_left"]) == pytest.approx(want["ssim_left"], abs=1e-4)

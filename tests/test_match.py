@@ -15,10 +15,9 @@ from models.match import (
     group_correlation,
     levels,
     local_correlation,
-    right_from_left,
     soft_argmin,
 )
-from models.occlusion import lr_check
+from models.occlusion import lr_check, right_from_left
 from models.stereo import StereoNet, StereoNetConfig, num_params
 from models.warp import reconstruct_left
 
